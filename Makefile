@@ -1,0 +1,41 @@
+# ReGuide: the two commands a newcomer needs are `make demo` and `make test`.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+# openpi-client 0.1.2 pins numpy<2 although its code runs on numpy 2, so the two openpi
+# packages are installed without their pins, and what they import is named here instead.
+OPENPI := openpi-client==0.1.2 openpi-server==0.1.0
+OPENPI_NEEDS := typing_extensions dm-tree pillow
+
+.PHONY: env demo test test-heavy bench clean
+
+env: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile
+	@command -v $(PYTHON) >/dev/null || { echo "python3 is required"; exit 1; }
+	@$(PYTHON) -c 'import venv, ensurepip' 2>/dev/null || { \
+	  echo "installing python3-venv (Debian)"; \
+	  apt-get update -qq && apt-get install -y -qq python3-venv; }
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q $(OPENPI_NEEDS)
+	$(PY) -m pip install -q --no-deps $(OPENPI)
+	touch $(STAMP)
+
+demo: env
+	$(PY) -m proxy.demo
+
+test: env
+	$(PY) -m pytest -q
+
+test-heavy: env
+	$(PY) -m pytest -q -m heavy
+
+bench: env
+	$(VENV)/bin/reguide-proxy bench --payload libero --requests 2000
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,82 @@
+"""``reguide-proxy``: serve the proxy, or benchmark its latency.
+
+    reguide-proxy serve --upstream ws://HOST:PORT [--upstream ...] [--host H] [--port P]
+    reguide-proxy bench --payload libero|aloha|droid --requests N [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import signal
+import sys
+from pathlib import Path
+
+from .config import DEFAULT_MAX_MESSAGE_BYTES, ProxyConfig
+from .errors import ConfigError
+from .logs import configure
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="reguide-proxy", description="ReGuide's openpi-compatible websocket proxy")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("serve", help="relay openpi clients to policy servers")
+    s.add_argument("--upstream", action="append", default=[], metavar="URL",
+                   help="policy server ws://HOST:PORT; repeat for more connections (one request in flight each)")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8001)
+    s.add_argument("--max-message-bytes", type=int, default=DEFAULT_MAX_MESSAGE_BYTES)
+    s.add_argument("--upstream-timeout", type=float, default=30.0, metavar="S",
+                   help="longest wait for an upstream, reconnects included (0: forever)")
+    s.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key <key>' from clients")
+    s.add_argument("--upstream-api-key", default=None, help="send this key to the upstreams")
+    s.add_argument("--log-level", default="INFO")
+
+    b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
+    b.add_argument("--payload", choices=("libero", "aloha", "droid"), default="libero")
+    b.add_argument("--requests", type=int, default=1000)
+    b.add_argument("--warmup", type=int, default=50)
+    b.add_argument("--json", type=Path, default=None, metavar="OUT")
+    return parser
+
+
+async def _serve(config: ProxyConfig) -> None:
+    from .server import ProxyServer
+
+    server = ProxyServer(config)
+    await server.start()
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    await stop.wait()
+    await server.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "serve":
+            configure(args.log_level)
+            config = ProxyConfig(
+                upstreams=tuple(args.upstream), host=args.host, port=args.port,
+                max_message_bytes=args.max_message_bytes, upstream_timeout=args.upstream_timeout,
+                api_key=args.api_key, upstream_api_key=args.upstream_api_key,
+            )
+            asyncio.run(_serve(config))
+        elif args.command == "bench":
+            from .bench import BenchConfig, run
+
+            run(BenchConfig(payload=args.payload, requests=args.requests, warmup=args.warmup, json_out=args.json))
+    except (ConfigError, ValueError) as exc:
+        print(f"reguide-proxy: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"reguide-proxy: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,57 @@
+"""The proxy's configuration: one frozen dataclass, checked on construction (principle 10)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from urllib.parse import urlsplit
+
+from .errors import ConfigError
+
+DEFAULT_MAX_MESSAGE_BYTES = 64 * 2**20
+
+
+@dataclass(frozen=True)
+class ProxyConfig:
+    """What `reguide-proxy serve` runs with.
+
+    upstreams: policy server URLs (``ws://HOST:PORT``); a URL given twice opens two
+        connections to it, each carrying one request at a time (openpi servers serialise).
+    host, port: where clients connect (port 0 picks a free one).
+    max_message_bytes: the largest client frame accepted [bytes]; over it, error frame and 1009.
+    upstream_timeout: the longest a request (or a new session's metadata) waits for an upstream,
+        reconnects included [s]; 0 waits forever.
+    api_key: when set, clients must send ``Authorization: Api-Key <key>`` (else HTTP 401).
+    upstream_api_key: sent to the upstreams the same way.
+    reconnect_backoff: first and largest wait between upstream connection attempts [s].
+    """
+
+    upstreams: tuple[str, ...]
+    host: str = "127.0.0.1"
+    port: int = 8001
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+    upstream_timeout: float = 30.0
+    api_key: str | None = None
+    upstream_api_key: str | None = None
+    reconnect_backoff: tuple[float, float] = field(default=(0.05, 2.0))
+
+    def __post_init__(self) -> None:
+        if not self.upstreams:
+            raise ConfigError("at least one --upstream ws://HOST:PORT is required")
+        for url in self.upstreams:
+            parts = urlsplit(url)
+            if parts.scheme not in ("ws", "wss") or not parts.hostname:
+                raise ConfigError(f"--upstream {url!r} is not a ws:// or wss:// URL with a host")
+        if not 0 <= self.port <= 65535:
+            raise ConfigError(f"--port {self.port} is outside 0..65535")
+        if self.max_message_bytes < 1024:
+            raise ConfigError(f"--max-message-bytes {self.max_message_bytes} is below 1024")
+        if self.upstream_timeout < 0:
+            raise ConfigError(f"--upstream-timeout {self.upstream_timeout} is negative (0 waits forever)")
+        first, largest = self.reconnect_backoff
+        if not 0 < first <= largest:
+            raise ConfigError(f"reconnect backoff {self.reconnect_backoff} must satisfy 0 < first <= largest")
+
+    @property
+    def deadline_s(self) -> float | None:
+        """`upstream_timeout` as asyncio wants it: None for no limit."""
+        return self.upstream_timeout or None

@@ -1,0 +1,197 @@
+"""The openpi wire codec: msgpack with numpy arrays, byte-identical to `openpi_client.msgpack_numpy`.
+
+What openpi writes (see shared/design/openpi-protocol.md):
+- an ndarray becomes a map with *bytes* keys, in this order: ``__ndarray__: True``,
+  ``data: arr.tobytes()`` (C order), ``dtype: arr.dtype.str``, ``shape: list``;
+- a numpy scalar becomes ``{__npgeneric__: True, data: item, dtype: str}``; `np.float64` and
+  `np.str_` are Python subclasses, so msgpack writes them as plain float and str;
+- dtype kinds ``V`` (void/structured), ``O`` (object) and ``c`` (complex) are refused.
+
+Decoding uses msgpack's defaults as openpi does (``raw=False``, ``strict_map_key=True``) and
+returns read-only arrays that share the frame's memory. It is stricter than openpi in one way:
+it checks an array map (dtype allowed, shape valid, buffer length matching) and raises
+`WireError` with a clear message, where openpi would raise whatever numpy raises. No pickle,
+ever: an object dtype is refused on the way in as on the way out.
+
+`split_observation` is the proxy's hot path: it validates a whole observation frame and cuts
+the ``reguide/*`` entries out of its top-level map by byte ranges, so the bytes sent upstream
+are exactly the bytes the client would have packed without those keys, and a frame without
+them is forwarded as the very same `bytes` object.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import msgpack
+import numpy as np
+
+from .errors import WireError
+
+REFUSED_DTYPE_KINDS = frozenset("VOc")
+"""Dtype kinds openpi refuses to pack: void/structured, object (would need pickle), complex."""
+
+
+def _pack_default(obj: Any) -> Any:
+    """msgpack `default` hook: the same maps, in the same key order, as openpi's `pack_array`."""
+    if isinstance(obj, (np.ndarray, np.generic)):
+        if obj.dtype.kind in REFUSED_DTYPE_KINDS:
+            raise WireError(f"unsupported dtype {obj.dtype} (openpi refuses kinds V, O and c)")
+        if isinstance(obj, np.ndarray):
+            return {
+                b"__ndarray__": True,
+                b"data": obj.tobytes(),
+                b"dtype": obj.dtype.str,
+                b"shape": obj.shape,
+            }
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise WireError(f"cannot encode a value of type {type(obj).__name__} in openpi's format")
+
+
+def _array_from_map(obj: dict) -> Any:
+    """msgpack `object_hook`: turn openpi's array and scalar maps back into numpy values."""
+    if b"__ndarray__" in obj:
+        try:
+            dtype = np.dtype(obj[b"dtype"])
+            shape = tuple(obj[b"shape"])
+            data = obj[b"data"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise WireError(f"malformed ndarray map: {exc}") from None
+        _check_dtype(dtype)
+        if not isinstance(data, bytes):
+            raise WireError(f"malformed ndarray map: data is {type(data).__name__}, not bytes")
+        if not all(isinstance(n, int) and n >= 0 for n in shape):
+            raise WireError(f"malformed ndarray map: shape {list(shape)} is not a list of sizes")
+        expected = dtype.itemsize * int(np.prod(shape, dtype=np.int64))
+        if expected != len(data):
+            raise WireError(
+                f"malformed ndarray map: shape {list(shape)} of {dtype.str} needs "
+                f"{expected} bytes, data has {len(data)}"
+            )
+        return np.ndarray(buffer=data, dtype=dtype, shape=shape)
+    if b"__npgeneric__" in obj:
+        try:
+            dtype = np.dtype(obj[b"dtype"])
+            _check_dtype(dtype)
+            with np.errstate(over="ignore"):  # openpi gives inf for an out-of-range float too
+                return dtype.type(obj[b"data"])
+        except WireError:
+            raise
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise WireError(f"malformed numpy scalar map: {exc}") from None
+    return obj
+
+
+def _check_dtype(dtype: np.dtype) -> None:
+    if dtype.kind in REFUSED_DTYPE_KINDS:
+        raise WireError(f"unsupported dtype {dtype.str} (openpi refuses kinds V, O and c)")
+
+
+def packb(obj: Any) -> bytes:
+    """Encode `obj` exactly as `openpi_client.msgpack_numpy.packb` does.
+
+    Raises `WireError` for a value openpi cannot encode (refused dtypes, unknown types).
+    """
+    try:
+        return msgpack.packb(obj, default=_pack_default)
+    except WireError:
+        raise
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise WireError(f"cannot encode value: {exc}") from None
+
+
+def unpackb(data: bytes) -> Any:
+    """Decode one openpi frame. Raises `WireError` (never another exception) on bad input."""
+    try:
+        return msgpack.unpackb(data, object_hook=_array_from_map, raw=False, strict_map_key=True)
+    except WireError:
+        raise
+    except Exception as exc:  # msgpack raises many types: ExtraData, FormatError, ValueError...
+        raise WireError(f"malformed msgpack frame: {_describe(exc)}") from None
+
+
+def _describe(exc: Exception) -> str:
+    text = str(exc) or type(exc).__name__
+    return text if len(text) <= 200 else text[:200] + "..."
+
+
+def map_header(n: int) -> bytes:
+    """The msgpack header of a map with `n` entries, as msgpack's packer writes it."""
+    if n < 16:
+        return bytes((0x80 | n,))
+    if n < 1 << 16:
+        return b"\xde" + struct.pack(">H", n)
+    return b"\xdf" + struct.pack(">I", n)
+
+
+@dataclass(frozen=True)
+class SplitFrame:
+    """An observation frame cut in two by `split_observation`.
+
+    forward: the frame to send upstream (the client's bytes with the side-channel entries removed).
+    side: the side-channel entries, decoded, keyed by their full names (``reguide/...``).
+    keys: the names of the entries that go upstream, in frame order.
+    """
+
+    forward: bytes
+    side: Mapping[str, Any]
+    keys: tuple[Any, ...]
+
+
+def split_observation(frame: bytes, prefix: str = "reguide/") -> SplitFrame:
+    """Validate an observation frame and remove its top-level entries whose key starts with `prefix`.
+
+    The whole frame is decoded (so a malformed value anywhere fails here, for this request
+    alone, and never reaches the upstream), but only the side-channel values are kept. The
+    forwarded bytes are spliced from the original frame, entry by entry, under a new map
+    header: byte-identical to what openpi's packer writes for the dict without those keys.
+
+    Raises `WireError` if the frame is not one msgpack map in openpi's format.
+    """
+    if not isinstance(frame, (bytes, bytearray, memoryview)):
+        raise WireError(f"expected a binary frame, got {type(frame).__name__}")
+    if len(frame) == 0:
+        raise WireError("empty frame")
+    unpacker = msgpack.Unpacker(
+        object_hook=_array_from_map,
+        raw=False,
+        strict_map_key=True,
+        max_buffer_size=len(frame),
+    )
+    try:
+        unpacker.feed(frame)
+        n = unpacker.read_map_header()
+        side: dict[str, Any] = {}
+        keys: list[Any] = []
+        spans: list[tuple[int, int]] = []
+        for _ in range(n):
+            start = unpacker.tell()
+            key = unpacker.unpack()
+            if not isinstance(key, (str, bytes)):
+                raise WireError(f"{type(key).__name__} is not allowed for map key (openpi needs str keys)")
+            if key in (b"__ndarray__", b"__npgeneric__"):
+                raise WireError("observation frame must be a map of named values, not a numpy value")
+            value = unpacker.unpack()
+            if isinstance(key, str) and key.startswith(prefix):
+                side[key] = value
+            else:
+                keys.append(key)
+                spans.append((start, unpacker.tell()))
+        end = unpacker.tell()
+    except WireError:
+        raise
+    except msgpack.OutOfData:
+        raise WireError("malformed msgpack frame: truncated") from None
+    except Exception as exc:
+        if "Unexpected type header" in str(exc) or isinstance(exc, msgpack.StackError):
+            raise WireError("observation frame must be a msgpack map") from None
+        raise WireError(f"malformed msgpack frame: {_describe(exc)}") from None
+    if end != len(frame):
+        raise WireError(f"malformed msgpack frame: {len(frame) - end} trailing bytes")
+    if not side:
+        return SplitFrame(forward=bytes(frame), side=side, keys=tuple(keys))
+    view = memoryview(frame)
+    forward = b"".join([map_header(len(spans)), *(view[a:b] for a, b in spans)])
+    return SplitFrame(forward=forward, side=side, keys=tuple(keys))
