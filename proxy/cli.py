@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import ctypes
+import ctypes.util
 import signal
 import sys
 from pathlib import Path
@@ -41,6 +43,24 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _keep_freed_memory() -> None:
+    """Ask glibc to keep large freed blocks in the heap instead of returning them to the OS.
+
+    Every request allocates a few buffers of a few hundred kB; by default glibc maps each one
+    fresh and unmaps it when freed, so each request pays page faults on all of its bytes. With
+    the thresholds raised, the same pages are reused: it saves about a tenth of a millisecond
+    per LIBERO request on a 2-core machine. Other C libraries: nothing to do.
+    """
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    mallopt(m_mmap_threshold, 32 * 2**20)  # glibc's largest allowed value on 64-bit
+    mallopt(m_trim_threshold, 256 * 2**20)
+
+
 async def _serve(config: ProxyConfig) -> None:
     from .server import ProxyServer
 
@@ -64,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
                 max_message_bytes=args.max_message_bytes, upstream_timeout=args.upstream_timeout,
                 api_key=args.api_key, upstream_api_key=args.upstream_api_key,
             )
+            _keep_freed_memory()
             asyncio.run(_serve(config))
         elif args.command == "bench":
             from .bench import BenchConfig, run

@@ -39,5 +39,14 @@ class ProxyMetrics:
         self.active_sessions = Gauge("reguide_active_sessions", "Client sessions open now", registry=r)
         self.sessions = Counter("reguide_sessions", "Client sessions opened", registry=r)
 
+        self._ok = self.requests.labels("ok")
+
+    def observe_ok(self, t_in: float, t_up: float, t_back: float, t_out: float) -> None:
+        """Count an answered request from its times [s]: arrival, sent upstream, reply, answered."""
+        self._ok.inc()
+        self.request_seconds.observe(t_out - t_in)
+        self.upstream_seconds.observe(t_back - t_up)
+        self.overhead_seconds.observe((t_out - t_in) - (t_back - t_up))
+
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -12,6 +12,10 @@ from typing import Any
 from . import wire
 from .errors import WireError
 
+INFO_KEY = "reguide"
+"""The result entry in which the proxy says what it did (a map of scalars and strings)."""
+INFO_KEY_PACKED = wire.packb(INFO_KEY)
+
 SIDE_CHANNEL_PREFIX = "reguide/"
 """Observation keys with this prefix are for the proxy and never reach the policy server."""
 
@@ -59,10 +63,12 @@ class Session:
     def finish(self, reply: bytes, split: wire.SplitFrame, timing: Timing) -> bytes:
         """The frame to send the client: the upstream's result with the ``reguide`` map added.
 
-        Raises `WireError` if the upstream's reply is not an openpi result map.
+        A relayed result is not decoded: the entry is appended to the upstream's bytes, which
+        stay as they were. Raises `WireError` if the reply is not a msgpack map, or already
+        has a ``reguide`` entry.
         """
-        result = wire.unpackb(reply)
-        if not isinstance(result, dict):
-            raise WireError(f"upstream reply is a {type(result).__name__}, not a result map")
-        result["reguide"] = self.info(split, timing)
-        return wire.packb(result)
+        if INFO_KEY_PACKED in reply:
+            result = wire.unpackb(reply)
+            if isinstance(result, dict) and INFO_KEY in result:
+                raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
+        return wire.append_entry(reply, INFO_KEY, self.info(split, timing))

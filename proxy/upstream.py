@@ -14,21 +14,46 @@ not retried: it is the answer to that request and goes back to that client alone
 from __future__ import annotations
 
 import asyncio
+import collections
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
-import websockets
-from websockets.asyncio.client import ClientConnection, connect
-from websockets.protocol import State
+from picows import WSError, WSListener, WSMsgType, WSTransport, ws_connect
 
 from .config import ProxyConfig
 from .errors import UpstreamFailed, UpstreamUnavailable
 from .logs import log_event
 from .metrics import ProxyMetrics
+from .ws import MessageReader
+
+_CONNECT_ERRORS = (OSError, WSError, asyncio.TimeoutError, ConnectionError, RuntimeError)
 
 
 class _Lost(Exception):
     """The slot's connection is gone or could not be opened; the pool may retry."""
+
+
+def _expire(waiter: asyncio.Future) -> None:
+    if not waiter.done():
+        waiter.set_exception(asyncio.TimeoutError())
+
+
+class _UpstreamListener(WSListener):
+    """picows callbacks of one upstream connection: whole messages go to the slot's inbox."""
+
+    def __init__(self, slot: "Slot") -> None:
+        self._slot = slot
+        self._reader = MessageReader(limit=None)
+
+    def on_ws_frame(self, transport: WSTransport, frame) -> None:
+        message = self._reader.feed(transport, frame)  # no size limit on replies, as in openpi
+        if message is not None:
+            self._slot._deliver(self, message)
+
+    def on_ws_disconnected(self, transport: WSTransport) -> None:
+        why = f"closed {self._reader.close_code} {self._reader.close_reason}".strip()
+        self._slot._lost(self, why)
 
 
 class Slot:
@@ -42,14 +67,16 @@ class Slot:
         self.metadata: bytes | None = None
         self._config = config
         self._metrics = metrics
-        self._conn: ClientConnection | None = None
+        self._transport: WSTransport | None = None
+        self._listener: _UpstreamListener | None = None
+        self._inbox: collections.deque[tuple[bool, bytes]] = collections.deque()
+        self._waiter: asyncio.Future | None = None
         self._lock = asyncio.Lock()
         self._connections = 0
-        self._closing: set[asyncio.Task] = set()
 
     @property
     def connected(self) -> bool:
-        return self._conn is not None and self._conn.state is State.OPEN
+        return self._transport is not None and not self._transport.is_disconnected
 
     async def ready(self, timeout: float | None) -> bytes:
         """Connect if needed and return the upstream's metadata frame (raw bytes)."""
@@ -58,9 +85,11 @@ class Slot:
             assert self.metadata is not None
             return self.metadata
 
-    async def exchange(self, frame: bytes, timeout: float | None) -> bytes:
+    async def exchange(self, frame: bytes, timeout: float | None, meanwhile: Callable[[], None] | None = None) -> bytes:
         """Send one observation frame and return the upstream's binary reply.
 
+        `meanwhile` runs right after the frame is sent, while the upstream works on it; what it
+        raises is raised once the reply is in, so that the connection stays in step.
         Raises `_Lost` if the connection dropped before a reply (the request may be re-sent),
         `UpstreamFailed` if the upstream answered with an error, `asyncio.TimeoutError` if no
         reply came within `timeout` (the connection is then closed, so that a late reply can
@@ -68,73 +97,111 @@ class Slot:
         """
         async with self._lock:
             await self._ensure_connected(timeout)
-            conn = self._conn
-            assert conn is not None
+            assert self._transport is not None
+            self._transport.send(WSMsgType.BINARY, frame)
+            failure = None
+            if meanwhile is not None:
+                try:
+                    meanwhile()
+                except Exception as exc:
+                    failure = exc
             try:
-                await conn.send(frame)
-                reply = await asyncio.wait_for(conn.recv(), timeout)
-            except websockets.ConnectionClosed as exc:
-                self._drop("closed", detail=str(exc))
-                raise _Lost(str(exc)) from None
+                is_text, reply = await self._next_message(timeout)
+            except _Lost:
+                raise
             except BaseException:  # timeout or cancellation: the alternation is now unknown
                 self._drop("abandoned")
                 raise
-            if isinstance(reply, str):
+            if is_text:
                 self._drop("upstream_error")
-                raise UpstreamFailed(reply)
+            if failure is not None:
+                raise failure
+            if is_text:
+                raise UpstreamFailed(reply.decode(errors="replace"))
             return reply
+
+    async def _next_message(self, timeout: float | None) -> tuple[bool, bytes]:
+        if self._inbox:
+            return self._inbox.popleft()
+        if not self.connected:
+            raise _Lost("connection closed")
+        loop = asyncio.get_running_loop()
+        waiter = self._waiter = loop.create_future()
+        timer = None if timeout is None else loop.call_later(timeout, _expire, waiter)
+        try:
+            return await waiter
+        finally:
+            self._waiter = None
+            if timer is not None:
+                timer.cancel()
+
+    def _deliver(self, listener: _UpstreamListener, message: tuple[bool, bytes]) -> None:
+        if listener is not self._listener:
+            return  # a message on a connection already given up
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(message)
+        else:
+            self._inbox.append(message)
+
+    def _lost(self, listener: _UpstreamListener, why: str) -> None:
+        if listener is not self._listener:
+            return
+        self._transport = self._listener = None
+        self._metrics.upstream_connected.labels(self.label).set(0)
+        log_event("upstream_lost", upstream=self.label, why=why)
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_exception(_Lost(why))
+
+    def _drop(self, why: str) -> None:
+        """Give up the current connection (its replies are no longer trusted)."""
+        transport, listener = self._transport, self._listener
+        if listener is not None:
+            self._lost(listener, why)
+        if transport is not None and not transport.is_disconnected:
+            transport.disconnect()
 
     async def _ensure_connected(self, timeout: float | None) -> None:
         if self.connected:
             return
-        self._conn = None
+        self._inbox.clear()
         headers = None
         if self._config.upstream_api_key:
             headers = {"Authorization": f"Api-Key {self._config.upstream_api_key}"}
+        listener_box: list[_UpstreamListener] = []
+
+        def factory() -> _UpstreamListener:
+            listener = _UpstreamListener(self)
+            listener_box.append(listener)
+            self._listener = listener  # messages may arrive before ws_connect returns
+            return listener
+
         try:
-            conn = await asyncio.wait_for(
-                connect(
-                    self.url,
-                    compression=None,
-                    max_size=None,
-                    ping_interval=None,  # an openpi server cannot answer pings during inference
-                    additional_headers=headers,
-                    open_timeout=None,
-                ),
-                timeout,
-            )
-        except (OSError, asyncio.TimeoutError, websockets.WebSocketException) as exc:
+            connecting = ws_connect(factory, self.url, max_frame_size=2**62, extra_headers=headers,
+                                    websocket_handshake_timeout=timeout, enable_auto_ping=False)
+            transport, _ = await (connecting if timeout is None else asyncio.wait_for(connecting, timeout))
+        except _CONNECT_ERRORS as exc:
+            self._listener = None
             raise _Lost(f"cannot connect: {type(exc).__name__}: {exc}") from None
+        self._transport = transport
         try:
-            metadata = await asyncio.wait_for(conn.recv(), timeout)  # the server speaks first
-        except (asyncio.TimeoutError, websockets.ConnectionClosed) as exc:
-            await conn.close()
+            is_text, metadata = await self._next_message(timeout)  # the server speaks first
+        except (_Lost, asyncio.TimeoutError) as exc:
+            self._drop("no_metadata")
             raise _Lost(f"no metadata frame: {type(exc).__name__}: {exc}") from None
-        if isinstance(metadata, str):
-            await conn.close()
+        if is_text:
+            self._drop("text_metadata")
             raise _Lost(f"metadata frame was text: {metadata[:200]!r}")
         if self._connections:
             self._metrics.upstream_reconnects.labels(self.label).inc()
             if self.metadata is not None and metadata != self.metadata:
                 log_event("upstream_metadata_changed", upstream=self.label)
         self._connections += 1
-        self._conn, self.metadata = conn, metadata
+        self.metadata = metadata
         self._metrics.upstream_connected.labels(self.label).set(1)
         log_event("upstream_connected", upstream=self.label, connection=self._connections)
 
-    def _drop(self, why: str, detail: str = "") -> None:
-        conn, self._conn = self._conn, None
-        self._metrics.upstream_connected.labels(self.label).set(0)
-        log_event("upstream_lost", upstream=self.label, why=why, detail=detail[:200])
-        if conn is not None and conn.state is not State.CLOSED:
-            task = asyncio.get_running_loop().create_task(conn.close())
-            self._closing.add(task)
-            task.add_done_callback(self._closing.discard)
-
     async def close(self) -> None:
-        if self._conn is not None:
-            await self._conn.close()
-            self._conn = None
+        self._drop("proxy_closing")
 
 
 @dataclass
@@ -173,14 +240,20 @@ class UpstreamPool:
     def release(self, pin: Pin) -> None:
         pin.slot.pinned -= 1
 
-    async def request(self, pin: Pin, frame: bytes) -> bytes:
-        """The upstream's reply to `frame`, re-sent across reconnects until the deadline."""
+    async def request(self, pin: Pin, frame: bytes, meanwhile: Callable[[], None] | None = None) -> bytes:
+        """The upstream's reply to `frame`, re-sent across reconnects until the deadline.
+
+        `meanwhile` runs once, after the first send (see `Slot.exchange`).
+        """
+        pending = [meanwhile]
+
         async def attempt(slot: Slot, timeout: float | None) -> bytes:
             if slot is not pin.slot:
                 pin.slot.pinned -= 1
                 slot.pinned += 1
                 pin.slot, pin.moves = slot, pin.moves + 1
-            return await slot.exchange(frame, timeout)
+            task, pending[0] = pending[0], None
+            return await slot.exchange(frame, timeout, task)
         return await self._retry(pin.slot, attempt)
 
     async def _retry(self, preferred: Slot | None, attempt):
@@ -189,7 +262,7 @@ class UpstreamPool:
         tries, last = 0, ""
         while True:
             slot = self._choose(preferred, tries)
-            remaining = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            remaining = None if deadline is None else max(deadline - time.monotonic(), 0.001)
             try:
                 return await attempt(slot, remaining)
             except _Lost as exc:

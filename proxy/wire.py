@@ -21,6 +21,7 @@ them is forwarded as the very same `bytes` object.
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -64,7 +65,7 @@ def _array_from_map(obj: dict) -> Any:
             raise WireError(f"malformed ndarray map: data is {type(data).__name__}, not bytes")
         if not all(isinstance(n, int) and n >= 0 for n in shape):
             raise WireError(f"malformed ndarray map: shape {list(shape)} is not a list of sizes")
-        expected = dtype.itemsize * int(np.prod(shape, dtype=np.int64))
+        expected = dtype.itemsize * math.prod(shape)
         if expected != len(data):
             raise WireError(
                 f"malformed ndarray map: shape {list(shape)} of {dtype.str} needs "
@@ -108,7 +109,9 @@ def unpackb(data: bytes) -> Any:
         return msgpack.unpackb(data, object_hook=_array_from_map, raw=False, strict_map_key=True)
     except WireError:
         raise
-    except Exception as exc:  # msgpack raises many types: ExtraData, FormatError, ValueError...
+    except msgpack.ExtraData as exc:
+        raise WireError(f"malformed msgpack frame: {len(exc.extra)} trailing bytes") from None
+    except Exception as exc:  # msgpack raises many types: FormatError, StackError, ValueError...
         raise WireError(f"malformed msgpack frame: {_describe(exc)}") from None
 
 
@@ -126,12 +129,39 @@ def map_header(n: int) -> bytes:
     return b"\xdf" + struct.pack(">I", n)
 
 
+def read_map_header(frame: bytes) -> tuple[int, int]:
+    """(number of entries, header length) of a frame that is one msgpack map.
+
+    Raises `WireError` if the frame does not start with a map header.
+    """
+    if not frame:
+        raise WireError("empty frame")
+    first = frame[0]
+    if 0x80 <= first <= 0x8F:
+        return first & 0x0F, 1
+    if first == 0xDE and len(frame) >= 3:
+        return struct.unpack_from(">H", frame, 1)[0], 3
+    if first == 0xDF and len(frame) >= 5:
+        return struct.unpack_from(">I", frame, 1)[0], 5
+    raise WireError("frame is not a msgpack map")
+
+
+def append_entry(frame: bytes, key: str, value: Any) -> bytes:
+    """`frame` (one msgpack map) with the entry ``key: value`` added last, without decoding it.
+
+    Byte-identical to unpacking the map, setting ``map[key] = value`` and packing it again,
+    provided `key` is not in the map already (the caller checks where it matters).
+    """
+    n, header = read_map_header(frame)
+    return b"".join((map_header(n + 1), memoryview(frame)[header:], packb(key), packb(value)))
+
+
 @dataclass(frozen=True)
 class SplitFrame:
     """An observation frame cut in two by `split_observation`.
 
     forward: the frame to send upstream (the client's bytes with the side-channel entries removed).
-    side: the side-channel entries, decoded, keyed by their full names (``reguide/...``).
+    side: the side-channel entries, decoded and checked, keyed by their full names (``reguide/...``).
     keys: the names of the entries that go upstream, in frame order.
     """
 
@@ -141,42 +171,39 @@ class SplitFrame:
 
 
 def split_observation(frame: bytes, prefix: str = "reguide/") -> SplitFrame:
-    """Validate an observation frame and remove its top-level entries whose key starts with `prefix`.
+    """Cut the top-level entries whose key starts with `prefix` out of an observation frame.
 
-    The whole frame is decoded (so a malformed value anywhere fails here, for this request
-    alone, and never reaches the upstream), but only the side-channel values are kept. The
-    forwarded bytes are spliced from the original frame, entry by entry, under a new map
-    header: byte-identical to what openpi's packer writes for the dict without those keys.
+    Only the top level is read here, and only the side-channel values are decoded (and so
+    checked); the other values are skipped over, their bytes left as they are. Without
+    side-channel entries the very same `bytes` object is forwarded; with them, the forwarded
+    bytes are spliced from the original frame under a new map header, byte-identical to what
+    openpi's packer writes for the dict without those keys. `check_observation` validates the
+    rest, which the proxy runs while the upstream works on the frame.
 
-    Raises `WireError` if the frame is not one msgpack map in openpi's format.
+    Raises `WireError` if the frame is not one msgpack map with str or bytes keys.
     """
     if not isinstance(frame, (bytes, bytearray, memoryview)):
         raise WireError(f"expected a binary frame, got {type(frame).__name__}")
-    if len(frame) == 0:
-        raise WireError("empty frame")
-    unpacker = msgpack.Unpacker(
-        object_hook=_array_from_map,
-        raw=False,
-        strict_map_key=True,
-        max_buffer_size=len(frame),
-    )
+    count, _ = read_map_header(frame)
+    unpacker = msgpack.Unpacker(object_hook=_array_from_map, raw=False, strict_map_key=True,
+                                max_buffer_size=len(frame))
+    side: dict[str, Any] = {}
+    keys: list[Any] = []
+    spans: list[tuple[int, int]] = []
     try:
         unpacker.feed(frame)
-        n = unpacker.read_map_header()
-        side: dict[str, Any] = {}
-        keys: list[Any] = []
-        spans: list[tuple[int, int]] = []
-        for _ in range(n):
+        unpacker.read_map_header()
+        for _ in range(count):
             start = unpacker.tell()
             key = unpacker.unpack()
             if not isinstance(key, (str, bytes)):
                 raise WireError(f"{type(key).__name__} is not allowed for map key (openpi needs str keys)")
             if key in (b"__ndarray__", b"__npgeneric__"):
                 raise WireError("observation frame must be a map of named values, not a numpy value")
-            value = unpacker.unpack()
             if isinstance(key, str) and key.startswith(prefix):
-                side[key] = value
+                side[key] = unpacker.unpack()
             else:
+                unpacker.skip()
                 keys.append(key)
                 spans.append((start, unpacker.tell()))
         end = unpacker.tell()
@@ -185,8 +212,6 @@ def split_observation(frame: bytes, prefix: str = "reguide/") -> SplitFrame:
     except msgpack.OutOfData:
         raise WireError("malformed msgpack frame: truncated") from None
     except Exception as exc:
-        if "Unexpected type header" in str(exc) or isinstance(exc, msgpack.StackError):
-            raise WireError("observation frame must be a msgpack map") from None
         raise WireError(f"malformed msgpack frame: {_describe(exc)}") from None
     if end != len(frame):
         raise WireError(f"malformed msgpack frame: {len(frame) - end} trailing bytes")
@@ -195,3 +220,8 @@ def split_observation(frame: bytes, prefix: str = "reguide/") -> SplitFrame:
     view = memoryview(frame)
     forward = b"".join([map_header(len(spans)), *(view[a:b] for a, b in spans)])
     return SplitFrame(forward=forward, side=side, keys=tuple(keys))
+
+
+def check_observation(frame: bytes) -> None:
+    """Decode a whole frame as openpi's server will, and raise `WireError` if it cannot."""
+    unpackb(frame)

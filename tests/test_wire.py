@@ -112,11 +112,12 @@ def test_bad_frames_raise_wire_error_with_a_reason(frame, message):
     with pytest.raises(WireError, match=message):
         wire.unpackb(frame)
     with pytest.raises(WireError):
-        wire.split_observation(frame)
+        split = wire.split_observation(frame)
+        wire.check_observation(split.forward)
 
 
 def test_split_needs_a_map_and_nothing_after_it():
-    with pytest.raises(WireError, match="must be a msgpack map"):
+    with pytest.raises(WireError, match="not a msgpack map"):
         wire.split_observation(msgpack.packb([1, 2]))
     with pytest.raises(WireError, match="trailing bytes"):
         wire.split_observation(msgpack.packb({"a": 1}) + b"\x01")
@@ -157,7 +158,7 @@ def test_map_header_matches_msgpack(n):
 @settings(max_examples=2000, deadline=None)
 @given(st.binary(max_size=256))
 def test_fuzz_decoder_raises_only_wire_error(data):
-    for decode in (wire.unpackb, wire.split_observation):
+    for decode in (wire.unpackb, wire.split_observation, wire.check_observation):
         try:
             decode(data)
         except WireError:
@@ -172,6 +173,6 @@ def test_fuzz_mutated_frames_raise_only_wire_error(value, data):
         i = data.draw(st.integers(0, len(frame) - 1))
         frame[i] = data.draw(st.integers(0, 255))
     try:
-        wire.split_observation(bytes(frame))
+        wire.check_observation(wire.split_observation(bytes(frame)).forward)
     except WireError:
         pass
