@@ -25,16 +25,18 @@ class ReferencePolicy:
     """``infer(obs) -> {"actions": (H, D), "policy_timing": {...}}``, deterministic in `obs`.
 
     chunk, dim: the chunk's shape (H, D). dtype: its dtype string. delay_ms: time spent per
-    inference, to imitate a model. raise_on: a key whose presence makes `infer` raise (for
-    tests of error forwarding).
+    inference, to imitate a model; with delay_key, only by observations that carry that key.
+    raise_on: a key whose presence makes `infer` raise (for tests of error forwarding).
     """
 
-    def __init__(self, chunk: int = 10, dim: int = 7, dtype: str = "<f8", delay_ms: float = 0.0, raise_on: str | None = None):
+    def __init__(self, chunk: int = 10, dim: int = 7, dtype: str = "<f8", delay_ms: float = 0.0,
+                 raise_on: str | None = None, delay_key: str | None = None):
         if chunk < 1 or dim < 1:
             raise ValueError(f"chunk and dim must be positive, got chunk={chunk} dim={dim}")
         self.chunk, self.dim, self.dtype = chunk, dim, np.dtype(dtype)
         self.delay_ms = delay_ms
         self.raise_on = raise_on
+        self.delay_key = delay_key
         self._rows = np.arange(1, chunk + 1, dtype=np.float64)[:, None]
         self._cols = np.arange(dim, dtype=np.float64)[None, :]
 
@@ -46,7 +48,7 @@ class ReferencePolicy:
         if self.raise_on is not None and self.raise_on in obs:
             raise RuntimeError(f"reference policy asked to fail: observation has {self.raise_on!r}")
         actions = np.tanh(0.1 * self._rows * self._signature(obs) + 0.01 * self._cols).astype(self.dtype)
-        if self.delay_ms:
+        if self.delay_ms and (self.delay_key is None or self.delay_key in obs):
             time.sleep(self.delay_ms / 1e3)
         return {"actions": actions, "policy_timing": {"infer_ms": (time.monotonic() - start) * 1e3}}
 
@@ -80,13 +82,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--dim", type=int, default=7, help="action dimension D")
     parser.add_argument("--dtype", default="<f8", help="numpy dtype string of the chunk")
     parser.add_argument("--delay-ms", type=float, default=0.0, help="time per inference")
+    parser.add_argument("--delay-key", default=None, help="only observations with this key take --delay-ms")
     parser.add_argument("--raise-on", default=None, help="fail any observation that has this key")
     parser.add_argument("--metadata", default="{}", help="metadata dict sent first, as JSON")
     args = parser.parse_args(argv)
     from openpi_server import WebsocketPolicyServer  # the real, unmodified openpi server
 
     logging.basicConfig(level=logging.WARNING)
-    policy = ReferencePolicy(args.chunk, args.dim, args.dtype, args.delay_ms, args.raise_on)
+    policy = ReferencePolicy(args.chunk, args.dim, args.dtype, args.delay_ms, args.raise_on, args.delay_key)
     WebsocketPolicyServer(policy, host=args.host, port=args.port, metadata=json.loads(args.metadata)).serve_forever()
 
 

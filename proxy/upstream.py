@@ -31,7 +31,31 @@ _CONNECT_ERRORS = (OSError, WSError, asyncio.TimeoutError, ConnectionError, Runt
 
 
 class _Lost(Exception):
-    """The slot's connection is gone or could not be opened; the pool may retry."""
+    """The slot's connection is gone or could not be opened; the pool may retry.
+
+    `sent`: the request had been sent when the connection was lost (it will be sent again).
+    """
+
+    def __init__(self, why: str, sent: bool = False) -> None:
+        super().__init__(why)
+        self.sent = sent
+
+
+class _Once:
+    """Runs `fn` at the first call; every call returns what that run raised, or None."""
+
+    def __init__(self, fn: Callable[[], None]) -> None:
+        self._fn: Callable[[], None] | None = fn
+        self._error: Exception | None = None
+
+    def __call__(self) -> Exception | None:
+        if self._fn is not None:
+            fn, self._fn = self._fn, None
+            try:
+                fn()
+            except Exception as exc:
+                self._error = exc
+        return self._error
 
 
 def _expire(waiter: asyncio.Future) -> None:
@@ -85,7 +109,7 @@ class Slot:
             assert self.metadata is not None
             return self.metadata
 
-    async def exchange(self, frame: bytes, timeout: float | None, meanwhile: Callable[[], None] | None = None) -> bytes:
+    async def exchange(self, frame: bytes, timeout: float | None, meanwhile: _Once | None = None) -> bytes:
         """Send one observation frame and return the upstream's binary reply.
 
         `meanwhile` runs right after the frame is sent, while the upstream works on it; what it
@@ -99,16 +123,11 @@ class Slot:
             await self._ensure_connected(timeout)
             assert self._transport is not None
             self._transport.send(WSMsgType.BINARY, frame)
-            failure = None
-            if meanwhile is not None:
-                try:
-                    meanwhile()
-                except Exception as exc:
-                    failure = exc
+            failure = None if meanwhile is None else meanwhile()
             try:
                 is_text, reply = await self._next_message(timeout)
-            except _Lost:
-                raise
+            except _Lost as exc:
+                raise _Lost(str(exc), sent=True) from None
             except BaseException:  # timeout or cancellation: the alternation is now unknown
                 self._drop("abandoned")
                 raise
@@ -245,15 +264,22 @@ class UpstreamPool:
 
         `meanwhile` runs once, after the first send (see `Slot.exchange`).
         """
-        pending = [meanwhile]
+        once = None if meanwhile is None else _Once(meanwhile)
+        resend = False
 
         async def attempt(slot: Slot, timeout: float | None) -> bytes:
+            nonlocal resend
             if slot is not pin.slot:
                 pin.slot.pinned -= 1
                 slot.pinned += 1
                 pin.slot, pin.moves = slot, pin.moves + 1
-            task, pending[0] = pending[0], None
-            return await slot.exchange(frame, timeout, task)
+            if resend:
+                log_event("request_resent", upstream=slot.label)
+            try:
+                return await slot.exchange(frame, timeout, once)
+            except _Lost as exc:
+                resend = resend or exc.sent
+                raise
         return await self._retry(pin.slot, attempt)
 
     async def _retry(self, preferred: Slot | None, attempt):

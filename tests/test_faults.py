@@ -1,0 +1,231 @@
+"""Bad input and faults: each fails that client alone, or recovers without the client noticing."""
+
+from __future__ import annotations
+
+import asyncio
+import http.client
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import websockets
+from openpi_client import msgpack_numpy as openpi
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from websockets.sync.client import connect
+
+from proxy.payloads import make_observation
+from proxy.procs import free_port, start_proxy, start_reference_upstream
+from proxy.ws import OPENPI_ERROR_REASON
+
+
+def _raw(proc, **kwargs):
+    """A plain websockets client that has read the metadata frame."""
+    ws = connect(proc.url, compression=None, max_size=None, **kwargs)
+    assert isinstance(ws.recv(timeout=10), bytes)
+    return ws
+
+
+def _expect_openpi_error(ws, text: str, code: int = 1011) -> None:
+    reply = ws.recv(timeout=10)
+    assert isinstance(reply, str) and text in reply, reply
+    with pytest.raises(websockets.ConnectionClosed) as closed:
+        ws.recv(timeout=10)
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == code
+    if code == 1011:
+        assert closed.value.rcvd.reason == OPENPI_ERROR_REASON
+
+
+def _metric(proc, name: str) -> float:
+    conn = http.client.HTTPConnection(proc.host, proc.port, timeout=5)
+    conn.request("GET", "/metrics")
+    for line in conn.getresponse().read().decode().splitlines():
+        if line.startswith(name + " ") or line.startswith(name + "{") and line.split(" ")[0] == name:
+            return float(line.rsplit(" ", 1)[1])
+    return 0.0
+
+
+def _still_serves(proc) -> None:
+    client = WebsocketClientPolicy(proc.host, proc.port)
+    assert client.infer({"observation/state": np.ones(8), "prompt": "still there?"})["actions"].shape == (10, 7)
+
+
+def _array_map(dtype, shape, data):
+    return {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": list(shape)}
+
+
+BAD_FRAMES = {
+    "malformed msgpack": (b"\x82\xa1a\xc1", "malformed msgpack"),
+    "truncated": (b"\x82\xa1a", "truncated"),
+    "not a map": (msgpack.packb([1, 2, 3]), "not a msgpack map"),
+    "int map keys": (msgpack.packb({"observation/state": {1: 2}}), "int is not allowed for map key"),
+    "object dtype": (msgpack.packb({"x": _array_map("|O", (1,), b"\0" * 8)}), "unsupported dtype"),
+    "complex dtype": (msgpack.packb({"x": _array_map("<c16", (1,), b"\0" * 16)}), "unsupported dtype"),
+    "short buffer": (msgpack.packb({"x": _array_map("<f8", (8,), b"\0" * 8)}), "needs 64 bytes"),
+    "trailing bytes": (msgpack.packb({"a": 1}) + b"\x00", "trailing bytes"),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD_FRAMES))
+def test_bad_frame_fails_that_client_alone(proxy, name):
+    frame, text = BAD_FRAMES[name]
+    bystander = WebsocketClientPolicy(proxy.host, proxy.port)
+    obs = make_observation("libero", 2)
+    before = bystander.infer(obs)["actions"]
+    ws = _raw(proxy)
+    ws.send(frame)
+    _expect_openpi_error(ws, text)
+    np.testing.assert_array_equal(bystander.infer(obs)["actions"], before)
+    assert _metric(proxy, 'reguide_requests_total{outcome="bad_request"}') == 1
+
+
+def test_text_frame_from_client_is_refused(proxy):
+    ws = _raw(proxy)
+    ws.send("hello")
+    _expect_openpi_error(ws, "expected a binary frame")
+    _still_serves(proxy)
+
+
+def test_openpi_client_sees_the_error_as_openpi_reports_it(proxy):
+    client = WebsocketClientPolicy(proxy.host, proxy.port)
+    with pytest.raises(ValueError, match="Unsupported dtype"):
+        client.infer({"x": np.zeros(2, dtype=np.complex64)})  # openpi's own packer refuses it first
+    client._ws.send(msgpack.packb({"x": _array_map("|O", (1,), b"\0" * 8)}))
+    reply = client._ws.recv(timeout=10)  # what WebsocketClientPolicy.infer turns into its RuntimeError
+    assert isinstance(reply, str) and reply.startswith("reguide proxy: bad observation frame: unsupported dtype")
+
+
+def test_oversize_frame_gets_an_explanation_and_1009(upstream):
+    with start_proxy([upstream.url], extra=["--max-message-bytes", "200000"]) as px:
+        ws = _raw(px)
+        ws.send(openpi.packb(make_observation("libero")))  # 301 kB
+        _expect_openpi_error(ws, "exceeds the limit of 200000 bytes", code=1009)
+        ws = _raw(px)  # beyond twice the limit, cut off from the frame header alone
+        try:
+            ws.send(b"\0" * 1_000_000)
+        except websockets.ConnectionClosed:
+            pass
+        with pytest.raises(websockets.ConnectionClosed) as closed:
+            ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1009
+        _still_serves(px)
+
+
+def test_fragmented_message_is_assembled(upstream, proxy):
+    obs = make_observation("libero", 4)
+    frame = openpi.packb(obs)
+    ws = _raw(proxy)
+    ws.send([frame[i:i + 50_000] for i in range(0, len(frame), 50_000)])
+    got = openpi.unpackb(ws.recv(timeout=10))
+    want = WebsocketClientPolicy(upstream.host, upstream.port).infer(obs)
+    np.testing.assert_array_equal(got["actions"], want["actions"])
+
+
+def test_client_that_leaves_mid_request_disturbs_nobody():
+    with start_reference_upstream(extra=["--delay-ms", "300"]) as up, start_proxy([up.url]) as px:
+        ws = _raw(px)
+        ws.send(openpi.packb(make_observation("libero")))
+        ws.close()  # before the reply
+        t = time.monotonic()
+        _still_serves(px)  # waits for the abandoned reply on the shared upstream connection, then its own
+        assert time.monotonic() - t < 5
+        deadline = time.monotonic() + 5
+        while _metric(px, 'reguide_requests_total{outcome="client_gone"}') != 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _metric(px, 'reguide_requests_total{outcome="client_gone"}') == 1
+
+
+def test_upstream_exception_goes_to_that_client_as_openpi_sends_it():
+    with start_reference_upstream(extra=["--raise-on", "fail_me"]) as up, start_proxy([up.url]) as px:
+        bystander = WebsocketClientPolicy(px.host, px.port)
+        client = WebsocketClientPolicy(px.host, px.port)
+        with pytest.raises(RuntimeError, match="(?s)Error in inference server:\nTraceback.*asked to fail"):
+            client.infer({**make_observation("libero"), "fail_me": 1})
+        with pytest.raises(websockets.ConnectionClosed) as closed:
+            client._ws.recv(timeout=10)
+        assert closed.value.rcvd.code == 1011 and closed.value.rcvd.reason == OPENPI_ERROR_REASON
+        _still_serves(px)
+        assert bystander.infer(make_observation("libero"))["actions"].shape == (10, 7)
+
+
+def test_upstream_killed_and_restarted_loses_no_request():
+    port = free_port()
+    slow = ["--delay-ms", "400", "--delay-key", "slow"]  # only request 50 is slow, so it is in flight at the kill
+    ups = [start_reference_upstream(port, extra=slow)]
+
+    def crash_and_restart():
+        ups[0].kill()
+        ups.append(start_reference_upstream(port, extra=slow, wait=False))  # up again while requests wait
+
+    with start_proxy([ups[0].url]) as px:
+        obs = make_observation("libero", 0)
+        expected = WebsocketClientPolicy(ups[0].host, port).infer(obs)["actions"]
+        client = WebsocketClientPolicy(px.host, px.port)
+        answers = []
+        for i in range(200):
+            if i == 50:
+                threading.Timer(0.1, crash_and_restart).start()
+            answers.append(client.infer({**obs, "slow": 1} if i == 50 else obs)["actions"])
+        for proc in ups:
+            proc.stop()
+        assert len(ups) == 2 and len(answers) == 200
+        for actions in answers:
+            np.testing.assert_array_equal(actions, expected)
+        log = px.log_text()
+        assert _metric(px, f'reguide_upstream_reconnects_total{{upstream="0:{ups[0].url}"}}') >= 1
+        assert "upstream_lost" in log and "request_resent" in log
+
+
+def test_unreachable_upstream_fails_after_the_timeout():
+    dead = f"ws://127.0.0.1:{free_port()}"
+    with start_proxy([dead], extra=["--upstream-timeout", "1"]) as px:
+        t = time.monotonic()
+        ws = connect(px.url, compression=None, max_size=None)
+        _expect_openpi_error(ws, "no upstream answered within --upstream-timeout 1 s")
+        assert 0.9 < time.monotonic() - t < 5
+
+
+def test_pings_are_answered_during_a_long_inference():
+    with start_reference_upstream(extra=["--delay-ms", "1500"]) as up, start_proxy([up.url]) as px:
+        ws = _raw(px, ping_interval=0.2, ping_timeout=0.5)
+        ws.send(openpi.packb(make_observation("libero")))
+        assert openpi.unpackb(ws.recv(timeout=10))["actions"].shape == (10, 7)
+
+
+def test_upstream_api_key_is_sent():
+    seen: list[str | None] = []
+    ready = threading.Event()
+    port = free_port()
+
+    async def handler(ws):
+        seen.append(ws.request.headers.get("Authorization"))
+        await ws.send(b"\x80")
+        async for message in ws:
+            await ws.send(openpi.packb({"actions": np.zeros((2, 2))}))
+
+    async def serve():
+        async with websockets.serve(handler, "127.0.0.1", port, compression=None, max_size=None):
+            ready.set()
+            await asyncio.sleep(30)
+
+    threading.Thread(target=lambda: asyncio.run(serve()), daemon=True).start()
+    assert ready.wait(10)
+    with start_proxy([f"ws://127.0.0.1:{port}"], extra=["--upstream-api-key", "k3y"]) as px:
+        client = WebsocketClientPolicy(px.host, px.port)
+        assert client.infer({"a": 1})["actions"].shape == (2, 2)
+    assert seen and set(seen) == {"Api-Key k3y"}
+
+
+@pytest.mark.parametrize("argv, message", [
+    ([], "at least one --upstream"),
+    (["--upstream", "http://x:1"], "not a ws:// or wss:// URL"),
+    (["--upstream", "ws://x:1", "--upstream-timeout", "-1"], "negative"),
+    (["--upstream", "ws://x:1", "--max-message-bytes", "10"], "below 1024"),
+])
+def test_bad_configuration_is_a_one_line_error(argv, message, capsys):
+    from proxy.cli import main
+
+    assert main(["serve", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
