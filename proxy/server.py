@@ -1,10 +1,12 @@
 """The asyncio shell: with `upstream`, the only code of the proxy that touches sockets.
 
 Per client connection, in a fixed order: send the pinned upstream's metadata frame; then for
-each binary message: validate it and split off the side channel (`Session.prepare`), query the
-upstream, add the ``reguide`` info (`Session.finish`), send. Errors go back the openpi way (a
-text frame with the reason, then close 1011 with openpi's reason), to that client alone.
-The same port answers ``GET /healthz`` and ``GET /metrics``.
+each binary message, inside the picows callback that delivered it: split off the side channel
+(`Session.prepare`), hand the frame to the upstream pool (sent at once when the connection is
+free), check the rest of the frame while the upstream works, and when the reply comes, add the
+``reguide`` info (`Session.finish`) and send it. Errors go back the openpi way (a text frame
+with the reason, then close 1011 with openpi's reason), to that client alone. The same port
+answers ``GET /healthz`` and ``GET /metrics``.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from .errors import UpstreamFailed, UpstreamUnavailable, WireError
 from .logs import log_event
 from .metrics import ProxyMetrics
 from .session import Session, Timing
-from .upstream import Pin, UpstreamPool
+from .upstream import Pin, Request, Result, UpstreamPool
 from .ws import MessageReader, MessageTooBig, close_with_error
 
 HARD_LIMIT_FACTOR = 2
@@ -34,47 +36,45 @@ HARD_LIMIT_FACTOR = 2
 frame that explains it, as a client shows the user only what ``recv()`` returns."""
 
 
-class _ClientListener(WSListener):
-    """picows callbacks of one client connection: whole messages go to the session's inbox."""
+class _Client(WSListener):
+    """One client connection: picows callbacks, its session, and its request in flight.
 
-    def __init__(self, limit: int, peer: str) -> None:
-        self.peer = peer
+    Messages are answered one at a time, in order; one that arrives while another is being
+    answered waits in `backlog` (openpi clients never do this, but a client may).
+    """
+
+    def __init__(self, server: "ProxyServer", limit: int) -> None:
+        self.server = server
         self.transport: WSTransport | None = None
+        self.session: Session | None = None
+        self.pin: Pin | None = None
+        self.busy = True  # until the metadata frame is sent
+        self.closed = False
+        self.end = "client_closed"
+        self.backlog: collections.deque = collections.deque()
         self._reader = MessageReader(limit)
-        self._inbox: collections.deque = collections.deque()
-        self._waiter: asyncio.Future | None = None
-        self.on_connect = None
 
     def on_ws_connected(self, transport: WSTransport) -> None:
         self.transport = transport
-        self.on_connect(self)
+        self.server._open(self)
 
     def on_ws_frame(self, transport: WSTransport, frame) -> None:
+        if self.closed:
+            return
+        t_in = time.perf_counter()
         try:
-            message = self._reader.feed(transport, frame)
+            message = self._reader.feed(transport, frame, copy=self.busy)  # a view is used at once
         except MessageTooBig as exc:
             message = exc
-        if message is not None:
-            self._put((time.perf_counter(), message))
+        if message is None:
+            return
+        if self.busy:
+            self.backlog.append((t_in, message))
+        else:
+            self.server._on_message(self, t_in, message)
 
     def on_ws_disconnected(self, transport: WSTransport) -> None:
-        self._put(None)
-
-    def _put(self, item) -> None:
-        if self._waiter is not None and not self._waiter.done():
-            self._waiter.set_result(item)
-        else:
-            self._inbox.append(item)
-
-    async def next(self):
-        """``(arrival time, (is_text, payload) or MessageTooBig)``, or None once disconnected."""
-        if self._inbox:
-            return self._inbox.popleft()
-        self._waiter = asyncio.get_running_loop().create_future()
-        try:
-            return await self._waiter
-        finally:
-            self._waiter = None
+        self.server._close(self)
 
 
 class ProxyServer:
@@ -86,8 +86,8 @@ class ProxyServer:
         self.pool = UpstreamPool(config, self.metrics)
         self._server: asyncio.Server | None = None
         self._ids = itertools.count(1)
+        self._clients: set[_Client] = set()
         self._tasks: set[asyncio.Task] = set()
-        self._clients: set[WSTransport] = set()
 
     @property
     def port(self) -> int:
@@ -106,7 +106,7 @@ class ProxyServer:
             auto_ping_reply_timeout=20,
             websocket_handshake_timeout=10,
         )
-        self._spawn(self.pool.warm())
+        self.pool.warm()
         log_event("proxy_listening", host=self.config.host, port=self.port, upstreams=list(self.config.upstreams))
         return self.port
 
@@ -117,9 +117,10 @@ class ProxyServer:
     async def close(self) -> None:
         if self._server is not None:
             self._server.close()
-        for transport in list(self._clients):
-            transport.send_close(WSCloseCode.GOING_AWAY, b"proxy shutting down")
-            transport.disconnect()
+        for client in list(self._clients):
+            client.end = "proxy_closing"
+            client.transport.send_close(WSCloseCode.GOING_AWAY, b"proxy shutting down")
+            client.transport.disconnect()
         for task in list(self._tasks):
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -127,10 +128,7 @@ class ProxyServer:
         if self._server is not None:
             await self._server.wait_closed()
 
-    def _spawn(self, coro) -> None:
-        task = asyncio.get_running_loop().create_task(coro)
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+    # -- HTTP ------------------------------------------------------------------------------
 
     def _route(self, request: WSUpgradeRequest):
         """Called on every HTTP request: health, metrics, authentication, then the upgrade."""
@@ -140,96 +138,115 @@ class ProxyServer:
         if path == b"/metrics":
             body = self.metrics.render()
             return _http(WSUpgradeResponse.create_ok_response(body, {"Content-Type": self.metrics.content_type}))
-        peer = request.headers.get("X-Forwarded-For", "")
         key = self.config.api_key
         if key is not None:
             given = request.headers.get("Authorization", "")
             if not hmac.compare_digest(given.encode(), f"Api-Key {key}".encode()):
-                log_event("client_unauthorized", peer=peer)
+                log_event("client_unauthorized", path=path.decode(errors="replace"))
                 return _http(WSUpgradeResponse.create_error_response(
                     HTTPStatus.UNAUTHORIZED, b"missing or wrong 'Authorization: Api-Key <key>' header\n"))
         if request.headers.get("Upgrade", "").lower() != "websocket":
             return _http(WSUpgradeResponse.create_error_response(
                 HTTPStatus.UPGRADE_REQUIRED, b"Failed to open a WebSocket connection: this is a websocket endpoint.\n",
                 {"Upgrade": "websocket"}))
-        listener = _ClientListener(self.config.max_message_bytes, peer)
-        listener.on_connect = lambda lst: self._spawn(self._run_session(lst))
-        return listener
+        return _Client(self, self.config.max_message_bytes)
 
-    async def _run_session(self, client: _ClientListener) -> None:
-        transport = client.transport
-        peer = _peer(transport)
-        session = Session(next(self._ids), peer)
-        self._clients.add(transport)
+    # -- sessions --------------------------------------------------------------------------
+
+    def _open(self, client: _Client) -> None:
+        client.session = Session(next(self._ids), _peer(client.transport))
+        self._clients.add(client)
         self.metrics.sessions.inc()
         self.metrics.active_sessions.inc()
-        log_event("session_start", session=session.id, peer=peer)
-        pin, end = None, "client_closed"
-        try:
-            try:
-                pin = await self.pool.open_session()
-            except UpstreamUnavailable as exc:
-                end = "upstream_unavailable"
-                close_with_error(transport, f"reguide proxy: {exc}")
-                return
-            transport.send(WSMsgType.BINARY, pin.metadata)
-            while (item := await client.next()) is not None:
-                end = await self._serve_one(transport, session, pin, *item)
-                if end is not None:
-                    break
-                end = "client_closed"
-        finally:
-            self._clients.discard(transport)
-            if pin is not None:
-                self.pool.release(pin)
-            self.metrics.active_sessions.dec()
-            log_event("session_end", session=session.id, peer=peer, requests=session.requests, end=end,
-                      upstream=pin.slot.label if pin else None, side_keys=sorted(session.side_keys_seen))
+        log_event("session_start", session=client.session.id, peer=client.session.peer)
+        task = asyncio.get_running_loop().create_task(self._send_metadata(client))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
-    async def _serve_one(self, transport: WSTransport, session: Session, pin: Pin, t_in: float, message) -> str | None:
-        """Answer one client message; return why the session ends, or None to go on."""
+    async def _send_metadata(self, client: _Client) -> None:
+        try:
+            client.pin = await self.pool.open_session()
+        except UpstreamUnavailable as exc:
+            self._refuse(client, "upstream_unavailable", f"reguide proxy: {exc}")
+            return
+        if client.closed:
+            self.pool.release(client.pin)
+            client.pin = None
+            return
+        client.transport.send(WSMsgType.BINARY, client.pin.metadata)
+        self._next(client)
+
+    def _close(self, client: _Client) -> None:
+        if client not in self._clients:
+            return
+        client.closed = True
+        self._clients.discard(client)
+        if client.pin is not None:
+            self.pool.release(client.pin)
+        self.metrics.active_sessions.dec()
+        session = client.session
+        log_event("session_end", session=session.id, peer=session.peer, requests=session.requests, end=client.end,
+                  upstream=client.pin.slot.label if client.pin else None, side_keys=sorted(session.side_keys_seen))
+
+    def _next(self, client: _Client) -> None:
+        """The client is free: answer its next waiting message, if any."""
+        client.busy = False
+        while client.backlog and not client.busy and not client.closed:
+            self._on_message(client, *client.backlog.popleft())
+
+    def _on_message(self, client: _Client, t_in: float, message) -> None:
+        """Answer one client message (called inside the picows callback, or from the backlog)."""
         if isinstance(message, MessageTooBig):
-            return self._refuse(transport, "too_big", f"reguide proxy: {message}; raise --max-message-bytes to accept it",
+            return self._refuse(client, "too_big", f"reguide proxy: {message}; raise --max-message-bytes to accept it",
                                 WSCloseCode.MESSAGE_TOO_BIG, "message too big")
         is_text, payload = message
         if is_text:
-            return self._refuse(transport, "bad_request",
+            return self._refuse(client, "bad_request",
                                 "reguide proxy: expected a binary frame (a msgpack observation), got a text frame")
         try:
-            split = session.prepare(payload)
+            split = client.session.prepare(payload)
         except WireError as exc:
-            return self._refuse(transport, "bad_request", f"reguide proxy: bad observation frame: {exc}")
+            return self._refuse(client, "bad_request", f"reguide proxy: bad observation frame: {exc}")
+        client.busy = True
         t_up = time.perf_counter()
+        request = self.pool.submit(client.pin, split.forward,
+                                   lambda result: self._on_result(client, split, t_in, t_up, result))
+        # The rest of the frame is checked while the upstream works on it (it would fail there
+        # too); a bad frame is refused at once and its reply, when it comes, dropped.
         try:
-            # The rest of the frame is checked while the upstream works on it (it would fail
-            # there too); a bad frame is refused once the reply is in, as an error of ours.
-            reply = await self.pool.request(pin, split.forward, lambda: wire.check_observation(split.forward))
+            wire.check_observation(request.own())
         except WireError as exc:
-            return self._refuse(transport, "bad_request", f"reguide proxy: bad observation frame: {exc}")
-        except UpstreamFailed as exc:
-            return self._refuse(transport, "upstream_error", exc.text)
-        except UpstreamUnavailable as exc:
-            return self._refuse(transport, "upstream_unavailable", f"reguide proxy: {exc}")
+            request.cancel()
+            self._refuse(client, "bad_request", f"reguide proxy: bad observation frame: {exc}")
+
+    def _on_result(self, client: _Client, split: wire.SplitFrame, t_in: float, t_up: float, result: Result) -> None:
+        if client.closed:
+            self.metrics.requests.labels("client_gone").inc()
+            return
+        if isinstance(result, UpstreamFailed):
+            return self._refuse(client, "upstream_error", result.text)
+        if isinstance(result, UpstreamUnavailable):
+            return self._refuse(client, "upstream_unavailable", f"reguide proxy: {result}")
         t_back = time.perf_counter()
         try:
-            out = session.finish(reply, split, Timing((t_back - t_up) * 1e3, (t_up - t_in) * 1e3))
+            out = client.session.finish(result, split, Timing((t_back - t_up) * 1e3, (t_up - t_in) * 1e3))
         except WireError as exc:
-            return self._refuse(transport, "upstream_error", f"reguide proxy: bad reply from upstream {pin.slot.label}: {exc}")
-        if transport.is_disconnected:
-            self.metrics.requests.labels("client_gone").inc()
-            return "client_gone"
-        transport.send(WSMsgType.BINARY, out)
+            return self._refuse(client, "upstream_error", f"reguide proxy: bad reply from upstream {client.pin.slot.label}: {exc}")
+        client.transport.send(WSMsgType.BINARY, out)
         self.metrics.observe_ok(t_in, t_up, t_back, time.perf_counter())
-        return None
+        self._next(client)
 
-    def _refuse(self, transport: WSTransport, outcome: str, text: str, code: WSCloseCode = WSCloseCode.INTERNAL_ERROR,
-                reason: str | None = None) -> str:
+    def _refuse(self, client: _Client, outcome: str, text: str, code: WSCloseCode = WSCloseCode.INTERNAL_ERROR,
+                reason: str | None = None) -> None:
+        """End this client's session with an error, the openpi way."""
         self.metrics.requests.labels(outcome).inc()
+        client.end = outcome
+        client.busy = True  # nothing more is answered
+        client.backlog.clear()
         if reason is None:
-            close_with_error(transport, text, code)
+            close_with_error(client.transport, text, code)
         else:
-            close_with_error(transport, text, code, reason)
-        return outcome
+            close_with_error(client.transport, text, code, reason)
 
 
 def _http(response: WSUpgradeResponse) -> WSUpgradeResponseWithListener:

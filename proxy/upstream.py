@@ -1,14 +1,18 @@
 """The upstream pool: persistent connections to unmodified openpi policy servers.
 
 Each `Slot` is one websocket connection carrying one request at a time, since an openpi server
-runs one inference at a time anyway. A client session is pinned to a slot while that slot is
-healthy; when its connection drops, the pool reconnects with exponential backoff (to the same
-slot, or to another one that is up) and sends the in-flight request again, which is safe
-because policy servers are stateless between requests. A request fails only when no upstream
-answers before `ProxyConfig.upstream_timeout`.
+runs one inference at a time anyway; requests wait in the slot's queue. A client session is
+pinned to a slot while that slot is healthy. When a connection drops, its request in flight is
+queued again at the front (policy servers are stateless, so sending it again is safe), the
+queue moves to another slot that is up if there is one, and the slot reconnects with
+exponential backoff. A request fails only when no upstream answers before
+`ProxyConfig.upstream_timeout`.
 
 An upstream's own error (openpi sends the traceback as a text frame, then closes with 1011) is
 not retried: it is the answer to that request and goes back to that client alone.
+
+Requests are sent from picows callbacks, without a task switch, when the slot is free: the
+client's frame goes upstream while the proxy is still inside the callback that received it.
 """
 
 from __future__ import annotations
@@ -16,8 +20,8 @@ from __future__ import annotations
 import asyncio
 import collections
 import time
-from dataclasses import dataclass, field
-from typing import Callable
+from dataclasses import dataclass
+from typing import Callable, Union
 
 from picows import WSError, WSListener, WSMsgType, WSTransport, ws_connect
 
@@ -29,198 +33,234 @@ from .ws import MessageReader
 
 _CONNECT_ERRORS = (OSError, WSError, asyncio.TimeoutError, ConnectionError, RuntimeError)
 
+Result = Union[bytes, UpstreamFailed, UpstreamUnavailable]
+"""What a request ends with: the upstream's binary reply, or why there is none."""
 
-class _Lost(Exception):
-    """The slot's connection is gone or could not be opened; the pool may retry.
 
-    `sent`: the request had been sent when the connection was lost (it will be sent again).
+class Request:
+    """One observation frame on its way upstream, and whom to tell when it is answered.
+
+    `frame` may be a view into a picows read buffer until `own()` copies it; `on_done` is
+    called exactly once with a `Result`, unless the request was cancelled first.
     """
 
-    def __init__(self, why: str, sent: bool = False) -> None:
-        super().__init__(why)
-        self.sent = sent
+    __slots__ = ("frame", "pin", "on_done", "timer", "done", "sends")
 
+    def __init__(self, frame: bytes | memoryview, pin: "Pin", on_done: Callable[[Result], None]) -> None:
+        self.frame, self.pin, self.on_done = frame, pin, on_done
+        self.timer: asyncio.TimerHandle | None = None
+        self.done = False
+        self.sends = 0
 
-class _Once:
-    """Runs `fn` at the first call; every call returns what that run raised, or None."""
+    def own(self) -> bytes:
+        """Make `frame` a `bytes` of its own (kept for a possible resend), and return it."""
+        if not isinstance(self.frame, bytes):
+            self.frame = bytes(self.frame)
+        return self.frame
 
-    def __init__(self, fn: Callable[[], None]) -> None:
-        self._fn: Callable[[], None] | None = fn
-        self._error: Exception | None = None
+    def finish(self, result: Result) -> None:
+        if self.done:
+            return
+        self.done = True
+        if self.timer is not None:
+            self.timer.cancel()
+        self.on_done(result)
 
-    def __call__(self) -> Exception | None:
-        if self._fn is not None:
-            fn, self._fn = self._fn, None
-            try:
-                fn()
-            except Exception as exc:
-                self._error = exc
-        return self._error
-
-
-def _expire(waiter: asyncio.Future) -> None:
-    if not waiter.done():
-        waiter.set_exception(asyncio.TimeoutError())
+    def cancel(self) -> None:
+        """Nobody wants the answer any more; a reply already on its way is read and dropped."""
+        self.done = True
+        if self.timer is not None:
+            self.timer.cancel()
 
 
 class _UpstreamListener(WSListener):
-    """picows callbacks of one upstream connection: whole messages go to the slot's inbox."""
+    """picows callbacks of one upstream connection: whole messages go to the slot."""
 
     def __init__(self, slot: "Slot") -> None:
         self._slot = slot
-        self._reader = MessageReader(limit=None)
+        self._reader = MessageReader(limit=None)  # no size limit on replies, as in openpi
 
     def on_ws_frame(self, transport: WSTransport, frame) -> None:
-        message = self._reader.feed(transport, frame)  # no size limit on replies, as in openpi
+        message = self._reader.feed(transport, frame)
         if message is not None:
-            self._slot._deliver(self, message)
+            self._slot._on_message(self, *message)
 
     def on_ws_disconnected(self, transport: WSTransport) -> None:
-        why = f"closed {self._reader.close_code} {self._reader.close_reason}".strip()
-        self._slot._lost(self, why)
+        why = f"closed {self._reader.close_code or ''} {self._reader.close_reason}".strip()
+        self._slot._on_lost(self, why)
 
 
 class Slot:
-    """One connection to one upstream URL; one request in flight at a time."""
+    """One connection to one upstream URL; one request in flight at a time, the rest queued."""
 
-    def __init__(self, index: int, url: str, config: ProxyConfig, metrics: ProxyMetrics) -> None:
+    def __init__(self, index: int, url: str, pool: "UpstreamPool") -> None:
         self.index = index
         self.url = url
         self.label = f"{index}:{url}"
         self.pinned = 0
         self.metadata: bytes | None = None
-        self._config = config
-        self._metrics = metrics
+        self.queue: collections.deque[Request] = collections.deque()
+        self._pool = pool
+        self._config: ProxyConfig = pool.config
+        self._metrics: ProxyMetrics = pool.metrics
         self._transport: WSTransport | None = None
         self._listener: _UpstreamListener | None = None
-        self._inbox: collections.deque[tuple[bool, bytes]] = collections.deque()
-        self._waiter: asyncio.Future | None = None
-        self._lock = asyncio.Lock()
+        self._inflight: Request | None = None
+        self._metadata_waiter: asyncio.Future | None = None
+        self._connecting: asyncio.Task | None = None
         self._connections = 0
+        self.connected_event = asyncio.Event()
 
     @property
     def connected(self) -> bool:
-        return self._transport is not None and not self._transport.is_disconnected
+        return self._transport is not None and self.metadata is not None and self.connected_event.is_set()
 
-    async def ready(self, timeout: float | None) -> bytes:
-        """Connect if needed and return the upstream's metadata frame (raw bytes)."""
-        async with self._lock:
-            await self._ensure_connected(timeout)
-            assert self.metadata is not None
-            return self.metadata
+    # -- requests --------------------------------------------------------------------------
 
-    async def exchange(self, frame: bytes, timeout: float | None, meanwhile: _Once | None = None) -> bytes:
-        """Send one observation frame and return the upstream's binary reply.
-
-        `meanwhile` runs right after the frame is sent, while the upstream works on it; what it
-        raises is raised once the reply is in, so that the connection stays in step.
-        Raises `_Lost` if the connection dropped before a reply (the request may be re-sent),
-        `UpstreamFailed` if the upstream answered with an error, `asyncio.TimeoutError` if no
-        reply came within `timeout` (the connection is then closed, so that a late reply can
-        never be taken for the answer to the next request).
-        """
-        async with self._lock:
-            await self._ensure_connected(timeout)
-            assert self._transport is not None
-            self._transport.send(WSMsgType.BINARY, frame)
-            failure = None if meanwhile is None else meanwhile()
-            try:
-                is_text, reply = await self._next_message(timeout)
-            except _Lost as exc:
-                raise _Lost(str(exc), sent=True) from None
-            except BaseException:  # timeout or cancellation: the alternation is now unknown
-                self._drop("abandoned")
-                raise
-            if is_text:
-                self._drop("upstream_error")
-            if failure is not None:
-                raise failure
-            if is_text:
-                raise UpstreamFailed(reply.decode(errors="replace"))
-            return reply
-
-    async def _next_message(self, timeout: float | None) -> tuple[bool, bytes]:
-        if self._inbox:
-            return self._inbox.popleft()
+    def enqueue(self, request: Request) -> None:
+        """Send `request` now if the connection is free, else queue it (and connect if needed)."""
+        if self.connected and self._inflight is None and not self.queue:
+            self._send(request)
+            return
+        request.own()
+        self.queue.append(request)
         if not self.connected:
-            raise _Lost("connection closed")
-        loop = asyncio.get_running_loop()
-        waiter = self._waiter = loop.create_future()
-        timer = None if timeout is None else loop.call_later(timeout, _expire, waiter)
-        try:
-            return await waiter
-        finally:
-            self._waiter = None
-            if timer is not None:
-                timer.cancel()
+            self.reconnect()
 
-    def _deliver(self, listener: _UpstreamListener, message: tuple[bool, bytes]) -> None:
-        if listener is not self._listener:
-            return  # a message on a connection already given up
-        if self._waiter is not None and not self._waiter.done():
-            self._waiter.set_result(message)
+    def _send(self, request: Request) -> None:
+        assert self._transport is not None
+        if request.sends:
+            log_event("request_resent", upstream=self.label)
+        self._inflight = request
+        request.sends += 1
+        self._transport.send(WSMsgType.BINARY, request.frame)
+        request.own()
+
+    def _pump(self) -> None:
+        while self.connected and self._inflight is None and self.queue:
+            request = self.queue.popleft()
+            if not request.done:
+                self._send(request)
+
+    def expire(self, request: Request) -> None:
+        """`request` ran out of time: take it out of the queue, or give up its connection."""
+        if request is self._inflight:
+            self._inflight = None  # so that the loss below does not queue it again
+            self.drop("request_timeout")
         else:
-            self._inbox.append(message)
+            try:
+                self.queue.remove(request)
+            except ValueError:
+                pass
 
-    def _lost(self, listener: _UpstreamListener, why: str) -> None:
+    def _on_message(self, listener: _UpstreamListener, is_text: bool, payload: bytes) -> None:
         if listener is not self._listener:
+            return  # a connection already given up
+        if self._metadata_waiter is not None:
+            if not self._metadata_waiter.done():
+                self._metadata_waiter.set_result((is_text, payload))
             return
-        self._transport = self._listener = None
-        self._metrics.upstream_connected.labels(self.label).set(0)
-        log_event("upstream_lost", upstream=self.label, why=why)
-        if self._waiter is not None and not self._waiter.done():
-            self._waiter.set_exception(_Lost(why))
-
-    def _drop(self, why: str) -> None:
-        """Give up the current connection (its replies are no longer trusted)."""
-        transport, listener = self._transport, self._listener
-        if listener is not None:
-            self._lost(listener, why)
-        if transport is not None and not transport.is_disconnected:
-            transport.disconnect()
-
-    async def _ensure_connected(self, timeout: float | None) -> None:
-        if self.connected:
+        request, self._inflight = self._inflight, None
+        if request is None:
+            self.drop("unexpected_message")  # the alternation is broken: start afresh
             return
-        self._inbox.clear()
+        if is_text:
+            self.drop("upstream_error")
+            request.finish(UpstreamFailed(payload.decode(errors="replace")))
+            return
+        request.finish(payload)
+        self._pump()
+
+    # -- connection ------------------------------------------------------------------------
+
+    def reconnect(self) -> None:
+        """Start connecting in the background, with backoff, unless already under way."""
+        if self._connecting is None or self._connecting.done():
+            self._connecting = asyncio.get_running_loop().create_task(self._connect_with_backoff())
+
+    async def _connect_with_backoff(self) -> None:
+        delay, largest = self._config.reconnect_backoff
+        while not self.connected:
+            try:
+                await self._connect()
+            except _Lost as exc:
+                log_event("upstream_connect_failed", upstream=self.label, detail=str(exc), retry_in_s=delay)
+                if not self.queue and not self._pool.waiting_for_metadata:
+                    return  # nobody waits: connect again on the next request
+                await asyncio.sleep(delay)
+                delay = min(delay * 2, largest)
+        self._pump()
+
+    async def _connect(self) -> None:
         headers = None
         if self._config.upstream_api_key:
             headers = {"Authorization": f"Api-Key {self._config.upstream_api_key}"}
-        listener_box: list[_UpstreamListener] = []
+        loop = asyncio.get_running_loop()
+        self._metadata_waiter = loop.create_future()
 
         def factory() -> _UpstreamListener:
-            listener = _UpstreamListener(self)
-            listener_box.append(listener)
-            self._listener = listener  # messages may arrive before ws_connect returns
-            return listener
+            self._listener = _UpstreamListener(self)  # the metadata frame may come at once
+            return self._listener
 
         try:
-            connecting = ws_connect(factory, self.url, max_frame_size=2**62, extra_headers=headers,
-                                    websocket_handshake_timeout=timeout, enable_auto_ping=False)
-            transport, _ = await (connecting if timeout is None else asyncio.wait_for(connecting, timeout))
-        except _CONNECT_ERRORS as exc:
-            self._listener = None
-            raise _Lost(f"cannot connect: {type(exc).__name__}: {exc}") from None
-        self._transport = transport
-        try:
-            is_text, metadata = await self._next_message(timeout)  # the server speaks first
-        except (_Lost, asyncio.TimeoutError) as exc:
-            self._drop("no_metadata")
-            raise _Lost(f"no metadata frame: {type(exc).__name__}: {exc}") from None
-        if is_text:
-            self._drop("text_metadata")
-            raise _Lost(f"metadata frame was text: {metadata[:200]!r}")
+            try:
+                transport, _ = await asyncio.wait_for(
+                    ws_connect(factory, self.url, max_frame_size=2**62, extra_headers=headers,
+                               websocket_handshake_timeout=10, enable_auto_ping=False),
+                    timeout=10)
+            except _CONNECT_ERRORS as exc:
+                self._listener = None
+                raise _Lost(f"cannot connect: {type(exc).__name__}: {exc}") from None
+            self._transport = transport
+            try:
+                is_text, metadata = await asyncio.wait_for(self._metadata_waiter, timeout=10)  # server speaks first
+            except (asyncio.TimeoutError, _Lost) as exc:
+                self.drop("no_metadata")
+                raise _Lost(f"no metadata frame: {type(exc).__name__} {exc}") from None
+            if is_text:
+                self.drop("text_metadata")
+                raise _Lost(f"metadata frame was text: {metadata[:200]!r}")
+        finally:
+            self._metadata_waiter = None
         if self._connections:
             self._metrics.upstream_reconnects.labels(self.label).inc()
             if self.metadata is not None and metadata != self.metadata:
                 log_event("upstream_metadata_changed", upstream=self.label)
         self._connections += 1
         self.metadata = metadata
+        self.connected_event.set()
         self._metrics.upstream_connected.labels(self.label).set(1)
         log_event("upstream_connected", upstream=self.label, connection=self._connections)
+        self._pool.adopt(self)
+
+    def drop(self, why: str) -> None:
+        """Give up the current connection (its replies are no longer trusted)."""
+        transport, listener = self._transport, self._listener
+        if listener is not None:
+            self._on_lost(listener, why)
+        if transport is not None and not transport.is_disconnected:
+            transport.disconnect()
+
+    def _on_lost(self, listener: _UpstreamListener, why: str) -> None:
+        if listener is not self._listener:
+            return
+        self._transport = self._listener = None
+        was_up = self.connected_event.is_set()
+        self.connected_event.clear()
+        if self._metadata_waiter is not None and not self._metadata_waiter.done():
+            self._metadata_waiter.set_exception(_Lost(why))
+        request, self._inflight = self._inflight, None
+        if request is not None and not request.done:
+            self.queue.appendleft(request)  # sent again, here or on another slot
+        if was_up:
+            self._metrics.upstream_connected.labels(self.label).set(0)
+            log_event("upstream_lost", upstream=self.label, why=why, queued=len(self.queue))
+        self._pool.rehome(self)
 
     async def close(self) -> None:
-        self._drop("proxy_closing")
+        if self._connecting is not None:
+            self._connecting.cancel()
+        self.drop("proxy_closing")
 
 
 @dataclass
@@ -229,91 +269,104 @@ class Pin:
 
     slot: Slot
     metadata: bytes
-    moves: int = field(default=0)
 
 
 class UpstreamPool:
-    """Slots for every ``--upstream`` URL, session pinning, reconnects with backoff."""
+    """Slots for every ``--upstream`` URL, session pinning, failover, request deadlines."""
 
     def __init__(self, config: ProxyConfig, metrics: ProxyMetrics) -> None:
-        self._config = config
-        self.slots = [Slot(i, url, config, metrics) for i, url in enumerate(config.upstreams)]
+        self.config = config
+        self.metrics = metrics
+        self.waiting_for_metadata = 0
+        self.slots = [Slot(i, url, self) for i, url in enumerate(config.upstreams)]
 
-    async def warm(self) -> None:
-        """Try every slot once, so that the first client does not pay the connection."""
-        async def one(slot: Slot) -> None:
-            try:
-                await slot.ready(timeout=5.0)
-            except _Lost as exc:
-                log_event("upstream_unreachable", upstream=slot.label, detail=str(exc))
-        await asyncio.gather(*(one(s) for s in self.slots))
+    def warm(self) -> None:
+        """Connect every slot in the background, so that the first client does not wait."""
+        for slot in self.slots:
+            slot.reconnect()
 
     async def open_session(self) -> Pin:
-        """Pin a new session to the least busy healthy slot; wait (with backoff) for one."""
-        async def attempt(slot: Slot, timeout: float | None) -> Pin:
-            metadata = await slot.ready(timeout)
-            slot.pinned += 1
-            return Pin(slot, metadata)
-        return await self._retry(None, attempt)
+        """Pin a new session to the least busy connected slot, waiting for one if need be."""
+        self.waiting_for_metadata += 1
+        try:
+            return await asyncio.wait_for(self._pin_when_up(), self.config.deadline_s)
+        except asyncio.TimeoutError:
+            raise UpstreamUnavailable(self._why_unavailable()) from None
+        finally:
+            self.waiting_for_metadata -= 1
+
+    async def _pin_when_up(self) -> Pin:
+        while True:
+            slot = self._best_connected()
+            if slot is not None:
+                slot.pinned += 1
+                assert slot.metadata is not None
+                return Pin(slot, slot.metadata)
+            for s in self.slots:
+                s.reconnect()
+            waits = [asyncio.ensure_future(s.connected_event.wait()) for s in self.slots]
+            try:
+                await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                for w in waits:
+                    w.cancel()
 
     def release(self, pin: Pin) -> None:
         pin.slot.pinned -= 1
 
-    async def request(self, pin: Pin, frame: bytes, meanwhile: Callable[[], None] | None = None) -> bytes:
-        """The upstream's reply to `frame`, re-sent across reconnects until the deadline.
+    def submit(self, pin: Pin, frame: bytes | memoryview, on_done: Callable[[Result], None]) -> Request:
+        """Send `frame` on the session's slot (now, if it is free); `on_done` gets the result."""
+        request = Request(frame, pin, on_done)
+        if self.config.deadline_s is not None:
+            request.timer = asyncio.get_running_loop().call_later(self.config.deadline_s, self._expire, request)
+        slot = pin.slot
+        if not slot.connected:
+            slot = self._best_connected() or slot
+            self._repin(pin, slot)
+        slot.enqueue(request)
+        return request
 
-        `meanwhile` runs once, after the first send (see `Slot.exchange`).
-        """
-        once = None if meanwhile is None else _Once(meanwhile)
-        resend = False
+    def _expire(self, request: Request) -> None:
+        request.timer = None
+        request.pin.slot.expire(request)
+        request.finish(UpstreamUnavailable(self._why_unavailable()))
 
-        async def attempt(slot: Slot, timeout: float | None) -> bytes:
-            nonlocal resend
-            if slot is not pin.slot:
-                pin.slot.pinned -= 1
-                slot.pinned += 1
-                pin.slot, pin.moves = slot, pin.moves + 1
-            if resend:
-                log_event("request_resent", upstream=slot.label)
-            try:
-                return await slot.exchange(frame, timeout, once)
-            except _Lost as exc:
-                resend = resend or exc.sent
-                raise
-        return await self._retry(pin.slot, attempt)
+    def adopt(self, up: Slot) -> None:
+        """`up` just connected: it takes the queues of the slots that are still down."""
+        for other in self.slots:
+            if other is not up and not other.connected:
+                self.rehome(other)
 
-    async def _retry(self, preferred: Slot | None, attempt):
-        deadline = None if self._config.deadline_s is None else time.monotonic() + self._config.deadline_s
-        delay, largest = self._config.reconnect_backoff
-        tries, last = 0, ""
-        while True:
-            slot = self._choose(preferred, tries)
-            remaining = None if deadline is None else max(deadline - time.monotonic(), 0.001)
-            try:
-                return await attempt(slot, remaining)
-            except _Lost as exc:
-                last = str(exc)
-            except asyncio.TimeoutError:
-                last = "no reply in time"
-            tries += 1
-            if deadline is not None and time.monotonic() >= deadline:
-                raise UpstreamUnavailable(
-                    f"no upstream answered within --upstream-timeout {self._config.upstream_timeout:g} s "
-                    f"({tries} attempts; last: {last})"
-                )
-            wait = delay if deadline is None else min(delay, max(deadline - time.monotonic(), 0.0))
-            await asyncio.sleep(wait)
-            delay = min(delay * 2, largest)
+    def rehome(self, lost: Slot) -> None:
+        """After `lost` dropped: move its queue to a slot that is up, or reconnect `lost`."""
+        target = self._best_connected()
+        if target is None:
+            if lost.queue or self.waiting_for_metadata:
+                lost.reconnect()
+            return
+        while lost.queue:
+            request = lost.queue.popleft()
+            if not request.done:
+                self._repin(request.pin, target)
+                target.enqueue(request)
 
-    def _choose(self, preferred: Slot | None, tries: int) -> Slot:
-        """The preferred slot while it is up; else the least pinned connected one; else rotate."""
-        if preferred is not None and (tries == 0 or preferred.connected):
-            return preferred
+    def _repin(self, pin: Pin, slot: Slot) -> None:
+        if pin.slot is not slot:
+            pin.slot.pinned -= 1
+            slot.pinned += 1
+            pin.slot = slot
+
+    def _best_connected(self) -> Slot | None:
         up = [s for s in self.slots if s.connected]
-        if up:
-            return min(up, key=lambda s: (s.pinned, s.index))
-        start = 0 if preferred is None else preferred.index
-        return self.slots[(start + tries) % len(self.slots)]
+        return min(up, key=lambda s: (s.pinned, s.index)) if up else None
+
+    def _why_unavailable(self) -> str:
+        return (f"no upstream answered within --upstream-timeout {self.config.upstream_timeout:g} s "
+                f"({', '.join(s.url for s in self.slots)})")
 
     async def close(self) -> None:
         await asyncio.gather(*(s.close() for s in self.slots))
+
+
+class _Lost(Exception):
+    """A connection attempt failed or a connection went away."""

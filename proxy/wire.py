@@ -160,7 +160,8 @@ def append_entry(frame: bytes, key: str, value: Any) -> bytes:
 class SplitFrame:
     """An observation frame cut in two by `split_observation`.
 
-    forward: the frame to send upstream (the client's bytes with the side-channel entries removed).
+    forward: the frame to send upstream: the client's frame itself (the same object, bytes or a
+        view) when it has no side-channel entries, else new bytes without them.
     side: the side-channel entries, decoded and checked, keyed by their full names (``reguide/...``).
     keys: the names of the entries that go upstream, in frame order.
     """
@@ -175,7 +176,7 @@ def split_observation(frame: bytes, prefix: str = "reguide/") -> SplitFrame:
 
     Only the top level is read here, and only the side-channel values are decoded (and so
     checked); the other values are skipped over, their bytes left as they are. Without
-    side-channel entries the very same `bytes` object is forwarded; with them, the forwarded
+    side-channel entries the very same object is forwarded; with them, the forwarded
     bytes are spliced from the original frame under a new map header, byte-identical to what
     openpi's packer writes for the dict without those keys. `check_observation` validates the
     rest, which the proxy runs while the upstream works on the frame.
@@ -216,7 +217,7 @@ def split_observation(frame: bytes, prefix: str = "reguide/") -> SplitFrame:
     if end != len(frame):
         raise WireError(f"malformed msgpack frame: {len(frame) - end} trailing bytes")
     if not side:
-        return SplitFrame(forward=bytes(frame), side=side, keys=tuple(keys))
+        return SplitFrame(forward=frame, side=side, keys=tuple(keys))
     view = memoryview(frame)
     forward = b"".join([map_header(len(spans)), *(view[a:b] for a, b in spans)])
     return SplitFrame(forward=forward, side=side, keys=tuple(keys))

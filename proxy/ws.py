@@ -34,7 +34,9 @@ class MessageReader:
     """Assembles data frames into messages; handles the peer's close frame.
 
     `feed` returns ``(is_text, payload)`` for a complete message, or None. A message made of
-    several frames is joined; one over `limit` bytes raises `MessageTooBig`.
+    several frames is joined; one over `limit` bytes raises `MessageTooBig`. With
+    ``copy=False`` a one-frame message comes as a memoryview into picows's read buffer, valid
+    only until the callback that received it returns.
     """
 
     def __init__(self, limit: int | None) -> None:
@@ -45,7 +47,7 @@ class MessageReader:
         self.close_code: int | None = None
         self.close_reason = ""
 
-    def feed(self, transport: WSTransport, frame: WSFrame) -> tuple[bool, bytes] | None:
+    def feed(self, transport: WSTransport, frame: WSFrame, copy: bool = True) -> tuple[bool, bytes | memoryview] | None:
         kind = frame.msg_type
         if kind is WSMsgType.CLOSE:
             self._on_close(transport, frame)
@@ -60,7 +62,7 @@ class MessageReader:
             self._text = kind is WSMsgType.TEXT
             self._parts, self._size = [], 0
         if frame.fin and not self._parts:
-            return self._text, frame.get_payload_as_bytes()
+            return self._text, frame.get_payload_as_bytes() if copy else frame.get_payload_as_memoryview()
         self._parts.append(frame.get_payload_as_bytes())
         self._size = size
         if not frame.fin:

@@ -229,3 +229,24 @@ def test_bad_configuration_is_a_one_line_error(argv, message, capsys):
     assert main(["serve", *argv]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
+
+
+def test_slow_upstream_times_out_and_its_late_reply_is_never_used():
+    with start_reference_upstream(extra=["--delay-ms", "1500", "--delay-key", "slow"]) as up, \
+            start_proxy([up.url], extra=["--upstream-timeout", "0.5"]) as px:
+        ws = _raw(px)
+        ws.send(openpi.packb({**make_observation("libero"), "slow": 1}))
+        _expect_openpi_error(ws, "no upstream answered within --upstream-timeout 0.5 s")
+        obs = {"observation/state": np.full(8, 0.5), "prompt": "after the timeout"}
+        want = WebsocketClientPolicy(up.host, up.port).infer(obs)["actions"]
+        np.testing.assert_array_equal(WebsocketClientPolicy(px.host, px.port).infer(obs)["actions"], want)
+
+
+def test_frames_sent_without_waiting_are_answered_in_order(upstream, proxy):
+    observations = [make_observation("droid", seed) for seed in range(4)]
+    direct = WebsocketClientPolicy(upstream.host, upstream.port)
+    ws = _raw(proxy)
+    for obs in observations:
+        ws.send(openpi.packb(obs))
+    for obs in observations:
+        np.testing.assert_array_equal(openpi.unpackb(ws.recv(timeout=10))["actions"], direct.infer(obs)["actions"])
