@@ -79,6 +79,7 @@ def run(config: BenchConfig) -> dict:
         "direct_ms": _percentiles(times[:, 0]),
         "proxied_ms": _percentiles(times[:, 1]),
         "added_ms": _percentiles(added),
+        "percentile_gap_ms": {k: round(v - _percentiles(times[:, 0])[k], 4) for k, v in _percentiles(times[:, 1]).items()},
         "proxy_prepare_ms": _percentiles(proxy_ms),
         "action_mismatches": int(mismatches),
     }
@@ -94,7 +95,10 @@ def _print(report: dict) -> None:
           f"{report['requests']} request pairs, direct and proxied alternating")
     print(f"{'round trip [ms]':<26}" + "".join(f"{k:>10}" for k in ("p50", "p90", "p99", "mean")))
     for name, key in (("direct", "direct_ms"), ("through the proxy", "proxied_ms"),
-                      ("added by the proxy", "added_ms"), ("proxy: validate + split", "proxy_prepare_ms")):
+                      ("added (paired)", "added_ms"), ("gap of percentiles", "percentile_gap_ms"),
+                      ("proxy: split, in proxy", "proxy_prepare_ms")):
         row = report[key]
         print(f"{name:<26}" + "".join(f"{row[k]:>10.3f}" for k in ("p50", "p90", "p99", "mean")))
+    print("added (paired): percentiles of (proxied - direct) over neighbouring request pairs; "
+          "gap of percentiles: proxied percentile minus direct percentile")
     print(f"actions differing between direct and proxied: {report['action_mismatches']}")
