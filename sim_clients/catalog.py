@@ -60,6 +60,7 @@ class FixtureClass:
     name: str
     parts: tuple[Part, ...]
     regions: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]]
+    """Region name -> (centre, half-extents); the bottom face of each box is the supporting surface."""
     relation: str = "on"
     side_approach: bool = False
     movable: bool = False
@@ -152,7 +153,7 @@ def _cabinet_drawer() -> FixtureClass:
     walls = _walls(0.09, 0.075, 0.05, 0.008, 0.13, wood)
     walls = tuple(Part(p.kind, p.size, (p.pos[0], p.pos[1] - 0.06, p.pos[2]), p.yaw, p.rgba) for p in walls)
     return FixtureClass("drawer", body + (floor,) + walls,
-                        regions={"top_drawer": ((0, -0.06, 0.155), (0.07, 0.055, 0.03))}, relation="in", mass=5.0)
+                        regions={"top_drawer": ((0, -0.06, 0.16), (0.07, 0.055, 0.03))}, relation="in", mass=5.0)
 
 
 def _shelf() -> FixtureClass:
@@ -174,17 +175,17 @@ def _shelf() -> FixtureClass:
 FIXTURES: dict[str, FixtureClass] = {f.name: f for f in (
     FixtureClass("plate", (Part("cylinder", (0.075, 0.006), (0, 0, 0.006), rgba=(0.95, 0.95, 0.95, 1)),
                            Part("cylinder", (0.05, 0.0015), (0, 0, 0.0135), rgba=(0.85, 0.85, 0.9, 1), collide=False)),
-                 regions={"plate": ((0, 0, 0.02), (0.06, 0.06, 0.02))}, relation="on", movable=True, mass=0.3),
+                 regions={"plate": ((0, 0, 0.032), (0.06, 0.06, 0.02))}, relation="on", movable=True, mass=0.3),
     FixtureClass("basket", (Part("box", (0.1, 0.08, 0.004), (0, 0, 0.004), rgba=(0.7, 0.55, 0.3, 1)),)
                  + _walls(0.1, 0.08, 0.07, 0.008, 0.008, (0.7, 0.55, 0.3, 1)),
-                 regions={"basket": ((0, 0, 0.04), (0.085, 0.065, 0.04))}, relation="in", movable=True, mass=0.4),
+                 regions={"basket": ((0, 0, 0.048), (0.085, 0.065, 0.04))}, relation="in", movable=True, mass=0.4),
     FixtureClass("tray", (Part("box", (0.11, 0.08, 0.004), (0, 0, 0.004), rgba=(0.2, 0.45, 0.3, 1)),)
                  + _walls(0.11, 0.08, 0.015, 0.006, 0.008, (0.2, 0.45, 0.3, 1)),
-                 regions={"tray": ((0, 0, 0.02), (0.095, 0.065, 0.02))}, relation="on", movable=True, mass=0.3),
+                 regions={"tray": ((0, 0, 0.028), (0.095, 0.065, 0.02))}, relation="on", movable=True, mass=0.3),
     FixtureClass("stove", (Part("box", (0.13, 0.1, 0.025), (0, 0, 0.025), rgba=(0.15, 0.15, 0.15, 1)),
                            Part("cylinder", (0.05, 0.002), (-0.06, 0, 0.052), rgba=(0.7, 0.1, 0.05, 1)),
                            Part("cylinder", (0.04, 0.002), (0.07, 0.02, 0.052), rgba=(0.4, 0.4, 0.4, 1))),
-                 regions={"burner": ((-0.06, 0, 0.07), (0.05, 0.05, 0.02))}, relation="on", mass=5.0),
+                 regions={"burner": ((-0.06, 0, 0.074), (0.05, 0.05, 0.02))}, relation="on", mass=5.0),
     _cabinet_drawer(),
     _shelf(),
 )}

@@ -85,7 +85,7 @@ def add_to(spec: mujoco.MjSpec) -> None:
         g = finger.add_geom(name=f"{name}_pad", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.011, 0.005, 0.028],
                             pos=[0, side * 0.005, PALM_HEIGHT - 0.028], rgba=[0.15, 0.15, 0.15, 1])
         g.mass = 0.05
-        g.friction = [1.6, 0.02, 0.002]
+        g.friction = [1.6, 0.1, 0.002]  # soft pads: a wide patch resists twisting
         g.condim = 4
         g.priority = 1
 
