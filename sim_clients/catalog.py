@@ -9,7 +9,7 @@ for people: identity in ReGuide is decided by geometry, never by these names.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -118,6 +118,7 @@ def _bowl(rgba) -> ObjectType:
 
 OBJECTS: dict[str, ObjectType] = {t.name: t for t in (
     _bowl((0.08, 0.08, 0.08, 1)),
+    replace(_bowl((0.93, 0.93, 0.9, 1)), name="white_bowl"),
     ObjectType("mug", (Part("cylinder", (0.032, 0.04), (0, 0, 0.04)),
                        Part("box", (0.012, 0.005, 0.025), (0.042, 0, 0.045))),
                grasp=(0.0, 0.0, 0.055), mass=0.15, rgba=(0.95, 0.95, 0.95, 1)),
@@ -142,7 +143,8 @@ OBJECTS: dict[str, ObjectType] = {t.name: t for t in (
     ObjectType("pudding", (Part("box", (0.025, 0.025, 0.022), (0, 0, 0.022)),),
                grasp=(0.0, 0.0, 0.014), mass=0.06, rgba=(0.35, 0.2, 0.1, 1)),
 )}
-"""Movable object types (11). Grasp points are set by hand for the demonstrator only."""
+"""Movable object types (12: the white bowl is the bowl in another colour). Grasp points are
+set by hand, for the demonstrator only."""
 
 
 def _cabinet_drawer() -> FixtureClass:

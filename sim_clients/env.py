@@ -134,6 +134,27 @@ class TabletopEnv:
                 return True
         return False
 
+    def shape(self, name: str, grid: int = 24) -> dict:
+        """Geometric identity descriptor (paper App. A.6): height, the two horizontal widths
+        (wider first) of the box at rest, and the top fill: the share of a grid x grid lattice
+        of downward rays over the footprint whose first hit on the entity lies in its top quarter."""
+        centre, half = self.box(name)
+        xs = np.linspace(centre[0] - half[0], centre[0] + half[0], grid + 2)[1:-1]
+        ys = np.linspace(centre[1] - half[1], centre[1] + half[1], grid + 2)[1:-1]
+        top, height = centre[2] + half[2], 2 * half[2]
+        start_z = top + 0.05
+        geomid = np.zeros(1, dtype=np.int32)
+        body = self.body[name]
+        hits = 0
+        for x in xs:
+            for y in ys:
+                dist = mujoco.mj_ray(self.model, self.data, np.array([x, y, start_z]), np.array([0.0, 0.0, -1.0]),
+                                     None, 1, -1, geomid)
+                if dist >= 0 and self.model.geom_bodyid[geomid[0]] == body and start_z - dist >= top - height / 4:
+                    hits += 1
+        widths = sorted((2 * half[0], 2 * half[1]), reverse=True)
+        return {"height": float(height), "widths": [float(w) for w in widths], "top_fill": hits / grid**2}
+
     # -- observations ----------------------------------------------------------------------
 
     def render(self, camera: str) -> np.ndarray:

@@ -3,9 +3,13 @@
 
 from __future__ import annotations
 
-import pytest
+import os
 
-from proxy.procs import start_proxy, start_reference_upstream
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco: headless rendering
+
+import pytest  # noqa: E402
+
+from proxy.procs import start_proxy, start_reference_upstream  # noqa: E402
 
 
 @pytest.fixture

@@ -1,0 +1,118 @@
+"""``reguide-sim``: record demonstrations, list composition cells, run episodes.
+
+    reguide-sim record --tasks train --demos 50 --out demos.hdf5 [--images]
+    reguide-sim cells [--json] [--write-states]
+    reguide-sim run --server ws://HOST:PORT --cell NAME --trials K --replan-steps H [--no-grounding]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="reguide-sim", description="ReGuide's MuJoCo benchmark world")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("record", help="record scripted demonstrations of training tasks")
+    r.add_argument("--tasks", default="train", help="'train' or a comma list of task names")
+    r.add_argument("--demos", type=int, default=50, help="demonstrations per task")
+    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--images", action="store_true", help="store both camera images (large)")
+    r.add_argument("--keep-failures", action="store_true", help="also store demonstrations that failed")
+    c = sub.add_parser("cells", help="list the composition cells")
+    c.add_argument("--json", action="store_true")
+    c.add_argument("--write-states", action="store_true", help="regenerate the stored initial states")
+    e = sub.add_parser("run", help="run episodes of a cell against an openpi server or the proxy")
+    e.add_argument("--server", required=True, help="ws://HOST:PORT")
+    e.add_argument("--cell", required=True, help="cell name, axis letter or 'all'")
+    e.add_argument("--trials", type=int, default=1)
+    e.add_argument("--first-trial", type=int, default=0)
+    e.add_argument("--replan-steps", type=int, default=5)
+    e.add_argument("--max-steps", type=int, default=520)
+    e.add_argument("--no-grounding", action="store_true", help="send no reguide/* keys (bare runs)")
+    e.add_argument("--api-key", default=None)
+    e.add_argument("--out", type=Path, default=None, help="JSON lines file (default: stdout)")
+    return p
+
+
+def _record(args) -> None:
+    from .record import demonstrate, progress, write
+    from .tasks import TRAIN, get_task
+
+    tasks = list(TRAIN.values()) if args.tasks == "train" else [get_task(t.strip()) for t in args.tasks.split(",")]
+    if args.demos < 1:
+        raise ValueError("--demos must be at least 1")
+    demos, failed, total = [], 0, len(tasks) * args.demos
+    for i, task in enumerate(tasks):
+        seed = 0
+        kept = 0
+        while kept < args.demos:
+            demo = demonstrate(task, seed=10_000 * i + seed, images=args.images)
+            seed += 1
+            if demo.success or args.keep_failures:
+                demos.append(demo)
+                kept += 1
+                progress(len(demos), total, "recording")
+            else:
+                failed += 1
+            if seed > 3 * args.demos:
+                raise RuntimeError(f"task {task.name}: only {kept} of {seed} demonstrations succeeded")
+    write(args.out, demos)
+    print(f"wrote {len(demos)} demonstrations of {len(tasks)} tasks to {args.out} ({failed} failed and were dropped)")
+
+
+def _cells(args) -> None:
+    from .cells import CELLS, write_states
+
+    if args.write_states:
+        write_states()
+    rows = [c.describe() for c in CELLS.values()]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return
+    print(f"{'cell':<5}{'axis':<15}{'anchor':<28}{'change':<48}instruction")
+    for r in rows:
+        print(f"{r['cell']:<5}{r['axis']:<15}{r['anchor']:<28}{r['change']:<48}{r['instruction']}")
+
+
+def _run(args) -> None:
+    from .cells import select
+    from .env import TabletopEnv
+    from .episode import EpisodeConfig, run_episode
+
+    cells = select(args.cell)
+    config = EpisodeConfig(args.server, args.replan_steps, not args.no_grounding, args.max_steps, args.api_key)
+    out = open(args.out, "w") if args.out else sys.stdout
+    try:
+        for cell in cells:
+            env = TabletopEnv(cell.task.layout)
+            wins = 0
+            for trial in range(args.first_trial, args.first_trial + args.trials):
+                record = run_episode(config, cell, trial, env)
+                wins += record["success"]
+                out.write(json.dumps(record) + "\n")
+                out.flush()
+            print(f"{cell.name}: {wins}/{args.trials} successes", file=sys.stderr)
+    finally:
+        if args.out:
+            out.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .episode import EpisodeError
+
+    args = _parser().parse_args(argv)
+    try:
+        {"record": _record, "cells": _cells, "run": _run}[args.command](args)
+    except (KeyError, ValueError, IndexError, FileNotFoundError, EpisodeError, RuntimeError) as exc:
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"reguide-sim: error: {message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,136 @@
+"""The episode client: drives a cell's episodes against any openpi-protocol server.
+
+It speaks the openpi wire with the project's codec (`proxy.wire`), sends openpi's LIBERO keys
+(``observation/image``, ``observation/wrist_image``, ``observation/state``, ``prompt``) and,
+unless grounding is off, the oracle ``reguide/*`` side channel read from the simulator
+(shared/design/side-channel.md). As openpi's LIBERO client does: 10 idle steps, then a replan
+every `replan_steps` actions, up to 520 steps; success is the cell's goal predicate.
+Images are rendered only when an observation is sent.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import websockets
+from websockets.sync.client import connect
+
+from proxy import wire
+
+from .cells import Cell, initial_state
+from .env import TabletopEnv
+from .predicates import goal_holds
+from .record import entity_metadata
+
+IDLE_STEPS = 10
+MAX_STEPS = 520
+IDLE_ACTION = np.r_[np.zeros(6), -1.0]
+
+
+class EpisodeError(RuntimeError):
+    """The server could not be reached, or answered something that is not a result."""
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    server: str
+    replan_steps: int = 5
+    grounding: bool = True
+    max_steps: int = MAX_STEPS
+    api_key: str | None = None
+
+
+def side_channel(env: TabletopEnv, cell: Cell, episode: str, step: int) -> dict[str, Any]:
+    """The oracle grounding of the current state: what a perfect detector would report."""
+    rot = env.hand.rotation(env.data).as_quat()
+    entities = []
+    for meta in entity_metadata(env):
+        centre, half = env.box(meta["name"])
+        pose = env.pose(meta["name"])
+        entry = {"name": meta["name"], "kind": meta["kind"], "pos": centre, "quat": np.asarray(pose.quat),
+                 "half_extents": half, "joint": meta["joint"], "shape": meta["shape"]}
+        if "class" in meta:
+            entry["class"] = meta["class"]
+        entities.append(entry)
+        for region, (r_centre, r_half) in meta.get("regions", {}).items():
+            entities.append({"name": f"{meta['name']}/{region}", "kind": "region", "pos": np.asarray(r_centre),
+                             "quat": np.asarray(pose.quat), "half_extents": np.asarray(r_half), "joint": "none",
+                             "class": meta["class"]})
+    clauses = [{"object": c.object, "destination": f"{c.destination}/{c.region}", "relation": c.relation}
+               for c in cell.task.clauses]
+    return {
+        "reguide/episode": episode,
+        "reguide/step": step,
+        "reguide/ee_pos": env.hand.pos(env.data),
+        "reguide/ee_quat": np.r_[rot[3], rot[:3]],
+        "reguide/gripper": np.array([env.hand.gripper(env.data)]),
+        "reguide/entities": entities,
+        "reguide/task": {"clauses": clauses},
+    }
+
+
+def observation(env: TabletopEnv, cell: Cell, episode: str, step: int, grounding: bool) -> dict[str, Any]:
+    obs = {
+        "observation/image": env.render("agentview"),
+        "observation/wrist_image": env.render("wrist"),
+        "observation/state": env.proprio(),
+        "prompt": cell.instruction,
+    }
+    if grounding:
+        obs |= side_channel(env, cell, episode, step)
+    return obs
+
+
+def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv | None = None) -> dict[str, Any]:
+    """One episode of `cell` from its stored initial state `trial`; returns its JSON record."""
+    env = env if env is not None and env.layout == cell.task.layout else TabletopEnv(cell.task.layout)
+    env.reset(initial_state(cell, trial))
+    episode = f"{cell.name}-{trial}"
+    headers = {"Authorization": f"Api-Key {config.api_key}"} if config.api_key else None
+    start = time.perf_counter()
+    try:
+        ws = connect(config.server, compression=None, max_size=None, additional_headers=headers, open_timeout=10)
+    except (OSError, websockets.InvalidHandshake, TimeoutError) as exc:
+        raise EpisodeError(f"cannot connect to {config.server}: {exc}") from None
+    infos, query_s, sim_s = [], [], 0.0
+    success, steps = False, 0
+    with ws:
+        try:
+            wire.unpackb(ws.recv(timeout=60))  # the server's metadata comes first
+            for step in range(IDLE_STEPS):
+                env.step(IDLE_ACTION)
+            pending: list[np.ndarray] = []
+            while steps < config.max_steps:
+                if not pending:
+                    obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding)
+                    t = time.perf_counter()
+                    ws.send(wire.packb(obs))
+                    reply = ws.recv(timeout=600)
+                    query_s.append(time.perf_counter() - t)
+                    if isinstance(reply, str):
+                        raise EpisodeError(f"server error:\n{reply}")
+                    result = wire.unpackb(reply)
+                    chunk = np.asarray(result["actions"])
+                    if chunk.ndim != 2 or len(chunk) < config.replan_steps:
+                        raise EpisodeError(f"action chunk of shape {chunk.shape} has fewer than {config.replan_steps} rows")
+                    pending = list(chunk[: config.replan_steps])
+                    infos.append(result.get("reguide"))
+                t = time.perf_counter()
+                env.step(pending.pop(0))
+                steps += 1
+                done = goal_holds(env, cell.task.clauses)
+                sim_s += time.perf_counter() - t
+                if done:
+                    success = True
+                    break
+        except websockets.ConnectionClosed as exc:
+            raise EpisodeError(f"server closed the connection: {exc}") from None
+        except (KeyError, wire.WireError) as exc:
+            raise EpisodeError(f"bad reply from the server: {exc}") from None
+    return {"cell": cell.name, "axis": cell.axis, "trial": trial, "success": success, "steps": steps,
+            "wall_s": round(time.perf_counter() - start, 3), "queries": len(query_s),
+            "query_ms_median": round(float(np.median(query_s)) * 1e3, 3) if query_s else None,
+            "sim_ms_per_step": round(sim_s / max(steps, 1) * 1e3, 3), "reguide": infos}

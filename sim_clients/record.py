@@ -1,0 +1,175 @@
+"""Demonstrations on disk, in the robomimic / LIBERO HDF5 layout.
+
+    data/                      attrs: suite names, env (JSON), total
+      demo_0/                  attrs: task, instruction, suite, host, clauses, entities (JSON),
+                                      seed, success, num_samples
+        actions                (T, 7) float64, the commanded 7-D action
+        obs/ee_pos             (T, 3)  TCP position, world [m]
+        obs/ee_quat            (T, 4)  tool orientation, world, (w, x, y, z)
+        obs/gripper            (T, 1)  finger opening [m]
+        obs/state              (T, 8)  openpi's LIBERO state (ee pos, axis-angle, finger qpos)
+        obs/entity_pos         (T, E, 3) every entity's position, world [m], in `entities` order
+        obs/entity_quat        (T, E, 4) every entity's orientation (w, x, y, z)
+        obs/agentview_rgb      (T, 224, 224, 3) uint8, only with images
+        obs/eye_in_hand_rgb    (T, 224, 224, 3) uint8, only with images
+        time                   (T,) [s]
+
+Frame t holds the observation before action t is applied.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import hand
+from .demonstrator import Demonstrator
+from .env import InitialState, Pose, TabletopEnv
+from .predicates import goal_holds
+from .scene import Entity, Layout
+from .tasks import Task
+
+MAX_DEMO_STEPS = 600
+
+
+@dataclass
+class Demo:
+    """One demonstration in memory (what a file stores for one ``demo_k``)."""
+
+    task: str
+    instruction: str
+    suite: str
+    host: str
+    clauses: list[dict]
+    entities: list[dict]
+    seed: int
+    success: bool
+    actions: np.ndarray
+    obs: dict[str, np.ndarray] = field(default_factory=dict)
+    time: np.ndarray | None = None
+
+
+@lru_cache(maxsize=64)
+def type_shape(kind: str, type_: str) -> dict:
+    """The shape descriptor of an entity type, measured alone at rest with zero yaw."""
+    env = TabletopEnv(Layout("kitchen_table", (Entity("probe", kind, type_),)))
+    env.reset(InitialState({"probe": Pose.planar(0.0, 0.0)}, hand_pos=(0.3, 0.3, 0.5)), settle=False)
+    return env.shape("probe")
+
+
+def entity_metadata(env: TabletopEnv) -> list[dict]:
+    """What a grounding module knows of each entity (side-channel fields), at the current state."""
+    out = []
+    for e in env.layout.entities:
+        centre, half = env.box(e.name)
+        meta = {"name": e.name, "kind": e.kind, "type": e.type, "joint": "free" if e.movable else "none",
+                "half_extents": half.tolist(), "shape": type_shape(e.kind, e.type)}
+        if e.kind == "fixture":
+            meta["class"] = e.type
+            meta["regions"] = {r: [c.tolist(), h.tolist()] for r in e.spec.regions
+                               for c, h in [env.region_box(e.name, r)]}
+        out.append(meta)
+    return out
+
+
+def demonstrate(task: Task, seed: int, images: bool = False, env: TabletopEnv | None = None) -> Demo:
+    """Run the scripted demonstrator on `task` from its initial state `seed`."""
+    env = env if env is not None and env.layout == task.layout else TabletopEnv(task.layout)
+    env.reset(task.sample(seed))
+    rng = np.random.default_rng(seed + 7_919)
+    names = [e.name for e in task.entities]
+    rows: dict[str, list] = {k: [] for k in ("ee_pos", "ee_quat", "gripper", "state", "entity_pos", "entity_quat")}
+    if images:
+        rows |= {"agentview_rgb": [], "eye_in_hand_rgb": []}
+    actions, times = [], []
+    entities = entity_metadata(env)
+    for action in Demonstrator(env, task, rng).actions():
+        _observe(env, names, rows, images)
+        actions.append(action)
+        times.append(env.time)
+        env.step(action)
+        if len(actions) >= MAX_DEMO_STEPS:
+            break
+    for _ in range(5):  # let go and let the object settle before judging
+        env.step(np.r_[np.zeros(6), -1.0])
+    return Demo(task.name, task.instruction, task.suite, task.host, [c.__dict__ for c in task.clauses], entities, seed,
+                bool(goal_holds(env, task.clauses)), np.asarray(actions),
+                {k: np.asarray(v) for k, v in rows.items()}, np.asarray(times))
+
+
+def _observe(env: TabletopEnv, names: list[str], rows: dict, images: bool) -> None:
+    rot = env.hand.rotation(env.data).as_quat()  # (x, y, z, w)
+    rows["ee_pos"].append(env.hand.pos(env.data))
+    rows["ee_quat"].append(np.r_[rot[3], rot[:3]])
+    rows["gripper"].append([env.hand.gripper(env.data)])
+    rows["state"].append(env.proprio())
+    poses = [env.pose(n) for n in names]
+    rows["entity_pos"].append([p.pos for p in poses])
+    rows["entity_quat"].append([p.quat for p in poses])
+    if images:
+        rows["agentview_rgb"].append(env.render("agentview"))
+        rows["eye_in_hand_rgb"].append(env.render("wrist"))
+
+
+def write(path: Path, demos: list[Demo]) -> None:
+    """Write demonstrations to an HDF5 file (replacing it)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["total"] = sum(len(d.actions) for d in demos)
+        data.attrs["env"] = json.dumps({"control_hz": hand.CONTROL_HZ, "pos_scale": hand.POS_SCALE,
+                                        "rot_scale": hand.ROT_SCALE, "simulator": "reguide-mujoco"})
+        for k, d in enumerate(demos):
+            g = data.create_group(f"demo_{k}")
+            for key in ("task", "instruction", "suite", "host"):
+                g.attrs[key] = getattr(d, key)
+            g.attrs["clauses"] = json.dumps(d.clauses)
+            g.attrs["entities"] = json.dumps(d.entities)
+            g.attrs["seed"] = d.seed
+            g.attrs["success"] = d.success
+            g.attrs["num_samples"] = len(d.actions)
+            g.create_dataset("actions", data=d.actions)
+            g.create_dataset("time", data=d.time)
+            obs = g.create_group("obs")
+            for key, value in d.obs.items():
+                kwargs = {"compression": "gzip", "compression_opts": 4} if value.dtype == np.uint8 else {}
+                obs.create_dataset(key, data=value, **kwargs)
+
+
+def read(path: Path) -> list[Demo]:
+    """Read every demonstration of a file written by `write`."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no demonstrations file at {path}")
+    demos = []
+    with h5py.File(path, "r") as f:
+        if "data" not in f:
+            raise ValueError(f"{path}: no 'data' group (not a robomimic/LIBERO-style demonstrations file)")
+        keys = sorted(f["data"].keys(), key=lambda k: int(k.split("_")[-1]))
+        for key in keys:
+            g = f["data"][key]
+            demos.append(Demo(
+                task=str(g.attrs["task"]), instruction=str(g.attrs["instruction"]), suite=str(g.attrs["suite"]),
+                host=str(g.attrs["host"]), clauses=json.loads(g.attrs["clauses"]),
+                entities=json.loads(g.attrs["entities"]), seed=int(g.attrs["seed"]), success=bool(g.attrs["success"]),
+                actions=g["actions"][()], obs={k: v[()] for k, v in g["obs"].items()}, time=g["time"][()]))
+    return demos
+
+
+def progress(done: int, total: int, label: str, out=sys.stderr) -> None:
+    """A one-line progress bar on a terminal (rewritten in place), plain lines elsewhere."""
+    width = 30
+    filled = int(width * done / max(total, 1))
+    line = f"{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total}"
+    if out.isatty():
+        out.write("\r" + line + ("\n" if done == total else ""))
+    elif done == total or done % max(total // 10, 1) == 0:
+        out.write(line + "\n")
+    out.flush()

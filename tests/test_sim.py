@@ -1,0 +1,171 @@
+"""The simulated world: cells, demonstrator, recordings and the episode client."""
+
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from proxy.procs import start_proxy, start_reference_upstream
+from sim_clients import cells as cells_mod
+from sim_clients import hand
+from sim_clients.catalog import FIXTURES, OBJECTS
+from sim_clients.cells import CELLS, get_cell, initial_state
+from sim_clients.cli import main as sim_main
+from sim_clients.env import InitialState, Pose, TabletopEnv
+from sim_clients.episode import EpisodeConfig, run_episode
+from sim_clients.predicates import goal_holds
+from sim_clients.record import demonstrate, read, write
+from sim_clients.scene import HOSTS, Entity, Layout
+from sim_clients.tasks import TRAIN
+
+
+def test_catalogue_has_the_breadth_the_benchmark_needs():
+    geometries = {tuple(p.size for p in t.parts) for t in OBJECTS.values()}
+    assert len(geometries) >= 10 and len(FIXTURES) >= 6 and len(HOSTS) >= 3
+    assert len(TRAIN) >= 10 and any(len(t.clauses) == 2 for t in TRAIN.values())
+    goal_scene = [t for t in TRAIN.values() if t.suite == "goal"]
+    assert len(goal_scene) >= 3 and len({t.entities for t in goal_scene}) == 1  # one scene, several instructions
+    for axis in cells_mod.AXES[1:]:
+        assert sum(c.axis == axis for c in CELLS.values()) >= 4, axis
+
+
+def test_unseen_objects_are_never_manipulated_in_training():
+    trained = {t.layout.entity(c.object).type for t in TRAIN.values() for c in t.clauses}
+    for cell in (c for c in CELLS.values() if c.axis == "Unseen Object" and c.name != "C4"):
+        assert cell.task.layout.entity(cell.task.clauses[0].object).type not in trained, cell.name
+
+
+def test_each_cell_changes_exactly_one_factor():
+    for cell in CELLS.values():
+        anchor = TRAIN[cell.anchor]
+        a, c = anchor.clauses[0], cell.task.clauses[0]
+        changed = {
+            "destination": (a.destination, a.region) != (c.destination, c.region),
+            "object": anchor.layout.entity(a.object).type != cell.task.layout.entity(c.object).type or a.object != c.object,
+            "scene": anchor.host != cell.task.host,
+        }
+        expected = {"Orig": set(), "Target Region": {"destination"}, "Target Object": {"object"},
+                    "Unseen Object": {"object"}, "Task Scene": {"scene"}}[cell.axis]
+        assert {k for k, v in changed.items() if v} == expected, cell.name
+
+
+def test_stored_initial_states_are_what_the_fixed_seeds_give():
+    stored = json.loads(cells_mod.DATA.read_text())
+    assert set(stored) == set(CELLS)
+    for name, cell in CELLS.items():
+        assert len(stored[name]) == cells_mod.TRIALS
+        for trial in (0, 17, 49):
+            want = cell.task.sample(cell.seed(trial))
+            got = initial_state(cell, trial)
+            for entity, pose in want.poses.items():
+                np.testing.assert_allclose(got.poses[entity].pos, pose.pos, atol=1e-6)
+                np.testing.assert_allclose(got.poses[entity].quat, pose.quat, atol=1e-6)
+
+
+def _place_at_goal(env: TabletopEnv, cell) -> None:
+    """Move the hand away and set every clause's object resting on the centre of its region."""
+    env.hand.set_pose(env.data, np.array([0.0, -0.35, 0.5]), hand.DOWN * hand.DOWN)
+    for clause in cell.task.clauses:
+        centre, half = env.region_box(clause.destination, clause.region)
+        o_centre, o_half = env.box(clause.object)
+        pose = env.pose(clause.object)
+        a = env._qadr[clause.object]
+        env.data.qpos[a:a + 3] = [centre[0] + pose.pos[0] - o_centre[0], centre[1] + pose.pos[1] - o_centre[1],
+                                  centre[2] - half[2] + pose.pos[2] - (o_centre[2] - o_half[2]) + 0.003]
+        env.data.qvel[:] = 0
+    mujoco.mj_forward(env.model, env.data)
+    for _ in range(25):
+        env.step(np.r_[np.zeros(6), -1.0])
+
+
+@pytest.mark.parametrize("name", list(CELLS))
+def test_every_cell_validates(name):
+    """Stable at rest, goal false at the start, goal true once the object is placed."""
+    cell = get_cell(name)
+    env = TabletopEnv(cell.task.layout)
+    for trial in (0, 25):
+        env.reset(initial_state(cell, trial))
+        before = {e.name: np.asarray(env.pose(e.name).pos) for e in cell.task.entities}
+        for _ in range(20):
+            env.step(np.r_[np.zeros(6), -1.0])
+        moved = {n: float(np.linalg.norm(np.asarray(env.pose(n).pos) - p)) for n, p in before.items()}
+        assert max(moved.values()) < 0.005, moved
+        assert not goal_holds(env, cell.task.clauses)
+        _place_at_goal(env, cell)
+        assert goal_holds(env, cell.task.clauses), [(c.object, env.box(c.object)) for c in cell.task.clauses]
+
+
+def test_demonstrator_succeeds_on_training_tasks():
+    results = [demonstrate(task, seed).success for task in TRAIN.values() for seed in range(5)]
+    assert sum(results) / len(results) >= 0.95, f"{sum(results)}/{len(results)}"
+
+
+def test_tracking_lags_the_command():
+    """A constant command moves the hand by less than its nominal step (kappa in (0, 1))."""
+    env = TabletopEnv(Layout("kitchen_table", (Entity("b", "object", "block"),)))
+    env.reset(InitialState({"b": Pose.planar(0.2, 0.2)}))
+    ratios = []
+    for _ in range(6):
+        before = env.hand.pos(env.data)
+        env.step(np.r_[0.6, 0, 0, 0, 0, 0, -1])
+        ratios.append((env.hand.pos(env.data) - before)[0] / (0.6 * hand.POS_SCALE))
+    assert 0.3 < ratios[-1] < 1.0 and ratios[0] < ratios[-1]
+    assert env.model.neq == 0  # grasping is by contact alone: no weld constraints
+
+
+def test_recording_round_trips(tmp_path):
+    demos = [demonstrate(TRAIN["goal_bowl_plate"], 0), demonstrate(TRAIN["long_mug_plate_soup_basket"], 1, images=True)]
+    path = tmp_path / "demos.hdf5"
+    write(path, demos)
+    back = read(path)
+    assert len(back) == 2
+    for a, b in zip(demos, back):
+        assert (a.task, a.instruction, a.clauses, a.entities, a.success) == (b.task, b.instruction, b.clauses, b.entities, b.success)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        assert set(a.obs) == set(b.obs)
+        for key in a.obs:
+            np.testing.assert_array_equal(a.obs[key], b.obs[key])
+    assert back[1].obs["agentview_rgb"].shape[1:] == (224, 224, 3) and "agentview_rgb" not in back[0].obs
+
+
+def test_record_command_writes_a_file(tmp_path, capsys):
+    out = tmp_path / "d.hdf5"
+    assert sim_main(["record", "--tasks", "goal_bowl_plate,object_soup_basket", "--demos", "2", "--out", str(out)]) == 0
+    demos = read(out)
+    assert [d.task for d in demos] == ["goal_bowl_plate"] * 2 + ["object_soup_basket"] * 2
+    assert all(d.success for d in demos)
+
+
+def test_episode_client_against_a_real_openpi_server_and_through_the_proxy():
+    cell = get_cell("A1")
+    with start_reference_upstream() as upstream, start_proxy([upstream.url]) as proxy:
+        bare = run_episode(EpisodeConfig(upstream.url, replan_steps=5, grounding=False, max_steps=40), cell, 0)
+        proxied = run_episode(EpisodeConfig(proxy.url, replan_steps=5, grounding=True, max_steps=40), cell, 0)
+    for record in (bare, proxied):
+        assert record["steps"] == 40 and record["queries"] == 8 and record["success"] is False
+    assert bare["reguide"] == [None] * 8  # a bare server adds nothing
+    assert all(info["mode"] == "passthrough" and info["side_keys"] == 7 for info in proxied["reguide"])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "--server", "ws://127.0.0.1:9", "--cell", "A1"], "cannot connect to ws://127.0.0.1:9"),
+    (["run", "--server", "ws://127.0.0.1:9", "--cell", "Z9"], "unknown cell 'Z9'"),
+    (["record", "--tasks", "nope", "--demos", "1", "--out", "/tmp/x.hdf5"], "unknown task 'nope'"),
+])
+def test_bad_input_is_a_one_line_error(argv, message, capsys):
+    assert sim_main(argv) == 1
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_reading_a_missing_or_foreign_file_says_what_is_wrong(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no demonstrations file"):
+        read(tmp_path / "missing.hdf5")
+    import h5py
+    with h5py.File(tmp_path / "foreign.hdf5", "w") as f:
+        f.create_dataset("x", data=[1])
+    with pytest.raises(ValueError, match="no 'data' group"):
+        read(tmp_path / "foreign.hdf5")
