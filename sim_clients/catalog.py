@@ -190,5 +190,8 @@ FIXTURES: dict[str, FixtureClass] = {f.name: f for f in (
                  regions={"burner": ((-0.06, 0, 0.074), (0.05, 0.05, 0.02))}, relation="on", mass=5.0),
     _cabinet_drawer(),
     _shelf(),
+    FixtureClass("zone", (Part("box", (0.06, 0.06, 0.0008), (0, 0, 0.0008), rgba=(0.95, 0.75, 0.1, 1), collide=False),),
+                 regions={"zone": ((0, 0, 0.03), (0.05, 0.05, 0.03))}, relation="push_toward", mass=1.0),
 )}
-"""Destination classes (6): plate, basket, tray, stove burner, open cabinet drawer, shelf."""
+"""Destination classes (7): plate, basket, tray, stove burner, open cabinet drawer, shelf, and a
+marked zone of the table that objects are pushed into."""

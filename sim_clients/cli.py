@@ -3,6 +3,7 @@
     reguide-sim record --tasks train --demos 50 --out demos.hdf5 [--images]
     reguide-sim cells [--json] [--write-states]
     reguide-sim run --server ws://HOST:PORT --cell NAME --trials K --replan-steps H [--no-grounding]
+    reguide-sim speed [--cell A1] [--steps 2000] [--replan-steps 5]
 """
 
 from __future__ import annotations
@@ -35,7 +36,40 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--no-grounding", action="store_true", help="send no reguide/* keys (bare runs)")
     e.add_argument("--api-key", default=None)
     e.add_argument("--out", type=Path, default=None, help="JSON lines file (default: stdout)")
+    b = sub.add_parser("speed", help="control steps per second of the episode client, renders included")
+    b.add_argument("--cell", default="A1")
+    b.add_argument("--steps", type=int, default=2000)
+    b.add_argument("--replan-steps", type=int, default=5)
     return p
+
+
+def _speed(args) -> None:
+    """Episodes through the proxy to the reference policy server until `--steps` control steps;
+    prints wall-clock steps per second and steps per CPU-second of this (the client) process."""
+    import time
+
+    from proxy.procs import start_proxy, start_reference_upstream
+
+    from .cells import get_cell
+    from .env import TabletopEnv
+    from .episode import EpisodeConfig, run_episode
+
+    cell = get_cell(args.cell)
+    env = TabletopEnv(cell.task.layout)
+    with start_reference_upstream() as upstream, start_proxy([upstream.url]) as proxy:
+        config = EpisodeConfig(proxy.url, args.replan_steps, grounding=True, max_steps=min(args.steps, 520))
+        steps, trial, records = 0, 0, []
+        wall, cpu = time.perf_counter(), time.process_time()
+        while steps < args.steps:
+            records.append(run_episode(config, cell, trial % 50, env))
+            steps += records[-1]["steps"]
+            trial += 1
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    sim = sum(r["sim_ms_per_step"] * r["steps"] for r in records) / steps
+    print(f"{steps} control steps of cell {cell.name} in {len(records)} episodes, an observation every "
+          f"{args.replan_steps} steps (two 224x224 renders and the oracle side channel each)")
+    print(f"  wall clock: {steps / wall:.0f} steps/s;  client CPU: {steps / cpu:.0f} steps per CPU-second (one core)")
+    print(f"  physics and predicate alone: {sim:.2f} ms/step")
 
 
 def _record(args) -> None:
@@ -106,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = _parser().parse_args(argv)
     try:
-        {"record": _record, "cells": _cells, "run": _run}[args.command](args)
+        {"record": _record, "cells": _cells, "run": _run, "speed": _speed}[args.command](args)
     except (KeyError, ValueError, IndexError, FileNotFoundError, EpisodeError, RuntimeError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"reguide-sim: error: {message}", file=sys.stderr)

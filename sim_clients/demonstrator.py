@@ -54,7 +54,7 @@ class Demonstrator:
 
     def actions(self) -> Iterator[np.ndarray]:
         for clause in self.task.clauses:
-            yield from self._relocate(clause)
+            yield from self._push(clause) if clause.relation == "push_toward" else self._relocate(clause)
         yield from self._move(self._tcp() + np.r_[0, 0, 0.08], grip=-1.0, tol=0.02)
 
     # -- one relocation ----------------------------------------------------------------------
@@ -87,6 +87,32 @@ class Demonstrator:
         if side:
             yield from self._move(self._tcp() + np.r_[0, -0.16, 0.0], grip=-1.0, tol=0.015)
         yield from self._move(self._tcp() + np.r_[0, 0, 0.06], grip=-1.0, tol=0.015)
+
+    # -- one push ------------------------------------------------------------------------------
+
+    def _push(self, clause: Clause) -> Iterator[np.ndarray]:
+        """Close the hand, set it down behind the object on the object-destination line, and
+        push along that line until the object's centre is over the destination."""
+        env, s = self.env, self.style
+        centre, half = env.box(clause.object)
+        goal, _ = env.region_box(clause.destination, clause.region)
+        line = goal[:2] - centre[:2]
+        u = line / max(float(np.linalg.norm(line)), 1e-6)
+        behind = centre[:2] - u * (float(np.max(half[:2])) + 0.03)
+        height = max(centre[2] - 0.3 * half[2], 0.012)
+        yaw = math.atan2(u[1], u[0])  # the fingers' closing axis across the line: the pads' flat faces push
+        yield from self._hold(grip=1.0, steps=4)
+        yield from self._move(np.r_[self._tcp()[:2], max(self._tcp()[2], centre[2] + half[2] + s.hover)], grip=1.0, tol=0.02)
+        yield from self._move(np.r_[behind, centre[2] + half[2] + s.hover], grip=1.0, yaw=yaw, tol=0.008)
+        yield from self._move(np.r_[behind, height], grip=1.0, yaw=yaw, tol=0.006)
+        for _ in range(self.MAX_STEPS_PER_PHASE):
+            centre, half = env.box(clause.object)
+            remaining = float(np.dot(goal[:2] - centre[:2], u))
+            if remaining < 0.01:
+                break
+            ahead = centre[:2] - u * (float(np.max(half[:2])) + 0.012) + u * min(remaining, 0.04)
+            yield from self._move(np.r_[ahead, height], grip=1.0, yaw=yaw, tol=0.01)
+        yield from self._move(self._tcp() - np.r_[0.04 * u, 0.0], grip=1.0, tol=0.01)
 
     def _grasp_target(self, name: str, side_approach: bool = False) -> tuple[np.ndarray, float]:
         """TCP position and yaw that hold the object. For a compartment entered from the front

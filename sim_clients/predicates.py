@@ -16,9 +16,12 @@ REST_SPEED = 0.05
 
 
 def clause_holds(env: TabletopEnv, clause: Clause) -> bool:
+    """A relocation: the object rests on or in the region. A push: its centre is over it."""
     centre, half = env.box(clause.object)
     r_centre, r_half = env.region_box(clause.destination, clause.region)
     inside_xy = bool(np.all(np.abs(centre[:2] - r_centre[:2]) <= r_half[:2]))
+    if clause.relation == "push_toward":
+        return inside_xy and env.velocity(clause.object) < REST_SPEED
     bottom = centre[2] - half[2]
     in_band = r_centre[2] - r_half[2] - 0.015 <= bottom <= r_centre[2] + r_half[2]
     return inside_xy and in_band and not env.touching_hand(clause.object) and env.velocity(clause.object) < REST_SPEED

@@ -114,6 +114,12 @@ LONG_AT = (("white_mug_1", Placement(-0.1, -0.1)), ("alphabet_soup_1", Placement
            ("basket_1", Placement(0.26, 0.04, yaw_jitter=0.1)))
 
 
+PUSH = (_e("wooden_block_1", "object", "block"), _e("target_zone_1", "fixture", "zone"),
+        _e("ketchup_1", "object", "jar"))
+PUSH_AT = (("wooden_block_1", Placement(0.0, -0.1)), ("target_zone_1", Placement(0.0, 0.12, yaw_jitter=0.0)),
+           ("ketchup_1", Placement(-0.2, 0.05)))
+
+
 def _task(name, suite, host, entities, at, clauses, instruction) -> Task:
     return Task(name, suite, host, entities, at, tuple(clauses), instruction)
 
@@ -149,8 +155,10 @@ TRAIN: dict[str, Task] = {t.name: t for t in (
     _task("long_soup_tray_mug_basket", "long", "kitchen_table", LONG, LONG_AT,
           [Clause("alphabet_soup_1", "tray_1", "tray"), Clause("white_mug_1", "basket_1", "basket", "in")],
           "put the alphabet soup on the tray and put the white mug in the basket"),
+    _task("push_block_zone", "push", "living_room_table", PUSH, PUSH_AT,
+          [Clause("wooden_block_1", "target_zone_1", "zone", "push_toward")], "push the wooden block into the yellow zone"),
 )}
-"""Training tasks (12) in four suites; every demonstration comes from one of these."""
+"""Training tasks (13) in five suites; every demonstration comes from one of these."""
 
 
 def get_task(name: str) -> Task:
