@@ -8,10 +8,11 @@
         obs/ee_quat            (T, 4)  tool orientation, world, (w, x, y, z)
         obs/gripper            (T, 1)  finger opening [m]
         obs/state              (T, 8)  openpi's LIBERO state (ee pos, axis-angle, finger qpos)
-        obs/entity_pos         (T, E, 3) every entity's position, world [m], in `entities` order
+        obs/entity_pos         (T, E, 3) centre of every entity's axis-aligned box, world [m], in `entities` order
         obs/entity_quat        (T, E, 4) every entity's orientation (w, x, y, z)
         obs/agentview_rgb      (T, 224, 224, 3) uint8, only with images
         obs/eye_in_hand_rgb    (T, 224, 224, 3) uint8, only with images
+        first_frame            (224, 224, 3) uint8, the agent view at frame 0 (for scene retrieval)
         time                   (T,) [s]
 
 Frame t holds the observation before action t is applied.
@@ -53,6 +54,7 @@ class Demo:
     actions: np.ndarray
     obs: dict[str, np.ndarray] = field(default_factory=dict)
     time: np.ndarray | None = None
+    first_frame: np.ndarray | None = None
 
 
 @lru_cache(maxsize=64)
@@ -69,7 +71,8 @@ def entity_metadata(env: TabletopEnv) -> list[dict]:
     for e in env.layout.entities:
         centre, half = env.box(e.name)
         meta = {"name": e.name, "kind": e.kind, "type": e.type, "joint": "free" if e.movable else "none",
-                "half_extents": half.tolist(), "shape": type_shape(e.kind, e.type)}
+                "half_extents": half.tolist(), "half_extents_local": e.spec.half_extents.tolist(),
+                "shape": type_shape(e.kind, e.type)}
         if e.kind == "fixture":
             meta["class"] = e.type
             meta["regions"] = {r: [c.tolist(), h.tolist()] for r in e.spec.regions
@@ -89,6 +92,7 @@ def demonstrate(task: Task, seed: int, images: bool = False, env: TabletopEnv | 
         rows |= {"agentview_rgb": [], "eye_in_hand_rgb": []}
     actions, times = [], []
     entities = entity_metadata(env)
+    first_frame = env.render("agentview")
     for action in Demonstrator(env, task, rng).actions():
         _observe(env, names, rows, images)
         actions.append(action)
@@ -100,7 +104,7 @@ def demonstrate(task: Task, seed: int, images: bool = False, env: TabletopEnv | 
         env.step(np.r_[np.zeros(6), -1.0])
     return Demo(task.name, task.instruction, task.suite, task.host, [c.__dict__ for c in task.clauses], entities, seed,
                 bool(goal_holds(env, task.clauses)), np.asarray(actions),
-                {k: np.asarray(v) for k, v in rows.items()}, np.asarray(times))
+                {k: np.asarray(v) for k, v in rows.items()}, np.asarray(times), first_frame)
 
 
 def _observe(env: TabletopEnv, names: list[str], rows: dict, images: bool) -> None:
@@ -109,9 +113,8 @@ def _observe(env: TabletopEnv, names: list[str], rows: dict, images: bool) -> No
     rows["ee_quat"].append(np.r_[rot[3], rot[:3]])
     rows["gripper"].append([env.hand.gripper(env.data)])
     rows["state"].append(env.proprio())
-    poses = [env.pose(n) for n in names]
-    rows["entity_pos"].append([p.pos for p in poses])
-    rows["entity_quat"].append([p.quat for p in poses])
+    rows["entity_pos"].append([env.box(n)[0] for n in names])
+    rows["entity_quat"].append([env.pose(n).quat for n in names])
     if images:
         rows["agentview_rgb"].append(env.render("agentview"))
         rows["eye_in_hand_rgb"].append(env.render("wrist"))
@@ -137,6 +140,8 @@ def write(path: Path, demos: list[Demo]) -> None:
             g.attrs["num_samples"] = len(d.actions)
             g.create_dataset("actions", data=d.actions)
             g.create_dataset("time", data=d.time)
+            if d.first_frame is not None:
+                g.create_dataset("first_frame", data=d.first_frame, compression="gzip", compression_opts=4)
             obs = g.create_group("obs")
             for key, value in d.obs.items():
                 kwargs = {"compression": "gzip", "compression_opts": 4} if value.dtype == np.uint8 else {}
@@ -159,7 +164,8 @@ def read(path: Path) -> list[Demo]:
                 task=str(g.attrs["task"]), instruction=str(g.attrs["instruction"]), suite=str(g.attrs["suite"]),
                 host=str(g.attrs["host"]), clauses=json.loads(g.attrs["clauses"]),
                 entities=json.loads(g.attrs["entities"]), seed=int(g.attrs["seed"]), success=bool(g.attrs["success"]),
-                actions=g["actions"][()], obs={k: v[()] for k, v in g["obs"].items()}, time=g["time"][()]))
+                actions=g["actions"][()], obs={k: v[()] for k, v in g["obs"].items()}, time=g["time"][()],
+                first_frame=g["first_frame"][()] if "first_frame" in g else None))
     return demos
 
 

@@ -125,6 +125,7 @@ def test_recording_round_trips(tmp_path):
     for a, b in zip(demos, back):
         assert (a.task, a.instruction, a.clauses, a.entities, a.success) == (b.task, b.instruction, b.clauses, b.entities, b.success)
         np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.first_frame, b.first_frame)
         assert set(a.obs) == set(b.obs)
         for key in a.obs:
             np.testing.assert_array_equal(a.obs[key], b.obs[key])
