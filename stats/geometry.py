@@ -1,0 +1,65 @@
+"""Geometry shared by mining and guidance: box offsets, canonical frames, rotation residuals.
+
+Quaternions are (w, x, y, z). Paper references: Eq. 3 (box offset), App. A.6 (canonical frame).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+HALF_TURN_Z = Rotation.from_euler("z", np.pi)
+"""A parallel gripper looks the same turned half a turn about its approach axis."""
+
+
+def rotations(quat_wxyz: np.ndarray) -> Rotation:
+    """scipy rotations from (..., 4) quaternions in (w, x, y, z) order."""
+    q = np.asarray(quat_wxyz, dtype=float)
+    return Rotation.from_quat(np.concatenate([q[..., 1:], q[..., :1]], axis=-1))
+
+
+def box_offset(q: np.ndarray, centre: np.ndarray, half: np.ndarray, eps: float = 0.0) -> np.ndarray:
+    """delta_e(q) = max(|q - c_e| - b_e, 0) per axis (Eq. 3); components below `eps` count as 0."""
+    d = np.maximum(np.abs(np.asarray(q) - centre) - half, 0.0)
+    return np.where(d < eps, 0.0, d)
+
+
+def yaw_of(rot: Rotation) -> np.ndarray:
+    """Heading about the world z axis [rad] of the rotation's x axis."""
+    x = rot.apply(np.array([1.0, 0.0, 0.0]))
+    return np.arctan2(x[..., 1], x[..., 0])
+
+
+def symmetric(half_local: np.ndarray, eps: float) -> bool:
+    """Whether the footprint is rotationally symmetric within `eps` (its yaw is unobservable, G1)."""
+    return abs(2 * half_local[0] - 2 * half_local[1]) <= eps
+
+
+def canonical_frame(entity_rot: Rotation, half_local: np.ndarray, eps: float, toward: np.ndarray | None = None) -> Rotation:
+    """The gravity-aligned canonical frame R_e C_e (G1): z up, x along the wider horizontal
+    extent at rest. For a symmetric footprint the yaw is not observable: x then points at
+    `toward` (a horizontal direction, e.g. to the hand), or along world x."""
+    if symmetric(half_local, eps):
+        yaw = 0.0 if toward is None or not np.any(toward[:2]) else float(np.arctan2(toward[1], toward[0]))
+    else:
+        wide = np.array([1.0, 0.0, 0.0]) if half_local[0] >= half_local[1] else np.array([0.0, 1.0, 0.0])
+        axis = entity_rot.apply(wide)
+        yaw = float(np.arctan2(axis[1], axis[0]))
+    return Rotation.from_euler("z", yaw)
+
+
+def gripper_angle(a: Rotation, b: Rotation) -> np.ndarray:
+    """Geodesic angle between gripper orientations modulo the half turn about the approach
+    axis (G4), [rad]."""
+    d1 = (a.inv() * b).magnitude()
+    d2 = (a.inv() * b * HALF_TURN_Z).magnitude()
+    return np.minimum(d1, d2)
+
+
+def medoid(rots: Rotation) -> Rotation:
+    """The sample that minimises the summed gripper angle to all others."""
+    n = len(rots)
+    if n == 1:
+        return rots[0]
+    cost = np.array([gripper_angle(rots[i], rots).sum() for i in range(n)])
+    return rots[int(np.argmin(cost))]

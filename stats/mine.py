@@ -1,0 +1,377 @@
+"""Every statistic ReGuide reads, mined from the demonstrations (paper Table 'Demonstration
+statistics read by ReGuide', App. A.5-A.7). Quantile levels and declared constants are
+parameters (`MiningConfig`), so the ablations and the sensitivity study can vary them.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import embedding
+from .events import Events, demo_events
+from .geometry import canonical_frame, gripper_angle, medoid, rotations, symmetric, yaw_of
+from .model import Demo
+
+SCHEMA = "reguide-stats"
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class MiningConfig:
+    """Quantile levels (paper Sec. 3.1) and declared constants (App. A.7)."""
+
+    target: float = 0.5
+    upper: float = 0.95
+    lower: float = 0.05
+    trigger: float = 0.25
+    n_consecutive: int = 3
+    epsilon: float = 0.004
+    bin_width: float = 0.02
+    min_bin_samples: int = 20
+    min_class_demos: int = 10
+    engagement_window: int = 8
+    onset_height: float = 0.03
+    transports_per_stage: int = 2
+    no_progress_steps: int = 40
+    no_progress_steps_after_clause: int = 75
+    pos_scale: float = 0.05
+    rot_scale: float = 0.5
+    mask_band: tuple[float, float] = (0.04, 0.12)
+
+    def __post_init__(self) -> None:
+        for name in ("target", "upper", "lower", "trigger"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"quantile level {name}={getattr(self, name)} is outside [0, 1]")
+        if self.epsilon <= 0 or self.bin_width <= 0:
+            raise ValueError("epsilon and bin_width must be positive")
+
+
+def _q(values, level: float) -> float | None:
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    return float(np.quantile(v, level)) if len(v) else None
+
+
+def _r(x, nd: int = 6):
+    if x is None:
+        return None
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [_r(v, nd) for v in x]
+    return round(float(x), nd)
+
+
+@dataclass
+class _Grasp:
+    """One clause's approach measured: what slices, types and classes pool."""
+
+    type: str
+    task: str
+    destination: str
+    cls: str
+    offset: np.ndarray          # grasp offset from the top-face centre, canonical frame [m]
+    rotation: Rotation          # TCP rotation in the canonical frame at engagement
+    entry_rot: Rotation         # TCP rotation in the canonical frame at entry
+    entry_distance: float       # ||delta_e|| at entry [m]
+    entry_altitude: float       # TCP over the object top at entry [m]
+    align_altitude: float | None
+    gripper_at_onset: float
+    gripper_change: float
+    release_tilt: float | None
+    yaw_free: bool
+
+
+def _destination(demo: Demo, clause, t: np.ndarray | int):
+    """Centre and half-extents of the clause's destination area at frame(s) t, and its surface z."""
+    fixture = demo.entity(clause.destination)
+    k = demo.index(clause.destination)
+    moved = demo.entity_pos[t, k] - demo.entity_pos[0, k]
+    if clause.region and clause.region in fixture.regions:
+        c, h = fixture.regions[clause.region]
+    else:
+        c = demo.entity_pos[0, k]
+        h = fixture.half_extents
+        c = c + np.r_[0.0, 0.0, h[2]]
+        h = np.r_[h[:2], 0.0]
+    return c + moved, h
+
+
+def _class_of(demo: Demo, clause) -> str:
+    f = demo.entity(clause.destination)
+    return f.cls or f.type
+
+
+def mine(demos: list[Demo], config: MiningConfig = MiningConfig()) -> dict:
+    """The statistics file's content (a JSON-ready dict) mined from `demos`."""
+    if not demos:
+        raise ValueError("no demonstrations to mine")
+    cfg = config
+    kappa_p, kappa_r = [], []
+    steps_approach, steps_carry, steps_rot = [], [], []
+    grasps: list[_Grasp] = []
+    carries: dict[str, list[dict]] = defaultdict(list)
+    no_progress, no_progress_after = [], []
+    types_seen: dict[str, dict] = {}
+    scenes: dict[str, dict] = {}
+    complete = 0
+    for demo in demos:
+        kp, kr = _gains(demo, cfg)
+        kappa_p += [kp] if kp is not None else []
+        kappa_r += [kr] if kr is not None else []
+        rot = rotations(demo.ee_quat)
+        step = np.linalg.norm(np.diff(demo.ee_pos, axis=0), axis=1)
+        rstep = (rot[1:] * rot[:-1].inv()).magnitude()
+        events = demo_events(demo, cfg.engagement_window, cfg.onset_height)
+        _scene(scenes, demo)
+        for e in demo.entities:
+            if e.kind == "object":
+                types_seen.setdefault(e.type, {"shape": e.shape, "half_extents_local": e.half_extents_local.tolist()})
+        for k, (clause, ev) in enumerate(zip(demo.clauses, events)):
+            if clause.relation == "push_toward" or not ev.complete:
+                continue
+            complete += 1
+            steps_approach += list(step[ev.start:ev.engagement])
+            steps_carry += list(step[ev.onset:ev.termination])
+            steps_rot += list(rstep[ev.start:ev.termination])
+            grasps.append(_grasp(demo, clause, ev, rot, cfg))
+            carries[_class_of(demo, clause)].append(_carry(demo, clause, ev))
+            run = _longest_no_progress(demo, ev, rot, cfg)
+            (no_progress if k == 0 and len(demo.clauses) == 1 else no_progress_after if k > 0 else []).append(run)
+    if not grasps:
+        raise ValueError("no demonstration had a complete grasp-and-carry (entry, engagement, lift, release)")
+    s_rot = _q(steps_rot, cfg.upper)
+    out = {
+        "schema": SCHEMA,
+        "version": VERSION,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "sources": sorted({d.source for d in demos}),
+        "demos": len(demos),
+        "clauses_mined": complete,
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+        "global": {
+            "kappa_p": _r(_q(kappa_p, cfg.target)), "kappa_R": _r(_q(kappa_r, cfg.target)),
+            "step_approach": _r(_q(steps_approach, cfg.upper)), "step_carry": _r(_q(steps_carry, cfg.upper)),
+            "step_rot": _r(s_rot),
+            "longest_no_progress": int(max(no_progress)) if no_progress else None,
+            "longest_no_progress_after_clause": int(max(no_progress_after)) if no_progress_after else None,
+        },
+        "types": _types(grasps, types_seen, cfg),
+        "slices": _slices(grasps, cfg),
+        "classes": {c: _class(rows, cfg) for c, rows in sorted(carries.items())},
+        "scenes": {k: _finish_scene(v) for k, v in sorted(scenes.items())},
+    }
+    g = out["global"]
+    g["N"] = g["longest_no_progress"] + 1 if g["longest_no_progress"] is not None else cfg.no_progress_steps
+    g["N_after_clause"] = (g["longest_no_progress_after_clause"] + 1 if g["longest_no_progress_after_clause"] is not None
+                           else cfg.no_progress_steps_after_clause)
+    return out
+
+
+# -- per demonstration ------------------------------------------------------------------------
+
+def _gains(demo: Demo, cfg: MiningConfig) -> tuple[float | None, float | None]:
+    """Least-squares tracking gains of one demo: realised motion against commanded (P1)."""
+    dp = np.diff(demo.ee_pos, axis=0)
+    cmd = cfg.pos_scale * demo.actions[:-1, :3]
+    moving = np.linalg.norm(demo.actions[:-1, :3], axis=1) > 0.1
+    kp = float(np.sum(dp[moving] * cmd[moving]) / np.sum(cmd[moving] ** 2)) if moving.sum() >= 3 else None
+    rot = rotations(demo.ee_quat)
+    dw = (rot[1:] * rot[:-1].inv()).as_rotvec()
+    wcmd = cfg.rot_scale * demo.actions[:-1, 3:6]
+    turning = np.linalg.norm(demo.actions[:-1, 3:6], axis=1) > 0.1
+    kr = float(np.sum(dw[turning] * wcmd[turning]) / np.sum(wcmd[turning] ** 2)) if turning.sum() >= 3 else None
+    return kp, kr
+
+
+def _grasp(demo: Demo, clause, ev: Events, rot: Rotation, cfg: MiningConfig) -> _Grasp:
+    i = demo.index(clause.object)
+    meta = demo.entities[i]
+    centre = demo.entity_pos[ev.start, i]
+    top = centre + np.r_[0.0, 0.0, meta.half_extents[2]]
+    obj_rot = rotations(demo.entity_quat[ev.engagement, i])
+    toward = demo.ee_pos[ev.engagement] - centre
+    # A symmetric footprint held near its axis: nothing fixes the yaw, the hand's own yaw is the
+    # reference and only the approach axis is compared (G1).
+    yaw_free = symmetric(meta.half_extents_local, cfg.epsilon) and \
+        np.linalg.norm(toward[:2]) < max(cfg.epsilon, 0.5 * meta.half_extents_local[0])
+    if yaw_free:
+        toward = rot[ev.engagement].apply([1.0, 0.0, 0.0])
+    frame = canonical_frame(obj_rot, meta.half_extents_local, cfg.epsilon, toward)
+    offset = frame.inv().apply(demo.ee_pos[ev.engagement] - top)
+    rel = frame.inv() * rot[ev.engagement]
+    entry_rel = frame.inv() * rot[ev.entry]
+    delta = np.maximum(np.abs(demo.ee_pos[ev.entry] - centre) - meta.half_extents, 0.0)
+    # Altitude over the top at which the yaw is within tolerance of its value at engagement.
+    yaw = yaw_of(rot[ev.start:ev.engagement + 1])
+    yaw_err = np.abs((yaw - yaw[-1] + math.pi / 2) % math.pi - math.pi / 2)
+    aligned = np.flatnonzero(yaw_err < 0.05)
+    align = float(demo.ee_pos[ev.start + aligned[0], 2] - top[2]) if len(aligned) else None
+    g0 = demo.gripper[max(ev.onset - 3, 0)]
+    tilt = None
+    if ev.termination is not None:
+        up = rotations(demo.entity_quat[ev.termination, i]).apply([0.0, 0.0, 1.0])
+        tilt = float(np.arccos(np.clip(up[2], -1, 1)))
+    return _Grasp(meta.type, demo.task, clause.destination, _class_of(demo, clause), offset, rel, entry_rel,
+                  float(np.linalg.norm(delta)), float(demo.ee_pos[ev.entry, 2] - top[2]), align,
+                  float(demo.gripper[ev.onset]), float(abs(demo.gripper[ev.onset] - g0)), tilt, bool(yaw_free))
+
+
+def _carry(demo: Demo, clause, ev: Events) -> dict:
+    i = demo.index(clause.object)
+    half = demo.entities[i].half_extents
+    frames = np.arange(ev.onset, ev.termination + 1)
+    centre, dhalf = _destination(demo, clause, frames)
+    obj = demo.entity_pos[frames, i]
+    dist = np.linalg.norm(obj[:, :2] - centre[:, :2], axis=1)
+    surface = centre[:, 2] - dhalf[2]
+    height = obj[:, 2] - half[2] - surface
+    fixture = demo.entity(clause.destination)
+    k = demo.index(clause.destination)
+    fixture_top = demo.entity_pos[frames, k, 2] + fixture.half_extents[2] - surface
+    fyaw = float(yaw_of(rotations(demo.entity_quat[ev.termination, k])))
+    release = obj[-1] - np.r_[centre[-1, :2], surface[-1]]
+    release_local = Rotation.from_euler("z", -fyaw).apply(release - np.r_[0, 0, half[2]])
+    after = demo.entity_pos[ev.termination:, i]
+    speed = np.linalg.norm(np.diff(after, axis=0), axis=1)
+    settled = np.flatnonzero(speed < 0.0005)
+    return {"distance": dist, "height": height, "fixture_top": fixture_top, "release": release_local,
+            "release_steps": int(settled[0]) + 1 if len(settled) else len(speed), "demo": demo.id + demo.source}
+
+
+def _longest_no_progress(demo: Demo, ev: Events, rot: Rotation, cfg: MiningConfig) -> int:
+    """Longest run of approach frames with no demonstrated step of progress on any of three
+    channels: position residual to the grasp point, posture residual, gripper closing (S7)."""
+    seg = slice(ev.start, ev.engagement + 1)
+    goal_p, goal_r = demo.ee_pos[ev.engagement], rot[ev.engagement]
+    pos_res = np.linalg.norm(demo.ee_pos[seg] - goal_p, axis=1)
+    rot_res = gripper_angle(goal_r, rot[seg])
+    grip = demo.gripper[seg]
+    best_p, best_r, best_g, run, longest = np.inf, np.inf, np.inf, 0, 0
+    for p, r, g in zip(pos_res, rot_res, grip):
+        progress = p < best_p - cfg.epsilon or r < best_r - 0.02 or g < best_g - 0.002
+        best_p, best_r, best_g = min(best_p, p), min(best_r, r), min(best_g, g)
+        run = 0 if progress else run + 1
+        longest = max(longest, run)
+    return longest
+
+
+def _scene(scenes: dict, demo: Demo) -> None:
+    s = scenes.setdefault(demo.scene or "unknown", {"frames": [], "tasks": {}})
+    if demo.first_frame is not None:
+        s["frames"].append(embedding.embed(demo.first_frame))
+    if demo.task not in s["tasks"]:
+        s["tasks"][demo.task] = {
+            "task": demo.task, "instruction": demo.instruction,
+            "clauses": [{"object": c.object, "object_type": demo.entity(c.object).type, "destination": c.destination,
+                         "region": c.region, "class": _class_of(demo, c), "relation": c.relation} for c in demo.clauses]}
+
+
+def _finish_scene(s: dict) -> dict:
+    emb = np.mean(s["frames"], axis=0) if s["frames"] else None
+    if emb is not None:
+        emb = emb / (np.linalg.norm(emb) or 1.0)
+    return {"embedding": _r(emb), "embedding_frames": len(s["frames"]), "tasks": list(s["tasks"].values())}
+
+
+# -- pooled ---------------------------------------------------------------------------------
+
+def _types(grasps: list[_Grasp], seen: dict, cfg: MiningConfig) -> dict:
+    out = {}
+    for t, meta in sorted(seen.items()):
+        rows = [g for g in grasps if g.type == t]
+        half = np.asarray(meta["half_extents_local"])
+        out[t] = {
+            "demos": len(rows),
+            "shape": meta["shape"],
+            "half_extents_local": _r(half),
+            "symmetric": bool(abs(2 * half[0] - 2 * half[1]) <= cfg.epsilon),
+            "wide_axis": "x" if half[0] >= half[1] else "y",
+            "commitment_radius": _r(_q([g.entry_distance for g in rows], cfg.trigger)),
+            "entry_altitude": _r(_q([g.entry_altitude for g in rows], cfg.target)),
+            "alignment_altitude": _r(_q([g.align_altitude for g in rows], cfg.target)),
+            "gripper_band": _r(_q([g.gripper_at_onset for g in rows], cfg.upper)),
+            "gripper_change_band": _r(_q([g.gripper_change for g in rows], cfg.upper)),
+        }
+    return out
+
+
+_LEVELS = (("task", ("type", "task")), ("destination", ("type", "destination")), ("class", ("type", "cls")),
+           ("type", ("type",)))
+
+
+def _slices(grasps: list[_Grasp], cfg: MiningConfig) -> list[dict]:
+    """Grasp references per slice, at every level of the fall-back order (App. A.5-A.6)."""
+    out = []
+    for level, keys in _LEVELS:
+        groups: dict[tuple, list[_Grasp]] = defaultdict(list)
+        for g in grasps:
+            groups[tuple(getattr(g, k) for k in keys)].append(g)
+        for key, rows in sorted(groups.items()):
+            offsets = np.array([g.offset for g in rows])
+            ref = medoid(Rotation.concatenate([g.rotation for g in rows]))
+            centre = np.median(offsets, axis=0)
+            closing = ref.apply([0.0, 1.0, 0.0])
+            scatter = np.abs((offsets - centre) @ closing)
+            entry = Rotation.concatenate([g.entry_rot for g in rows])
+            yaw_free = sum(g.yaw_free for g in rows) > len(rows) / 2
+            if yaw_free:  # only the approach axis counts
+                z_ref, z_entry = ref.apply([0.0, 0.0, 1.0]), entry.apply([0.0, 0.0, 1.0])
+                residual = np.arccos(np.clip(z_entry @ z_ref, -1.0, 1.0))
+                yaw_res = None
+            else:
+                residual = gripper_angle(ref, entry)
+                yaw_res = np.abs((yaw_of(entry) - yaw_of(ref) + math.pi / 2) % math.pi - math.pi / 2)
+            q = ref.as_quat()
+            entry_ = {"level": level, **{("class" if k == "cls" else k): v for k, v in zip(keys, key)},
+                      "demos": len(rows), "grasp_offset": _r(centre), "grasp_rotation": _r([q[3], q[0], q[1], q[2]]),
+                      "yaw_free": bool(yaw_free), "posture_tolerance": _r(_q(residual, cfg.upper)),
+                      "yaw_tolerance": None if yaw_res is None else _r(_q(yaw_res, cfg.upper)),
+                      "closing_scatter": _r(_q(scatter, cfg.upper)),
+                      "release_tilt": _r(_q([g.release_tilt for g in rows], cfg.target))}
+            out.append(entry_)
+    return out
+
+
+def _class(rows: list[dict], cfg: MiningConfig) -> dict:
+    demos = len({r["demo"] for r in rows})
+    dist = np.concatenate([r["distance"] for r in rows])
+    height = np.concatenate([r["height"] for r in rows])
+    top = np.concatenate([r["fixture_top"] for r in rows])
+    release = np.array([r["release"] for r in rows])
+    centre = np.median(release, axis=0)
+    profile = None
+    masked = False
+    if demos >= cfg.min_class_demos:
+        edges = np.arange(0.0, dist.max() + cfg.bin_width, cfg.bin_width)
+        which = np.digitize(dist, edges) - 1
+        bins = []
+        for b in range(len(edges)):
+            sel = which == b
+            if sel.sum() >= cfg.min_bin_samples:
+                bins.append((edges[b] + cfg.bin_width / 2, float(np.quantile(height[sel], cfg.target)),
+                             float(np.quantile(height[sel], cfg.lower)), int(sel.sum()),
+                             float(np.median(top[sel]))))
+        lo, hi = cfg.mask_band
+        band = (dist >= lo) & (dist <= hi)
+        # Reached from the side: over the final approach the held object stays below the
+        # fixture's top (a shelf's top board, not its board) (G7).
+        masked = bool(band.sum() >= cfg.min_bin_samples and np.median(height[band] - top[band]) < 0)
+        if bins:
+            profile = {"bin_width": cfg.bin_width, "distance": _r([b[0] for b in bins]),
+                       "median": _r([b[1] for b in bins]), "lower": _r([b[2] for b in bins]),
+                       "samples": [b[3] for b in bins]}
+    return {
+        "demos": demos,
+        "carry_radius": _r(_q(dist, cfg.trigger)),
+        "release_offset": _r(centre),
+        "release_tolerance": _r(_q(np.linalg.norm(release[:, :2] - centre[:2], axis=1), cfg.upper)),
+        "release_height": _r(_q(release[:, 2], cfg.target)),
+        "dwell_steps": _r(_q([int((r["distance"] < _q(dist, cfg.trigger)).sum()) for r in rows], cfg.upper)),
+        "release_steps": _r(_q([r["release_steps"] for r in rows], cfg.upper)),
+        "masked": masked,
+        "profile": profile,
+    }
