@@ -160,7 +160,7 @@ def mine(demos: list[Demo], config: MiningConfig = MiningConfig()) -> dict:
             "longest_no_progress_after_clause": int(max(no_progress_after)) if no_progress_after else None,
         },
         "types": _types(grasps, types_seen, cfg),
-        "slices": _slices(grasps, cfg),
+        "slices": _slices(grasps, types_seen, cfg),
         "classes": {c: _class(rows, cfg) for c, rows in sorted(carries.items())},
         "scenes": {k: _finish_scene(v) for k, v in sorted(scenes.items())},
     }
@@ -238,7 +238,9 @@ def _carry(demo: Demo, clause, ev: Events) -> dict:
     after = demo.entity_pos[ev.termination:, i]
     speed = np.linalg.norm(np.diff(after, axis=0), axis=1)
     settled = np.flatnonzero(speed < 0.0005)
+    up = rotations(demo.entity_quat[ev.termination, i]).apply([0.0, 0.0, 1.0])
     return {"distance": dist, "height": height, "fixture_top": fixture_top, "release": release_local,
+            "tilt": float(np.arccos(np.clip(up[2], -1.0, 1.0))),
             "release_steps": int(settled[0]) + 1 if len(settled) else len(speed), "demo": demo.id + demo.source}
 
 
@@ -303,8 +305,11 @@ _LEVELS = (("task", ("type", "task")), ("destination", ("type", "destination")),
            ("type", ("type",)))
 
 
-def _slices(grasps: list[_Grasp], cfg: MiningConfig) -> list[dict]:
-    """Grasp references per slice, at every level of the fall-back order (App. A.5-A.6)."""
+def _slices(grasps: list[_Grasp], types: dict, cfg: MiningConfig) -> list[dict]:
+    """Grasp references per slice, at every level of the fall-back order (App. A.5-A.6).
+
+    The lateral tolerance r_e is the smaller of the Q.95 scatter of the grasp along the
+    closing axis and the object's half-extent along that axis (Eq. 5)."""
     out = []
     for level, keys in _LEVELS:
         groups: dict[tuple, list[_Grasp]] = defaultdict(list)
@@ -316,6 +321,9 @@ def _slices(grasps: list[_Grasp], cfg: MiningConfig) -> list[dict]:
             centre = np.median(offsets, axis=0)
             closing = ref.apply([0.0, 1.0, 0.0])
             scatter = np.abs((offsets - centre) @ closing)
+            h = np.asarray(types[rows[0].type]["half_extents_local"])
+            half_canonical = np.r_[max(h[0], h[1]), min(h[0], h[1]), h[2]]
+            lateral = min(_q(scatter, cfg.upper), float(np.abs(closing) @ half_canonical))
             entry = Rotation.concatenate([g.entry_rot for g in rows])
             yaw_free = sum(g.yaw_free for g in rows) > len(rows) / 2
             if yaw_free:  # only the approach axis counts
@@ -330,7 +338,7 @@ def _slices(grasps: list[_Grasp], cfg: MiningConfig) -> list[dict]:
                       "demos": len(rows), "grasp_offset": _r(centre), "grasp_rotation": _r([q[3], q[0], q[1], q[2]]),
                       "yaw_free": bool(yaw_free), "posture_tolerance": _r(_q(residual, cfg.upper)),
                       "yaw_tolerance": None if yaw_res is None else _r(_q(yaw_res, cfg.upper)),
-                      "closing_scatter": _r(_q(scatter, cfg.upper)),
+                      "closing_scatter": _r(_q(scatter, cfg.upper)), "lateral_tolerance": _r(lateral),
                       "release_tilt": _r(_q([g.release_tilt for g in rows], cfg.target))}
             out.append(entry_)
     return out
@@ -364,13 +372,15 @@ def _class(rows: list[dict], cfg: MiningConfig) -> dict:
             profile = {"bin_width": cfg.bin_width, "distance": _r([b[0] for b in bins]),
                        "median": _r([b[1] for b in bins]), "lower": _r([b[2] for b in bins]),
                        "samples": [b[3] for b in bins]}
+    carry_radius = _q(dist, cfg.trigger)
     return {
         "demos": demos,
-        "carry_radius": _r(_q(dist, cfg.trigger)),
+        "carry_radius": _r(carry_radius),
         "release_offset": _r(centre),
         "release_tolerance": _r(_q(np.linalg.norm(release[:, :2] - centre[:2], axis=1), cfg.upper)),
         "release_height": _r(_q(release[:, 2], cfg.target)),
-        "dwell_steps": _r(_q([int((r["distance"] < _q(dist, cfg.trigger)).sum()) for r in rows], cfg.upper)),
+        "release_tilt": _r(_q([r["tilt"] for r in rows], cfg.target)),
+        "dwell_steps": _r(_q([int((r["distance"] < carry_radius).sum()) for r in rows], cfg.upper)),
         "release_steps": _r(_q([r["release_steps"] for r in rows], cfg.upper)),
         "masked": masked,
         "profile": profile,

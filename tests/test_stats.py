@@ -1,0 +1,186 @@
+"""Mining the demonstrations: known answers from synthetic demos, and the simulator's demos."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sim_clients.record import demonstrate, write
+from sim_clients.tasks import TRAIN
+from stats import embedding
+from stats.cli import main as stats_main
+from stats.errors import StatsInputError
+from stats.mine import MiningConfig, mine
+from stats.readers import read, read_table, write_table
+from stats.schema import load, validate
+from stats.synthetic import SyntheticTruth, make_demos
+
+TRUTH = SyntheticTruth()
+CONFIG = MiningConfig(pos_scale=TRUTH.pos_scale, rot_scale=TRUTH.rot_scale)
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    demos = make_demos(30)
+    return demos, mine(demos, CONFIG)
+
+
+def test_P1_tracking_gains_and_step_bounds_are_recovered(synthetic):
+    _, s = synthetic
+    g = s["global"]
+    assert g["kappa_p"] == pytest.approx(TRUTH.kappa_p, abs=1e-3)
+    assert g["kappa_R"] == pytest.approx(TRUTH.kappa_R, abs=1e-3)
+    step = TRUTH.kappa_p * TRUTH.pos_scale * TRUTH.speed  # every moving frame of the approach
+    assert g["step_approach"] == pytest.approx(step, rel=0.01)
+    assert g["step_carry"] >= step * 0.99 and g["step_rot"] > 0
+
+
+def test_G3_grasp_offset_and_rotation_are_recovered(synthetic):
+    _, s = synthetic
+    ref = next(x for x in s["slices"] if x["level"] == "task")
+    np.testing.assert_allclose(ref["grasp_offset"], TRUTH.grasp_offset, atol=1e-3)
+    w, x, y, z = ref["grasp_rotation"]
+    assert Rotation.from_quat([x, y, z, w]).as_euler("ZYX")[0] == pytest.approx(TRUTH.grasp_yaw, abs=0.01)
+    assert ref["yaw_free"] is False and 0 < ref["posture_tolerance"] < 0.5
+
+
+def test_G5_release_offset_is_recovered(synthetic):
+    _, s = synthetic
+    cls = s["classes"]["dish"]
+    np.testing.assert_allclose(cls["release_offset"][:2], TRUTH.release_offset, atol=1e-3)
+    assert abs(cls["release_offset"][2]) < 1e-3  # set down on the surface
+
+
+def test_G7_height_profile_is_recovered(synthetic):
+    _, s = synthetic
+    prof = s["classes"]["dish"]["profile"]
+    d, med = np.asarray(prof["distance"]), np.asarray(prof["median"])
+    ramp = (d > 0.02) & (d < 0.09)
+    assert ramp.sum() >= 3
+    np.testing.assert_allclose(med[ramp], TRUTH.profile(d[ramp]), atol=0.012)  # half a bin of the slope
+    far = (d > 0.12) & (d < 0.3)
+    np.testing.assert_allclose(med[far], TRUTH.carry_height, atol=1e-3)
+    assert all(n >= CONFIG.min_bin_samples for n in prof["samples"])
+    assert s["classes"]["dish"]["masked"] is False
+
+
+def test_quantile_levels_are_parameters(synthetic):
+    demos, s = synthetic
+    looser = mine(demos, MiningConfig(pos_scale=TRUTH.pos_scale, rot_scale=TRUTH.rot_scale, upper=0.5, trigger=0.75))
+    assert looser["global"]["step_carry"] <= s["global"]["step_carry"]
+    assert looser["types"]["box"]["commitment_radius"] >= s["types"]["box"]["commitment_radius"]
+    assert looser["config"]["upper"] == 0.5 and s["config"]["upper"] == 0.95
+
+
+def test_declared_constants_are_in_the_file(synthetic):
+    _, s = synthetic
+    c = s["config"]
+    assert (c["n_consecutive"], c["epsilon"], c["bin_width"], c["min_bin_samples"], c["min_class_demos"],
+            c["engagement_window"], c["onset_height"], c["transports_per_stage"]) == (3, 0.004, 0.02, 20, 10, 8, 0.03, 2)
+    validate(s)
+
+
+def test_csv_table_round_trips_to_the_same_statistics(tmp_path, synthetic):
+    demos, s = synthetic
+    write_table(tmp_path / "robot.csv", demos[:12])
+    back = read_table(tmp_path / "robot.csv")
+    assert [d.id for d in back] == [d.id for d in demos[:12]]
+    a, b = mine(demos[:12], CONFIG), mine(back, CONFIG)
+    assert a["global"] == pytest.approx(b["global"]) and a["slices"] == b["slices"]
+
+
+@pytest.fixture(scope="module")
+def sim_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "sim.hdf5"
+    write(path, [demonstrate(task, seed) for task in TRAIN.values() for seed in range(5)])
+    return path
+
+
+def test_mining_the_simulators_demonstrations(sim_file):
+    s = mine(read(sim_file))
+    validate(s)
+    g = s["global"]
+    assert 0 < g["kappa_p"] <= 1 and 0 < g["kappa_R"] <= 1
+    for key in ("step_approach", "step_carry", "step_rot"):
+        assert np.isfinite(g[key]) and g[key] > 0
+    trained = {t.layout.entity(c.object).type for t in TRAIN.values() for c in t.clauses if c.relation != "push_toward"}
+    for t in trained:
+        assert s["types"][t]["commitment_radius"] is not None and s["types"][t]["commitment_radius"] >= 0, t
+    for name, cls in s["classes"].items():
+        if cls["demos"] >= s["config"]["min_class_demos"]:
+            assert cls["profile"] is not None, name
+    assert s["classes"]["shelf"]["masked"] in (True, False)
+    assert {"plate", "basket", "stove"} <= {n for n, c in s["classes"].items() if c["profile"]}
+
+
+def test_S1_first_frames_retrieve_their_own_training_scene(sim_file):
+    s = mine(read(sim_file))
+    library = {k: np.asarray(v["embedding"]) for k, v in s["scenes"].items()}
+    assert len(library) == 3
+    for demo in read(sim_file):
+        assert embedding.nearest(embedding.embed(demo.first_frame), library)[0] == demo.scene
+
+
+def test_slice_fall_back_order(tmp_path, sim_file):
+    path = tmp_path / "stats.json"
+    path.write_text(json.dumps(mine(read(sim_file))))
+    st = load(path)
+    assert st.slice("bowl", task="goal_bowl_plate")["level"] == "task"
+    assert st.slice("bowl", task="unknown", destination="plate_1")["level"] == "destination"
+    assert st.slice("bowl", task="unknown", destination="nowhere", cls="stove")["level"] == "class"
+    # A class the bowl never went to, but others did: the bowl's class with the closest release tilt.
+    closest = st.slice("bowl", task="unknown", cls="basket")
+    assert closest["level"] == "class" and closest["class"] in ("plate", "stove")
+    assert st.slice("bowl", task="unknown", cls="drawer")["level"] == "type"  # no statistics for that class at all
+    assert st.slice("bowl")["level"] == "type"
+    assert st.slice("no_such_type") is None
+
+
+def _copy_without(src, dst, path_in_file):
+    with h5py.File(src, "r") as a, h5py.File(dst, "w") as b:
+        for k in a:
+            a.copy(k, b)
+        del b[path_in_file]
+
+
+def test_malformed_files_say_what_is_wrong(tmp_path, sim_file):
+    _copy_without(sim_file, tmp_path / "a.hdf5", "data/demo_3/obs/ee_pos")
+    with pytest.raises(StatsInputError, match=r"a\.hdf5, demo demo_3, field ee_pos: missing"):
+        read(tmp_path / "a.hdf5")
+    with h5py.File(sim_file, "r") as a, h5py.File(tmp_path / "b.hdf5", "w") as b:
+        a.copy("data", b)
+        actions = b["data/demo_1/actions"][()]
+        del b["data/demo_1/actions"]
+        b["data/demo_1/actions"] = actions[:, :5]
+    with pytest.raises(StatsInputError, match=r"demo demo_1, field actions: shape \(\d+, 5\), expected"):
+        read(tmp_path / "b.hdf5")
+    (tmp_path / "c.csv").write_text("demo,t\n")
+    (tmp_path / "c.meta.json").write_text('{"demos": {}}')
+    with pytest.raises(StatsInputError, match=r"c\.csv, field ee_x: missing column"):
+        read(tmp_path / "c.csv")
+    with pytest.raises(StatsInputError, match="unknown extension"):
+        read(tmp_path / "c.meta.json")
+    bad = mine(read(sim_file))
+    del bad["global"]["kappa_p"]
+    (tmp_path / "s.json").write_text(json.dumps(bad))
+    with pytest.raises(StatsInputError, match=r"s\.json, field global: 'kappa_p' is a required property"):
+        load(tmp_path / "s.json")
+
+
+def test_cli_mine_show_plot(tmp_path, sim_file, capsys):
+    out = tmp_path / "stats.json"
+    assert stats_main(["mine", str(sim_file), "-o", str(out), "--upper", "0.9"]) == 0
+    assert load(out).config["upper"] == 0.9
+    assert stats_main(["show", str(out)]) == 0
+    shown = capsys.readouterr().out
+    assert "tracking gains" in shown and "bowl" in shown and "basket" in shown
+    assert stats_main(["plot", str(out), "-o", str(tmp_path / "fig")]) == 0
+    pngs = sorted(p.name for p in (tmp_path / "fig").glob("*.png"))
+    assert pngs == ["height_profiles.png", "shapes.png", "types.png"]
+    assert all((tmp_path / "fig" / p).stat().st_size > 10_000 for p in pngs)
+    assert stats_main(["show", str(tmp_path / "missing.json")]) == 1
+    assert "no such file" in capsys.readouterr().err
