@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import wire
 from .payloads import make_observation
 from .procs import start_proxy, start_reference_upstream
 
@@ -75,7 +76,7 @@ def run(config: BenchConfig) -> dict:
     report = {
         "payload": config.payload,
         "requests": config.requests,
-        "request_bytes": len(__import__("proxy.wire", fromlist=["packb"]).packb(obs)),
+        "request_bytes": len(wire.packb(obs)),
         "direct_ms": _percentiles(times[:, 0]),
         "proxied_ms": _percentiles(times[:, 1]),
         "added_ms": _percentiles(added),

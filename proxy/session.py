@@ -38,7 +38,8 @@ class Session:
         self.side_keys_seen: set[str] = set()
 
     def prepare(self, frame: bytes) -> wire.SplitFrame:
-        """Validate a client frame and split off its side channel. Raises `WireError`."""
+        """Split the side channel off a client frame (its top level is checked here, the rest
+        by `wire.check_observation` while the upstream works). Raises `WireError`."""
         split = wire.split_observation(frame, SIDE_CHANNEL_PREFIX)
         self.requests += 1
         self.side_keys_seen.update(split.side)
