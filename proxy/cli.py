@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 
 from .config import DEFAULT_MAX_MESSAGE_BYTES, ProxyConfig
+from stats.errors import StatsError
+
 from .errors import ConfigError
 from .logs import configure
 
@@ -33,6 +35,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="longest wait for an upstream, reconnects included (0: forever)")
     s.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key <key>' from clients")
     s.add_argument("--upstream-api-key", default=None, help="send this key to the upstreams")
+    s.add_argument("--stats", default=None, help="statistics file from reguide-stats mine: turns guidance on")
+    s.add_argument("--profile", default="delta-eef", help="action profile of the backbone")
+    s.add_argument("--replan-steps", type=int, default=5, help="actions the client executes per chunk")
+    s.add_argument("--trace-dir", default=None, help="write one JSON-lines trace per session here")
     s.add_argument("--log-level", default="INFO")
 
     b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
@@ -82,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
             config = ProxyConfig(
                 upstreams=tuple(args.upstream), host=args.host, port=args.port,
                 max_message_bytes=args.max_message_bytes, upstream_timeout=args.upstream_timeout,
-                api_key=args.api_key, upstream_api_key=args.upstream_api_key,
+                api_key=args.api_key, upstream_api_key=args.upstream_api_key, stats=args.stats,
+                profile=args.profile, replan_steps=args.replan_steps, trace_dir=args.trace_dir,
             )
             _keep_freed_memory()
             asyncio.run(_serve(config))
@@ -90,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
             from .bench import BenchConfig, run
 
             run(BenchConfig(payload=args.payload, requests=args.requests, warmup=args.warmup, json_out=args.json))
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, ValueError, StatsError) as exc:
         print(f"reguide-proxy: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:

@@ -23,6 +23,10 @@ class ProxyConfig:
     api_key: when set, clients must send ``Authorization: Api-Key <key>`` (else HTTP 401).
     upstream_api_key: sent to the upstreams the same way.
     reconnect_backoff: first and largest wait between upstream connection attempts [s].
+    stats: the statistics file (``reguide-stats mine``); without it the proxy only relays.
+    profile: the action profile of the backbone (`guidance.PROFILES`).
+    replan_steps: actions the client executes per chunk (h).
+    trace_dir: where each session writes its JSON-lines trace of decisions.
     """
 
     upstreams: tuple[str, ...]
@@ -33,6 +37,10 @@ class ProxyConfig:
     api_key: str | None = None
     upstream_api_key: str | None = None
     reconnect_backoff: tuple[float, float] = field(default=(0.05, 2.0))
+    stats: str | None = None
+    profile: str = "delta-eef"
+    replan_steps: int = 5
+    trace_dir: str | None = None
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -47,6 +55,12 @@ class ProxyConfig:
             raise ConfigError(f"--max-message-bytes {self.max_message_bytes} is below 1024")
         if self.upstream_timeout < 0:
             raise ConfigError(f"--upstream-timeout {self.upstream_timeout} is negative (0 waits forever)")
+        from .guidance.profiles import PROFILES
+
+        if self.profile not in PROFILES:
+            raise ConfigError(f"--profile {self.profile!r} is unknown; profiles: {', '.join(PROFILES)}")
+        if self.replan_steps < 1:
+            raise ConfigError(f"--replan-steps {self.replan_steps} must be at least 1")
         first, largest = self.reconnect_backoff
         if not 0 < first <= largest:
             raise ConfigError(f"reconnect backoff {self.reconnect_backoff} must satisfy 0 < first <= largest")

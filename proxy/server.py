@@ -26,6 +26,7 @@ from .config import ProxyConfig
 from .errors import UpstreamFailed, UpstreamUnavailable, WireError
 from .logs import log_event
 from .metrics import ProxyMetrics
+from .guidance import PROFILES, GuidanceConfig, GuidanceEngine
 from .session import Session, Timing
 from .upstream import Pin, Request, Result, UpstreamPool
 from .ws import MessageReader, MessageTooBig, close_with_error
@@ -88,6 +89,11 @@ class ProxyServer:
         self._ids = itertools.count(1)
         self._clients: set[_Client] = set()
         self._tasks: set[asyncio.Task] = set()
+        self.stats = None
+        if config.stats is not None:
+            from stats.schema import load
+
+            self.stats = load(config.stats)  # a bad file fails here, before anything listens
 
     @property
     def port(self) -> int:
@@ -153,8 +159,13 @@ class ProxyServer:
 
     # -- sessions --------------------------------------------------------------------------
 
+    def _engine(self) -> GuidanceEngine | None:
+        if self.stats is None:
+            return None
+        return GuidanceEngine(self.stats, GuidanceConfig(PROFILES[self.config.profile], self.config.replan_steps))
+
     def _open(self, client: _Client) -> None:
-        client.session = Session(next(self._ids), _peer(client.transport))
+        client.session = Session(next(self._ids), _peer(client.transport), self._engine(), self.config.trace_dir)
         self._clients.add(client)
         self.metrics.sessions.inc()
         self.metrics.active_sessions.inc()
@@ -185,6 +196,7 @@ class ProxyServer:
             self.pool.release(client.pin)
         self.metrics.active_sessions.dec()
         session = client.session
+        session.close()
         log_event("session_end", session=session.id, peer=session.peer, requests=session.requests, end=client.end,
                   upstream=client.pin.slot.label if client.pin else None, side_keys=sorted(session.side_keys_seen))
 
@@ -208,6 +220,16 @@ class ProxyServer:
         except WireError as exc:
             return self._refuse(client, "bad_request", f"reguide proxy: bad observation frame: {exc}")
         client.busy = True
+        decision = client.session.observe(split)
+        if decision is not None and not decision.query:  # a transport chunk of the proxy's own
+            try:
+                wire.check_observation(split.forward)
+            except WireError as exc:
+                return self._refuse(client, "bad_request", f"reguide proxy: bad observation frame: {exc}")
+            client.transport.send(WSMsgType.BINARY, client.session.own_reply(split, decision, t_in))
+            self.metrics.requests.labels("guided").inc()
+            self._next(client)
+            return
         t_up = time.perf_counter()
         request = self.pool.submit(client.pin, split.forward,
                                    lambda result: self._on_result(client, split, t_in, t_up, result))

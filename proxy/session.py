@@ -1,16 +1,25 @@
-"""One client connection's state, free of I/O: the server feeds it frames and times.
+"""One client connection's state: its id, counters, guidance engine and trace.
 
-For now every session is a transparent relay (mode ``passthrough``); the guidance engine
-plugs in here, between the observation's side channel and the upstream's chunk.
+The server feeds it frames and times; it never touches a socket. Without a statistics file
+every session is a transparent relay (mode ``passthrough``): the upstream's result goes back
+byte for byte with the ``reguide`` entry appended. With one, each observation goes through the
+guidance engine first (which may answer with a transport chunk of its own, without asking the
+policy), and each policy chunk after it.
 """
 
 from __future__ import annotations
 
+import json
+import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from . import wire
 from .errors import WireError
+from .guidance import Decision, GuidanceEngine
 
 INFO_KEY = "reguide"
 """The result entry in which the proxy says what it did (a map of scalars and strings)."""
@@ -22,20 +31,29 @@ SIDE_CHANNEL_PREFIX = "reguide/"
 
 @dataclass(frozen=True)
 class Timing:
-    """Times of one request [ms]: upstream round trip and the proxy's own work before the reply."""
+    """Times of one request [ms]: upstream round trip and the proxy's own work before it."""
 
     upstream_ms: float
     proxy_ms: float
 
 
 class Session:
-    """State of one client connection: its id, request count and (later) guidance state."""
+    """State of one client connection."""
 
-    def __init__(self, session_id: int, peer: str) -> None:
+    def __init__(self, session_id: int, peer: str, engine: GuidanceEngine | None = None,
+                 trace_dir: str | None = None) -> None:
         self.id = session_id
         self.peer = peer
         self.requests = 0
         self.side_keys_seen: set[str] = set()
+        self.engine = engine
+        self.pending: Decision | None = None  # the engine's verdict on the observation in flight
+        self.guidance_ms = 0.0
+        self._trace = None
+        if trace_dir is not None:
+            path = Path(trace_dir)
+            path.mkdir(parents=True, exist_ok=True)
+            self._trace = open(path / f"session-{session_id:05d}.jsonl", "w", buffering=1)
 
     def prepare(self, frame: bytes) -> wire.SplitFrame:
         """Split the side channel off a client frame (its top level is checked here, the rest
@@ -45,16 +63,24 @@ class Session:
         self.side_keys_seen.update(split.side)
         return split
 
-    def info(self, split: wire.SplitFrame, timing: Timing) -> dict[str, Any]:
+    def observe(self, split: wire.SplitFrame) -> Decision | None:
+        """The engine's decision on an observation (None without guidance)."""
+        if self.engine is None:
+            return None
+        start = time.perf_counter()
+        self.pending = self.engine.observe(split.side)
+        self.guidance_ms = (time.perf_counter() - start) * 1e3
+        return self.pending
+
+    def info(self, split: wire.SplitFrame, timing: Timing, decision: Decision | None = None) -> dict[str, Any]:
         """The ``reguide`` map added to a result: scalars and strings only (openpi's
         ActionChunkBroker slices every array leaf of a result)."""
-        return {
-            "mode": "passthrough",
-            "cause": "guidance not configured",
-            "stage": "none",
-            "transports_left": 0,
+        base = {"mode": "passthrough", "cause": "guidance not configured", "stage": "none", "transports_left": 0}
+        if decision is not None:
+            base |= {k: v for k, v in decision.info.items() if isinstance(v, (str, int, float, bool))}
+        return base | {
             "upstream_ms": round(timing.upstream_ms, 4),
-            "guidance_ms": 0.0,
+            "guidance_ms": round(self.guidance_ms, 4),
             "proxy_ms": round(timing.proxy_ms, 4),
             "session": self.id,
             "request": self.requests,
@@ -62,14 +88,41 @@ class Session:
         }
 
     def finish(self, reply: bytes, split: wire.SplitFrame, timing: Timing) -> bytes:
-        """The frame to send the client: the upstream's result with the ``reguide`` map added.
+        """The frame to send the client for the upstream's `reply`.
 
-        A relayed result is not decoded: the entry is appended to the upstream's bytes, which
-        stay as they were. Raises `WireError` if the reply is not a msgpack map, or already
-        has a ``reguide`` entry.
+        Relayed: the upstream's bytes with the ``reguide`` entry appended, not decoded. Guided:
+        the result decoded, its ``actions`` replaced by the engine's chunk, packed again.
+        Raises `WireError` if the reply is not an openpi result map.
         """
-        if INFO_KEY_PACKED in reply:
-            result = wire.unpackb(reply)
-            if isinstance(result, dict) and INFO_KEY in result:
-                raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
-        return wire.append_entry(reply, INFO_KEY, self.info(split, timing))
+        if self.engine is None or self.pending is None:
+            if INFO_KEY_PACKED in reply:
+                result = wire.unpackb(reply)
+                if isinstance(result, dict) and INFO_KEY in result:
+                    raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
+            return wire.append_entry(reply, INFO_KEY, self.info(split, timing))
+        result = wire.unpackb(reply)
+        if not isinstance(result, dict) or not isinstance(result.get("actions"), np.ndarray):
+            raise WireError("upstream result has no 'actions' array")
+        start = time.perf_counter()
+        decision = self.engine.on_chunk(result["actions"])
+        self.guidance_ms += (time.perf_counter() - start) * 1e3
+        result["actions"] = decision.chunk
+        result[INFO_KEY] = self.info(split, timing, decision)
+        self._write_trace(result[INFO_KEY])
+        return wire.packb(result)
+
+    def own_reply(self, split: wire.SplitFrame, decision: Decision, t_in: float) -> bytes:
+        """A result of the proxy's own (a transport chunk), in the shape of openpi's."""
+        info = self.info(split, Timing(0.0, (time.perf_counter() - t_in) * 1e3), decision)
+        self._write_trace(info)
+        return wire.packb({"actions": decision.chunk, "server_timing": {"infer_ms": round(self.guidance_ms, 4)},
+                           INFO_KEY: info})
+
+    def _write_trace(self, info: dict) -> None:
+        if self._trace is not None:
+            self._trace.write(json.dumps({"t": round(time.time(), 3), **info}) + "\n")
+
+    def close(self) -> None:
+        if self._trace is not None:
+            self._trace.close()
+            self._trace = None

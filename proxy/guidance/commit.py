@@ -1,0 +1,45 @@
+"""S3 commitment (Eq. 3) and the policy's referent.
+
+chi_t(e) = 1 when the predicted endpoint's box offset delta_e has at most one nonzero
+component (components below epsilon count as zero), that component is below the commitment
+radius rho_e, and it is smaller than at the current point. The policy's referent is the
+qualifying box nearest to the endpoint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stats.geometry import box_offset
+
+
+@dataclass(frozen=True)
+class Box:
+    name: str
+    centre: np.ndarray
+    half: np.ndarray
+    rho: float
+
+
+def committed(box: Box, q_now: np.ndarray, q_hat: np.ndarray, eps: float) -> bool:
+    d_hat = box_offset(q_hat, box.centre, box.half, eps)
+    if np.count_nonzero(d_hat) > 1:
+        return False
+    d_now = box_offset(q_now, box.centre, box.half, eps)
+    if not d_hat.any():  # the endpoint is inside the box: committed if it comes from outside
+        return bool(d_now.any())
+    i = int(np.argmax(d_hat))
+    return bool(d_hat[i] < box.rho and d_hat[i] < d_now[i])
+
+
+def policy_referent(boxes: list[Box], q_now: np.ndarray, q_hat: np.ndarray, eps: float) -> str | None:
+    """The committed box nearest to the predicted endpoint, or None."""
+    best, best_d = None, np.inf
+    for b in boxes:
+        if committed(b, q_now, q_hat, eps):
+            d = float(np.linalg.norm(box_offset(q_hat, b.centre, b.half)))
+            if d < best_d:
+                best, best_d = b.name, d
+    return best

@@ -1,0 +1,227 @@
+"""The per-session state machine of Algorithm 1, for the approach stage of each clause.
+
+Per observation (`observe`): read the side channel; while a transport is active, end it on
+entering the pre-contact set (G8 hand-back: the frozen policy is queried on the true
+observation), dissolve it when its premise changes or its error stops falling (G10), else send
+the next bounded transport chunk without querying the policy (G6). Per policy chunk
+(`on_chunk`): predict its endpoint (S2), find the policy's referent (S3), and start a
+transport toward the instructed object's pre-contact configuration (G3) on a wrong binding
+(S4) or for an unseen object at the first decision (S8), within the budget of two per stage;
+otherwise clamp the chunk to the demonstrated envelope (G12) and pass it on.
+
+Any missing or malformed input gives a pass-through decision with its reason. The carry stage
+(S5, G5, G7, G9, G11) is not guided yet: it passes the policy's chunk on (cause says so).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stats.geometry import box_offset
+from stats.schema import Stats
+
+from . import target as tgt
+from .commit import Box, policy_referent
+from .grounding import Grounding, GroundingError, parse
+from .identity import identify
+from .predict import endpoint
+from .profiles import ActionProfile
+from .transport import clamp_to_envelope, plan
+
+ONSET = 0.03
+
+
+class Mode(enum.Enum):
+    POLICY = "policy"
+    TRANSPORT = "transport"
+    PASSTHROUGH = "passthrough"
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    profile: ActionProfile
+    replan: int = 5
+    clamp_policy: bool = True   # G12
+
+
+@dataclass
+class Decision:
+    """What to do with an observation or a chunk. `query`: ask the policy; `chunk`: send this
+    (shape and dtype of the backbone's); `info`: scalars for the reguide map and the trace."""
+
+    query: bool
+    chunk: np.ndarray | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class _Transport:
+    target: tgt.Target
+    cause: str
+    errors: list[float] = field(default_factory=list)
+
+
+class GuidanceEngine:
+    """One session's guidance. Pure: it is handed observations and chunks, never a socket."""
+
+    def __init__(self, stats: Stats, config: GuidanceConfig) -> None:
+        self.stats, self.config, self.profile = stats, config, config.profile
+        g, c = stats.globals, stats.config
+        self.kappa_p, self.kappa_r = float(g["kappa_p"]), float(g["kappa_R"])
+        self.s, self.s_r = float(g["step_approach"]), float(g["step_rot"])
+        self.eps, self.n = float(c["epsilon"]), int(c["n_consecutive"])
+        self.budget_per_stage = int(c["transports_per_stage"])
+        self.episode: str | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        self.stage = 0
+        self.carrying = False
+        self.budget = self.budget_per_stage
+        self.transport: _Transport | None = None
+        self.decisions = 0
+        self.rest_z: dict[str, float] = {}
+        self.grounding: Grounding | None = None
+        self.shape: tuple[int, ...] | None = None
+        self.dtype: np.dtype | None = None
+        self.touched = False
+        self.event = ""
+
+    # -- per observation -----------------------------------------------------------------------
+
+    def observe(self, side: Mapping[str, Any]) -> Decision:
+        try:
+            g = parse(side)
+        except GroundingError as exc:
+            self.grounding = None
+            return Decision(True, info={"mode": Mode.PASSTHROUGH.value, "cause": f"no guidance: {exc}"})
+        if g.episode is not None and g.episode != self.episode:
+            self.episode = g.episode
+            self.reset()
+        self.grounding = g
+        clause = self._clause(g)
+        if clause is None:
+            return Decision(True, info=self._info(Mode.POLICY, "all clauses done"))
+        obj = g.entities[clause.object]
+        self.rest_z.setdefault(obj.name, float(obj.pos[2]))
+        held = obj.pos[2] > self.rest_z[obj.name] + ONSET
+        self.touched = self.touched or not box_offset(g.ee_pos, obj.pos, obj.half + 0.005).any()
+        if held and not self.carrying:
+            self.carrying = True
+            self.budget = self.budget_per_stage
+            if self.transport is not None:
+                self._end("dissolved: object grasped (premise changed)")
+        if self.carrying:
+            return Decision(True, info=self._info(Mode.POLICY, "carry stage: not guided in this version"))
+        if self.transport is None:
+            return Decision(True, info=self._info(Mode.POLICY, "policy"))
+        t = self.transport
+        if tgt.in_precontact(t.target, g.ee_pos, g.ee_rot):
+            self._end("landed")
+            return Decision(True, info=self._info(Mode.POLICY, "hand-back: entered the pre-contact set"))
+        err = float(np.linalg.norm(g.ee_pos - t.target.pos)) + tgt.posture_error(t.target, g.ee_rot) * self.s / max(self.s_r, 1e-6)
+        t.errors.append(err)
+        if len(t.errors) > self.n and t.errors[-self.n - 1] - min(t.errors[-self.n:]) <= self.eps:
+            self._end("dissolved: no progress")
+            return Decision(True, info=self._info(Mode.POLICY, "transport dissolved: no progress"))
+        return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, t.cause))
+
+    # -- per policy chunk ---------------------------------------------------------------------
+
+    def on_chunk(self, chunk: np.ndarray) -> Decision:
+        chunk = np.asarray(chunk)
+        g = self.grounding
+        if g is None or chunk.ndim != 2 or chunk.shape[1] != self.profile.dim:
+            why = "no grounding" if g is None else f"chunk of shape {chunk.shape} does not fit profile {self.profile.name}"
+            return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value, "cause": f"no guidance: {why}"})
+        self.shape, self.dtype = chunk.shape, chunk.dtype
+        self.decisions += 1
+        finite = np.nan_to_num(chunk.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)  # never trust NaN/Inf
+        clause = self._clause(g)
+        if clause is None or self.carrying:
+            return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, "policy"))
+        obj = g.entities[clause.object]
+        ident = identify(obj.shape, obj.half, self.stats.raw["types"], self.eps)
+        if ident is None:
+            return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value,
+                                           "cause": "no guidance: statistics hold no object type"})
+        q_hat, _ = endpoint(g.ee_pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
+        boxes = self._candidates(g, clause.object)
+        referent = policy_referent(boxes, g.ee_pos, q_hat, self.eps)
+        info_extra = {"referent": referent or "", "instructed": obj.name, "type": ident.type, "seen": ident.seen}
+        cause = None
+        if not ident.seen and self.decisions == 1:
+            cause = "unseen object: first decision (S8)"
+        elif referent is not None and referent != obj.name:
+            rho = self._rho(ident.type)
+            far = float(np.linalg.norm(box_offset(g.ee_pos, obj.pos, obj.half))) >= rho
+            if far and not self.touched:
+                cause = f"wrong binding: policy commits to {referent} (S4)"
+        if cause is not None and self.budget > 0:
+            t = self._start(g, obj, ident.type, cause)
+            if t is not None:
+                return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, cause) | info_extra)
+        why = "policy" if cause is None else f"{cause}; budget spent"
+        return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, why) | info_extra)
+
+    # -- internals ----------------------------------------------------------------------------
+
+    def _clause(self, g: Grounding):
+        return g.clauses[self.stage] if self.stage < len(g.clauses) else None
+
+    def _rho(self, type_: str) -> float:
+        t = self.stats.type(type_) or {}
+        return float(t.get("commitment_radius") or 0.0)
+
+    def _candidates(self, g: Grounding, instructed: str) -> list[Box]:
+        """S1: the instructed object and the watch set (every other movable object)."""
+        boxes = []
+        for e in g.entities.values():
+            if e.kind != "object" or not (e.movable or e.name == instructed):
+                continue
+            ident = identify(e.shape, e.half, self.stats.raw["types"], self.eps)
+            rho = self._rho(ident.type) if ident else 0.0
+            boxes.append(Box(e.name, e.pos, e.half, rho))
+        return boxes
+
+    def _start(self, g: Grounding, obj, type_: str, cause: str) -> _Transport | None:
+        type_stats = self.stats.type(type_)
+        clause = self._clause(g)
+        dest = g.entities[clause.destination]
+        slice_ = self.stats.slice(type_, destination=clause.destination.split("/")[0], cls=dest.cls)
+        if type_stats is None or slice_ is None:
+            return None
+        target = tgt.approach_target(obj, type_stats, slice_, g.ee_pos, g.ee_rot, self.s, self.eps)
+        self.budget -= 1
+        self.transport = _Transport(target, cause)
+        self.event = "transport started: target " + ", ".join(f"{v:.3f}" for v in target.pos)
+        return self.transport
+
+    def _end(self, why: str) -> None:
+        self.transport = None
+        self.event = f"transport {why}"
+
+    def _transport_chunk(self, g: Grounding, t: _Transport) -> np.ndarray:
+        rows = self.shape[0] if self.shape else self.config.replan
+        chunk = plan(g.ee_pos, g.ee_rot, lambda p, r: (tgt.goal(t.target, r), t.target.rot), rows,
+                     self.profile.grip_open, self.s, self.s_r, self.kappa_p, self.kappa_r, self.profile)
+        return chunk.astype(self.dtype) if self.dtype is not None else chunk
+
+    def _clamped(self, chunk: np.ndarray, dtype: np.dtype) -> np.ndarray:
+        """G12: the policy's actions within the demonstrated step envelope, in its dtype."""
+        if self.config.clamp_policy:
+            chunk = clamp_to_envelope(chunk, self.stats.globals["step_carry" if self.carrying else "step_approach"],
+                                      self.s_r, self.kappa_p, self.kappa_r, self.profile)
+        return chunk.astype(dtype)
+
+    def _info(self, mode: Mode, cause: str) -> dict[str, Any]:
+        info = {"mode": mode.value, "cause": cause, "stage": f"{'carry' if self.carrying else 'approach'} {self.stage}",
+                "transports_left": self.budget}
+        if self.event:
+            info["event"], self.event = self.event, ""
+        return info

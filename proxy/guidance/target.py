@@ -1,0 +1,85 @@
+"""G3 approach target (Eq. 4) and G4 pre-contact set (Eq. 5).
+
+    p*_xy = c_xy + [R_e C_e (o_bar + t_e)]_xy,  p*_z = z_top + z_bar,  R* = R_e C_e R_bar
+    K_e = {(p, R) : ||p - p*|| <= s, ||Pi_perp (p - p*)|| <= r_e, theta(R*, R) <= tau_R}
+
+While the yaw residual exceeds its tolerance the target hovers at the demonstrated alignment
+altitude instead (App. A.6). A yaw-free slice (a symmetric object held near its axis) keeps
+the hand's own yaw and constrains only the approach axis.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stats.geometry import canonical_frame, gripper_angle, yaw_of
+
+from .grounding import Entity
+
+
+@dataclass(frozen=True)
+class Target:
+    pos: np.ndarray
+    rot: Rotation
+    yaw_free: bool
+    step: float            # s of Eq. 5 [m]
+    lateral: float         # r_e [m]
+    posture: float         # tau_R [rad]
+    yaw_tolerance: float | None
+    hover: float           # the raised altitude over the object top while the yaw is off [m]
+    top: float             # z of the object's top face [m]
+
+
+def approach_target(entity: Entity, type_stats: dict, slice_: dict, ee_pos: np.ndarray, ee_rot: Rotation,
+                    step: float, eps: float) -> Target:
+    half_local = np.asarray(type_stats["half_extents_local"])
+    toward = ee_pos - entity.pos
+    yaw_free = bool(slice_["yaw_free"])
+    if yaw_free:
+        toward = ee_rot.apply([1.0, 0.0, 0.0])
+    frame = canonical_frame(entity.rot, half_local, eps, toward)
+    top = float(entity.pos[2] + entity.half[2])
+    offset = np.asarray(slice_["grasp_offset"], dtype=float)
+    xy = entity.pos[:2] + frame.apply(offset)[:2]
+    z = top + float(type_stats.get("entry_altitude") or 0.0)
+    w, x, y, zq = slice_["grasp_rotation"]
+    rot = frame * Rotation.from_quat([x, y, zq, w])
+    align = type_stats.get("alignment_altitude")
+    return Target(np.r_[xy, z], rot, yaw_free, step, float(slice_.get("lateral_tolerance") or step),
+                  float(slice_.get("posture_tolerance") or math.pi), slice_.get("yaw_tolerance"),
+                  float(align) if align is not None else float(type_stats.get("entry_altitude") or 0.0), top)
+
+
+def yaw_residual(target: Target, rot: Rotation) -> float:
+    """|yaw error| modulo the gripper's half turn [rad] (0 for a yaw-free target)."""
+    if target.yaw_free:
+        return 0.0
+    e = float(yaw_of(target.rot) - yaw_of(rot))
+    return abs((e + math.pi / 2) % math.pi - math.pi / 2)
+
+
+def posture_error(target: Target, rot: Rotation) -> float:
+    if target.yaw_free:
+        z1, z2 = target.rot.apply([0, 0, 1.0]), rot.apply([0, 0, 1.0])
+        return float(np.arccos(np.clip(np.dot(z1, z2), -1.0, 1.0)))
+    return float(gripper_angle(target.rot, rot))
+
+
+def goal(target: Target, rot: Rotation) -> np.ndarray:
+    """Where to go now: the target, raised to the alignment altitude while the yaw is off."""
+    if target.yaw_tolerance is not None and yaw_residual(target, rot) > target.yaw_tolerance:
+        return np.r_[target.pos[:2], max(target.pos[2], target.top + target.hover)]
+    return target.pos
+
+
+def in_precontact(target: Target, pos: np.ndarray, rot: Rotation) -> bool:
+    """Membership of K_e (Eq. 5); the approach axis is the target's tool axis."""
+    d = pos - target.pos
+    axis = target.rot.apply([0.0, 0.0, 1.0])
+    lateral = d - np.dot(d, axis) * axis
+    return bool(np.linalg.norm(d) <= target.step and np.linalg.norm(lateral) <= target.lateral
+                and posture_error(target, rot) <= target.posture)

@@ -1,0 +1,49 @@
+"""G6 bounded transport (Eq. 6) and G12 action envelope.
+
+    u = Delta/|Delta| * min(|Delta|, s) / (kappa_p sigma_p),   w = omega * min(theta, s_R) / (kappa_R sigma_R)
+
+A transport chunk plans H rows ahead under the same prediction as Eq. 2, so each row steps
+from where the previous one is expected to leave the hand.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .profiles import ActionProfile
+
+
+def bounded_command(delta: np.ndarray, rot_err: np.ndarray, s: float, s_r: float, kappa_p: float, kappa_r: float,
+                    profile: ActionProfile) -> tuple[np.ndarray, np.ndarray]:
+    dist = float(np.linalg.norm(delta))
+    u = np.zeros(3) if dist < 1e-9 else delta / dist * min(dist, s) / (kappa_p * profile.pos_scale)
+    theta = float(np.linalg.norm(rot_err))
+    w = np.zeros(3) if theta < 1e-9 else rot_err / theta * min(theta, s_r) / (kappa_r * profile.rot_scale)
+    return np.clip(u, -profile.limit, profile.limit), np.clip(w, -profile.limit, profile.limit)
+
+
+def plan(pos: np.ndarray, rot: Rotation, goal_fn, rows: int, grip: float, s: float, s_r: float,
+         kappa_p: float, kappa_r: float, profile: ActionProfile) -> np.ndarray:
+    """(rows, D) bounded commands toward `goal_fn(pos, rot) -> (goal_pos, goal_rot)`."""
+    out = np.zeros((rows, profile.dim))
+    for k in range(rows):
+        goal_pos, goal_rot = goal_fn(pos, rot)
+        rot_err = (goal_rot * rot.inv()).as_rotvec()
+        u, w = bounded_command(goal_pos - pos, rot_err, s, s_r, kappa_p, kappa_r, profile)
+        out[k, profile.pos], out[k, profile.rot], out[k, profile.grip] = u, w, grip
+        pos = pos + kappa_p * profile.pos_scale * u
+        rot = Rotation.from_rotvec(kappa_r * profile.rot_scale * w) * rot
+    return out
+
+
+def clamp_to_envelope(chunk: np.ndarray, s: float, s_r: float, kappa_p: float, kappa_r: float,
+                      profile: ActionProfile) -> np.ndarray:
+    """G12: scale each row's translation and rotation so that its expected step stays within
+    the demonstrated bounds s and s_R; the gripper is untouched. NaN/Inf become 0."""
+    out = np.nan_to_num(np.asarray(chunk, dtype=float), nan=0.0, posinf=0.0, neginf=0.0).copy()
+    for sl, bound, gain, scale in ((profile.pos, s, kappa_p, profile.pos_scale), (profile.rot, s_r, kappa_r, profile.rot_scale)):
+        step = np.linalg.norm(out[:, sl], axis=1) * gain * scale
+        factor = np.where(step > bound, bound / np.maximum(step, 1e-12), 1.0)
+        out[:, sl] *= factor[:, None]
+    return out

@@ -1,0 +1,230 @@
+"""The guidance core, fed inputs and checked outputs (no network). Test names carry the
+mechanism ids of shared/design/mechanisms.md."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from proxy.guidance import PROFILES, GuidanceConfig, GuidanceEngine
+from proxy.guidance import target as tgt
+from proxy.guidance.commit import Box, committed, policy_referent
+from proxy.guidance.identity import identify
+from proxy.guidance.predict import endpoint
+from proxy.guidance.transport import clamp_to_envelope
+from stats.mine import MiningConfig, mine
+from stats.schema import Stats
+from stats.synthetic import SyntheticTruth, make_demos
+
+PROFILE = PROFILES["delta-eef"]
+TRUTH = SyntheticTruth()
+BOX = {"height": 0.04, "widths": [0.08, 0.04], "top_fill": 1.0}
+
+
+@pytest.fixture(scope="module")
+def stats() -> Stats:
+    return Stats(mine(make_demos(30), MiningConfig(pos_scale=TRUTH.pos_scale, rot_scale=TRUTH.rot_scale)))
+
+
+def _entity(name, pos, half=(0.04, 0.02, 0.02), kind="object", shape=BOX, joint="free", cls=None):
+    e = {"name": name, "kind": kind, "pos": np.asarray(pos, float), "quat": np.array([1.0, 0, 0, 0]),
+         "half_extents": np.asarray(half, float), "joint": joint}
+    if shape is not None:
+        e["shape"] = shape
+    if cls is not None:
+        e["class"] = cls
+    return e
+
+
+def _side(ee=(0.0, -0.2, 0.25), box1=(0.1, 0.0, 0.02), box2=(-0.15, 0.0, 0.02), episode="e1", shape1=BOX, grip=0.08):
+    return {
+        "reguide/episode": episode, "reguide/step": 10,
+        "reguide/ee_pos": np.asarray(ee, float), "reguide/ee_quat": np.array([1.0, 0, 0, 0]),
+        "reguide/gripper": np.array([grip]),
+        "reguide/entities": [_entity("box_1", box1, shape=shape1), _entity("box_2", box2),
+                             _entity("dish_1", (0.15, 0.2, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish")],
+        "reguide/task": {"clauses": [{"object": "box_1", "destination": "dish_1", "relation": "on"}]},
+    }
+
+
+def _toward(engine, ee, goal, rows=10):
+    """A chunk whose rows carry the hand from `ee` to `goal` under the engine's gains."""
+    step = (np.asarray(goal) - np.asarray(ee)) / rows / (engine.kappa_p * PROFILE.pos_scale)
+    chunk = np.zeros((rows, 7))
+    chunk[:, :3] = np.clip(step, -1, 1)
+    chunk[:, 6] = -1
+    return chunk
+
+
+def test_S2_endpoint_sums_the_remainder_with_gains():
+    chunk = np.tile([0.5, 0, -0.2, 0, 0, 0.4, -1], (10, 1))
+    q, r = endpoint(np.zeros(3), Rotation.identity(), chunk, PROFILE, 0.6, 0.5)
+    np.testing.assert_allclose(q, 10 * 0.6 * 0.05 * np.array([0.5, 0, -0.2]))
+    assert r.as_rotvec()[2] == pytest.approx(10 * 0.5 * 0.5 * 0.4)
+
+
+def test_S3_commitment_needs_two_axes_inside():
+    b = Box("b", np.zeros(3), np.array([0.05, 0.05, 0.05]), rho=0.03)
+    far = np.array([0.0, 0.0, 0.3])
+    assert committed(b, far, np.array([0.0, 0.0, 0.07]), 0.004)            # x, y inside, z 2 cm off and closer
+    assert not committed(b, far, np.array([0.0, 0.0, 0.1]), 0.004)         # 5 cm off: beyond rho
+    assert not committed(b, far, np.array([0.1, 0.0, 0.07]), 0.004)        # two axes outside
+    assert not committed(b, np.array([0.0, 0.0, 0.06]), np.array([0.0, 0.0, 0.07]), 0.004)  # moving away
+    assert committed(b, far, np.array([0.0, 0.0, 0.053]), 0.004)  # within epsilon of the box: inside
+    boxes = [b, Box("c", np.array([0.3, 0, 0]), np.array([0.05] * 3), 0.03)]
+    assert policy_referent(boxes, far, np.array([0.0, 0.0, 0.07]), 0.004) == "b"
+    assert policy_referent(boxes, far, np.array([0.2, 0.2, 0.2]), 0.004) is None
+
+
+def test_G2_identity_by_geometry_not_name(stats):
+    types = stats.raw["types"]
+    assert identify(BOX, np.zeros(3), types, 0.004).seen
+    tall = {"height": 0.12, "widths": [0.09, 0.04], "top_fill": 1.0}
+    ident = identify(tall, np.zeros(3), types, 0.004)
+    assert ident.type == "box" and not ident.seen and ident.distance > 0
+
+
+def test_S4_chunk_heading_to_a_habitual_object_triggers_a_transport(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side()
+    assert engine.observe(side).query
+    d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    assert d.info["mode"] == "transport" and "wrong binding" in d.info["cause"] and "box_2" in d.info["cause"]
+    assert d.info["transports_left"] == stats.config["transports_per_stage"] - 1
+    assert d.chunk.shape == (10, 7) and np.all(d.chunk[:, 6] == PROFILE.grip_open)
+
+
+def test_S4_chunk_heading_to_the_instructed_object_triggers_nothing(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side()
+    engine.observe(side)
+    chunk = _toward(engine, side["reguide/ee_pos"], (0.1, 0.0, 0.06))
+    d = engine.on_chunk(chunk)
+    assert d.info["mode"] == "policy" and d.info["referent"] == "box_1"
+    np.testing.assert_allclose(d.chunk, clamp_to_envelope(chunk, stats.globals["step_approach"], stats.globals["step_rot"],
+                                                          engine.kappa_p, engine.kappa_r, PROFILE))
+
+
+def _run_transport(engine, side, replan=5, limit=40):
+    """Execute transport chunks as the hand would (Eq. 2 motion), until the engine hands back."""
+    ee, rot = np.asarray(side["reguide/ee_pos"], float), Rotation.identity()
+    for _ in range(limit):
+        d = engine.observe(side | {"reguide/ee_pos": ee, "reguide/ee_quat": _wxyz(rot)})
+        if d.query:
+            return d, ee, rot
+        for row in d.chunk[:replan]:
+            ee = ee + engine.kappa_p * PROFILE.pos_scale * row[:3]
+            rot = Rotation.from_rotvec(engine.kappa_r * PROFILE.rot_scale * row[3:6]) * rot
+            assert np.linalg.norm(engine.kappa_p * PROFILE.pos_scale * row[:3]) <= engine.s + 1e-9
+    raise AssertionError("the transport never handed back")
+
+
+def _wxyz(rot):
+    q = rot.as_quat()
+    return np.r_[q[3], q[:3]]
+
+
+def test_G6_G8_transport_lands_in_the_precontact_set_and_hands_back(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side()
+    engine.observe(side)
+    engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    target = engine.transport.target
+    d, ee, rot = _run_transport(engine, side)
+    assert "hand-back" in d.info["cause"] and d.info["event"] == "transport landed"
+    assert tgt.in_precontact(target, ee, rot) and engine.transport is None
+    # G3: the target is the demonstrated grasp point raised by the entry altitude, yaw from the slice
+    grasp = np.array([0.1, 0.0, 0.04]) + np.asarray(TRUTH.grasp_offset)
+    np.testing.assert_allclose(target.pos[:2], grasp[:2], atol=2e-3)
+    assert target.pos[2] == pytest.approx(0.04 + stats.type("box")["entry_altitude"], abs=1e-6)
+
+
+def test_G10_a_grasp_dissolves_the_transport(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side()
+    engine.observe(side)
+    engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    assert engine.transport is not None
+    lifted = _side(box1=(0.1, 0.0, 0.09))
+    d = engine.observe(lifted)
+    assert d.query and engine.transport is None and "premise changed" in d.info.get("event", "")
+    assert d.info["stage"] == "carry 0"
+
+
+def test_G10_no_progress_dissolves_and_the_budget_holds(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side()
+    engine.observe(side)
+    starts = 0
+    for _ in range(6):  # the hand never moves: every transport stalls and dissolves
+        d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+        starts += d.info["mode"] == "transport"
+        while engine.transport is not None:
+            d = engine.observe(side)
+        assert "no progress" in d.info["cause"] or engine.budget == 0
+    assert starts == stats.config["transports_per_stage"] and engine.budget == 0
+    d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    assert d.info["mode"] == "policy" and "budget spent" in d.info["cause"]
+
+
+def test_S8_unseen_object_is_guided_at_the_first_decision(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side(shape1={"height": 0.12, "widths": [0.09, 0.04], "top_fill": 1.0})
+    engine.observe(side)
+    d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (0.1, 0.0, 0.2)))
+    assert d.info["mode"] == "transport" and "unseen" in d.info["cause"] and d.info["seen"] is False
+
+
+def test_a_new_episode_resets_the_session(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine.observe(_side())
+    engine.on_chunk(_toward(engine, (0.0, -0.2, 0.25), (-0.15, 0.0, 0.06)))
+    assert engine.budget == 1
+    engine.observe(_side(episode="e2"))
+    assert engine.budget == 2 and engine.transport is None
+
+
+@pytest.mark.parametrize("broken, reason", [
+    ({}, "missing reguide/ee_pos"),
+    ({"reguide/ee_quat": np.zeros(4)}, "not a unit quaternion"),
+    ({"reguide/ee_pos": np.array([np.nan, 0, 0])}, "finite"),
+    ({"reguide/task": {"clauses": [{"object": "ghost", "destination": "dish_1"}]}}, "'ghost' is not an entity"),
+    ({"reguide/entities": "nope"}, "missing reguide/entities"),
+])
+def test_bad_grounding_passes_the_chunk_through_with_a_reason(stats, broken, reason):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side() | broken if broken else {}
+    d = engine.observe(side)
+    assert d.query and d.info["mode"] == "passthrough" and reason in d.info["cause"]
+    chunk = np.random.default_rng(0).uniform(-1, 1, (10, 7)).astype(np.float32)
+    out = engine.on_chunk(chunk)
+    assert out.chunk is chunk and out.info["mode"] == "passthrough"
+
+
+finite = st.floats(-5, 5, allow_nan=False)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    rows=st.integers(1, 20), dtype=st.sampled_from([np.float32, np.float64]),
+    values=st.lists(st.one_of(finite, st.just(np.nan), st.just(np.inf), st.just(-np.inf)), min_size=7, max_size=7),
+    ee=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(0.0, 0.4)),
+    habitual=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3)),
+)
+def test_safety_same_shape_and_dtype_never_nan_never_beyond_bounds(stats, rows, dtype, values, ee, habitual):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side(ee=ee, box2=(habitual[0], habitual[1], 0.02))
+    for _ in range(3):
+        d = engine.observe(side)
+        if d.query:
+            chunk = np.tile(np.asarray(values, dtype=dtype), (rows, 1))
+            d = engine.on_chunk(chunk)
+        assert d.chunk.shape == (rows, 7) and d.chunk.dtype == dtype
+        assert np.all(np.isfinite(d.chunk))
+        step = np.linalg.norm(d.chunk[:, :3].astype(float), axis=1) * engine.kappa_p * PROFILE.pos_scale
+        bound = engine.s if d.info["mode"] == "transport" else stats.globals["step_approach"]
+        if d.info["mode"] != "passthrough":
+            assert np.all(step <= bound * (1 + 1e-5) + 1e-9)
