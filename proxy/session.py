@@ -107,6 +107,11 @@ class Session:
         decision = self.engine.on_chunk(result["actions"])
         self.guidance_ms += (time.perf_counter() - start) * 1e3
         result["actions"] = decision.chunk
+        seen = self.pending.info
+        if seen.get("event"):  # what happened when the observation came (a landing, a dissolution)
+            decision.info["event"] = "; ".join(filter(None, (seen["event"], decision.info.get("event"))))
+        if seen.get("cause") not in (None, "policy", decision.info.get("cause")):
+            decision.info["observation"] = seen["cause"]
         result[INFO_KEY] = self.info(split, timing, decision)
         self._write_trace(result[INFO_KEY])
         return wire.packb(result)

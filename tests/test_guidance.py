@@ -61,9 +61,9 @@ def _toward(engine, ee, goal, rows=10):
 
 def test_S2_endpoint_sums_the_remainder_with_gains():
     chunk = np.tile([0.5, 0, -0.2, 0, 0, 0.4, -1], (10, 1))
-    q, r = endpoint(np.zeros(3), Rotation.identity(), chunk, PROFILE, 0.6, 0.5)
+    q, r = endpoint(np.zeros(3), np.eye(3), chunk, PROFILE, 0.6, 0.5)
     np.testing.assert_allclose(q, 10 * 0.6 * 0.05 * np.array([0.5, 0, -0.2]))
-    assert r.as_rotvec()[2] == pytest.approx(10 * 0.5 * 0.5 * 0.4)
+    assert Rotation.from_matrix(r).as_rotvec()[2] == pytest.approx(10 * 0.5 * 0.5 * 0.4)
 
 
 def test_S3_commitment_needs_two_axes_inside():
@@ -113,8 +113,9 @@ def _run_transport(engine, side, replan=5, limit=40):
     ee, rot = np.asarray(side["reguide/ee_pos"], float), Rotation.identity()
     for _ in range(limit):
         d = engine.observe(side | {"reguide/ee_pos": ee, "reguide/ee_quat": _wxyz(rot)})
+        mat = rot.as_matrix()
         if d.query:
-            return d, ee, rot
+            return d, ee, mat
         for row in d.chunk[:replan]:
             ee = ee + engine.kappa_p * PROFILE.pos_scale * row[:3]
             rot = Rotation.from_rotvec(engine.kappa_r * PROFILE.rot_scale * row[3:6]) * rot

@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from stats.geometry import box_offset
 from stats.schema import Stats
@@ -91,6 +90,7 @@ class GuidanceEngine:
         self.dtype: np.dtype | None = None
         self.touched = False
         self.event = ""
+        self._identities: dict = {}
 
     # -- per observation -----------------------------------------------------------------------
 
@@ -146,7 +146,7 @@ class GuidanceEngine:
         if clause is None or self.carrying:
             return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, "policy"))
         obj = g.entities[clause.object]
-        ident = identify(obj.shape, obj.half, self.stats.raw["types"], self.eps)
+        ident = self._identify(obj)
         if ident is None:
             return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value,
                                            "cause": "no guidance: statistics hold no object type"})
@@ -174,6 +174,13 @@ class GuidanceEngine:
     def _clause(self, g: Grounding):
         return g.clauses[self.stage] if self.stage < len(g.clauses) else None
 
+    def _identify(self, e):
+        """G2 identity of an entity, cached for the episode (geometry does not change)."""
+        key = (e.name, repr(e.shape) if e.shape else tuple(np.round(e.half, 4)))
+        if key not in self._identities:
+            self._identities[key] = identify(e.shape, e.half, self.stats.raw["types"], self.eps)
+        return self._identities[key]
+
     def _rho(self, type_: str) -> float:
         t = self.stats.type(type_) or {}
         return float(t.get("commitment_radius") or 0.0)
@@ -184,7 +191,7 @@ class GuidanceEngine:
         for e in g.entities.values():
             if e.kind != "object" or not (e.movable or e.name == instructed):
                 continue
-            ident = identify(e.shape, e.half, self.stats.raw["types"], self.eps)
+            ident = self._identify(e)
             rho = self._rho(ident.type) if ident else 0.0
             boxes.append(Box(e.name, e.pos, e.half, rho))
         return boxes

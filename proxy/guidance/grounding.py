@@ -6,13 +6,14 @@ reason into a pass-through decision, never an exception to the client.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..errors import ProxyError
+from . import rot as R
 
 
 class GroundingError(ProxyError):
@@ -24,7 +25,7 @@ class Entity:
     name: str
     kind: str
     pos: np.ndarray          # centre of its axis-aligned box, world [m]
-    rot: Rotation
+    quat: np.ndarray         # orientation (w, x, y, z), world
     half: np.ndarray         # half-extents of that box [m]
     joint: str
     shape: dict | None
@@ -33,6 +34,11 @@ class Entity:
     @property
     def movable(self) -> bool:
         return self.joint in ("free", "slide", "hinge")
+
+    @property
+    def rot(self) -> np.ndarray:
+        """Orientation as a 3x3 matrix (computed when asked: most entities never are)."""
+        return R.from_quat(self.quat)
 
 
 @dataclass(frozen=True)
@@ -47,7 +53,7 @@ class Grounding:
     episode: str | None
     step: int | None
     ee_pos: np.ndarray
-    ee_rot: Rotation
+    ee_rot: np.ndarray       # 3x3 world
     gripper: float
     entities: dict[str, Entity]
     clauses: tuple[Clause, ...]
@@ -56,17 +62,20 @@ class Grounding:
 def _vec(side: Mapping, key: str, n: int) -> np.ndarray:
     if key not in side:
         raise GroundingError(f"missing {key}")
-    v = np.asarray(side[key], dtype=float).ravel()
-    if v.shape != (n,) or not np.all(np.isfinite(v)):
-        raise GroundingError(f"{key} must be {n} finite numbers, got {np.asarray(side[key]).shape}")
+    try:
+        v = np.asarray(side[key], dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise GroundingError(f"{key} must be {n} numbers") from None
+    if v.shape != (n,) or not math.isfinite(float(v.sum())):
+        raise GroundingError(f"{key} must be {n} finite numbers, got shape {v.shape}")
     return v
 
 
-def _quat(v: np.ndarray, what: str) -> Rotation:
-    norm = np.linalg.norm(v)
+def _quat(v: np.ndarray, what: str) -> np.ndarray:
+    norm = math.sqrt(float(v @ v))
     if not 0.5 < norm < 2.0:
         raise GroundingError(f"{what} is not a unit quaternion (norm {norm:.3g})")
-    return Rotation.from_quat([v[1], v[2], v[3], v[0]])
+    return R.from_quat(v)
 
 
 def parse(side: Mapping[str, Any]) -> Grounding:
@@ -87,8 +96,11 @@ def parse(side: Mapping[str, Any]) -> Grounding:
         except GroundingError as exc:
             raise GroundingError(f"entity {e['name']!r}: {exc}".replace("reguide/", "")) from None
         shape = e.get("shape") if isinstance(e.get("shape"), Mapping) else None
-        entities[e["name"]] = Entity(e["name"], str(e.get("kind", "object")), pos, _quat(quat, f"entity {e['name']!r} quat"),
-                                     np.abs(half), str(e.get("joint", "none")), shape, e.get("class"))
+        q2 = float(quat @ quat)
+        if not 0.25 < q2 < 4.0:
+            raise GroundingError(f"entity {e['name']!r} quat is not a unit quaternion")
+        entities[e["name"]] = Entity(e["name"], str(e.get("kind", "object")), pos, quat, np.abs(half),
+                                     str(e.get("joint", "none")), shape, e.get("class"))
     task = side.get("reguide/task")
     if not isinstance(task, Mapping) or not isinstance(task.get("clauses"), list) or not task["clauses"]:
         raise GroundingError("missing reguide/task with a non-empty clauses list")

@@ -6,15 +6,15 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from . import rot as R
 from .profiles import ActionProfile
 
 
-def endpoint(q: np.ndarray, rot: Rotation, remainder: np.ndarray, profile: ActionProfile,
-             kappa_p: float, kappa_r: float) -> tuple[np.ndarray, Rotation]:
-    """Predicted moving point [m] and end-effector orientation after `remainder` (rows, D)."""
+def endpoint(q: np.ndarray, rot: np.ndarray, remainder: np.ndarray, profile: ActionProfile,
+             kappa_p: float, kappa_r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted moving point [m] and end-effector orientation (3x3) after `remainder` (rows, D)."""
     a = np.clip(np.asarray(remainder, dtype=float), -profile.limit, profile.limit)
     u = kappa_p * profile.pos_scale * a[:, profile.pos].sum(axis=0)
     w = kappa_r * profile.rot_scale * a[:, profile.rot].sum(axis=0)
-    return q + u, Rotation.from_rotvec(w) * rot
+    return q + u, R.exp(w) @ rot

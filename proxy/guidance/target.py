@@ -14,17 +14,15 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from stats.geometry import canonical_frame, gripper_angle, yaw_of
-
+from . import rot as R
 from .grounding import Entity
 
 
 @dataclass(frozen=True)
 class Target:
     pos: np.ndarray
-    rot: Rotation
+    rot: np.ndarray          # 3x3 world
     yaw_free: bool
     step: float            # s of Eq. 5 [m]
     lateral: float         # r_e [m]
@@ -33,53 +31,55 @@ class Target:
     hover: float           # the raised altitude over the object top while the yaw is off [m]
     top: float             # z of the object's top face [m]
 
+    @property
+    def raised(self) -> np.ndarray:
+        return np.array([self.pos[0], self.pos[1], max(self.pos[2], self.top + self.hover)])
 
-def approach_target(entity: Entity, type_stats: dict, slice_: dict, ee_pos: np.ndarray, ee_rot: Rotation,
+
+def approach_target(entity: Entity, type_stats: dict, slice_: dict, ee_pos: np.ndarray, ee_rot: np.ndarray,
                     step: float, eps: float) -> Target:
     half_local = np.asarray(type_stats["half_extents_local"])
     toward = ee_pos - entity.pos
     yaw_free = bool(slice_["yaw_free"])
     if yaw_free:
-        toward = ee_rot.apply([1.0, 0.0, 0.0])
-    frame = canonical_frame(entity.rot, half_local, eps, toward)
+        toward = ee_rot[:, 0]
+    frame = R.canonical_frame(entity.rot, half_local, eps, toward)
     top = float(entity.pos[2] + entity.half[2])
     offset = np.asarray(slice_["grasp_offset"], dtype=float)
-    xy = entity.pos[:2] + frame.apply(offset)[:2]
+    xy = entity.pos[:2] + (frame @ offset)[:2]
     z = top + float(type_stats.get("entry_altitude") or 0.0)
-    w, x, y, zq = slice_["grasp_rotation"]
-    rot = frame * Rotation.from_quat([x, y, zq, w])
+    rot = frame @ R.from_quat(slice_["grasp_rotation"])
     align = type_stats.get("alignment_altitude")
-    return Target(np.r_[xy, z], rot, yaw_free, step, float(slice_.get("lateral_tolerance") or step),
+    return Target(np.array([xy[0], xy[1], z]), rot, yaw_free, step, float(slice_.get("lateral_tolerance") or step),
                   float(slice_.get("posture_tolerance") or math.pi), slice_.get("yaw_tolerance"),
                   float(align) if align is not None else float(type_stats.get("entry_altitude") or 0.0), top)
 
 
-def yaw_residual(target: Target, rot: Rotation) -> float:
+def yaw_residual(target: Target, rot: np.ndarray) -> float:
     """|yaw error| modulo the gripper's half turn [rad] (0 for a yaw-free target)."""
     if target.yaw_free:
         return 0.0
-    e = float(yaw_of(target.rot) - yaw_of(rot))
+    e = R.yaw(target.rot) - R.yaw(rot)
     return abs((e + math.pi / 2) % math.pi - math.pi / 2)
 
 
-def posture_error(target: Target, rot: Rotation) -> float:
-    if target.yaw_free:
-        z1, z2 = target.rot.apply([0, 0, 1.0]), rot.apply([0, 0, 1.0])
-        return float(np.arccos(np.clip(np.dot(z1, z2), -1.0, 1.0)))
-    return float(gripper_angle(target.rot, rot))
+def posture_error(target: Target, rot: np.ndarray) -> float:
+    if target.yaw_free:  # only the tool axis counts
+        return math.acos(max(-1.0, min(1.0, float(target.rot[:, 2] @ rot[:, 2]))))
+    return R.gripper_angle(target.rot, rot)
 
 
-def goal(target: Target, rot: Rotation) -> np.ndarray:
+def goal(target: Target, rot: np.ndarray) -> np.ndarray:
     """Where to go now: the target, raised to the alignment altitude while the yaw is off."""
     if target.yaw_tolerance is not None and yaw_residual(target, rot) > target.yaw_tolerance:
-        return np.r_[target.pos[:2], max(target.pos[2], target.top + target.hover)]
+        return target.raised
     return target.pos
 
 
-def in_precontact(target: Target, pos: np.ndarray, rot: Rotation) -> bool:
+def in_precontact(target: Target, pos: np.ndarray, rot: np.ndarray) -> bool:
     """Membership of K_e (Eq. 5); the approach axis is the target's tool axis."""
     d = pos - target.pos
-    axis = target.rot.apply([0.0, 0.0, 1.0])
+    axis = target.rot[:, 2]
     lateral = d - np.dot(d, axis) * axis
-    return bool(np.linalg.norm(d) <= target.step and np.linalg.norm(lateral) <= target.lateral
+    return bool(math.sqrt(d @ d) <= target.step and math.sqrt(lateral @ lateral) <= target.lateral
                 and posture_error(target, rot) <= target.posture)

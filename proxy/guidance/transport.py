@@ -8,32 +8,40 @@ from where the previous one is expected to leave the hand.
 
 from __future__ import annotations
 
-import numpy as np
-from scipy.spatial.transform import Rotation
+import math
 
+import numpy as np
+
+from . import rot as R
 from .profiles import ActionProfile
 
 
 def bounded_command(delta: np.ndarray, rot_err: np.ndarray, s: float, s_r: float, kappa_p: float, kappa_r: float,
                     profile: ActionProfile) -> tuple[np.ndarray, np.ndarray]:
-    dist = float(np.linalg.norm(delta))
+    dist = math.sqrt(float(delta @ delta))
     u = np.zeros(3) if dist < 1e-9 else delta / dist * min(dist, s) / (kappa_p * profile.pos_scale)
-    theta = float(np.linalg.norm(rot_err))
+    theta = math.sqrt(float(rot_err @ rot_err))
     w = np.zeros(3) if theta < 1e-9 else rot_err / theta * min(theta, s_r) / (kappa_r * profile.rot_scale)
     return np.clip(u, -profile.limit, profile.limit), np.clip(w, -profile.limit, profile.limit)
 
 
-def plan(pos: np.ndarray, rot: Rotation, goal_fn, rows: int, grip: float, s: float, s_r: float,
+def plan(pos: np.ndarray, rot: np.ndarray, goal_fn, rows: int, grip: float, s: float, s_r: float,
          kappa_p: float, kappa_r: float, profile: ActionProfile) -> np.ndarray:
-    """(rows, D) bounded commands toward `goal_fn(pos, rot) -> (goal_pos, goal_rot)`."""
+    """(rows, D) bounded commands toward `goal_fn(pos, rot) -> (goal_pos, goal_rot)`; each row
+    starts where the previous one is expected to leave the hand (Eq. 2)."""
     out = np.zeros((rows, profile.dim))
+    out[:, profile.grip] = grip
+    gain_p, gain_r = kappa_p * profile.pos_scale, kappa_r * profile.rot_scale
+    turning = True
     for k in range(rows):
         goal_pos, goal_rot = goal_fn(pos, rot)
-        rot_err = (goal_rot * rot.inv()).as_rotvec()
+        rot_err = R.log(goal_rot @ rot.T) if turning else np.zeros(3)
         u, w = bounded_command(goal_pos - pos, rot_err, s, s_r, kappa_p, kappa_r, profile)
-        out[k, profile.pos], out[k, profile.rot], out[k, profile.grip] = u, w, grip
-        pos = pos + kappa_p * profile.pos_scale * u
-        rot = Rotation.from_rotvec(kappa_r * profile.rot_scale * w) * rot
+        out[k, profile.pos], out[k, profile.rot] = u, w
+        pos = pos + gain_p * u
+        if turning:
+            rot = R.exp(gain_r * w) @ rot
+            turning = float(rot_err @ rot_err) > 1e-8  # aligned: the rest of the rows only translate
     return out
 
 

@@ -1,0 +1,83 @@
+"""Rotations as plain 3x3 numpy matrices, for the hot path (scipy's `Rotation` costs tens of
+microseconds a call; these cost about one). Quaternions are (w, x, y, z)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+I3 = np.eye(3)
+
+
+def from_quat(q) -> np.ndarray:
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def exp(v) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    v = np.asarray(v, dtype=float)
+    theta = math.sqrt(float(v @ v))
+    if theta < 1e-12:
+        return I3.copy()
+    k = v / theta
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return I3 + math.sin(theta) * kx + (1 - math.cos(theta)) * (kx @ kx)
+
+
+def log(r: np.ndarray) -> np.ndarray:
+    """Rotation vector of a rotation matrix."""
+    c = max(-1.0, min(1.0, (float(np.trace(r)) - 1) / 2))
+    theta = math.acos(c)
+    if theta < 1e-9:
+        return np.zeros(3)
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    s = math.sin(theta)
+    if s > 1e-6:
+        return axis / (2 * s) * theta
+    # near a half turn: the axis from the diagonal
+    d = np.sqrt(np.maximum((np.diag(r) + 1) / 2, 0.0))
+    i = int(np.argmax(d))
+    k = (r[:, i] + I3[:, i]) / (2 * d[i]) if d[i] > 0 else I3[:, i]
+    return k / np.linalg.norm(k) * theta
+
+
+def angle(r: np.ndarray) -> float:
+    return math.acos(max(-1.0, min(1.0, (float(np.trace(r)) - 1) / 2)))
+
+
+HALF_TURN_Z = np.diag([-1.0, -1.0, 1.0])
+
+
+def gripper_angle(a: np.ndarray, b: np.ndarray) -> float:
+    """Geodesic angle between two gripper orientations modulo the half turn about the tool
+    axis (G4) [rad]."""
+    rel = a.T @ b
+    return min(angle(rel), angle(rel @ HALF_TURN_Z))
+
+
+def yaw(r: np.ndarray) -> float:
+    """Heading of the rotated x axis about world z [rad]."""
+    return math.atan2(r[1, 0], r[0, 0])
+
+
+def rz(angle_: float) -> np.ndarray:
+    c, s = math.cos(angle_), math.sin(angle_)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def canonical_frame(entity_rot: np.ndarray, half_local: np.ndarray, eps: float, toward: np.ndarray | None) -> np.ndarray:
+    """G1 canonical frame R_e C_e (see stats.geometry.canonical_frame, whose twin this is)."""
+    if abs(2 * half_local[0] - 2 * half_local[1]) <= eps:
+        y = 0.0 if toward is None or not np.any(toward[:2]) else math.atan2(toward[1], toward[0])
+    else:
+        axis = entity_rot[:, 0] if half_local[0] >= half_local[1] else entity_rot[:, 1]
+        y = math.atan2(axis[1], axis[0])
+    return rz(y)
