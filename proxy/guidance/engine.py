@@ -27,7 +27,7 @@ from stats.schema import Stats
 from . import target as tgt
 from .commit import Box, policy_referent
 from .grounding import Grounding, GroundingError, parse
-from .identity import identify
+from .identity import TypeTable
 from .predict import endpoint
 from .profiles import ActionProfile
 from .transport import clamp_to_envelope, plan
@@ -75,6 +75,7 @@ class GuidanceEngine:
         self.s, self.s_r = float(g["step_approach"]), float(g["step_rot"])
         self.eps, self.n = float(c["epsilon"]), int(c["n_consecutive"])
         self.budget_per_stage = int(c["transports_per_stage"])
+        self.types = TypeTable(stats.raw["types"], self.eps)
         self.episode: str | None = None
         self.reset()
 
@@ -178,7 +179,7 @@ class GuidanceEngine:
         """G2 identity of an entity, cached for the episode (geometry does not change)."""
         key = (e.name, repr(e.shape) if e.shape else tuple(np.round(e.half, 4)))
         if key not in self._identities:
-            self._identities[key] = identify(e.shape, e.half, self.stats.raw["types"], self.eps)
+            self._identities[key] = self.types.identify(e.shape, e.half)
         return self._identities[key]
 
     def _rho(self, type_: str) -> float:
@@ -215,8 +216,8 @@ class GuidanceEngine:
 
     def _transport_chunk(self, g: Grounding, t: _Transport) -> np.ndarray:
         rows = self.shape[0] if self.shape else self.config.replan
-        chunk = plan(g.ee_pos, g.ee_rot, lambda p, r: (tgt.goal(t.target, r), t.target.rot), rows,
-                     self.profile.grip_open, self.s, self.s_r, self.kappa_p, self.kappa_r, self.profile)
+        chunk = plan(g.ee_pos, g.ee_rot, t.target, rows, self.profile.grip_open, self.s, self.s_r,
+                     self.kappa_p, self.kappa_r, self.profile)
         return chunk.astype(self.dtype) if self.dtype is not None else chunk
 
     def _clamped(self, chunk: np.ndarray, dtype: np.dtype) -> np.ndarray:

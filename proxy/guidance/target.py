@@ -69,13 +69,6 @@ def posture_error(target: Target, rot: np.ndarray) -> float:
     return R.gripper_angle(target.rot, rot)
 
 
-def goal(target: Target, rot: np.ndarray) -> np.ndarray:
-    """Where to go now: the target, raised to the alignment altitude while the yaw is off."""
-    if target.yaw_tolerance is not None and yaw_residual(target, rot) > target.yaw_tolerance:
-        return target.raised
-    return target.pos
-
-
 def in_precontact(target: Target, pos: np.ndarray, rot: np.ndarray) -> bool:
     """Membership of K_e (Eq. 5); the approach axis is the target's tool axis."""
     d = pos - target.pos

@@ -25,23 +25,35 @@ def bounded_command(delta: np.ndarray, rot_err: np.ndarray, s: float, s_r: float
     return np.clip(u, -profile.limit, profile.limit), np.clip(w, -profile.limit, profile.limit)
 
 
-def plan(pos: np.ndarray, rot: np.ndarray, goal_fn, rows: int, grip: float, s: float, s_r: float,
+def plan(pos: np.ndarray, rot: np.ndarray, target, rows: int, grip: float, s: float, s_r: float,
          kappa_p: float, kappa_r: float, profile: ActionProfile) -> np.ndarray:
-    """(rows, D) bounded commands toward `goal_fn(pos, rot) -> (goal_pos, goal_rot)`; each row
-    starts where the previous one is expected to leave the hand (Eq. 2)."""
+    """(rows, D) bounded commands toward a `target.Target`; each row starts where the previous
+    one is expected to leave the hand (Eq. 2). The rotation error lies about one fixed axis,
+    so it shrinks by s_R a row in closed form; the position goes to the raised hover while the
+    predicted yaw residual exceeds its tolerance, then to the target (G3)."""
+    from .target import yaw_residual
+
     out = np.zeros((rows, profile.dim))
     out[:, profile.grip] = grip
     gain_p, gain_r = kappa_p * profile.pos_scale, kappa_r * profile.rot_scale
-    turning = True
+    err = R.log(target.rot @ rot.T)
+    theta = math.sqrt(float(err @ err))
+    axis = err / theta if theta > 1e-12 else np.zeros(3)
+    raised = target.raised if target.yaw_tolerance is not None else target.pos
+    turned = 0.0
     for k in range(rows):
-        goal_pos, goal_rot = goal_fn(pos, rot)
-        rot_err = R.log(goal_rot @ rot.T) if turning else np.zeros(3)
-        u, w = bounded_command(goal_pos - pos, rot_err, s, s_r, kappa_p, kappa_r, profile)
-        out[k, profile.pos], out[k, profile.rot] = u, w
-        pos = pos + gain_p * u
-        if turning:
-            rot = R.exp(gain_r * w) @ rot
-            turning = float(rot_err @ rot_err) > 1e-8  # aligned: the rest of the rows only translate
+        left = theta - turned
+        step_r = min(left, s_r)
+        out[k, profile.rot] = np.clip(axis * step_r / gain_r, -profile.limit, profile.limit)
+        predicted = R.exp(axis * turned) @ rot if turned else rot
+        goal = raised if (raised is not target.pos and yaw_residual(target, predicted) > target.yaw_tolerance) else target.pos
+        delta = goal - pos
+        dist = math.sqrt(float(delta @ delta))
+        if dist > 1e-9:
+            u = np.clip(delta / dist * min(dist, s) / gain_p, -profile.limit, profile.limit)
+            out[k, profile.pos] = u
+            pos = pos + gain_p * u
+        turned += gain_r * float(np.linalg.norm(out[k, profile.rot])) if step_r > 0 else 0.0
     return out
 
 
