@@ -3,6 +3,8 @@ mechanism ids of shared/design/mechanisms.md."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -15,7 +17,13 @@ from proxy.guidance.commit import Box, committed, policy_referent
 from proxy.guidance.identity import identify
 from proxy.guidance.predict import endpoint
 from proxy.guidance.transport import clamp_to_envelope
+from proxy.procs import start_proxy, start_reference_upstream
+from sim_clients.cells import get_cell
+from sim_clients.episode import EpisodeConfig, run_episode
+from sim_clients.record import demonstrate, write
+from sim_clients.tasks import TRAIN
 from stats.mine import MiningConfig, mine
+from stats.readers import read
 from stats.schema import Stats
 from stats.synthetic import SyntheticTruth, make_demos
 
@@ -229,3 +237,23 @@ def test_safety_same_shape_and_dtype_never_nan_never_beyond_bounds(stats, rows, 
         bound = engine.s if d.info["mode"] == "transport" else stats.globals["step_approach"]
         if d.info["mode"] != "passthrough":
             assert np.all(step <= bound * (1 + 1e-5) + 1e-9)
+
+
+def test_closed_loop_in_the_simulator_through_the_proxy_with_guidance(tmp_path):
+    """A recombined cell (C2: an unseen book on the plate) driven by the episode client
+    through the proxy, with guidance on, to the real openpi server process: the unseen object
+    gets a transport at the first decision (S8), which lands and hands back (G8)."""
+    demos = tmp_path / "demos.hdf5"
+    write(demos, [demonstrate(task, seed) for task in TRAIN.values() for seed in range(3)])
+    stats_path = tmp_path / "stats.json"
+    stats_path.write_text(json.dumps(mine(read(demos))))
+    trace = tmp_path / "trace"
+    with start_reference_upstream() as upstream, \
+            start_proxy([upstream.url], extra=["--stats", str(stats_path), "--trace-dir", str(trace)]) as proxy:
+        record = run_episode(EpisodeConfig(proxy.url, replan_steps=5, grounding=True, max_steps=120), get_cell("C2"), 0)
+    infos = record["reguide"]
+    assert infos[0]["mode"] == "transport" and "unseen" in infos[0]["cause"] and infos[0]["seen"] is False
+    assert any("transport landed" in i.get("event", "") for i in infos), [i["cause"] for i in infos]
+    assert all(i["mode"] in ("transport", "policy") for i in infos)
+    lines = [json.loads(line) for f in trace.glob("*.jsonl") for line in f.read_text().splitlines()]
+    assert len(lines) == len(infos) and lines[0]["event"].startswith("transport started")
