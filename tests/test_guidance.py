@@ -157,8 +157,8 @@ def test_G10_a_grasp_dissolves_the_transport(stats):
     engine.observe(side)
     engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
     assert engine.transport is not None
-    lifted = _side(box1=(0.1, 0.0, 0.09))
-    d = engine.observe(lifted)
+    engine.observe(_side(ee=(0.1, 0.0, 0.03)))                   # the hand at the box, which rests
+    d = engine.observe(_side(ee=(0.1, 0.0, 0.1), box1=(0.1, 0.0, 0.09)))  # both lifted together: held (P3)
     assert d.query and engine.transport is None and "premise changed" in d.info.get("event", "")
     assert d.info["stage"] == "carry 0"
 
@@ -257,3 +257,74 @@ def test_closed_loop_in_the_simulator_through_the_proxy_with_guidance(tmp_path):
     assert all(i["mode"] in ("transport", "policy") for i in infos)
     lines = [json.loads(line) for f in trace.glob("*.jsonl") for line in f.read_text().splitlines()]
     assert len(lines) == len(infos) and lines[0]["event"].startswith("transport started")
+
+
+def _carry_side(ee, episode="c1"):
+    """The box held 3 cm under the TCP; dish_1 instructed, dish_2 a rival destination."""
+    ee = np.asarray(ee, float)
+    side = _side(ee=ee, box1=ee - [0, 0, 0.03], episode=episode, grip=0.04)
+    side["reguide/entities"].append(_entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish"))
+    return side
+
+
+def _lifted_engine(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    rest = _side(ee=(0.1, 0.0, 0.05), episode="c1", grip=0.04)
+    rest["reguide/entities"].append(_entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish"))
+    engine.observe(rest)
+    engine.on_chunk(_toward(engine, (0.1, 0.0, 0.05), (0.1, 0.0, 0.05)))
+    for z in (0.1, 0.15):  # lifted together with the hand
+        d = engine.observe(_carry_side((0.1, 0.0, z)))
+        engine.on_chunk(_toward(engine, (0.1, 0.0, z), (0.1, 0.0, z)))
+    assert engine.carrying and d.info["stage"] == "carry 0"
+    return engine
+
+
+def test_S5_carry_heading_to_another_destination_triggers_a_placement_transport(stats):
+    engine = _lifted_engine(stats)
+    ee = np.array([0.1, 0.0, 0.15])
+    decisions = []
+    for _ in range(stats.config["n_consecutive"]):
+        engine.observe(_carry_side(ee))
+        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
+        decisions.append(d.info["mode"])
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    assert decisions[:-1] == ["policy"] * (len(decisions) - 1)  # heading counts n consecutive verdicts
+    assert decisions[-1] == "transport" and "wrong destination" in d.info["cause"] and "dish_2" in d.info["cause"]
+    target = engine.transport.place.object_target
+    np.testing.assert_allclose(target[:2], np.array([0.15, 0.2]) + TRUTH.release_offset, atol=2e-3)  # G5
+
+
+def test_S5_carry_heading_to_the_instructed_destination_triggers_nothing(stats):
+    engine = _lifted_engine(stats)
+    ee = np.array([0.1, 0.0, 0.15])
+    for _ in range(5):
+        engine.observe(_carry_side(ee))
+        d = engine.on_chunk(_toward(engine, ee, (0.15, 0.2, 0.15)))
+        assert d.info["mode"] == "policy"
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+
+
+def test_G7_G8_carry_transport_follows_the_profile_and_hands_back_above_the_release_height(stats):
+    engine = _lifted_engine(stats)
+    ee = np.array([0.1, 0.0, 0.15])
+    for _ in range(3):
+        engine.observe(_carry_side(ee))
+        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    assert engine.transport is not None
+    heights = []
+    for _ in range(60):
+        d = engine.observe(_carry_side(ee))
+        if d.query:
+            break
+        for row in d.chunk[:5]:
+            step = engine.kappa_p * PROFILE.pos_scale * row[:3]
+            assert np.linalg.norm(step) <= engine.s_carry + 1e-9 and row[6] == PROFILE.grip_close
+            ee = ee + step
+            heights.append(ee[2] - 0.05)  # the box's bottom
+    assert "hand-back" in d.info["cause"] and "landed" in d.info["event"]
+    bottom = ee - [0, 0, 0.05]
+    place = np.array([0.15, 0.2]) + TRUTH.release_offset
+    assert np.linalg.norm(bottom[:2] - place) <= 0.006 and bottom[2] <= engine.s_carry + 0.012
+    assert max(heights) < 0.2 and min(heights) > -1e-6  # over the table, under the profile's reach

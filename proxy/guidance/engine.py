@@ -9,8 +9,13 @@ transport toward the instructed object's pre-contact configuration (G3) on a wro
 (S4) or for an unseen object at the first decision (S8), within the budget of two per stage;
 otherwise clamp the chunk to the demonstrated envelope (G12) and pass it on.
 
-Any missing or malformed input gives a pass-through decision with its reason. The carry stage
-(S5, G5, G7, G9, G11) is not guided yet: it passes the policy's chunk on (cause says so).
+Any missing or malformed input gives a pass-through decision with its reason. While an object is
+held (P3: lifted and moving with the hand), a carry that commits to another destination (S5)
+starts a transport to the instructed placement (G5) along the class height profile (G7), handed
+back one step above the release height (G8); a release ends the stage, and once the object
+rests on its destination the next clause is armed (P4). Not yet here: the habitual set from
+scene retrieval (S1: every other destination counts as a rival), posture compatibility (S6),
+failure to bind (S7), the post-hand-back constraints (G9) and completion certificates (G11).
 """
 
 from __future__ import annotations
@@ -24,13 +29,14 @@ import numpy as np
 from stats.geometry import box_offset
 from stats.schema import Stats
 
+from . import carry
 from . import target as tgt
 from .commit import Box, policy_referent
 from .grounding import Grounding, GroundingError, parse
 from .identity import TypeTable
 from .predict import endpoint
 from .profiles import ActionProfile
-from .transport import clamp_to_envelope, plan
+from .transport import clamp_to_envelope, plan, plan_carry
 
 ONSET = 0.03
 
@@ -60,9 +66,10 @@ class Decision:
 
 @dataclass
 class _Transport:
-    target: tgt.Target
+    target: tgt.Target | None      # approach: the pre-contact configuration
     cause: str
     errors: list[float] = field(default_factory=list)
+    place: carry.Place | None = None  # carry: the placement
 
 
 class GuidanceEngine:
@@ -73,6 +80,7 @@ class GuidanceEngine:
         g, c = stats.globals, stats.config
         self.kappa_p, self.kappa_r = float(g["kappa_p"]), float(g["kappa_R"])
         self.s, self.s_r = float(g["step_approach"]), float(g["step_rot"])
+        self.s_carry = float(g["step_carry"])
         self.eps, self.n = float(c["epsilon"]), int(c["n_consecutive"])
         self.budget_per_stage = int(c["transports_per_stage"])
         self.types = TypeTable(stats.raw["types"], self.eps)
@@ -92,6 +100,10 @@ class GuidanceEngine:
         self.touched = False
         self.event = ""
         self._identities: dict = {}
+        self.prev_rel: np.ndarray | None = None
+        self.prev_gripper: float | None = None
+        self.lifted = False
+        self.verdicts = 0
 
     # -- per observation -----------------------------------------------------------------------
 
@@ -109,16 +121,26 @@ class GuidanceEngine:
         if clause is None:
             return Decision(True, info=self._info(Mode.POLICY, "all clauses done"))
         obj = g.entities[clause.object]
-        self.rest_z.setdefault(obj.name, float(obj.pos[2]))
-        held = obj.pos[2] > self.rest_z[obj.name] + ONSET
-        self.touched = self.touched or not box_offset(g.ee_pos, obj.pos, obj.half + 0.005).any()
+        held = self._held(g, obj)
         if held and not self.carrying:
             self.carrying = True
             self.budget = self.budget_per_stage
+            self.verdicts = 0
             if self.transport is not None:
                 self._end("dissolved: object grasped (premise changed)")
+        elif self.carrying and not held:
+            self.carrying = False
+            if self.transport is not None:
+                self._end("dissolved: object released or dropped (premise changed)")
+            if self._placed(g, clause, obj):  # P4: the next clause arms once the hand has left
+                self.stage += 1
+                self.budget = self.budget_per_stage
+                self.touched = False
+                self.lifted = False
+                self.event = (self.event + "; " if self.event else "") + f"clause {self.stage - 1} done"
+                return Decision(True, info=self._info(Mode.POLICY, "clause done: next instance armed"))
         if self.carrying:
-            return Decision(True, info=self._info(Mode.POLICY, "carry stage: not guided in this version"))
+            return self._observe_carry(g, clause, obj)
         if self.transport is None:
             return Decision(True, info=self._info(Mode.POLICY, "policy"))
         t = self.transport
@@ -132,6 +154,76 @@ class GuidanceEngine:
             return Decision(True, info=self._info(Mode.POLICY, "transport dissolved: no progress"))
         return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, t.cause))
 
+    def _held(self, g: Grounding, obj) -> bool:
+        """P3 held: the object was lifted clear of its rest in this stage and moves with the
+        hand (its offset to the TCP kept within a centimetre since the last observation)."""
+        self.rest_z.setdefault(obj.name, float(obj.pos[2]))
+        self.touched = self.touched or not box_offset(g.ee_pos, obj.pos, obj.half + 0.005).any()
+        rel = obj.pos - g.ee_pos
+        with_hand = self.prev_rel is not None and float(np.linalg.norm(rel - self.prev_rel)) < 0.01
+        self.prev_rel = rel
+        if obj.pos[2] > self.rest_z[obj.name] + ONSET:
+            self.lifted = True
+        return self.lifted and with_hand
+
+    def _placed(self, g: Grounding, clause, obj) -> bool:
+        dest = g.entities[clause.destination]
+        return not np.any(np.maximum(np.abs(obj.pos[:2] - dest.pos[:2]) - dest.half[:2], 0.0) > 0.0)
+
+    def _observe_carry(self, g: Grounding, clause, obj) -> Decision:
+        t = self.transport
+        if t is None:
+            return Decision(True, info=self._info(Mode.POLICY, "policy"))
+        if carry.landed(t.place, obj, self.s_carry):
+            self._end("landed")
+            return Decision(True, info=self._info(Mode.POLICY, "hand-back: one step above the release height"))
+        err = float(np.linalg.norm(obj.pos[:2] - t.place.object_target[:2]))
+        t.errors.append(err)
+        if len(t.errors) > self.n and t.errors[-self.n - 1] - min(t.errors[-self.n:]) <= self.eps:
+            self._end("dissolved: no progress")
+            return Decision(True, info=self._info(Mode.POLICY, "transport dissolved: no progress"))
+        return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
+
+    def _carry_chunk(self, g: Grounding, obj, t: "_Transport") -> np.ndarray:
+        rows = self.shape[0] if self.shape else self.config.replan
+        held = g.ee_pos - np.array([obj.pos[0], obj.pos[1], obj.pos[2] - obj.half[2]])
+        chunk = plan_carry(g.ee_pos, held, t.place, rows, self.profile.grip_close, self.s_carry, self.kappa_p, self.profile)
+        return chunk.astype(self.dtype) if self.dtype is not None else chunk
+
+    def _carry_check(self, g: Grounding, clause, obj, finite: np.ndarray, info_extra: dict) -> Decision | None:
+        """S5: a carry that commits to another destination, by heading for n consecutive
+        chunks or by dwelling over it, without committing to the instructed one, starts a
+        transport to the instructed placement (G5), if the grasp is stable (S5 gate)."""
+        q_hat, _ = endpoint(obj.pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
+        dest = g.entities[clause.destination]
+        dest_cls = self.stats.cls(dest.cls or "") or {}
+        radius = float(dest_cls.get("carry_radius") or 0.0)
+        instructed = carry.heading_to(dest, radius, obj.pos[:2], q_hat[:2]) or carry.dwelling_at(dest, radius, obj.pos[:2])
+        rival, dwelling = None, False
+        for e in g.entities.values():
+            if e.kind not in ("region", "fixture") or e.name in (clause.destination, clause.destination.split("/")[0]):
+                continue
+            if e.kind == "fixture" and any(x.name.startswith(e.name + "/") for x in g.entities.values()):
+                continue  # its regions stand for it
+            r = float((self.stats.cls(e.cls or "") or {}).get("carry_radius") or 0.0)
+            if carry.dwelling_at(e, r, obj.pos[:2]):
+                rival, dwelling = e.name, True
+                break
+            if carry.heading_to(e, r, obj.pos[:2], q_hat[:2]):
+                rival = e.name
+        self.verdicts = self.verdicts + 1 if rival and not instructed else 0
+        info_extra["destination_referent"] = rival or ""
+        stable = self.prev_gripper is not None and abs(g.gripper - self.prev_gripper) < 0.002
+        self.prev_gripper = g.gripper
+        if rival and not instructed and (dwelling or self.verdicts >= self.n) and stable and self.budget > 0 and dest_cls:
+            cause = f"wrong destination: carry {'dwells at' if dwelling else 'heads to'} {rival} (S5)"
+            self.budget -= 1
+            self.transport = _Transport(None, cause, place=carry.place(dest, dest_cls))
+            self.event = "carry transport started: object target " + ", ".join(
+                f"{v:.3f}" for v in self.transport.place.object_target)
+            return Decision(False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, cause) | info_extra)
+        return None
+
     # -- per policy chunk ---------------------------------------------------------------------
 
     def on_chunk(self, chunk: np.ndarray) -> Decision:
@@ -144,9 +236,15 @@ class GuidanceEngine:
         self.decisions += 1
         finite = np.nan_to_num(chunk.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)  # never trust NaN/Inf
         clause = self._clause(g)
-        if clause is None or self.carrying:
+        if clause is None:
             return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, "policy"))
         obj = g.entities[clause.object]
+        if self.carrying:
+            extra: dict = {"instructed": clause.destination}
+            started = self._carry_check(g, clause, obj, finite, extra)
+            if started is not None:
+                return started
+            return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, "policy") | extra)
         ident = self._identify(obj)
         if ident is None:
             return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value,

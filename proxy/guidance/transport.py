@@ -67,3 +67,35 @@ def clamp_to_envelope(chunk: np.ndarray, s: float, s_r: float, kappa_p: float, k
         factor = np.where(step > bound, bound / np.maximum(step, 1e-12), 1.0)
         out[:, sl] *= factor[:, None]
     return out
+
+
+def plan_carry(ee: np.ndarray, held: np.ndarray, place, rows: int, grip: float, s: float,
+               kappa_p: float, profile: ActionProfile) -> np.ndarray:
+    """(rows, D) bounded commands that carry the held object to `place` (a `carry.Place`):
+    horizontally toward its target, the object's bottom following the class height profile
+    with its floor (G7) and coming down to the release height over the target. `held` is the
+    TCP minus the object's bottom centre [m]."""
+    from .carry import target_height
+
+    out = np.zeros((rows, profile.dim))
+    out[:, profile.grip] = grip
+    gain = kappa_p * profile.pos_scale
+    goal_xy = place.object_target[:2]
+    for k in range(rows):
+        bottom = ee - held
+        to_go = goal_xy - bottom[:2]
+        dist = math.sqrt(float(to_go @ to_go))
+        nxt = bottom[:2] + (to_go / dist * min(dist, s) if dist > 1e-9 else 0.0)
+        d_next = math.sqrt(float((goal_xy - nxt) @ (goal_xy - nxt)))
+        if d_next <= place.tolerance:
+            z = place.surface + place.release_height
+        else:
+            h = target_height(place, d_next, dist)
+            z = bottom[2] if h is None else place.surface + h
+        delta = np.array([nxt[0], nxt[1], z]) + held - ee
+        size = math.sqrt(float(delta @ delta))
+        if size > 1e-9:
+            u = np.clip(delta / size * min(size, s) / gain, -profile.limit, profile.limit)
+            out[k, profile.pos] = u
+            ee = ee + gain * u
+    return out

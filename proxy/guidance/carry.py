@@ -1,0 +1,89 @@
+"""The carry stage's geometry: destination commitment (S5), placement target (G5), the height
+the held object follows (G7), and the landing test of the carry hand-back (G8).
+
+Destination statistics are pooled per class (the fixture's declared class): carry radius,
+release offset in the fixture frame and its Q.95 tolerance, release height, the median height
+profile m_f and its lower envelope (Q.05) against horizontal distance, and the mask of classes
+reached from the side.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import rot as R
+from .grounding import Entity
+
+
+@dataclass(frozen=True)
+class Place:
+    """Where the held object goes: its bottom centre's target (world), the acceptance region
+    Omega_d (a disc of `tolerance` around it, within the destination's footprint), the
+    destination surface height, and the class profile."""
+
+    name: str
+    object_target: np.ndarray
+    tolerance: float
+    surface: float
+    release_height: float
+    profile: dict | None
+    masked: bool
+    carry_radius: float
+
+
+def place(dest: Entity, cls_stats: dict) -> Place:
+    """G5: the median release offset in the fixture frame (rotated by its yaw) from the
+    destination area's centre, on its supporting surface (the area's bottom face)."""
+    yaw = R.yaw(dest.rot)
+    off = np.asarray(cls_stats.get("release_offset") or (0.0, 0.0, 0.0), dtype=float)
+    c, s = math.cos(yaw), math.sin(yaw)
+    xy = dest.pos[:2] + np.array([c * off[0] - s * off[1], s * off[0] + c * off[1]])
+    surface = float(dest.pos[2] - dest.half[2])
+    tol = float(cls_stats.get("release_tolerance") or 0.0)
+    tol = min(max(tol, 0.005), float(min(dest.half[:2]))) if min(dest.half[:2]) > 0 else tol
+    return Place(dest.name, np.array([xy[0], xy[1], surface]), tol, surface,
+                 float(cls_stats.get("release_height") or 0.0), cls_stats.get("profile"), bool(cls_stats.get("masked")),
+                 float(cls_stats.get("carry_radius") or 0.0))
+
+
+def heading_to(dest: Entity, radius: float, now_xy: np.ndarray, hat_xy: np.ndarray) -> bool:
+    """S5 heading: the predicted horizontal position of the held object comes within the
+    destination's footprint grown by the class carry radius, and closer than it is now."""
+    def gap(xy):
+        d = np.maximum(np.abs(xy - dest.pos[:2]) - dest.half[:2], 0.0)
+        return math.sqrt(float(d @ d))
+    g_hat = gap(hat_xy)
+    return g_hat <= radius and g_hat < gap(now_xy)
+
+
+def dwelling_at(dest: Entity, radius: float, now_xy: np.ndarray) -> bool:
+    """S5 dwelling: the held object is over the destination, within the carry radius."""
+    d = np.maximum(np.abs(now_xy - dest.pos[:2]) - dest.half[:2], 0.0)
+    return math.sqrt(float(d @ d)) <= radius
+
+
+def target_height(place_: Place, distance: float, here: float) -> float | None:
+    """G7: the height of the held object's bottom over the surface to aim for at `distance`
+    from the destination: the median profile there, floored by the crest of the lower envelope
+    between the destination and the nearer of `here` and the profile's first peak. None when
+    the class is masked or has no profile (keep the current height)."""
+    prof = place_.profile
+    if place_.masked or not prof:
+        return None
+    d = np.asarray(prof["distance"])
+    med = np.asarray(prof["median"])
+    low = np.asarray(prof["lower"])
+    peak = d[int(np.argmax(med))]
+    reach = min(here, peak)
+    floor = float(low[d <= max(reach, d[0])].max())
+    return max(float(np.interp(distance, d, med)), floor)
+
+
+def landed(place_: Place, obj: Entity, step: float) -> bool:
+    """G8 (carry): the held object is over Omega_d, one step above its release height."""
+    bottom = float(obj.pos[2] - obj.half[2])
+    dxy = obj.pos[:2] - place_.object_target[:2]
+    return math.sqrt(float(dxy @ dxy)) <= place_.tolerance and bottom - place_.surface <= place_.release_height + step
