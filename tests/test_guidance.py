@@ -30,6 +30,7 @@ from stats.synthetic import SyntheticTruth, make_demos
 PROFILE = PROFILES["delta-eef"]
 TRUTH = SyntheticTruth()
 BOX = {"height": 0.04, "widths": [0.08, 0.04], "top_fill": 1.0}
+DEMO_POSTURE = np.array([np.cos(TRUTH.grasp_yaw / 2), 0.0, 0.0, np.sin(TRUTH.grasp_yaw / 2)])  # the grasp yaw, box at yaw 0
 
 
 @pytest.fixture(scope="module")
@@ -107,13 +108,55 @@ def test_S4_chunk_heading_to_a_habitual_object_triggers_a_transport(stats):
 
 def test_S4_chunk_heading_to_the_instructed_object_triggers_nothing(stats):
     engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
-    side = _side()
+    side = _side() | {"reguide/ee_quat": DEMO_POSTURE}  # already turned as the demonstrations are
     engine.observe(side)
     chunk = _toward(engine, side["reguide/ee_pos"], (0.1, 0.0, 0.06))
     d = engine.on_chunk(chunk)
     assert d.info["mode"] == "policy" and d.info["referent"] == "box_1"
     np.testing.assert_allclose(d.chunk, clamp_to_envelope(chunk, stats.globals["step_approach"], stats.globals["step_rot"],
                                                           engine.kappa_p, engine.kappa_r, PROFILE))
+
+
+def test_S6_approaching_without_the_demonstrated_posture_triggers_a_transport(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side()  # the hand is not turned to the grasp yaw, and the chunk does not turn it
+    engine.observe(side)
+    d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (0.1, 0.0, 0.06)))
+    assert d.info["mode"] == "transport" and "posture" in d.info["cause"]
+    assert np.any(d.chunk[:, 5] != 0)  # the transport turns the hand
+
+
+def test_S7_no_progress_for_N_steps_triggers_a_transport(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    n = int(stats.globals["N"])
+    hold = np.zeros((10, 7))
+    hold[:, 6] = -1
+    for k in range(0, n + 10, 5):  # the hand hovers in place, far from anything
+        side = _side(ee=(0.0, -0.2, 0.25)) | {"reguide/step": 10 + k, "reguide/ee_quat": DEMO_POSTURE}
+        engine.observe(side)
+        d = engine.on_chunk(hold)
+        if d.info["mode"] == "transport":
+            break
+    assert "failure to bind" in d.info["cause"] and k >= n
+
+
+def test_G9_after_a_hand_back_the_descent_stays_in_the_corridor(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side()
+    engine.observe(side)
+    engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    target = engine.transport.target
+    d, ee, rot = _run_transport(engine, side)
+    sideways = _toward(engine, ee, ee + [0.1, 0.0, -0.05])  # the policy drifts 10 cm off the axis
+    q = Rotation.from_matrix(rot).as_quat()
+    engine.observe(side | {"reguide/ee_pos": ee, "reguide/ee_quat": np.r_[q[3], q[:3]]})
+    out = engine.on_chunk(sideways)
+    pos = ee.copy()
+    for row in out.chunk:
+        pos = pos + engine.kappa_p * PROFILE.pos_scale * row[:3]
+        d = pos - target.pos
+        lateral = d - (d @ target.rot[:, 2]) * target.rot[:, 2]
+        assert np.linalg.norm(lateral) <= target.lateral + 1e-6
 
 
 def _run_transport(engine, side, replan=5, limit=40):

@@ -13,9 +13,11 @@ Any missing or malformed input gives a pass-through decision with its reason. Wh
 held (P3: lifted and moving with the hand), a carry that commits to another destination (S5)
 starts a transport to the instructed placement (G5) along the class height profile (G7), handed
 back one step above the release height (G8); a release ends the stage, and once the object
-rests on its destination the next clause is armed (P4). Not yet here: the habitual set from
-scene retrieval (S1: every other destination counts as a rival), posture compatibility (S6),
-failure to bind (S7), the post-hand-back constraints (G9) and completion certificates (G11).
+rests on its destination the next clause is armed (P4). Approach monitors:
+failure to bind after N steps without progress (S7) and posture compatibility (S6); after an
+approach hand-back the policy's descent is kept in the lateral corridor (G9). Not yet here:
+the habitual set from scene retrieval (S1: every other destination counts as a rival), the
+carry height floor on the policy's actions (G9) and completion certificates (G11).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import numpy as np
 from stats.geometry import box_offset
 from stats.schema import Stats
 
-from . import carry
+from . import approach, carry
 from . import target as tgt
 from .commit import Box, policy_referent
 from .grounding import Grounding, GroundingError, parse
@@ -104,6 +106,8 @@ class GuidanceEngine:
         self.prev_gripper: float | None = None
         self.lifted = False
         self.verdicts = 0
+        self.progress = approach.Progress()
+        self.corridor: tgt.Target | None = None
 
     # -- per observation -----------------------------------------------------------------------
 
@@ -124,6 +128,7 @@ class GuidanceEngine:
         held = self._held(g, obj)
         if held and not self.carrying:
             self.carrying = True
+            self.corridor = None
             self.budget = self.budget_per_stage
             self.verdicts = 0
             if self.transport is not None:
@@ -137,6 +142,8 @@ class GuidanceEngine:
                 self.budget = self.budget_per_stage
                 self.touched = False
                 self.lifted = False
+                self.corridor = None
+                self.progress = approach.Progress()
                 self.event = (self.event + "; " if self.event else "") + f"clause {self.stage - 1} done"
                 return Decision(True, info=self._info(Mode.POLICY, "clause done: next instance armed"))
         if self.carrying:
@@ -146,6 +153,7 @@ class GuidanceEngine:
         t = self.transport
         if tgt.in_precontact(t.target, g.ee_pos, g.ee_rot):
             self._end("landed")
+            self.corridor = t.target
             return Decision(True, info=self._info(Mode.POLICY, "hand-back: entered the pre-contact set"))
         err = float(np.linalg.norm(g.ee_pos - t.target.pos)) + tgt.posture_error(t.target, g.ee_rot) * self.s / max(self.s_r, 1e-6)
         t.errors.append(err)
@@ -249,10 +257,11 @@ class GuidanceEngine:
         if ident is None:
             return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value,
                                            "cause": "no guidance: statistics hold no object type"})
-        q_hat, _ = endpoint(g.ee_pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
+        q_hat, r_hat = endpoint(g.ee_pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
         boxes = self._candidates(g, clause.object)
         referent = policy_referent(boxes, g.ee_pos, q_hat, self.eps)
         info_extra = {"referent": referent or "", "instructed": obj.name, "type": ident.type, "seen": ident.seen}
+        reference = self._reference(g, obj, ident.type)
         cause = None
         if not ident.seen and self.decisions == 1:
             cause = "unseen object: first decision (S8)"
@@ -261,12 +270,39 @@ class GuidanceEngine:
             far = float(np.linalg.norm(box_offset(g.ee_pos, obj.pos, obj.half))) >= rho
             if far and not self.touched:
                 cause = f"wrong binding: policy commits to {referent} (S4)"
+        if cause is None and reference is not None and not self.touched:
+            stalled = self._stalled(g, reference)
+            if stalled is not None:
+                cause = f"failure to bind: {stalled} steps without progress (S7)"
+            elif g.ee_pos[2] > reference.top and approach.posture_mismatch(reference, g.ee_rot, r_hat, self.s_r):
+                cause = "posture mismatch: the chunk does not turn the hand to the demonstrated posture (S6)"
         if cause is not None and self.budget > 0:
             t = self._start(g, obj, ident.type, cause)
             if t is not None:
                 return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, cause) | info_extra)
         why = "policy" if cause is None else f"{cause}; budget spent"
+        if self.corridor is not None and not self.touched:  # G9: the descent after a hand-back
+            finite = approach.corridor(finite, g.ee_pos, self.corridor, self.kappa_p, self.profile)
         return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, why) | info_extra)
+
+    def _reference(self, g: Grounding, obj, type_: str) -> tgt.Target | None:
+        """The demonstrated pre-contact configuration of the instructed object (G3)."""
+        type_stats = self.stats.type(type_)
+        clause = self._clause(g)
+        dest = g.entities[clause.destination]
+        slice_ = self.stats.slice(type_, destination=clause.destination.split("/")[0], cls=dest.cls)
+        if type_stats is None or slice_ is None:
+            return None
+        return tgt.approach_target(obj, type_stats, slice_, g.ee_pos, g.ee_rot, self.s, self.eps)
+
+    def _stalled(self, g: Grounding, reference: tgt.Target) -> int | None:
+        """S7: steps without progress once they reach N (N after a completed clause), else None."""
+        if g.step is None:
+            return None
+        since = self.progress.update(g.step, float(np.linalg.norm(g.ee_pos - reference.pos)),
+                                     tgt.posture_error(reference, g.ee_rot), g.gripper, self.s, self.s_r)
+        limit = int(self.stats.globals["N"] if self.stage == 0 else self.stats.globals["N_after_clause"])
+        return since if since >= limit else None
 
     # -- internals ----------------------------------------------------------------------------
 
@@ -296,14 +332,11 @@ class GuidanceEngine:
         return boxes
 
     def _start(self, g: Grounding, obj, type_: str, cause: str) -> _Transport | None:
-        type_stats = self.stats.type(type_)
-        clause = self._clause(g)
-        dest = g.entities[clause.destination]
-        slice_ = self.stats.slice(type_, destination=clause.destination.split("/")[0], cls=dest.cls)
-        if type_stats is None or slice_ is None:
+        target = self._reference(g, obj, type_)
+        if target is None:
             return None
-        target = tgt.approach_target(obj, type_stats, slice_, g.ee_pos, g.ee_rot, self.s, self.eps)
         self.budget -= 1
+        self.progress = approach.Progress()
         self.transport = _Transport(target, cause)
         self.event = "transport started: target " + ", ".join(f"{v:.3f}" for v in target.pos)
         return self.transport
