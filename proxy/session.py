@@ -69,6 +69,14 @@ class Session:
             return None
         start = time.perf_counter()
         self.pending = self.engine.observe(split.side)
+        if self.engine.wants_first_frame:  # S1: once an episode, the first settled frame
+            self.engine.wants_first_frame = False
+            try:
+                image = wire.unpackb(split.forward).get(self.engine.config.image_key)
+            except (WireError, AttributeError):
+                image = None  # a bad frame is refused by the check that follows
+            if isinstance(image, np.ndarray):
+                self.engine.set_first_frame(image)
         self.guidance_ms = (time.perf_counter() - start) * 1e3
         return self.pending
 

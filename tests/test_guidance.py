@@ -295,6 +295,7 @@ def test_closed_loop_in_the_simulator_through_the_proxy_with_guidance(tmp_path):
             start_proxy([upstream.url], extra=["--stats", str(stats_path), "--trace-dir", str(trace)]) as proxy:
         record = run_episode(EpisodeConfig(proxy.url, replan_steps=5, grounding=True, max_steps=120), get_cell("C2"), 0)
     infos = record["reguide"]
+    assert infos[0]["scene"] == get_cell("C2").task.host  # S1: the first frame retrieves its training scene
     assert infos[0]["mode"] == "transport" and "unseen" in infos[0]["cause"] and infos[0]["seen"] is False
     assert any("transport landed" in i.get("event", "") for i in infos), [i["cause"] for i in infos]
     assert all(i["mode"] in ("transport", "policy") for i in infos)
@@ -371,3 +372,21 @@ def test_G7_G8_carry_transport_follows_the_profile_and_hands_back_above_the_rele
     place = np.array([0.15, 0.2]) + TRUTH.release_offset
     assert np.linalg.norm(bottom[:2] - place) <= 0.006 and bottom[2] <= engine.s_carry + 0.012
     assert max(heights) < 0.2 and min(heights) > -1e-6  # over the table, under the profile's reach
+
+
+def test_S1_the_first_frame_retrieves_the_habitual_destinations(stats):
+    from stats import embedding
+
+    red, blue = np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64, 3), np.uint8)
+    red[..., 0], blue[..., 2] = 200, 200
+    raw = json.loads(json.dumps(stats.raw))
+    clause = {"object": "box_2", "object_type": "box", "destination": "dish_2", "region": None, "class": "dish",
+              "relation": "on"}
+    raw["scenes"] = {"red_room": {"embedding": embedding.embed(red).tolist(), "tasks": [{"task": "t", "clauses": [clause]}]},
+                     "blue_room": {"embedding": embedding.embed(blue).tolist(), "tasks": []}}
+    engine = GuidanceEngine(Stats(raw), GuidanceConfig(PROFILE))
+    engine.observe(_carry_side((0.1, 0.0, 0.1)))
+    assert engine.set_first_frame(blue) == "blue_room"
+    assert not engine._habitual_destination(engine.grounding.entities["dish_2"], engine.grounding)
+    assert engine.set_first_frame(red) == "red_room"
+    assert engine._habitual_destination(engine.grounding.entities["dish_2"], engine.grounding)

@@ -15,9 +15,10 @@ starts a transport to the instructed placement (G5) along the class height profi
 back one step above the release height (G8); a release ends the stage, and once the object
 rests on its destination the next clause is armed (P4). Approach monitors:
 failure to bind after N steps without progress (S7) and posture compatibility (S6); after an
-approach hand-back the policy's descent is kept in the lateral corridor (G9). Not yet here:
-the habitual set from scene retrieval (S1: every other destination counts as a rival), the
-carry height floor on the policy's actions (G9) and completion certificates (G11).
+approach hand-back the policy's descent is kept in the lateral corridor (G9). The habitual set comes
+from retrieval of the nearest training scene by the episode's first frame (S1, `set_first_frame`);
+without it every other destination competes. Not yet here: the carry height floor on the
+policy's actions (G9) and completion certificates (G11).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from stats.geometry import box_offset
+from stats import embedding
 from stats.schema import Stats
 
 from . import approach, carry
@@ -54,6 +56,7 @@ class GuidanceConfig:
     profile: ActionProfile
     replan: int = 5
     clamp_policy: bool = True   # G12
+    image_key: str = "observation/image"  # the camera whose first frame retrieves the training scene (S1)
 
 
 @dataclass
@@ -87,6 +90,8 @@ class GuidanceEngine:
         self.budget_per_stage = int(c["transports_per_stage"])
         self.types = TypeTable(stats.raw["types"], self.eps)
         self.episode: str | None = None
+        self.scene: str | None = None
+        self.habitual: dict | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -108,6 +113,7 @@ class GuidanceEngine:
         self.verdicts = 0
         self.progress = approach.Progress()
         self.corridor: tgt.Target | None = None
+        self.wants_first_frame = False
 
     # -- per observation -----------------------------------------------------------------------
 
@@ -120,6 +126,8 @@ class GuidanceEngine:
         if g.episode is not None and g.episode != self.episode:
             self.episode = g.episode
             self.reset()
+            self.scene = self.habitual = None
+            self.wants_first_frame = True
         self.grounding = g
         clause = self._clause(g)
         if clause is None:
@@ -161,6 +169,38 @@ class GuidanceEngine:
             self._end("dissolved: no progress")
             return Decision(True, info=self._info(Mode.POLICY, "transport dissolved: no progress"))
         return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, t.cause))
+
+    def set_first_frame(self, image: np.ndarray) -> str | None:
+        """S1: retrieve the training scene nearest to the episode's first settled frame; the
+        goal predicates of its tasks give the habitual objects and destinations (names, types
+        and classes), every clause of every task counting. Returns the scene, or None when the
+        statistics hold no scene embeddings."""
+        library = {k: np.asarray(v["embedding"]) for k, v in self.stats.raw["scenes"].items() if v.get("embedding")}
+        if not library:
+            return None
+        try:
+            scene, _ = embedding.nearest(embedding.embed(image), library)
+        except ValueError:
+            return None
+        self.scene = scene
+        self.habitual = {"objects": set(), "object_types": set(), "destinations": set(), "classes": set()}
+        for task in self.stats.raw["scenes"][scene]["tasks"]:
+            for c in task["clauses"]:
+                self.habitual["objects"].add(c["object"])
+                self.habitual["object_types"].add(c["object_type"])
+                self.habitual["destinations"].add(c["destination"])
+                self.habitual["classes"].add(c["class"])
+        return scene
+
+    def _habitual_destination(self, e, g: Grounding) -> bool:
+        """Whether a destination entity is habitual: by name if the scene has it, else by class."""
+        if self.habitual is None:
+            return True  # no retrieval: every other destination competes
+        base = e.name.split("/")[0]
+        if base in self.habitual["destinations"] or e.name in self.habitual["destinations"]:
+            return True
+        named = any(d in g.entities or any(x.startswith(d + "/") for x in g.entities) for d in self.habitual["destinations"])
+        return not named and (e.cls in self.habitual["classes"])
 
     def _held(self, g: Grounding, obj) -> bool:
         """P3 held: the object was lifted clear of its rest in this stage and moves with the
@@ -213,6 +253,8 @@ class GuidanceEngine:
                 continue
             if e.kind == "fixture" and any(x.name.startswith(e.name + "/") for x in g.entities.values()):
                 continue  # its regions stand for it
+            if not self._habitual_destination(e, g):
+                continue
             r = float((self.stats.cls(e.cls or "") or {}).get("carry_radius") or 0.0)
             if carry.dwelling_at(e, r, obj.pos[:2]):
                 rival, dwelling = e.name, True
@@ -360,7 +402,7 @@ class GuidanceEngine:
 
     def _info(self, mode: Mode, cause: str) -> dict[str, Any]:
         info = {"mode": mode.value, "cause": cause, "stage": f"{'carry' if self.carrying else 'approach'} {self.stage}",
-                "transports_left": self.budget}
+                "transports_left": self.budget, "scene": self.scene or ""}
         if self.event:
             info["event"], self.event = self.event, ""
         return info
