@@ -27,6 +27,7 @@ class ProxyConfig:
     profile: the action profile of the backbone (`guidance.PROFILES`).
     replan_steps: actions the client executes per chunk (h).
     trace_dir: where each session writes its JSON-lines trace of decisions.
+    ablation: comma list of ablations (A1..A6 or their names, `guidance.ablations`).
     """
 
     upstreams: tuple[str, ...]
@@ -41,6 +42,7 @@ class ProxyConfig:
     profile: str = "delta-eef"
     replan_steps: int = 5
     trace_dir: str | None = None
+    ablation: str | None = None
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -61,6 +63,12 @@ class ProxyConfig:
             raise ConfigError(f"--profile {self.profile!r} is unknown; profiles: {', '.join(PROFILES)}")
         if self.replan_steps < 1:
             raise ConfigError(f"--replan-steps {self.replan_steps} must be at least 1")
+        from .guidance.ablations import Ablations
+
+        try:
+            Ablations.parse(self.ablation)
+        except ValueError as exc:
+            raise ConfigError(f"--ablation: {exc}") from None
         first, largest = self.reconnect_backoff
         if not 0 < first <= largest:
             raise ConfigError(f"reconnect backoff {self.reconnect_backoff} must satisfy 0 < first <= largest")

@@ -27,6 +27,7 @@ from .errors import UpstreamFailed, UpstreamUnavailable, WireError
 from .logs import log_event
 from .metrics import ProxyMetrics
 from .guidance import PROFILES, GuidanceConfig, GuidanceEngine
+from .guidance.ablations import Ablations
 from .session import Session, Timing
 from .upstream import Pin, Request, Result, UpstreamPool
 from .ws import MessageReader, MessageTooBig, close_with_error
@@ -162,7 +163,8 @@ class ProxyServer:
     def _engine(self) -> GuidanceEngine | None:
         if self.stats is None:
             return None
-        return GuidanceEngine(self.stats, GuidanceConfig(PROFILES[self.config.profile], self.config.replan_steps))
+        return GuidanceEngine(self.stats, GuidanceConfig(PROFILES[self.config.profile], self.config.replan_steps,
+                                                         ablations=Ablations.parse(self.config.ablation)))
 
     def _open(self, client: _Client) -> None:
         client.session = Session(next(self._ids), _peer(client.transport), self._engine(), self.config.trace_dir)

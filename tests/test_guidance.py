@@ -390,3 +390,53 @@ def test_S1_the_first_frame_retrieves_the_habitual_destinations(stats):
     assert not engine._habitual_destination(engine.grounding.entities["dish_2"], engine.grounding)
     assert engine.set_first_frame(red) == "red_room"
     assert engine._habitual_destination(engine.grounding.entities["dish_2"], engine.grounding)
+
+
+def _ablated(stats, spec):
+    from proxy.guidance.ablations import Ablations
+
+    return GuidanceEngine(stats, GuidanceConfig(PROFILE, ablations=Ablations.parse(spec)))
+
+
+def test_A1_naive_transport_goes_over_the_object_at_the_start(stats):
+    engine = _ablated(stats, "A1")
+    side = _side() | {"reguide/ee_quat": DEMO_POSTURE}
+    engine.observe(side)
+    d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (0.1, 0.0, 0.06)))  # even heading the right way
+    assert d.info["mode"] == "transport" and "A1" in d.info["cause"]
+    np.testing.assert_allclose(engine.transport.target.pos, [0.1, 0.0, 0.04 + 0.25])
+
+
+def test_A2_without_competing_referents_a_habitual_commitment_goes_unseen(stats):
+    engine = _ablated(stats, "no-competing-referents")
+    side = _side() | {"reguide/ee_quat": DEMO_POSTURE}
+    engine.observe(side)
+    d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    assert d.info["mode"] == "policy" and d.info["referent"] == ""
+
+
+def test_A4_without_precontact_sets_the_target_is_a_fixed_hover(stats):
+    engine = _ablated(stats, "A4")
+    side = _side()
+    engine.observe(side)
+    engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    np.testing.assert_allclose(engine.transport.target.pos, [0.1, 0.0, 0.29])
+
+
+def test_A5_without_bounded_transport_steps_exceed_the_demonstrated_bound(stats):
+    full, ablated = GuidanceEngine(stats, GuidanceConfig(PROFILE)), _ablated(stats, "A5")
+    steps = []
+    for engine in (full, ablated):
+        side = _side()
+        engine.observe(side)
+        d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+        steps.append(np.linalg.norm(d.chunk[0, :3]) * engine.kappa_p * PROFILE.pos_scale)
+    assert steps[0] <= full.s + 1e-9 < steps[1]
+
+
+def test_ablations_are_named_or_refused():
+    from proxy.guidance.ablations import Ablations
+
+    assert Ablations.parse("A3,no-hand-back-assistance").ids == {"A3", "A6"}
+    with pytest.raises(ValueError, match="unknown ablation 'A9'"):
+        Ablations.parse("A9")

@@ -49,6 +49,12 @@ def place(dest: Entity, cls_stats: dict) -> Place:
                  float(cls_stats.get("carry_radius") or 0.0))
 
 
+def fixed_place(dest: Entity, height: float, step: float) -> Place:
+    """A1/A4: `height` over the destination's centre; landing is reaching it within a step."""
+    surface = float(dest.pos[2] - dest.half[2])
+    return Place(dest.name, np.array([dest.pos[0], dest.pos[1], surface]), step, surface, height, None, False, 0.0)
+
+
 def heading_to(dest: Entity, radius: float, now_xy: np.ndarray, hat_xy: np.ndarray) -> bool:
     """S5 heading: the predicted horizontal position of the held object comes within the
     destination's footprint grown by the class carry radius, and closer than it is now."""

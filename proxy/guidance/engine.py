@@ -34,13 +34,14 @@ from stats import embedding
 from stats.schema import Stats
 
 from . import approach, carry
+from .ablations import FIXED_HEIGHT, Ablations
 from . import target as tgt
 from .commit import Box, policy_referent
 from .grounding import Grounding, GroundingError, parse
 from .identity import TypeTable
 from .predict import endpoint
 from .profiles import ActionProfile
-from .transport import clamp_to_envelope, plan, plan_carry
+from .transport import clamp_to_envelope, plan, plan_carry, plan_unbounded
 
 ONSET = 0.03
 
@@ -57,6 +58,7 @@ class GuidanceConfig:
     replan: int = 5
     clamp_policy: bool = True   # G12
     image_key: str = "observation/image"  # the camera whose first frame retrieves the training scene (S1)
+    ablations: Ablations = Ablations()
 
 
 @dataclass
@@ -88,6 +90,7 @@ class GuidanceEngine:
         self.s_carry = float(g["step_carry"])
         self.eps, self.n = float(c["epsilon"]), int(c["n_consecutive"])
         self.budget_per_stage = int(c["transports_per_stage"])
+        self.ab = config.ablations
         self.types = TypeTable(stats.raw["types"], self.eps)
         self.episode: str | None = None
         self.scene: str | None = None
@@ -114,6 +117,7 @@ class GuidanceEngine:
         self.progress = approach.Progress()
         self.corridor: tgt.Target | None = None
         self.wants_first_frame = False
+        self.decisions_in_carry = 0
 
     # -- per observation -----------------------------------------------------------------------
 
@@ -137,6 +141,7 @@ class GuidanceEngine:
         if held and not self.carrying:
             self.carrying = True
             self.corridor = None
+            self.decisions_in_carry = 0
             self.budget = self.budget_per_stage
             self.verdicts = 0
             if self.transport is not None:
@@ -165,7 +170,7 @@ class GuidanceEngine:
             return Decision(True, info=self._info(Mode.POLICY, "hand-back: entered the pre-contact set"))
         err = float(np.linalg.norm(g.ee_pos - t.target.pos)) + tgt.posture_error(t.target, g.ee_rot) * self.s / max(self.s_r, 1e-6)
         t.errors.append(err)
-        if len(t.errors) > self.n and t.errors[-self.n - 1] - min(t.errors[-self.n:]) <= self.eps:
+        if self._stuck(t):
             self._end("dissolved: no progress")
             return Decision(True, info=self._info(Mode.POLICY, "transport dissolved: no progress"))
         return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, t.cause))
@@ -227,7 +232,7 @@ class GuidanceEngine:
             return Decision(True, info=self._info(Mode.POLICY, "hand-back: one step above the release height"))
         err = float(np.linalg.norm(obj.pos[:2] - t.place.object_target[:2]))
         t.errors.append(err)
-        if len(t.errors) > self.n and t.errors[-self.n - 1] - min(t.errors[-self.n:]) <= self.eps:
+        if self._stuck(t):
             self._end("dissolved: no progress")
             return Decision(True, info=self._info(Mode.POLICY, "transport dissolved: no progress"))
         return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
@@ -235,7 +240,11 @@ class GuidanceEngine:
     def _carry_chunk(self, g: Grounding, obj, t: "_Transport") -> np.ndarray:
         rows = self.shape[0] if self.shape else self.config.replan
         held = g.ee_pos - np.array([obj.pos[0], obj.pos[1], obj.pos[2] - obj.half[2]])
-        chunk = plan_carry(g.ee_pos, held, t.place, rows, self.profile.grip_close, self.s_carry, self.kappa_p, self.profile)
+        if self.ab.bounded:
+            chunk = plan_carry(g.ee_pos, held, t.place, rows, self.profile.grip_close, self.s_carry, self.kappa_p, self.profile)
+        else:
+            goal = np.r_[t.place.object_target[:2], t.place.surface + t.place.release_height] + held
+            chunk = plan_unbounded(g.ee_pos, g.ee_rot, goal, g.ee_rot, rows, self.profile.grip_close, self.profile)
         return chunk.astype(self.dtype) if self.dtype is not None else chunk
 
     def _carry_check(self, g: Grounding, clause, obj, finite: np.ndarray, info_extra: dict) -> Decision | None:
@@ -261,16 +270,26 @@ class GuidanceEngine:
                 break
             if carry.heading_to(e, r, obj.pos[:2], q_hat[:2]):
                 rival = e.name
+        if not self.ab.competitors:
+            rival = None
         self.verdicts = self.verdicts + 1 if rival and not instructed else 0
         info_extra["destination_referent"] = rival or ""
         stable = self.prev_gripper is not None and abs(g.gripper - self.prev_gripper) < 0.002
         self.prev_gripper = g.gripper
-        if rival and not instructed and (dwelling or self.verdicts >= self.n) and stable and self.budget > 0 and dest_cls:
+        if self.ab.commitment:
+            wrong = rival and not instructed and (dwelling or self.verdicts >= self.n) and stable
+        else:  # A3: no consecutive verdicts, no grasp gate
+            wrong = bool(rival) and not instructed
+        cause = None
+        if self.ab.naive and self.decisions_in_carry == 1:
+            cause = "naive transport: over the destination after the grasp (A1)"
+        elif wrong:
             cause = f"wrong destination: carry {'dwells at' if dwelling else 'heads to'} {rival} (S5)"
+        if cause is not None and self.budget > 0 and (dest_cls or not self.ab.precontact):
             self.budget -= 1
-            self.transport = _Transport(None, cause, place=carry.place(dest, dest_cls))
-            self.event = "carry transport started: object target " + ", ".join(
-                f"{v:.3f}" for v in self.transport.place.object_target)
+            place = carry.place(dest, dest_cls) if self.ab.precontact else carry.fixed_place(dest, FIXED_HEIGHT, self.s_carry)
+            self.transport = _Transport(None, cause, place=place)
+            self.event = "carry transport started: object target " + ", ".join(f"{v:.3f}" for v in place.object_target)
             return Decision(False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, cause) | info_extra)
         return None
 
@@ -290,6 +309,7 @@ class GuidanceEngine:
             return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, "policy"))
         obj = g.entities[clause.object]
         if self.carrying:
+            self.decisions_in_carry += 1
             extra: dict = {"instructed": clause.destination}
             started = self._carry_check(g, clause, obj, finite, extra)
             if started is not None:
@@ -301,18 +321,22 @@ class GuidanceEngine:
                                            "cause": "no guidance: statistics hold no object type"})
         q_hat, r_hat = endpoint(g.ee_pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
         boxes = self._candidates(g, clause.object)
-        referent = policy_referent(boxes, g.ee_pos, q_hat, self.eps)
+        referent = (policy_referent(boxes, g.ee_pos, q_hat, self.eps) if self.ab.commitment
+                    else _nearest_within(boxes, g.ee_pos))  # A3: proximity replaces the endpoint test
         info_extra = {"referent": referent or "", "instructed": obj.name, "type": ident.type, "seen": ident.seen}
         reference = self._reference(g, obj, ident.type)
         cause = None
-        if not ident.seen and self.decisions == 1:
+        if self.ab.naive:
+            if self.decisions == 1:
+                cause = "naive transport: over the instructed object at the start (A1)"
+        elif not ident.seen and self.decisions == 1 and self.ab.commitment:
             cause = "unseen object: first decision (S8)"
         elif referent is not None and referent != obj.name:
             rho = self._rho(ident.type)
             far = float(np.linalg.norm(box_offset(g.ee_pos, obj.pos, obj.half))) >= rho
-            if far and not self.touched:
+            if (far and not self.touched) or not self.ab.commitment:
                 cause = f"wrong binding: policy commits to {referent} (S4)"
-        if cause is None and reference is not None and not self.touched:
+        if cause is None and reference is not None and not self.touched and self.ab.commitment and not self.ab.naive:
             stalled = self._stalled(g, reference)
             if stalled is not None:
                 cause = f"failure to bind: {stalled} steps without progress (S7)"
@@ -323,9 +347,14 @@ class GuidanceEngine:
             if t is not None:
                 return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, cause) | info_extra)
         why = "policy" if cause is None else f"{cause}; budget spent"
-        if self.corridor is not None and not self.touched:  # G9: the descent after a hand-back
+        if self.corridor is not None and not self.touched and self.ab.assist:  # G9: the descent after a hand-back
             finite = approach.corridor(finite, g.ee_pos, self.corridor, self.kappa_p, self.profile)
         return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, why) | info_extra)
+
+    def _stuck(self, t: "_Transport") -> bool:
+        """G10: the error has not fallen by more than epsilon over n replans (never under A3)."""
+        return (self.ab.commitment and len(t.errors) > self.n
+                and t.errors[-self.n - 1] - min(t.errors[-self.n:]) <= self.eps)
 
     def _reference(self, g: Grounding, obj, type_: str) -> tgt.Target | None:
         """The demonstrated pre-contact configuration of the instructed object (G3)."""
@@ -363,10 +392,13 @@ class GuidanceEngine:
         return float(t.get("commitment_radius") or 0.0)
 
     def _candidates(self, g: Grounding, instructed: str) -> list[Box]:
-        """S1: the instructed object and the watch set (every other movable object)."""
+        """S1: the instructed object and the watch set (every other movable object); under A2
+        the instructed object alone."""
         boxes = []
         for e in g.entities.values():
             if e.kind != "object" or not (e.movable or e.name == instructed):
+                continue
+            if not self.ab.competitors and e.name != instructed:
                 continue
             ident = self._identify(e)
             rho = self._rho(ident.type) if ident else 0.0
@@ -374,7 +406,8 @@ class GuidanceEngine:
         return boxes
 
     def _start(self, g: Grounding, obj, type_: str, cause: str) -> _Transport | None:
-        target = self._reference(g, obj, type_)
+        target = (self._reference(g, obj, type_) if self.ab.precontact
+                  else tgt.fixed_target(obj, g.ee_rot, FIXED_HEIGHT, self.s))
         if target is None:
             return None
         self.budget -= 1
@@ -389,8 +422,11 @@ class GuidanceEngine:
 
     def _transport_chunk(self, g: Grounding, t: _Transport) -> np.ndarray:
         rows = self.shape[0] if self.shape else self.config.replan
-        chunk = plan(g.ee_pos, g.ee_rot, t.target, rows, self.profile.grip_open, self.s, self.s_r,
-                     self.kappa_p, self.kappa_r, self.profile)
+        if self.ab.bounded:
+            chunk = plan(g.ee_pos, g.ee_rot, t.target, rows, self.profile.grip_open, self.s, self.s_r,
+                         self.kappa_p, self.kappa_r, self.profile)
+        else:
+            chunk = plan_unbounded(g.ee_pos, g.ee_rot, t.target.pos, t.target.rot, rows, self.profile.grip_open, self.profile)
         return chunk.astype(self.dtype) if self.dtype is not None else chunk
 
     def _clamped(self, chunk: np.ndarray, dtype: np.dtype) -> np.ndarray:
@@ -406,3 +442,13 @@ class GuidanceEngine:
         if self.event:
             info["event"], self.event = self.event, ""
         return info
+
+
+def _nearest_within(boxes: list[Box], q: np.ndarray) -> str | None:
+    """A3: the referent by proximity: the nearest box whose distance is within its radius."""
+    best, best_d = None, np.inf
+    for b in boxes:
+        d = float(np.linalg.norm(box_offset(q, b.centre, b.half)))
+        if d <= b.rho and d < best_d:
+            best, best_d = b.name, d
+    return best

@@ -55,6 +55,14 @@ def approach_target(entity: Entity, type_stats: dict, slice_: dict, ee_pos: np.n
                   float(align) if align is not None else float(type_stats.get("entry_altitude") or 0.0), top)
 
 
+def fixed_target(entity: Entity, ee_rot: np.ndarray, height: float, step: float) -> Target:
+    """A1/A4: `height` over the referent's box centre, keeping the hand's posture; landing is
+    coming within one step of it (no posture target, no descent tolerance)."""
+    top = float(entity.pos[2] + entity.half[2])
+    return Target(np.array([entity.pos[0], entity.pos[1], top + height]), ee_rot, True, step, step, math.pi, None,
+                  height, top)
+
+
 def yaw_residual(target: Target, rot: np.ndarray) -> float:
     """|yaw error| modulo the gripper's half turn [rad] (0 for a yaw-free target)."""
     if target.yaw_free:

@@ -25,6 +25,16 @@ def bounded_command(delta: np.ndarray, rot_err: np.ndarray, s: float, s_r: float
     return np.clip(u, -profile.limit, profile.limit), np.clip(w, -profile.limit, profile.limit)
 
 
+def plan_unbounded(pos: np.ndarray, rot: np.ndarray, goal: np.ndarray, goal_rot: np.ndarray, rows: int, grip: float,
+                   profile: ActionProfile) -> np.ndarray:
+    """A5: the residual clipped to the action range, with no step bound and no gains."""
+    out = np.zeros((rows, profile.dim))
+    out[:, profile.grip] = grip
+    out[:, profile.pos] = np.clip((goal - pos) / profile.pos_scale, -profile.limit, profile.limit)
+    out[:, profile.rot] = np.clip(R.log(goal_rot @ rot.T) / profile.rot_scale, -profile.limit, profile.limit)
+    return out
+
+
 def plan(pos: np.ndarray, rot: np.ndarray, target, rows: int, grip: float, s: float, s_r: float,
          kappa_p: float, kappa_r: float, profile: ActionProfile) -> np.ndarray:
     """(rows, D) bounded commands toward a `target.Target`; each row starts where the previous
