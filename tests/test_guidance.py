@@ -207,18 +207,29 @@ def test_G10_a_grasp_dissolves_the_transport(stats):
 
 
 def test_G10_no_progress_dissolves_and_the_budget_holds(stats):
+    """Two transports per stage, the second only with a completion certificate (G10, G11)."""
     engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
-    side = _side()
+    side = _side() | {"reguide/ee_quat": DEMO_POSTURE}
     engine.observe(side)
-    starts = 0
-    for _ in range(6):  # the hand never moves: every transport stalls and dissolves
-        d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
-        starts += d.info["mode"] == "transport"
-        while engine.transport is not None:
-            d = engine.observe(side)
-        assert "no progress" in d.info["cause"] or engine.budget == 0
-    assert starts == stats.config["transports_per_stage"] and engine.budget == 0
-    d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    wrong = _toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06))
+    d = engine.on_chunk(wrong)
+    assert d.info["mode"] == "transport"
+    while engine.transport is not None:  # the hand never moves: the transport stalls and dissolves
+        d = engine.observe(side)
+    assert "no progress" in d.info["cause"]
+    d = engine.on_chunk(wrong)
+    assert d.info["mode"] == "policy" and "needs a completion certificate" in d.info["cause"]
+    hold = np.zeros((10, 7))
+    n = int(stats.globals["N"])
+    for k in range(0, 3 * n + 20, 5):  # no progress for N steps: a certificate, and the second transport
+        engine.observe(side | {"reguide/step": 100 + k})
+        d = engine.on_chunk(hold)
+        if d.info["mode"] == "transport":
+            break
+    assert "failure to bind" in d.info["cause"] and engine.budget == 0
+    while engine.transport is not None:
+        engine.observe(side)
+    d = engine.on_chunk(wrong)
     assert d.info["mode"] == "policy" and "budget spent" in d.info["cause"]
 
 
@@ -440,3 +451,37 @@ def test_ablations_are_named_or_refused():
     assert Ablations.parse("A3,no-hand-back-assistance").ids == {"A3", "A6"}
     with pytest.raises(ValueError, match="unknown ablation 'A9'"):
         Ablations.parse("A9")
+
+
+def test_G11_escort_descends_and_releases_when_the_object_dwells_over_its_destination(stats):
+    engine = _lifted_engine(stats)
+    ee = np.array([0.1, 0.0, 0.15])
+    for _ in range(3):  # heading elsewhere: the carry transport starts
+        engine.observe(_carry_side(ee))
+        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    for _ in range(60):  # run it to the hand-back
+        d = engine.observe(_carry_side(ee))
+        if d.query:
+            break
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    assert "hand-back" in d.info["cause"]
+    ee = ee + [0, 0, 0.03]  # the policy lifts a little and then hovers there, never letting go
+    hover = np.zeros((10, 7))
+    hover[:, 6] = PROFILE.grip_close
+    dwell = stats.cls("dish")["dwell_steps"]
+    for k in range(int(dwell // 5) + 3):
+        d = engine.observe(_carry_side(ee))
+        if not d.query:
+            break
+        engine.on_chunk(hover)
+    assert d.info["mode"] == "transport" and "escort" in d.info["cause"]
+    for _ in range(20):  # the escort comes down, then opens
+        for row in d.chunk[:5]:
+            ee = ee + engine.kappa_p * PROFILE.pos_scale * row[:3]
+        d = engine.observe(_carry_side(ee))
+        if "release" in d.info["cause"]:
+            break
+    assert "escort released" in d.info["event"] and np.all(d.chunk[:, 6] == PROFILE.grip_open)
+    assert np.all(d.chunk[:, :6] == 0)
+    assert ee[2] - 0.05 <= stats.cls("dish")["release_height"] + engine.eps + 1e-6

@@ -17,8 +17,11 @@ rests on its destination the next clause is armed (P4). Approach monitors:
 failure to bind after N steps without progress (S7) and posture compatibility (S6); after an
 approach hand-back the policy's descent is kept in the lateral corridor (G9). The habitual set comes
 from retrieval of the nearest training scene by the episode's first frame (S1, `set_first_frame`);
-without it every other destination competes. Not yet here: the carry height floor on the
-policy's actions (G9) and completion certificates (G11).
+without it every other destination competes. After a carry hand-back, completion certificates (G11) re-arm a
+transport when the object leaves the acceptance region, and escort the descent and release when
+it dwells there; a second transport in a stage needs a certificate (G10). Not yet here: the
+carry height floor on the policy's actions (G9), and the certificates for release outside
+the acceptance region and for dwelling outside it.
 """
 
 from __future__ import annotations
@@ -77,6 +80,7 @@ class _Transport:
     cause: str
     errors: list[float] = field(default_factory=list)
     place: carry.Place | None = None  # carry: the placement
+    escort: bool = False              # G11: the descent and release over an accepted placement
 
 
 class GuidanceEngine:
@@ -118,6 +122,10 @@ class GuidanceEngine:
         self.corridor: tgt.Target | None = None
         self.wants_first_frame = False
         self.decisions_in_carry = 0
+        self.certified = False
+        self.landed_place: carry.Place | None = None
+        self.dwell = self.outside = 0
+        self.prev_bottom: float | None = None
 
     # -- per observation -----------------------------------------------------------------------
 
@@ -142,12 +150,14 @@ class GuidanceEngine:
             self.carrying = True
             self.corridor = None
             self.decisions_in_carry = 0
+            self.certified = False
             self.budget = self.budget_per_stage
             self.verdicts = 0
             if self.transport is not None:
                 self._end("dissolved: object grasped (premise changed)")
         elif self.carrying and not held:
             self.carrying = False
+            self.landed_place = None
             if self.transport is not None:
                 self._end("dissolved: object released or dropped (premise changed)")
             if self._placed(g, clause, obj):  # P4: the next clause arms once the hand has left
@@ -226,9 +236,18 @@ class GuidanceEngine:
     def _observe_carry(self, g: Grounding, clause, obj) -> Decision:
         t = self.transport
         if t is None:
+            escort = self._certify_placement(g, clause, obj)
+            if escort is not None:
+                return escort
             return Decision(True, info=self._info(Mode.POLICY, "policy"))
+        if t.escort:
+            if float(obj.pos[2] - obj.half[2]) - t.place.surface <= t.place.release_height + self.eps:
+                self._end("escort released")
+                return Decision(False, self._release_chunk(), self._info(Mode.TRANSPORT, "escort: release at the demonstrated height (G11)"))
+            return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
         if carry.landed(t.place, obj, self.s_carry):
             self._end("landed")
+            self.landed_place, self.dwell, self.outside, self.prev_bottom = t.place, 0, 0, None
             return Decision(True, info=self._info(Mode.POLICY, "hand-back: one step above the release height"))
         err = float(np.linalg.norm(obj.pos[:2] - t.place.object_target[:2]))
         t.errors.append(err)
@@ -236,6 +255,41 @@ class GuidanceEngine:
             self._end("dissolved: no progress")
             return Decision(True, info=self._info(Mode.POLICY, "transport dissolved: no progress"))
         return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
+
+    def _certify_placement(self, g: Grounding, clause, obj) -> Decision | None:
+        """G11 after a carry hand-back: leaving Omega_d for n observations re-arms a transport
+        (a completion certificate); staying inside it without descending for longer than the
+        Q.95 demonstrated dwell starts the escort: descend to the release height over the
+        target, then open."""
+        p = self.landed_place
+        if p is None or not self.ab.assist:
+            return None
+        bottom = float(obj.pos[2] - obj.half[2])
+        inside = float(np.linalg.norm(obj.pos[:2] - p.object_target[:2])) <= p.tolerance
+        descending = self.prev_bottom is not None and bottom < self.prev_bottom - self.eps
+        self.prev_bottom = bottom
+        if not inside:
+            self.dwell = 0
+            self.outside += 1
+            if self.outside >= self.n:
+                self.certified = True
+                self.event = "certificate: the object left the acceptance region (G11)"
+            return None
+        self.outside = 0
+        self.dwell = 0 if descending else self.dwell + self.config.replan
+        limit = float((self.stats.cls(g.entities[clause.destination].cls or "") or {}).get("dwell_steps") or np.inf)
+        if self.dwell > limit:
+            self.transport = _Transport(None, "escort: the object dwells over its destination (G11)", place=p, escort=True)
+            self.landed_place = None
+            self.event = "escort started"
+            return Decision(False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, self.transport.cause))
+        return None
+
+    def _release_chunk(self) -> np.ndarray:
+        rows = self.shape[0] if self.shape else self.config.replan
+        chunk = np.zeros((rows, self.profile.dim))
+        chunk[:, self.profile.grip] = self.profile.grip_open
+        return chunk.astype(self.dtype) if self.dtype is not None else chunk
 
     def _carry_chunk(self, g: Grounding, obj, t: "_Transport") -> np.ndarray:
         rows = self.shape[0] if self.shape else self.config.replan
@@ -285,8 +339,8 @@ class GuidanceEngine:
             cause = "naive transport: over the destination after the grasp (A1)"
         elif wrong:
             cause = f"wrong destination: carry {'dwells at' if dwelling else 'heads to'} {rival} (S5)"
-        if cause is not None and self.budget > 0 and (dest_cls or not self.ab.precontact):
-            self.budget -= 1
+        if cause is not None and self._may_start() and (dest_cls or not self.ab.precontact):
+            self._spend()
             place = carry.place(dest, dest_cls) if self.ab.precontact else carry.fixed_place(dest, FIXED_HEIGHT, self.s_carry)
             self.transport = _Transport(None, cause, place=place)
             self.event = "carry transport started: object target " + ", ".join(f"{v:.3f}" for v in place.object_target)
@@ -342,11 +396,14 @@ class GuidanceEngine:
                 cause = f"failure to bind: {stalled} steps without progress (S7)"
             elif g.ee_pos[2] > reference.top and approach.posture_mismatch(reference, g.ee_rot, r_hat, self.s_r):
                 cause = "posture mismatch: the chunk does not turn the hand to the demonstrated posture (S6)"
-        if cause is not None and self.budget > 0:
+        if cause is not None and cause.startswith("failure to bind"):
+            self.certified = True  # no progress for N steps certifies a second transport (G10, G11)
+        if cause is not None and self._may_start():
             t = self._start(g, obj, ident.type, cause)
             if t is not None:
                 return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, cause) | info_extra)
-        why = "policy" if cause is None else f"{cause}; budget spent"
+        why = "policy" if cause is None else f"{cause}; " + (
+            "budget spent" if self.budget <= 0 else "a second transport needs a completion certificate")
         if self.corridor is not None and not self.touched and self.ab.assist:  # G9: the descent after a hand-back
             finite = approach.corridor(finite, g.ee_pos, self.corridor, self.kappa_p, self.profile)
         return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, why) | info_extra)
@@ -410,11 +467,19 @@ class GuidanceEngine:
                   else tgt.fixed_target(obj, g.ee_rot, FIXED_HEIGHT, self.s))
         if target is None:
             return None
-        self.budget -= 1
+        self._spend()
         self.progress = approach.Progress()
         self.transport = _Transport(target, cause)
         self.event = "transport started: target " + ", ".join(f"{v:.3f}" for v in target.pos)
         return self.transport
+
+    def _may_start(self) -> bool:
+        """G10: two transports per stage at most, the second only with a completion certificate."""
+        return self.budget > 0 and (self.budget == self.budget_per_stage or self.certified)
+
+    def _spend(self) -> None:
+        self.budget -= 1
+        self.certified = False
 
     def _end(self, why: str) -> None:
         self.transport = None
