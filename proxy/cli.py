@@ -14,9 +14,9 @@ import signal
 import sys
 from pathlib import Path
 
-from .config import DEFAULT_MAX_MESSAGE_BYTES, ProxyConfig
 from stats.errors import StatsError
 
+from .config import DEFAULT_MAX_MESSAGE_BYTES, ProxyConfig
 from .errors import ConfigError
 from .logs import configure
 

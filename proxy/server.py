@@ -18,18 +18,26 @@ import itertools
 import time
 from http import HTTPStatus
 
-from picows import (WSCloseCode, WSListener, WSMsgType, WSTransport, WSUpgradeRequest, WSUpgradeResponse,
-                    WSUpgradeResponseWithListener, ws_create_server)
+from picows import (
+    WSCloseCode,
+    WSListener,
+    WSMsgType,
+    WSTransport,
+    WSUpgradeRequest,
+    WSUpgradeResponse,
+    WSUpgradeResponseWithListener,
+    ws_create_server,
+)
 
 from . import wire
 from .config import ProxyConfig
 from .errors import UpstreamFailed, UpstreamUnavailable, WireError
-from .logs import log_event
-from .metrics import ProxyMetrics
 from .guidance import PROFILES, GuidanceConfig, GuidanceEngine
 from .guidance.ablations import Ablations
+from .logs import log_event
+from .metrics import ProxyMetrics
 from .session import Session, Timing
-from .upstream import Pin, Request, Result, UpstreamPool
+from .upstream import Pin, Result, UpstreamPool
 from .ws import MessageReader, MessageTooBig, close_with_error
 
 HARD_LIMIT_FACTOR = 2

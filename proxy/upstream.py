@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import time
 from dataclasses import dataclass
 from typing import Callable, Union
 

@@ -13,7 +13,6 @@ import math
 from dataclasses import dataclass
 
 import mujoco
-import numpy as np
 
 from . import hand
 from .catalog import FIXTURES, OBJECTS, FixtureClass, ObjectType, Part

@@ -71,7 +71,6 @@ def make_demo(k: int, truth: SyntheticTruth = SyntheticTruth(), frames: int | No
     start = np.r_[rng.uniform(-0.05, 0.05), -0.3, 0.3]
     poses.append((start, Rotation.identity(), -1.0))
     hover_path = line(start, grasp + np.r_[0, 0, t.hover])
-    slerp = Rotation.concatenate([Rotation.identity(), grasp_rot])
     for i, p in enumerate(hover_path):  # turn to the grasp yaw while travelling
         frac = (i + 1) / len(hover_path)
         poses.append((p, Rotation.from_rotvec(frac * grasp_rot.as_rotvec()), -1.0))

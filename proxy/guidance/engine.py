@@ -26,33 +26,28 @@ the acceptance region and for dwelling outside it.
 
 from __future__ import annotations
 
-import enum
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
 
-from stats.geometry import box_offset
 from stats import embedding
+from stats.geometry import box_offset
 from stats.schema import Stats
 
 from . import approach, carry
-from .ablations import FIXED_HEIGHT, Ablations
 from . import target as tgt
+from .ablations import FIXED_HEIGHT, Ablations
+from .carry_stage import CarryStage
 from .commit import Box, policy_referent
+from .decision import Decision, Mode, Transport
 from .grounding import Grounding, GroundingError, parse
 from .identity import TypeTable
 from .predict import endpoint
 from .profiles import ActionProfile
-from .transport import clamp_to_envelope, plan, plan_carry, plan_unbounded
+from .transport import clamp_to_envelope, plan, plan_unbounded
 
 ONSET = 0.03
-
-
-class Mode(enum.Enum):
-    POLICY = "policy"
-    TRANSPORT = "transport"
-    PASSTHROUGH = "passthrough"
 
 
 @dataclass(frozen=True)
@@ -64,26 +59,7 @@ class GuidanceConfig:
     ablations: Ablations = Ablations()
 
 
-@dataclass
-class Decision:
-    """What to do with an observation or a chunk. `query`: ask the policy; `chunk`: send this
-    (shape and dtype of the backbone's); `info`: scalars for the reguide map and the trace."""
-
-    query: bool
-    chunk: np.ndarray | None = None
-    info: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass
-class _Transport:
-    target: tgt.Target | None      # approach: the pre-contact configuration
-    cause: str
-    errors: list[float] = field(default_factory=list)
-    place: carry.Place | None = None  # carry: the placement
-    escort: bool = False              # G11: the descent and release over an accepted placement
-
-
-class GuidanceEngine:
+class GuidanceEngine(CarryStage):
     """One session's guidance. Pure: it is handed observations and chunks, never a socket."""
 
     def __init__(self, stats: Stats, config: GuidanceConfig) -> None:
@@ -105,7 +81,7 @@ class GuidanceEngine:
         self.stage = 0
         self.carrying = False
         self.budget = self.budget_per_stage
-        self.transport: _Transport | None = None
+        self.transport: Transport | None = None
         self.decisions = 0
         self.rest_z: dict[str, float] = {}
         self.grounding: Grounding | None = None
@@ -233,120 +209,6 @@ class GuidanceEngine:
         dest = g.entities[clause.destination]
         return not np.any(np.maximum(np.abs(obj.pos[:2] - dest.pos[:2]) - dest.half[:2], 0.0) > 0.0)
 
-    def _observe_carry(self, g: Grounding, clause, obj) -> Decision:
-        t = self.transport
-        if t is None:
-            escort = self._certify_placement(g, clause, obj)
-            if escort is not None:
-                return escort
-            return Decision(True, info=self._info(Mode.POLICY, "policy"))
-        if t.escort:
-            if float(obj.pos[2] - obj.half[2]) - t.place.surface <= t.place.release_height + self.eps:
-                self._end("escort released")
-                return Decision(False, self._release_chunk(), self._info(Mode.TRANSPORT, "escort: release at the demonstrated height (G11)"))
-            return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
-        if carry.landed(t.place, obj, self.s_carry):
-            self._end("landed")
-            self.landed_place, self.dwell, self.outside, self.prev_bottom = t.place, 0, 0, None
-            return Decision(True, info=self._info(Mode.POLICY, "hand-back: one step above the release height"))
-        err = float(np.linalg.norm(obj.pos[:2] - t.place.object_target[:2]))
-        t.errors.append(err)
-        if self._stuck(t):
-            self._end("dissolved: no progress")
-            return Decision(True, info=self._info(Mode.POLICY, "transport dissolved: no progress"))
-        return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
-
-    def _certify_placement(self, g: Grounding, clause, obj) -> Decision | None:
-        """G11 after a carry hand-back: leaving Omega_d for n observations re-arms a transport
-        (a completion certificate); staying inside it without descending for longer than the
-        Q.95 demonstrated dwell starts the escort: descend to the release height over the
-        target, then open."""
-        p = self.landed_place
-        if p is None or not self.ab.assist:
-            return None
-        bottom = float(obj.pos[2] - obj.half[2])
-        inside = float(np.linalg.norm(obj.pos[:2] - p.object_target[:2])) <= p.tolerance
-        descending = self.prev_bottom is not None and bottom < self.prev_bottom - self.eps
-        self.prev_bottom = bottom
-        if not inside:
-            self.dwell = 0
-            self.outside += 1
-            if self.outside >= self.n:
-                self.certified = True
-                self.event = "certificate: the object left the acceptance region (G11)"
-            return None
-        self.outside = 0
-        self.dwell = 0 if descending else self.dwell + self.config.replan
-        limit = float((self.stats.cls(g.entities[clause.destination].cls or "") or {}).get("dwell_steps") or np.inf)
-        if self.dwell > limit:
-            self.transport = _Transport(None, "escort: the object dwells over its destination (G11)", place=p, escort=True)
-            self.landed_place = None
-            self.event = "escort started"
-            return Decision(False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, self.transport.cause))
-        return None
-
-    def _release_chunk(self) -> np.ndarray:
-        rows = self.shape[0] if self.shape else self.config.replan
-        chunk = np.zeros((rows, self.profile.dim))
-        chunk[:, self.profile.grip] = self.profile.grip_open
-        return chunk.astype(self.dtype) if self.dtype is not None else chunk
-
-    def _carry_chunk(self, g: Grounding, obj, t: "_Transport") -> np.ndarray:
-        rows = self.shape[0] if self.shape else self.config.replan
-        held = g.ee_pos - np.array([obj.pos[0], obj.pos[1], obj.pos[2] - obj.half[2]])
-        if self.ab.bounded:
-            chunk = plan_carry(g.ee_pos, held, t.place, rows, self.profile.grip_close, self.s_carry, self.kappa_p, self.profile)
-        else:
-            goal = np.r_[t.place.object_target[:2], t.place.surface + t.place.release_height] + held
-            chunk = plan_unbounded(g.ee_pos, g.ee_rot, goal, g.ee_rot, rows, self.profile.grip_close, self.profile)
-        return chunk.astype(self.dtype) if self.dtype is not None else chunk
-
-    def _carry_check(self, g: Grounding, clause, obj, finite: np.ndarray, info_extra: dict) -> Decision | None:
-        """S5: a carry that commits to another destination, by heading for n consecutive
-        chunks or by dwelling over it, without committing to the instructed one, starts a
-        transport to the instructed placement (G5), if the grasp is stable (S5 gate)."""
-        q_hat, _ = endpoint(obj.pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
-        dest = g.entities[clause.destination]
-        dest_cls = self.stats.cls(dest.cls or "") or {}
-        radius = float(dest_cls.get("carry_radius") or 0.0)
-        instructed = carry.heading_to(dest, radius, obj.pos[:2], q_hat[:2]) or carry.dwelling_at(dest, radius, obj.pos[:2])
-        rival, dwelling = None, False
-        for e in g.entities.values():
-            if e.kind not in ("region", "fixture") or e.name in (clause.destination, clause.destination.split("/")[0]):
-                continue
-            if e.kind == "fixture" and any(x.name.startswith(e.name + "/") for x in g.entities.values()):
-                continue  # its regions stand for it
-            if not self._habitual_destination(e, g):
-                continue
-            r = float((self.stats.cls(e.cls or "") or {}).get("carry_radius") or 0.0)
-            if carry.dwelling_at(e, r, obj.pos[:2]):
-                rival, dwelling = e.name, True
-                break
-            if carry.heading_to(e, r, obj.pos[:2], q_hat[:2]):
-                rival = e.name
-        if not self.ab.competitors:
-            rival = None
-        self.verdicts = self.verdicts + 1 if rival and not instructed else 0
-        info_extra["destination_referent"] = rival or ""
-        stable = self.prev_gripper is not None and abs(g.gripper - self.prev_gripper) < 0.002
-        self.prev_gripper = g.gripper
-        if self.ab.commitment:
-            wrong = rival and not instructed and (dwelling or self.verdicts >= self.n) and stable
-        else:  # A3: no consecutive verdicts, no grasp gate
-            wrong = bool(rival) and not instructed
-        cause = None
-        if self.ab.naive and self.decisions_in_carry == 1:
-            cause = "naive transport: over the destination after the grasp (A1)"
-        elif wrong:
-            cause = f"wrong destination: carry {'dwells at' if dwelling else 'heads to'} {rival} (S5)"
-        if cause is not None and self._may_start() and (dest_cls or not self.ab.precontact):
-            self._spend()
-            place = carry.place(dest, dest_cls) if self.ab.precontact else carry.fixed_place(dest, FIXED_HEIGHT, self.s_carry)
-            self.transport = _Transport(None, cause, place=place)
-            self.event = "carry transport started: object target " + ", ".join(f"{v:.3f}" for v in place.object_target)
-            return Decision(False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, cause) | info_extra)
-        return None
-
     # -- per policy chunk ---------------------------------------------------------------------
 
     def on_chunk(self, chunk: np.ndarray) -> Decision:
@@ -408,7 +270,7 @@ class GuidanceEngine:
             finite = approach.corridor(finite, g.ee_pos, self.corridor, self.kappa_p, self.profile)
         return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, why) | info_extra)
 
-    def _stuck(self, t: "_Transport") -> bool:
+    def _stuck(self, t: "Transport") -> bool:
         """G10: the error has not fallen by more than epsilon over n replans (never under A3)."""
         return (self.ab.commitment and len(t.errors) > self.n
                 and t.errors[-self.n - 1] - min(t.errors[-self.n:]) <= self.eps)
@@ -462,14 +324,14 @@ class GuidanceEngine:
             boxes.append(Box(e.name, e.pos, e.half, rho))
         return boxes
 
-    def _start(self, g: Grounding, obj, type_: str, cause: str) -> _Transport | None:
+    def _start(self, g: Grounding, obj, type_: str, cause: str) -> Transport | None:
         target = (self._reference(g, obj, type_) if self.ab.precontact
                   else tgt.fixed_target(obj, g.ee_rot, FIXED_HEIGHT, self.s))
         if target is None:
             return None
         self._spend()
         self.progress = approach.Progress()
-        self.transport = _Transport(target, cause)
+        self.transport = Transport(target, cause)
         self.event = "transport started: target " + ", ".join(f"{v:.3f}" for v in target.pos)
         return self.transport
 
@@ -485,7 +347,7 @@ class GuidanceEngine:
         self.transport = None
         self.event = f"transport {why}"
 
-    def _transport_chunk(self, g: Grounding, t: _Transport) -> np.ndarray:
+    def _transport_chunk(self, g: Grounding, t: Transport) -> np.ndarray:
         rows = self.shape[0] if self.shape else self.config.replan
         if self.ab.bounded:
             chunk = plan(g.ee_pos, g.ee_rot, t.target, rows, self.profile.grip_open, self.s, self.s_r,

@@ -1,0 +1,37 @@
+"""What the engine decides, and what a running transport holds."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .carry import Place
+from .target import Target
+
+
+class Mode(enum.Enum):
+    POLICY = "policy"
+    TRANSPORT = "transport"
+    PASSTHROUGH = "passthrough"
+
+
+@dataclass
+class Decision:
+    """What to do with an observation or a chunk. `query`: ask the policy; `chunk`: send this
+    (shape and dtype of the backbone's); `info`: scalars for the reguide map and the trace."""
+
+    query: bool
+    chunk: np.ndarray | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Transport:
+    target: Target | None      # approach: the pre-contact configuration
+    cause: str
+    errors: list[float] = field(default_factory=list)
+    place: Place | None = None  # carry: the placement
+    escort: bool = False              # G11: the descent and release over an accepted placement
