@@ -40,6 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--replan-steps", type=int, default=5, help="actions the client executes per chunk")
     s.add_argument("--trace-dir", default=None, help="write one JSON-lines trace per session here")
     s.add_argument("--ablation", default=None, help="comma list of ablations A1..A6 (see proxy/guidance/ablations.py)")
+    s.add_argument("--acceptance", default="range_and_scatter", choices=("range_and_scatter", "scatter"),
+                   help="acceptance region of a placement (V1 variant)")
     s.add_argument("--log-level", default="INFO")
 
     b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
@@ -91,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                 max_message_bytes=args.max_message_bytes, upstream_timeout=args.upstream_timeout,
                 api_key=args.api_key, upstream_api_key=args.upstream_api_key, stats=args.stats,
                 profile=args.profile, replan_steps=args.replan_steps, trace_dir=args.trace_dir, ablation=args.ablation,
+                acceptance=args.acceptance,
             )
             _keep_freed_memory()
             asyncio.run(_serve(config))

@@ -28,6 +28,7 @@ class ProxyConfig:
     replan_steps: actions the client executes per chunk (h).
     trace_dir: where each session writes its JSON-lines trace of decisions.
     ablation: comma list of ablations (A1..A6 or their names, `guidance.ablations`).
+    acceptance: the acceptance region Omega_d, ``range_and_scatter`` (paper) or ``scatter`` (V1).
     """
 
     upstreams: tuple[str, ...]
@@ -43,6 +44,7 @@ class ProxyConfig:
     replan_steps: int = 5
     trace_dir: str | None = None
     ablation: str | None = None
+    acceptance: str = "range_and_scatter"
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -69,6 +71,8 @@ class ProxyConfig:
             Ablations.parse(self.ablation)
         except ValueError as exc:
             raise ConfigError(f"--ablation: {exc}") from None
+        if self.acceptance not in ("range_and_scatter", "scatter"):
+            raise ConfigError(f"--acceptance {self.acceptance!r}: choose range_and_scatter or scatter")
         first, largest = self.reconnect_backoff
         if not 0 < first <= largest:
             raise ConfigError(f"reconnect backoff {self.reconnect_backoff} must satisfy 0 < first <= largest")

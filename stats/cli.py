@@ -26,8 +26,9 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("demos", nargs="+", type=Path)
     m.add_argument("-o", "--out", type=Path, required=True)
     for f in dataclasses.fields(MiningConfig):
-        if f.type in ("float", "int"):
-            m.add_argument(f"--{f.name.replace('_', '-')}", type=float if f.type == "float" else int, default=f.default)
+        if f.type in ("float", "int", "str"):
+            kind = {"float": float, "int": int, "str": str}[f.type]
+            m.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default)
     s = sub.add_parser("show", help="print a statistics file as tables")
     s.add_argument("stats", type=Path)
     g = sub.add_parser("plot", help="PNG figures of a statistics file")

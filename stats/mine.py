@@ -43,6 +43,7 @@ class MiningConfig:
     pos_scale: float = 0.05
     rot_scale: float = 0.5
     mask_band: tuple[float, float] = (0.04, 0.12)
+    lateral: str = "min"   # V1: r_e as the min (paper) or the max of the closing scatter and the half-extent
 
     def __post_init__(self) -> None:
         for name in ("target", "upper", "lower", "trigger"):
@@ -50,6 +51,8 @@ class MiningConfig:
                 raise ValueError(f"quantile level {name}={getattr(self, name)} is outside [0, 1]")
         if self.epsilon <= 0 or self.bin_width <= 0:
             raise ValueError("epsilon and bin_width must be positive")
+        if self.lateral not in ("min", "max"):
+            raise ValueError(f"lateral={self.lateral!r}: choose 'min' or 'max'")
 
 
 def _q(values, level: float) -> float | None:
@@ -323,7 +326,8 @@ def _slices(grasps: list[_Grasp], types: dict, cfg: MiningConfig) -> list[dict]:
             scatter = np.abs((offsets - centre) @ closing)
             h = np.asarray(types[rows[0].type]["half_extents_local"])
             half_canonical = np.r_[max(h[0], h[1]), min(h[0], h[1]), h[2]]
-            lateral = min(_q(scatter, cfg.upper), float(np.abs(closing) @ half_canonical))
+            pick = min if cfg.lateral == "min" else max
+            lateral = pick(_q(scatter, cfg.upper), float(np.abs(closing) @ half_canonical))
             entry = Rotation.concatenate([g.entry_rot for g in rows])
             yaw_free = sum(g.yaw_free for g in rows) > len(rows) / 2
             if yaw_free:  # only the approach axis counts

@@ -485,3 +485,19 @@ def test_G11_escort_descends_and_releases_when_the_object_dwells_over_its_destin
     assert "escort released" in d.info["event"] and np.all(d.chunk[:, 6] == PROFILE.grip_open)
     assert np.all(d.chunk[:, :6] == 0)
     assert ee[2] - 0.05 <= stats.cls("dish")["release_height"] + engine.eps + 1e-6
+
+
+def test_G9_while_carrying_the_policy_cannot_drag_the_object_under_the_floor(stats):
+    engine = _lifted_engine(stats)
+    ee = np.array([0.1, 0.0, 0.15])
+    engine.observe(_carry_side(ee))
+    down = _toward(engine, ee, (0.1, 0.05, 0.05))  # straight down, far from the dish
+    out = engine.on_chunk(down)
+    assert out.info["mode"] == "policy"
+    bottom = 0.1  # the box's bottom over the table, 5 cm under the TCP
+    floor = max(stats.cls("dish")["profile"]["lower"][:5])
+    for row in out.chunk:
+        bottom += engine.kappa_p * PROFILE.pos_scale * row[2]
+        assert bottom >= min(floor, 0.1) - 1e-6
+    full_drop = 0.1 + engine.kappa_p * PROFILE.pos_scale * down[:, 2].sum()
+    assert full_drop < floor  # the raw chunk would have gone under it

@@ -34,16 +34,19 @@ class Place:
     carry_radius: float
 
 
-def place(dest: Entity, cls_stats: dict) -> Place:
+def place(dest: Entity, cls_stats: dict, scatter_only: bool = False) -> Place:
     """G5: the median release offset in the fixture frame (rotated by its yaw) from the
-    destination area's centre, on its supporting surface (the area's bottom face)."""
+    destination area's centre, on its supporting surface (the area's bottom face). The
+    acceptance region is the Q.95 release scatter within the destination's footprint, or the
+    scatter alone (V1 variant)."""
     yaw = R.yaw(dest.rot)
     off = np.asarray(cls_stats.get("release_offset") or (0.0, 0.0, 0.0), dtype=float)
     c, s = math.cos(yaw), math.sin(yaw)
     xy = dest.pos[:2] + np.array([c * off[0] - s * off[1], s * off[0] + c * off[1]])
     surface = float(dest.pos[2] - dest.half[2])
     tol = float(cls_stats.get("release_tolerance") or 0.0)
-    tol = min(max(tol, 0.005), float(min(dest.half[:2]))) if min(dest.half[:2]) > 0 else tol
+    if not scatter_only and min(dest.half[:2]) > 0:
+        tol = min(max(tol, 0.005), float(min(dest.half[:2])))
     return Place(dest.name, np.array([xy[0], xy[1], surface]), tol, surface,
                  float(cls_stats.get("release_height") or 0.0), cls_stats.get("profile"), bool(cls_stats.get("masked")),
                  float(cls_stats.get("carry_radius") or 0.0))
@@ -81,11 +84,39 @@ def target_height(place_: Place, distance: float, here: float) -> float | None:
         return None
     d = np.asarray(prof["distance"])
     med = np.asarray(prof["median"])
-    low = np.asarray(prof["lower"])
-    peak = d[int(np.argmax(med))]
+    return max(float(np.interp(distance, d, med)), floor_height(place_, here))
+
+
+def floor_height(place_: Place, here: float) -> float | None:
+    """G7/G9: the crest of the lower envelope between the destination and the nearer of the
+    object (`here`, its horizontal distance) and the first peak of the median profile."""
+    prof = place_.profile
+    if place_.masked or not prof:
+        return None
+    d = np.asarray(prof["distance"])
+    peak = d[int(np.argmax(np.asarray(prof["median"])))]
     reach = min(here, peak)
-    floor = float(low[d <= max(reach, d[0])].max())
-    return max(float(np.interp(distance, d, med)), floor)
+    return float(np.asarray(prof["lower"])[d <= max(reach, d[0])].max())
+
+
+def raise_to_floor(chunk: np.ndarray, obj: Entity, place_: Place, kappa_p: float, pos_scale: float,
+                   z_index: int, limit: float) -> np.ndarray:
+    """G9 while carrying: rows of the policy's chunk lifted so that the held object's
+    predicted bottom never goes under the floor at its predicted distance to the target."""
+    out = chunk.copy()
+    gain = kappa_p * pos_scale
+    bottom = float(obj.pos[2] - obj.half[2]) - place_.surface
+    xy = obj.pos[:2].copy()
+    for k in range(len(out)):
+        xy = xy + gain * out[k, z_index - 2:z_index]
+        bottom += gain * out[k, z_index]
+        dist = float(np.linalg.norm(xy - place_.object_target[:2]))
+        floor = floor_height(place_, dist)
+        if floor is not None and dist > place_.tolerance and bottom < floor:
+            lift = min((floor - bottom) / gain, limit - out[k, z_index])
+            out[k, z_index] += lift
+            bottom += gain * lift
+    return out
 
 
 def landed(place_: Place, obj: Entity, step: float) -> bool:

@@ -125,9 +125,24 @@ class CarryStage:
             cause = f"wrong destination: carry {'dwells at' if dwelling else 'heads to'} {rival} (S5)"
         if cause is not None and self._may_start() and (dest_cls or not self.ab.precontact):
             self._spend()
-            place = carry.place(dest, dest_cls) if self.ab.precontact else carry.fixed_place(dest, FIXED_HEIGHT, self.s_carry)
+            if self.ab.precontact:
+                place = carry.place(dest, dest_cls, scatter_only=self.config.acceptance == "scatter")
+            else:
+                place = carry.fixed_place(dest, FIXED_HEIGHT, self.s_carry)
             self.transport = Transport(None, cause, place=place)
             self.event = "carry transport started: object target " + ", ".join(f"{v:.3f}" for v in place.object_target)
             return Decision(False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, cause) | info_extra)
         return None
 
+    def _floored(self, g: Grounding, clause, obj, chunk: np.ndarray) -> np.ndarray:
+        """G9: while carrying, the policy's rows keep the held object over the height floor of
+        the destination class (not under A6, nor for masked classes)."""
+        if not self.ab.assist or self.ab.naive:
+            return chunk
+        dest = g.entities[clause.destination]
+        cls = self.stats.cls(dest.cls or "")
+        if not cls:
+            return chunk
+        z = self.profile.pos.start + 2
+        return carry.raise_to_floor(chunk, obj, carry.place(dest, cls), self.kappa_p, self.profile.pos_scale, z,
+                                    self.profile.limit)

@@ -57,6 +57,11 @@ class GuidanceConfig:
     clamp_policy: bool = True   # G12
     image_key: str = "observation/image"  # the camera whose first frame retrieves the training scene (S1)
     ablations: Ablations = Ablations()
+    acceptance: str = "range_and_scatter"  # V1: Omega_d as range and scatter (paper) or scatter only
+
+    def __post_init__(self) -> None:
+        if self.acceptance not in ("range_and_scatter", "scatter"):
+            raise ValueError(f"acceptance={self.acceptance!r}: choose 'range_and_scatter' or 'scatter'")
 
 
 class GuidanceEngine(CarryStage):
@@ -230,7 +235,8 @@ class GuidanceEngine(CarryStage):
             started = self._carry_check(g, clause, obj, finite, extra)
             if started is not None:
                 return started
-            return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, "policy") | extra)
+            return Decision(False, self._clamped(self._floored(g, clause, obj, finite), chunk.dtype),
+                            self._info(Mode.POLICY, "policy") | extra)
         ident = self._identify(obj)
         if ident is None:
             return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value,
