@@ -501,3 +501,22 @@ def test_G9_while_carrying_the_policy_cannot_drag_the_object_under_the_floor(sta
         assert bottom >= min(floor, 0.1) - 1e-6
     full_drop = 0.1 + engine.kappa_p * PROFILE.pos_scale * down[:, 2].sum()
     assert full_drop < floor  # the raw chunk would have gone under it
+
+
+coord = st.floats(-0.3, 0.3, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(coord, coord, st.floats(0.0, 0.2), st.floats(0.01, 0.1), st.floats(0.0, 0.1)), min_size=1, max_size=6),
+       st.tuples(coord, coord, st.floats(0.0, 0.4)), st.tuples(coord, coord, st.floats(0.0, 0.4)))
+def test_S3_the_policy_referent_is_the_nearest_committed_box(boxes, now, hat):
+    """The vectorised referent agrees with Eq. 3 applied box by box."""
+    bs = [Box(f"b{i}", np.array([x, y, z]), np.full(3, h), rho) for i, (x, y, z, h, rho) in enumerate(boxes)]
+    now, hat = np.array(now), np.array(hat)
+    ref = policy_referent(bs, now, hat, 0.004)
+    ok = [b for b in bs if committed(b, now, hat, 0.004)]
+    if not ok:
+        assert ref is None
+    else:
+        dist = {b.name: np.linalg.norm(np.maximum(np.abs(hat - b.centre) - b.half, 0)) for b in ok}
+        assert ref in dist and dist[ref] == pytest.approx(min(dist.values()))

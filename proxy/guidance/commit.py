@@ -35,11 +35,24 @@ def committed(box: Box, q_now: np.ndarray, q_hat: np.ndarray, eps: float) -> boo
 
 
 def policy_referent(boxes: list[Box], q_now: np.ndarray, q_hat: np.ndarray, eps: float) -> str | None:
-    """The committed box nearest to the predicted endpoint, or None."""
-    best, best_d = None, np.inf
-    for b in boxes:
-        if committed(b, q_now, q_hat, eps):
-            d = float(np.linalg.norm(box_offset(q_hat, b.centre, b.half)))
-            if d < best_d:
-                best, best_d = b.name, d
-    return best
+    """The committed box nearest to the predicted endpoint, or None (`committed`, for all
+    boxes at once)."""
+    if not boxes:
+        return None
+    centre = np.array([b.centre for b in boxes])
+    half = np.array([b.half for b in boxes])
+    rho = np.array([b.rho for b in boxes])
+    raw_hat = np.maximum(np.abs(q_hat - centre) - half, 0.0)
+    d_hat = np.where(raw_hat < eps, 0.0, raw_hat)
+    d_now = np.maximum(np.abs(q_now - centre) - half, 0.0)
+    d_now = np.where(d_now < eps, 0.0, d_now)
+    nonzero = np.count_nonzero(d_hat, axis=1)
+    i = np.argmax(d_hat, axis=1)
+    rows = np.arange(len(boxes))
+    inside = nonzero == 0
+    approaching = (d_hat[rows, i] < rho) & (d_hat[rows, i] < d_now[rows, i])
+    ok = (nonzero <= 1) & np.where(inside, d_now.any(axis=1), approaching)
+    if not ok.any():
+        return None
+    dist = np.where(ok, np.linalg.norm(raw_hat, axis=1), np.inf)
+    return boxes[int(np.argmin(dist))].name

@@ -307,10 +307,11 @@ class GuidanceEngine(CarryStage):
 
     def _identify(self, e):
         """G2 identity of an entity, cached for the episode (geometry does not change)."""
-        key = (e.name, repr(e.shape) if e.shape else tuple(np.round(e.half, 4)))
-        if key not in self._identities:
-            self._identities[key] = self.types.identify(e.shape, e.half)
-        return self._identities[key]
+        known = self._identities.get(e.name)
+        if known is None or known[0] != e.shape or (e.shape is None and not np.allclose(known[1], e.half, atol=1e-3)):
+            known = (e.shape, e.half, self.types.identify(e.shape, e.half))
+            self._identities[e.name] = known
+        return known[2]
 
     def _rho(self, type_: str) -> float:
         t = self.stats.type(type_) or {}

@@ -88,25 +88,25 @@ def parse(side: Mapping[str, Any]) -> Grounding:
         raise GroundingError("missing reguide/entities (a list of entity maps)")
     entities: dict[str, Entity] = {}
     for i, e in enumerate(raw):
-        if not isinstance(e, Mapping) or not isinstance(e.get("name"), str):
+        if not isinstance(e, dict) or not isinstance(e.get("name"), str):
             raise GroundingError(f"reguide/entities[{i}] is not a map with a name")
         d = {"reguide/pos": e.get("pos"), "reguide/quat": e.get("quat", [1, 0, 0, 0]), "reguide/half": e.get("half_extents")}
         try:
             pos, quat, half = _vec(d, "reguide/pos", 3), _vec(d, "reguide/quat", 4), _vec(d, "reguide/half", 3)
         except GroundingError as exc:
             raise GroundingError(f"entity {e['name']!r}: {exc}".replace("reguide/", "")) from None
-        shape = e.get("shape") if isinstance(e.get("shape"), Mapping) else None
+        shape = e.get("shape") if isinstance(e.get("shape"), dict) else None
         q2 = float(quat @ quat)
         if not 0.25 < q2 < 4.0:
             raise GroundingError(f"entity {e['name']!r} quat is not a unit quaternion")
         entities[e["name"]] = Entity(e["name"], str(e.get("kind", "object")), pos, quat, np.abs(half),
                                      str(e.get("joint", "none")), shape, e.get("class"))
     task = side.get("reguide/task")
-    if not isinstance(task, Mapping) or not isinstance(task.get("clauses"), list) or not task["clauses"]:
+    if not isinstance(task, dict) or not isinstance(task.get("clauses"), list) or not task["clauses"]:
         raise GroundingError("missing reguide/task with a non-empty clauses list")
     clauses = []
     for c in task["clauses"]:
-        if not isinstance(c, Mapping):
+        if not isinstance(c, dict):
             raise GroundingError("a reguide/task clause is not a map")
         for role in ("object", "destination"):
             if c.get(role) not in entities:
