@@ -520,3 +520,25 @@ def test_S3_the_policy_referent_is_the_nearest_committed_box(boxes, now, hat):
     else:
         dist = {b.name: np.linalg.norm(np.maximum(np.abs(hat - b.centre) - b.half, 0)) for b in ok}
         assert ref in dist and dist[ref] == pytest.approx(min(dist.values()))
+
+
+def test_P4_committing_to_another_clauses_object_switches_the_instance(stats):
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side() | {"reguide/ee_quat": DEMO_POSTURE}
+    side["reguide/entities"].append(_entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish"))
+    side["reguide/task"] = {"clauses": [{"object": "box_1", "destination": "dish_1"},
+                                        {"object": "box_2", "destination": "dish_2"}]}
+    engine.observe(side)
+    d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))  # towards box_2: clause 1's
+    assert d.info["mode"] == "policy" and "instance switch" in d.info["cause"] and engine.stage == 1
+    assert d.info["transports_left"] == stats.config["transports_per_stage"]
+
+
+def test_G11_a_release_outside_the_destination_certifies_a_second_transport(stats):
+    engine = _lifted_engine(stats)
+    engine.budget = 1  # one transport already spent in this stage
+    away = _carry_side((0.0, -0.1, 0.2))
+    away["reguide/entities"][0]["pos"] = np.array([0.0, -0.1, 0.02])  # it fell, away from any dish
+    d = engine.observe(away)
+    assert not engine.carrying and engine.certified and "released outside" in d.info["event"]
+    assert engine._may_start()

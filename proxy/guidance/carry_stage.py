@@ -119,10 +119,22 @@ class CarryStage:
         else:  # A3: no consecutive verdicts, no grasp gate
             wrong = bool(rival) and not instructed
         cause = None
+        place_ = carry.place(dest, dest_cls) if dest_cls else None
+        if place_ is not None and self.ab.commitment:
+            # S5 gate: inside the demonstrated height envelope (else the floor lifts it first)
+            dist = float(np.linalg.norm(obj.pos[:2] - place_.object_target[:2]))
+            floor = carry.floor_height(place_, dist)
+            wrong = wrong and (floor is None or float(obj.pos[2] - obj.half[2]) - place_.surface >= floor - self.eps)
         if self.ab.naive and self.decisions_in_carry == 1:
             cause = "naive transport: over the destination after the grasp (A1)"
         elif wrong:
             cause = f"wrong destination: carry {'dwells at' if dwelling else 'heads to'} {rival} (S5)"
+        elif place_ is not None and g.step is not None and self.ab.commitment and not self.ab.naive:
+            dist = float(np.linalg.norm(obj.pos[:2] - place_.object_target[:2]))
+            since = self.carry_progress.update(g.step, dist, 0.0, 0.0, self.s_carry, self.s_r)
+            if since >= int(self.stats.globals["N"]) and not carry.dwelling_at(dest, radius, obj.pos[:2]):
+                self.certified = True  # G11: no progress toward the destination for N steps
+                cause = f"carry: no progress toward the destination for {since} steps (G11)"
         if cause is not None and self._may_start() and (dest_cls or not self.ab.precontact):
             self._spend()
             if self.ab.precontact:

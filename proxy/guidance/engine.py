@@ -104,6 +104,9 @@ class GuidanceEngine(CarryStage):
         self.wants_first_frame = False
         self.decisions_in_carry = 0
         self.certified = False
+        self.done: set[int] = set()
+        self.arming_from: str | None = None
+        self.carry_progress = approach.Progress()
         self.landed_place: carry.Place | None = None
         self.dwell = self.outside = 0
         self.prev_bottom: float | None = None
@@ -142,14 +145,22 @@ class GuidanceEngine(CarryStage):
             if self.transport is not None:
                 self._end("dissolved: object released or dropped (premise changed)")
             if self._placed(g, clause, obj):  # P4: the next clause arms once the hand has left
-                self.stage += 1
-                self.budget = self.budget_per_stage
-                self.touched = False
-                self.lifted = False
-                self.corridor = None
-                self.progress = approach.Progress()
-                self.event = (self.event + "; " if self.event else "") + f"clause {self.stage - 1} done"
-                return Decision(True, info=self._info(Mode.POLICY, "clause done: next instance armed"))
+                self.done.add(self.stage)
+                self.arming_from = obj.name
+                self.event = (self.event + "; " if self.event else "") + f"clause {self.stage} done"
+                self._switch(g, min((i for i in range(len(g.clauses)) if i not in self.done), default=len(g.clauses)))
+                return Decision(True, info=self._info(Mode.POLICY, "clause done"))
+            self.certified = True  # G11: it rests outside the destination, the policy let go
+            self.event = (self.event + "; " if self.event else "") + "certificate: released outside the destination (G11)"
+        if self.arming_from is not None:
+            prev = g.entities.get(self.arming_from)
+            if prev is not None and not box_offset(g.ee_pos, prev.pos, prev.half + 0.02).any():
+                return Decision(True, info=self._info(Mode.POLICY, "next instance arms once the hand has left"))
+            self.arming_from = None
+        other = self._touched_other(g)
+        if other is not None and not self.carrying and self.transport is None:
+            self._switch(g, other)
+            return Decision(True, info=self._info(Mode.POLICY, f"instance switch: the hand is at clause {other}'s object (P4)"))
         if self.carrying:
             return self._observe_carry(g, clause, obj)
         if self.transport is None:
@@ -253,6 +264,11 @@ class GuidanceEngine(CarryStage):
                 cause = "naive transport: over the instructed object at the start (A1)"
         elif not ident.seen and self.decisions == 1 and self.ab.commitment:
             cause = "unseen object: first decision (S8)"
+        elif referent is not None and referent != obj.name and self._clause_of(g, referent) is not None:
+            j = self._clause_of(g, referent)  # P4: another unsatisfied clause's object is a legitimate referent
+            self._switch(g, j)
+            return Decision(False, self._clamped(finite, chunk.dtype),
+                            self._info(Mode.POLICY, f"instance switch: the policy commits to clause {j}'s object (P4)") | info_extra)
         elif referent is not None and referent != obj.name:
             rho = self._rho(ident.type)
             far = float(np.linalg.norm(box_offset(g.ee_pos, obj.pos, obj.half))) >= rho
@@ -304,6 +320,30 @@ class GuidanceEngine(CarryStage):
 
     def _clause(self, g: Grounding):
         return g.clauses[self.stage] if self.stage < len(g.clauses) else None
+
+    def _switch(self, g: Grounding, index: int) -> None:
+        """P4: make clause `index` the active instance, with a fresh stage."""
+        self.stage = index
+        self.budget = self.budget_per_stage
+        self.touched = self.lifted = self.certified = False
+        self.corridor = None
+        self.progress = approach.Progress()
+        self.carry_progress = approach.Progress()
+
+    def _touched_other(self, g: Grounding) -> int | None:
+        """The index of another unsatisfied clause whose object the hand is at, if any."""
+        for i, c in enumerate(g.clauses):
+            if i != self.stage and i not in self.done:
+                e = g.entities[c.object]
+                if not box_offset(g.ee_pos, e.pos, e.half + 0.005).any():
+                    return i
+        return None
+
+    def _clause_of(self, g: Grounding, name: str) -> int | None:
+        for i, c in enumerate(g.clauses):
+            if c.object == name and i not in self.done:
+                return i
+        return None
 
     def _identify(self, e):
         """G2 identity of an entity, cached for the episode (geometry does not change)."""
