@@ -1,7 +1,9 @@
 """Benchmark of the guidance computation per replan on a scene of 10 entities (issue target:
 p99 at most 0.5 ms). It mines synthetic demonstrations for statistics, then times
-`observe` + `on_chunk` of a session whose policy heads for a habitual object, including
-the transports that this starts and their hand-back, as the proxy runs them."""
+`observe` + `on_chunk` of sessions whose policy heads for a habitual object, including the
+transports that this starts and their hand-back, as the proxy runs them. An episode is 104
+replans, as many as a 520-step LIBERO episode at 5 actions a replan; the first replan of an
+episode (geometric identities, the first transport) is also reported on its own."""
 
 from __future__ import annotations
 
@@ -31,19 +33,22 @@ def _scene(rng: np.random.Generator, entities: int) -> dict:
             "reguide/task": {"clauses": [{"object": "box_0", "destination": "dish_1", "relation": "on"}]}}
 
 
-def run(replans: int = 2000, entities: int = 10) -> dict:
+EPISODE = 104
+
+
+def run(replans: int = 4160, entities: int = 10) -> dict:
     truth = SyntheticTruth()
     stats = Stats(mine(make_demos(30), MiningConfig(pos_scale=truth.pos_scale, rot_scale=truth.rot_scale)))
     profile = PROFILES["delta-eef"]
     rng = np.random.default_rng(0)
-    times = []
-    for episode in range(replans // 20):
+    times, first = [], []
+    for episode in range(max(replans // EPISODE, 1)):
         side = _scene(rng, entities)
         side["reguide/episode"] = f"bench-{episode}"
         engine = GuidanceEngine(stats, GuidanceConfig(profile))
         ee = side["reguide/ee_pos"].copy()
         habitual = side["reguide/entities"][1]["pos"]
-        for _ in range(20):
+        for k in range(EPISODE):
             side["reguide/ee_pos"] = ee
             chunk = np.zeros((10, 7))
             chunk[:, :3] = np.clip((habitual + [0, 0, 0.05] - ee) / 10 / (engine.kappa_p * 0.05), -1, 1)
@@ -52,16 +57,20 @@ def run(replans: int = 2000, entities: int = 10) -> dict:
             if d.query:
                 d = engine.on_chunk(chunk)
             times.append((time.perf_counter() - start) * 1e3)
+            if k == 0:
+                first.append(times[-1])
             ee = ee + engine.kappa_p * 0.05 * d.chunk[:5, :3].sum(axis=0)
     t = np.asarray(times)
     return {"replans": len(t), "entities": entities, "p50_ms": float(np.percentile(t, 50)),
-            "p99_ms": float(np.percentile(t, 99)), "max_ms": float(t.max())}
+            "p99_ms": float(np.percentile(t, 99)), "max_ms": float(t.max()),
+            "first_p50_ms": float(np.percentile(first, 50)), "first_p99_ms": float(np.percentile(first, 99))}
 
 
 def main() -> None:
     r = run()
-    print(f"guidance per replan, {r['entities']} entities, {r['replans']} replans: "
-          f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms")
+    print(f"guidance per replan, {r['entities']} entities, {r['replans']} replans in episodes of {EPISODE}: "
+          f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms; "
+          f"first replan of an episode: p50 {r['first_p50_ms']:.3f} ms, p99 {r['first_p99_ms']:.3f} ms")
 
 
 if __name__ == "__main__":

@@ -361,11 +361,12 @@ class GuidanceEngine(CarryStage):
         """S1: the instructed object and the watch set (every other movable object); under A2
         the instructed object alone."""
         boxes = []
-        for e in g.entities.values():
-            if e.kind != "object" or not (e.movable or e.name == instructed):
-                continue
-            if not self.ab.competitors and e.name != instructed:
-                continue
+        objects = [e for e in g.entities.values() if e.kind == "object" and (e.movable or e.name == instructed)
+                   and (self.ab.competitors or e.name == instructed)]
+        fresh = [e for e in objects if e.name not in self._identities or self._identities[e.name][0] != e.shape]
+        for e, ident in zip(fresh, self.types.identify_many([(e.shape, e.half) for e in fresh])):
+            self._identities[e.name] = (e.shape, e.half, ident)
+        for e in objects:
             ident = self._identify(e)
             rho = self._rho(ident.type) if ident else 0.0
             boxes.append(Box(e.name, e.pos, e.half, rho))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
@@ -20,8 +20,7 @@ class GroundingError(ProxyError):
     """The side channel lacks what guidance needs, or holds something malformed."""
 
 
-@dataclass(frozen=True)
-class Entity:
+class Entity(NamedTuple):
     name: str
     kind: str
     pos: np.ndarray          # centre of its axis-aligned box, world [m]
@@ -78,6 +77,20 @@ def _quat(v: np.ndarray, what: str) -> np.ndarray:
     return R.from_quat(v)
 
 
+def _culprit(raw: list) -> None:
+    """Raise the error that names the first malformed entity."""
+    for e in raw:
+        d = {"pos": e.get("pos"), "quat": e.get("quat", [1, 0, 0, 0]), "half_extents": e.get("half_extents")}
+        for key, n in (("pos", 3), ("quat", 4), ("half_extents", 3)):
+            if d[key] is None:
+                raise GroundingError(f"entity {e['name']!r}: missing {key}")
+            try:
+                _vec(d, key, n)
+            except GroundingError as exc:
+                raise GroundingError(f"entity {e['name']!r}: {exc}") from None
+    raise GroundingError("reguide/entities could not be read")
+
+
 def parse(side: Mapping[str, Any]) -> Grounding:
     """Read the `reguide/*` keys of one observation."""
     ee_pos = _vec(side, "reguide/ee_pos", 3)
@@ -86,21 +99,30 @@ def parse(side: Mapping[str, Any]) -> Grounding:
     raw = side.get("reguide/entities")
     if not isinstance(raw, list) or not raw:
         raise GroundingError("missing reguide/entities (a list of entity maps)")
-    entities: dict[str, Entity] = {}
     for i, e in enumerate(raw):
         if not isinstance(e, dict) or not isinstance(e.get("name"), str):
             raise GroundingError(f"reguide/entities[{i}] is not a map with a name")
-        d = {"reguide/pos": e.get("pos"), "reguide/quat": e.get("quat", [1, 0, 0, 0]), "reguide/half": e.get("half_extents")}
-        try:
-            pos, quat, half = _vec(d, "reguide/pos", 3), _vec(d, "reguide/quat", 4), _vec(d, "reguide/half", 3)
-        except GroundingError as exc:
-            raise GroundingError(f"entity {e['name']!r}: {exc}".replace("reguide/", "")) from None
-        shape = e.get("shape") if isinstance(e.get("shape"), dict) else None
-        q2 = float(quat @ quat)
-        if not 0.25 < q2 < 4.0:
-            raise GroundingError(f"entity {e['name']!r} quat is not a unit quaternion")
-        entities[e["name"]] = Entity(e["name"], str(e.get("kind", "object")), pos, quat, np.abs(half),
-                                     str(e.get("joint", "none")), shape, e.get("class"))
+    try:  # all entities at once; on any trouble, entity by entity to name the culprit
+        pos = np.asarray([e["pos"] for e in raw], dtype=float)
+        quat = np.asarray([e.get("quat", (1.0, 0.0, 0.0, 0.0)) for e in raw], dtype=float)
+        half = np.abs(np.asarray([e["half_extents"] for e in raw], dtype=float))
+        n = len(raw)
+        ok = (pos.shape == (n, 3) and quat.shape == (n, 4) and half.shape == (n, 3)
+              and math.isfinite(float(pos.sum() + quat.sum() + half.sum())))
+    except (KeyError, TypeError, ValueError):
+        ok = False
+    if not ok:
+        _culprit(raw)
+    q2 = np.einsum("ij,ij->i", quat, quat)
+    if np.any((q2 < 0.25) | (q2 > 4.0)):
+        bad = raw[int(np.argmax((q2 < 0.25) | (q2 > 4.0)))]["name"]
+        raise GroundingError(f"entity {bad!r} quat is not a unit quaternion")
+    entities: dict[str, Entity] = {}
+    for i, e in enumerate(raw):
+        shape = e.get("shape")
+        entities[e["name"]] = Entity(e["name"], str(e.get("kind", "object")), pos[i], quat[i], half[i],
+                                     str(e.get("joint", "none")), shape if isinstance(shape, dict) else None,
+                                     e.get("class"))
     task = side.get("reguide/task")
     if not isinstance(task, dict) or not isinstance(task.get("clauses"), list) or not task["clauses"]:
         raise GroundingError("missing reguide/task with a non-empty clauses list")

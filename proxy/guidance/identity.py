@@ -39,17 +39,27 @@ class TypeTable:
 
     def identify(self, shape: dict | None, half: np.ndarray) -> Identity | None:
         """The training type of an entity with descriptor `shape` (or, lacking one, box `half`)."""
-        if not self.names:
-            return None
-        if shape is None:
-            shape = {"height": 2 * half[2], "widths": [2 * half[0], 2 * half[1]], "top_fill": 1.0}
-        phi = _phi(shape)
-        match = np.flatnonzero(np.all(np.abs(self.phi[:, :3] - phi[:3]) <= self.eps, axis=1))
-        if len(match):
-            return Identity(self.names[int(match[0])], True, 0.0)
-        d = np.linalg.norm(self.log_phi - np.log(np.maximum(phi, 1e-6)), axis=1)
-        k = int(np.argmin(d))
-        return Identity(self.names[k], False, float(d[k]))
+        out = self.identify_many([(shape, half)])
+        return out[0] if out else None
+
+    def identify_many(self, items: list[tuple[dict | None, np.ndarray]]) -> list[Identity]:
+        """`identify` for several entities at once (one array operation for all)."""
+        if not self.names or not items:
+            return []
+        phi = np.array([_phi(shape if shape is not None else
+                             {"height": 2 * half[2], "widths": [2 * half[0], 2 * half[1]], "top_fill": 1.0})
+                        for shape, half in items])
+        close = np.all(np.abs(phi[:, None, :3] - self.phi[None, :, :3]) <= self.eps, axis=2)  # (items, types)
+        dist = np.linalg.norm(np.log(np.maximum(phi, 1e-6))[:, None, :] - self.log_phi[None], axis=2)
+        out = []
+        for i in range(len(items)):
+            hits = np.flatnonzero(close[i])
+            if len(hits):
+                out.append(Identity(self.names[int(hits[0])], True, 0.0))
+            else:
+                k = int(np.argmin(dist[i]))
+                out.append(Identity(self.names[k], False, float(dist[i, k])))
+        return out
 
 
 def identify(shape: dict | None, half: np.ndarray, types: dict[str, dict], eps: float) -> Identity | None:

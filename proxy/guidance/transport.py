@@ -35,12 +35,30 @@ def plan_unbounded(pos: np.ndarray, rot: np.ndarray, goal: np.ndarray, goal_rot:
     return out
 
 
+def _steps(total: float, bound: float, rows: int) -> np.ndarray:
+    """How far each of `rows` bounded steps goes to cover `total`: `bound` each, then what is left."""
+    return np.minimum(np.maximum(total - bound * np.arange(rows), 0.0), bound)
+
+
+def _line(pos: np.ndarray, goal: np.ndarray, rows: int, s: float, gain: float, limit: float) -> tuple[np.ndarray, np.ndarray]:
+    """Commands (rows, 3) of a straight bounded approach from `pos` to `goal`, and where it ends.
+    A command keeps its direction: its step is capped so that no component exceeds `limit`."""
+    delta = goal - pos
+    dist = math.sqrt(float(delta @ delta))
+    if rows == 0 or dist < 1e-9:
+        return np.zeros((rows, 3)), pos
+    direction = delta / dist
+    step = min(s, gain * limit / float(np.max(np.abs(direction))))
+    adv = _steps(dist, step, rows)
+    return direction[None, :] * (adv / gain)[:, None], pos + direction * float(adv.sum())
+
+
 def plan(pos: np.ndarray, rot: np.ndarray, target, rows: int, grip: float, s: float, s_r: float,
          kappa_p: float, kappa_r: float, profile: ActionProfile) -> np.ndarray:
-    """(rows, D) bounded commands toward a `target.Target`; each row starts where the previous
-    one is expected to leave the hand (Eq. 2). The rotation error lies about one fixed axis,
-    so it shrinks by s_R a row in closed form; the position goes to the raised hover while the
-    predicted yaw residual exceeds its tolerance, then to the target (G3)."""
+    """(rows, D) bounded commands toward a `target.Target` (Eq. 6), each row starting where the
+    previous one is expected to leave the hand (Eq. 2). The rotation error lies about one fixed
+    axis and shrinks by s_R a row; the position goes to the raised hover while the predicted
+    yaw residual exceeds its tolerance (it only shrinks), then to the target (G3)."""
     from .target import yaw_residual
 
     out = np.zeros((rows, profile.dim))
@@ -48,22 +66,20 @@ def plan(pos: np.ndarray, rot: np.ndarray, target, rows: int, grip: float, s: fl
     gain_p, gain_r = kappa_p * profile.pos_scale, kappa_r * profile.rot_scale
     err = R.log(target.rot @ rot.T)
     theta = math.sqrt(float(err @ err))
-    axis = err / theta if theta > 1e-12 else np.zeros(3)
-    raised = target.raised if target.yaw_tolerance is not None else target.pos
-    turned = 0.0
-    for k in range(rows):
-        left = theta - turned
-        step_r = min(left, s_r)
-        out[k, profile.rot] = np.clip(axis * step_r / gain_r, -profile.limit, profile.limit)
-        predicted = R.exp(axis * turned) @ rot if turned else rot
-        goal = raised if (raised is not target.pos and yaw_residual(target, predicted) > target.yaw_tolerance) else target.pos
-        delta = goal - pos
-        dist = math.sqrt(float(delta @ delta))
-        if dist > 1e-9:
-            u = np.clip(delta / dist * min(dist, s) / gain_p, -profile.limit, profile.limit)
-            out[k, profile.pos] = u
-            pos = pos + gain_p * u
-        turned += gain_r * float(np.linalg.norm(out[k, profile.rot])) if step_r > 0 else 0.0
+    if theta > 1e-12:
+        axis = err / theta
+        rstep = _steps(theta, min(s_r, gain_r * profile.limit / float(np.max(np.abs(axis)))), rows)
+        out[:, profile.rot] = axis[None, :] * (rstep / gain_r)[:, None]
+    else:
+        axis, rstep = np.zeros(3), np.zeros(rows)
+    k_align = 0
+    if target.yaw_tolerance is not None:
+        turned = np.concatenate([[0.0], np.cumsum(rstep)[:-1]])
+        while k_align < rows and yaw_residual(target, R.exp(axis * turned[k_align]) @ rot) > target.yaw_tolerance:
+            k_align += 1
+    first, pos = _line(pos, target.raised, k_align, s, gain_p, profile.limit)
+    rest, _ = _line(pos, target.pos, rows - k_align, s, gain_p, profile.limit)
+    out[:k_align, profile.pos], out[k_align:, profile.pos] = first, rest
     return out
 
 
