@@ -542,3 +542,27 @@ def test_G11_a_release_outside_the_destination_certifies_a_second_transport(stat
     d = engine.observe(away)
     assert not engine.carrying and engine.certified and "released outside" in d.info["event"]
     assert engine._may_start()
+
+
+def test_G11_dwelling_beside_the_acceptance_region_transports_again(stats):
+    engine = _lifted_engine(stats)
+    ee = np.array([0.1, 0.0, 0.15])
+    for _ in range(3):
+        engine.observe(_carry_side(ee))
+        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    for _ in range(60):
+        d = engine.observe(_carry_side(ee))
+        if d.query:
+            break
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    assert "hand-back" in d.info["cause"]
+    ee = ee + [0.075, 0.0, 0.03]  # the policy slides it to the dish's rim, outside Omega_d, and stays
+    hover = np.zeros((10, 7))
+    hover[:, 6] = PROFILE.grip_close
+    for _ in range(int(stats.cls("dish")["dwell_steps"] // 5) + 3):
+        d = engine.observe(_carry_side(ee))
+        if not d.query:
+            break
+        engine.on_chunk(hover)
+    assert d.info["mode"] == "transport" and "dwells outside" in d.info["cause"] and engine.budget == 0

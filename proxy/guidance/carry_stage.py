@@ -52,16 +52,28 @@ class CarryStage:
         inside = float(np.linalg.norm(obj.pos[:2] - p.object_target[:2])) <= p.tolerance
         descending = self.prev_bottom is not None and bottom < self.prev_bottom - self.eps
         self.prev_bottom = bottom
+        dest = g.entities[clause.destination]
+        cls = self.stats.cls(dest.cls or "") or {}
+        limit = float(cls.get("dwell_steps") or np.inf)
         if not inside:
             self.dwell = 0
             self.outside += 1
             if self.outside >= self.n:
                 self.certified = True
                 self.event = "certificate: the object left the acceptance region (G11)"
+            near = carry.dwelling_at(dest, float(cls.get("carry_radius") or 0.0), obj.pos[:2])
+            self.dwell_outside = self.dwell_outside + self.config.replan if near else 0
+            if self.dwell_outside > limit and self._may_start():  # dwelling beside it: transport again
+                self.certified = True
+                cause = "certificate: the object dwells outside the acceptance region (G11)"
+                self._spend()
+                self.transport = Transport(None, cause, place=p)
+                self.landed_place, self.dwell_outside = None, 0
+                self.event = "carry transport started again"
+                return Decision(False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, cause))
             return None
-        self.outside = 0
+        self.outside = self.dwell_outside = 0
         self.dwell = 0 if descending else self.dwell + self.config.replan
-        limit = float((self.stats.cls(g.entities[clause.destination].cls or "") or {}).get("dwell_steps") or np.inf)
         if self.dwell > limit:
             self.transport = Transport(None, "escort: the object dwells over its destination (G11)", place=p, escort=True)
             self.landed_place = None

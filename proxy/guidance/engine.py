@@ -1,27 +1,24 @@
-"""The per-session state machine of Algorithm 1, for the approach stage of each clause.
+"""The per-session state machine of Algorithm 1 (paper Sec. 3, App. A).
 
-Per observation (`observe`): read the side channel; while a transport is active, end it on
-entering the pre-contact set (G8 hand-back: the frozen policy is queried on the true
-observation), dissolve it when its premise changes or its error stops falling (G10), else send
-the next bounded transport chunk without querying the policy (G6). Per policy chunk
-(`on_chunk`): predict its endpoint (S2), find the policy's referent (S3), and start a
-transport toward the instructed object's pre-contact configuration (G3) on a wrong binding
-(S4) or for an unseen object at the first decision (S8), within the budget of two per stage;
-otherwise clamp the chunk to the demonstrated envelope (G12) and pass it on.
+Per observation (`observe`): read the side channel; track the interaction state (P3: held
+when lifted and moving with the hand) and the active clause (P4); while a transport runs, end
+it on entering the pre-contact set or, carrying, one step above the release height (G8: the
+frozen policy is then queried on the true observation), dissolve it when its premise changes
+or its error stops falling (G10), else answer with the next bounded transport chunk without
+querying the policy (G6).
 
-Any missing or malformed input gives a pass-through decision with its reason. While an object is
-held (P3: lifted and moving with the hand), a carry that commits to another destination (S5)
-starts a transport to the instructed placement (G5) along the class height profile (G7), handed
-back one step above the release height (G8); a release ends the stage, and once the object
-rests on its destination the next clause is armed (P4). Approach monitors:
-failure to bind after N steps without progress (S7) and posture compatibility (S6); after an
-approach hand-back the policy's descent is kept in the lateral corridor (G9). The habitual set comes
-from retrieval of the nearest training scene by the episode's first frame (S1, `set_first_frame`);
-without it every other destination competes. After a carry hand-back, completion certificates (G11) re-arm a
-transport when the object leaves the acceptance region, and escort the descent and release when
-it dwells there; a second transport in a stage needs a certificate (G10). Not yet here: the
-carry height floor on the policy's actions (G9), and the certificates for release outside
-the acceptance region and for dwelling outside it.
+Per policy chunk (`on_chunk`), approaching: predict the endpoint (S2), find the policy's
+referent (S3); start a transport to the instructed object's pre-contact configuration (G3, G4)
+on a wrong binding (S4), a posture mismatch (S6), a failure to bind (S7) or an unseen object at
+the first decision (S8); keep the descent after a hand-back in the lateral corridor (G9).
+Carrying: a commitment to another (habitual, S1) destination (S5) starts a transport to the
+instructed placement (G5) along the class height profile (G7); the policy's actions keep the
+height floor (G9); after a carry hand-back, completion certificates re-arm a transport or
+escort the descent and release (G11). At most two transports per stage, the second with a
+certificate (G10). Every chunk sent is clamped to the demonstrated envelope (G12).
+
+Missing or malformed input gives a pass-through decision with its reason, never an exception.
+Carry-stage methods live in `carry_stage` (a mixin); ablations in `ablations`.
 """
 
 from __future__ import annotations
@@ -108,7 +105,7 @@ class GuidanceEngine(CarryStage):
         self.arming_from: str | None = None
         self.carry_progress = approach.Progress()
         self.landed_place: carry.Place | None = None
-        self.dwell = self.outside = 0
+        self.dwell = self.outside = self.dwell_outside = 0
         self.prev_bottom: float | None = None
 
     # -- per observation -----------------------------------------------------------------------
