@@ -141,10 +141,7 @@ def test_S7_no_progress_for_N_steps_triggers_a_transport(stats):
 
 
 def test_G9_after_a_hand_back_the_descent_stays_in_the_corridor(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
-    side = _side()
-    engine.observe(side)
-    engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    engine, side = _wrong_binding_transport(stats)
     target = engine.transport.target
     d, ee, rot = _run_transport(engine, side)
     sideways = _toward(engine, ee, ee + [0.1, 0.0, -0.05])  # the policy drifts 10 cm off the axis
@@ -157,6 +154,16 @@ def test_G9_after_a_hand_back_the_descent_stays_in_the_corridor(stats):
         d = pos - target.pos
         lateral = d - (d @ target.rot[:, 2]) * target.rot[:, 2]
         assert np.linalg.norm(lateral) <= target.lateral + 1e-6
+
+
+def _wrong_binding_transport(stats):
+    """An engine whose policy headed for the habitual box_2, so that a transport runs (S4)."""
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side = _side()
+    engine.observe(side)
+    engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    assert engine.transport is not None
+    return engine, side
 
 
 def _run_transport(engine, side, replan=5, limit=40):
@@ -180,10 +187,7 @@ def _wxyz(rot):
 
 
 def test_G6_G8_transport_lands_in_the_precontact_set_and_hands_back(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
-    side = _side()
-    engine.observe(side)
-    engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    engine, side = _wrong_binding_transport(stats)
     target = engine.transport.target
     d, ee, rot = _run_transport(engine, side)
     assert "hand-back" in d.info["cause"] and d.info["event"] == "transport landed"
@@ -195,10 +199,7 @@ def test_G6_G8_transport_lands_in_the_precontact_set_and_hands_back(stats):
 
 
 def test_G10_a_grasp_dissolves_the_transport(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
-    side = _side()
-    engine.observe(side)
-    engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    engine, side = _wrong_binding_transport(stats)
     assert engine.transport is not None
     engine.observe(_side(ee=(0.1, 0.0, 0.03)))                   # the hand at the box, which rests
     d = engine.observe(_side(ee=(0.1, 0.0, 0.1), box1=(0.1, 0.0, 0.09)))  # both lifted together: held (P3)
@@ -335,6 +336,29 @@ def _lifted_engine(stats):
     return engine
 
 
+def _head_for_dish_2(engine, ee, chunks):
+    """Feed `chunks` policy chunks that carry the box toward dish_2; where the hand ends up."""
+    for _ in range(chunks):
+        engine.observe(_carry_side(ee))
+        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    return ee
+
+
+def _carried_to_hand_back(stats):
+    """A carry that headed for dish_2, its placement transport run to the hand-back (S5, G8)."""
+    engine = _lifted_engine(stats)
+    ee = np.array([0.1, 0.0, 0.15])
+    ee = _head_for_dish_2(engine, ee, 3)
+    for _ in range(60):
+        d = engine.observe(_carry_side(ee))
+        if d.query:
+            break
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    assert "hand-back" in d.info["cause"]
+    return engine, ee
+
+
 def test_S5_carry_heading_to_another_destination_triggers_a_placement_transport(stats):
     engine = _lifted_engine(stats)
     ee = np.array([0.1, 0.0, 0.15])
@@ -363,10 +387,7 @@ def test_S5_carry_heading_to_the_instructed_destination_triggers_nothing(stats):
 def test_G7_G8_carry_transport_follows_the_profile_and_hands_back_above_the_release_height(stats):
     engine = _lifted_engine(stats)
     ee = np.array([0.1, 0.0, 0.15])
-    for _ in range(3):
-        engine.observe(_carry_side(ee))
-        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
-        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    ee = _head_for_dish_2(engine, ee, 3)
     assert engine.transport is not None
     heights = []
     for _ in range(60):
@@ -454,18 +475,7 @@ def test_ablations_are_named_or_refused():
 
 
 def test_G11_escort_descends_and_releases_when_the_object_dwells_over_its_destination(stats):
-    engine = _lifted_engine(stats)
-    ee = np.array([0.1, 0.0, 0.15])
-    for _ in range(3):  # heading elsewhere: the carry transport starts
-        engine.observe(_carry_side(ee))
-        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
-        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
-    for _ in range(60):  # run it to the hand-back
-        d = engine.observe(_carry_side(ee))
-        if d.query:
-            break
-        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
-    assert "hand-back" in d.info["cause"]
+    engine, ee = _carried_to_hand_back(stats)
     ee = ee + [0, 0, 0.03]  # the policy lifts a little and then hovers there, never letting go
     hover = np.zeros((10, 7))
     hover[:, 6] = PROFILE.grip_close
@@ -545,18 +555,7 @@ def test_G11_a_release_outside_the_destination_certifies_a_second_transport(stat
 
 
 def test_G11_dwelling_beside_the_acceptance_region_transports_again(stats):
-    engine = _lifted_engine(stats)
-    ee = np.array([0.1, 0.0, 0.15])
-    for _ in range(3):
-        engine.observe(_carry_side(ee))
-        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
-        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
-    for _ in range(60):
-        d = engine.observe(_carry_side(ee))
-        if d.query:
-            break
-        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
-    assert "hand-back" in d.info["cause"]
+    engine, ee = _carried_to_hand_back(stats)
     ee = ee + [0.075, 0.0, 0.03]  # the policy slides it to the dish's rim, outside Omega_d, and stays
     hover = np.zeros((10, 7))
     hover[:, 6] = PROFILE.grip_close
