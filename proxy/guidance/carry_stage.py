@@ -41,10 +41,10 @@ class CarryStage:
         return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
 
     def _certify_placement(self, g: Grounding, clause, obj) -> Decision | None:
-        """G11 after a carry hand-back: leaving Omega_d for n observations re-arms a transport
-        (a completion certificate); staying inside it without descending for longer than the
-        Q.95 demonstrated dwell starts the escort: descend to the release height over the
-        target, then open."""
+        """G11 after a carry hand-back: leaving Omega_d for n observations certifies a second
+        transport; dwelling outside it within the carry radius for longer than the Q.95
+        demonstrated dwell transports it again; staying inside it without descending for that
+        long starts the escort: descend to the release height over the target, then open."""
         p = self.landed_place
         if p is None or not self.ab.assist:
             return None

@@ -78,6 +78,7 @@ class GuidanceEngine(CarryStage):
         self.scene: str | None = None
         self.habitual: dict | None = None
         self.reset()
+        self.wants_first_frame = True  # also for clients that send no reguide/episode
 
     def reset(self) -> None:
         self.stage = 0
@@ -176,9 +177,10 @@ class GuidanceEngine(CarryStage):
 
     def set_first_frame(self, image: np.ndarray) -> str | None:
         """S1: retrieve the training scene nearest to the episode's first settled frame; the
-        goal predicates of its tasks give the habitual objects and destinations (names, types
-        and classes), every clause of every task counting. Returns the scene, or None when the
-        statistics hold no scene embeddings."""
+        goal predicates of its tasks give the habitual destinations (names and classes), every
+        clause of every task counting. (Habitual objects need no list of their own here: every
+        movable object is a candidate referent, as the watch set.) Returns the scene, or None
+        when the statistics hold no scene embeddings."""
         library = {k: np.asarray(v["embedding"]) for k, v in self.stats.raw["scenes"].items() if v.get("embedding")}
         if not library:
             return None
@@ -187,11 +189,9 @@ class GuidanceEngine(CarryStage):
         except ValueError:
             return None
         self.scene = scene
-        self.habitual = {"objects": set(), "object_types": set(), "destinations": set(), "classes": set()}
+        self.habitual = {"destinations": set(), "classes": set()}
         for task in self.stats.raw["scenes"][scene]["tasks"]:
             for c in task["clauses"]:
-                self.habitual["objects"].add(c["object"])
-                self.habitual["object_types"].add(c["object_type"])
                 self.habitual["destinations"].add(c["destination"])
                 self.habitual["classes"].add(c["class"])
         return scene
