@@ -4,6 +4,8 @@
     reguide-sim cells [--json] [--write-states]
     reguide-sim run --server ws://HOST:PORT --cell NAME --trials K --replan-steps H [--no-grounding]
     reguide-sim speed [--cell A1] [--steps 2000] [--replan-steps 5]
+    reguide-sim train-backbone --backbone vinn --demos 50 --out vinn.npz
+    reguide-sim serve-backbone --backbone vinn --checkpoint vinn.npz --chunk 10 --port 8000
 """
 
 from __future__ import annotations
@@ -36,6 +38,19 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--no-grounding", action="store_true", help="send no reguide/* keys (bare runs)")
     e.add_argument("--api-key", default=None)
     e.add_argument("--out", type=Path, default=None, help="JSON lines file (default: stdout)")
+    t = sub.add_parser("train-backbone", help="build a stand-in backbone from the training demonstrations")
+    t.add_argument("--backbone", choices=("vinn",), default="vinn")
+    t.add_argument("--tasks", default="train")
+    t.add_argument("--demos", type=int, default=50, help="demonstrations per task (the seeds of `record`)")
+    t.add_argument("--horizon", type=int, default=16, help="longest chunk it will be asked for")
+    t.add_argument("--out", type=Path, required=True)
+    v = sub.add_parser("serve-backbone", help="serve a backbone with openpi's WebsocketPolicyServer")
+    v.add_argument("--backbone", choices=("vinn",), default="vinn")
+    v.add_argument("--checkpoint", type=Path, required=True)
+    v.add_argument("--chunk", type=int, default=10)
+    v.add_argument("--k", type=int, default=4, help="neighbours averaged")
+    v.add_argument("--host", default="127.0.0.1")
+    v.add_argument("--port", type=int, default=8000)
     b = sub.add_parser("speed", help="control steps per second of the episode client, renders included")
     b.add_argument("--cell", default="A1")
     b.add_argument("--steps", type=int, default=2000)
@@ -72,30 +87,60 @@ def _speed(args) -> None:
     print(f"  physics and predicate alone: {sim:.2f} ms/step")
 
 
-def _record(args) -> None:
-    from .record import demonstrate, progress, write
+def _tasks(spec: str):
     from .tasks import TRAIN, get_task
 
-    tasks = list(TRAIN.values()) if args.tasks == "train" else [get_task(t.strip()) for t in args.tasks.split(",")]
+    return list(TRAIN.values()) if spec == "train" else [get_task(t.strip()) for t in spec.split(",")]
+
+
+def _record(args) -> None:
+    from .record import demonstrations, progress, write
+
+    tasks = _tasks(args.tasks)
     if args.demos < 1:
         raise ValueError("--demos must be at least 1")
-    demos, failed, total = [], 0, len(tasks) * args.demos
-    for i, task in enumerate(tasks):
-        seed = 0
-        kept = 0
-        while kept < args.demos:
-            demo = demonstrate(task, seed=10_000 * i + seed, images=args.images)
-            seed += 1
-            if demo.success or args.keep_failures:
-                demos.append(demo)
-                kept += 1
-                progress(len(demos), total, "recording")
-            else:
-                failed += 1
-            if seed > 3 * args.demos:
-                raise RuntimeError(f"task {task.name}: only {kept} of {seed} demonstrations succeeded")
+    total, counts = len(tasks) * args.demos, {"kept": 0, "failed": 0}
+
+    def seen(demo, failed):
+        counts["failed" if failed else "kept"] += 1
+        if not failed:
+            progress(counts["kept"], total, "recording")
+
+    demos = list(demonstrations(tasks, args.demos, args.images, args.keep_failures, seen))
     write(args.out, demos)
-    print(f"wrote {len(demos)} demonstrations of {len(tasks)} tasks to {args.out} ({failed} failed and were dropped)")
+    print(f"wrote {len(demos)} demonstrations of {len(tasks)} tasks to {args.out} "
+          f"({counts['failed']} failed and were dropped)")
+
+
+def _train_backbone(args) -> None:
+    """The same training demonstrations as `record` (same seeds), rendered, into a VINN index."""
+    from .backbones.vinn import VinnIndex
+    from .record import demonstrations, progress
+
+    tasks = _tasks(args.tasks)
+    total, frames = len(tasks) * args.demos, []
+
+    def seen(demo, failed):
+        if not failed:
+            progress(len(frames) + 1, total, "demonstrating")
+
+    for demo in demonstrations(tasks, args.demos, images=True, on_demo=seen):
+        frames.append((demo.obs["agentview_rgb"], demo.obs["eye_in_hand_rgb"], demo.obs["state"], demo.instruction,
+                       demo.actions))
+    index = VinnIndex.from_frames(frames, args.horizon)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    index.save(args.out)
+    print(f"VINN index of {len(index.features)} frames from {len(frames)} demonstrations -> {args.out}")
+
+
+def _serve_backbone(args) -> None:
+    from openpi_server import WebsocketPolicyServer
+
+    from .backbones.vinn import VinnIndex, VinnPolicy
+
+    policy = VinnPolicy(VinnIndex.load(args.checkpoint), args.chunk, args.k)
+    print(f"serving {args.backbone} (chunk {args.chunk}) on {args.host}:{args.port}", file=sys.stderr, flush=True)
+    WebsocketPolicyServer(policy, host=args.host, port=args.port).serve_forever()
 
 
 def _cells(args) -> None:
@@ -140,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
 
     args = _parser().parse_args(argv)
     try:
-        {"record": _record, "cells": _cells, "run": _run, "speed": _speed}[args.command](args)
+        {"record": _record, "cells": _cells, "run": _run, "speed": _speed, "train-backbone": _train_backbone,
+         "serve-backbone": _serve_backbone}[args.command](args)
     except (KeyError, ValueError, IndexError, FileNotFoundError, EpisodeError, RuntimeError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"reguide-sim: error: {message}", file=sys.stderr)

@@ -107,6 +107,28 @@ def demonstrate(task: Task, seed: int, images: bool = False, env: TabletopEnv | 
                 {k: np.asarray(v) for k, v in rows.items()}, np.asarray(times), first_frame)
 
 
+def demonstrations(tasks: list[Task], per_task: int, images: bool = False, keep_failures: bool = False,
+                   on_demo=None):
+    """The training demonstrations, task by task: `per_task` successful ones each (every
+    failure counted and dropped), from the fixed seeds ``10000 * task index + k``, so that every
+    tool that regenerates them gets the same ones. Yields `Demo`s; `on_demo(demo, failed)`
+    is called after each."""
+    for i, task in enumerate(tasks):
+        kept, seed = 0, 0
+        while kept < per_task:
+            demo = demonstrate(task, seed=10_000 * i + seed, images=images)
+            seed += 1
+            if demo.success or keep_failures:
+                kept += 1
+                if on_demo is not None:
+                    on_demo(demo, False)
+                yield demo
+            elif on_demo is not None:
+                on_demo(demo, True)
+            if seed > 3 * per_task:
+                raise RuntimeError(f"task {task.name}: only {kept} of {seed} demonstrations succeeded")
+
+
 def _observe(env: TabletopEnv, names: list[str], rows: dict, images: bool) -> None:
     rot = env.hand.rotation(env.data).as_quat()  # (x, y, z, w)
     rows["ee_pos"].append(env.hand.pos(env.data))

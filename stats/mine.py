@@ -197,10 +197,10 @@ def _grasp(demo: Demo, clause, ev: Events, rot: Rotation, cfg: MiningConfig) -> 
     top = centre + np.r_[0.0, 0.0, meta.half_extents[2]]
     obj_rot = rotations(demo.entity_quat[ev.engagement, i])
     toward = demo.ee_pos[ev.engagement] - centre
-    # A symmetric footprint held near its axis: nothing fixes the yaw, the hand's own yaw is the
-    # reference and only the approach axis is compared (G1).
-    yaw_free = symmetric(meta.half_extents_local, cfg.epsilon) and \
-        np.linalg.norm(toward[:2]) < max(cfg.epsilon, 0.5 * meta.half_extents_local[0])
+    # A rotationally symmetric footprint: its yaw is not observable, so the hand's own yaw is
+    # the reference (an off-axis grasp, a bowl's rim, keeps its place relative to the hand)
+    # and only the approach axis is compared (G1).
+    yaw_free = symmetric(meta.half_extents_local, cfg.epsilon)
     if yaw_free:
         toward = rot[ev.engagement].apply([1.0, 0.0, 0.0])
     frame = canonical_frame(obj_rot, meta.half_extents_local, cfg.epsilon, toward)

@@ -1,0 +1,53 @@
+"""Stand-in backbones: trained on the training demonstrations only, served by the real openpi
+server process."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+from proxy.procs import ManagedProcess, free_port
+from sim_clients.backbones.vinn import VinnIndex, VinnPolicy
+from sim_clients.cli import main as sim_main
+from sim_clients.record import demonstrations
+from sim_clients.tasks import TRAIN
+
+
+def _frames(demos):
+    return [(d.obs["agentview_rgb"], d.obs["eye_in_hand_rgb"], d.obs["state"], d.instruction, d.actions) for d in demos]
+
+
+def test_vinn_returns_the_demonstrated_chunk_at_a_training_frame(tmp_path):
+    demos = list(demonstrations([TRAIN["goal_bowl_plate"], TRAIN["object_soup_basket"]], 2, images=True))
+    index = VinnIndex.from_frames(_frames(demos), horizon=16)
+    index.save(tmp_path / "vinn.npz")
+    policy = VinnPolicy(VinnIndex.load(tmp_path / "vinn.npz"), chunk=10, k=1)
+    d, t = demos[1], 7
+    obs = {"observation/image": d.obs["agentview_rgb"][t], "observation/wrist_image": d.obs["eye_in_hand_rgb"][t],
+           "observation/state": d.obs["state"][t], "prompt": d.instruction}
+    out = policy.infer(obs)["actions"]
+    assert out.shape == (10, 7)
+    np.testing.assert_allclose(out, d.actions[t:t + 10], atol=1e-5)  # its own frame is its nearest neighbour
+
+
+def test_train_and_serve_vinn_through_the_real_openpi_server(tmp_path):
+    ckpt = tmp_path / "vinn.npz"
+    assert sim_main(["train-backbone", "--tasks", "object_soup_basket", "--demos", "2", "--out", str(ckpt)]) == 0
+    port = free_port()
+    argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--checkpoint", str(ckpt), "--chunk", "8",
+            "--port", str(port)]
+    with ManagedProcess("vinn", argv, "127.0.0.1", port).wait_healthy(60):
+        client = WebsocketClientPolicy("127.0.0.1", port)
+        rng = np.random.default_rng(0)
+        obs = {"observation/image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+               "observation/wrist_image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+               "observation/state": np.zeros(8), "prompt": "pick up the alphabet soup and place it in the basket"}
+        actions = client.infer(obs)["actions"]
+    assert actions.shape == (8, 7) and np.all(np.abs(actions) <= 1.0)
+
+
+def test_a_missing_checkpoint_is_a_one_line_error(tmp_path, capsys):
+    assert sim_main(["serve-backbone", "--checkpoint", str(tmp_path / "none.npz")]) == 1
+    assert "no VINN checkpoint" in capsys.readouterr().err
