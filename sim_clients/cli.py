@@ -51,6 +51,18 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--k", type=int, default=4, help="neighbours averaged")
     v.add_argument("--host", default="127.0.0.1")
     v.add_argument("--port", type=int, default=8000)
+    m = sub.add_parser("bench", help="the paired compositional benchmark: backbone, proxy, episodes, report")
+    m.add_argument("--backbone", choices=("vinn",), default="vinn")
+    m.add_argument("--checkpoint", type=Path, required=True)
+    m.add_argument("--stats", type=Path, required=True)
+    m.add_argument("--chunk", type=int, default=10)
+    m.add_argument("--replan-steps", type=int, default=5)
+    m.add_argument("--cells", default="all")
+    m.add_argument("--trials", type=int, default=50)
+    m.add_argument("--methods", default="bare,reguide", help="bare, reguide, reguide:A1 ... (comma list)")
+    m.add_argument("--workers", type=int, default=2)
+    m.add_argument("--max-steps", type=int, default=520)
+    m.add_argument("--out", type=Path, default=Path("out/bench"))
     b = sub.add_parser("speed", help="control steps per second of the episode client, renders included")
     b.add_argument("--cell", default="A1")
     b.add_argument("--steps", type=int, default=2000)
@@ -110,6 +122,15 @@ def _record(args) -> None:
     write(args.out, demos)
     print(f"wrote {len(demos)} demonstrations of {len(tasks)} tasks to {args.out} "
           f"({counts['failed']} failed and were dropped)")
+
+
+def _bench(args) -> None:
+    from .benchmark import report
+    from .benchmark.run import BenchConfig, run
+
+    cfg = BenchConfig(args.checkpoint, args.stats, args.cells, args.trials, tuple(args.methods.split(",")), args.chunk,
+                      args.replan_steps, args.workers, args.out, args.max_steps)
+    print(f"report: {report.write(run(cfg), args.out)}")
 
 
 def _train_backbone(args) -> None:
@@ -186,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         {"record": _record, "cells": _cells, "run": _run, "speed": _speed, "train-backbone": _train_backbone,
-         "serve-backbone": _serve_backbone}[args.command](args)
+         "serve-backbone": _serve_backbone, "bench": _bench}[args.command](args)
     except (KeyError, ValueError, IndexError, FileNotFoundError, EpisodeError, RuntimeError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"reguide-sim: error: {message}", file=sys.stderr)

@@ -72,6 +72,24 @@ def side_channel(env: TabletopEnv, cell: Cell, episode: str, step: int) -> dict[
     }
 
 
+def _lifted(env: TabletopEnv, cell: Cell, rest: dict[str, float]) -> bool:
+    return any(env.box(o)[0][2] > z + 0.03 for o, z in rest.items())
+
+
+def failure_stage(env: TabletopEnv, cell: Cell, lifted: bool) -> str:
+    """Where a failed episode stopped, read from the simulator for the report only: ``grasp``
+    (never lifted), ``carry`` (lifted, not over its destination), ``after arrival`` (over it,
+    but the goal does not hold)."""
+    if not lifted:
+        return "grasp"
+    for c in cell.task.clauses:
+        centre, _ = env.box(c.object)
+        r_centre, r_half = env.region_box(c.destination, c.region)
+        if not np.all(np.abs(centre[:2] - r_centre[:2]) <= r_half[:2]):
+            return "carry"
+    return "after arrival"
+
+
 def observation(env: TabletopEnv, cell: Cell, episode: str, step: int, grounding: bool) -> dict[str, Any]:
     obs = {
         "observation/image": env.render("agentview"),
@@ -96,7 +114,8 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
     except (OSError, websockets.InvalidHandshake, TimeoutError) as exc:
         raise EpisodeError(f"cannot connect to {config.server}: {exc}") from None
     infos, query_s, sim_s = [], [], 0.0
-    success, steps = False, 0
+    success, steps, lifted = False, 0, False
+    rest = {c.object: env.box(c.object)[0][2] for c in cell.task.clauses}
     with ws:
         try:
             wire.unpackb(ws.recv(timeout=60))  # the server's metadata comes first
@@ -121,6 +140,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                 t = time.perf_counter()
                 env.step(pending.pop(0))
                 steps += 1
+                lifted = lifted or _lifted(env, cell, rest)
                 done = goal_holds(env, cell.task.clauses)
                 sim_s += time.perf_counter() - t
                 if done:
@@ -131,6 +151,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
         except (KeyError, wire.WireError) as exc:
             raise EpisodeError(f"bad reply from the server: {exc}") from None
     return {"cell": cell.name, "axis": cell.axis, "trial": trial, "success": success, "steps": steps,
+            "failure_stage": None if success else failure_stage(env, cell, lifted),
             "wall_s": round(time.perf_counter() - start, 3), "queries": len(query_s),
             "query_ms_median": round(float(np.median(query_s)) * 1e3, 3) if query_s else None,
             "sim_ms_per_step": round(sim_s / max(steps, 1) * 1e3, 3), "reguide": infos}

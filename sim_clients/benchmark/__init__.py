@@ -1,0 +1,1 @@
+"""The paired compositional benchmark: every method replays the same stored initial states."""

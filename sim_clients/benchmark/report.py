@@ -1,0 +1,115 @@
+"""The benchmark's report: the paper's tables in Markdown and its figures as PNG."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ..cells import AXES  # noqa: E402
+from .stats_tests import mcnemar, wilson  # noqa: E402
+
+COMPOSITIONAL = AXES[1:]
+
+
+def _episodes(cells: dict, axis: str | None = None) -> list[dict]:
+    return [e for c in cells.values() if axis is None or c["axis"] == axis for e in c["episodes"]]
+
+
+def _rate(eps: list[dict]) -> str:
+    p, h = wilson(sum(e["success"] for e in eps), len(eps))
+    return f"{100 * p:.1f}<sub>±{100 * h:.1f}</sub>" if eps else "-"
+
+
+def write(results: dict, out: Path) -> Path:
+    out = Path(out)
+    methods = results["methods"]
+    lines = [f"# Paired compositional benchmark\n", f"Configuration: `{results['config']}`; wall time "
+             f"{results['wall_s']} s.\n", "## Success per axis (%, 95% Wilson half-width)\n",
+             "| method | " + " | ".join(AXES) + " | All | Comp. Avg. |", "|---" * (len(AXES) + 3) + "|"]
+    for m, cells in methods.items():
+        comp = [wilson(sum(e["success"] for e in _episodes(cells, a)), len(_episodes(cells, a)))[0]
+                for a in COMPOSITIONAL if _episodes(cells, a)]
+        lines.append(f"| {m} | " + " | ".join(_rate(_episodes(cells, a)) for a in AXES) + f" | {_rate(_episodes(cells))} | "
+                     + (f"{100 * np.mean(comp):.1f}" if comp else "-") + " |")
+    names = list(next(iter(methods.values())))
+    lines += ["\n## Successes per cell\n", "| cell | axis | " + " | ".join(methods) + " |", "|---" * (len(methods) + 2) + "|"]
+    for c in names:
+        first = next(iter(methods.values()))[c]
+        lines.append(f"| {c} | {first['axis']} | " + " | ".join(f"{methods[m][c]['successes']}/{methods[m][c]['trials']}"
+                                                                 for m in methods) + " |")
+    if "bare" in methods:
+        lines += ["\n## Paired comparison with the bare backbone (exact two-sided McNemar)\n",
+                  "| method | axis | wins | losses | p |", "|---|---|---|---|---|"]
+        for m in (m for m in methods if m != "bare"):
+            for a in (*COMPOSITIONAL, "Orig", None):
+                pairs = [(b["success"], g["success"]) for c in names if a is None or methods[m][c]["axis"] == a
+                         for b, g in zip(methods["bare"][c]["episodes"], methods[m][c]["episodes"])]
+                w = sum(1 for b, g in pairs if g and not b)
+                lo = sum(1 for b, g in pairs if b and not g)
+                lines.append(f"| {m} | {a or 'all'} | {w} | {lo} | {mcnemar(w, lo):.3g} |")
+    lines += ["\n## Failure stages (share of failed episodes)\n", "| method | grasp | carry | after arrival |",
+              "|---|---|---|---|"]
+    for m, cells in methods.items():
+        stage = [e["failure_stage"] for e in _episodes(cells) if not e["success"]]
+        n = max(len(stage), 1)
+        lines.append(f"| {m} | " + " | ".join(f"{100 * stage.count(s) / n:.0f}%" for s in ("grasp", "carry", "after arrival"))
+                     + " |")
+    lines += ["\n## Runtime (median / p90)\n", "| method | policy query [ms] | guidance per replan [ms] | simulator step [ms] |",
+              "|---|---|---|---|"]
+    for m, cells in methods.items():
+        eps = _episodes(cells)
+        q = [e["query_ms_median"] for e in eps if e["query_ms_median"] is not None]
+        g = [x for e in eps for x in e["guidance_ms"]]
+        s = [e["sim_ms_per_step"] for e in eps]
+        fmt = lambda v: f"{np.median(v):.2f} / {np.percentile(v, 90):.2f}" if v else "-"  # noqa: E731
+        lines.append(f"| {m} | {fmt(q)} | {fmt(g)} | {fmt(s)} |")
+    lines += ["\n![per-cell success](cells.png)\n", "![interventions](raster.png)\n", "![episode lengths](lengths.png)\n"]
+    _figures(methods, names, out)
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _figures(methods: dict, names: list[str], out: Path) -> None:
+    fig, ax = plt.subplots(figsize=(max(8, 0.45 * len(names)), 3.5))
+    width = 0.8 / len(methods)
+    for k, (m, cells) in enumerate(methods.items()):
+        ax.bar(np.arange(len(names)) + k * width, [cells[c]["successes"] / max(cells[c]["trials"], 1) for c in names],
+               width, label=m)
+    ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, fontsize=8)
+    ax.set_ylabel("success rate")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "cells.png", dpi=120)
+    plt.close(fig)
+
+    guided = [m for m in methods if m != "bare"]
+    fig, axes = plt.subplots(1, max(len(guided), 1), figsize=(5 * max(len(guided), 1), 4), squeeze=False)
+    for ax, m in zip(axes[0], guided):
+        eps = _episodes(methods[m])
+        for row, e in enumerate(eps):
+            xs = [i for i, mode in enumerate(e["timeline"]) if mode == "transport"]
+            ax.scatter(xs, [row] * len(xs), s=2, c="#C44E52")
+        ax.set_title(f"{m}: transport replans", fontsize=9)
+        ax.set_xlabel("replan")
+        ax.set_ylabel("episode")
+    fig.tight_layout()
+    fig.savefig(out / "raster.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    if "bare" in methods:
+        for m in guided:
+            diff = [g["steps"] - b["steps"] for c in names
+                    for b, g in zip(methods["bare"][c]["episodes"], methods[m][c]["episodes"])]
+            ax.hist(diff, bins=30, alpha=0.6, label=m)
+    ax.set_xlabel("steps (guided - bare), paired trials")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "lengths.png", dpi=120)
+    plt.close(fig)

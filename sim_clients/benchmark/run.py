@@ -1,0 +1,94 @@
+"""Running the paired benchmark: the backbone server and one proxy per guided method in their
+own processes, episodes in worker processes, results as JSON.
+
+A method is ``bare`` (the client straight to the backbone, no side channel) or ``reguide``
+(through the proxy with guidance), or ``reguide:ABL`` for an ablation (``A1``..``A6``).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import sys
+import time
+from collections import Counter
+from contextlib import ExitStack
+from dataclasses import dataclass
+from pathlib import Path
+
+from proxy.procs import ManagedProcess, free_port, start_proxy
+
+from ..cells import Cell, select
+from ..episode import EpisodeConfig, run_episode
+from ..record import progress
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    checkpoint: Path
+    stats: Path
+    cells: str = "all"
+    trials: int = 50
+    methods: tuple[str, ...] = ("bare", "reguide")
+    chunk: int = 10
+    replan_steps: int = 5
+    workers: int = 2
+    out: Path = Path("out/bench")
+    max_steps: int = 520
+
+
+def _episode(job: tuple) -> dict:
+    method, url, grounding, cell_name, trial, replan, max_steps = job
+    from ..cells import get_cell
+
+    record = run_episode(EpisodeConfig(url, replan, grounding, max_steps), get_cell(cell_name), trial)
+    infos = [i for i in record.pop("reguide") if i]
+    record["method"] = method
+    record["transports"] = sum("started" in i.get("event", "") for i in infos)
+    record["causes"] = dict(Counter(i["cause"] for i in infos if i.get("mode") == "transport"))
+    record["guidance_ms"] = [i.get("guidance_ms", 0.0) for i in infos]
+    record["timeline"] = [i.get("mode", "") for i in infos]
+    return record
+
+
+def run(cfg: BenchConfig) -> dict:
+    """Run every (method, cell, trial) once; write and return ``results.json``'s content."""
+    cells: list[Cell] = select(cfg.cells)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    with ExitStack() as stack:
+        port = free_port()
+        argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--checkpoint", str(cfg.checkpoint),
+                "--chunk", str(cfg.chunk), "--port", str(port)]
+        backbone = stack.enter_context(ManagedProcess("backbone", argv, "127.0.0.1", port)).wait_healthy(120)
+        urls = {}
+        for method in cfg.methods:
+            if method == "bare":
+                urls[method] = (backbone.url, False)
+                continue
+            extra = ["--stats", str(cfg.stats), "--replan-steps", str(cfg.replan_steps)]
+            if ":" in method:
+                extra += ["--ablation", method.split(":", 1)[1]]
+            proxy = stack.enter_context(start_proxy([backbone.url] * max(cfg.workers, 1), extra=extra))
+            urls[method] = (proxy.url, True)
+        jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps)
+                for c in cells for t in range(cfg.trials) for m in cfg.methods]
+        records, wins = [], Counter()
+        start = time.time()
+        with mp.get_context("spawn").Pool(cfg.workers) as pool:
+            for r in pool.imap_unordered(_episode, jobs):
+                records.append(r)
+                wins[r["method"]] += r["success"]
+                done = Counter(x["method"] for x in records)
+                rates = ", ".join(f"{m} {wins[m]}/{done[m]}" for m in cfg.methods)
+                progress(len(records), len(jobs), f"episodes ({rates})")
+    results = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.__dict__.items()},
+               "wall_s": round(time.time() - start, 1), "methods": {}}
+    for m in cfg.methods:
+        per_cell = {}
+        for c in cells:
+            trials = sorted((r for r in records if r["method"] == m and r["cell"] == c.name), key=lambda r: r["trial"])
+            per_cell[c.name] = {"axis": c.axis, "successes": sum(r["success"] for r in trials), "trials": len(trials),
+                                "episodes": trials}
+        results["methods"][m] = per_cell
+    (cfg.out / "results.json").write_text(json.dumps(results))
+    return results
