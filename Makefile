@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 OPENPI := openpi-client==0.1.2 openpi-server==0.1.0
 OPENPI_NEEDS := typing_extensions dm-tree pillow
 
-.PHONY: env demo test test-heavy bench clean
+.PHONY: env demo demo-relay test test-heavy bench clean
 
 env: $(STAMP)
 
@@ -26,6 +26,9 @@ $(STAMP): pyproject.toml Makefile
 	touch $(STAMP)
 
 demo: env
+	$(PY) -m sim_clients.demo
+
+demo-relay: env
 	$(PY) -m proxy.demo
 
 test: env
@@ -38,4 +41,4 @@ bench: env
 	$(VENV)/bin/reguide-proxy bench --payload libero --requests 2000
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache
+	rm -rf $(VENV) build *.egg-info .pytest_cache out
