@@ -565,3 +565,16 @@ def test_G11_dwelling_beside_the_acceptance_region_transports_again(stats):
             break
         engine.on_chunk(hover)
     assert d.info["mode"] == "transport" and "dwells outside" in d.info["cause"] and engine.budget == 0
+
+
+def test_G10_a_regrasp_does_not_refill_the_stage_budget(stats):
+    engine = _lifted_engine(stats)
+    approach_left = engine.budgets[(0, False)]
+    engine.budget = 1  # one carry transport spent
+    dropped = _carry_side((0.0, -0.1, 0.2))
+    dropped["reguide/entities"][0]["pos"] = np.array([0.0, -0.1, 0.02])
+    engine.observe(dropped)
+    assert not engine.carrying and engine.budget == approach_left  # back to the approach's own budget
+    for z in (0.05, 0.1, 0.15):  # grasped and lifted again
+        engine.observe(_carry_side((0.0, -0.1, z)))
+    assert engine.carrying and engine.budget == 1

@@ -87,6 +87,7 @@ class GuidanceEngine(CarryStage):
         self.transport: Transport | None = None
         self.decisions = 0
         self.rest_z: dict[str, float] = {}
+        self.budgets: dict[tuple[int, bool], int] = {}
         self.grounding: Grounding | None = None
         self.shape: tuple[int, ...] | None = None
         self.dtype: np.dtype | None = None
@@ -129,16 +130,15 @@ class GuidanceEngine(CarryStage):
         obj = g.entities[clause.object]
         held = self._held(g, obj)
         if held and not self.carrying:
-            self.carrying = True
+            self._phase(carrying=True)
             self.corridor = None
             self.decisions_in_carry = 0
             self.certified = False
-            self.budget = self.budget_per_stage
             self.verdicts = 0
             if self.transport is not None:
                 self._end("dissolved: object grasped (premise changed)")
         elif self.carrying and not held:
-            self.carrying = False
+            self._phase(carrying=False)
             self.landed_place = None
             if self.transport is not None:
                 self._end("dissolved: object released or dropped (premise changed)")
@@ -208,11 +208,14 @@ class GuidanceEngine(CarryStage):
 
     def _held(self, g: Grounding, obj) -> bool:
         """P3 held: the object was lifted clear of its rest in this stage and moves with the
-        hand (its offset to the TCP kept within a centimetre since the last observation)."""
+        hand (its offset to the TCP kept since the last observation)."""
         self.rest_z.setdefault(obj.name, float(obj.pos[2]))
         self.touched = self.touched or not box_offset(g.ee_pos, obj.pos, obj.half + 0.005).any()
         rel = obj.pos - g.ee_pos
-        with_hand = self.prev_rel is not None and float(np.linalg.norm(rel - self.prev_rel)) < 0.01
+        # Hysteresis: 1 cm of drift to become held, 3 cm to stop being held (a swinging load
+        # between two observations is still held).
+        tolerance = 0.03 if self.carrying else 0.01
+        with_hand = self.prev_rel is not None and float(np.linalg.norm(rel - self.prev_rel)) < tolerance
         self.prev_rel = rel
         if obj.pos[2] > self.rest_z[obj.name] + ONSET:
             self.lifted = True
@@ -318,10 +321,18 @@ class GuidanceEngine(CarryStage):
     def _clause(self, g: Grounding):
         return g.clauses[self.stage] if self.stage < len(g.clauses) else None
 
+    def _phase(self, carrying: bool) -> None:
+        """Enter the approach or carry stage of the active clause. Each stage keeps its own
+        budget of transports (G10) across re-entries: a regrasp does not refill it."""
+        self.budgets[(self.stage, self.carrying)] = self.budget
+        self.carrying = carrying
+        self.budget = self.budgets.get((self.stage, carrying), self.budget_per_stage)
+
     def _switch(self, g: Grounding, index: int) -> None:
         """P4: make clause `index` the active instance, with a fresh stage."""
+        self.budgets[(self.stage, self.carrying)] = self.budget
         self.stage = index
-        self.budget = self.budget_per_stage
+        self.budget = self.budgets.get((index, self.carrying), self.budget_per_stage)
         self.touched = self.lifted = self.certified = False
         self.corridor = None
         self.progress = approach.Progress()
