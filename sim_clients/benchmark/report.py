@@ -28,7 +28,7 @@ def _rate(eps: list[dict]) -> str:
 def write(results: dict, out: Path) -> Path:
     out = Path(out)
     methods = results["methods"]
-    lines = [f"# Paired compositional benchmark\n", f"Configuration: `{results['config']}`; wall time "
+    lines = ["# Paired compositional benchmark\n", f"Configuration: `{results['config']}`; wall time "
              f"{results['wall_s']} s.\n", "## Success per axis (%, 95% Wilson half-width)\n",
              "| method | " + " | ".join(AXES) + " | All | Comp. Avg. |", "|---" * (len(AXES) + 3) + "|"]
     for m, cells in methods.items():

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from proxy.procs import ManagedProcess, free_port, start_proxy
 
-from ..cells import Cell, select
+from ..cells import Cell, get_cell, select
 from ..episode import EpisodeConfig, run_episode
 from ..record import progress
 
@@ -39,8 +39,6 @@ class BenchConfig:
 
 def _episode(job: tuple) -> dict:
     method, url, grounding, cell_name, trial, replan, max_steps = job
-    from ..cells import get_cell
-
     record = run_episode(EpisodeConfig(url, replan, grounding, max_steps), get_cell(cell_name), trial)
     infos = [i for i in record.pop("reguide") if i]
     record["method"] = method
