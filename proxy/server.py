@@ -38,7 +38,7 @@ from .logs import log_event
 from .metrics import ProxyMetrics
 from .session import Session, Timing
 from .upstream import Pin, Result, UpstreamPool
-from .ws import MessageReader, MessageTooBig, close_with_error
+from .ws import OPENPI_ERROR_REASON, MessageReader, MessageTooBig, close_with_error
 
 HARD_LIMIT_FACTOR = 2
 """A frame over this many times ``--max-message-bytes`` is cut off from its header alone
@@ -270,16 +270,13 @@ class ProxyServer:
         self._next(client)
 
     def _refuse(self, client: _Client, outcome: str, text: str, code: WSCloseCode = WSCloseCode.INTERNAL_ERROR,
-                reason: str | None = None) -> None:
+                reason: str = OPENPI_ERROR_REASON) -> None:
         """End this client's session with an error, the openpi way."""
         self.metrics.requests.labels(outcome).inc()
         client.end = outcome
         client.busy = True  # nothing more is answered
         client.backlog.clear()
-        if reason is None:
-            close_with_error(client.transport, text, code)
-        else:
-            close_with_error(client.transport, text, code, reason)
+        close_with_error(client.transport, text, code, reason)
 
 
 def _http(response: WSUpgradeResponse) -> WSUpgradeResponseWithListener:
