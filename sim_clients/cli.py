@@ -39,20 +39,21 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--api-key", default=None)
     e.add_argument("--out", type=Path, default=None, help="JSON lines file (default: stdout)")
     t = sub.add_parser("train-backbone", help="build a stand-in backbone from the training demonstrations")
-    t.add_argument("--backbone", choices=("vinn",), default="vinn")
+    t.add_argument("--backbone", choices=("vinn", "bc"), default="vinn")
+    t.add_argument("--epochs", type=int, default=60, help="training epochs of the BC network")
     t.add_argument("--tasks", default="train")
     t.add_argument("--demos", type=int, default=50, help="demonstrations per task (the seeds of `record`)")
     t.add_argument("--horizon", type=int, default=16, help="longest chunk it will be asked for")
     t.add_argument("--out", type=Path, required=True)
     v = sub.add_parser("serve-backbone", help="serve a backbone with openpi's WebsocketPolicyServer")
-    v.add_argument("--backbone", choices=("vinn",), default="vinn")
+    v.add_argument("--backbone", choices=("vinn", "bc"), default="vinn")
     v.add_argument("--checkpoint", type=Path, required=True)
     v.add_argument("--chunk", type=int, default=10)
     v.add_argument("--k", type=int, default=4, help="neighbours averaged")
     v.add_argument("--host", default="127.0.0.1")
     v.add_argument("--port", type=int, default=8000)
     m = sub.add_parser("bench", help="the paired compositional benchmark: backbone, proxy, episodes, report")
-    m.add_argument("--backbone", choices=("vinn",), default="vinn")
+    m.add_argument("--backbone", choices=("vinn", "bc"), default="vinn")
     m.add_argument("--checkpoint", type=Path, required=True)
     m.add_argument("--stats", type=Path, required=True)
     m.add_argument("--chunk", type=int, default=10)
@@ -129,12 +130,13 @@ def _bench(args) -> None:
     from .benchmark.run import BenchConfig, run
 
     cfg = BenchConfig(args.checkpoint, args.stats, args.cells, args.trials, tuple(args.methods.split(",")), args.chunk,
-                      args.replan_steps, args.workers, args.out, args.max_steps)
+                      args.replan_steps, args.workers, args.out, args.max_steps, args.backbone)
     print(f"report: {report.write(run(cfg), args.out)}")
 
 
 def _train_backbone(args) -> None:
-    """The same training demonstrations as `record` (same seeds), rendered, into a VINN index."""
+    """The same training demonstrations as `record` (same seeds), rendered, into a VINN index
+    or a BC network."""
     from .backbones.vinn import VinnIndex
     from .record import demonstrations, progress
 
@@ -150,6 +152,13 @@ def _train_backbone(args) -> None:
                        demo.actions))
     index = VinnIndex.from_frames(frames, args.horizon)
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.backbone == "bc":
+        from .backbones.bc import BcModel
+
+        print(f"training the BC network on {len(index.features)} frames", file=sys.stderr, flush=True)
+        BcModel.train(index.features, index.chunks, index.featurizer, epochs=args.epochs).save(args.out)
+        print(f"BC network from {len(frames)} demonstrations -> {args.out}")
+        return
     index.save(args.out)
     print(f"VINN index of {len(index.features)} frames from {len(frames)} demonstrations -> {args.out}")
 
@@ -157,9 +166,14 @@ def _train_backbone(args) -> None:
 def _serve_backbone(args) -> None:
     from openpi_server import WebsocketPolicyServer
 
-    from .backbones.vinn import VinnIndex, VinnPolicy
+    if args.backbone == "bc":
+        from .backbones.bc import BcModel, BcPolicy
 
-    policy = VinnPolicy(VinnIndex.load(args.checkpoint), args.chunk, args.k)
+        policy = BcPolicy(BcModel.load(args.checkpoint), args.chunk)
+    else:
+        from .backbones.vinn import VinnIndex, VinnPolicy
+
+        policy = VinnPolicy(VinnIndex.load(args.checkpoint), args.chunk, args.k)
     print(f"serving {args.backbone} (chunk {args.chunk}) on {args.host}:{args.port}", file=sys.stderr, flush=True)
     WebsocketPolicyServer(policy, host=args.host, port=args.port).serve_forever()
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 
 import numpy as np
+import pytest
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 from proxy.procs import ManagedProcess, free_port
@@ -32,12 +33,14 @@ def test_vinn_returns_the_demonstrated_chunk_at_a_training_frame(tmp_path):
     np.testing.assert_allclose(out, d.actions[t:t + 10], atol=1e-5)  # its own frame is its nearest neighbour
 
 
-def test_train_and_serve_vinn_through_the_real_openpi_server(tmp_path):
-    ckpt = tmp_path / "vinn.npz"
-    assert sim_main(["train-backbone", "--tasks", "object_soup_basket", "--demos", "2", "--out", str(ckpt)]) == 0
+@pytest.mark.parametrize("backbone", ["vinn", "bc"])
+def test_train_and_serve_through_the_real_openpi_server(tmp_path, backbone):
+    ckpt = tmp_path / f"{backbone}.npz"
+    assert sim_main(["train-backbone", "--backbone", backbone, "--tasks", "object_soup_basket", "--demos", "2",
+                     "--epochs", "20", "--out", str(ckpt)]) == 0
     port = free_port()
-    argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--checkpoint", str(ckpt), "--chunk", "8",
-            "--port", str(port)]
+    argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--backbone", backbone, "--checkpoint", str(ckpt),
+            "--chunk", "8", "--port", str(port)]
     with ManagedProcess("vinn", argv, "127.0.0.1", port).wait_healthy(60):
         client = WebsocketClientPolicy("127.0.0.1", port)
         rng = np.random.default_rng(0)
@@ -51,3 +54,23 @@ def test_train_and_serve_vinn_through_the_real_openpi_server(tmp_path):
 def test_a_missing_checkpoint_is_a_one_line_error(tmp_path, capsys):
     assert sim_main(["serve-backbone", "--checkpoint", str(tmp_path / "none.npz")]) == 1
     assert "no VINN checkpoint" in capsys.readouterr().err
+
+
+def test_bc_fits_its_training_demonstrations(tmp_path):
+    from sim_clients.backbones.bc import BcModel, BcPolicy
+
+    demos = list(demonstrations([TRAIN["object_soup_basket"]], 3, images=True))
+    index = VinnIndex.from_frames(_frames(demos), horizon=16)
+    model = BcModel.train(index.features, index.chunks, index.featurizer, hidden=(128,), epochs=200)
+    model.save(tmp_path / "bc.npz")
+    policy = BcPolicy(BcModel.load(tmp_path / "bc.npz"), chunk=8)
+    d = demos[0]
+    errors, baseline = [], []
+    for t in range(0, len(d.actions) - 8, 5):
+        obs = {"observation/image": d.obs["agentview_rgb"][t], "observation/wrist_image": d.obs["eye_in_hand_rgb"][t],
+               "observation/state": d.obs["state"][t], "prompt": d.instruction}
+        out = policy.infer(obs)["actions"]
+        assert out.shape == (8, 7) and np.all(np.abs(out) <= 1.0)
+        errors.append(np.abs(out - d.actions[t:t + 8]).mean())
+        baseline.append(np.abs(index.chunks[:, :8].mean(axis=0) - d.actions[t:t + 8]).mean())
+    assert np.mean(errors) < 0.5 * np.mean(baseline)  # it fits its training data far better than the mean chunk

@@ -35,6 +35,7 @@ class BenchConfig:
     workers: int = 2
     out: Path = Path("out/bench")
     max_steps: int = 520
+    backbone: str = "vinn"
 
 
 def _episode(job: tuple) -> dict:
@@ -55,8 +56,8 @@ def run(cfg: BenchConfig) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     with ExitStack() as stack:
         port = free_port()
-        argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--checkpoint", str(cfg.checkpoint),
-                "--chunk", str(cfg.chunk), "--port", str(port)]
+        argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--backbone", cfg.backbone,
+                "--checkpoint", str(cfg.checkpoint), "--chunk", str(cfg.chunk), "--port", str(port)]
         backbone = stack.enter_context(ManagedProcess("backbone", argv, "127.0.0.1", port)).wait_healthy(120)
         urls = {}
         for method in cfg.methods:
