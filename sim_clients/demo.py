@@ -16,6 +16,8 @@ OUT = Path("out/demo")
 DEMOS_PER_TASK = 10
 CELLS = "O2,O7,A1,A3,B2,B3,C1,C2,D1,D3"
 TRIALS = 3
+DATA_VERSION = "2"
+"""Bumped whenever the demonstrator or the scenes change, so that a stale cache is rebuilt."""
 
 
 def _say(text: str) -> None:
@@ -35,6 +37,11 @@ def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     start = time.time()
     demos_path, stats_path, vinn_path = OUT / "demos.hdf5", OUT / "stats.json", OUT / "vinn.npz"
+    version = OUT / "version"
+    if not version.exists() or version.read_text().strip() != DATA_VERSION:
+        for stale in (demos_path, stats_path, vinn_path):
+            stale.unlink(missing_ok=True)
+        version.write_text(DATA_VERSION + "\n")
     if not (demos_path.exists() and vinn_path.exists()):
         _say(f"[1/4] recording {DEMOS_PER_TASK} scripted demonstrations of each of the {len(TRAIN)} training tasks "
              "(with camera images, for the backbone)")

@@ -33,13 +33,15 @@ class Style:
     release_jitter: np.ndarray  # offset of the release point, world xy [m]
     release_drop: float  # height of the object's bottom over the surface at release [m]
     pause: int          # steps of stillness after closing and opening
+    tilt: float         # std of the operator's wrist wobble, rotation action units
+    hesitation: float   # chance per step of stopping to look, while moving
 
     @staticmethod
     def draw(rng: np.random.Generator) -> "Style":
         return Style(hover=rng.uniform(0.06, 0.11), carry_clear=rng.uniform(0.05, 0.09), gain=rng.uniform(1.1, 1.6),
                      grasp_jitter=np.r_[rng.normal(0, 0.003, 2), rng.normal(0, 0.002)],
                      release_jitter=rng.normal(0, 0.01, 2), release_drop=rng.uniform(0.008, 0.02),
-                     pause=int(rng.integers(2, 5)))
+                     pause=int(rng.integers(2, 5)), tilt=rng.uniform(0.02, 0.08), hesitation=rng.uniform(0.0, 0.02))
 
 
 class Demonstrator:
@@ -165,9 +167,15 @@ class Demonstrator:
                 yaw_err = (yaw - self._yaw() + math.pi / 2) % math.pi - math.pi / 2  # half-turn symmetry
                 a[5] = np.clip(self.style.gain * yaw_err / hand.ROT_SCALE, -1, 1)
             a[:6] += self.rng.normal(0, self.noise, 6) * (np.abs(a[:6]) > 0.05)
+            # A teleoperator's wrist wobbles and is brought back upright: tilt noise with a
+            # restoring term, so that demonstrated postures have the spread human ones have.
+            tilt = self.env.hand.rotation(self.env.data).as_rotvec()[:2]
+            a[3:5] += -self.style.gain * tilt / hand.ROT_SCALE + self.rng.normal(0, self.style.tilt, 2)
             a[6] = grip
             if np.linalg.norm(err) < tol and abs(yaw_err) < 0.05:
                 return
+            if self.rng.random() < self.style.hesitation:  # a pause to look, as operators do
+                yield from self._hold(grip, int(self.rng.integers(3, 16)))
             yield np.clip(a, -1, 1)
 
     def _hold(self, grip: float, steps: int) -> Iterator[np.ndarray]:

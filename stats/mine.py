@@ -205,6 +205,9 @@ def _grasp(demo: Demo, clause, ev: Events, rot: Rotation, cfg: MiningConfig) -> 
         toward = rot[ev.engagement].apply([1.0, 0.0, 0.0])
     frame = canonical_frame(obj_rot, meta.half_extents_local, cfg.epsilon, toward)
     offset = frame.inv().apply(demo.ee_pos[ev.engagement] - top)
+    if yaw_free and offset[1] < 0:  # the hand's yaw is defined up to a half turn: pick one side
+        frame = frame * Rotation.from_euler("z", math.pi)
+        offset = frame.inv().apply(demo.ee_pos[ev.engagement] - top)
     rel = frame.inv() * rot[ev.engagement]
     entry_rel = frame.inv() * rot[ev.entry]
     delta = np.maximum(np.abs(demo.ee_pos[ev.entry] - centre) - meta.half_extents, 0.0)

@@ -47,6 +47,11 @@ def approach_target(entity: Entity, type_stats: dict, slice_: dict, ee_pos: np.n
     top = float(entity.pos[2] + entity.half[2])
     offset = np.asarray(slice_["grasp_offset"], dtype=float)
     xy = entity.pos[:2] + (frame @ offset)[:2]
+    if yaw_free:  # the hand's yaw holds up to a half turn: take the nearer of the two grasp points
+        turned = frame @ R.rz(math.pi)
+        other = entity.pos[:2] + (turned @ offset)[:2]
+        if np.linalg.norm(other - ee_pos[:2]) < np.linalg.norm(xy - ee_pos[:2]):
+            frame, xy = turned, other
     z = top + float(type_stats.get("entry_altitude") or 0.0)
     rot = frame @ R.from_quat(slice_["grasp_rotation"])
     align = type_stats.get("alignment_altitude")
