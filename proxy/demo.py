@@ -1,5 +1,5 @@
-"""``make demo`` (for now): the reference upstream and the proxy on loopback, an openpi client
-through the proxy, and what it saw. Later work makes this the closed-loop simulation demo."""
+"""``make demo-relay``: the reference upstream and the proxy on loopback, an unmodified openpi
+client through the proxy, and what it saw. (``make demo`` is the closed loop: `sim_clients.demo`.)"""
 
 from __future__ import annotations
 
