@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from proxy.guidance import PROFILES, GuidanceConfig, GuidanceEngine
 from proxy.guidance import target as tgt
 from proxy.guidance.commit import Box, committed, policy_referent
-from proxy.guidance.identity import identify
+from proxy.guidance.identity import TypeTable
 from proxy.guidance.predict import endpoint
 from proxy.guidance.transport import clamp_to_envelope
 from proxy.procs import start_proxy, start_reference_upstream
@@ -90,9 +90,9 @@ def test_S3_commitment_needs_two_axes_inside():
 
 def test_G2_identity_by_geometry_not_name(stats):
     types = stats.raw["types"]
-    assert identify(BOX, np.zeros(3), types, 0.004).seen
+    assert TypeTable(types, 0.004).identify(BOX, np.zeros(3)).seen
     tall = {"height": 0.12, "widths": [0.09, 0.04], "top_fill": 1.0}
-    ident = identify(tall, np.zeros(3), types, 0.004)
+    ident = TypeTable(types, 0.004).identify(tall, np.zeros(3))
     assert ident.type == "box" and not ident.seen and ident.distance > 0
 
 

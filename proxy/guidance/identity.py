@@ -60,8 +60,3 @@ class TypeTable:
                 k = int(np.argmin(dist[i]))
                 out.append(Identity(self.names[k], False, float(dist[i, k])))
         return out
-
-
-def identify(shape: dict | None, half: np.ndarray, types: dict[str, dict], eps: float) -> Identity | None:
-    """One-off lookup (builds the table each call; the engine keeps one)."""
-    return TypeTable(types, eps).identify(shape, half)

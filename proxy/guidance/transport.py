@@ -16,15 +16,6 @@ from . import rot as R
 from .profiles import ActionProfile
 
 
-def bounded_command(delta: np.ndarray, rot_err: np.ndarray, s: float, s_r: float, kappa_p: float, kappa_r: float,
-                    profile: ActionProfile) -> tuple[np.ndarray, np.ndarray]:
-    dist = math.sqrt(float(delta @ delta))
-    u = np.zeros(3) if dist < 1e-9 else delta / dist * min(dist, s) / (kappa_p * profile.pos_scale)
-    theta = math.sqrt(float(rot_err @ rot_err))
-    w = np.zeros(3) if theta < 1e-9 else rot_err / theta * min(theta, s_r) / (kappa_r * profile.rot_scale)
-    return np.clip(u, -profile.limit, profile.limit), np.clip(w, -profile.limit, profile.limit)
-
-
 def plan_unbounded(pos: np.ndarray, rot: np.ndarray, goal: np.ndarray, goal_rot: np.ndarray, rows: int, grip: float,
                    profile: ActionProfile) -> np.ndarray:
     """A5: the residual clipped to the action range, with no step bound and no gains."""

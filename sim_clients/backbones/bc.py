@@ -58,7 +58,7 @@ class BcModel:
         with np.load(path) as z:
             n = int(z["layers"])
             return BcModel([z[f"w{k}"] for k in range(n)], [z[f"b{k}"] for k in range(n)], z["mean"], z["scale"],
-                           int(z["horizon"]), Featurizer(tuple(str(v) for v in z["vocabulary"])))
+                           int(z["horizon"]), Featurizer.from_saved(z["vocabulary"]))
 
 
 class BcPolicy:
@@ -71,8 +71,7 @@ class BcPolicy:
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         start = time.monotonic()
-        f = self.model.featurizer(obs["observation/image"], obs["observation/wrist_image"], obs["observation/state"],
-                                  str(obs.get("prompt", "")))
+        f = self.model.featurizer.observe(obs)
         actions = np.clip(self.model.predict(f)[: self.chunk], -1.0, 1.0).astype(np.float64)
         return {"actions": actions, "policy_timing": {"infer_ms": (time.monotonic() - start) * 1e3}}
 

@@ -36,6 +36,16 @@ class Featurizer:
     def from_prompts(prompts) -> "Featurizer":
         return Featurizer(tuple(sorted({w for p in prompts for w in words(p)})))
 
+    @staticmethod
+    def from_saved(vocabulary: np.ndarray) -> "Featurizer":
+        """The featurizer of a checkpoint, from the vocabulary array it stored."""
+        return Featurizer(tuple(str(v) for v in vocabulary))
+
+    def observe(self, obs: dict) -> np.ndarray:
+        """The features of an openpi LIBERO observation (its two images, state and prompt)."""
+        return self(obs["observation/image"], obs["observation/wrist_image"], obs["observation/state"],
+                    str(obs.get("prompt", "")))
+
     def __call__(self, image: np.ndarray, wrist: np.ndarray, state: np.ndarray, prompt: str) -> np.ndarray:
         bag = np.zeros(len(self.vocabulary), dtype=np.float32)
         index = {w: i for i, w in enumerate(self.vocabulary)}

@@ -48,7 +48,7 @@ class VinnIndex:
         if not path.exists():
             raise FileNotFoundError(f"no VINN checkpoint at {path}: make one with `reguide-sim train-backbone`")
         with np.load(path) as z:
-            return VinnIndex(z["features"], z["chunks"], Featurizer(tuple(str(v) for v in z["vocabulary"])))
+            return VinnIndex(z["features"], z["chunks"], Featurizer.from_saved(z["vocabulary"]))
 
 
 class VinnPolicy:
@@ -62,8 +62,7 @@ class VinnPolicy:
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         start = time.monotonic()
-        f = self.index.featurizer(obs["observation/image"], obs["observation/wrist_image"], obs["observation/state"],
-                                  str(obs.get("prompt", "")))
+        f = self.index.featurizer.observe(obs)
         d2 = self._sq - 2.0 * (self.index.features @ f) + float(f @ f)
         near = np.argpartition(d2, self.k)[: self.k]
         w = 1.0 / (np.sqrt(np.maximum(d2[near], 0.0)) + 1e-6)
