@@ -137,30 +137,29 @@ def _bench(args) -> None:
 def _train_backbone(args) -> None:
     """The same training demonstrations as `record` (same seeds), rendered, into a VINN index
     or a BC network."""
-    from .backbones.vinn import VinnIndex
+    from .backbones.vinn import VinnIndex, demo_frames
     from .record import demonstrations, progress
 
     tasks = _tasks(args.tasks)
-    total, frames = len(tasks) * args.demos, []
+    total, kept = len(tasks) * args.demos, [0]
 
     def seen(demo, failed):
         if not failed:
-            progress(len(frames) + 1, total, "demonstrating")
+            kept[0] += 1
+            progress(kept[0], total, "demonstrating")
 
-    for demo in demonstrations(tasks, args.demos, images=True, on_demo=seen):
-        frames.append((demo.obs["agentview_rgb"], demo.obs["eye_in_hand_rgb"], demo.obs["state"], demo.instruction,
-                       demo.actions))
-    index = VinnIndex.from_frames(frames, args.horizon)
+    demos = demonstrations(tasks, args.demos, images=True, on_demo=seen)
+    index = VinnIndex.from_frames(demo_frames(demos), args.horizon, prompts=[t.instruction for t in tasks])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.backbone == "bc":
         from .backbones.bc import BcModel
 
         print(f"training the BC network on {len(index.features)} frames", file=sys.stderr, flush=True)
         BcModel.train(index.features, index.chunks, index.featurizer, epochs=args.epochs).save(args.out)
-        print(f"BC network from {len(frames)} demonstrations -> {args.out}")
+        print(f"BC network from {kept[0]} demonstrations -> {args.out}")
         return
     index.save(args.out)
-    print(f"VINN index of {len(index.features)} frames from {len(frames)} demonstrations -> {args.out}")
+    print(f"VINN index of {len(index.features)} frames from {kept[0]} demonstrations -> {args.out}")
 
 
 def _serve_backbone(args) -> None:

@@ -16,7 +16,7 @@ OUT = Path("out/demo")
 DEMOS_PER_TASK = 10
 CELLS = "O2,O7,A1,A3,B2,B3,C1,C2,D1,D3"
 TRIALS = 3
-DATA_VERSION = "2"
+DATA_VERSION = "3"
 """Bumped whenever the demonstrator or the scenes change, so that a stale cache is rebuilt."""
 
 
@@ -28,7 +28,7 @@ def main() -> None:
     from stats.mine import mine
     from stats.readers import read
 
-    from .backbones.vinn import VinnIndex
+    from .backbones.vinn import VinnIndex, demo_frames
     from .benchmark import report
     from .benchmark.run import BenchConfig, run
     from .record import demonstrations, progress, write
@@ -55,8 +55,7 @@ def main() -> None:
 
         demos = list(demonstrations(list(TRAIN.values()), DEMOS_PER_TASK, images=True, on_demo=seen))
         _say(f"      building the VINN backbone from their {sum(len(d.actions) for d in demos)} frames")
-        VinnIndex.from_frames([(d.obs["agentview_rgb"], d.obs["eye_in_hand_rgb"], d.obs["state"], d.instruction,
-                                d.actions) for d in demos], horizon=16).save(vinn_path)
+        VinnIndex.from_frames(demo_frames(demos), horizon=16).save(vinn_path)
         for d in demos:  # the statistics file needs no images
             d.obs.pop("agentview_rgb"), d.obs.pop("eye_in_hand_rgb")
         write(demos_path, demos)

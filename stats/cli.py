@@ -75,6 +75,8 @@ def _show(args) -> None:
     print(f"tracking gains kappa_p={g['kappa_p']:.3f} kappa_R={g['kappa_R']:.3f}; step bounds "
           f"s={_fmt(g['step_approach'], 100, 2)} cm (approach), {_fmt(g['step_carry'], 100, 2)} cm (carry), "
           f"s_R={g['step_rot']:.3f} rad; failure to bind N={g['N']} ({g['N_after_clause']} after a clause)")
+    print(f"action envelope (G12, Q{c['envelope']} of the commands): translation {g['envelope_approach']:.2f} "
+          f"(approach), {g['envelope_carry']:.2f} (carry), rotation {g['envelope_rot']:.2f}")
     print("\nobject type        demos  rho[cm]  entry z[cm]  align z[cm]  grip band[cm]  symmetric")
     for name, t in st.raw["types"].items():
         print(f"{name:<18}{t['demos']:>6}{_fmt(t['commitment_radius'], 100):>9}{_fmt(t['entry_altitude'], 100):>13}"

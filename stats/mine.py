@@ -17,6 +17,7 @@ from . import embedding
 from .events import Events, demo_events
 from .geometry import canonical_frame, gripper_angle, medoid, rotations, symmetric, yaw_of
 from .model import Demo
+from .schema import POOLED_CLASS
 
 SCHEMA = "reguide-stats"
 VERSION = 1
@@ -30,6 +31,7 @@ class MiningConfig:
     upper: float = 0.95
     lower: float = 0.05
     trigger: float = 0.25
+    envelope: float = 1.0  # G12: the quantile of the commanded actions that bounds the policy's (1.0: their range)
     n_consecutive: int = 3
     epsilon: float = 0.004
     bin_width: float = 0.02
@@ -46,7 +48,7 @@ class MiningConfig:
     lateral: str = "min"   # V1: r_e as the min (paper) or the max of the closing scatter and the half-extent
 
     def __post_init__(self) -> None:
-        for name in ("target", "upper", "lower", "trigger"):
+        for name in ("target", "upper", "lower", "trigger", "envelope"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"quantile level {name}={getattr(self, name)} is outside [0, 1]")
         if self.epsilon <= 0 or self.bin_width <= 0:
@@ -115,6 +117,7 @@ def mine(demos: list[Demo], config: MiningConfig = MiningConfig()) -> dict:
     cfg = config
     kappa_p, kappa_r = [], []
     steps_approach, steps_carry, steps_rot = [], [], []
+    commands: dict[str, list[np.ndarray]] = {"approach": [], "carry": [], "rot": []}
     grasps: list[_Grasp] = []
     carries: dict[str, list[dict]] = defaultdict(list)
     no_progress, no_progress_after = [], []
@@ -128,6 +131,7 @@ def mine(demos: list[Demo], config: MiningConfig = MiningConfig()) -> dict:
         rot = rotations(demo.ee_quat)
         step = np.linalg.norm(np.diff(demo.ee_pos, axis=0), axis=1)
         rstep = (rot[1:] * rot[:-1].inv()).magnitude()
+        a_pos, a_rot = np.linalg.norm(demo.actions[:, 0:3], axis=1), np.linalg.norm(demo.actions[:, 3:6], axis=1)
         events = demo_events(demo, cfg.engagement_window, cfg.onset_height)
         _scene(scenes, demo)
         for e in demo.entities:
@@ -140,6 +144,9 @@ def mine(demos: list[Demo], config: MiningConfig = MiningConfig()) -> dict:
             steps_approach += list(step[ev.start:ev.engagement])
             steps_carry += list(step[ev.onset:ev.termination])
             steps_rot += list(rstep[ev.start:ev.termination])
+            commands["approach"].append(a_pos[ev.start:ev.engagement])
+            commands["carry"].append(a_pos[ev.onset:ev.termination])
+            commands["rot"].append(a_rot[ev.start:ev.termination])
             grasps.append(_grasp(demo, clause, ev, rot, cfg))
             carries[_class_of(demo, clause)].append(_carry(demo, clause, ev))
             run = _longest_no_progress(demo, ev, rot, cfg)
@@ -159,12 +166,13 @@ def mine(demos: list[Demo], config: MiningConfig = MiningConfig()) -> dict:
             "kappa_p": _r(_q(kappa_p, cfg.target)), "kappa_R": _r(_q(kappa_r, cfg.target)),
             "step_approach": _r(_q(steps_approach, cfg.upper)), "step_carry": _r(_q(steps_carry, cfg.upper)),
             "step_rot": _r(s_rot),
+            **{f"envelope_{k}": _r(_q(np.concatenate(v), cfg.envelope)) for k, v in commands.items()},
             "longest_no_progress": int(max(no_progress)) if no_progress else None,
             "longest_no_progress_after_clause": int(max(no_progress_after)) if no_progress_after else None,
         },
         "types": _types(grasps, types_seen, cfg),
         "slices": _slices(grasps, types_seen, cfg),
-        "classes": {c: _class(rows, cfg) for c, rows in sorted(carries.items())},
+        "classes": _classes(carries, cfg),
         "scenes": {k: _finish_scene(v) for k, v in sorted(scenes.items())},
     }
     g = out["global"]
@@ -349,6 +357,16 @@ def _slices(grasps: list[_Grasp], types: dict, cfg: MiningConfig) -> list[dict]:
                       "release_tilt": _r(_q([g.release_tilt for g in rows], cfg.target))}
             out.append(entry_)
     return out
+
+
+def _classes(carries: dict[str, list[dict]], cfg: MiningConfig) -> dict:
+    """Per destination class, plus `POOLED_CLASS` over the classes approached from above (the
+    fall-back for an undemonstrated class; side-approached ones are masked, G7)."""
+    classes = {c: _class(rows, cfg) for c, rows in sorted(carries.items())}
+    top = [r for c, rows in carries.items() if not classes[c]["masked"] for r in rows]
+    if top and len(classes) > 1:
+        classes[POOLED_CLASS] = _class(top, cfg)
+    return classes
 
 
 def _class(rows: list[dict], cfg: MiningConfig) -> dict:

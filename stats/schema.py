@@ -18,6 +18,9 @@ import jsonschema
 from .errors import StatsInputError
 
 VERSION = 1
+POOLED_CLASS = "*"
+"""The destination class pooled over every class approached from above: the reference for a
+destination class no demonstration placed onto."""
 
 _num = {"type": ["number", "null"]}
 _vec3 = {"type": ["array", "null"], "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
@@ -39,13 +42,15 @@ SCHEMA_JSON: dict[str, Any] = {
         },
         "global": {
             "type": "object",
-            "required": ["kappa_p", "kappa_R", "step_approach", "step_carry", "step_rot", "N", "N_after_clause"],
+            "required": ["kappa_p", "kappa_R", "step_approach", "step_carry", "step_rot", "envelope_approach",
+                         "envelope_carry", "envelope_rot", "N", "N_after_clause"],
             "properties": {
                 "kappa_p": {"type": "number", "exclusiveMinimum": 0, "maximum": 1.5},
                 "kappa_R": {"type": "number", "exclusiveMinimum": 0, "maximum": 1.5},
                 "step_approach": {"type": "number", "exclusiveMinimum": 0},
                 "step_carry": {"type": "number", "exclusiveMinimum": 0},
                 "step_rot": {"type": "number", "exclusiveMinimum": 0},
+                **{f"envelope_{k}": {"type": "number", "minimum": 0} for k in ("approach", "carry", "rot")},
                 "N": {"type": "integer", "minimum": 1},
                 "N_after_clause": {"type": "integer", "minimum": 1},
             },
@@ -117,7 +122,10 @@ class Stats:
         return self.raw["types"].get(name)
 
     def cls(self, name: str) -> dict | None:
-        return self.raw["classes"].get(name)
+        """A destination class's statistics, or the pooled top-approached class where no
+        demonstration placed onto this one (a drawer when only plates and baskets were used)."""
+        classes = self.raw["classes"]
+        return classes.get(name) or classes.get(POOLED_CLASS)
 
     def slice(self, type_: str, task: str | None = None, destination: str | None = None, cls: str | None = None) -> dict | None:
         """The grasp reference for an object type, in the fall-back order of App. A.5."""

@@ -10,19 +10,15 @@ import pytest
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 from proxy.procs import ManagedProcess, free_port
-from sim_clients.backbones.vinn import VinnIndex, VinnPolicy
+from sim_clients.backbones.vinn import VinnIndex, VinnPolicy, demo_frames
 from sim_clients.cli import main as sim_main
 from sim_clients.record import demonstrations
 from sim_clients.tasks import TRAIN
 
 
-def _frames(demos):
-    return [(d.obs["agentview_rgb"], d.obs["eye_in_hand_rgb"], d.obs["state"], d.instruction, d.actions) for d in demos]
-
-
 def test_vinn_returns_the_demonstrated_chunk_at_a_training_frame(tmp_path):
     demos = list(demonstrations([TRAIN["goal_bowl_plate"], TRAIN["object_soup_basket"]], 2, images=True))
-    index = VinnIndex.from_frames(_frames(demos), horizon=16)
+    index = VinnIndex.from_frames(demo_frames(demos), horizon=16)
     index.save(tmp_path / "vinn.npz")
     policy = VinnPolicy(VinnIndex.load(tmp_path / "vinn.npz"), chunk=10, k=1)
     d, t = demos[1], 7
@@ -60,7 +56,7 @@ def test_bc_fits_its_training_demonstrations(tmp_path):
     from sim_clients.backbones.bc import BcModel, BcPolicy
 
     demos = list(demonstrations([TRAIN["object_soup_basket"]], 3, images=True))
-    index = VinnIndex.from_frames(_frames(demos), horizon=16)
+    index = VinnIndex.from_frames(demo_frames(demos), horizon=16)
     model = BcModel.train(index.features, index.chunks, index.featurizer, hidden=(128,), epochs=200)
     model.save(tmp_path / "bc.npz")
     policy = BcPolicy(BcModel.load(tmp_path / "bc.npz"), chunk=8)

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from sim_clients.backbones.vinn import VinnIndex
+from sim_clients.backbones.vinn import VinnIndex, demo_frames
 from sim_clients.benchmark import report
 from sim_clients.benchmark.run import BenchConfig, run
 from sim_clients.benchmark.stats_tests import mcnemar, wilson
@@ -29,8 +29,7 @@ def test_wilson_and_mcnemar_match_known_values():
 def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path):
     tasks = [TRAIN["object_soup_basket"], TRAIN["object_milk_basket"]]
     demos = list(demonstrations(tasks, 2, images=True))
-    index = VinnIndex.from_frames([(d.obs["agentview_rgb"], d.obs["eye_in_hand_rgb"], d.obs["state"], d.instruction,
-                                    d.actions) for d in demos], horizon=16)
+    index = VinnIndex.from_frames(demo_frames(demos), horizon=16)
     index.save(tmp_path / "vinn.npz")
     write(tmp_path / "demos.hdf5", demos)
     (tmp_path / "stats.json").write_text(json.dumps(mine(read(tmp_path / "demos.hdf5"))))

@@ -113,8 +113,8 @@ def test_S4_chunk_heading_to_the_instructed_object_triggers_nothing(stats):
     chunk = _toward(engine, side["reguide/ee_pos"], (0.1, 0.0, 0.06))
     d = engine.on_chunk(chunk)
     assert d.info["mode"] == "policy" and d.info["referent"] == "box_1"
-    np.testing.assert_allclose(d.chunk, clamp_to_envelope(chunk, stats.globals["step_approach"], stats.globals["step_rot"],
-                                                          engine.kappa_p, engine.kappa_r, PROFILE))
+    g = stats.globals
+    np.testing.assert_allclose(d.chunk, clamp_to_envelope(chunk, g["envelope_approach"], g["envelope_rot"], PROFILE))
 
 
 def test_S6_approaching_without_the_demonstrated_posture_triggers_a_transport(stats):
@@ -288,10 +288,13 @@ def test_safety_same_shape_and_dtype_never_nan_never_beyond_bounds(stats, rows, 
             d = engine.on_chunk(chunk)
         assert d.chunk.shape == (rows, 7) and d.chunk.dtype == dtype
         assert np.all(np.isfinite(d.chunk))
-        step = np.linalg.norm(d.chunk[:, :3].astype(float), axis=1) * engine.kappa_p * PROFILE.pos_scale
-        bound = engine.s if d.info["mode"] == "transport" else stats.globals["step_approach"]
-        if d.info["mode"] != "passthrough":
-            assert np.all(step <= bound * (1 + 1e-5) + 1e-9)
+        command = np.linalg.norm(d.chunk[:, :3].astype(float), axis=1)
+        if d.info["mode"] == "transport":  # G6: the expected step within s
+            assert np.all(command * engine.kappa_p * PROFILE.pos_scale <= engine.s * (1 + 1e-5) + 1e-9)
+        elif d.info["mode"] != "passthrough":  # G12: the command within the demonstrated envelope
+            g = stats.globals
+            assert np.all(command <= g["envelope_carry" if engine.carrying else "envelope_approach"] * (1 + 1e-5) + 1e-9)
+            assert np.all(np.linalg.norm(d.chunk[:, 3:6].astype(float), axis=1) <= g["envelope_rot"] * (1 + 1e-5) + 1e-9)
 
 
 def test_closed_loop_in_the_simulator_through_the_proxy_with_guidance(tmp_path):
@@ -345,9 +348,16 @@ def _head_for_dish_2(engine, ee, chunks):
     return ee
 
 
+def _masked(stats):
+    raw = json.loads(json.dumps(stats.raw))
+    raw["classes"]["dish"]["masked"] = True
+    return Stats(raw)
+
+
 def _carried_to_hand_back(stats):
-    """A carry that headed for dish_2, its placement transport run to the hand-back (S5, G8)."""
-    engine = _lifted_engine(stats)
+    """A carry that headed for dish_2, its placement transport run to the hand-back (S5, G8);
+    dish_2's class is masked (approached from the side), so the policy places (G11)."""
+    engine = _lifted_engine(_masked(stats))
     ee = np.array([0.1, 0.0, 0.15])
     ee = _head_for_dish_2(engine, ee, 3)
     for _ in range(60):
@@ -384,26 +394,39 @@ def test_S5_carry_heading_to_the_instructed_destination_triggers_nothing(stats):
         ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
 
 
-def test_G7_G8_carry_transport_follows_the_profile_and_hands_back_above_the_release_height(stats):
+def test_G7_G11_carry_transport_follows_the_profile_and_ends_with_the_escorted_release(stats):
+    """A transport onto a supporting surface (an unmasked class) does not hand the release back
+    to the policy: on landing one step above the release height it escorts the descent and
+    opens at the demonstrated height (G11)."""
     engine = _lifted_engine(stats)
     ee = np.array([0.1, 0.0, 0.15])
     ee = _head_for_dish_2(engine, ee, 3)
     assert engine.transport is not None
-    heights = []
+    heights, events = [], []
     for _ in range(60):
         d = engine.observe(_carry_side(ee))
-        if d.query:
+        events.append(d.info.get("event", ""))
+        if d.query or "release at" in d.info["cause"]:
             break
         for row in d.chunk[:5]:
             step = engine.kappa_p * PROFILE.pos_scale * row[:3]
             assert np.linalg.norm(step) <= engine.s_carry + 1e-9 and row[6] == PROFILE.grip_close
             ee = ee + step
             heights.append(ee[2] - 0.05)  # the box's bottom
-    assert "hand-back" in d.info["cause"] and "landed" in d.info["event"]
+    assert not d.query and any("escort to the release height" in e for e in events)
+    assert np.all(d.chunk[:, 6] == PROFILE.grip_open) and np.all(d.chunk[:, :6] == 0) and engine.transport is None
     bottom = ee - [0, 0, 0.05]
     place = np.array([0.15, 0.2]) + TRUTH.release_offset
-    assert np.linalg.norm(bottom[:2] - place) <= 0.006 and bottom[2] <= engine.s_carry + 0.012
+    release = stats.cls("dish")["release_height"]
+    assert np.linalg.norm(bottom[:2] - place) <= 0.006 and bottom[2] <= release + engine.eps + 1e-9
     assert max(heights) < 0.2 and min(heights) > -1e-6  # over the table, under the profile's reach
+
+
+def test_G8_carry_transport_hands_back_where_the_class_is_masked(stats):
+    """A class approached from the side (masked, G7) keeps the policy's placement: the carry
+    transport hands back one step above the release height."""
+    engine, _ = _carried_to_hand_back(stats)
+    assert engine.transport is None and engine.landed_place is not None
 
 
 def test_S1_the_first_frame_retrieves_the_habitual_destinations(stats):

@@ -107,6 +107,10 @@ def test_mining_the_simulators_demonstrations(sim_file):
     assert 0 < g["kappa_p"] <= 1 and 0 < g["kappa_R"] <= 1
     for key in ("step_approach", "step_carry", "step_rot"):
         assert np.isfinite(g[key]) and g[key] > 0
+    # G12: at the default level 1.0 the envelope is the range of the commands the demonstrator gave
+    # (it saturates its translation while approaching), never the smaller realised-step bound
+    assert 0.9 <= g["envelope_approach"] <= np.sqrt(3) + 1e-6 and 0 < g["envelope_rot"] <= np.sqrt(3) + 1e-6
+    assert g["envelope_approach"] * g["kappa_p"] * s["config"]["pos_scale"] > g["step_approach"]
     trained = {t.layout.entity(c.object).type for t in TRAIN.values() for c in t.clauses if c.relation != "push_toward"}
     for t in trained:
         assert s["types"][t]["commitment_radius"] is not None and s["types"][t]["commitment_radius"] >= 0, t

@@ -1,6 +1,8 @@
 """The carry stage of the engine (a mixin of `GuidanceEngine`): destination mismatch (S5),
-placement transport along the height profile (G5, G7), its hand-back (G8), and the completion
-certificates after it (G11). Geometry lives in `carry`; state in the engine."""
+placement transport along the height profile (G5, G7), the escorted release that ends a
+transport onto a supporting surface or its hand-back where the class is approached from the
+side (G8, G11), and the completion certificates after a hand-back (G11). Geometry lives in
+`carry`; state in the engine."""
 
 from __future__ import annotations
 
@@ -24,12 +26,16 @@ class CarryStage:
             if escort is not None:
                 return escort
             return Decision(True, info=self._info(Mode.POLICY, "policy"))
+        if not t.escort and carry.landed(t.place, obj, self.s_carry) and self.ab.assist and not t.place.masked:
+            # G11: every transport onto a supporting surface ends with the escorted release
+            t.escort, t.cause = True, "escort: a transport onto a supporting surface ends with the release (G11)"
+            self.event = "transport landed: escort to the release height"
         if t.escort:
             if float(obj.pos[2] - obj.half[2]) - t.place.surface <= t.place.release_height + self.eps:
                 self._end("escort released")
                 return Decision(False, self._release_chunk(), self._info(Mode.TRANSPORT, "escort: release at the demonstrated height (G11)"))
             return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
-        if carry.landed(t.place, obj, self.s_carry):
+        if carry.landed(t.place, obj, self.s_carry):  # masked classes (side approach) and A6: the policy places
             self._end("landed")
             self.landed_place, self.dwell, self.outside, self.prev_bottom = t.place, 0, 0, None
             return Decision(True, info=self._info(Mode.POLICY, "hand-back: one step above the release height"))

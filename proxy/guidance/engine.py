@@ -216,6 +216,9 @@ class GuidanceEngine(CarryStage):
         # between two observations is still held).
         tolerance = 0.03 if self.carrying else 0.01
         with_hand = self.prev_rel is not None and float(np.linalg.norm(rel - self.prev_rel)) < tolerance
+        # ... and within the hand's reach: a hand at rest far above a resting object keeps its
+        # offset too.
+        with_hand = with_hand and not box_offset(g.ee_pos, obj.pos, obj.half + tolerance + 0.02).any()
         self.prev_rel = rel
         if obj.pos[2] > self.rest_z[obj.name] + ONSET:
             self.lifted = True
@@ -401,7 +404,7 @@ class GuidanceEngine(CarryStage):
 
     def _end(self, why: str) -> None:
         self.transport = None
-        self.event = f"transport {why}"
+        self.event = (self.event + "; " if self.event else "") + f"transport {why}"
 
     def _transport_chunk(self, g: Grounding, t: Transport) -> np.ndarray:
         rows = self.shape[0] if self.shape else self.config.replan
@@ -415,8 +418,9 @@ class GuidanceEngine(CarryStage):
     def _clamped(self, chunk: np.ndarray, dtype: np.dtype) -> np.ndarray:
         """G12: the policy's actions within the demonstrated step envelope, in its dtype."""
         if self.config.clamp_policy:
-            chunk = clamp_to_envelope(chunk, self.stats.globals["step_carry" if self.carrying else "step_approach"],
-                                      self.s_r, self.kappa_p, self.kappa_r, self.profile)
+            g = self.stats.globals
+            chunk = clamp_to_envelope(chunk, g["envelope_carry" if self.carrying else "envelope_approach"],
+                                      g["envelope_rot"], self.profile)
         return chunk.astype(dtype)
 
     def _info(self, mode: Mode, cause: str) -> dict[str, Any]:

@@ -74,14 +74,18 @@ def plan(pos: np.ndarray, rot: np.ndarray, target, rows: int, grip: float, s: fl
     return out
 
 
-def clamp_to_envelope(chunk: np.ndarray, s: float, s_r: float, kappa_p: float, kappa_r: float,
-                      profile: ActionProfile) -> np.ndarray:
-    """G12: scale each row's translation and rotation so that its expected step stays within
-    the demonstrated bounds s and s_R; the gripper is untouched. NaN/Inf become 0."""
+def clamp_to_envelope(chunk: np.ndarray, pos_bound: float, rot_bound: float, profile: ActionProfile) -> np.ndarray:
+    """G12: scale each row's translation and rotation command so that its norm stays within the
+    demonstrated envelope of commanded actions (`action_envelope` of the statistics, in the
+    profile's action units); the gripper is untouched. NaN/Inf become 0.
+
+    The envelope is in action space, not in realised steps: the transport bound s of Eq. 6 is a
+    typical step, and holding the policy to it would slow the very moves (a saturated descent,
+    a turn to the grasp yaw) its demonstrations made, changing *how* it acts."""
     out = np.nan_to_num(np.asarray(chunk, dtype=float), nan=0.0, posinf=0.0, neginf=0.0).copy()
-    for sl, bound, gain, scale in ((profile.pos, s, kappa_p, profile.pos_scale), (profile.rot, s_r, kappa_r, profile.rot_scale)):
-        step = np.linalg.norm(out[:, sl], axis=1) * gain * scale
-        factor = np.where(step > bound, bound / np.maximum(step, 1e-12), 1.0)
+    for sl, bound in ((profile.pos, pos_bound), (profile.rot, rot_bound)):
+        norm = np.linalg.norm(out[:, sl], axis=1)
+        factor = np.where(norm > bound, bound / np.maximum(norm, 1e-12), 1.0)
         out[:, sl] *= factor[:, None]
     return out
 

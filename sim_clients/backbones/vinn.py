@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
@@ -25,10 +25,16 @@ class VinnIndex:
     featurizer: Featurizer
 
     @staticmethod
-    def from_frames(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray, str, np.ndarray]], horizon: int) -> "VinnIndex":
+    def from_frames(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, str, np.ndarray]], horizon: int,
+                    prompts: Iterable[str] | None = None) -> "VinnIndex":
         """`frames`: per demonstration (agent images (T, h, w, 3), wrist images, states (T, 8),
-        prompt, actions (T, 7))."""
-        featurizer = Featurizer.from_prompts(f[3] for f in frames)
+        prompt, actions (T, 7)), consumed one at a time, so that a generator (`demo_frames`)
+        keeps one demonstration's images in memory; `prompts`: the training prompts the
+        vocabulary comes from (default: those of `frames`, which are then held in memory)."""
+        if prompts is None:
+            frames = list(frames)
+            prompts = [f[3] for f in frames]
+        featurizer = Featurizer.from_prompts(prompts)
         feats, chunks = [], []
         for images, wrists, states, prompt, actions in frames:
             T = len(actions)
@@ -49,6 +55,12 @@ class VinnIndex:
             raise FileNotFoundError(f"no VINN checkpoint at {path}: make one with `reguide-sim train-backbone`")
         with np.load(path) as z:
             return VinnIndex(z["features"], z["chunks"], Featurizer.from_saved(z["vocabulary"]))
+
+
+def demo_frames(demos: Iterable) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, str, np.ndarray]]:
+    """What the backbone is built from, per demonstration recorded with images, lazily."""
+    for d in demos:
+        yield d.obs["agentview_rgb"], d.obs["eye_in_hand_rgb"], d.obs["state"], d.instruction, d.actions
 
 
 class VinnPolicy:
