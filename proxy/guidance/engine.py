@@ -210,7 +210,14 @@ class GuidanceEngine(CarryStage):
         """P3 held: the object was lifted clear of its rest in this stage and moves with the
         hand (its offset to the TCP kept since the last observation)."""
         self.rest_z.setdefault(obj.name, float(obj.pos[2]))
-        self.touched = self.touched or not box_offset(g.ee_pos, obj.pos, obj.half + 0.005).any()
+        # P3 near/attached: the hand at the object now (not latched: a hand that touched and
+        # left is free again, and S4/S7 watch it again). Contact ends the G9 corridor, and the
+        # S7 counter does not run while in contact.
+        self.touched = not box_offset(g.ee_pos, obj.pos, obj.half + 0.005).any()
+        if self.touched:
+            self.corridor = None
+            if g.step is not None:
+                self.progress.since_step = g.step
         rel = obj.pos - g.ee_pos
         # Hysteresis: 1 cm of drift to become held, 3 cm to stop being held (a swinging load
         # between two observations is still held).
@@ -314,7 +321,8 @@ class GuidanceEngine(CarryStage):
         """S7: steps without progress once they reach N (N after a completed clause), else None."""
         if g.step is None:
             return None
-        since = self.progress.update(g.step, float(np.linalg.norm(g.ee_pos - reference.pos)),
+        point = reference.grasp if reference.grasp is not None else reference.pos
+        since = self.progress.update(g.step, float(np.linalg.norm(g.ee_pos - point)),
                                      tgt.posture_error(reference, g.ee_rot), g.gripper, self.s, self.s_r)
         limit = int(self.stats.globals["N"] if self.stage == 0 else self.stats.globals["N_after_clause"])
         return since if since >= limit else None

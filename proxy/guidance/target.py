@@ -30,6 +30,7 @@ class Target:
     yaw_tolerance: float | None
     hover: float           # the raised altitude over the object top while the yaw is off [m]
     top: float             # z of the object's top face [m]
+    grasp: np.ndarray | None = None  # the demonstrated grasp point (S7's position channel) [m]
 
     @property
     def raised(self) -> np.ndarray:
@@ -46,18 +47,21 @@ def approach_target(entity: Entity, type_stats: dict, slice_: dict, ee_pos: np.n
     frame = R.canonical_frame(entity.rot, half_local, eps, toward)
     top = float(entity.pos[2] + entity.half[2])
     offset = np.asarray(slice_["grasp_offset"], dtype=float)
-    xy = entity.pos[:2] + (frame @ offset)[:2]
+    shift = frame @ offset
+    xy = entity.pos[:2] + shift[:2]
     if yaw_free:  # the hand's yaw holds up to a half turn: take the nearer of the two grasp points
         turned = frame @ R.rz(math.pi)
-        other = entity.pos[:2] + (turned @ offset)[:2]
-        if np.linalg.norm(other - ee_pos[:2]) < np.linalg.norm(xy - ee_pos[:2]):
-            frame, xy = turned, other
+        other = turned @ offset
+        if np.linalg.norm(entity.pos[:2] + other[:2] - ee_pos[:2]) < np.linalg.norm(xy - ee_pos[:2]):
+            frame, shift = turned, other
+            xy = entity.pos[:2] + shift[:2]
     z = top + float(type_stats.get("entry_altitude") or 0.0)
     rot = frame @ R.from_quat(slice_["grasp_rotation"])
     align = type_stats.get("alignment_altitude")
     return Target(np.array([xy[0], xy[1], z]), rot, yaw_free, step, float(slice_.get("lateral_tolerance") or step),
                   float(slice_.get("posture_tolerance") or math.pi), slice_.get("yaw_tolerance"),
-                  float(align) if align is not None else float(type_stats.get("entry_altitude") or 0.0), top)
+                  float(align) if align is not None else float(type_stats.get("entry_altitude") or 0.0), top,
+                  np.array([entity.pos[0] + shift[0], entity.pos[1] + shift[1], top + shift[2]]))
 
 
 def fixed_target(entity: Entity, ee_rot: np.ndarray, height: float, step: float) -> Target:
