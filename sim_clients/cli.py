@@ -64,6 +64,9 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--workers", type=int, default=2)
     m.add_argument("--max-steps", type=int, default=520)
     m.add_argument("--out", type=Path, default=Path("out/bench"))
+    m.add_argument("--ray", metavar="ADDRESS", help="run the episodes as Ray tasks: 'local' or a cluster address")
+    m.add_argument("--serve-host", default="127.0.0.1",
+                   help="address the backbone and proxies listen on (one the Ray workers reach)")
     b = sub.add_parser("speed", help="control steps per second of the episode client, renders included")
     b.add_argument("--cell", default="A1")
     b.add_argument("--steps", type=int, default=2000)
@@ -130,7 +133,8 @@ def _bench(args) -> None:
     from .benchmark.run import BenchConfig, run
 
     cfg = BenchConfig(args.checkpoint, args.stats, args.cells, args.trials, tuple(args.methods.split(",")), args.chunk,
-                      args.replan_steps, args.workers, args.out, args.max_steps, args.backbone)
+                      args.replan_steps, args.workers, args.out, args.max_steps, args.backbone, args.ray,
+                      args.serve_host)
     print(f"report: {report.write(run(cfg), args.out)}")
 
 

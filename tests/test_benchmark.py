@@ -26,14 +26,19 @@ def test_wilson_and_mcnemar_match_known_values():
     assert mcnemar(5, 5) == 1.0 and mcnemar(0, 0) == 1.0
 
 
-def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path):
-    tasks = [TRAIN["object_soup_basket"], TRAIN["object_milk_basket"]]
-    demos = list(demonstrations(tasks, 2, images=True))
-    index = VinnIndex.from_frames(demo_frames(demos), horizon=16)
-    index.save(tmp_path / "vinn.npz")
-    write(tmp_path / "demos.hdf5", demos)
-    (tmp_path / "stats.json").write_text(json.dumps(mine(read(tmp_path / "demos.hdf5"))))
-    cfg = BenchConfig(tmp_path / "vinn.npz", tmp_path / "stats.json", cells="O7,D1", trials=2,
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    """A VINN index and statistics from two demonstrations of two basket tasks."""
+    path = tmp_path_factory.mktemp("assets")
+    demos = list(demonstrations([TRAIN["object_soup_basket"], TRAIN["object_milk_basket"]], 2, images=True))
+    VinnIndex.from_frames(demo_frames(demos), horizon=16).save(path / "vinn.npz")
+    write(path / "demos.hdf5", demos)
+    (path / "stats.json").write_text(json.dumps(mine(read(path / "demos.hdf5"))))
+    return path
+
+
+def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path, assets):
+    cfg = BenchConfig(assets / "vinn.npz", assets / "stats.json", cells="O7,D1", trials=2,
                       methods=("bare", "reguide", "reguide:A2"), workers=2, out=tmp_path / "out", max_steps=40)
     results = run(cfg)
     for m in cfg.methods:
@@ -45,3 +50,17 @@ def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path):
     text = path.read_text()
     assert "Success per axis" in text and "McNemar" in text and "| reguide:A2 |" in text
     assert all((cfg.out / f).stat().st_size > 5000 for f in ("cells.png", "raster.png", "lengths.png"))
+
+
+def test_episodes_on_a_local_ray_instance_match_the_worker_pool(tmp_path, assets):
+    """--ray local: the same episodes as Ray tasks give the same records as the process pool
+    (episodes are deterministic: stored initial states, a deterministic backbone)."""
+    pytest.importorskip("ray")
+    kw = dict(cells="O7", trials=2, methods=("bare", "reguide"), workers=2, max_steps=30)
+    pool = run(BenchConfig(assets / "vinn.npz", assets / "stats.json", out=tmp_path / "pool", **kw))
+    on_ray = run(BenchConfig(assets / "vinn.npz", assets / "stats.json", out=tmp_path / "ray", ray="local", **kw))
+    keys = ("trial", "success", "steps", "transports", "timeline")
+    for m in kw["methods"]:
+        a, b = pool["methods"][m]["O7"]["episodes"], on_ray["methods"][m]["O7"]["episodes"]
+        assert [[e[k] for k in keys] for e in a] == [[e[k] for k in keys] for e in b]
+    assert (tmp_path / "ray" / "results.json").exists()

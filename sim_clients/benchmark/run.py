@@ -3,6 +3,10 @@ own processes, episodes in worker processes, results as JSON.
 
 A method is ``bare`` (the client straight to the backbone, no side channel) or ``reguide``
 (through the proxy with guidance), or ``reguide:ABL`` for an ablation (``A1``..``A6``).
+
+Episodes run in a pool of local worker processes, or, with ``ray`` set, as tasks on a Ray
+cluster (``"local"`` starts a Ray instance on this machine; an address joins a running
+cluster, whose workers must reach the servers at ``serve_host``). Ray is optional.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from collections import Counter
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 from proxy.procs import ManagedProcess, free_port, start_proxy
 
@@ -36,6 +41,8 @@ class BenchConfig:
     out: Path = Path("out/bench")
     max_steps: int = 520
     backbone: str = "vinn"
+    ray: str | None = None           # None: local worker processes; "local" or a Ray address
+    serve_host: str = "127.0.0.1"    # where the backbone and the proxies listen (and are reached)
 
 
 def _episode(job: tuple) -> dict:
@@ -50,6 +57,32 @@ def _episode(job: tuple) -> dict:
     return record
 
 
+def _episodes(cfg: BenchConfig, jobs: list[tuple]) -> Iterator[dict]:
+    """Each job's record as it finishes: from local worker processes, or from Ray tasks."""
+    if cfg.ray is None:
+        with mp.get_context("spawn").Pool(cfg.workers) as pool:
+            yield from pool.imap_unordered(_episode, jobs)
+        return
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--ray needs Ray: pip install 'reguide[ray]' (or pip install ray)") from None
+    started = not ray.is_initialized()
+    if started:
+        local = cfg.ray == "local"
+        ray.init(address=None if local else cfg.ray, num_cpus=cfg.workers if local else None,
+                 include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(_episode)
+        pending = [task.remote(j) for j in jobs]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(ready[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
 def run(cfg: BenchConfig) -> dict:
     """Run every (method, cell, trial) once; write and return ``results.json``'s content."""
     cells: list[Cell] = select(cfg.cells)
@@ -57,8 +90,9 @@ def run(cfg: BenchConfig) -> dict:
     with ExitStack() as stack:
         port = free_port()
         argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--backbone", cfg.backbone,
-                "--checkpoint", str(cfg.checkpoint), "--chunk", str(cfg.chunk), "--port", str(port)]
-        backbone = stack.enter_context(ManagedProcess("backbone", argv, "127.0.0.1", port)).wait_healthy(120)
+                "--checkpoint", str(cfg.checkpoint), "--chunk", str(cfg.chunk), "--port", str(port),
+                "--host", cfg.serve_host]
+        backbone = stack.enter_context(ManagedProcess("backbone", argv, cfg.serve_host, port)).wait_healthy(120)
         urls = {}
         for method in cfg.methods:
             if method == "bare":
@@ -67,19 +101,19 @@ def run(cfg: BenchConfig) -> dict:
             extra = ["--stats", str(cfg.stats), "--replan-steps", str(cfg.replan_steps)]
             if ":" in method:
                 extra += ["--ablation", method.split(":", 1)[1]]
-            proxy = stack.enter_context(start_proxy([backbone.url] * max(cfg.workers, 1), extra=extra))
+            proxy = stack.enter_context(start_proxy([backbone.url] * max(cfg.workers, 1), host=cfg.serve_host,
+                                                    extra=extra))
             urls[method] = (proxy.url, True)
         jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps)
                 for c in cells for t in range(cfg.trials) for m in cfg.methods]
         records, wins = [], Counter()
         start = time.time()
-        with mp.get_context("spawn").Pool(cfg.workers) as pool:
-            for r in pool.imap_unordered(_episode, jobs):
-                records.append(r)
-                wins[r["method"]] += r["success"]
-                done = Counter(x["method"] for x in records)
-                rates = ", ".join(f"{m} {wins[m]}/{done[m]}" for m in cfg.methods)
-                progress(len(records), len(jobs), f"episodes ({rates})")
+        for r in _episodes(cfg, jobs):
+            records.append(r)
+            wins[r["method"]] += r["success"]
+            done = Counter(x["method"] for x in records)
+            rates = ", ".join(f"{m} {wins[m]}/{done[m]}" for m in cfg.methods)
+            progress(len(records), len(jobs), f"episodes ({rates})")
     results = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.__dict__.items()},
                "wall_s": round(time.time() - start, 1), "methods": {}}
     for m in cfg.methods:
