@@ -67,6 +67,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--ray", metavar="ADDRESS", help="run the episodes as Ray tasks: 'local' or a cluster address")
     m.add_argument("--serve-host", default="127.0.0.1",
                    help="address the backbone and proxies listen on (one the Ray workers reach)")
+    m.add_argument("--resume", action="store_true",
+                   help="keep the episodes an interrupted run logged in OUT/episodes.jsonl, run the rest")
     b = sub.add_parser("speed", help="control steps per second of the episode client, renders included")
     b.add_argument("--cell", default="A1")
     b.add_argument("--steps", type=int, default=2000)
@@ -134,7 +136,7 @@ def _bench(args) -> None:
 
     cfg = BenchConfig(args.checkpoint, args.stats, args.cells, args.trials, tuple(args.methods.split(",")), args.chunk,
                       args.replan_steps, args.workers, args.out, args.max_steps, args.backbone, args.ray,
-                      args.serve_host)
+                      args.serve_host, args.resume)
     print(f"report: {report.write(run(cfg), args.out)}")
 
 

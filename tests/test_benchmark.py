@@ -64,3 +64,22 @@ def test_episodes_on_a_local_ray_instance_match_the_worker_pool(tmp_path, assets
         a, b = pool["methods"][m]["O7"]["episodes"], on_ray["methods"][m]["O7"]["episodes"]
         assert [[e[k] for k in keys] for e in a] == [[e[k] for k in keys] for e in b]
     assert (tmp_path / "ray" / "results.json").exists()
+
+
+def test_resume_keeps_the_logged_episodes_and_runs_the_rest(tmp_path, assets):
+    """An interrupted run (its log cut after two episodes, the third torn) resumes to the
+    same records as an uninterrupted one; another configuration in the same folder is refused."""
+    kw = dict(cells="O7", trials=2, methods=("bare", "reguide"), workers=2, max_steps=20, out=tmp_path / "b")
+    whole = run(BenchConfig(assets / "vinn.npz", assets / "stats.json", **kw))
+    log = tmp_path / "b" / "episodes.jsonl"
+    lines = log.read_text().splitlines()
+    assert len(lines) == 1 + 4 and "config" in json.loads(lines[0])
+    log.write_text("\n".join(lines[:3]) + "\n" + lines[3][:25])  # header, two episodes, a torn one
+    resumed = run(BenchConfig(assets / "vinn.npz", assets / "stats.json", resume=True, **kw))
+    assert resumed["resumed"] == 2 and len(log.read_text().splitlines()) == 5
+    keys = ("trial", "success", "steps", "transports")
+    for m in kw["methods"]:
+        a, b = whole["methods"][m]["O7"]["episodes"], resumed["methods"][m]["O7"]["episodes"]
+        assert [[e[k] for k in keys] for e in a] == [[e[k] for k in keys] for e in b]
+    with pytest.raises(ValueError, match="chunk"):
+        run(BenchConfig(assets / "vinn.npz", assets / "stats.json", resume=True, chunk=8, **kw))

@@ -74,6 +74,7 @@ class GuidanceEngine(CarryStage):
         self.budget_per_stage = int(c["transports_per_stage"])
         self.ab = config.ablations
         self.types = TypeTable(stats.raw["types"], self.eps)
+        self._rhos: dict[str, float] = {}  # commitment radius per training type (fixed by the statistics)
         self.episode: str | None = None
         self.scene: str | None = None
         self.habitual: dict | None = None
@@ -373,8 +374,11 @@ class GuidanceEngine(CarryStage):
         return known[2]
 
     def _rho(self, type_: str) -> float:
-        t = self.stats.type(type_) or {}
-        return float(t.get("commitment_radius") or 0.0)
+        rho = self._rhos.get(type_)
+        if rho is None:
+            t = self.stats.type(type_) or {}
+            rho = self._rhos[type_] = float(t.get("commitment_radius") or 0.0)
+        return rho
 
     def _candidates(self, g: Grounding, instructed: str) -> list[Box]:
         """S1: the instructed object and the watch set (every other movable object); under A2
@@ -387,8 +391,7 @@ class GuidanceEngine(CarryStage):
             self._identities[e.name] = (e.shape, e.half, ident)
         for e in objects:
             ident = self._identify(e)
-            rho = self._rho(ident.type) if ident else 0.0
-            boxes.append(Box(e.name, e.pos, e.half, rho))
+            boxes.append(Box(e.name, e.pos, e.half, self._rho(ident.type) if ident else 0.0))
         return boxes
 
     def _start(self, g: Grounding, obj, type_: str, cause: str) -> Transport | None:

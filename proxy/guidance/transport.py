@@ -82,11 +82,14 @@ def clamp_to_envelope(chunk: np.ndarray, pos_bound: float, rot_bound: float, pro
     The envelope is in action space, not in realised steps: the transport bound s of Eq. 6 is a
     typical step, and holding the policy to it would slow the very moves (a saturated descent,
     a turn to the grasp yaw) its demonstrations made, changing *how* it acts."""
-    out = np.nan_to_num(np.asarray(chunk, dtype=float), nan=0.0, posinf=0.0, neginf=0.0).copy()
+    out = np.array(chunk, dtype=float)
+    out[~np.isfinite(out)] = 0.0
     for sl, bound in ((profile.pos, pos_bound), (profile.rot, rot_bound)):
-        norm = np.linalg.norm(out[:, sl], axis=1)
-        factor = np.where(norm > bound, bound / np.maximum(norm, 1e-12), 1.0)
-        out[:, sl] *= factor[:, None]
+        part = out[:, sl]
+        norm = np.sqrt(np.einsum("ij,ij->i", part, part))
+        over = norm > bound
+        if over.any():
+            part[over] *= (bound / norm[over])[:, None]
     return out
 
 

@@ -28,8 +28,10 @@ def _rate(eps: list[dict]) -> str:
 def write(results: dict, out: Path) -> Path:
     out = Path(out)
     methods = results["methods"]
+    resumed = results.get("resumed", 0)
     lines = ["# Paired compositional benchmark\n", f"Configuration: `{results['config']}`; wall time "
-             f"{results['wall_s']} s.\n", "## Success per axis (%, 95% Wilson half-width)\n",
+             f"{results['wall_s']} s" + (f" (after resuming {resumed} episodes of an interrupted run)" if resumed else "")
+             + ".\n", "## Success per axis (%, 95% Wilson half-width)\n",
              "| method | " + " | ".join(AXES) + " | All | Comp. Avg. |", "|---" * (len(AXES) + 3) + "|"]
     for m, cells in methods.items():
         comp = [wilson(sum(e["success"] for e in _episodes(cells, a)), len(_episodes(cells, a)))[0]

@@ -43,6 +43,39 @@ class BenchConfig:
     backbone: str = "vinn"
     ray: str | None = None           # None: local worker processes; "local" or a Ray address
     serve_host: str = "127.0.0.1"    # where the backbone and the proxies listen (and are reached)
+    resume: bool = False             # keep the episodes already in out/episodes.jsonl, run the rest
+
+
+SAME_RUN = ("checkpoint", "stats", "chunk", "replan_steps", "max_steps", "backbone")
+"""What must agree for the episodes of an interrupted run to be kept by --resume."""
+
+
+def _config(cfg: BenchConfig) -> dict:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.__dict__.items()}
+
+
+def _resumed(cfg: BenchConfig, log: Path) -> list[dict]:
+    """The episodes an earlier run of the same configuration logged (a torn last line is
+    dropped); without --resume, none, and the log starts afresh."""
+    if not cfg.resume or not log.exists():
+        log.write_text(json.dumps({"config": _config(cfg)}) + "\n")
+        return []
+    lines = log.read_text().splitlines()
+    header = json.loads(lines[0])["config"] if lines else {}
+    mine = _config(cfg)
+    changed = [k for k in SAME_RUN if header.get(k) != mine[k]]
+    if changed:
+        raise ValueError(f"--resume: {log} was written with other {', '.join(changed)} "
+                         f"({', '.join(f'{k}={header.get(k)!r}' for k in changed)}); use another --out")
+    records = []
+    for line in lines[1:]:
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            break  # the run was killed while writing it
+    with log.open("w") as f:  # rewrite without a torn line
+        f.write(lines[0] + "\n" + "".join(json.dumps(r) + "\n" for r in records))
+    return records
 
 
 def _episode(job: tuple) -> dict:
@@ -106,16 +139,27 @@ def run(cfg: BenchConfig) -> dict:
             urls[method] = (proxy.url, True)
         jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps)
                 for c in cells for t in range(cfg.trials) for m in cfg.methods]
-        records, wins = [], Counter()
-        start = time.time()
-        for r in _episodes(cfg, jobs):
-            records.append(r)
+        log = cfg.out / "episodes.jsonl"
+        wanted = {(j[0], j[3], j[4]) for j in jobs}
+        records = [r for r in _resumed(cfg, log) if (r["method"], r["cell"], r["trial"]) in wanted]
+        kept = {(r["method"], r["cell"], r["trial"]) for r in records}
+        todo = [j for j in jobs if (j[0], j[3], j[4]) not in kept]
+        if records:
+            print(f"resuming: {len(records)} of {len(jobs)} episodes kept from {log}", file=sys.stderr)
+        wins = Counter()
+        for r in records:
             wins[r["method"]] += r["success"]
-            done = Counter(x["method"] for x in records)
-            rates = ", ".join(f"{m} {wins[m]}/{done[m]}" for m in cfg.methods)
-            progress(len(records), len(jobs), f"episodes ({rates})")
-    results = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.__dict__.items()},
-               "wall_s": round(time.time() - start, 1), "methods": {}}
+        start = time.time()
+        with log.open("a") as out:
+            for r in _episodes(cfg, todo):
+                out.write(json.dumps(r) + "\n")
+                out.flush()
+                records.append(r)
+                wins[r["method"]] += r["success"]
+                done = Counter(x["method"] for x in records)
+                rates = ", ".join(f"{m} {wins[m]}/{done[m]}" for m in cfg.methods)
+                progress(len(records), len(jobs), f"episodes ({rates})")
+    results = {"config": _config(cfg), "wall_s": round(time.time() - start, 1), "resumed": len(kept), "methods": {}}
     for m in cfg.methods:
         per_cell = {}
         for c in cells:
