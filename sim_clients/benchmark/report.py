@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+from collections import Counter
 from pathlib import Path
 
 import matplotlib
@@ -54,13 +56,37 @@ def write(results: dict, out: Path) -> Path:
                 w = sum(1 for b, g in pairs if g and not b)
                 lo = sum(1 for b, g in pairs if b and not g)
                 lines.append(f"| {m} | {a or 'all'} | {w} | {lo} | {mcnemar(w, lo):.3g} |")
-    lines += ["\n## Failure stages (share of failed episodes)\n", "| method | grasp | carry | after arrival |",
-              "|---|---|---|---|"]
+    stages = ("grasp", "carry", "after arrival")
+    lines += ["\n## Failure stages (failed episodes: where they stopped)\n",
+              "| method | axis | failed | " + " | ".join(stages) + " |", "|---" * (len(stages) + 3) + "|"]
     for m, cells in methods.items():
-        stage = [e["failure_stage"] for e in _episodes(cells) if not e["success"]]
-        n = max(len(stage), 1)
-        lines.append(f"| {m} | " + " | ".join(f"{100 * stage.count(s) / n:.0f}%" for s in ("grasp", "carry", "after arrival"))
-                     + " |")
+        for a in (*AXES, None):
+            stage = [e["failure_stage"] for e in _episodes(cells, a) if not e["success"]]
+            if a is not None and not _episodes(cells, a):
+                continue
+            n = max(len(stage), 1)
+            lines.append(f"| {m} | {a or 'all'} | {len(stage)} | "
+                         + " | ".join(f"{100 * stage.count(s) / n:.0f}%" for s in stages) + " |")
+    guided = [m for m in methods if m != "bare"]
+    if guided:
+        lines += ["\n## Interventions (guided methods)\n",
+                  "Episodes with a transport, transports per episode, and the replans spent under transport by "
+                  "the mechanism that started it (share).\n",
+                  "| method | axis | with transport | per episode | replans under transport by trigger |", "|---|---|---|---|---|"]
+        for m in guided:
+            for a in (*AXES, None):
+                eps = _episodes(methods[m], a)
+                if not eps:
+                    continue
+                by = Counter()
+                for e in eps:
+                    for cause, k in e["causes"].items():
+                        ids = re.findall(r"\(([SGA]\d+)\)", cause)
+                        by[ids[-1] if ids else "other"] += k
+                total = max(sum(by.values()), 1)
+                mix = ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in by.most_common()) or "-"
+                lines.append(f"| {m} | {a or 'all'} | {100 * np.mean([e['transports'] > 0 for e in eps]):.0f}% | "
+                             f"{np.mean([e['transports'] for e in eps]):.2f} | {mix} |")
     lines += ["\n## Runtime (median / p90)\n", "| method | policy query [ms] | guidance per replan [ms] | simulator step [ms] |",
               "|---|---|---|---|"]
     for m, cells in methods.items():
