@@ -318,6 +318,34 @@ def test_closed_loop_in_the_simulator_through_the_proxy_with_guidance(tmp_path):
     assert len(lines) == len(infos) and lines[0]["event"].startswith("transport started")
 
 
+def test_S7_a_hand_that_touched_the_object_and_left_is_watched_again(stats):
+    """Contact holds the S7 counter only while it lasts: a failed grasp followed by hovering
+    far away still ends in a failure-to-bind transport."""
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    n = int(stats.globals["N"])
+    hold = np.zeros((10, 7))
+    hold[:, 6] = -1
+    engine.observe(_side(ee=(0.1, 0.0, 0.03)) | {"reguide/ee_quat": DEMO_POSTURE})  # at the object
+    assert engine.touched
+    engine.on_chunk(hold)
+    for k in range(5, n + 20, 5):  # then away from it, hovering
+        engine.observe(_side(ee=(0.0, -0.2, 0.25)) | {"reguide/step": 10 + k, "reguide/ee_quat": DEMO_POSTURE})
+        d = engine.on_chunk(hold)
+        if d.info["mode"] == "transport":
+            break
+    assert not engine.touched and "failure to bind" in d.info["cause"] and k >= n
+
+
+def test_P3_a_resting_object_far_under_a_hand_at_rest_is_not_held(stats):
+    """Both still keep their offset; held also needs the object within the hand's reach."""
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine.observe(_side(ee=(0.1, 0.0, 0.45)))
+    engine.lifted = True  # as after a lift and a drop in this stage
+    for _ in range(3):
+        d = engine.observe(_side(ee=(0.1, 0.0, 0.45)))
+    assert not engine.carrying and d.info["stage"] == "approach 0"
+
+
 def _carry_side(ee, episode="c1"):
     """The box held 3 cm under the TCP; dish_1 instructed, dish_2 a rival destination."""
     ee = np.asarray(ee, float)

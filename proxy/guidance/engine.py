@@ -427,7 +427,7 @@ class GuidanceEngine(CarryStage):
         return chunk.astype(self.dtype) if self.dtype is not None else chunk
 
     def _clamped(self, chunk: np.ndarray, dtype: np.dtype) -> np.ndarray:
-        """G12: the policy's actions within the demonstrated step envelope, in its dtype."""
+        """G12: the policy's commands within the envelope of the demonstrated commands, in its dtype."""
         if self.config.clamp_policy:
             g = self.stats.globals
             chunk = clamp_to_envelope(chunk, g["envelope_carry" if self.carrying else "envelope_approach"],
