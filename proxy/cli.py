@@ -10,7 +10,6 @@ import argparse
 import asyncio
 import ctypes
 import ctypes.util
-import gc
 import signal
 import sys
 from pathlib import Path
@@ -76,10 +75,6 @@ async def _serve(config: ProxyConfig) -> None:
 
     server = ProxyServer(config)
     await server.start()
-    # What start-up made (modules, statistics, numpy) moves to a generation the collector no
-    # longer scans, so a collection during a request walks only what the requests made.
-    gc.collect()
-    gc.freeze()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -294,7 +294,7 @@ class GuidanceEngine(CarryStage):
         if cause is not None and cause.startswith("failure to bind"):
             self.certified = True  # no progress for N steps certifies a second transport (G10, G11)
         if cause is not None and self._may_start():
-            t = self._start(g, obj, ident.type, cause)
+            t = self._start(g, obj, reference, cause)
             if t is not None:
                 return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, cause) | info_extra)
         why = "policy" if cause is None else f"{cause}; " + (
@@ -394,9 +394,9 @@ class GuidanceEngine(CarryStage):
             boxes.append(Box(e.name, e.pos, e.half, self._rho(ident.type) if ident else 0.0))
         return boxes
 
-    def _start(self, g: Grounding, obj, type_: str, cause: str) -> Transport | None:
-        target = (self._reference(g, obj, type_) if self.ab.precontact
-                  else tgt.fixed_target(obj, g.ee_rot, FIXED_HEIGHT, self.s))
+    def _start(self, g: Grounding, obj, reference: tgt.Target | None, cause: str) -> Transport | None:
+        """A transport to `reference` (this replan's pre-contact target), or under A4 to the fixed one."""
+        target = reference if self.ab.precontact else tgt.fixed_target(obj, g.ee_rot, FIXED_HEIGHT, self.s)
         if target is None:
             return None
         self._spend()

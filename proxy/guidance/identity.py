@@ -51,12 +51,7 @@ class TypeTable:
                         for shape, half in items])
         close = np.all(np.abs(phi[:, None, :3] - self.phi[None, :, :3]) <= self.eps, axis=2)  # (items, types)
         dist = np.linalg.norm(np.log(np.maximum(phi, 1e-6))[:, None, :] - self.log_phi[None], axis=2)
-        out = []
-        for i in range(len(items)):
-            hits = np.flatnonzero(close[i])
-            if len(hits):
-                out.append(Identity(self.names[int(hits[0])], True, 0.0))
-            else:
-                k = int(np.argmin(dist[i]))
-                out.append(Identity(self.names[k], False, float(dist[i, k])))
-        return out
+        seen = close.any(axis=1)
+        pick = np.where(seen, np.argmax(close, axis=1), np.argmin(dist, axis=1))  # the first hit, else the nearest
+        gap = dist[np.arange(len(items)), pick]
+        return [Identity(self.names[k], bool(ok), 0.0 if ok else float(d)) for k, ok, d in zip(pick.tolist(), seen, gap)]

@@ -64,10 +64,16 @@ def plan(pos: np.ndarray, rot: np.ndarray, target, rows: int, grip: float, s: fl
     else:
         axis, rstep = np.zeros(3), np.zeros(rows)
     k_align = 0
-    if target.yaw_tolerance is not None:
-        turned = np.concatenate([[0.0], np.cumsum(rstep)[:-1]])
-        while k_align < rows and yaw_residual(target, R.exp(axis * turned[k_align]) @ rot) > target.yaw_tolerance:
-            k_align += 1
+    if target.yaw_tolerance is not None:  # the first row whose predicted yaw residual is within
+        turned = np.concatenate([[0.0], np.cumsum(rstep)[:-1]])  # tolerance; it only shrinks: bisect
+        lo, hi = 0, rows
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if yaw_residual(target, R.exp(axis * turned[mid]) @ rot) > target.yaw_tolerance:
+                lo = mid + 1
+            else:
+                hi = mid
+        k_align = lo
     first, pos = _line(pos, target.raised, k_align, s, gain_p, profile.limit)
     rest, _ = _line(pos, target.pos, rows - k_align, s, gain_p, profile.limit)
     out[:k_align, profile.pos], out[k_align:, profile.pos] = first, rest
