@@ -46,6 +46,7 @@ class MiningConfig:
     rot_scale: float = 0.5
     mask_band: tuple[float, float] = (0.04, 0.12)
     lateral: str = "min"   # V1: r_e as the min (paper) or the max of the closing scatter and the half-extent
+    scene_encoder: str = embedding.DEFAULT  # S1: the first-frame embedding ("onnx:PATH" for a pretrained model)
 
     def __post_init__(self) -> None:
         for name in ("target", "upper", "lower", "trigger", "envelope"):
@@ -55,6 +56,7 @@ class MiningConfig:
             raise ValueError("epsilon and bin_width must be positive")
         if self.lateral not in ("min", "max"):
             raise ValueError(f"lateral={self.lateral!r}: choose 'min' or 'max'")
+        embedding.encoder(self.scene_encoder)  # fails here, naming the problem, before any mining
 
 
 def _q(values, level: float) -> float | None:
@@ -115,6 +117,7 @@ def mine(demos: list[Demo], config: MiningConfig = MiningConfig()) -> dict:
     if not demos:
         raise ValueError("no demonstrations to mine")
     cfg = config
+    embed = embedding.encoder(cfg.scene_encoder)
     kappa_p, kappa_r = [], []
     steps_approach, steps_carry, steps_rot = [], [], []
     commands: dict[str, list[np.ndarray]] = {"approach": [], "carry": [], "rot": []}
@@ -133,7 +136,7 @@ def mine(demos: list[Demo], config: MiningConfig = MiningConfig()) -> dict:
         rstep = (rot[1:] * rot[:-1].inv()).magnitude()
         a_pos, a_rot = np.linalg.norm(demo.actions[:, 0:3], axis=1), np.linalg.norm(demo.actions[:, 3:6], axis=1)
         events = demo_events(demo, cfg.engagement_window, cfg.onset_height)
-        _scene(scenes, demo)
+        _scene(scenes, demo, embed)
         for e in demo.entities:
             if e.kind == "object":
                 types_seen.setdefault(e.type, {"shape": e.shape, "half_extents_local": e.half_extents_local.tolist()})
@@ -275,10 +278,10 @@ def _longest_no_progress(demo: Demo, ev: Events, rot: Rotation, cfg: MiningConfi
     return longest
 
 
-def _scene(scenes: dict, demo: Demo) -> None:
+def _scene(scenes: dict, demo: Demo, embed) -> None:
     s = scenes.setdefault(demo.scene or "unknown", {"frames": [], "tasks": {}})
     if demo.first_frame is not None:
-        s["frames"].append(embedding.embed(demo.first_frame))
+        s["frames"].append(embed(demo.first_frame))
     if demo.task not in s["tasks"]:
         s["tasks"][demo.task] = {
             "task": demo.task, "instruction": demo.instruction,

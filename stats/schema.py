@@ -165,4 +165,11 @@ def load(path: str | Path) -> Stats:
     except json.JSONDecodeError as exc:
         raise StatsInputError(path, f"not JSON: {exc}") from None
     validate(data, str(path))
+    from .embedding import DEFAULT, encoder
+
+    spec = data["config"].get("scene_encoder", DEFAULT)
+    try:
+        encoder(spec)  # the scene encoder mining used must load here too (S1)
+    except ValueError as exc:
+        raise StatsInputError(path, f"config.scene_encoder: {exc}") from None
     return Stats(data, str(path))

@@ -129,6 +129,46 @@ def test_S1_first_frames_retrieve_their_own_training_scene(sim_file):
         assert embedding.nearest(embedding.embed(demo.first_frame), library)[0] == demo.scene
 
 
+def _tiny_onnx_encoder(path):
+    """A fixed 'pretrained' encoder for the test: a 4x4 average pool then a global pool of
+    colour contrasts (a 1x1 convolution), as an ONNX file like an exported ResNet would be."""
+    from onnx import TensorProto, helper, numpy_helper, save
+
+    w = numpy_helper.from_array(np.array([[1, -1, 0], [0, 1, -1], [1, 0, -1], [1, 1, 1]], np.float32).reshape(4, 3, 1, 1), "w")
+    graph = helper.make_graph(
+        [helper.make_node("AveragePool", ["x"], ["p"], kernel_shape=[4, 4], strides=[4, 4]),
+         helper.make_node("Conv", ["p", "w"], ["y"]), helper.make_node("Flatten", ["y"], ["z"])],
+        "tiny", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 32, 32])],
+        [helper.make_tensor_value_info("z", TensorProto.FLOAT, [1, 256])], [w])
+    save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), str(path))
+
+
+def test_S1_a_pretrained_onnx_encoder_embeds_for_mining_and_retrieval(tmp_path, sim_file):
+    """--scene-encoder onnx:PATH: mining embeds the first frames with it, the statistics file
+    names it, and the engine retrieves with the same one; a missing model is a clear error."""
+    pytest.importorskip("onnxruntime")
+    model = tmp_path / "encoder.onnx"
+    _tiny_onnx_encoder(model)
+    demos = read(sim_file)
+    s = mine(demos, MiningConfig(scene_encoder=f"onnx:{model}"))
+    assert s["config"]["scene_encoder"] == f"onnx:{model}"
+    library = {k: np.asarray(v["embedding"]) for k, v in s["scenes"].items()}
+    assert {len(v) for v in library.values()} == {256}
+    path = tmp_path / "stats.json"
+    path.write_text(json.dumps(s))
+    from proxy.guidance.engine import GuidanceConfig, GuidanceEngine
+    from proxy.guidance.profiles import PROFILES
+
+    engine = GuidanceEngine(load(path), GuidanceConfig(PROFILES["delta-eef"]))
+    hits = [engine.set_first_frame(d.first_frame) == d.scene for d in demos]
+    assert np.mean(hits) >= 0.9, hits
+    with pytest.raises(ValueError, match="cannot load the ONNX model"):
+        MiningConfig(scene_encoder=f"onnx:{tmp_path / 'missing.onnx'}")
+    model.unlink()
+    with pytest.raises(StatsInputError, match="scene_encoder"):
+        load(path)
+
+
 def test_slice_fall_back_order(tmp_path, sim_file):
     path = tmp_path / "stats.json"
     path.write_text(json.dumps(mine(read(sim_file))))

@@ -74,6 +74,7 @@ class GuidanceEngine(CarryStage):
         self.budget_per_stage = int(c["transports_per_stage"])
         self.ab = config.ablations
         self.types = TypeTable(stats.raw["types"], self.eps)
+        self.embed = embedding.encoder(c.get("scene_encoder", embedding.DEFAULT))  # S1: the encoder mining used
         self._rhos: dict[str, float] = {}  # commitment radius per training type (fixed by the statistics)
         self.episode: str | None = None
         self.scene: str | None = None
@@ -186,7 +187,7 @@ class GuidanceEngine(CarryStage):
         if not library:
             return None
         try:
-            scene, _ = embedding.nearest(embedding.embed(image), library)
+            scene, _ = embedding.nearest(self.embed(image), library)
         except ValueError:
             return None
         self.scene = scene
