@@ -1,21 +1,24 @@
 """The per-session state machine of Algorithm 1 (paper Sec. 3, App. A).
 
 Per observation (`observe`): read the side channel; track the interaction state (P3: held
-when lifted and moving with the hand) and the active clause (P4); while a transport runs, end
-it on entering the pre-contact set or, carrying, one step above the release height (G8: the
-frozen policy is then queried on the true observation), dissolve it when its premise changes
-or its error stops falling (G10), else answer with the next bounded transport chunk without
-querying the policy (G6).
+when lifted and moving with the hand within its reach; contact while the hand is at the
+object) and the active clause (P4); while a transport runs, end it on entering the
+pre-contact set (G8: the frozen policy is then queried on the true observation), dissolve it
+when its premise changes or its error stops falling (G10), else answer with the next bounded
+transport chunk without querying the policy (G6).
 
 Per policy chunk (`on_chunk`), approaching: predict the endpoint (S2), find the policy's
 referent (S3); start a transport to the instructed object's pre-contact configuration (G3, G4)
 on a wrong binding (S4), a posture mismatch (S6), a failure to bind (S7) or an unseen object at
 the first decision (S8); keep the descent after a hand-back in the lateral corridor (G9).
 Carrying: a commitment to another (habitual, S1) destination (S5) starts a transport to the
-instructed placement (G5) along the class height profile (G7); the policy's actions keep the
+instructed placement (G5) along the class height profile (G7), which ends with the escorted
+descent and release onto a supporting surface, or hands back one step above the release
+height where the class is approached from the side (G8, G11); the policy's actions keep the
 height floor (G9); after a carry hand-back, completion certificates re-arm a transport or
 escort the descent and release (G11). At most two transports per stage, the second with a
-certificate (G10). Every chunk sent is clamped to the demonstrated envelope (G12).
+certificate (G10). The policy's commands are held within the envelope of the demonstrated
+commands (G12).
 
 Missing or malformed input gives a pass-through decision with its reason, never an exception.
 Carry-stage methods live in `carry_stage` (a mixin); ablations in `ablations`.

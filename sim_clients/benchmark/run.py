@@ -62,8 +62,8 @@ def _resumed(cfg: BenchConfig, log: Path) -> list[dict]:
         return []
     lines = log.read_text().splitlines()
     header = json.loads(lines[0])["config"] if lines else {}
-    mine = _config(cfg)
-    changed = [k for k in SAME_RUN if header.get(k) != mine[k]]
+    now = _config(cfg)
+    changed = [k for k in SAME_RUN if header.get(k) != now[k]]
     if changed:
         raise ValueError(f"--resume: {log} was written with other {', '.join(changed)} "
                          f"({', '.join(f'{k}={header.get(k)!r}' for k in changed)}); use another --out")
