@@ -15,6 +15,7 @@ from typing import Any
 
 import jsonschema
 
+from .embedding import DEFAULT, encoder
 from .errors import StatsInputError
 
 VERSION = 1
@@ -165,8 +166,6 @@ def load(path: str | Path) -> Stats:
     except json.JSONDecodeError as exc:
         raise StatsInputError(path, f"not JSON: {exc}") from None
     validate(data, str(path))
-    from .embedding import DEFAULT, encoder
-
     spec = data["config"].get("scene_encoder", DEFAULT)
     try:
         encoder(spec)  # the scene encoder mining used must load here too (S1)

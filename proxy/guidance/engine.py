@@ -133,6 +133,7 @@ class GuidanceEngine(CarryStage):
         if clause is None:
             return Decision(True, info=self._info(Mode.POLICY, "all clauses done"))
         obj = g.entities[clause.object]
+        self._contact(g, obj)
         held = self._held(g, obj)
         if held and not self.carrying:
             self._phase(carrying=True)
@@ -211,18 +212,20 @@ class GuidanceEngine(CarryStage):
         named = any(d in g.entities or any(x.startswith(d + "/") for x in g.entities) for d in self.habitual["destinations"])
         return not named and (e.cls in self.habitual["classes"])
 
-    def _held(self, g: Grounding, obj) -> bool:
-        """P3 held: the object was lifted clear of its rest in this stage and moves with the
-        hand (its offset to the TCP kept since the last observation)."""
-        self.rest_z.setdefault(obj.name, float(obj.pos[2]))
-        # P3 near/attached: the hand at the object now (not latched: a hand that touched and
-        # left is free again, and S4/S7 watch it again). Contact ends the G9 corridor, and the
-        # S7 counter does not run while in contact.
+    def _contact(self, g: Grounding, obj) -> None:
+        """P3 near/attached: the hand at the object now (not latched: a hand that touched and
+        left is free again, and S4/S7 watch it again). Contact ends the G9 corridor, and the
+        S7 counter does not run while in contact."""
         self.touched = not box_offset(g.ee_pos, obj.pos, obj.half + 0.005).any()
         if self.touched:
             self.corridor = None
             if g.step is not None:
                 self.progress.since_step = g.step
+
+    def _held(self, g: Grounding, obj) -> bool:
+        """P3 held: the object was lifted clear of its rest in this stage and moves with the
+        hand (its offset to the TCP kept since the last observation)."""
+        self.rest_z.setdefault(obj.name, float(obj.pos[2]))
         rel = obj.pos - g.ee_pos
         # Hysteresis: 1 cm of drift to become held, 3 cm to stop being held (a swinging load
         # between two observations is still held).
