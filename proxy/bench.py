@@ -20,7 +20,7 @@ import numpy as np
 
 from . import wire
 from .payloads import make_observation
-from .procs import start_proxy, start_reference_upstream
+from .procs import start_byte_relay, start_proxy, start_reference_upstream
 
 CHUNKS = {"libero": (10, 7), "droid": (10, 8), "aloha": (50, 14)}
 """Chunk shapes the reference upstream returns per payload (pi05_libero, pi0_droid-like, pi0_aloha)."""
@@ -33,6 +33,7 @@ class BenchConfig:
     payload: str = "libero"
     requests: int = 1000
     warmup: int = 50
+    calibrate: bool = True
     json_out: Path | None = None
 
 
@@ -40,50 +41,80 @@ def _percentiles(ms: np.ndarray) -> dict[str, float]:
     return {f"p{p}": round(float(np.percentile(ms, p)), 4) for p in PERCENTILES} | {"mean": round(float(ms.mean()), 4)}
 
 
+def _comparison(times: np.ndarray, mismatches: int) -> dict:
+    """Figures of one pass: column 0 direct, column 1 the other way."""
+    direct, other = _percentiles(times[:, 0]), _percentiles(times[:, 1])
+    return {"direct_ms": direct, "other_ms": other, "added_ms": _percentiles(times[:, 1] - times[:, 0]),
+            "percentile_gap_ms": {k: round(other[k] - direct[k], 4) for k in other}, "action_mismatches": mismatches}
+
+
+def _pairs(direct, other, obs: dict, config: BenchConfig, label: str) -> tuple[np.ndarray, list[dict], int]:
+    """`config.requests` request pairs, direct and `other` alternating who goes first.
+
+    Returns their round trips [ms] (direct, other), `other`'s results, and the number of pairs
+    whose actions differ."""
+    for _ in range(config.warmup):
+        direct.infer(obs), other.infer(obs)
+    times = np.zeros((config.requests, 2))
+    results: list[dict] = []
+    mismatches = 0
+    gc.disable()
+    try:
+        for i in range(config.requests):
+            pair: list[dict] = [{}, {}]
+            for which in ((0, 1) if i % 2 == 0 else (1, 0)):
+                t = time.perf_counter()
+                pair[which] = (other if which else direct).infer(obs)
+                times[i, which] = (time.perf_counter() - t) * 1e3
+            results.append(pair[1])
+            mismatches += not np.array_equal(pair[0]["actions"], pair[1]["actions"])
+            if (i + 1) % max(config.requests // 10, 1) == 0:
+                print(f"  {label}: {i + 1}/{config.requests} request pairs", file=sys.stderr, flush=True)
+    finally:
+        gc.enable()
+    return times, results, mismatches
+
+
 def run(config: BenchConfig) -> dict:
-    """Run the benchmark and return its figures (also printed, and written to ``json_out``)."""
+    """Run the benchmark and return its figures (also printed, and written to ``json_out``).
+
+    The main pass alternates direct and proxied requests. With `calibrate`, two more passes of
+    the same shape say how to read it on the machine at hand: direct against a second direct
+    connection (the paired difference of two identical ways: the noise alone) and direct
+    against `proxy.byte_relay` (the cost of an extra hop that looks at nothing).
+    """
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
     if config.requests < 10:
         raise ValueError(f"--requests {config.requests}: at least 10 are needed for percentiles")
     chunk, dim = CHUNKS[config.payload]
     obs = make_observation(config.payload, seed=0)
-    with start_reference_upstream(chunk=chunk, dim=dim) as upstream, start_proxy([upstream.url]) as proxy:
+    with start_reference_upstream(chunk=chunk, dim=dim) as upstream:
         direct = WebsocketClientPolicy(upstream.host, upstream.port)
-        proxied = WebsocketClientPolicy(proxy.host, proxy.port)
-        for _ in range(config.warmup):
-            direct.infer(obs), proxied.infer(obs)
-        times = np.zeros((config.requests, 2))
-        proxy_ms = np.zeros(config.requests)
-        mismatches = 0
-        gc.disable()
-        try:
-            for i in range(config.requests):
-                order = (0, 1) if i % 2 == 0 else (1, 0)  # alternate who goes first
-                results = [None, None]
-                for which in order:
-                    client = direct if which == 0 else proxied
-                    t = time.perf_counter()
-                    results[which] = client.infer(obs)
-                    times[i, which] = (time.perf_counter() - t) * 1e3
-                proxy_ms[i] = results[1]["reguide"]["proxy_ms"]
-                mismatches += not np.array_equal(results[0]["actions"], results[1]["actions"])
-                if (i + 1) % max(config.requests // 10, 1) == 0:
-                    print(f"  {i + 1}/{config.requests} request pairs", file=sys.stderr, flush=True)
-        finally:
-            gc.enable()
-    added = times[:, 1] - times[:, 0]
-    report = {
-        "payload": config.payload,
-        "requests": config.requests,
-        "request_bytes": len(wire.packb(obs)),
-        "direct_ms": _percentiles(times[:, 0]),
-        "proxied_ms": _percentiles(times[:, 1]),
-        "added_ms": _percentiles(added),
-        "percentile_gap_ms": {k: round(v - _percentiles(times[:, 0])[k], 4) for k, v in _percentiles(times[:, 1]).items()},
-        "proxy_prepare_ms": _percentiles(proxy_ms),
-        "action_mismatches": int(mismatches),
-    }
+        with start_proxy([upstream.url]) as proxy:
+            times, results, mismatches = _pairs(direct, WebsocketClientPolicy(proxy.host, proxy.port), obs, config,
+                                                "proxied")
+        main = _comparison(times, mismatches)
+        report = {
+            "payload": config.payload,
+            "requests": config.requests,
+            "request_bytes": len(wire.packb(obs)),
+            "direct_ms": main["direct_ms"],
+            "proxied_ms": main["other_ms"],
+            "added_ms": main["added_ms"],
+            "percentile_gap_ms": main["percentile_gap_ms"],
+            "proxy_prepare_ms": _percentiles(np.array([r["reguide"]["proxy_ms"] for r in results])),
+            "action_mismatches": main["action_mismatches"],
+        }
+        if config.calibrate:
+            report["calibration"] = {}
+            times, _, mismatches = _pairs(direct, WebsocketClientPolicy(upstream.host, upstream.port), obs, config,
+                                          "direct again")
+            report["calibration"]["direct_again"] = _comparison(times, mismatches)
+            with start_byte_relay(upstream.host, upstream.port) as relay:
+                times, _, mismatches = _pairs(direct, WebsocketClientPolicy(relay.host, relay.port), obs, config,
+                                              "byte relay")
+            report["calibration"]["byte_relay"] = _comparison(times, mismatches)
     _print(report)
     if config.json_out is not None:
         config.json_out.parent.mkdir(parents=True, exist_ok=True)
@@ -91,15 +122,26 @@ def run(config: BenchConfig) -> dict:
     return report
 
 
+def _row(name: str, row: dict[str, float]) -> None:
+    print(f"{name:<34}" + "".join(f"{row[k]:>10.3f}" for k in ("p50", "p90", "p99", "mean")))
+
+
 def _print(report: dict) -> None:
     print(f"\npayload {report['payload']} ({report['request_bytes'] / 1e3:.0f} kB a request), "
           f"{report['requests']} request pairs, direct and proxied alternating")
-    print(f"{'round trip [ms]':<26}" + "".join(f"{k:>10}" for k in ("p50", "p90", "p99", "mean")))
+    print(f"{'round trip [ms]':<34}" + "".join(f"{k:>10}" for k in ("p50", "p90", "p99", "mean")))
     for name, key in (("direct", "direct_ms"), ("through the proxy", "proxied_ms"),
                       ("added (paired)", "added_ms"), ("gap of percentiles", "percentile_gap_ms"),
-                      ("proxy: split, in proxy", "proxy_prepare_ms")):
-        row = report[key]
-        print(f"{name:<26}" + "".join(f"{row[k]:>10.3f}" for k in ("p50", "p90", "p99", "mean")))
+                      ("in the proxy, before sending", "proxy_prepare_ms")):
+        _row(name, report[key])
     print("added (paired): percentiles of (proxied - direct) over neighbouring request pairs; "
           "gap of percentiles: proxied percentile minus direct percentile")
     print(f"actions differing between direct and proxied: {report['action_mismatches']}")
+    if "calibration" in report:
+        print(f"\ncalibration: passes of {report['requests']} pairs of their own, each against direct")
+        for name, key in (("direct again", "direct_again"), ("byte relay", "byte_relay")):
+            figures = report["calibration"][key]
+            _row(f"{name}: added (paired)", figures["added_ms"])
+            _row(f"{name}: gap of percentiles", figures["percentile_gap_ms"])
+        print("direct again: a second direct connection (the figures of no proxy at all: the noise); byte relay: "
+              "proxy.byte_relay, which forwards bytes unread (the floor of an extra hop)")

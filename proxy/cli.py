@@ -1,7 +1,7 @@
 """``reguide-proxy``: serve the proxy, or benchmark its latency.
 
     reguide-proxy serve --upstream ws://HOST:PORT [--upstream ...] [--host H] [--port P]
-    reguide-proxy bench --payload libero|aloha|droid --requests N [--json OUT]
+    reguide-proxy bench --payload libero|aloha|droid --requests N [--no-calibration] [--json OUT]
 """
 
 from __future__ import annotations
@@ -48,6 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--payload", choices=("libero", "aloha", "droid"), default="libero")
     b.add_argument("--requests", type=int, default=1000)
     b.add_argument("--warmup", type=int, default=50)
+    b.add_argument("--no-calibration", dest="calibrate", action="store_false",
+                   help="skip the two calibration passes (direct against direct, and against a byte relay)")
     b.add_argument("--json", type=Path, default=None, metavar="OUT")
     return parser
 
@@ -100,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "bench":
             from .bench import BenchConfig, run
 
-            run(BenchConfig(payload=args.payload, requests=args.requests, warmup=args.warmup, json_out=args.json))
+            run(BenchConfig(payload=args.payload, requests=args.requests, warmup=args.warmup,
+                            calibrate=args.calibrate, json_out=args.json))
     except (ConfigError, ValueError, StatsError) as exc:
         print(f"reguide-proxy: error: {exc}", file=sys.stderr)
         return 2

@@ -99,3 +99,12 @@ def start_proxy(upstreams: Sequence[str], port: int | None = None, host: str = "
         argv += ["--upstream", url]
     proc = ManagedProcess("proxy", [*argv, *extra], host, port)
     return proc.wait_healthy() if wait else proc
+
+
+def start_byte_relay(target_host: str, target_port: int, port: int | None = None,
+                     host: str = "127.0.0.1") -> ManagedProcess:
+    """`proxy.byte_relay` in its own process (healthy once the target answers through it)."""
+    port = port or free_port(host)
+    argv = [sys.executable, "-m", "proxy.byte_relay", "--host", host, "--port", str(port),
+            "--target-host", target_host, "--target-port", str(target_port)]
+    return ManagedProcess("byte-relay", argv, host, port).wait_healthy()

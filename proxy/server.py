@@ -2,10 +2,11 @@
 
 Per client connection, in a fixed order: send the pinned upstream's metadata frame; then for
 each binary message, inside the picows callback that delivered it: split off the side channel
-(`Session.prepare`), hand the frame to the upstream pool (sent at once when the connection is
-free), check the rest of the frame while the upstream works, and when the reply comes, add the
-``reguide`` info (`Session.finish`) and send it. Errors go back the openpi way (a text frame
-with the reason, then close 1011 with openpi's reason), to that client alone. The same port
+and check the frame (`Session.prepare`), hand it to the upstream pool (sent at once when the
+connection is free), and when the reply comes, add the ``reguide`` info (`Session.finish`) and
+send it. A frame that openpi's server could not decode never reaches it. Errors go back the
+openpi way (a text frame with the reason, then close 1011 with openpi's reason), to that client
+alone. The same port
 answers ``GET /healthz`` and ``GET /metrics``.
 """
 
@@ -233,24 +234,12 @@ class ProxyServer:
         client.busy = True
         decision = client.session.observe(split)
         if decision is not None and not decision.query:  # a transport chunk of the proxy's own
-            try:
-                wire.check_observation(split.forward)
-            except WireError as exc:
-                return self._refuse(client, "bad_request", f"reguide proxy: bad observation frame: {exc}")
             client.transport.send(WSMsgType.BINARY, client.session.own_reply(split, decision, t_in))
             self.metrics.requests.labels("guided").inc()
             self._next(client)
             return
         t_up = time.perf_counter()
-        request = self.pool.submit(client.pin, split.forward,
-                                   lambda result: self._on_result(client, split, t_in, t_up, result))
-        # The rest of the frame is checked while the upstream works on it (it would fail there
-        # too); a bad frame is refused at once and its reply, when it comes, dropped.
-        try:
-            wire.check_observation(request.own())
-        except WireError as exc:
-            request.cancel()
-            self._refuse(client, "bad_request", f"reguide proxy: bad observation frame: {exc}")
+        self.pool.submit(client.pin, split.forward, lambda result: self._on_result(client, split, t_in, t_up, result))
 
     def _on_result(self, client: _Client, split: wire.SplitFrame, t_in: float, t_up: float, result: Result) -> None:
         if client.closed:

@@ -56,8 +56,7 @@ class Session:
             self._trace = open(path / f"session-{session_id:05d}.jsonl", "w", buffering=1)
 
     def prepare(self, frame: bytes) -> wire.SplitFrame:
-        """Split the side channel off a client frame (its top level is checked here, the rest
-        by `wire.check_observation` while the upstream works). Raises `WireError`."""
+        """Check a client frame and split the side channel off it. Raises `WireError`."""
         split = wire.split_observation(frame, SIDE_CHANNEL_PREFIX)
         self.requests += 1
         self.side_keys_seen.update(split.side)
@@ -71,10 +70,7 @@ class Session:
         self.pending = self.engine.observe(split.side)
         if self.engine.wants_first_frame:  # S1: once an episode, the first settled frame
             self.engine.wants_first_frame = False
-            try:
-                image = wire.unpackb(split.forward).get(self.engine.config.image_key)
-            except (WireError, AttributeError):
-                image = None  # a bad frame is refused by the check that follows
+            image = split.observation.get(self.engine.config.image_key)
             if isinstance(image, np.ndarray):
                 self.engine.set_first_frame(image)
         self.guidance_ms = (time.perf_counter() - start) * 1e3

@@ -40,7 +40,7 @@ class Request:
     """One observation frame on its way upstream, and whom to tell when it is answered.
 
     `frame` may be a view into a picows read buffer until `own()` copies it; `on_done` is
-    called exactly once with a `Result`, unless the request was cancelled first.
+    called exactly once with a `Result`.
     """
 
     __slots__ = ("frame", "pin", "on_done", "timer", "done", "sends")
@@ -64,12 +64,6 @@ class Request:
         if self.timer is not None:
             self.timer.cancel()
         self.on_done(result)
-
-    def cancel(self) -> None:
-        """Nobody wants the answer any more; a reply already on its way is read and dropped."""
-        self.done = True
-        if self.timer is not None:
-            self.timer.cancel()
 
 
 class _UpstreamListener(WSListener):

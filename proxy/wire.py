@@ -13,10 +13,10 @@ it checks an array map (dtype allowed, shape valid, buffer length matching) and 
 `WireError` with a clear message, where openpi would raise whatever numpy raises. No pickle,
 ever: an object dtype is refused on the way in as on the way out.
 
-`split_observation` is the proxy's hot path: it validates a whole observation frame and cuts
-the ``reguide/*`` entries out of its top-level map by byte ranges, so the bytes sent upstream
-are exactly the bytes the client would have packed without those keys, and a frame without
-them is forwarded as the very same `bytes` object.
+`split_observation` is the proxy's hot path: it checks a whole observation frame and cuts the
+``reguide/*`` entries out of its top-level map by byte ranges, so the bytes sent upstream are
+exactly the bytes the client would have packed without those keys, and a frame without them is
+forwarded as the very same `bytes` object.
 """
 
 from __future__ import annotations
@@ -112,7 +112,10 @@ def unpackb(data: bytes) -> Any:
     except msgpack.ExtraData as exc:
         raise WireError(f"malformed msgpack frame: {len(exc.extra)} trailing bytes") from None
     except Exception as exc:  # msgpack raises many types: FormatError, StackError, ValueError...
-        raise WireError(f"malformed msgpack frame: {_describe(exc)}") from None
+        text = _describe(exc)
+        if "incomplete input" in text or "exceeds max_" in text:  # a length past the frame's end
+            text = f"truncated ({text})"
+        raise WireError(f"malformed msgpack frame: {text}") from None
 
 
 def _describe(exc: Exception) -> str:
@@ -162,67 +165,46 @@ class SplitFrame:
 
     forward: the frame to send upstream: the client's frame itself (the same object, bytes or a
         view) when it has no side-channel entries, else new bytes without them.
-    side: the side-channel entries, decoded and checked, keyed by their full names (``reguide/...``).
-    keys: the names of the entries that go upstream, in frame order.
+    side: the side-channel entries, decoded, keyed by their full names (``reguide/...``).
+    observation: the entries that go upstream, decoded (read-only arrays), in frame order.
     """
 
     forward: bytes
     side: Mapping[str, Any]
-    keys: tuple[Any, ...]
+    observation: Mapping[Any, Any]
 
 
 def split_observation(frame: bytes, prefix: str = "reguide/") -> SplitFrame:
-    """Cut the top-level entries whose key starts with `prefix` out of an observation frame.
+    """Check a whole observation frame and cut the top-level entries whose key starts with
+    `prefix` out of it.
 
-    Only the top level is read here, and only the side-channel values are decoded (and so
-    checked); the other values are skipped over, their bytes left as they are. Without
-    side-channel entries the very same object is forwarded; with them, the forwarded
-    bytes are spliced from the original frame under a new map header, byte-identical to what
-    openpi's packer writes for the dict without those keys. `check_observation` validates the
-    rest, which the proxy runs while the upstream works on the frame.
+    The frame is decoded once, as openpi's server will decode it, so a frame that would fail
+    there fails here, before it is sent. Without side-channel entries the very same object is
+    forwarded; with them, the forwarded bytes are spliced from the original frame by byte
+    ranges under a new map header: exactly the bytes the client would have packed without
+    those keys.
 
     Raises `WireError` if the frame is not one msgpack map with str or bytes keys.
     """
     if not isinstance(frame, (bytes, bytearray, memoryview)):
         raise WireError(f"expected a binary frame, got {type(frame).__name__}")
     count, _ = read_map_header(frame)
-    unpacker = msgpack.Unpacker(object_hook=_array_from_map, raw=False, strict_map_key=True,
-                                max_buffer_size=len(frame))
-    side: dict[str, Any] = {}
-    keys: list[Any] = []
-    spans: list[tuple[int, int]] = []
-    try:
-        unpacker.feed(frame)
-        unpacker.read_map_header()
-        for _ in range(count):
-            start = unpacker.tell()
-            key = unpacker.unpack()
-            if not isinstance(key, (str, bytes)):
-                raise WireError(f"{type(key).__name__} is not allowed for map key (openpi needs str keys)")
-            if key in (b"__ndarray__", b"__npgeneric__"):
-                raise WireError("observation frame must be a map of named values, not a numpy value")
-            if isinstance(key, str) and key.startswith(prefix):
-                side[key] = unpacker.unpack()
-            else:
-                unpacker.skip()
-                keys.append(key)
-                spans.append((start, unpacker.tell()))
-        end = unpacker.tell()
-    except WireError:
-        raise
-    except msgpack.OutOfData:
-        raise WireError("malformed msgpack frame: truncated") from None
-    except Exception as exc:
-        raise WireError(f"malformed msgpack frame: {_describe(exc)}") from None
-    if end != len(frame):
-        raise WireError(f"malformed msgpack frame: {len(frame) - end} trailing bytes")
+    decoded = unpackb(frame)
+    if not isinstance(decoded, dict):  # the object hook made an array of the top-level map
+        raise WireError("observation frame must be a map of named values, not a numpy value")
+    side = {k: v for k, v in decoded.items() if isinstance(k, str) and k.startswith(prefix)}
     if not side:
-        return SplitFrame(forward=frame, side=side, keys=tuple(keys))
+        return SplitFrame(forward=frame, side=side, observation=decoded)
+    kept = {k: v for k, v in decoded.items() if k not in side}
+    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=len(frame))
+    unpacker.feed(frame)
+    unpacker.read_map_header()
     view = memoryview(frame)
-    forward = b"".join([map_header(len(spans)), *(view[a:b] for a, b in spans)])
-    return SplitFrame(forward=forward, side=side, keys=tuple(keys))
-
-
-def check_observation(frame: bytes) -> None:
-    """Decode a whole frame as openpi's server will, and raise `WireError` if it cannot."""
-    unpackb(frame)
+    spans = []
+    for _ in range(count):
+        start = unpacker.tell()
+        key = unpacker.unpack()
+        unpacker.skip()
+        if not (isinstance(key, str) and key.startswith(prefix)):
+            spans.append(view[start:unpacker.tell()])
+    return SplitFrame(forward=b"".join([map_header(len(spans)), *spans]), side=side, observation=kept)

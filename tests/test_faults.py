@@ -46,6 +46,14 @@ def _metric(proc, name: str) -> float:
     return 0.0
 
 
+def _metric_sum(proc, name: str) -> float:
+    """A metric summed over its labels."""
+    conn = http.client.HTTPConnection(proc.host, proc.port, timeout=5)
+    conn.request("GET", "/metrics")
+    lines = conn.getresponse().read().decode().splitlines()
+    return sum(float(line.rsplit(" ", 1)[1]) for line in lines if line.split("{")[0].split(" ")[0] == name)
+
+
 def _still_serves(proc) -> None:
     client = WebsocketClientPolicy(proc.host, proc.port)
     assert client.infer({"observation/state": np.ones(8), "prompt": "still there?"})["actions"].shape == (10, 7)
@@ -73,11 +81,15 @@ def test_bad_frame_fails_that_client_alone(proxy, name):
     bystander = WebsocketClientPolicy(proxy.host, proxy.port)
     obs = make_observation("libero", 2)
     before = bystander.infer(obs)["actions"]
+    reconnects = _metric_sum(proxy, "reguide_upstream_reconnects_total")
     ws = _raw(proxy)
     ws.send(frame)
     _expect_openpi_error(ws, text)
     np.testing.assert_array_equal(bystander.infer(obs)["actions"], before)
     assert _metric(proxy, 'reguide_requests_total{outcome="bad_request"}') == 1
+    # refused before it was sent: the shared upstream connection never saw it (an openpi server
+    # that fails to decode a frame closes the connection)
+    assert _metric_sum(proxy, "reguide_upstream_reconnects_total") == reconnects
 
 
 def test_text_frame_from_client_is_refused(proxy):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import http.client
+import json
 import threading
 
 import numpy as np
@@ -109,3 +110,22 @@ def test_api_key_is_required_when_set(upstream):
         client = WebsocketClientPolicy(px.host, px.port, api_key="s3cret")
         assert client.infer(make_observation("libero"))["actions"].shape == (10, 7)
         assert _get(px, "/healthz")[0] == 200  # health stays open to orchestrators
+
+
+def test_latency_bench_runs_end_to_end_with_its_calibration(tmp_path, capsys):
+    from proxy.bench import BenchConfig, run
+
+    out = tmp_path / "bench.json"
+    report = run(BenchConfig(payload="libero", requests=12, warmup=2, json_out=out))
+    assert json.loads(out.read_text()) == report
+    assert report["request_bytes"] > 300_000
+    assert report["action_mismatches"] == 0
+    for key in ("direct_again", "byte_relay"):  # the byte relay passes the same frames both ways
+        assert report["calibration"][key]["action_mismatches"] == 0
+    for row in ("direct_ms", "proxied_ms"):
+        assert 0 < report[row]["p50"] <= report[row]["p90"] <= report[row]["p99"]
+    assert report["percentile_gap_ms"]["p99"] == pytest.approx(
+        report["proxied_ms"]["p99"] - report["direct_ms"]["p99"], abs=1e-3)
+    assert 0 < report["proxy_prepare_ms"]["p50"] < report["proxied_ms"]["p50"]
+    printed = capsys.readouterr().out
+    assert "added (paired)" in printed and "byte relay: gap of percentiles" in printed

@@ -112,8 +112,7 @@ def test_bad_frames_raise_wire_error_with_a_reason(frame, message):
     with pytest.raises(WireError, match=message):
         wire.unpackb(frame)
     with pytest.raises(WireError):
-        split = wire.split_observation(frame)
-        wire.check_observation(split.forward)
+        wire.split_observation(frame)
 
 
 def test_split_needs_a_map_and_nothing_after_it():
@@ -134,7 +133,7 @@ def test_split_without_side_channel_forwards_the_same_bytes():
     split = wire.split_observation(frame)
     assert split.forward is frame
     assert split.side == {}
-    assert split.keys == ("observation/image", "observation/wrist_image", "observation/state", "prompt")
+    assert tuple(split.observation) == ("observation/image", "observation/wrist_image", "observation/state", "prompt")
 
 
 @settings(max_examples=200, deadline=None)
@@ -146,6 +145,7 @@ def test_split_is_byte_identical_to_packing_the_stripped_dict(entries):
     split = wire.split_observation(openpi.packb(obs))
     kept = {k: v for k, v in obs.items() if not k.startswith("reguide/")}
     assert split.forward == openpi.packb(kept)
+    assert list(split.observation) == list(kept) and all(_same(kept[k], split.observation[k]) for k in kept)
     assert set(split.side) == {k for k in obs if k.startswith("reguide/")}
     assert all(_same(obs[k], split.side[k]) for k in split.side)
 
@@ -158,7 +158,7 @@ def test_map_header_matches_msgpack(n):
 @settings(max_examples=2000, deadline=None)
 @given(st.binary(max_size=256))
 def test_fuzz_decoder_raises_only_wire_error(data):
-    for decode in (wire.unpackb, wire.split_observation, wire.check_observation):
+    for decode in (wire.unpackb, wire.split_observation):
         try:
             decode(data)
         except WireError:
@@ -173,6 +173,6 @@ def test_fuzz_mutated_frames_raise_only_wire_error(value, data):
         i = data.draw(st.integers(0, len(frame) - 1))
         frame[i] = data.draw(st.integers(0, 255))
     try:
-        wire.check_observation(wire.split_observation(bytes(frame)).forward)
+        wire.split_observation(bytes(frame))
     except WireError:
         pass
