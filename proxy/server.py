@@ -6,8 +6,7 @@ and check the frame (`Session.prepare`), hand it to the upstream pool (sent at o
 connection is free), and when the reply comes, add the ``reguide`` info (`Session.finish`) and
 send it. A frame that openpi's server could not decode never reaches it. Errors go back the
 openpi way (a text frame with the reason, then close 1011 with openpi's reason), to that client
-alone. The same port
-answers ``GET /healthz`` and ``GET /metrics``.
+alone. The same port answers ``GET /healthz`` and ``GET /metrics``.
 """
 
 from __future__ import annotations
