@@ -4,7 +4,9 @@ Starts the reference upstream (the real `openpi_server`) and a proxy in processe
 then alternates requests with the real `openpi_client.WebsocketClientPolicy` straight to the
 server and through the proxy, on the same observation, and reports percentiles of both round
 trips and of their paired difference (proxied minus the direct request next to it), all from
-one run, so that the machine's noise falls on both alike.
+one run, so that the machine's noise falls on both alike. Two calibration passes of the same
+shape follow (see `run`), so that the figures can be read against what the machine does with
+no proxy at all and with the cheapest possible one.
 """
 
 from __future__ import annotations
