@@ -49,6 +49,7 @@ class Session:
         self.engine = engine
         self.pending: Decision | None = None  # the engine's verdict on the observation in flight
         self.guidance_ms = 0.0
+        self._layout: wire.FrameLayout | None = None  # of the last frame decoded, when relaying
         self._trace = None
         if trace_dir is not None:
             path = Path(trace_dir)
@@ -56,8 +57,17 @@ class Session:
             self._trace = open(path / f"session-{session_id:05d}.jsonl", "w", buffering=1)
 
     def prepare(self, frame: bytes) -> wire.SplitFrame:
-        """Check a client frame and split the side channel off it. Raises `WireError`."""
-        split = wire.split_observation(frame, SIDE_CHANNEL_PREFIX)
+        """Check a client frame and split the side channel off it. Raises `WireError`.
+
+        Relaying, a frame laid out as the last one decoded (same keys, prompt, shapes: a new
+        step of the same robot) is let through on that comparison (`wire.FrameLayout`).
+        """
+        if self._layout is not None and self._layout.matches(frame):
+            split = wire.SplitFrame(forward=frame, side={}, observation=None)
+        else:
+            split = wire.split_observation(frame, SIDE_CHANNEL_PREFIX)
+            if self.engine is None and not split.side:
+                self._layout = wire.FrameLayout.of(frame)
         self.requests += 1
         self.side_keys_seen.update(split.side)
         return split

@@ -166,12 +166,13 @@ class SplitFrame:
     forward: the frame to send upstream: the client's frame itself (the same object, bytes or a
         view) when it has no side-channel entries, else new bytes without them.
     side: the side-channel entries, decoded, keyed by their full names (``reguide/...``).
-    observation: the entries that go upstream, decoded (read-only arrays), in frame order.
+    observation: the entries that go upstream, decoded (read-only arrays), in frame order; None
+        when the frame was recognised by its `FrameLayout` and not decoded.
     """
 
     forward: bytes
     side: Mapping[str, Any]
-    observation: Mapping[Any, Any]
+    observation: Mapping[Any, Any] | None
 
 
 def split_observation(frame: bytes, prefix: str = "reguide/") -> SplitFrame:
@@ -208,3 +209,75 @@ def split_observation(frame: bytes, prefix: str = "reguide/") -> SplitFrame:
         if not (isinstance(key, str) and key.startswith(prefix)):
             spans.append(view[start:unpacker.tell()])
     return SplitFrame(forward=b"".join([map_header(len(spans)), *spans]), side=side, observation=kept)
+
+
+_MAP_HEADS = frozenset(range(0x80, 0x90)) | {0xDE, 0xDF}
+_ARRAY_HEADS = frozenset(range(0x90, 0xA0)) | {0xDC, 0xDD}
+_BIN_HEADER_BYTES = {0xC4: 2, 0xC5: 3, 0xC6: 5}
+
+
+class FrameLayout:
+    """Everything of a checked frame but the data bytes of its arrays, to know its successors by.
+
+    A robot sends the same observation every step with new pixels and joint values: the same
+    keys, prompt, dtypes and shapes, the array data at the same offsets. Whether openpi's
+    decoder accepts a frame does not depend on the contents of an array's ``data`` bytes, only
+    on their length (which the bin header, part of the layout, fixes): so a frame of the same
+    size that is byte-equal to a checked one outside those spans decodes as surely as it did,
+    and `matches` lets it through after comparing a few hundred bytes instead of decoding
+    300 kB. Any other difference (a new prompt, another shape, a key more) is decoded afresh.
+    Only the data of maps with the ``__ndarray__`` key is skipped: the ``data`` of a numpy
+    scalar map is converted by value, so it stays in the layout.
+    """
+
+    __slots__ = ("size", "fixed")
+
+    def __init__(self, size: int, fixed: tuple[tuple[int, int, bytes], ...]) -> None:
+        self.size, self.fixed = size, fixed
+
+    @classmethod
+    def of(cls, frame: bytes) -> "FrameLayout | None":
+        """The layout of a frame that `split_observation` accepted (None if it cannot be read)."""
+        try:
+            spans = sorted(_array_data_spans(frame))
+        except (RecursionError, ValueError, msgpack.OutOfData, msgpack.UnpackException):
+            return None
+        view, fixed, start = memoryview(frame), [], 0
+        for a, b in [*spans, (len(frame), len(frame))]:
+            fixed.append((start, a, bytes(view[start:a])))
+            start = b
+        return cls(len(frame), tuple(fixed))
+
+    def matches(self, frame: bytes) -> bool:
+        """True if `frame` equals the checked frame everywhere but in its array data."""
+        if len(frame) != self.size:
+            return False
+        view = memoryview(frame)
+        return all(view[a:b] == ref for a, b, ref in self.fixed)
+
+
+def _array_data_spans(frame: bytes) -> list[tuple[int, int]]:
+    """Byte ranges of the ``data`` of every ndarray map in a frame, nested ones included."""
+    unpacker = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=len(frame))
+    unpacker.feed(frame)
+    spans: list[tuple[int, int]] = []
+
+    def value() -> tuple[int, int] | None:
+        """Read one value; the range of its payload if it is a bin."""
+        pos = unpacker.tell()
+        head = frame[pos]
+        if head in _MAP_HEADS:
+            entries = [(unpacker.unpack(), value()) for _ in range(unpacker.read_map_header())]
+            if any(key == b"__ndarray__" for key, _ in entries):
+                spans.extend(span for key, span in entries if key == b"data" and span is not None)
+        elif head in _ARRAY_HEADS:
+            for _ in range(unpacker.read_array_header()):
+                value()
+        else:
+            unpacker.skip()
+            if head in _BIN_HEADER_BYTES:
+                return pos + _BIN_HEADER_BYTES[head], unpacker.tell()
+        return None
+
+    value()
+    return spans

@@ -176,3 +176,60 @@ def test_fuzz_mutated_frames_raise_only_wire_error(value, data):
         wire.split_observation(bytes(frame))
     except WireError:
         pass
+
+
+def test_a_new_step_of_the_same_robot_matches_the_layout_and_a_changed_frame_does_not():
+    first = make_observation("libero", seed=0)
+    layout = wire.FrameLayout.of(openpi.packb(first))
+    step = make_observation("libero", seed=1)  # new pixels and joint values
+    assert layout.matches(openpi.packb(step)) and openpi.packb(step) != openpi.packb(first)
+    changed = [
+        {**step, "prompt": "put the mug on the plate"},
+        {**step, "observation/state": step["observation/state"].astype(np.float32)},
+        {**step, "observation/state": np.zeros(9)},
+        {**step, "observation/image": step["observation/image"].view(np.int8)},  # same bytes, other dtype
+        {**step, "extra": 1},
+    ]
+    for obs in changed:
+        assert not layout.matches(openpi.packb(obs))
+
+
+def _mutate_inside_and_outside_array_data(frame: bytes, data) -> bytes:
+    spans = wire._array_data_spans(frame)
+    out = bytearray(frame)
+    for _ in range(data.draw(st.integers(1, 4))):
+        if spans and data.draw(st.booleans()):
+            a, b = data.draw(st.sampled_from(spans))
+            if b == a:
+                continue
+            i = data.draw(st.integers(a, b - 1))
+        else:
+            i = data.draw(st.integers(0, len(out) - 1))
+        out[i] = data.draw(st.integers(0, 255))
+    return bytes(out)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.dictionaries(st.text(max_size=8), values, max_size=4), st.data())
+def test_a_frame_that_matches_a_layout_decodes_as_surely_as_the_frame_it_came_from(obs, data):
+    frame = openpi.packb(obs)
+    layout = wire.FrameLayout.of(frame)
+    assert layout is not None and layout.matches(frame)
+    mutated = _mutate_inside_and_outside_array_data(frame, data)
+    if layout.matches(mutated):
+        split = wire.split_observation(mutated)  # raises if the layout let through a frame openpi cannot decode
+        assert split.forward is mutated and not split.side
+
+
+def test_session_decodes_the_first_frame_and_lets_its_successors_through_by_layout():
+    from proxy.session import Session
+
+    session = Session(1, "test")
+    first = session.prepare(openpi.packb(make_observation("libero", seed=0)))
+    assert first.observation is not None
+    frame = openpi.packb(make_observation("libero", seed=1))
+    step = session.prepare(frame)
+    assert step.forward is frame and step.observation is None and session.requests == 2
+    bad = openpi.packb(make_observation("libero", seed=1)).replace(b"<f8", b"<c8")  # same size, complex dtype
+    with pytest.raises(WireError, match="unsupported dtype"):
+        session.prepare(bad)
