@@ -13,6 +13,7 @@ from openpi_client import msgpack_numpy as openpi
 from proxy import wire
 from proxy.errors import WireError
 from proxy.payloads import make_observation
+from proxy.session import Session
 
 ACCEPTED_DTYPES = ["|u1", "|i1", "<u2", "<i2", "<i4", "<u4", "<i8", "<u8", "<f2", "<f4", "<f8", "|b1", ">f8", ">i4", "<U3", "|S4", "<M8[s]", "<m8[ms]"]
 
@@ -222,8 +223,6 @@ def test_a_frame_that_matches_a_layout_decodes_as_surely_as_the_frame_it_came_fr
 
 
 def test_session_decodes_the_first_frame_and_lets_its_successors_through_by_layout():
-    from proxy.session import Session
-
     session = Session(1, "test")
     first = session.prepare(openpi.packb(make_observation("libero", seed=0)))
     assert first.observation is not None
