@@ -37,21 +37,22 @@ def _expect_openpi_error(ws, text: str, code: int = 1011) -> None:
         assert closed.value.rcvd.reason == OPENPI_ERROR_REASON
 
 
-def _metric(proc, name: str) -> float:
+def _samples(proc) -> list[tuple[str, float]]:
+    """The proxy's Prometheus samples: (name with its labels, value)."""
     conn = http.client.HTTPConnection(proc.host, proc.port, timeout=5)
     conn.request("GET", "/metrics")
-    for line in conn.getresponse().read().decode().splitlines():
-        if line.startswith(name + " ") or line.startswith(name + "{") and line.split(" ")[0] == name:
-            return float(line.rsplit(" ", 1)[1])
-    return 0.0
+    lines = conn.getresponse().read().decode().splitlines()
+    return [(k, float(v)) for k, v in (line.rsplit(" ", 1) for line in lines if line and not line.startswith("#"))]
+
+
+def _metric(proc, name: str) -> float:
+    """One sample, by its name and labels (0 if absent)."""
+    return next((v for k, v in _samples(proc) if k == name), 0.0)
 
 
 def _metric_sum(proc, name: str) -> float:
     """A metric summed over its labels."""
-    conn = http.client.HTTPConnection(proc.host, proc.port, timeout=5)
-    conn.request("GET", "/metrics")
-    lines = conn.getresponse().read().decode().splitlines()
-    return sum(float(line.rsplit(" ", 1)[1]) for line in lines if line.split("{")[0].split(" ")[0] == name)
+    return sum(v for k, v in _samples(proc) if k.split("{")[0] == name)
 
 
 def _still_serves(proc) -> None:

@@ -26,7 +26,11 @@ class CarryStage:
             if escort is not None:
                 return escort
             return Decision(True, info=self._info(Mode.POLICY, "policy"))
-        if not t.escort and carry.landed(t.place, obj, self.s_carry) and self.ab.assist and not t.place.masked:
+        if not t.escort and carry.landed(t.place, obj, self.s_carry):
+            if not (self.ab.assist and not t.place.masked):  # masked classes (side approach) and A6: the policy places
+                self._end("landed")
+                self.landed_place, self.dwell, self.outside, self.prev_bottom = t.place, 0, 0, None
+                return Decision(True, info=self._info(Mode.POLICY, "hand-back: one step above the release height"))
             # G11: every transport onto a supporting surface ends with the escorted release
             t.escort, t.cause = True, "escort: a transport onto a supporting surface ends with the release (G11)"
             self.event = "transport landed: escort to the release height"
@@ -35,10 +39,6 @@ class CarryStage:
                 self._end("escort released")
                 return Decision(False, self._release_chunk(), self._info(Mode.TRANSPORT, "escort: release at the demonstrated height (G11)"))
             return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
-        if carry.landed(t.place, obj, self.s_carry):  # masked classes (side approach) and A6: the policy places
-            self._end("landed")
-            self.landed_place, self.dwell, self.outside, self.prev_bottom = t.place, 0, 0, None
-            return Decision(True, info=self._info(Mode.POLICY, "hand-back: one step above the release height"))
         err = float(np.linalg.norm(obj.pos[:2] - t.place.object_target[:2]))
         t.errors.append(err)
         if self._stuck(t):

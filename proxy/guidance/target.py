@@ -61,7 +61,7 @@ def approach_target(entity: Entity, type_stats: dict, slice_: dict, ee_pos: np.n
     return Target(np.array([xy[0], xy[1], z]), rot, yaw_free, step, float(slice_.get("lateral_tolerance") or step),
                   float(slice_.get("posture_tolerance") or math.pi), slice_.get("yaw_tolerance"),
                   float(align) if align is not None else float(type_stats.get("entry_altitude") or 0.0), top,
-                  np.array([entity.pos[0] + shift[0], entity.pos[1] + shift[1], top + shift[2]]))
+                  np.array([xy[0], xy[1], top + shift[2]]))
 
 
 def fixed_target(entity: Entity, ee_rot: np.ndarray, height: float, step: float) -> Target:
