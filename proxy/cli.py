@@ -42,6 +42,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--ablation", default=None, help="comma list of ablations A1..A6 (see proxy/guidance/ablations.py)")
     s.add_argument("--acceptance", default="range_and_scatter", choices=("range_and_scatter", "scatter"),
                    help="acceptance region of a placement (V1 variant)")
+    s.add_argument("--replace", default="none", choices=("none", "default", "hold"),
+                   help="hand-back replacement study: scripted actions instead of the policy's after the first hand-back")
     s.add_argument("--log-level", default="INFO")
 
     b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
@@ -95,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
                 max_message_bytes=args.max_message_bytes, upstream_timeout=args.upstream_timeout,
                 api_key=args.api_key, upstream_api_key=args.upstream_api_key, stats=args.stats,
                 profile=args.profile, replan_steps=args.replan_steps, trace_dir=args.trace_dir, ablation=args.ablation,
-                acceptance=args.acceptance,
+                acceptance=args.acceptance, replace=args.replace,
             )
             _keep_freed_memory()
             asyncio.run(_serve(config))

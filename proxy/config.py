@@ -29,6 +29,7 @@ class ProxyConfig:
     trace_dir: where each session writes its JSON-lines trace of decisions.
     ablation: comma list of ablations (A1..A6 or their names, `guidance.ablations`).
     acceptance: the acceptance region Omega_d, ``range_and_scatter`` (paper) or ``scatter`` (V1).
+    replace: the hand-back replacement study, ``none``, ``default`` or ``hold`` (`guidance.replacement`).
     """
 
     upstreams: tuple[str, ...]
@@ -45,6 +46,7 @@ class ProxyConfig:
     trace_dir: str | None = None
     ablation: str | None = None
     acceptance: str = "range_and_scatter"
+    replace: str = "none"
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -73,6 +75,10 @@ class ProxyConfig:
             raise ConfigError(f"--ablation: {exc}") from None
         if self.acceptance not in ("range_and_scatter", "scatter"):
             raise ConfigError(f"--acceptance {self.acceptance!r}: choose range_and_scatter or scatter")
+        from .guidance.replacement import MODES
+
+        if self.replace not in MODES:
+            raise ConfigError(f"--replace {self.replace!r}: choose one of {', '.join(MODES)}")
         first, largest = self.reconnect_backoff
         if not 0 < first <= largest:
             raise ConfigError(f"reconnect backoff {self.reconnect_backoff} must satisfy 0 < first <= largest")

@@ -173,7 +173,8 @@ class ProxyServer:
             return None
         return GuidanceEngine(self.stats, GuidanceConfig(PROFILES[self.config.profile], self.config.replan_steps,
                                                          ablations=Ablations.parse(self.config.ablation),
-                                                         acceptance=self.config.acceptance))
+                                                         acceptance=self.config.acceptance,
+                                                         replace=self.config.replace))
 
     def _open(self, client: _Client) -> None:
         client.session = Session(next(self._ids), _peer(client.transport), self._engine(), self.config.trace_dir)

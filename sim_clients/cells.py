@@ -16,7 +16,12 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-from .env import InitialState
+import mujoco
+import numpy as np
+
+from . import hand
+from .env import InitialState, TabletopEnv
+from .predicates import goal_holds
 from .scene import Entity
 from .tasks import TRAIN, Clause, Placement, Task
 
@@ -32,6 +37,7 @@ class Cell:
     anchor: str
     change: str
     task: Task
+    states: Path | None = None   # where its stored initial states are (None: the built-in cells')
 
     @property
     def instruction(self) -> str:
@@ -133,18 +139,20 @@ def get_cell(name: str) -> Cell:
         raise KeyError(f"unknown cell {name!r}; cells: {', '.join(CELLS)}") from None
 
 
-def select(spec: str) -> list[Cell]:
-    """Cells named by a comma list of names, axis letters (A, B, C, D, O) or ``all``."""
+def select(spec: str, cells: dict[str, Cell] | None = None) -> list[Cell]:
+    """Cells named by a comma list of names, axis letters (A, B, C, D, O: the first letter of
+    the name) or ``all``, from `cells` (default: the built-in ones)."""
+    cells = CELLS if cells is None else cells
     if spec == "all":
-        return list(CELLS.values())
+        return list(cells.values())
     out: list[Cell] = []
     for part in (p.strip() for p in spec.split(",") if p.strip()):
-        if part in CELLS:
-            out.append(CELLS[part])
-        elif len(part) == 1 and part.upper() in "ABCDO":
-            out += [c for c in CELLS.values() if c.name[0] == part.upper()]
+        if part in cells:
+            out.append(cells[part])
+        elif len(part) == 1 and part.isalpha() and any(c.name[0] == part.upper() for c in cells.values()):
+            out += [c for c in cells.values() if c.name[0] == part.upper()]
         else:
-            raise KeyError(f"unknown cell {part!r}; cells: {', '.join(CELLS)}, or an axis letter A-D, O, or all")
+            raise KeyError(f"unknown cell {part!r}; cells: {', '.join(cells)}, or an axis letter, or all")
     return out
 
 
@@ -152,7 +160,7 @@ def generate_states(cell: Cell, trials: int = TRIALS) -> list[InitialState]:
     return [cell.task.sample(cell.seed(i)) for i in range(trials)]
 
 
-def _rounded(state: InitialState) -> dict:
+def rounded_state(state: InitialState) -> dict:
     data = state.to_json()
     for pose in data["poses"].values():
         pose["pos"] = [round(v, 6) for v in pose["pos"]]
@@ -163,7 +171,7 @@ def _rounded(state: InitialState) -> dict:
 def write_states(path: Path = DATA) -> None:
     """Draw every cell's initial states from its seeds and store them (run once, kept as data)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = {name: [_rounded(s) for s in generate_states(cell)] for name, cell in CELLS.items()}
+    data = {name: [rounded_state(s) for s in generate_states(cell)] for name, cell in CELLS.items()}
     path.write_text(json.dumps(data, separators=(",", ":")) + "\n")
 
 
@@ -176,9 +184,54 @@ def _stored(path: Path = DATA) -> dict:
 
 def initial_state(cell: Cell, trial: int) -> InitialState:
     """The stored initial state `trial` (0-based) of `cell`."""
-    states = _stored().get(cell.name)
+    path = cell.states or DATA
+    if not path.exists() and cell.states is not None:
+        raise FileNotFoundError(f"{path} is missing: run `reguide-sim cells --file FILE --write-states` first")
+    states = _stored(path).get(cell.name)
     if states is None:
-        raise KeyError(f"no stored initial states for cell {cell.name}: regenerate {DATA}")
+        raise KeyError(f"no stored initial states for cell {cell.name} in {path}: write them again")
     if not 0 <= trial < len(states):
         raise IndexError(f"cell {cell.name} has {len(states)} stored initial states, not trial {trial}")
     return InitialState.from_json(states[trial])
+
+
+def place_at_goal(env: TabletopEnv, cell: Cell) -> None:
+    """Move the hand away and set every clause's object resting on the centre of its region."""
+    env.hand.set_pose(env.data, np.array([0.0, -0.35, 0.5]), hand.DOWN * hand.DOWN)
+    for clause in cell.task.clauses:
+        centre, half = env.region_box(clause.destination, clause.region)
+        o_centre, o_half = env.box(clause.object)
+        pose = env.pose(clause.object)
+        a = env._qadr[clause.object]
+        env.data.qpos[a:a + 3] = [centre[0] + pose.pos[0] - o_centre[0], centre[1] + pose.pos[1] - o_centre[1],
+                                  centre[2] - half[2] + pose.pos[2] - (o_centre[2] - o_half[2]) + 0.003]
+        env.data.qvel[:] = 0
+    mujoco.mj_forward(env.model, env.data)
+    for _ in range(25):
+        env.step(np.r_[np.zeros(6), -1.0])
+
+
+REST_TOLERANCE = 0.005
+"""How far an entity may move while the scene settles at rest for a state to count as stable [m]."""
+
+
+def validate(cell: Cell, states: list[InitialState]) -> str | None:
+    """Whether `states` are usable for `cell`: every entity stays put at rest (within
+    REST_TOLERANCE over 20 idle steps), the goal is false at the start, and true once each
+    object is placed on its region. Returns what failed first, or None."""
+    env = TabletopEnv(cell.task.layout)
+    for trial, state in enumerate(states):
+        env.reset(state)
+        before = {e.name: np.asarray(env.pose(e.name).pos) for e in cell.task.entities}
+        for _ in range(20):
+            env.step(np.r_[np.zeros(6), -1.0])
+        moved = {n: float(np.linalg.norm(np.asarray(env.pose(n).pos) - p)) for n, p in before.items()}
+        worst = max(moved, key=moved.get)
+        if moved[worst] >= REST_TOLERANCE:
+            return f"state {trial}: {worst} moves {100 * moved[worst]:.1f} cm at rest (not stable)"
+        if goal_holds(env, cell.task.clauses):
+            return f"state {trial}: the goal already holds at the start"
+        place_at_goal(env, cell)
+        if not goal_holds(env, cell.task.clauses):
+            return f"state {trial}: the goal does not hold with the object placed on its region"
+    return None

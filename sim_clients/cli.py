@@ -1,10 +1,11 @@
 """``reguide-sim``: record demonstrations, list composition cells, run episodes.
 
     reguide-sim record --tasks train --demos 50 --out demos.hdf5 [--images]
-    reguide-sim cells [--json] [--write-states]
+    reguide-sim cells [--json] [--write-states] [--file my_cells.json]
     reguide-sim run --server ws://HOST:PORT --cell NAME --trials K --replan-steps H [--no-grounding]
     reguide-sim speed [--cell A1] [--steps 2000] [--replan-steps 5]
     reguide-sim train-backbone --backbone vinn --demos 50 --out vinn.npz
+    reguide-sim train-backbone --backbone visuomotor --demos 50 --out visuomotor/ [--resume] [--device cuda]
     reguide-sim serve-backbone --backbone vinn --checkpoint vinn.npz --chunk 10 --port 8000
 """
 
@@ -13,7 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
+
+
+BACKBONES = ("vinn", "bc", "visuomotor")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -27,10 +32,13 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--keep-failures", action="store_true", help="also store demonstrations that failed")
     c = sub.add_parser("cells", help="list the composition cells")
     c.add_argument("--json", action="store_true")
-    c.add_argument("--write-states", action="store_true", help="regenerate the stored initial states")
+    c.add_argument("--write-states", action="store_true",
+                   help="regenerate the stored initial states (with --file: validate the file's cells, store beside it)")
+    c.add_argument("--file", type=Path, default=None, help="cells defined in a JSON file (see sim_clients/cell_files.py)")
     e = sub.add_parser("run", help="run episodes of a cell against an openpi server or the proxy")
     e.add_argument("--server", required=True, help="ws://HOST:PORT")
     e.add_argument("--cell", required=True, help="cell name, axis letter or 'all'")
+    e.add_argument("--cells-file", type=Path, default=None, help="take the cells from this file (reguide-sim cells --file)")
     e.add_argument("--trials", type=int, default=1)
     e.add_argument("--first-trial", type=int, default=0)
     e.add_argument("--replan-steps", type=int, default=5)
@@ -39,26 +47,35 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--api-key", default=None)
     e.add_argument("--out", type=Path, default=None, help="JSON lines file (default: stdout)")
     t = sub.add_parser("train-backbone", help="build a stand-in backbone from the training demonstrations")
-    t.add_argument("--backbone", choices=("vinn", "bc"), default="vinn")
-    t.add_argument("--epochs", type=int, default=60, help="training epochs of the BC network")
+    t.add_argument("--backbone", choices=BACKBONES, default="vinn")
+    t.add_argument("--epochs", type=int, default=None, help="training epochs (default: bc 60, visuomotor 30)")
     t.add_argument("--tasks", default="train")
     t.add_argument("--demos", type=int, default=50, help="demonstrations per task (the seeds of `record`)")
     t.add_argument("--horizon", type=int, default=16, help="longest chunk it will be asked for")
-    t.add_argument("--out", type=Path, required=True)
+    t.add_argument("--out", type=Path, required=True, help="checkpoint file (vinn, bc) or folder (visuomotor)")
+    t.add_argument("--image-size", type=int, default=96, help="visuomotor: image resolution [px]")
+    t.add_argument("--batch-size", type=int, default=64, help="visuomotor: batch size")
+    t.add_argument("--lr", type=float, default=3e-4, help="visuomotor: peak learning rate (AdamW, cosine)")
+    t.add_argument("--device", default="cpu", help="visuomotor: torch device (cpu, cuda)")
+    t.add_argument("--workers", type=int, default=2, help="visuomotor: processes rendering the training set")
+    t.add_argument("--resume", action="store_true", help="visuomotor: continue the run saved in --out")
     v = sub.add_parser("serve-backbone", help="serve a backbone with openpi's WebsocketPolicyServer")
-    v.add_argument("--backbone", choices=("vinn", "bc"), default="vinn")
+    v.add_argument("--backbone", choices=BACKBONES, default="vinn")
     v.add_argument("--checkpoint", type=Path, required=True)
     v.add_argument("--chunk", type=int, default=10)
-    v.add_argument("--k", type=int, default=4, help="neighbours averaged")
+    v.add_argument("--k", type=int, default=4, help="vinn: neighbours averaged")
+    v.add_argument("--device", default="cpu", help="visuomotor: torch device (cpu, cuda)")
+    v.add_argument("--threads", type=int, default=1, help="visuomotor: torch threads on the CPU")
     v.add_argument("--host", default="127.0.0.1")
     v.add_argument("--port", type=int, default=8000)
     m = sub.add_parser("bench", help="the paired compositional benchmark: backbone, proxy, episodes, report")
-    m.add_argument("--backbone", choices=("vinn", "bc"), default="vinn")
+    m.add_argument("--backbone", choices=BACKBONES, default="vinn")
     m.add_argument("--checkpoint", type=Path, required=True)
     m.add_argument("--stats", type=Path, required=True)
     m.add_argument("--chunk", type=int, default=10)
     m.add_argument("--replan-steps", type=int, default=5)
     m.add_argument("--cells", default="all")
+    m.add_argument("--cells-file", type=Path, default=None, help="take the cells from this file (reguide-sim cells --file)")
     m.add_argument("--trials", type=int, default=50)
     m.add_argument("--methods", default="bare,reguide", help="bare, reguide, reguide:A1 ... (comma list)")
     m.add_argument("--workers", type=int, default=2)
@@ -79,7 +96,6 @@ def _parser() -> argparse.ArgumentParser:
 def _speed(args) -> None:
     """Episodes through the proxy to the reference policy server until `--steps` control steps;
     prints wall-clock steps per second and steps per CPU-second of this (the client) process."""
-    import time
 
     from proxy.procs import start_proxy, start_reference_upstream
 
@@ -136,16 +152,45 @@ def _bench(args) -> None:
 
     cfg = BenchConfig(args.checkpoint, args.stats, args.cells, args.trials, tuple(args.methods.split(",")), args.chunk,
                       args.replan_steps, args.workers, args.out, args.max_steps, args.backbone, args.ray,
-                      args.serve_host, args.resume)
+                      args.serve_host, args.resume, args.cells_file)
     print(f"report: {report.write(run(cfg), args.out)}")
 
 
+def _train_visuomotor(args) -> None:
+    """The visuomotor network on the same training demonstrations as `record` (same seeds),
+    rendered once into OUT/dataset.npz; a checkpoint after every epoch (``--resume``)."""
+    from .backbones.visuomotor import data
+    from .backbones.visuomotor.train import TrainConfig, Trainer, with_device
+
+    tasks = _tasks(args.tasks)
+    if args.demos < 1 or args.image_size < 32 or args.horizon < 1:
+        raise ValueError("--demos must be at least 1, --image-size at least 32 and --horizon at least 1")
+    cfg = with_device(TrainConfig(epochs=30 if args.epochs is None else args.epochs, batch_size=args.batch_size,
+                                  lr=args.lr), args.device)
+    manifest = {"tasks": [t.name for t in tasks], "per_task": args.demos, "image_size": args.image_size,
+                "horizon": args.horizon, "val_fraction": 0.1}
+    frames = data.cached(args.out / data.CACHE, manifest, lambda: data.build(
+        tasks, list(range(len(tasks))), args.demos, args.image_size, args.horizon, 0.1, args.workers))
+    print(f"training on {int((~frames.val).sum())} frames, validating on {int(frames.val.sum())} "
+          f"({len(set(frames.demo[frames.val]))} held-out demonstrations), {cfg.epochs} epochs on {cfg.device}",
+          file=sys.stderr, flush=True)
+    start = time.perf_counter()
+    history = Trainer(frames, args.out, cfg, resume=args.resume).run()
+    last = history[-1] if history else {}
+    print(f"visuomotor backbone -> {args.out} ({time.perf_counter() - start:.0f} s this run; "
+          f"last train L1 {last.get('train_loss', float('nan')):.4f}, validation L1 {last.get('val_loss') or float('nan'):.4f}; "
+          f"loss curve {args.out / 'loss.png'})")
+
+
 def _train_backbone(args) -> None:
-    """The same training demonstrations as `record` (same seeds), rendered, into a VINN index
-    or a BC network."""
+    """The same training demonstrations as `record` (same seeds), rendered, into a VINN index,
+    a BC network or the visuomotor network."""
     from .backbones.vinn import VinnIndex, demo_frames
     from .record import demonstrations, progress
 
+    if args.backbone == "visuomotor":
+        _train_visuomotor(args)
+        return
     tasks = _tasks(args.tasks)
     total, kept = len(tasks) * args.demos, [0]
 
@@ -161,7 +206,8 @@ def _train_backbone(args) -> None:
         from .backbones.bc import BcModel
 
         print(f"training the BC network on {len(index.features)} frames", file=sys.stderr, flush=True)
-        BcModel.train(index.features, index.chunks, index.featurizer, epochs=args.epochs).save(args.out)
+        BcModel.train(index.features, index.chunks, index.featurizer,
+                      epochs=60 if args.epochs is None else args.epochs).save(args.out)
         print(f"BC network from {kept[0]} demonstrations -> {args.out}")
         return
     index.save(args.out)
@@ -175,6 +221,14 @@ def _serve_backbone(args) -> None:
         from .backbones.bc import BcModel, BcPolicy
 
         policy = BcPolicy(BcModel.load(args.checkpoint), args.chunk)
+    elif args.backbone == "visuomotor":
+        import torch
+
+        from .backbones.visuomotor.model import load
+        from .backbones.visuomotor.policy import VisuomotorPolicy
+
+        torch.set_num_threads(args.threads)
+        policy = VisuomotorPolicy(load(args.checkpoint, args.device), args.chunk, args.device)
     else:
         from .backbones.vinn import VinnIndex, VinnPolicy
 
@@ -186,9 +240,19 @@ def _serve_backbone(args) -> None:
 def _cells(args) -> None:
     from .cells import CELLS, write_states
 
-    if args.write_states:
-        write_states()
-    rows = [c.describe() for c in CELLS.values()]
+    if args.file is not None:
+        from . import cell_files
+        from .record import progress
+
+        cells = cell_files.load(args.file)
+        if args.write_states:
+            print(f"stored the validated initial states in {cell_files.write_states(args.file, progress=progress)}",
+                  file=sys.stderr)
+    else:
+        cells = CELLS
+        if args.write_states:
+            write_states()
+    rows = [c.describe() for c in cells.values()]
     if args.json:
         print(json.dumps(rows, indent=2))
         return
@@ -198,11 +262,12 @@ def _cells(args) -> None:
 
 
 def _run(args) -> None:
+    from .cell_files import load
     from .cells import select
     from .env import TabletopEnv
     from .episode import EpisodeConfig, run_episode
 
-    cells = select(args.cell)
+    cells = select(args.cell, load(args.cells_file) if args.cells_file else None)
     config = EpisodeConfig(args.server, args.replan_steps, not args.no_grounding, args.max_steps, args.api_key)
     out = open(args.out, "w") if args.out else sys.stdout
     try:

@@ -108,12 +108,13 @@ def demonstrate(task: Task, seed: int, images: bool = False, env: TabletopEnv | 
 
 
 def demonstrations(tasks: list[Task], per_task: int, images: bool = False, keep_failures: bool = False,
-                   on_demo=None):
+                   on_demo=None, first_index: int = 0):
     """The training demonstrations, task by task: `per_task` successful ones each (every
     failure counted and dropped), from the fixed seeds ``10000 * task index + k``, so that every
-    tool that regenerates them gets the same ones. Yields `Demo`s; `on_demo(demo, failed)`
-    is called after each."""
-    for i, task in enumerate(tasks):
+    tool that regenerates them gets the same ones (the index of ``tasks[j]`` is
+    ``first_index + j``: a worker that makes one task's demonstrations passes that task's index).
+    Yields `Demo`s; `on_demo(demo, failed)` is called after each."""
+    for i, task in enumerate(tasks, start=first_index):
         kept, seed = 0, 0
         while kept < per_task:
             demo = demonstrate(task, seed=10_000 * i + seed, images=images)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import mujoco
 import numpy as np
 import pytest
 
@@ -12,11 +11,10 @@ from proxy.procs import start_proxy, start_reference_upstream
 from sim_clients import cells as cells_mod
 from sim_clients import hand
 from sim_clients.catalog import FIXTURES, OBJECTS
-from sim_clients.cells import CELLS, get_cell, initial_state
+from sim_clients.cells import CELLS, get_cell, initial_state, validate
 from sim_clients.cli import main as sim_main
 from sim_clients.env import InitialState, Pose, TabletopEnv
 from sim_clients.episode import EpisodeConfig, run_episode
-from sim_clients.predicates import goal_holds
 from sim_clients.record import demonstrate, read, write
 from sim_clients.scene import HOSTS, Entity, Layout
 from sim_clients.tasks import TRAIN
@@ -65,37 +63,11 @@ def test_stored_initial_states_are_what_the_fixed_seeds_give():
                 np.testing.assert_allclose(got.poses[entity].quat, pose.quat, atol=1e-6)
 
 
-def _place_at_goal(env: TabletopEnv, cell) -> None:
-    """Move the hand away and set every clause's object resting on the centre of its region."""
-    env.hand.set_pose(env.data, np.array([0.0, -0.35, 0.5]), hand.DOWN * hand.DOWN)
-    for clause in cell.task.clauses:
-        centre, half = env.region_box(clause.destination, clause.region)
-        o_centre, o_half = env.box(clause.object)
-        pose = env.pose(clause.object)
-        a = env._qadr[clause.object]
-        env.data.qpos[a:a + 3] = [centre[0] + pose.pos[0] - o_centre[0], centre[1] + pose.pos[1] - o_centre[1],
-                                  centre[2] - half[2] + pose.pos[2] - (o_centre[2] - o_half[2]) + 0.003]
-        env.data.qvel[:] = 0
-    mujoco.mj_forward(env.model, env.data)
-    for _ in range(25):
-        env.step(np.r_[np.zeros(6), -1.0])
-
-
 @pytest.mark.parametrize("name", list(CELLS))
 def test_every_cell_validates(name):
     """Stable at rest, goal false at the start, goal true once the object is placed."""
     cell = get_cell(name)
-    env = TabletopEnv(cell.task.layout)
-    for trial in (0, 25):
-        env.reset(initial_state(cell, trial))
-        before = {e.name: np.asarray(env.pose(e.name).pos) for e in cell.task.entities}
-        for _ in range(20):
-            env.step(np.r_[np.zeros(6), -1.0])
-        moved = {n: float(np.linalg.norm(np.asarray(env.pose(n).pos) - p)) for n, p in before.items()}
-        assert max(moved.values()) < 0.005, moved
-        assert not goal_holds(env, cell.task.clauses)
-        _place_at_goal(env, cell)
-        assert goal_holds(env, cell.task.clauses), [(c.object, env.box(c.object)) for c in cell.task.clauses]
+    assert validate(cell, [initial_state(cell, 0), initial_state(cell, 25)]) is None
 
 
 def test_demonstrator_succeeds_on_training_tasks():

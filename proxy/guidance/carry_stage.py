@@ -27,6 +27,8 @@ class CarryStage:
                 return escort
             return Decision(True, info=self._info(Mode.POLICY, "policy"))
         if not t.escort and carry.landed(t.place, obj, self.s_carry):
+            release_z = t.place.surface + t.place.release_height + float(g.ee_pos[2] - (obj.pos[2] - obj.half[2]))
+            self._hand_back(g, release_z, after_grasp=True)
             if not (self.ab.assist and not t.place.masked):  # masked classes (side approach) and A6: the policy places
                 self._end("landed")
                 self.landed_place, self.dwell, self.outside, self.prev_bottom = t.place, 0, 0, None

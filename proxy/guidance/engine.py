@@ -45,6 +45,8 @@ from .grounding import Grounding, GroundingError, parse
 from .identity import TypeTable
 from .predict import endpoint
 from .profiles import ActionProfile
+from .replacement import MODES as REPLACE_MODES
+from .replacement import Replacement
 from .transport import clamp_to_envelope, plan, plan_unbounded
 
 ONSET = 0.03
@@ -58,10 +60,13 @@ class GuidanceConfig:
     image_key: str = "observation/image"  # the camera whose first frame retrieves the training scene (S1)
     ablations: Ablations = Ablations()
     acceptance: str = "range_and_scatter"  # V1: Omega_d as range and scatter (paper) or scatter only
+    replace: str = "none"  # the hand-back replacement study: none, default or hold (`replacement`)
 
     def __post_init__(self) -> None:
         if self.acceptance not in ("range_and_scatter", "scatter"):
             raise ValueError(f"acceptance={self.acceptance!r}: choose 'range_and_scatter' or 'scatter'")
+        if self.replace not in REPLACE_MODES:
+            raise ValueError(f"replace={self.replace!r}: choose one of {', '.join(REPLACE_MODES)}")
 
 
 class GuidanceEngine(CarryStage):
@@ -114,6 +119,8 @@ class GuidanceEngine(CarryStage):
         self.landed_place: carry.Place | None = None
         self.dwell = self.outside = self.dwell_outside = 0
         self.prev_bottom: float | None = None
+        self.replacement = Replacement(self.config.replace)
+        self.first_hand_back: str | None = None  # "before grasp" or "after grasp", for the report
 
     # -- per observation -----------------------------------------------------------------------
 
@@ -173,6 +180,7 @@ class GuidanceEngine(CarryStage):
         if tgt.in_precontact(t.target, g.ee_pos, g.ee_rot):
             self._end("landed")
             self.corridor = t.target
+            self._hand_back(g, None if t.target.grasp is None else float(t.target.grasp[2]), after_grasp=False)
             return Decision(True, info=self._info(Mode.POLICY, "hand-back: entered the pre-contact set"))
         err = float(np.linalg.norm(g.ee_pos - t.target.pos)) + tgt.posture_error(t.target, g.ee_rot) * self.s / max(self.s_r, 1e-6)
         t.errors.append(err)
@@ -246,7 +254,12 @@ class GuidanceEngine(CarryStage):
     # -- per policy chunk ---------------------------------------------------------------------
 
     def on_chunk(self, chunk: np.ndarray) -> Decision:
-        chunk = np.asarray(chunk)
+        decision = self._decide(np.asarray(chunk))
+        if self.replacement.active and decision.info.get("mode") == Mode.POLICY.value:
+            decision.info["replaced"] = self.replacement.mode  # every policy path went through _replaced
+        return decision
+
+    def _decide(self, chunk: np.ndarray) -> Decision:
         g = self.grounding
         if g is None or chunk.ndim != 2 or chunk.shape[1] != self.profile.dim:
             why = "no grounding" if g is None else f"chunk of shape {chunk.shape} does not fit profile {self.profile.name}"
@@ -256,7 +269,7 @@ class GuidanceEngine(CarryStage):
         finite = np.nan_to_num(chunk.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)  # never trust NaN/Inf
         clause = self._clause(g)
         if clause is None:
-            return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, "policy"))
+            return Decision(False, self._clamped(self._replaced(g, finite), chunk.dtype), self._info(Mode.POLICY, "policy"))
         obj = g.entities[clause.object]
         if self.carrying:
             self.decisions_in_carry += 1
@@ -264,7 +277,7 @@ class GuidanceEngine(CarryStage):
             started = self._carry_check(g, clause, obj, finite, extra)
             if started is not None:
                 return started
-            return Decision(False, self._clamped(self._floored(g, clause, obj, finite), chunk.dtype),
+            return Decision(False, self._clamped(self._floored(g, clause, obj, self._replaced(g, finite)), chunk.dtype),
                             self._info(Mode.POLICY, "policy") | extra)
         ident = self._identify(obj)
         if ident is None:
@@ -285,7 +298,7 @@ class GuidanceEngine(CarryStage):
         elif referent is not None and referent != obj.name and self._clause_of(g, referent) is not None:
             j = self._clause_of(g, referent)  # P4: another unsatisfied clause's object is a legitimate referent
             self._switch(g, j)
-            return Decision(False, self._clamped(finite, chunk.dtype),
+            return Decision(False, self._clamped(self._replaced(g, finite), chunk.dtype),
                             self._info(Mode.POLICY, f"instance switch: the policy commits to clause {j}'s object (P4)") | info_extra)
         elif referent is not None and referent != obj.name:
             rho = self._rho(ident.type)
@@ -306,9 +319,10 @@ class GuidanceEngine(CarryStage):
                 return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, cause) | info_extra)
         why = "policy" if cause is None else f"{cause}; " + (
             "budget spent" if self.budget <= 0 else "a second transport needs a completion certificate")
+        act = self._replaced(g, finite)
         if self.corridor is not None and not self.touched and self.ab.assist:  # G9: the descent after a hand-back
-            finite = approach.corridor(finite, g.ee_pos, self.corridor, self.kappa_p, self.profile)
-        return Decision(False, self._clamped(finite, chunk.dtype), self._info(Mode.POLICY, why) | info_extra)
+            act = approach.corridor(act, g.ee_pos, self.corridor, self.kappa_p, self.profile)
+        return Decision(False, self._clamped(act, chunk.dtype), self._info(Mode.POLICY, why) | info_extra)
 
     def _stuck(self, t: "Transport") -> bool:
         """G10: the error has not fallen by more than epsilon over n replans (never under A3)."""
@@ -433,6 +447,21 @@ class GuidanceEngine(CarryStage):
             chunk = plan_unbounded(g.ee_pos, g.ee_rot, t.target.pos, t.target.rot, rows, self.profile.grip_open, self.profile)
         return chunk.astype(self.dtype) if self.dtype is not None else chunk
 
+    def _hand_back(self, g: Grounding, goal_z: float | None, after_grasp: bool) -> None:
+        """G8: a transport handed control back (or, onto a supporting surface, began its
+        escorted release); the replacement study re-anchors here. `goal_z`: the demonstrated
+        TCP height the default replacement descends to (None: none demonstrated)."""
+        if self.first_hand_back is None:
+            self.first_hand_back = "after grasp" if after_grasp else "before grasp"
+        grip = self.profile.grip_close if after_grasp else self.profile.grip_open  # the landed transport's command
+        self.replacement.landed(g.ee_pos, g.ee_rot, goal_z, after_grasp, grip)
+
+    def _replaced(self, g: Grounding, chunk: np.ndarray) -> np.ndarray:
+        """The policy's chunk, or after a hand-back under the replacement study the scripted
+        one (before the wrapper's constraints; detection has already read the policy's)."""
+        return self.replacement.apply(chunk, g.ee_pos, g.ee_rot, self.profile, self.s, self.s_r, self.kappa_p,
+                                      self.kappa_r, self.eps)
+
     def _clamped(self, chunk: np.ndarray, dtype: np.dtype) -> np.ndarray:
         """G12: the policy's commands within the envelope of the demonstrated commands, in its dtype."""
         if self.config.clamp_policy:
@@ -444,6 +473,8 @@ class GuidanceEngine(CarryStage):
     def _info(self, mode: Mode, cause: str) -> dict[str, Any]:
         info = {"mode": mode.value, "cause": cause, "stage": f"{'carry' if self.carrying else 'approach'} {self.stage}",
                 "transports_left": self.budget, "scene": self.scene or ""}
+        if self.first_hand_back is not None:
+            info["first_hand_back"] = self.first_hand_back
         if self.event:
             info["event"], self.event = self.event, ""
         return info

@@ -87,6 +87,7 @@ def write(results: dict, out: Path) -> Path:
                 mix = ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in by.most_common()) or "-"
                 lines.append(f"| {m} | {a or 'all'} | {100 * np.mean([e['transports'] > 0 for e in eps]):.0f}% | "
                              f"{np.mean([e['transports'] for e in eps]):.2f} | {mix} |")
+    lines += _hand_back_table(methods)
     lines += ["\n## Runtime (median / p90)\n", "| method | policy query [ms] | guidance per replan [ms] | simulator step [ms] |",
               "|---|---|---|---|"]
     for m, cells in methods.items():
@@ -101,6 +102,38 @@ def write(results: dict, out: Path) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+HAND_BACK = ("no hand-back", "before grasp", "after grasp")
+
+
+def _hand_back_table(methods: dict) -> list[str]:
+    """Outcomes by the stage of the first hand-back (the replacement study's split), with grasp
+    success (the object was lifted) and destination arrival (lifted and over the destination),
+    over the compositional cells."""
+    guided = [m for m in methods if m != "bare"]
+    if not guided:
+        return []
+    lines = ["\n## Outcomes by first hand-back (compositional cells)\n",
+             "Successes / episodes by where the first transport handed back; grasp success: the object was lifted; "
+             "arrival: it was over its destination at the end or the goal held.\n",
+             "| method | " + " | ".join(HAND_BACK) + " | grasp success | destination arrival | replans replaced |",
+             "|---" * (len(HAND_BACK) + 4) + "|"]
+    for m in guided:
+        eps = [e for a in COMPOSITIONAL for e in _episodes(methods[m], a)]
+        if not eps:
+            continue
+        cols = []
+        for stage in HAND_BACK:
+            group = [e for e in eps if (e.get("first_hand_back") or "no hand-back") == stage]
+            cols.append(f"{sum(e['success'] for e in group)}/{len(group)}")
+        grasped = [e["success"] or e["failure_stage"] != "grasp" for e in eps]
+        arrived = [e["success"] or e["failure_stage"] == "after arrival" for e in eps]
+        replans = sum(len(e["timeline"]) for e in eps)
+        replaced = sum(e.get("replaced_replans", 0) for e in eps)
+        lines.append(f"| {m} | " + " | ".join(cols) + f" | {100 * np.mean(grasped):.1f}% | {100 * np.mean(arrived):.1f}% | "
+                     f"{100 * replaced / max(replans, 1):.1f}% |")
+    return lines
 
 
 def _figures(methods: dict, names: list[str], out: Path) -> None:

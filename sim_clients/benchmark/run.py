@@ -2,7 +2,9 @@
 own processes, episodes in worker processes, results as JSON.
 
 A method is ``bare`` (the client straight to the backbone, no side channel) or ``reguide``
-(through the proxy with guidance), or ``reguide:ABL`` for an ablation (``A1``..``A6``).
+(through the proxy with guidance), ``reguide:ABL`` for an ablation (``A1``..``A6``, or a
+comma-free ``+`` list such as ``A1+A6``), or ``reguide:replace=default`` / ``reguide:replace=hold``
+for the hand-back replacement study (`proxy.guidance.replacement`).
 
 Episodes run in a pool of local worker processes, or, with ``ray`` set, as tasks on a Ray
 cluster (``"local"`` starts a Ray instance on this machine; an address joins a running
@@ -23,6 +25,7 @@ from typing import Iterator
 
 from proxy.procs import ManagedProcess, free_port, start_proxy
 
+from ..cell_files import load as load_cells
 from ..cells import Cell, get_cell, select
 from ..episode import EpisodeConfig, run_episode
 from ..record import progress
@@ -44,10 +47,32 @@ class BenchConfig:
     ray: str | None = None           # None: local worker processes; "local" or a Ray address
     serve_host: str = "127.0.0.1"    # where the backbone and the proxies listen (and are reached)
     resume: bool = False             # keep the episodes already in out/episodes.jsonl, run the rest
+    cells_file: Path | None = None   # cells defined in a file (`cell_files`) instead of the built-in ones
 
 
-SAME_RUN = ("checkpoint", "stats", "chunk", "replan_steps", "max_steps", "backbone")
+SAME_RUN = ("checkpoint", "stats", "chunk", "replan_steps", "max_steps", "backbone", "cells_file")
 """What must agree for the episodes of an interrupted run to be kept by --resume."""
+
+
+def proxy_flags(method: str) -> list[str]:
+    """The proxy options of a guided method (see the module docstring); a bad one is refused
+    before anything starts."""
+    from proxy.guidance.ablations import Ablations
+    from proxy.guidance.replacement import MODES
+
+    name, _, variant = method.partition(":")
+    if name != "reguide" or (":" in method and not variant):
+        raise ValueError(f"method {method!r}: choose bare, reguide, reguide:A1..A6 or reguide:replace=default|hold")
+    if not variant:
+        return []
+    if variant.startswith("replace="):
+        mode = variant.split("=", 1)[1]
+        if mode not in MODES[1:]:
+            raise ValueError(f"method {method!r}: replace= takes {' or '.join(MODES[1:])}")
+        return ["--replace", mode]
+    ablation = variant.replace("+", ",")
+    Ablations.parse(ablation)
+    return ["--ablation", ablation]
 
 
 def _config(cfg: BenchConfig) -> dict:
@@ -79,14 +104,17 @@ def _resumed(cfg: BenchConfig, log: Path) -> list[dict]:
 
 
 def _episode(job: tuple) -> dict:
-    method, url, grounding, cell_name, trial, replan, max_steps = job
-    record = run_episode(EpisodeConfig(url, replan, grounding, max_steps), get_cell(cell_name), trial)
+    method, url, grounding, cell_name, trial, replan, max_steps, cells_file = job
+    cell = load_cells(Path(cells_file))[cell_name] if cells_file else get_cell(cell_name)
+    record = run_episode(EpisodeConfig(url, replan, grounding, max_steps), cell, trial)
     infos = [i for i in record.pop("reguide") if i]
     record["method"] = method
     record["transports"] = sum("started" in i.get("event", "") for i in infos)
     record["causes"] = dict(Counter(i["cause"] for i in infos if i.get("mode") == "transport"))
     record["guidance_ms"] = [i.get("guidance_ms", 0.0) for i in infos]
     record["timeline"] = [i.get("mode", "") for i in infos]
+    record["first_hand_back"] = next((i["first_hand_back"] for i in infos if "first_hand_back" in i), None)
+    record["replaced_replans"] = sum("replaced" in i for i in infos)
     return record
 
 
@@ -118,7 +146,8 @@ def _episodes(cfg: BenchConfig, jobs: list[tuple]) -> Iterator[dict]:
 
 def run(cfg: BenchConfig) -> dict:
     """Run every (method, cell, trial) once; write and return ``results.json``'s content."""
-    cells: list[Cell] = select(cfg.cells)
+    cells: list[Cell] = select(cfg.cells, load_cells(cfg.cells_file) if cfg.cells_file else None)
+    flags = {m: proxy_flags(m) for m in cfg.methods if m != "bare"}
     cfg.out.mkdir(parents=True, exist_ok=True)
     with ExitStack() as stack:
         port = free_port()
@@ -131,13 +160,12 @@ def run(cfg: BenchConfig) -> dict:
             if method == "bare":
                 urls[method] = (backbone.url, False)
                 continue
-            extra = ["--stats", str(cfg.stats), "--replan-steps", str(cfg.replan_steps)]
-            if ":" in method:
-                extra += ["--ablation", method.split(":", 1)[1]]
+            extra = ["--stats", str(cfg.stats), "--replan-steps", str(cfg.replan_steps)] + flags[method]
             proxy = stack.enter_context(start_proxy([backbone.url] * max(cfg.workers, 1), host=cfg.serve_host,
                                                     extra=extra))
             urls[method] = (proxy.url, True)
-        jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps)
+        cells_file = str(cfg.cells_file) if cfg.cells_file else None
+        jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps, cells_file)
                 for c in cells for t in range(cfg.trials) for m in cfg.methods]
         log = cfg.out / "episodes.jsonl"
         wanted = {(j[0], j[3], j[4]) for j in jobs}

@@ -1,0 +1,111 @@
+"""The training set of the visuomotor backbone: the training demonstrations (the same seeds as
+`reguide-sim record`), rendered, resized once to the network's resolution and cached.
+
+Per frame it keeps exactly what the policy will be served: both camera images, openpi's LIBERO
+state and the prompt, with the next H demonstrated actions as the target (the last action
+repeated past a demonstration's end). A held-out share of each task's demonstrations (the last
+ones) is the validation split.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ...record import demonstrations, progress
+from ...tasks import Task
+from .model import resize
+
+CACHE = "dataset.npz"
+
+
+@dataclass
+class FrameSet:
+    """Frames of the training demonstrations, in task order, then demonstration, then time."""
+
+    images: np.ndarray      # (N, 2, S, S, 3) uint8: agent view, wrist
+    states: np.ndarray      # (N, 8) float32
+    chunks: np.ndarray      # (N, H, 7) float32
+    prompt: np.ndarray      # (N,) int: index into `prompts`
+    demo: np.ndarray        # (N,) int: running demonstration number
+    val: np.ndarray         # (N,) bool: frame of a held-out demonstration
+    prompts: tuple[str, ...]
+    manifest: dict
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    def save(self, path: Path) -> None:
+        tmp = Path(path).with_suffix(".tmp.npz")
+        np.savez(tmp, images=self.images, states=self.states, chunks=self.chunks, prompt=self.prompt,
+                 demo=self.demo, val=self.val, prompts=np.asarray(self.prompts),
+                 manifest=np.asarray(json.dumps(self.manifest)))
+        tmp.replace(path)
+
+    @staticmethod
+    def load(path: Path) -> "FrameSet":
+        with np.load(path) as z:
+            return FrameSet(z["images"], z["states"], z["chunks"], z["prompt"], z["demo"], z["val"],
+                            tuple(str(p) for p in z["prompts"]), json.loads(str(z["manifest"])))
+
+
+def _task_frames(job: tuple) -> dict:
+    """One task's demonstrations as resized frames (run in a worker process)."""
+    import torch
+
+    torch.set_num_threads(1)
+    task, index, per_task, image_size, horizon = job
+    out = {k: [] for k in ("images", "states", "chunks", "k")}
+    for k, d in enumerate(demonstrations([task], per_task, images=True, first_index=index)):
+        T = len(d.actions)
+        padded = np.concatenate([d.actions, np.repeat(d.actions[-1:], horizon, axis=0)]).astype(np.float32)
+        out["images"].append(np.stack([resize(d.obs["agentview_rgb"], image_size),
+                                       resize(d.obs["eye_in_hand_rgb"], image_size)], axis=1))
+        out["states"].append(d.obs["state"].astype(np.float32))
+        out["chunks"].append(np.stack([padded[t:t + horizon] for t in range(T)]))
+        out["k"].append(np.full(T, k))
+    return {k: np.concatenate(v) for k, v in out.items()} | {"task": index}
+
+
+def build(tasks: list[Task], task_indices: list[int], per_task: int, image_size: int, horizon: int,
+          val_fraction: float = 0.1, workers: int = 2) -> FrameSet:
+    """Render the demonstrations of `tasks` (task `i` uses the seeds of training task index
+    `task_indices[i]`, as `record` does) in `workers` processes."""
+    n_val = max(1, round(per_task * val_fraction)) if per_task >= 2 else 0
+    jobs = [(t, i, per_task, image_size, horizon) for t, i in zip(tasks, task_indices)]
+    parts = []
+    with mp.get_context("spawn").Pool(max(1, min(workers, len(jobs)))) as pool:
+        for part in pool.imap_unordered(_task_frames, jobs):
+            parts.append(part)
+            progress(len(parts), len(jobs), "rendering the demonstrations of each task")
+    parts.sort(key=lambda p: p["task"])
+    prompts = tuple(t.instruction for t in tasks)
+    demo_base, fields = 0, {k: [] for k in ("images", "states", "chunks", "prompt", "demo", "val")}
+    for j, p in enumerate(parts):
+        fields["images"].append(p["images"])
+        fields["states"].append(p["states"])
+        fields["chunks"].append(p["chunks"])
+        fields["prompt"].append(np.full(len(p["k"]), j))
+        fields["demo"].append(demo_base + p["k"])
+        fields["val"].append(p["k"] >= per_task - n_val)
+        demo_base += per_task
+    manifest = {"tasks": [t.name for t in tasks], "per_task": per_task, "image_size": image_size,
+                "horizon": horizon, "val_fraction": val_fraction}
+    return FrameSet(**{k: np.concatenate(v) for k, v in fields.items()}, prompts=prompts, manifest=manifest)
+
+
+def cached(path: Path, manifest: dict, make) -> FrameSet:
+    """The frame set at `path` if it was built with `manifest`, else `make()`, saved there."""
+    path = Path(path)
+    if path.exists():
+        frames = FrameSet.load(path)
+        if frames.manifest == manifest:
+            return frames
+    frames = make()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames.save(path)
+    return frames

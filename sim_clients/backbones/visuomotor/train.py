@@ -1,0 +1,214 @@
+"""Training the visuomotor backbone: AdamW with a cosine schedule, L1 on standardised action
+chunks, random shifts and brightness/contrast jitter of the images, a validation loss per epoch,
+and a checkpoint after every epoch that `--resume` continues from.
+
+The checkpoint folder holds ``config.json`` and ``model.pt`` (what `serve-backbone` loads),
+``train_state.pt`` (optimiser, schedule, random state, epoch), ``history.json`` and
+``loss.png`` (the loss curves), and the cached training set ``dataset.npz``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from ...record import progress
+from . import model as M
+from .data import FrameSet
+
+STATE, HISTORY, CURVE = "train_state.pt", "history.json", "loss.png"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 30
+    batch_size: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    shift: int = 4               # random shift of each image, up to this many pixels [px]
+    jitter: float = 0.1          # brightness and contrast scaled by 1 +- this
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0             # torch intra-op threads (0: torch's default)
+
+
+def augment(images: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
+    """Random shift (by whole pixels, borders replicated) and brightness / contrast jitter of
+    (N, 2, 3, S, S) images in [0, 1], independently per image."""
+    n, c, _, s, _ = images.shape
+    x = images.reshape(n * c, 3, s, s)
+    if cfg.shift:
+        pad = F.pad(x, (cfg.shift,) * 4, mode="replicate")
+        dx, dy = (torch.randint(0, 2 * cfg.shift + 1, (2, n * c), generator=gen)).to(x.device)
+        rows = (dy[:, None] + torch.arange(s, device=x.device))[:, None, :, None].expand(-1, 3, -1, s + 2 * cfg.shift)
+        x = pad.gather(2, rows)
+        cols = (dx[:, None] + torch.arange(s, device=x.device))[:, None, None, :].expand(-1, 3, s, -1)
+        x = x.gather(3, cols)
+    if cfg.jitter:
+        r = (torch.rand(2, n * c, 1, 1, 1, generator=gen) * 2 - 1).to(x.device) * cfg.jitter
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        x = ((x - mean) * (1 + r[1]) + mean) * (1 + r[0])
+    return x.clamp(0, 1).reshape(n, c, 3, s, s)
+
+
+def model_config(frames: FrameSet, cfg: TrainConfig, **overrides) -> M.ModelConfig:
+    """The network's configuration: vocabulary and standardisation from the training split."""
+    from ..features import words
+
+    train = ~frames.val
+    actions = frames.chunks[train].reshape(-1, frames.chunks.shape[-1])
+    states = frames.states[train]
+    return M.ModelConfig(
+        vocabulary=tuple(sorted({w for p in frames.prompts for w in words(p)})),
+        image_size=frames.images.shape[2], horizon=frames.chunks.shape[1],
+        action_dim=frames.chunks.shape[2], state_dim=frames.states.shape[1],
+        state_mean=tuple(states.mean(0).tolist()), state_std=tuple((states.std(0) + 1e-3).tolist()),
+        action_mean=tuple(actions.mean(0).tolist()), action_std=tuple((actions.std(0) + 1e-3).tolist()),
+        extra={"train": cfg.__dict__, "data": frames.manifest}, **overrides)
+
+
+def _comparable(config: dict) -> dict:
+    """What must agree for --resume: the network and its training set (not the epoch count)."""
+    return {k: v for k, v in config.items() if k != "extra"} | {"data": config["extra"].get("data")}
+
+
+class Trainer:
+    """One training run into `directory`; `run()` trains the remaining epochs."""
+
+    def __init__(self, frames: FrameSet, directory: Path, cfg: TrainConfig, resume: bool = False,
+                 **model_overrides) -> None:
+        self.frames, self.dir, self.cfg = frames, Path(directory), cfg
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        config = model_config(frames, cfg, **model_overrides)
+        state_path = self.dir / STATE
+        self.epoch, self.history = 0, []
+        if resume and state_path.exists():
+            saved = torch.load(state_path, map_location="cpu", weights_only=False)
+            if _comparable(saved["config"]) != _comparable(config.to_json()):
+                raise ValueError(f"--resume: {self.dir} was trained with another configuration or training set; "
+                                 "use another --out, or leave out --resume to start afresh")
+            config = M.ModelConfig.from_json(saved["config"])
+        self.net = M.VisuomotorNet(config).to(cfg.device)
+        self.opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        steps = cfg.epochs * math.ceil(int((~frames.val).sum()) / cfg.batch_size)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda k: 0.5 * (1 + math.cos(math.pi * min(k / max(steps, 1), 1.0))))
+        if resume and state_path.exists():
+            self.net.load_state_dict(saved["model"])
+            self.opt.load_state_dict(saved["optimizer"])
+            self.sched.load_state_dict(saved["schedule"])
+            self.gen.set_state(saved["generator"])
+            torch.set_rng_state(saved["torch_rng"])
+            self.epoch, self.history = saved["epoch"], saved["history"]
+            print(f"resuming {self.dir} after epoch {self.epoch} of {cfg.epochs}", file=sys.stderr, flush=True)
+        self.images = torch.from_numpy(frames.images)        # uint8, on the CPU: batches move to the device
+        self.states = torch.from_numpy(frames.states)
+        self.targets = (torch.from_numpy(frames.chunks) - self.net.action_mean.cpu()) / self.net.action_std.cpu()
+        ids = np.stack([M.tokens(p, config) for p in frames.prompts])
+        self.ids = torch.from_numpy(ids[frames.prompt])
+        self.train_idx = torch.from_numpy(np.flatnonzero(~frames.val))
+        self.val_idx = torch.from_numpy(np.flatnonzero(frames.val))
+
+    def _batch(self, idx: torch.Tensor, train: bool) -> torch.Tensor:
+        d = self.cfg.device
+        images = M.images_tensor(self.images[idx])
+        if train:
+            images = augment(images, self.cfg, self.gen)
+        pred = self.net(images.to(d), self.states[idx].to(d), self.ids[idx].to(d))
+        return F.l1_loss(pred, self.targets[idx].to(d))
+
+    def _validate(self) -> float | None:
+        if not len(self.val_idx):
+            return None
+        self.net.eval()
+        total = 0.0
+        with torch.no_grad():
+            for chunk in self.val_idx.split(256):
+                total += float(self._batch(chunk, train=False)) * len(chunk)
+        self.net.train()
+        return total / len(self.val_idx)
+
+    def run(self, stop_after: int | None = None) -> list[dict]:
+        """Train from the saved epoch to `cfg.epochs` (or to epoch `stop_after`), checkpointing
+        after each; returns the history (one entry per epoch: train and validation loss,
+        samples/s, seconds)."""
+        bs = self.cfg.batch_size
+        n_batches = math.ceil(len(self.train_idx) / bs)
+        last = self.cfg.epochs if stop_after is None else min(stop_after, self.cfg.epochs)
+        self.net.train()
+        while self.epoch < last:
+            start, total = time.perf_counter(), 0.0
+            order = self.train_idx[torch.randperm(len(self.train_idx), generator=self.gen)]
+            for b in range(n_batches):
+                loss = self._batch(order[b * bs:(b + 1) * bs], train=True)
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                self.opt.step()
+                self.sched.step()
+                total += loss.item()
+                progress(b + 1, n_batches, f"epoch {self.epoch + 1}/{self.cfg.epochs}")
+            seconds = time.perf_counter() - start
+            self.epoch += 1
+            entry = {"epoch": self.epoch, "train_loss": total / n_batches, "val_loss": self._validate(),
+                     "samples_per_s": len(self.train_idx) / seconds, "seconds": seconds}
+            self.history.append(entry)
+            self._checkpoint()
+            val = "-" if entry["val_loss"] is None else f"{entry['val_loss']:.4f}"
+            print(f"epoch {self.epoch}: train L1 {entry['train_loss']:.4f}, validation L1 {val}, "
+                  f"{entry['samples_per_s']:.0f} samples/s, {seconds:.0f} s", file=sys.stderr, flush=True)
+        return self.history
+
+    def _checkpoint(self) -> None:
+        self.net.eval()
+        M.save(self.net, self.dir)
+        self.net.train()
+        state = {"model": self.net.state_dict(), "optimizer": self.opt.state_dict(),
+                 "schedule": self.sched.state_dict(), "generator": self.gen.get_state(),
+                 "torch_rng": torch.get_rng_state(), "epoch": self.epoch, "history": self.history,
+                 "config": self.net.config.to_json()}
+        tmp = self.dir / (STATE + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(self.dir / STATE)
+        (self.dir / HISTORY).write_text(json.dumps(self.history, indent=1))
+        plot_history(self.history, self.dir / CURVE)
+
+
+def plot_history(history: list[dict], path: Path) -> None:
+    """The loss curves (train and validation L1 per epoch) as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    ax.plot(epochs, [h["train_loss"] for h in history], "o-", ms=3, label="train (augmented)")
+    val = [(h["epoch"], h["val_loss"]) for h in history if h["val_loss"] is not None]
+    if val:
+        ax.plot(*zip(*val), "s-", ms=3, label="validation (held-out demonstrations)")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("L1, standardised actions")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def with_device(cfg: TrainConfig, device: str) -> TrainConfig:
+    """`cfg` on `device`, refused with a clear message where it does not exist."""
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: no CUDA device here (torch {torch.__version__})")
+    return replace(cfg, device=device)

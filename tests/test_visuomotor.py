@@ -1,0 +1,126 @@
+"""The learned visuomotor backbone: it learns, its checkpoint round-trips and resumes, and it is
+served by the real openpi server to the episode client."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from proxy.procs import ManagedProcess, free_port
+from sim_clients.backbones.visuomotor import data
+from sim_clients.backbones.visuomotor import model as M
+from sim_clients.backbones.visuomotor.policy import VisuomotorPolicy
+from sim_clients.backbones.visuomotor.train import TrainConfig, Trainer, augment
+from sim_clients.cells import get_cell
+from sim_clients.cli import main as sim_main
+from sim_clients.episode import EpisodeConfig, run_episode
+from sim_clients.tasks import TRAIN
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """Three demonstrations of one task at 48 px (the network takes any size the conv stack reduces)."""
+    return data.build([TRAIN["object_soup_basket"]], [0], 3, image_size=48, horizon=16, workers=1)
+
+
+def _obs(frames, i):
+    return {"observation/image": frames.images[i, 0], "observation/wrist_image": frames.images[i, 1],
+            "observation/state": frames.states[i], "prompt": frames.prompts[frames.prompt[i]]}
+
+
+def test_the_training_set_is_what_the_policy_will_be_served(frames):
+    assert frames.images.shape[1:] == (2, 48, 48, 3) and frames.images.dtype == np.uint8
+    assert frames.chunks.shape[1:] == (16, 7)
+    first = frames.demo == 0
+    n = int(first.sum())
+    np.testing.assert_array_equal(frames.chunks[first][n - 1], np.repeat(frames.chunks[first][n - 1][:1], 16, 0))
+    np.testing.assert_array_equal(frames.chunks[first][0][1], frames.chunks[first][1][0])  # next action, next frame
+    assert frames.val[frames.demo == 2].all() and not frames.val[frames.demo < 2].any()  # the last demonstration
+
+
+def test_loss_falls_and_the_checkpoint_round_trips(frames, tmp_path):
+    trainer = Trainer(frames, tmp_path, TrainConfig(epochs=15, batch_size=32, lr=1e-3, shift=0, jitter=0.0, seed=1))
+    history = trainer.run()
+    assert history[-1]["train_loss"] < 0.8 * history[0]["train_loss"]
+    assert (tmp_path / "loss.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "history.json").read_text()) == history
+    net = M.load(tmp_path)
+    policy = VisuomotorPolicy(net, chunk=10)
+    obs = _obs(frames, 5)
+    out = policy.infer(obs)["actions"]
+    assert out.shape == (10, 7) and np.all(np.abs(out) <= 1.0)
+    with torch.no_grad():  # the loaded network is the trained one
+        trainer.net.eval()
+        ref = trainer.net.actions(trainer.net(M.images_tensor(frames.images[5:6]), torch.from_numpy(frames.states[5:6]),
+                                              torch.from_numpy(M.tokens(obs["prompt"], net.config)[None])))
+    np.testing.assert_allclose(out, np.clip(ref[0, :10].numpy(), -1, 1), atol=1e-6)
+
+
+def test_an_interrupted_run_resumes_to_the_same_weights(frames, tmp_path):
+    cfg = TrainConfig(epochs=4, batch_size=32, seed=3, threads=1)
+    straight = Trainer(frames, tmp_path / "a", cfg)
+    straight.run()
+    first = Trainer(frames, tmp_path / "b", cfg)
+    first.run(stop_after=2)                      # as if killed after epoch 2
+    resumed = Trainer(frames, tmp_path / "b", cfg, resume=True)
+    assert resumed.epoch == 2
+    resumed.run()
+    for (k, a), b in zip(straight.net.state_dict().items(), resumed.net.state_dict().values()):
+        assert torch.equal(a, b), k
+
+
+def test_resume_refuses_another_training_set(frames, tmp_path):
+    Trainer(frames, tmp_path, TrainConfig(epochs=1, batch_size=32)).run()
+    other = data.FrameSet(**{**frames.__dict__, "manifest": {**frames.manifest, "per_task": 4}})
+    with pytest.raises(ValueError, match="another configuration or training set"):
+        Trainer(other, tmp_path, TrainConfig(epochs=1), resume=True)
+
+
+def test_augmentation_shifts_whole_images():
+    rng = np.random.default_rng(0)
+    images = torch.from_numpy(rng.random((3, 2, 3, 20, 20)).astype(np.float32))
+    out = augment(images, TrainConfig(shift=2, jitter=0.0), torch.Generator().manual_seed(0))
+    for n in range(3):
+        for c in range(2):
+            a, b = images[n, c].numpy(), out[n, c].numpy()
+            assert any(np.array_equal(b[:, 2:-2, 2:-2], a[:, 2 + dy:18 + dy, 2 + dx:18 + dx])
+                       for dy in range(-2, 3) for dx in range(-2, 3))
+
+
+def test_prompt_tokens_map_unseen_words_to_one_token():
+    cfg = M.ModelConfig(vocabulary=("bowl", "plate", "put", "the"))
+    ids = M.tokens("Put the moka pot on the plate", cfg)
+    assert ids.shape == (cfg.max_tokens,)
+    assert list(ids[:7]) == [4, 5, M.UNKNOWN, M.UNKNOWN, M.UNKNOWN, 5, 3] and not ids[7:].any()
+
+
+def test_cli_trains_and_serves_it_through_the_real_openpi_server_to_the_episode_client(tmp_path):
+    ckpt = tmp_path / "visuomotor"
+    assert sim_main(["train-backbone", "--backbone", "visuomotor", "--tasks", "object_soup_basket", "--demos", "2",
+                     "--epochs", "2", "--image-size", "48", "--workers", "1", "--out", str(ckpt)]) == 0
+    assert {"model.pt", "config.json", "train_state.pt", "loss.png", "dataset.npz"} <= {p.name for p in ckpt.iterdir()}
+    port = free_port()
+    argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--backbone", "visuomotor",
+            "--checkpoint", str(ckpt), "--chunk", "8", "--port", str(port)]
+    with ManagedProcess("visuomotor", argv, "127.0.0.1", port).wait_healthy(60) as server:
+        record = run_episode(EpisodeConfig(server.url, replan_steps=8, grounding=False, max_steps=24),
+                             get_cell("O1"), trial=0)
+    assert record["steps"] == 24 and record["queries"] == 3
+
+
+def test_bad_checkpoints_and_chunks_are_refused(tmp_path, capsys):
+    assert sim_main(["serve-backbone", "--backbone", "visuomotor", "--checkpoint", str(tmp_path)]) == 1
+    assert "no visuomotor checkpoint" in capsys.readouterr().err
+    net = M.VisuomotorNet(M.ModelConfig(vocabulary=("a",), image_size=48))
+    M.save(net, tmp_path)
+    (tmp_path / M.CONFIG).write_text(json.dumps({"vocabulary": ["a"], "colour": 3}))
+    with pytest.raises(ValueError, match="unknown fields in the model configuration: colour"):
+        M.load(tmp_path)
+    with pytest.raises(ValueError, match="longer than the model's horizon"):
+        VisuomotorPolicy(net, chunk=17)
+    with pytest.raises(ValueError, match="observation lacks 'observation/wrist_image'"):
+        VisuomotorPolicy(net, chunk=8).infer({"observation/image": np.zeros((48, 48, 3), np.uint8)})
