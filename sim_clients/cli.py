@@ -7,6 +7,7 @@
     reguide-sim train-backbone --backbone vinn --demos 50 --out vinn.npz
     reguide-sim train-backbone --backbone visuomotor --demos 50 --out visuomotor/ [--resume] [--device cuda]
     reguide-sim serve-backbone --backbone vinn --checkpoint vinn.npz --chunk 10 --port 8000
+    reguide-sim backbone-speed --checkpoint visuomotor/ [--queries 200]
 """
 
 from __future__ import annotations
@@ -86,6 +87,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="address the backbone and proxies listen on (one the Ray workers reach)")
     m.add_argument("--resume", action="store_true",
                    help="keep the episodes an interrupted run logged in OUT/episodes.jsonl, run the rest")
+    q = sub.add_parser("backbone-speed", help="the visuomotor backbone's figures: inference per chunk on one core, "
+                                              "checkpoint size, training time")
+    q.add_argument("--checkpoint", type=Path, required=True)
+    q.add_argument("--queries", type=int, default=200)
+    q.add_argument("--cell", default="O1", help="cell whose rendered observations are fed")
     b = sub.add_parser("speed", help="control steps per second of the episode client, renders included")
     b.add_argument("--cell", default="A1")
     b.add_argument("--steps", type=int, default=2000)
@@ -237,6 +243,46 @@ def _serve_backbone(args) -> None:
     WebsocketPolicyServer(policy, host=args.host, port=args.port).serve_forever()
 
 
+def _backbone_speed(args) -> None:
+    """Inference per chunk of the visuomotor backbone on one core, over rendered observations
+    of a cell's stored initial states; checkpoint size; training time from its history."""
+    import numpy as np
+    import torch
+
+    from .backbones.visuomotor.model import WEIGHTS, load
+    from .backbones.visuomotor.policy import VisuomotorPolicy
+    from .cells import get_cell, initial_state
+    from .env import TabletopEnv
+    from .episode import observation
+
+    torch.set_num_threads(1)
+    net = load(args.checkpoint)
+    policy = VisuomotorPolicy(net, net.config.horizon)
+    cell = get_cell(args.cell)
+    env = TabletopEnv(cell.task.layout)
+    observations = []
+    for trial in range(10):
+        env.reset(initial_state(cell, trial))
+        observations.append(observation(env, cell, "speed", 0, grounding=False))
+    for obs in observations:  # warm-up
+        policy.infer(obs)
+    times = []
+    for k in range(args.queries):
+        t = time.perf_counter()
+        policy.infer(observations[k % len(observations)])
+        times.append((time.perf_counter() - t) * 1e3)
+    history_path = args.checkpoint / "history.json"
+    history = json.loads(history_path.read_text()) if history_path.exists() else []
+    params = sum(p.numel() for p in net.parameters())
+    print(f"inference per chunk of {net.config.horizon} on one core: median {np.median(times):.2f} ms, "
+          f"p99 {np.percentile(times, 99):.2f} ms ({args.queries} queries, {net.config.image_size} px)")
+    print(f"checkpoint: {(args.checkpoint / WEIGHTS).stat().st_size / 1e6:.1f} MB of weights, {params / 1e6:.2f} M parameters")
+    if history:
+        print(f"training: {len(history)} epochs in {sum(h['seconds'] for h in history) / 60:.1f} min "
+              f"({np.median([h['samples_per_s'] for h in history]):.0f} samples/s median), last validation L1 "
+              f"{history[-1]['val_loss']}")
+
+
 def _cells(args) -> None:
     from .cells import CELLS, write_states
 
@@ -291,7 +337,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         {"record": _record, "cells": _cells, "run": _run, "speed": _speed, "train-backbone": _train_backbone,
-         "serve-backbone": _serve_backbone, "bench": _bench}[args.command](args)
+         "serve-backbone": _serve_backbone,
+         "backbone-speed": _backbone_speed, "bench": _bench}[args.command](args)
     except (KeyError, ValueError, IndexError, FileNotFoundError, EpisodeError, RuntimeError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"reguide-sim: error: {message}", file=sys.stderr)

@@ -39,7 +39,8 @@ def assets(tmp_path_factory):
 
 def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path, assets):
     cfg = BenchConfig(assets / "vinn.npz", assets / "stats.json", cells="O7,D1", trials=2,
-                      methods=("bare", "reguide", "reguide:A2"), workers=2, out=tmp_path / "out", max_steps=40)
+                      methods=("bare", "reguide", "reguide:A2", "reguide:replace=hold"), workers=2, out=tmp_path / "out",
+                      max_steps=40)
     results = run(cfg)
     for m in cfg.methods:
         for cell in ("O7", "D1"):
@@ -49,6 +50,9 @@ def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path, assets):
     path = report.write(results, cfg.out)
     text = path.read_text()
     assert "Success per axis" in text and "McNemar" in text and "| reguide:A2 |" in text
+    assert "Outcomes by first hand-back" in text and "| reguide:replace=hold |" in text
+    for e in (e for c in results["methods"]["reguide:replace=hold"].values() for e in c["episodes"]):
+        assert e["first_hand_back"] is not None or e["replaced_replans"] == 0  # nothing replaced before a hand-back
     assert all((cfg.out / f).stat().st_size > 5000 for f in ("cells.png", "raster.png", "lengths.png"))
 
 

@@ -43,7 +43,7 @@ def test_the_training_set_is_what_the_policy_will_be_served(frames):
 
 
 def test_loss_falls_and_the_checkpoint_round_trips(frames, tmp_path):
-    trainer = Trainer(frames, tmp_path, TrainConfig(epochs=15, batch_size=32, lr=1e-3, shift=0, jitter=0.0, seed=1))
+    trainer = Trainer(frames, tmp_path, TrainConfig(epochs=15, batch_size=32, lr=1e-3, shift=0, jitter=0.0, seed=1, threads=1))
     history = trainer.run()
     assert history[-1]["train_loss"] < 0.8 * history[0]["train_loss"]
     assert (tmp_path / "loss.png").stat().st_size > 1000

@@ -199,7 +199,6 @@ def plot_history(history: list[dict], path: Path) -> None:
         ax.plot(*zip(*val), "s-", ms=3, label="validation (held-out demonstrations)")
     ax.set_xlabel("epoch")
     ax.set_ylabel("L1, standardised actions")
-    ax.set_yscale("log")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
