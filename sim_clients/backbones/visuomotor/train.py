@@ -120,24 +120,27 @@ class Trainer:
         self.train_idx = torch.from_numpy(np.flatnonzero(~frames.val))
         self.val_idx = torch.from_numpy(np.flatnonzero(frames.val))
 
-    def _batch(self, idx: torch.Tensor, train: bool) -> torch.Tensor:
+    def _errors(self, idx: torch.Tensor, train: bool) -> torch.Tensor:
+        """|prediction - target| of a batch, standardised, shape (N, H, action_dim)."""
         d = self.cfg.device
         images = M.images_tensor(self.images[idx])
         if train:
             images = augment(images, self.cfg, self.gen)
         pred = self.net(images.to(d), self.states[idx].to(d), self.ids[idx].to(d))
-        return F.l1_loss(pred, self.targets[idx].to(d))
+        return (pred - self.targets[idx].to(d)).abs()
 
-    def _validate(self) -> float | None:
+    def _validate(self) -> tuple[float | None, list[float] | None]:
+        """Validation L1, overall and per action dimension."""
         if not len(self.val_idx):
-            return None
+            return None, None
         self.net.eval()
-        total = 0.0
+        total = torch.zeros(self.net.config.action_dim)
         with torch.no_grad():
             for chunk in self.val_idx.split(256):
-                total += float(self._batch(chunk, train=False)) * len(chunk)
+                total += self._errors(chunk, train=False).sum(dim=(0, 1)).cpu()
         self.net.train()
-        return total / len(self.val_idx)
+        per_dim = total / (len(self.val_idx) * self.net.config.horizon)
+        return float(per_dim.mean()), [round(float(v), 5) for v in per_dim]
 
     def run(self, stop_after: int | None = None) -> list[dict]:
         """Train from the saved epoch to `cfg.epochs` (or to epoch `stop_after`), checkpointing
@@ -151,7 +154,7 @@ class Trainer:
             start, total = time.perf_counter(), 0.0
             order = self.train_idx[torch.randperm(len(self.train_idx), generator=self.gen)]
             for b in range(n_batches):
-                loss = self._batch(order[b * bs:(b + 1) * bs], train=True)
+                loss = self._errors(order[b * bs:(b + 1) * bs], train=True).mean()
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 self.opt.step()
@@ -160,8 +163,9 @@ class Trainer:
                 progress(b + 1, n_batches, f"epoch {self.epoch + 1}/{self.cfg.epochs}")
             seconds = time.perf_counter() - start
             self.epoch += 1
-            entry = {"epoch": self.epoch, "train_loss": total / n_batches, "val_loss": self._validate(),
-                     "samples_per_s": len(self.train_idx) / seconds, "seconds": seconds}
+            val, val_per_dim = self._validate()
+            entry = {"epoch": self.epoch, "train_loss": total / n_batches, "val_loss": val,
+                     "val_loss_per_dim": val_per_dim, "samples_per_s": len(self.train_idx) / seconds, "seconds": seconds}
             self.history.append(entry)
             self._checkpoint()
             val = "-" if entry["val_loss"] is None else f"{entry['val_loss']:.4f}"
