@@ -173,10 +173,9 @@ def _train_visuomotor(args) -> None:
         raise ValueError("--demos must be at least 1, --image-size at least 32 and --horizon at least 1")
     cfg = with_device(TrainConfig(epochs=30 if args.epochs is None else args.epochs, batch_size=args.batch_size,
                                   lr=args.lr), args.device)
-    manifest = {"tasks": [t.name for t in tasks], "per_task": args.demos, "image_size": args.image_size,
-                "horizon": args.horizon, "val_fraction": 0.1}
-    frames = data.cached(args.out / data.CACHE, manifest, lambda: data.build(
-        tasks, list(range(len(tasks))), args.demos, args.image_size, args.horizon, 0.1, args.workers))
+    frames = data.cached(args.out / data.CACHE, data.manifest(tasks, args.demos, args.image_size, args.horizon, 0.1),
+                         lambda: data.build(tasks, list(range(len(tasks))), args.demos, args.image_size,
+                                            args.horizon, 0.1, args.workers))
     print(f"training on {int((~frames.val).sum())} frames, validating on {int(frames.val.sum())} "
           f"({len(set(frames.demo[frames.val]))} held-out demonstrations), {cfg.epochs} epochs on {cfg.device}",
           file=sys.stderr, flush=True)

@@ -53,6 +53,12 @@ class FrameSet:
                             tuple(str(p) for p in z["prompts"]), json.loads(str(z["manifest"])))
 
 
+def manifest(tasks: list[Task], per_task: int, image_size: int, horizon: int, val_fraction: float) -> dict:
+    """What a cached frame set was built from (a cache is reused only for the same)."""
+    return {"tasks": [t.name for t in tasks], "per_task": per_task, "image_size": image_size,
+            "horizon": horizon, "val_fraction": val_fraction}
+
+
 def _task_frames(job: tuple) -> dict:
     """One task's demonstrations as resized frames (run in a worker process)."""
     import torch
@@ -93,17 +99,16 @@ def build(tasks: list[Task], task_indices: list[int], per_task: int, image_size:
         fields["demo"].append(demo_base + p["k"])
         fields["val"].append(p["k"] >= per_task - n_val)
         demo_base += per_task
-    manifest = {"tasks": [t.name for t in tasks], "per_task": per_task, "image_size": image_size,
-                "horizon": horizon, "val_fraction": val_fraction}
-    return FrameSet(**{k: np.concatenate(v) for k, v in fields.items()}, prompts=prompts, manifest=manifest)
+    return FrameSet(**{k: np.concatenate(v) for k, v in fields.items()}, prompts=prompts,
+                    manifest=manifest(tasks, per_task, image_size, horizon, val_fraction))
 
 
-def cached(path: Path, manifest: dict, make) -> FrameSet:
-    """The frame set at `path` if it was built with `manifest`, else `make()`, saved there."""
+def cached(path: Path, wanted: dict, make) -> FrameSet:
+    """The frame set at `path` if it was built as `wanted` (a `manifest`), else `make()`, saved there."""
     path = Path(path)
     if path.exists():
         frames = FrameSet.load(path)
-        if frames.manifest == manifest:
+        if frames.manifest == wanted:
             return frames
     frames = make()
     path.parent.mkdir(parents=True, exist_ok=True)
