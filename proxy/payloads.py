@@ -1,7 +1,7 @@
 """Observations shaped like those of openpi's example clients (LIBERO, DROID, ALOHA).
 
 Used by the latency benchmark, the demo and the tests. The keys, dtypes and shapes follow the
-clients described in shared/design/openpi-protocol.md; pixel and state values are seeded noise.
+example clients; pixel and state values are seeded noise.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The openpi wire codec: msgpack with numpy arrays, byte-identical to `openpi_client.msgpack_numpy`.
 
-What openpi writes (see shared/design/openpi-protocol.md):
+What openpi writes (its `openpi_client.msgpack_numpy`):
 - an ndarray becomes a map with *bytes* keys, in this order: ``__ndarray__: True``,
   ``data: arr.tobytes()`` (C order), ``dtype: arr.dtype.str``, ``shape: list``;
 - a numpy scalar becomes ``{__npgeneric__: True, data: item, dtype: str}``; `np.float64` and

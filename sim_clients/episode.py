@@ -3,7 +3,7 @@
 It speaks the openpi wire with the project's codec (`proxy.wire`), sends openpi's LIBERO keys
 (``observation/image``, ``observation/wrist_image``, ``observation/state``, ``prompt``) and,
 unless grounding is off, the oracle ``reguide/*`` side channel read from the simulator
-(shared/design/side-channel.md). As openpi's LIBERO client does: 10 idle steps, then a replan
+(docs/side-channel.md). As openpi's LIBERO client does: 10 idle steps, then a replan
 every `replan_steps` actions, up to 520 steps; success is the cell's goal predicate.
 Images are rendered only when an observation is sent.
 """

@@ -1,5 +1,5 @@
 """The guidance core, fed inputs and checked outputs (no network). Test names carry the
-mechanism ids of shared/design/mechanisms.md."""
+mechanism ids the paper's mechanisms carry in the code."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The side channel read into typed values (shared/design/side-channel.md).
+"""The side channel read into typed values (docs/side-channel.md).
 
 `parse` returns a `Grounding` or raises `GroundingError` with a reason; the engine turns that
 reason into a pass-through decision, never an exception to the client.
