@@ -174,8 +174,7 @@ def _train_visuomotor(args) -> None:
     cfg = with_device(TrainConfig(epochs=30 if args.epochs is None else args.epochs, batch_size=args.batch_size,
                                   lr=args.lr), args.device)
     frames = data.cached(args.out / data.CACHE, data.manifest(tasks, args.demos, args.image_size, args.horizon, 0.1),
-                         lambda: data.build(tasks, list(range(len(tasks))), args.demos, args.image_size,
-                                            args.horizon, 0.1, args.workers))
+                         lambda: data.build(tasks, args.demos, args.image_size, args.horizon, 0.1, args.workers))
     print(f"training on {int((~frames.val).sum())} frames, validating on {int(frames.val.sum())} "
           f"({len(set(frames.demo[frames.val]))} held-out demonstrations), {cfg.epochs} epochs on {cfg.device}",
           file=sys.stderr, flush=True)

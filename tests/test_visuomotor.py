@@ -24,7 +24,7 @@ from sim_clients.tasks import TRAIN
 @pytest.fixture(scope="module")
 def frames():
     """Three demonstrations of one task at 48 px (the network takes any size the conv stack reduces)."""
-    return data.build([TRAIN["object_soup_basket"]], [0], 3, image_size=48, horizon=16, workers=1)
+    return data.build([TRAIN["object_soup_basket"]], 3, image_size=48, horizon=16, workers=1)
 
 
 def _obs(frames, i):

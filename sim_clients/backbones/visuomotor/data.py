@@ -77,12 +77,12 @@ def _task_frames(job: tuple) -> dict:
     return {k: np.concatenate(v) for k, v in out.items()} | {"task": index}
 
 
-def build(tasks: list[Task], task_indices: list[int], per_task: int, image_size: int, horizon: int,
-          val_fraction: float = 0.1, workers: int = 2) -> FrameSet:
-    """Render the demonstrations of `tasks` (task `i` uses the seeds of training task index
-    `task_indices[i]`, as `record` does) in `workers` processes."""
+def build(tasks: list[Task], per_task: int, image_size: int, horizon: int, val_fraction: float = 0.1,
+          workers: int = 2) -> FrameSet:
+    """Render the demonstrations of `tasks` (task `i` with the seeds `record` gives the i-th
+    task) in `workers` processes."""
     n_val = max(1, round(per_task * val_fraction)) if per_task >= 2 else 0
-    jobs = [(t, i, per_task, image_size, horizon) for t, i in zip(tasks, task_indices)]
+    jobs = [(t, i, per_task, image_size, horizon) for i, t in enumerate(tasks)]
     parts = []
     with mp.get_context("spawn").Pool(max(1, min(workers, len(jobs)))) as pool:
         for part in pool.imap_unordered(_task_frames, jobs):

@@ -21,6 +21,7 @@ import torch
 from torch.nn import functional as F
 
 from ...record import progress
+from ..features import words
 from . import model as M
 from .data import FrameSet
 
@@ -61,8 +62,6 @@ def augment(images: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> tor
 
 def model_config(frames: FrameSet, cfg: TrainConfig, **overrides) -> M.ModelConfig:
     """The network's configuration: vocabulary and standardisation from the training split."""
-    from ..features import words
-
     train = ~frames.val
     actions = frames.chunks[train].reshape(-1, frames.chunks.shape[-1])
     states = frames.states[train]
