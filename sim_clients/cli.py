@@ -7,6 +7,7 @@
     reguide-sim train-backbone --backbone vinn --demos 50 --out vinn.npz
     reguide-sim train-backbone --backbone visuomotor --demos 50 --out visuomotor/ [--resume] [--device cuda]
     reguide-sim serve-backbone --backbone vinn --checkpoint vinn.npz --chunk 10 --port 8000
+    reguide-sim bench --backbone habitual --stats stats.json --trials 20   (the diagnostic: no checkpoint)
     reguide-sim backbone-speed --checkpoint visuomotor/ [--queries 200]
 """
 
@@ -19,7 +20,10 @@ import time
 from pathlib import Path
 
 
-BACKBONES = ("vinn", "bc", "visuomotor")
+BACKBONES = ("vinn", "bc", "visuomotor", "habitual")
+TRAINED = ("vinn", "bc", "visuomotor")
+"""The backbones built from demonstrations; `habitual` is the diagnostic model of the
+hypothesis (`backbones.habitual`), scripted on the simulator's state."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -48,7 +52,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--api-key", default=None)
     e.add_argument("--out", type=Path, default=None, help="JSON lines file (default: stdout)")
     t = sub.add_parser("train-backbone", help="build a stand-in backbone from the training demonstrations")
-    t.add_argument("--backbone", choices=BACKBONES, default="vinn")
+    t.add_argument("--backbone", choices=TRAINED, default="vinn")
     t.add_argument("--epochs", type=int, default=None, help="training epochs (default: bc 60, visuomotor 30)")
     t.add_argument("--tasks", default="train")
     t.add_argument("--demos", type=int, default=50, help="demonstrations per task (the seeds of `record`)")
@@ -62,7 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="visuomotor: continue the run saved in --out")
     v = sub.add_parser("serve-backbone", help="serve a backbone with openpi's WebsocketPolicyServer")
     v.add_argument("--backbone", choices=BACKBONES, default="vinn")
-    v.add_argument("--checkpoint", type=Path, required=True)
+    v.add_argument("--checkpoint", type=Path, default=None, help="the trained backbone (not for habitual)")
     v.add_argument("--chunk", type=int, default=10)
     v.add_argument("--k", type=int, default=4, help="vinn: neighbours averaged")
     v.add_argument("--device", default="cpu", help="visuomotor: torch device (cpu, cuda)")
@@ -71,7 +75,7 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--port", type=int, default=8000)
     m = sub.add_parser("bench", help="the paired compositional benchmark: backbone, proxy, episodes, report")
     m.add_argument("--backbone", choices=BACKBONES, default="vinn")
-    m.add_argument("--checkpoint", type=Path, required=True)
+    m.add_argument("--checkpoint", type=Path, default=None, help="the trained backbone (not for habitual)")
     m.add_argument("--stats", type=Path, required=True)
     m.add_argument("--chunk", type=int, default=10)
     m.add_argument("--replan-steps", type=int, default=5)
@@ -152,10 +156,16 @@ def _record(args) -> None:
           f"({counts['failed']} failed and were dropped)")
 
 
+def _checkpoint(args) -> None:
+    if args.checkpoint is None and args.backbone != "habitual":
+        raise ValueError(f"--checkpoint is needed for the {args.backbone} backbone (make one with train-backbone)")
+
+
 def _bench(args) -> None:
     from .benchmark import report
     from .benchmark.run import BenchConfig, run
 
+    _checkpoint(args)
     cfg = BenchConfig(args.checkpoint, args.stats, args.cells, args.trials, tuple(args.methods.split(",")), args.chunk,
                       args.replan_steps, args.workers, args.out, args.max_steps, args.backbone, args.ray,
                       args.serve_host, args.resume, args.cells_file)
@@ -221,7 +231,12 @@ def _train_backbone(args) -> None:
 def _serve_backbone(args) -> None:
     from openpi_server import WebsocketPolicyServer
 
-    if args.backbone == "bc":
+    _checkpoint(args)
+    if args.backbone == "habitual":
+        from .backbones.habitual import HabitualPolicy
+
+        policy = HabitualPolicy(args.chunk)
+    elif args.backbone == "bc":
         from .backbones.bc import BcModel, BcPolicy
 
         policy = BcPolicy(BcModel.load(args.checkpoint), args.chunk)

@@ -145,7 +145,7 @@ class Demonstrator:
             if getattr(spec, "side_approach", False):
                 continue  # a shelf is gone around, not over
             c, h = self.env.box(e.name)
-            if _near_segment(c[:2], here[:2], point[:2], float(np.hypot(*h[:2])) + 0.06):
+            if near_segment(c[:2], here[:2], point[:2], float(np.hypot(*h[:2])) + 0.06):
                 top = max(top, c[2] + h[2])
         return top + carrying + self.style.carry_clear
 
@@ -183,7 +183,8 @@ class Demonstrator:
             yield np.r_[np.zeros(6), grip]
 
 
-def _near_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> bool:
+def near_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> bool:
+    """Whether `p` lies within `radius` of the segment from `a` to `b`."""
     ab = b - a
     t = 0.0 if not ab.any() else float(np.clip(np.dot(p - a, ab) / np.dot(ab, ab), 0, 1))
     return float(np.linalg.norm(a + t * ab - p)) <= radius

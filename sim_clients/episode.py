@@ -3,7 +3,8 @@
 It speaks the openpi wire with the project's codec (`proxy.wire`), sends openpi's LIBERO keys
 (``observation/image``, ``observation/wrist_image``, ``observation/state``, ``prompt``) and,
 unless grounding is off, the oracle ``reguide/*`` side channel read from the simulator
-(docs/side-channel.md). As openpi's LIBERO client does: 10 idle steps, then a replan
+(docs/side-channel.md); for the diagnostic backbone, the simulator's state as
+``diagnostic/state`` (`backbones.habitual`). As openpi's LIBERO client does: 10 idle steps, then a replan
 every `replan_steps` actions, up to 520 steps; success is the cell's goal predicate.
 Images are rendered only when an observation is sent.
 """
@@ -20,6 +21,7 @@ from websockets.sync.client import connect
 
 from proxy import wire
 
+from .backbones.habitual import STATE_KEY, world_state
 from .cells import Cell, initial_state
 from .env import TabletopEnv
 from .predicates import goal_holds
@@ -41,6 +43,7 @@ class EpisodeConfig:
     grounding: bool = True
     max_steps: int = MAX_STEPS
     api_key: str | None = None
+    diagnostic: bool = False  # also send the simulator's state, ``diagnostic/state`` (the habitual backbone reads it)
 
 
 def side_channel(env: TabletopEnv, cell: Cell, episode: str, step: int) -> dict[str, Any]:
@@ -90,7 +93,8 @@ def failure_stage(env: TabletopEnv, cell: Cell, lifted: bool) -> str:
     return "after arrival"
 
 
-def observation(env: TabletopEnv, cell: Cell, episode: str, step: int, grounding: bool) -> dict[str, Any]:
+def observation(env: TabletopEnv, cell: Cell, episode: str, step: int, grounding: bool,
+                diagnostic: bool = False) -> dict[str, Any]:
     obs = {
         "observation/image": env.render("agentview"),
         "observation/wrist_image": env.render("wrist"),
@@ -99,6 +103,8 @@ def observation(env: TabletopEnv, cell: Cell, episode: str, step: int, grounding
     }
     if grounding:
         obs |= side_channel(env, cell, episode, step)
+    if diagnostic:
+        obs[STATE_KEY] = world_state(env)
     return obs
 
 
@@ -124,7 +130,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
             pending: list[np.ndarray] = []
             while steps < config.max_steps:
                 if not pending:
-                    obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding)
+                    obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding, config.diagnostic)
                     t = time.perf_counter()
                     ws.send(wire.packb(obs))
                     reply = ws.recv(timeout=600)

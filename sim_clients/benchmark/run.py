@@ -33,7 +33,7 @@ from ..record import progress
 
 @dataclass(frozen=True)
 class BenchConfig:
-    checkpoint: Path
+    checkpoint: Path | None          # None only for the habitual diagnostic, which has none
     stats: Path
     cells: str = "all"
     trials: int = 50
@@ -104,9 +104,9 @@ def _resumed(cfg: BenchConfig, log: Path) -> list[dict]:
 
 
 def _episode(job: tuple) -> dict:
-    method, url, grounding, cell_name, trial, replan, max_steps, cells_file = job
+    method, url, grounding, cell_name, trial, replan, max_steps, cells_file, diagnostic = job
     cell = load_cells(Path(cells_file))[cell_name] if cells_file else get_cell(cell_name)
-    record = run_episode(EpisodeConfig(url, replan, grounding, max_steps), cell, trial)
+    record = run_episode(EpisodeConfig(url, replan, grounding, max_steps, diagnostic=diagnostic), cell, trial)
     infos = [i for i in record.pop("reguide") if i]
     record["method"] = method
     record["transports"] = sum("started" in i.get("event", "") for i in infos)
@@ -152,8 +152,9 @@ def run(cfg: BenchConfig) -> dict:
     with ExitStack() as stack:
         port = free_port()
         argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--backbone", cfg.backbone,
-                "--checkpoint", str(cfg.checkpoint), "--chunk", str(cfg.chunk), "--port", str(port),
-                "--host", cfg.serve_host]
+                "--chunk", str(cfg.chunk), "--port", str(port), "--host", cfg.serve_host]
+        if cfg.checkpoint is not None:
+            argv += ["--checkpoint", str(cfg.checkpoint)]
         backbone = stack.enter_context(ManagedProcess("backbone", argv, cfg.serve_host, port)).wait_healthy(120)
         urls = {}
         for method in cfg.methods:
@@ -165,7 +166,8 @@ def run(cfg: BenchConfig) -> dict:
                                                     extra=extra))
             urls[method] = (proxy.url, True)
         cells_file = str(cfg.cells_file) if cfg.cells_file else None
-        jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps, cells_file)
+        diagnostic = cfg.backbone == "habitual"  # it reads the simulator's state (diagnostic/state)
+        jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps, cells_file, diagnostic)
                 for c in cells for t in range(cfg.trials) for m in cfg.methods]
         log = cfg.out / "episodes.jsonl"
         wanted = {(j[0], j[3], j[4]) for j in jobs}
