@@ -450,6 +450,53 @@ def test_G7_G11_carry_transport_follows_the_profile_and_ends_with_the_escorted_r
     assert max(heights) < 0.2 and min(heights) > -1e-6  # over the table, under the profile's reach
 
 
+@pytest.mark.parametrize("yaw_free", [True, False])
+def test_G3_the_posture_target_is_the_nearer_half_turn_of_the_demonstrated_one(yaw_free):
+    """Found by the habitual diagnostic (B4): the demonstrated grasp rotation of the bowl is a
+    half turn about the tool axis from the hand's, an equivalent posture for the jaws; the
+    transport turned the hand half round toward it and handed back mid-turn, the closing axis
+    no longer across the rim it had been aimed at. R* is now the nearer of the two."""
+    from proxy.guidance import rot as R
+    from proxy.guidance.grounding import Entity
+
+    bowl = Entity("bowl_1", "object", np.array([0.0, 0.0, 0.03]), np.array([1.0, 0, 0, 0]), np.array([0.055, 0.055, 0.03]),
+                  "free", None, None)
+    type_stats = {"half_extents_local": [0.055, 0.055, 0.03], "entry_altitude": 0.1}
+    slice_ = {"yaw_free": yaw_free, "grasp_offset": [0.0, 0.055, -0.015], "grasp_rotation": [0.0, 0.0, 0.0, 1.0]}
+    hand = R.rz(0.3)
+    t = tgt.approach_target(bowl, type_stats, slice_, np.array([0.0, 0.05, 0.25]), hand, 0.05, 0.004)
+    assert R.angle(t.rot.T @ hand) == pytest.approx(R.gripper_angle(t.rot, hand))  # the nearer half turn
+    if yaw_free:  # the frame follows the hand's yaw, and the demonstrated turn is the jaws' half turn
+        assert R.angle(t.rot.T @ hand) == pytest.approx(0.0, abs=1e-7)
+
+
+def test_G6_a_carry_transport_leaves_the_fixture_it_starts_in_the_shortest_way(stats):
+    """Found by the habitual diagnostic (A3): a bowl held in the open front of a wine rack and
+    sent to a drawer beside it was carried sideways through the rack's wall and knocked out of
+    the hand. The placement transport now first backs the object out of the fixture it is in,
+    along the axis of least penetration (here -y), and only then heads for its destination."""
+    engine = _lifted_engine(stats)
+
+    def in_shelf(ee):
+        side = _carry_side(ee)
+        box = ee - [0, 0, 0.03]  # its +y face 2 cm into the shelf's open front
+        side["reguide/entities"].append(_entity("shelf_1", (box[0], box[1] + 0.11, 0.2), (0.15, 0.12, 0.2), "fixture",
+                                                None, cls="shelf"))
+        return side
+
+    ee = np.array([0.1, 0.0, 0.15])
+    for _ in range(stats.config["n_consecutive"]):
+        d = engine.observe(in_shelf(ee))
+        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
+        if d.info["mode"] == "transport":
+            break
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    assert d.info["mode"] == "transport" and "out of shelf_1 first" in d.info.get("event", "")
+    move = engine.kappa_p * PROFILE.pos_scale * d.chunk[:, :3].sum(axis=0)
+    assert move[1] == pytest.approx(-0.03 - 0.02, abs=1e-6) and abs(move[0]) < 1e-9 and abs(move[2]) < 1e-9
+    assert np.all(d.chunk[:, 6] == PROFILE.grip_close)
+
+
 def test_G8_carry_transport_hands_back_where_the_class_is_masked(stats):
     """A class approached from the side (masked, G7) keeps the policy's placement: the carry
     transport hands back one step above the release height."""

@@ -119,6 +119,26 @@ def raise_to_floor(chunk: np.ndarray, obj: Entity, place_: Place, kappa_p: float
     return out
 
 
+def way_out(obj: Entity, fixtures: list[Entity], margin: float) -> tuple[str, np.ndarray] | None:
+    """G6 from inside a fixture: where the held object's box overlaps the box of a fixture
+    other than its destination (a shelf it was carried into, a container it dwells in), the
+    fixture and the displacement that takes the object out of it the shortest way, along one
+    horizontal axis or up, `margin` beyond its box. None when it overlaps none. A carry
+    transport leaves first, so that it does not drive the object through the fixture's walls
+    on its way to the instructed destination."""
+    lo, hi = obj.pos - obj.half, obj.pos + obj.half
+    for f in fixtures:
+        f_lo, f_hi = f.pos - f.half, f.pos + f.half
+        if not (np.all(hi > f_lo) and np.all(lo < f_hi)):
+            continue
+        ways = [(hi[i] - f_lo[i], i, -1.0) for i in (0, 1)] + [(f_hi[i] - lo[i], i, 1.0) for i in (0, 1, 2)]
+        depth, axis, sign = min(ways)
+        move = np.zeros(3)
+        move[axis] = sign * (depth + margin)
+        return f.name, move
+    return None
+
+
 def landed(place_: Place, obj: Entity, step: float) -> bool:
     """G8 (carry): the held object is over Omega_d, one step above its release height."""
     bottom = float(obj.pos[2] - obj.half[2])

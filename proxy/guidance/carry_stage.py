@@ -13,7 +13,10 @@ from .ablations import FIXED_HEIGHT
 from .decision import Decision, Mode, Transport
 from .grounding import Grounding
 from .predict import endpoint
-from .transport import plan_carry, plan_unbounded
+from .transport import plan_carry, plan_line, plan_unbounded
+
+EXIT_MARGIN = 0.02
+"""How far beyond a fixture's box a carry transport takes the held object out of it first [m]."""
 
 
 class CarryStage:
@@ -98,7 +101,14 @@ class CarryStage:
     def _carry_chunk(self, g: Grounding, obj, t: "Transport") -> np.ndarray:
         rows = self.shape[0] if self.shape else self.config.replan
         held = g.ee_pos - np.array([obj.pos[0], obj.pos[1], obj.pos[2] - obj.half[2]])
-        if self.ab.bounded:
+        destination = t.place.name.split("/")[0]
+        out = None if t.escort or not self.ab.bounded else carry.way_out(
+            obj, [e for e in g.entities.values() if e.kind == "fixture" and e.name != destination], EXIT_MARGIN)
+        if out is not None:  # G6: out of the fixture it is in the shortest way first, not through its walls
+            self.event = (self.event + "; " if self.event else "") + f"carry transport: out of {out[0]} first"
+            chunk = plan_line(g.ee_pos, g.ee_pos + out[1], rows, self.profile.grip_close, self.s_carry, self.kappa_p,
+                              self.profile)
+        elif self.ab.bounded:
             chunk = plan_carry(g.ee_pos, held, t.place, rows, self.profile.grip_close, self.s_carry, self.kappa_p, self.profile)
         else:
             goal = np.r_[t.place.object_target[:2], t.place.surface + t.place.release_height] + held

@@ -5,7 +5,9 @@
 
 While the yaw residual exceeds its tolerance the target hovers at the demonstrated alignment
 altitude instead (App. A.6). A yaw-free slice (a symmetric object held near its axis) keeps
-the hand's own yaw and constrains only the approach axis.
+the hand's own yaw and constrains only the approach axis. R* is the one of its two half turns
+about the tool axis nearer to the hand's posture (G4 measures the posture modulo that turn), so
+that no transport turns the hand half round for nothing.
 """
 
 from __future__ import annotations
@@ -57,6 +59,8 @@ def approach_target(entity: Entity, type_stats: dict, slice_: dict, ee_pos: np.n
             xy = entity.pos[:2] + shift[:2]
     z = top + float(type_stats.get("entry_altitude") or 0.0)
     rot = frame @ R.from_quat(slice_["grasp_rotation"])
+    if R.angle((rot @ R.HALF_TURN_Z).T @ ee_rot) < R.angle(rot.T @ ee_rot):
+        rot = rot @ R.HALF_TURN_Z  # the jaws are symmetric under a half turn: the nearer of the two (G4)
     align = type_stats.get("alignment_altitude")
     return Target(np.array([xy[0], xy[1], z]), rot, yaw_free, step, float(slice_.get("lateral_tolerance") or step),
                   float(slice_.get("posture_tolerance") or math.pi), slice_.get("yaw_tolerance"),

@@ -44,6 +44,16 @@ def _line(pos: np.ndarray, goal: np.ndarray, rows: int, s: float, gain: float, l
     return direction[None, :] * (adv / gain)[:, None], pos + direction * float(adv.sum())
 
 
+def plan_line(pos: np.ndarray, goal: np.ndarray, rows: int, grip: float, s: float, kappa_p: float,
+              profile: ActionProfile) -> np.ndarray:
+    """(rows, D) bounded commands (Eq. 6) along the straight line from `pos` to `goal`, the
+    posture kept."""
+    out = np.zeros((rows, profile.dim))
+    out[:, profile.grip] = grip
+    out[:, profile.pos] = _line(pos, goal, rows, s, kappa_p * profile.pos_scale, profile.limit)[0]
+    return out
+
+
 def plan(pos: np.ndarray, rot: np.ndarray, target, rows: int, grip: float, s: float, s_r: float,
          kappa_p: float, kappa_r: float, profile: ActionProfile) -> np.ndarray:
     """(rows, D) bounded commands toward a `target.Target` (Eq. 6), each row starting where the

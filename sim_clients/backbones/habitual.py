@@ -12,8 +12,9 @@ local manipulation skill. `HabitualPolicy` is that premise written as a scripted
   way the demonstrations did: clear of what is in the way, over the destination, down, and for
   a shelf from the front.
 - **Local skill.** With its hand in a pre-contact configuration of *any* object (within
-  `RADIUS` of one of its grasp points horizontally, between `BAND` over it) it aligns, descends,
-  closes and lifts that object; with an object held over *any* destination region, low enough
+  `RADIUS` of one of its grasp points horizontally and `BAND` over it, or on its axis in its
+  grasp yaw up to `HIGH` over it, where the demonstrations enter their approach) it aligns,
+  descends, closes and lifts that object; with an object held over *any* destination region, low enough
   (`RELEASE_BAND`), it lets go. An object resting in a region is done and is not grasped again.
 
 It reads the simulator's state, which the episode client sends as ``diagnostic/state``
@@ -42,8 +43,8 @@ from ..tasks import TRAIN, Task
 STATE_KEY = "diagnostic/state"
 RADIUS = 0.03        # pre-contact: horizontal distance of the TCP from a grasp point [m] ...
 BAND = (-0.03, 0.12)  # ... with the TCP this high over it [m]
-AXIS, HIGH = 0.01, 0.28  # ... or within AXIS of its vertical axis up to HIGH over it (the demonstrated entry
-#                          altitudes, where the guidance hands back, reach 0.22 over the grasp point)
+AXIS, HIGH = 0.01, 0.28  # ... or within AXIS of its vertical axis, turned to its grasp yaw, up to HIGH over it
+#                          (the demonstrated entry altitudes, where the guidance hands back, reach 0.22 over it)
 HOVER = 0.08         # where the habit descends to over its object's grasp point before the local skill [m]
 CLEAR = 0.07         # clearance over the tops along the way (the demonstrator's median) [m]
 RELEASE_BAND = 0.035  # a held object's bottom at most this far over a region's surface is let go [m]
@@ -218,7 +219,8 @@ class HabitualPolicy:
             point, yaw = _grasp(o, tcp, side)
             d = float(np.hypot(*(tcp[:2] - point[:2])))
             dz = tcp[2] - point[2]
-            near = (d <= RADIUS and BAND[0] <= dz <= BAND[1]) or (d <= AXIS and BAND[0] <= dz <= HIGH)
+            on_axis = d <= AXIS and abs(_yaw_error(yaw, state["yaw"])) <= YAW_TOL  # in the grasp's posture too
+            near = (d <= RADIUS and BAND[0] <= dz <= BAND[1]) or (on_axis and BAND[0] <= dz <= HIGH)
             if near and (best is None or d < best[0]):
                 best = (d, point, yaw, o)
         if best is None:

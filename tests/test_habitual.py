@@ -1,0 +1,87 @@
+"""The habitual diagnostic backbone (a model of the paper's hypothesis, not a learned policy):
+it binds to its scene's training task and keeps local skill, served by the real openpi server
+process; bare it replays the habit, through the real proxy ReGuide rebinds it."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+
+from proxy.procs import ManagedProcess, free_port, start_proxy
+from sim_clients.backbones.habitual import STATE_KEY, HabitualPolicy, habit_for, world_state
+from sim_clients.cells import get_cell, initial_state
+from sim_clients.env import TabletopEnv
+from sim_clients.episode import EpisodeConfig, run_episode
+from sim_clients.record import demonstrations, write
+from sim_clients.tasks import TRAIN
+from stats.mine import mine
+from stats.readers import read
+
+ONE_PER_AXIS = ("A1", "B2", "C1", "D2")
+
+
+@pytest.fixture(scope="module")
+def habitual():
+    port = free_port()
+    argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--backbone", "habitual", "--chunk", "10",
+            "--port", str(port)]
+    with ManagedProcess("habitual", argv, "127.0.0.1", port).wait_healthy(60) as server:
+        yield server
+
+
+@pytest.fixture(scope="module")
+def stats_path(tmp_path_factory):
+    """Statistics mined from 5 demonstrations of every training task (enough for every class)."""
+    path = tmp_path_factory.mktemp("stats")
+    write(path / "demos.hdf5", list(demonstrations(list(TRAIN.values()), 5)))
+    (path / "stats.json").write_text(json.dumps(mine(read(path / "demos.hdf5"))))
+    return path / "stats.json"
+
+
+def test_the_habit_is_the_training_task_of_the_scene_nearest_the_prompt():
+    def habit(cell: str) -> str:
+        c = get_cell(cell)
+        return habit_for(c.instruction, {e.name for e in c.task.entities}).name
+
+    assert habit("O2") == "goal_bowl_plate"  # the training task itself
+    assert habit("A1") == "spatial_center_bowl_plate"  # a new destination: the trained one is the habit
+    assert habit("B2") == "goal_cheese_stove"  # the cheese's own training task
+    assert habit("D2") == "goal_bowl_stove"  # a new host scene: that scene's task, not the moved object's
+
+
+def test_without_the_simulator_state_it_says_what_it_needs():
+    with pytest.raises(ValueError, match=STATE_KEY):
+        HabitualPolicy(10).infer({"prompt": "put the bowl on the plate"})
+
+
+def test_local_skill_grasps_whatever_object_the_hand_is_over():
+    """Over the cream cheese in its grasp yaw, the habit (the bowl) gives way to the local skill."""
+    cell = get_cell("O2")  # habit: the bowl to the plate
+    env = TabletopEnv(cell.task.layout)
+    env.reset(initial_state(cell, 0))
+    policy = HabitualPolicy(10)
+    state = world_state(env)
+    cheese = next(o for o in state["objects"] if o["name"] == "cream_cheese_1")
+    habit = habit_for(cell.instruction, {e.name for e in cell.task.entities})
+    far = policy.goal(state, habit)
+    state["tcp"] = [cheese["pos"][0], cheese["pos"][1], cheese["pos"][2] + 0.06]
+    state["yaw"] = cheese["yaw"]
+    near = policy.goal(state, habit)
+    assert abs(far.pos[0] - cheese["pos"][0]) > 0.03  # it was going elsewhere
+    assert abs(near.pos[0] - cheese["pos"][0]) < 0.005 and near.pos[2] < state["tcp"][2]  # now it descends onto it
+
+
+def test_bare_it_succeeds_on_its_training_task_and_fails_on_each_axis(habitual):
+    config = EpisodeConfig(habitual.url, replan_steps=5, grounding=False, diagnostic=True)
+    assert run_episode(config, get_cell("O2"), 0)["success"]
+    failed = {c: not run_episode(config, get_cell(c), 0)["success"] for c in ONE_PER_AXIS}
+    assert all(failed.values()), failed
+
+
+def test_reguide_rebinds_it_on_each_axis(habitual, stats_path):
+    with start_proxy([habitual.url], extra=["--stats", str(stats_path), "--replan-steps", "5"]) as proxy:
+        config = EpisodeConfig(proxy.url, replan_steps=5, grounding=True, diagnostic=True)
+        results = {c: run_episode(config, get_cell(c), 0) for c in ONE_PER_AXIS}
+    assert all(r["success"] for r in results.values()), {c: r["failure_stage"] for c, r in results.items()}
