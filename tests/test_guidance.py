@@ -450,6 +450,41 @@ def test_G7_G11_carry_transport_follows_the_profile_and_ends_with_the_escorted_r
     assert max(heights) < 0.2 and min(heights) > -1e-6  # over the table, under the profile's reach
 
 
+def test_G7_a_carry_transport_goes_over_a_fixture_in_its_way(stats):
+    """Found by the habitual diagnostic (A3): backed out of the rack, the bowl was carried on a
+    straight line into the rack's open front and against its side wall. Where the path to the
+    instructed destination crosses a fixture, the object now rises over it first."""
+    engine = _lifted_engine(stats)
+    wall_c, wall_h = np.array([0.15, 0.15, 0.2]), np.array([0.1, 0.01, 0.2])  # between the box and dish_1 (0.15, 0.2)
+
+    def with_wall(ee):
+        side = _carry_side(ee)
+        side["reguide/entities"].append(_entity("rack_1", wall_c, wall_h, "fixture", None, cls="shelf"))
+        return side
+
+    ee = np.array([0.1, 0.0, 0.15])
+    for _ in range(stats.config["n_consecutive"]):
+        d = engine.observe(with_wall(ee))
+        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
+        if d.info["mode"] == "transport":
+            break
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    assert d.info["mode"] == "transport"
+    first = engine.kappa_p * PROFILE.pos_scale * d.chunk[:, :3]
+    assert np.allclose(first[:, :2], 0.0) and np.all(first[:, 2] > 0)  # straight up first
+    box_half = np.array([0.04, 0.02])
+    for _ in range(60):
+        for row in d.chunk[:5]:
+            ee = ee + engine.kappa_p * PROFILE.pos_scale * row[:3]
+            box = ee - [0, 0, 0.03]
+            if np.all(np.abs(box[:2] - wall_c[:2]) < wall_h[:2] + box_half):  # over the wall's footprint
+                assert box[2] - 0.02 >= wall_c[2] + wall_h[2]  # ... above its top
+        d = engine.observe(with_wall(ee))
+        if d.query or "escort" in d.info["cause"]:
+            break
+    assert "escort" in d.info["cause"] and ee[1] > 0.17  # it got there, past the wall
+
+
 @pytest.mark.parametrize("yaw_free", [True, False])
 def test_G3_the_posture_target_is_the_nearer_half_turn_of_the_demonstrated_one(yaw_free):
     """Found by the habitual diagnostic (B4): the demonstrated grasp rotation of the bowl is a

@@ -119,6 +119,44 @@ def raise_to_floor(chunk: np.ndarray, obj: Entity, place_: Place, kappa_p: float
     return out
 
 
+@dataclass(frozen=True)
+class Obstacle:
+    """A fixture the held object must not be carried through: its footprint grown by the
+    object's horizontal half-extents and a margin (lo, hi, world xy), and its top [m]."""
+
+    name: str
+    lo: np.ndarray
+    hi: np.ndarray
+    top: float
+
+
+def obstacles(obj: Entity, fixtures: list[Entity], margin: float) -> list[Obstacle]:
+    grow = obj.half[:2] + margin
+    return [Obstacle(f.name, f.pos[:2] - f.half[:2] - grow, f.pos[:2] + f.half[:2] + grow, float(f.pos[2] + f.half[2]))
+            for f in fixtures]
+
+
+def path_floor(obstacles_: list[Obstacle], a: np.ndarray, b: np.ndarray) -> float | None:
+    """G7 over what is in the way: the highest top among the obstacles whose footprint the
+    straight horizontal path from `a` to `b` crosses (None: it crosses none). The class height
+    profile keeps the heights the demonstrations carried at; a fixture they never passed (a
+    tall shelf of another scene) is gone over."""
+    top = None
+    d = b - a
+    for o in obstacles_:
+        t0, t1 = 0.0, 1.0  # the slab test of the segment against the box
+        for i in (0, 1):
+            if abs(d[i]) < 1e-12:
+                if not (o.lo[i] <= a[i] <= o.hi[i]):
+                    t0, t1 = 1.0, 0.0
+                continue
+            ta, tb = sorted(((o.lo[i] - a[i]) / d[i], (o.hi[i] - a[i]) / d[i]))
+            t0, t1 = max(t0, ta), min(t1, tb)
+        if t0 <= t1:
+            top = o.top if top is None else max(top, o.top)
+    return top
+
+
 def way_out(obj: Entity, fixtures: list[Entity], margin: float) -> tuple[str, np.ndarray] | None:
     """G6 from inside a fixture: where the held object's box overlaps the box of a fixture
     other than its destination (a shelf it was carried into, a container it dwells in), the

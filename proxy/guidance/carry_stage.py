@@ -16,7 +16,8 @@ from .predict import endpoint
 from .transport import plan_carry, plan_line, plan_unbounded
 
 EXIT_MARGIN = 0.02
-"""How far beyond a fixture's box a carry transport takes the held object out of it first [m]."""
+"""How far beyond a fixture's box a carry transport takes the held object out of it first, and
+how high over a fixture in its way it carries it [m]."""
 
 
 class CarryStage:
@@ -102,14 +103,15 @@ class CarryStage:
         rows = self.shape[0] if self.shape else self.config.replan
         held = g.ee_pos - np.array([obj.pos[0], obj.pos[1], obj.pos[2] - obj.half[2]])
         destination = t.place.name.split("/")[0]
-        out = None if t.escort or not self.ab.bounded else carry.way_out(
-            obj, [e for e in g.entities.values() if e.kind == "fixture" and e.name != destination], EXIT_MARGIN)
+        others = [e for e in g.entities.values() if e.kind == "fixture" and e.name != destination]
+        out = None if t.escort or not self.ab.bounded else carry.way_out(obj, others, EXIT_MARGIN)
         if out is not None:  # G6: out of the fixture it is in the shortest way first, not through its walls
             self.event = (self.event + "; " if self.event else "") + f"carry transport: out of {out[0]} first"
             chunk = plan_line(g.ee_pos, g.ee_pos + out[1], rows, self.profile.grip_close, self.s_carry, self.kappa_p,
                               self.profile)
-        elif self.ab.bounded:
-            chunk = plan_carry(g.ee_pos, held, t.place, rows, self.profile.grip_close, self.s_carry, self.kappa_p, self.profile)
+        elif self.ab.bounded:  # G7, and over the fixtures in the way
+            chunk = plan_carry(g.ee_pos, held, t.place, rows, self.profile.grip_close, self.s_carry, self.kappa_p,
+                               self.profile, carry.obstacles(obj, others, EXIT_MARGIN / 2), EXIT_MARGIN)
         else:
             goal = np.r_[t.place.object_target[:2], t.place.surface + t.place.release_height] + held
             chunk = plan_unbounded(g.ee_pos, g.ee_rot, goal, g.ee_rot, rows, self.profile.grip_close, self.profile)

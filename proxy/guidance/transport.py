@@ -110,12 +110,14 @@ def clamp_to_envelope(chunk: np.ndarray, pos_bound: float, rot_bound: float, pro
 
 
 def plan_carry(ee: np.ndarray, held: np.ndarray, place, rows: int, grip: float, s: float,
-               kappa_p: float, profile: ActionProfile) -> np.ndarray:
+               kappa_p: float, profile: ActionProfile, obstacles: list = (), clearance: float = 0.0) -> np.ndarray:
     """(rows, D) bounded commands that carry the held object to `place` (a `carry.Place`):
     horizontally toward its target, the object's bottom following the class height profile
     with its floor (G7) and coming down to the release height over the target. `held` is the
-    TCP minus the object's bottom centre [m]."""
-    from .carry import target_height
+    TCP minus the object's bottom centre [m]. Where the straight path crosses one of
+    `obstacles` (`carry.Obstacle`), the object first rises to `clearance` over the highest of
+    them and keeps over it until the path is clear."""
+    from .carry import path_floor, target_height
 
     out = np.zeros((rows, profile.dim))
     out[:, profile.grip] = grip
@@ -125,13 +127,20 @@ def plan_carry(ee: np.ndarray, held: np.ndarray, place, rows: int, grip: float, 
         bottom = ee - held
         to_go = goal_xy - bottom[:2]
         dist = math.sqrt(float(to_go @ to_go))
-        nxt = bottom[:2] + (to_go / dist * min(dist, s) if dist > 1e-9 else 0.0)
-        d_next = math.sqrt(float((goal_xy - nxt) @ (goal_xy - nxt)))
-        if d_next <= place.tolerance:
-            z = place.surface + place.release_height
+        over = path_floor(obstacles, bottom[:2], goal_xy) if obstacles else None
+        if over is not None and bottom[2] < over + clearance:  # straight up first
+            nxt, z = bottom[:2], over + clearance
         else:
-            h = target_height(place, d_next, dist)
-            z = bottom[2] if h is None else place.surface + h
+            nxt = bottom[:2] + (to_go / dist * min(dist, s) if dist > 1e-9 else 0.0)
+            d_next = math.sqrt(float((goal_xy - nxt) @ (goal_xy - nxt)))
+            if d_next <= place.tolerance:
+                z = place.surface + place.release_height
+            else:
+                h = target_height(place, d_next, dist)
+                z = bottom[2] if h is None else place.surface + h
+            ahead = path_floor(obstacles, nxt, goal_xy) if obstacles else None
+            if ahead is not None:
+                z = max(z, ahead + clearance)
         delta = np.array([nxt[0], nxt[1], z]) + held - ee
         size = math.sqrt(float(delta @ delta))
         if size > 1e-9:

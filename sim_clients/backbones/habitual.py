@@ -43,8 +43,9 @@ from ..tasks import TRAIN, Task
 STATE_KEY = "diagnostic/state"
 RADIUS = 0.03        # pre-contact: horizontal distance of the TCP from a grasp point [m] ...
 BAND = (-0.03, 0.12)  # ... with the TCP this high over it [m]
-AXIS, HIGH = 0.01, 0.28  # ... or within AXIS of its vertical axis, turned to its grasp yaw, up to HIGH over it
-#                          (the demonstrated entry altitudes, where the guidance hands back, reach 0.22 over it)
+AXIS, HIGH, AXIS_YAW = 0.01, 0.28, 0.35  # ... or within AXIS of its vertical axis, turned to within AXIS_YAW
+#   of its grasp yaw [rad], up to HIGH over it (the demonstrated entry altitudes, where the guidance hands
+#   back, reach 0.22 over it; the yaw keeps a hand that merely passes over an object from taking it)
 HOVER = 0.08         # where the habit descends to over its object's grasp point before the local skill [m]
 CLEAR = 0.07         # clearance over the tops along the way (the demonstrator's median) [m]
 RELEASE_BAND = 0.035  # a held object's bottom at most this far over a region's surface is let go [m]
@@ -219,7 +220,7 @@ class HabitualPolicy:
             point, yaw = _grasp(o, tcp, side)
             d = float(np.hypot(*(tcp[:2] - point[:2])))
             dz = tcp[2] - point[2]
-            on_axis = d <= AXIS and abs(_yaw_error(yaw, state["yaw"])) <= YAW_TOL  # in the grasp's posture too
+            on_axis = d <= AXIS and abs(_yaw_error(yaw, state["yaw"])) <= AXIS_YAW  # turned to the grasp, roughly
             near = (d <= RADIUS and BAND[0] <= dz <= BAND[1]) or (on_axis and BAND[0] <= dz <= HIGH)
             if near and (best is None or d < best[0]):
                 best = (d, point, yaw, o)
