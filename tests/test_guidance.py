@@ -450,6 +450,26 @@ def test_G7_G11_carry_transport_follows_the_profile_and_ends_with_the_escorted_r
     assert max(heights) < 0.2 and min(heights) > -1e-6  # over the table, under the profile's reach
 
 
+def test_G11_a_policy_that_hovers_over_the_instructed_destination_itself_gets_the_escort(stats):
+    """Found by the habitual diagnostic (D1): the policy carried the object over the instructed
+    basket on its own, held it there without descending and never let go; with no transport
+    before, no certificate watched it. Dwelling inside Omega_d without descending for longer
+    than the Q.95 dwell now starts the escorted release whoever brought it there."""
+    engine = _lifted_engine(stats)
+    over = np.r_[np.array([0.15, 0.2]) + TRUTH.release_offset, 0.12]  # the box 6 cm over dish_1's target
+    limit = stats.cls("dish")["dwell_steps"]
+    modes = []
+    for _ in range(int(limit // 5) + 3):
+        d = engine.observe(_carry_side(over))
+        if d.query:
+            d = engine.on_chunk(_toward(engine, over, over))  # the policy holds still
+        modes.append(d.info["mode"])
+        if d.info["mode"] == "transport":
+            break
+    assert modes[-1] == "transport" and "dwells over its destination" in d.info["cause"]
+    assert modes[:-1] == ["policy"] * (len(modes) - 1)
+
+
 def test_G7_a_carry_transport_goes_over_a_fixture_in_its_way(stats):
     """Found by the habitual diagnostic (A3): backed out of the rack, the bowl was carried on a
     straight line into the rack's open front and against its side wall. Where the path to the

@@ -53,13 +53,23 @@ class CarryStage:
         return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
 
     def _certify_placement(self, g: Grounding, clause, obj) -> Decision | None:
-        """G11 after a carry hand-back: leaving Omega_d for n observations certifies a second
-        transport; dwelling outside it within the carry radius for longer than the Q.95
-        demonstrated dwell transports it again; staying inside it without descending for that
-        long starts the escort: descend to the release height over the target, then open."""
-        p = self.landed_place
-        if p is None or not self.ab.assist:
+        """G11 after a carry hand-back, or once the policy has carried the object over its
+        instructed destination (an unmasked class) itself: leaving Omega_d for n observations
+        certifies a second transport; dwelling outside it within the carry radius for longer
+        than the Q.95 demonstrated dwell transports it again; staying inside it without
+        descending for that long starts the escort: descend to the release height over the
+        target, then open."""
+        if not self.ab.assist or self.ab.naive:
             return None
+        p = self.landed_place
+        if p is None:  # the policy carried it over the instructed destination itself: the same certificates
+            dest = g.entities[clause.destination]
+            cls = self.stats.cls(dest.cls or "")
+            if not cls or cls.get("masked") or not carry.dwelling_at(dest, float(cls.get("carry_radius") or 0.0), obj.pos[:2]):
+                return None
+            p = self.landed_place = carry.place(dest, cls, scatter_only=self.config.acceptance == "scatter")
+            self.dwell = self.outside = self.dwell_outside = 0
+            self.prev_bottom = None
         bottom = float(obj.pos[2] - obj.half[2])
         inside = float(np.linalg.norm(obj.pos[:2] - p.object_target[:2])) <= p.tolerance
         descending = self.prev_bottom is not None and bottom < self.prev_bottom - self.eps

@@ -12,10 +12,11 @@ local manipulation skill. `HabitualPolicy` is that premise written as a scripted
   way the demonstrations did: clear of what is in the way, over the destination, down, and for
   a shelf from the front.
 - **Local skill.** With its hand in a pre-contact configuration of *any* object (within
-  `RADIUS` of one of its grasp points horizontally and `BAND` over it, or on its axis in its
-  grasp yaw up to `HIGH` over it, where the demonstrations enter their approach) it aligns,
-  descends, closes and lifts that object; with an object held over *any* destination region, low enough
-  (`RELEASE_BAND`), it lets go. An object resting in a region is done and is not grasped again.
+  `RADIUS` of one of its grasp points horizontally and `BAND` over it, or on its axis and
+  roughly in its grasp yaw up to `HIGH` over it, where the demonstrations enter their approach)
+  it aligns, descends, closes and lifts that object; with an object held over *any* destination
+  region, inside its box (where the goal predicate would hold once it rests), it lets go. An
+  object resting in a region is done and is not grasped again.
 
 It reads the simulator's state, which the episode client sends as ``diagnostic/state``
 (`world_state`) when the benchmark runs this backbone; the proxy relays that key to the
@@ -48,7 +49,6 @@ AXIS, HIGH, AXIS_YAW = 0.01, 0.28, 0.35  # ... or within AXIS of its vertical ax
 #   back, reach 0.22 over it; the yaw keeps a hand that merely passes over an object from taking it)
 HOVER = 0.08         # where the habit descends to over its object's grasp point before the local skill [m]
 CLEAR = 0.07         # clearance over the tops along the way (the demonstrator's median) [m]
-RELEASE_BAND = 0.035  # a held object's bottom at most this far over a region's surface is let go [m]
 RELEASE_DROP = 0.014  # the habit lowers a held object to this height over its destination [m]
 FRONT = 0.16         # a shelf is entered from this far in front of its region (-y) [m]
 GAIN, KAPPA = 1.0, 1.0
@@ -240,9 +240,8 @@ class HabitualPolicy:
         """Local skill: over a region and low enough, let go; else the habit: to its destination."""
         c, h = np.asarray(held["centre"]), np.asarray(held["half"])
         bottom = c[2] - h[2]
-        for r in regions.values():
-            surface = r["centre"][2] - r["half"][2]
-            if _inside(c[:2], r) and -0.02 <= bottom - surface <= RELEASE_BAND:
+        for r in regions.values():  # within the region's box, where the goal holds once it rests
+            if _inside(c[:2], r) and r["centre"][2] - r["half"][2] - 0.02 <= bottom <= r["centre"][2] + r["half"][2]:
                 return Goal(tcp, None, -1.0)
         if dest is None:  # no habit to carry it to: hold still
             return Goal(tcp, None, 1.0)
