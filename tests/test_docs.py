@@ -1,0 +1,55 @@
+"""The product stands alone: no file of the repository points outside it, and every relative
+link of its documentation resolves to a file inside it."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+TEXT = {".md", ".py", ".toml", ".cfg", ".txt", ".yml", ".yaml", ".sh", ".json", ""}
+LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
+OUTSIDE = re.compile(r"\.\./shared|/work/|\.\./\.\./")
+SELF = Path(__file__).resolve()
+
+
+def _files():
+    """The repository's files (tracked and not ignored), text ones, this test aside."""
+    listed = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                            capture_output=True, text=True, check=True).stdout.split("\n")
+    for name in filter(None, listed):
+        path = ROOT / name
+        if path == SELF or not path.is_file() or path.stat().st_size > 2_000_000:
+            continue
+        if path.suffix in TEXT or path.name in ("Makefile", "Dockerfile"):
+            yield path
+
+
+def test_no_file_points_outside_the_repository():
+    offenders = []
+    for path in _files():
+        for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            if OUTSIDE.search(line):
+                offenders.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()[:100]}")
+    assert not offenders, "\n".join(offenders)
+
+
+def test_every_relative_link_of_the_docs_resolves_inside_the_repository():
+    broken = []
+    for path in _files():
+        if path.suffix != ".md":
+            continue
+        for target in LINK.findall(path.read_text()):
+            if re.match(r"^[a-z]+:", target) or target.startswith("#"):
+                continue  # a URL or an anchor of the same page
+            resolved = (path.parent / target.split("#")[0]).resolve()
+            if not resolved.is_relative_to(ROOT) or not resolved.exists():
+                broken.append(f"{path.relative_to(ROOT)}: {target}")
+    assert not broken, "\n".join(broken)
+
+
+def test_the_checks_catch_what_they_look_for():
+    assert OUTSIDE.search("see ../shared/design/mechanisms.md")
+    assert LINK.findall("the [schema](docs/side-channel.md#keys) and [paper](https://arxiv.org)") == [
+        "docs/side-channel.md#keys", "https://arxiv.org"]
