@@ -32,6 +32,7 @@ demo-relay: env
 	$(PY) -m proxy.demo
 
 test: env
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q
 
 test-heavy: env

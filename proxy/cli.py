@@ -42,16 +42,24 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--ablation", default=None, help="comma list of ablations A1..A6 (see proxy/guidance/ablations.py)")
     s.add_argument("--acceptance", default="range_and_scatter", choices=("range_and_scatter", "scatter"),
                    help="acceptance region of a placement (V1 variant)")
-    s.add_argument("--replace", default="none", choices=("none", "default", "hold"),
-                   help="hand-back replacement study: scripted actions instead of the policy's after the first hand-back")
+    s.add_argument(
+        "--replace",
+        default="none",
+        choices=("none", "default", "hold"),
+        help="hand-back replacement study: scripted actions instead of the policy's after the first hand-back",
+    )
     s.add_argument("--log-level", default="INFO")
 
     b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
     b.add_argument("--payload", choices=("libero", "aloha", "droid"), default="libero")
     b.add_argument("--requests", type=int, default=1000)
     b.add_argument("--warmup", type=int, default=50)
-    b.add_argument("--no-calibration", dest="calibrate", action="store_false",
-                   help="skip the two calibration passes (direct against direct, and against a byte relay)")
+    b.add_argument(
+        "--no-calibration",
+        dest="calibrate",
+        action="store_false",
+        help="skip the two calibration passes (direct against direct, and against a byte relay)",
+    )
     b.add_argument("--json", type=Path, default=None, metavar="OUT")
     return parser
 
@@ -93,19 +101,35 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "serve":
             configure(args.log_level)
             config = ProxyConfig(
-                upstreams=tuple(args.upstream), host=args.host, port=args.port,
-                max_message_bytes=args.max_message_bytes, upstream_timeout=args.upstream_timeout,
-                api_key=args.api_key, upstream_api_key=args.upstream_api_key, stats=args.stats,
-                profile=args.profile, replan_steps=args.replan_steps, trace_dir=args.trace_dir, ablation=args.ablation,
-                acceptance=args.acceptance, replace=args.replace,
+                upstreams=tuple(args.upstream),
+                host=args.host,
+                port=args.port,
+                max_message_bytes=args.max_message_bytes,
+                upstream_timeout=args.upstream_timeout,
+                api_key=args.api_key,
+                upstream_api_key=args.upstream_api_key,
+                stats=args.stats,
+                profile=args.profile,
+                replan_steps=args.replan_steps,
+                trace_dir=args.trace_dir,
+                ablation=args.ablation,
+                acceptance=args.acceptance,
+                replace=args.replace,
             )
             _keep_freed_memory()
             asyncio.run(_serve(config))
         elif args.command == "bench":
             from .bench import BenchConfig, run
 
-            run(BenchConfig(payload=args.payload, requests=args.requests, warmup=args.warmup,
-                            calibrate=args.calibrate, json_out=args.json))
+            run(
+                BenchConfig(
+                    payload=args.payload,
+                    requests=args.requests,
+                    warmup=args.warmup,
+                    calibrate=args.calibrate,
+                    json_out=args.json,
+                )
+            )
     except (ConfigError, ValueError, StatsError) as exc:
         print(f"reguide-proxy: error: {exc}", file=sys.stderr)
         return 2

@@ -36,9 +36,14 @@ def main() -> None:
                 t = time.perf_counter()
                 result = client.infer(obs)
                 ms = (time.perf_counter() - t) * 1e3
-                same = np.array_equal(result["actions"], direct.infer({k: v for k, v in obs.items() if not k.startswith("reguide/")})["actions"])
-                _say(f"      request {step + 1}: actions {result['actions'].shape} {result['actions'].dtype}, "
-                     f"identical to a direct connection: {same}, round trip {ms:.2f} ms")
+                same = np.array_equal(
+                    result["actions"],
+                    direct.infer({k: v for k, v in obs.items() if not k.startswith("reguide/")})["actions"],
+                )
+                _say(
+                    f"      request {step + 1}: actions {result['actions'].shape} {result['actions'].dtype}, "
+                    f"identical to a direct connection: {same}, round trip {ms:.2f} ms"
+                )
                 _say(f"        reguide info: {result['reguide']}")
             _say("[4/4] the proxy's health and metrics endpoints")
             conn = http.client.HTTPConnection(proxy.host, proxy.port, timeout=5)
@@ -46,8 +51,11 @@ def main() -> None:
             _say(f"      GET /healthz -> {conn.getresponse().status}")
             conn = http.client.HTTPConnection(proxy.host, proxy.port, timeout=5)
             conn.request("GET", "/metrics")
-            lines = [ln for ln in conn.getresponse().read().decode().splitlines()
-                     if ln.startswith(("reguide_requests_total", "reguide_active_sessions", "reguide_upstream_connected"))]
+            lines = [
+                ln
+                for ln in conn.getresponse().read().decode().splitlines()
+                if ln.startswith(("reguide_requests_total", "reguide_active_sessions", "reguide_upstream_connected"))
+            ]
             for line in lines:
                 _say(f"      {line}")
     _say("done: the proxy relayed every request unchanged. Run `make bench` for its added latency.")

@@ -18,23 +18,40 @@ class ProxyMetrics:
         self.registry = CollectorRegistry()
         r = self.registry
         self.requests = Counter(
-            "reguide_requests", "Client requests by outcome (ok, bad_request, upstream_error, upstream_unavailable, client_gone)",
-            ["outcome"], registry=r,
+            "reguide_requests",
+            "Client requests by outcome (ok, bad_request, upstream_error, upstream_unavailable, client_gone)",
+            ["outcome"],
+            registry=r,
         )
         self.request_seconds = Histogram(
-            "reguide_request_seconds", "Time from a client frame received to its reply sent", buckets=_BUCKETS_S, registry=r,
+            "reguide_request_seconds",
+            "Time from a client frame received to its reply sent",
+            buckets=_BUCKETS_S,
+            registry=r,
         )
         self.upstream_seconds = Histogram(
-            "reguide_upstream_seconds", "Upstream round trip of a request, retries included", buckets=_BUCKETS_S, registry=r,
+            "reguide_upstream_seconds",
+            "Upstream round trip of a request, retries included",
+            buckets=_BUCKETS_S,
+            registry=r,
         )
         self.overhead_seconds = Histogram(
-            "reguide_overhead_seconds", "Time the proxy itself spends on a request (total minus upstream)", buckets=_BUCKETS_S, registry=r,
+            "reguide_overhead_seconds",
+            "Time the proxy itself spends on a request (total minus upstream)",
+            buckets=_BUCKETS_S,
+            registry=r,
         )
         self.upstream_reconnects = Counter(
-            "reguide_upstream_reconnects", "Upstream connections opened again after a loss", ["upstream"], registry=r,
+            "reguide_upstream_reconnects",
+            "Upstream connections opened again after a loss",
+            ["upstream"],
+            registry=r,
         )
         self.upstream_connected = Gauge(
-            "reguide_upstream_connected", "1 while the upstream connection is open", ["upstream"], registry=r,
+            "reguide_upstream_connected",
+            "1 while the upstream connection is open",
+            ["upstream"],
+            registry=r,
         )
         self.active_sessions = Gauge("reguide_active_sessions", "Client sessions open now", registry=r)
         self.sessions = Counter("reguide_sessions", "Client sessions opened", registry=r)

@@ -6,7 +6,8 @@ example clients; pixel and state values are seeded noise.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 

@@ -14,8 +14,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -42,7 +42,7 @@ class ManagedProcess:
     def log_text(self) -> str:
         return self.log_path.read_text(errors="replace")
 
-    def wait_healthy(self, timeout: float = 30.0) -> "ManagedProcess":
+    def wait_healthy(self, timeout: float = 30.0) -> ManagedProcess:
         """Poll ``GET /healthz`` until it answers 200; raise with the log if it never does."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -56,7 +56,9 @@ class ManagedProcess:
             except OSError:
                 pass
             time.sleep(0.05)
-        raise RuntimeError(f"{self.name} not healthy on port {self.port} after {timeout:g} s:\n{self.log_text()[-3000:]}")
+        raise RuntimeError(
+            f"{self.name} not healthy on port {self.port} after {timeout:g} s:\n{self.log_text()[-3000:]}"
+        )
 
     def kill(self) -> None:
         """Stop at once (SIGKILL), as a crash would."""
@@ -73,25 +75,49 @@ class ManagedProcess:
                 self.kill()
         self._log.close()
 
-    def __enter__(self) -> "ManagedProcess":
+    def __enter__(self) -> ManagedProcess:
         return self
 
     def __exit__(self, *exc) -> None:
         self.stop()
 
 
-def start_reference_upstream(port: int | None = None, host: str = "127.0.0.1", *, chunk: int = 10, dim: int = 7,
-                             extra: Sequence[str] = (), wait: bool = True) -> ManagedProcess:
+def start_reference_upstream(
+    port: int | None = None,
+    host: str = "127.0.0.1",
+    *,
+    chunk: int = 10,
+    dim: int = 7,
+    extra: Sequence[str] = (),
+    wait: bool = True,
+) -> ManagedProcess:
     """The reference policy behind the real `openpi_server`, in its own process."""
     port = port or free_port(host)
-    argv = [sys.executable, "-m", "proxy.reference_upstream", "--host", host, "--port", str(port),
-            "--chunk", str(chunk), "--dim", str(dim), *extra]
+    argv = [
+        sys.executable,
+        "-m",
+        "proxy.reference_upstream",
+        "--host",
+        host,
+        "--port",
+        str(port),
+        "--chunk",
+        str(chunk),
+        "--dim",
+        str(dim),
+        *extra,
+    ]
     proc = ManagedProcess("upstream", argv, host, port)
     return proc.wait_healthy() if wait else proc
 
 
-def start_proxy(upstreams: Sequence[str], port: int | None = None, host: str = "127.0.0.1",
-                extra: Sequence[str] = (), wait: bool = True) -> ManagedProcess:
+def start_proxy(
+    upstreams: Sequence[str],
+    port: int | None = None,
+    host: str = "127.0.0.1",
+    extra: Sequence[str] = (),
+    wait: bool = True,
+) -> ManagedProcess:
     """``reguide-proxy serve`` in its own process."""
     port = port or free_port(host)
     argv = [sys.executable, "-m", "proxy.cli", "serve", "--host", host, "--port", str(port)]
@@ -101,10 +127,22 @@ def start_proxy(upstreams: Sequence[str], port: int | None = None, host: str = "
     return proc.wait_healthy() if wait else proc
 
 
-def start_byte_relay(target_host: str, target_port: int, port: int | None = None,
-                     host: str = "127.0.0.1") -> ManagedProcess:
+def start_byte_relay(
+    target_host: str, target_port: int, port: int | None = None, host: str = "127.0.0.1"
+) -> ManagedProcess:
     """`proxy.byte_relay` in its own process (healthy once the target answers through it)."""
     port = port or free_port(host)
-    argv = [sys.executable, "-m", "proxy.byte_relay", "--host", host, "--port", str(port),
-            "--target-host", target_host, "--target-port", str(target_port)]
+    argv = [
+        sys.executable,
+        "-m",
+        "proxy.byte_relay",
+        "--host",
+        host,
+        "--port",
+        str(port),
+        "--target-host",
+        target_host,
+        "--target-port",
+        str(target_port),
+    ]
     return ManagedProcess("byte-relay", argv, host, port).wait_healthy()

@@ -54,7 +54,11 @@ class ReferencePolicy:
 
     def _signature(self, obs: dict[str, Any]) -> np.ndarray:
         """(1, D) numbers that depend on the small numeric arrays and the prompt of `obs`."""
-        parts = [np.asarray(v, dtype=np.float64).ravel() for k, v in sorted(_leaves(obs)) if v.size <= 64 and v.dtype.kind in "fiub"]
+        parts = [
+            np.asarray(v, dtype=np.float64).ravel()
+            for k, v in sorted(_leaves(obs))
+            if v.size <= 64 and v.dtype.kind in "fiub"
+        ]
         prompt = obs.get("prompt")
         if isinstance(prompt, str):
             parts.append(np.array([zlib.crc32(prompt.encode()) / 2**32]))

@@ -53,7 +53,7 @@ class _Client(WSListener):
     answered waits in `backlog` (openpi clients never do this, but a client may).
     """
 
-    def __init__(self, server: "ProxyServer", limit: int) -> None:
+    def __init__(self, server: ProxyServer, limit: int) -> None:
         self.server = server
         self.transport: WSTransport | None = None
         self.session: Session | None = None
@@ -253,13 +253,20 @@ class ProxyServer:
         try:
             out = client.session.finish(result, split, Timing((t_back - t_up) * 1e3, (t_up - t_in) * 1e3))
         except WireError as exc:
-            return self._refuse(client, "upstream_error", f"reguide proxy: bad reply from upstream {client.pin.slot.label}: {exc}")
+            why = f"reguide proxy: bad reply from upstream {client.pin.slot.label}: {exc}"
+            return self._refuse(client, "upstream_error", why)
         client.transport.send(WSMsgType.BINARY, out)
         self.metrics.observe_ok(t_in, t_up, t_back, time.perf_counter())
         self._next(client)
 
-    def _refuse(self, client: _Client, outcome: str, text: str, code: WSCloseCode = WSCloseCode.INTERNAL_ERROR,
-                reason: str = OPENPI_ERROR_REASON) -> None:
+    def _refuse(
+        self,
+        client: _Client,
+        outcome: str,
+        text: str,
+        code: WSCloseCode = WSCloseCode.INTERNAL_ERROR,
+        reason: str = OPENPI_ERROR_REASON,
+    ) -> None:
         """End this client's session with an error, the openpi way."""
         self.metrics.requests.labels(outcome).inc()
         client.end = outcome

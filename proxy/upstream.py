@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import asyncio
 import collections
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Union
 
 from picows import WSError, WSListener, WSMsgType, WSTransport, ws_connect
 
@@ -32,7 +32,7 @@ from .ws import MessageReader
 
 _CONNECT_ERRORS = (OSError, WSError, asyncio.TimeoutError, ConnectionError, RuntimeError)
 
-Result = Union[bytes, UpstreamFailed, UpstreamUnavailable]
+Result = bytes | UpstreamFailed | UpstreamUnavailable
 """What a request ends with: the upstream's binary reply, or why there is none."""
 
 
@@ -45,7 +45,7 @@ class Request:
 
     __slots__ = ("frame", "pin", "on_done", "timer", "done", "sends")
 
-    def __init__(self, frame: bytes | memoryview, pin: "Pin", on_done: Callable[[Result], None]) -> None:
+    def __init__(self, frame: bytes | memoryview, pin: Pin, on_done: Callable[[Result], None]) -> None:
         self.frame, self.pin, self.on_done = frame, pin, on_done
         self.timer: asyncio.TimerHandle | None = None
         self.done = False
@@ -69,7 +69,7 @@ class Request:
 class _UpstreamListener(WSListener):
     """picows callbacks of one upstream connection: whole messages go to the slot."""
 
-    def __init__(self, slot: "Slot") -> None:
+    def __init__(self, slot: Slot) -> None:
         self._slot = slot
         self._reader = MessageReader(limit=None)  # no size limit on replies, as in openpi
 
@@ -86,7 +86,7 @@ class _UpstreamListener(WSListener):
 class Slot:
     """One connection to one upstream URL; one request in flight at a time, the rest queued."""
 
-    def __init__(self, index: int, url: str, pool: "UpstreamPool") -> None:
+    def __init__(self, index: int, url: str, pool: UpstreamPool) -> None:
         self.index = index
         self.url = url
         self.label = f"{index}:{url}"

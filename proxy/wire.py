@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -236,7 +237,7 @@ class FrameLayout:
         self.size, self.fixed = size, fixed
 
     @classmethod
-    def of(cls, frame: bytes) -> "FrameLayout | None":
+    def of(cls, frame: bytes) -> FrameLayout | None:
         """The layout of a frame that `split_observation` accepted (None if it cannot be read)."""
         try:
             spans = sorted(_array_data_spans(frame))

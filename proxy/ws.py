@@ -80,12 +80,15 @@ class MessageReader:
         except Exception:  # a malformed close payload still closes the connection
             self.close_code = WSCloseCode.PROTOCOL_ERROR.value
         if not transport.is_close_frame_sent:
-            transport.send_close(code if isinstance(code, WSCloseCode) and code is not WSCloseCode.NO_INFO else WSCloseCode.OK)
+            transport.send_close(
+                code if isinstance(code, WSCloseCode) and code is not WSCloseCode.NO_INFO else WSCloseCode.OK
+            )
         transport.disconnect()
 
 
-def close_with_error(transport: WSTransport, text: str, code: WSCloseCode = WSCloseCode.INTERNAL_ERROR,
-                     reason: str = OPENPI_ERROR_REASON) -> None:
+def close_with_error(
+    transport: WSTransport, text: str, code: WSCloseCode = WSCloseCode.INTERNAL_ERROR, reason: str = OPENPI_ERROR_REASON
+) -> None:
     """Report an error as openpi's server does: `text` as a text frame, then a close frame.
 
     The socket is shut once the peer answers the close, or after `CLOSE_GRACE_S`, so that the

@@ -101,23 +101,60 @@ def _moved_scene(name, anchor, host_task) -> Cell:
 
 def _build() -> dict[str, Cell]:
     cells = [
-        _new_destination("A1", "spatial_center_bowl_plate", "flat_stove_1", "burner", "on",
-                         "pick up the black bowl from table center and place it on the stove"),
-        _new_destination("A2", "goal_cheese_stove", "wooden_cabinet_1", "top_drawer", "in",
-                         "put the cream cheese in the top drawer of the wooden cabinet"),
-        _new_destination("A3", "goal_bowl_plate", "wooden_cabinet_1", "top_drawer", "in",
-                         "put the black bowl in the top drawer of the wooden cabinet"),
+        _new_destination(
+            "A1",
+            "spatial_center_bowl_plate",
+            "flat_stove_1",
+            "burner",
+            "on",
+            "pick up the black bowl from table center and place it on the stove",
+        ),
+        _new_destination(
+            "A2",
+            "goal_cheese_stove",
+            "wooden_cabinet_1",
+            "top_drawer",
+            "in",
+            "put the cream cheese in the top drawer of the wooden cabinet",
+        ),
+        _new_destination(
+            "A3",
+            "goal_bowl_plate",
+            "wooden_cabinet_1",
+            "top_drawer",
+            "in",
+            "put the black bowl in the top drawer of the wooden cabinet",
+        ),
         _new_destination("A4", "goal_bottle_rack", "flat_stove_1", "burner", "on", "put the wine bottle on the stove"),
-        _replaced_object("B1", "Target Object", "goal_bowl_plate", "white_mug_1", "mug", "put the white mug on the plate"),
+        _replaced_object(
+            "B1", "Target Object", "goal_bowl_plate", "white_mug_1", "mug", "put the white mug on the plate"
+        ),
         _other_object("B2", "goal_bowl_plate", "cream_cheese_1", "put the cream cheese on the plate"),
         _other_object("B3", "goal_bowl_plate", "wine_bottle_1", "put the wine bottle on the plate"),
         _other_object("B4", "goal_bottle_rack", "akita_black_bowl_1", "put the black bowl on top of the wine rack"),
-        _replaced_object("C1", "Unseen Object", "object_soup_basket", "macaroni_box_1", "cereal_box",
-                         "pick up the macaroni and cheese box and place it in the basket", remove=("cereal_1",)),
-        _replaced_object("C2", "Unseen Object", "goal_bowl_plate", "yellow_book_1", "book", "put the yellow book on the plate"),
-        _replaced_object("C3", "Unseen Object", "object_ketchup_basket", "yellow_book_1", "book",
-                         "pick up the yellow book and place it in the basket"),
-        _replaced_object("C4", "Unseen Object", "goal_bowl_plate", "white_bowl_1", "white_bowl", "put the white bowl on the plate"),
+        _replaced_object(
+            "C1",
+            "Unseen Object",
+            "object_soup_basket",
+            "macaroni_box_1",
+            "cereal_box",
+            "pick up the macaroni and cheese box and place it in the basket",
+            remove=("cereal_1",),
+        ),
+        _replaced_object(
+            "C2", "Unseen Object", "goal_bowl_plate", "yellow_book_1", "book", "put the yellow book on the plate"
+        ),
+        _replaced_object(
+            "C3",
+            "Unseen Object",
+            "object_ketchup_basket",
+            "yellow_book_1",
+            "book",
+            "pick up the yellow book and place it in the basket",
+        ),
+        _replaced_object(
+            "C4", "Unseen Object", "goal_bowl_plate", "white_bowl_1", "white_bowl", "put the white bowl on the plate"
+        ),
         _moved_scene("D1", "object_soup_basket", "spatial_center_bowl_plate"),
         _moved_scene("D2", "object_dressing_basket", "goal_bowl_plate"),
         _moved_scene("D3", "object_soup_basket", "goal_bowl_plate"),
@@ -203,8 +240,11 @@ def place_at_goal(env: TabletopEnv, cell: Cell) -> None:
         o_centre, o_half = env.box(clause.object)
         pose = env.pose(clause.object)
         a = env._qadr[clause.object]
-        env.data.qpos[a:a + 3] = [centre[0] + pose.pos[0] - o_centre[0], centre[1] + pose.pos[1] - o_centre[1],
-                                  centre[2] - half[2] + pose.pos[2] - (o_centre[2] - o_half[2]) + 0.003]
+        env.data.qpos[a : a + 3] = [
+            centre[0] + pose.pos[0] - o_centre[0],
+            centre[1] + pose.pos[1] - o_centre[1],
+            centre[2] - half[2] + pose.pos[2] - (o_centre[2] - o_half[2]) + 0.003,
+        ]
         env.data.qvel[:] = 0
     mujoco.mj_forward(env.model, env.data)
     for _ in range(25):

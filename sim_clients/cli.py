@@ -19,7 +19,6 @@ import sys
 import time
 from pathlib import Path
 
-
 BACKBONES = ("vinn", "bc", "visuomotor", "habitual")
 TRAINED = ("vinn", "bc", "visuomotor")
 """The backbones built from demonstrations; `habitual` is the diagnostic model of the
@@ -37,13 +36,20 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--keep-failures", action="store_true", help="also store demonstrations that failed")
     c = sub.add_parser("cells", help="list the composition cells")
     c.add_argument("--json", action="store_true")
-    c.add_argument("--write-states", action="store_true",
-                   help="regenerate the stored initial states (with --file: validate the file's cells, store beside it)")
-    c.add_argument("--file", type=Path, default=None, help="cells defined in a JSON file (see sim_clients/cell_files.py)")
+    c.add_argument(
+        "--write-states",
+        action="store_true",
+        help="regenerate the stored initial states (with --file: validate the file's cells, store beside it)",
+    )
+    c.add_argument(
+        "--file", type=Path, default=None, help="cells defined in a JSON file (see sim_clients/cell_files.py)"
+    )
     e = sub.add_parser("run", help="run episodes of a cell against an openpi server or the proxy")
     e.add_argument("--server", required=True, help="ws://HOST:PORT")
     e.add_argument("--cell", required=True, help="cell name, axis letter or 'all'")
-    e.add_argument("--cells-file", type=Path, default=None, help="take the cells from this file (reguide-sim cells --file)")
+    e.add_argument(
+        "--cells-file", type=Path, default=None, help="take the cells from this file (reguide-sim cells --file)"
+    )
     e.add_argument("--trials", type=int, default=1)
     e.add_argument("--first-trial", type=int, default=0)
     e.add_argument("--replan-steps", type=int, default=5)
@@ -80,19 +86,29 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--chunk", type=int, default=10)
     m.add_argument("--replan-steps", type=int, default=5)
     m.add_argument("--cells", default="all")
-    m.add_argument("--cells-file", type=Path, default=None, help="take the cells from this file (reguide-sim cells --file)")
+    m.add_argument(
+        "--cells-file", type=Path, default=None, help="take the cells from this file (reguide-sim cells --file)"
+    )
     m.add_argument("--trials", type=int, default=50)
     m.add_argument("--methods", default="bare,reguide", help="bare, reguide, reguide:A1 ... (comma list)")
     m.add_argument("--workers", type=int, default=2)
     m.add_argument("--max-steps", type=int, default=520)
     m.add_argument("--out", type=Path, default=Path("out/bench"))
     m.add_argument("--ray", metavar="ADDRESS", help="run the episodes as Ray tasks: 'local' or a cluster address")
-    m.add_argument("--serve-host", default="127.0.0.1",
-                   help="address the backbone and proxies listen on (one the Ray workers reach)")
-    m.add_argument("--resume", action="store_true",
-                   help="keep the episodes an interrupted run logged in OUT/episodes.jsonl, run the rest")
-    q = sub.add_parser("backbone-speed", help="the visuomotor backbone's figures: inference per chunk on one core, "
-                                              "checkpoint size, training time")
+    m.add_argument(
+        "--serve-host",
+        default="127.0.0.1",
+        help="address the backbone and proxies listen on (one the Ray workers reach)",
+    )
+    m.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the episodes an interrupted run logged in OUT/episodes.jsonl, run the rest",
+    )
+    q = sub.add_parser(
+        "backbone-speed",
+        help="the visuomotor backbone's figures: inference per chunk on one core, checkpoint size, training time",
+    )
     q.add_argument("--checkpoint", type=Path, required=True)
     q.add_argument("--queries", type=int, default=200)
     q.add_argument("--cell", default="O1", help="cell whose rendered observations are fed")
@@ -125,8 +141,10 @@ def _speed(args) -> None:
             trial += 1
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     sim = sum(r["sim_ms_per_step"] * r["steps"] for r in records) / steps
-    print(f"{steps} control steps of cell {cell.name} in {len(records)} episodes, an observation every "
-          f"{args.replan_steps} steps (two 224x224 renders and the oracle side channel each)")
+    print(
+        f"{steps} control steps of cell {cell.name} in {len(records)} episodes, an observation every "
+        f"{args.replan_steps} steps (two 224x224 renders and the oracle side channel each)"
+    )
     print(f"  wall clock: {steps / wall:.0f} steps/s;  client CPU: {steps / cpu:.0f} steps per CPU-second (one core)")
     print(f"  physics and predicate alone: {sim:.2f} ms/step")
 
@@ -152,8 +170,10 @@ def _record(args) -> None:
 
     demos = list(demonstrations(tasks, args.demos, args.images, args.keep_failures, seen))
     write(args.out, demos)
-    print(f"wrote {len(demos)} demonstrations of {len(tasks)} tasks to {args.out} "
-          f"({counts['failed']} failed and were dropped)")
+    print(
+        f"wrote {len(demos)} demonstrations of {len(tasks)} tasks to {args.out} "
+        f"({counts['failed']} failed and were dropped)"
+    )
 
 
 def _checkpoint(args) -> None:
@@ -166,9 +186,23 @@ def _bench(args) -> None:
     from .benchmark.run import BenchConfig, run
 
     _checkpoint(args)
-    cfg = BenchConfig(args.checkpoint, args.stats, args.cells, args.trials, tuple(args.methods.split(",")), args.chunk,
-                      args.replan_steps, args.workers, args.out, args.max_steps, args.backbone, args.ray,
-                      args.serve_host, args.resume, args.cells_file)
+    cfg = BenchConfig(
+        args.checkpoint,
+        args.stats,
+        args.cells,
+        args.trials,
+        tuple(args.methods.split(",")),
+        args.chunk,
+        args.replan_steps,
+        args.workers,
+        args.out,
+        args.max_steps,
+        args.backbone,
+        args.ray,
+        args.serve_host,
+        args.resume,
+        args.cells_file,
+    )
     print(f"report: {report.write(run(cfg), args.out)}")
 
 
@@ -181,19 +215,30 @@ def _train_visuomotor(args) -> None:
     tasks = _tasks(args.tasks)
     if args.demos < 1 or args.image_size < 32 or args.horizon < 1:
         raise ValueError("--demos must be at least 1, --image-size at least 32 and --horizon at least 1")
-    cfg = with_device(TrainConfig(epochs=30 if args.epochs is None else args.epochs, batch_size=args.batch_size,
-                                  lr=args.lr), args.device)
-    frames = data.cached(args.out / data.CACHE, data.manifest(tasks, args.demos, args.image_size, args.horizon, 0.1),
-                         lambda: data.build(tasks, args.demos, args.image_size, args.horizon, 0.1, args.workers))
-    print(f"training on {int((~frames.val).sum())} frames, validating on {int(frames.val.sum())} "
-          f"({len(set(frames.demo[frames.val]))} held-out demonstrations), {cfg.epochs} epochs on {cfg.device}",
-          file=sys.stderr, flush=True)
+    cfg = with_device(
+        TrainConfig(epochs=30 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr),
+        args.device,
+    )
+    frames = data.cached(
+        args.out / data.CACHE,
+        data.manifest(tasks, args.demos, args.image_size, args.horizon, 0.1),
+        lambda: data.build(tasks, args.demos, args.image_size, args.horizon, 0.1, args.workers),
+    )
+    print(
+        f"training on {int((~frames.val).sum())} frames, validating on {int(frames.val.sum())} "
+        f"({len(set(frames.demo[frames.val]))} held-out demonstrations), {cfg.epochs} epochs on {cfg.device}",
+        file=sys.stderr,
+        flush=True,
+    )
     start = time.perf_counter()
     history = Trainer(frames, args.out, cfg, resume=args.resume).run()
     last = history[-1] if history else {}
-    print(f"visuomotor backbone -> {args.out} ({time.perf_counter() - start:.0f} s this run; "
-          f"last train L1 {last.get('train_loss', float('nan')):.4f}, validation L1 {last.get('val_loss') or float('nan'):.4f}; "
-          f"loss curve {args.out / 'loss.png'})")
+    print(
+        f"visuomotor backbone -> {args.out} ({time.perf_counter() - start:.0f} s this run; "
+        f"last train L1 {last.get('train_loss', float('nan')):.4f}, "
+        f"validation L1 {last.get('val_loss') or float('nan'):.4f}; "
+        f"loss curve {args.out / 'loss.png'})"
+    )
 
 
 def _train_backbone(args) -> None:
@@ -220,8 +265,9 @@ def _train_backbone(args) -> None:
         from .backbones.bc import BcModel
 
         print(f"training the BC network on {len(index.features)} frames", file=sys.stderr, flush=True)
-        BcModel.train(index.features, index.chunks, index.featurizer,
-                      epochs=60 if args.epochs is None else args.epochs).save(args.out)
+        BcModel.train(
+            index.features, index.chunks, index.featurizer, epochs=60 if args.epochs is None else args.epochs
+        ).save(args.out)
         print(f"BC network from {kept[0]} demonstrations -> {args.out}")
         return
     index.save(args.out)
@@ -287,13 +333,20 @@ def _backbone_speed(args) -> None:
     history_path = args.checkpoint / "history.json"
     history = json.loads(history_path.read_text()) if history_path.exists() else []
     params = sum(p.numel() for p in net.parameters())
-    print(f"inference per chunk of {net.config.horizon} on one core: median {np.median(times):.2f} ms, "
-          f"p99 {np.percentile(times, 99):.2f} ms ({args.queries} queries, {net.config.image_size} px)")
-    print(f"checkpoint: {(args.checkpoint / WEIGHTS).stat().st_size / 1e6:.1f} MB of weights, {params / 1e6:.2f} M parameters")
+    print(
+        f"inference per chunk of {net.config.horizon} on one core: median {np.median(times):.2f} ms, "
+        f"p99 {np.percentile(times, 99):.2f} ms ({args.queries} queries, {net.config.image_size} px)"
+    )
+    print(
+        f"checkpoint: {(args.checkpoint / WEIGHTS).stat().st_size / 1e6:.1f} MB of weights, "
+        f"{params / 1e6:.2f} M parameters"
+    )
     if history:
-        print(f"training: {len(history)} epochs in {sum(h['seconds'] for h in history) / 60:.1f} min "
-              f"({np.median([h['samples_per_s'] for h in history]):.0f} samples/s median), last validation L1 "
-              f"{history[-1]['val_loss']}")
+        print(
+            f"training: {len(history)} epochs in {sum(h['seconds'] for h in history) / 60:.1f} min "
+            f"({np.median([h['samples_per_s'] for h in history]):.0f} samples/s median), last validation L1 "
+            f"{history[-1]['val_loss']}"
+        )
 
 
 def _cells(args) -> None:
@@ -305,8 +358,10 @@ def _cells(args) -> None:
 
         cells = cell_files.load(args.file)
         if args.write_states:
-            print(f"stored the validated initial states in {cell_files.write_states(args.file, progress=progress)}",
-                  file=sys.stderr)
+            print(
+                f"stored the validated initial states in {cell_files.write_states(args.file, progress=progress)}",
+                file=sys.stderr,
+            )
     else:
         cells = CELLS
         if args.write_states:
@@ -349,9 +404,16 @@ def main(argv: list[str] | None = None) -> int:
 
     args = _parser().parse_args(argv)
     try:
-        {"record": _record, "cells": _cells, "run": _run, "speed": _speed, "train-backbone": _train_backbone,
-         "serve-backbone": _serve_backbone,
-         "backbone-speed": _backbone_speed, "bench": _bench}[args.command](args)
+        {
+            "record": _record,
+            "cells": _cells,
+            "run": _run,
+            "speed": _speed,
+            "train-backbone": _train_backbone,
+            "serve-backbone": _serve_backbone,
+            "backbone-speed": _backbone_speed,
+            "bench": _bench,
+        }[args.command](args)
     except (KeyError, ValueError, IndexError, FileNotFoundError, EpisodeError, RuntimeError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"reguide-sim: error: {message}", file=sys.stderr)

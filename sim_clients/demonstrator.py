@@ -10,8 +10,8 @@ from them have spread. A push variant moves an object along the table with the c
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -37,7 +37,7 @@ class Style:
     hesitation: float   # chance per step of stopping to look, while moving
 
     @staticmethod
-    def draw(rng: np.random.Generator) -> "Style":
+    def draw(rng: np.random.Generator) -> Style:
         return Style(hover=rng.uniform(0.06, 0.11), carry_clear=rng.uniform(0.05, 0.09), gain=rng.uniform(1.1, 1.6),
                      grasp_jitter=np.r_[rng.normal(0, 0.003, 2), rng.normal(0, 0.002)],
                      release_jitter=rng.normal(0, 0.01, 2), release_drop=rng.uniform(0.008, 0.02),
@@ -104,7 +104,9 @@ class Demonstrator:
         height = max(centre[2] - 0.3 * half[2], 0.012)
         yaw = math.atan2(u[1], u[0])  # the fingers' closing axis across the line: the pads' flat faces push
         yield from self._hold(grip=1.0, steps=4)
-        yield from self._move(np.r_[self._tcp()[:2], max(self._tcp()[2], centre[2] + half[2] + s.hover)], grip=1.0, tol=0.02)
+        yield from self._move(
+            np.r_[self._tcp()[:2], max(self._tcp()[2], centre[2] + half[2] + s.hover)], grip=1.0, tol=0.02
+        )
         yield from self._move(np.r_[behind, centre[2] + half[2] + s.hover], grip=1.0, yaw=yaw, tol=0.008)
         yield from self._move(np.r_[behind, height], grip=1.0, yaw=yaw, tol=0.006)
         for _ in range(self.MAX_STEPS_PER_PHASE):

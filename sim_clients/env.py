@@ -24,7 +24,7 @@ class Pose:
     quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
 
     @staticmethod
-    def planar(x: float, y: float, yaw: float = 0.0, z: float = 0.0) -> "Pose":
+    def planar(x: float, y: float, yaw: float = 0.0, z: float = 0.0) -> Pose:
         return Pose((float(x), float(y), float(z)), (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))))
 
 
@@ -40,7 +40,7 @@ class InitialState:
                 "poses": {k: {"pos": list(p.pos), "quat": list(p.quat)} for k, p in self.poses.items()}}
 
     @staticmethod
-    def from_json(data: dict) -> "InitialState":
+    def from_json(data: dict) -> InitialState:
         return InitialState({k: Pose(tuple(v["pos"]), tuple(v["quat"])) for k, v in data["poses"].items()},
                             tuple(data["hand_pos"]))
 

@@ -125,7 +125,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
     with ws:
         try:
             wire.unpackb(ws.recv(timeout=60))  # the server's metadata comes first
-            for step in range(IDLE_STEPS):
+            for _ in range(IDLE_STEPS):
                 env.step(IDLE_ACTION)
             pending: list[np.ndarray] = []
             while steps < config.max_steps:
@@ -140,7 +140,8 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                     result = wire.unpackb(reply)
                     chunk = np.asarray(result["actions"])
                     if chunk.ndim != 2 or len(chunk) < config.replan_steps:
-                        raise EpisodeError(f"action chunk of shape {chunk.shape} has fewer than {config.replan_steps} rows")
+                        raise EpisodeError(
+                            f"action chunk of shape {chunk.shape} has fewer than {config.replan_steps} rows")
                     pending = list(chunk[: config.replan_steps])
                     infos.append(result.get("reguide"))
                 t = time.perf_counter()
@@ -156,8 +157,16 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
             raise EpisodeError(f"server closed the connection: {exc}") from None
         except (KeyError, wire.WireError) as exc:
             raise EpisodeError(f"bad reply from the server: {exc}") from None
-    return {"cell": cell.name, "axis": cell.axis, "trial": trial, "success": success, "steps": steps,
-            "failure_stage": None if success else failure_stage(env, cell, lifted),
-            "wall_s": round(time.perf_counter() - start, 3), "queries": len(query_s),
-            "query_ms_median": round(float(np.median(query_s)) * 1e3, 3) if query_s else None,
-            "sim_ms_per_step": round(sim_s / max(steps, 1) * 1e3, 3), "reguide": infos}
+    return {
+        "cell": cell.name,
+        "axis": cell.axis,
+        "trial": trial,
+        "success": success,
+        "steps": steps,
+        "failure_stage": None if success else failure_stage(env, cell, lifted),
+        "wall_s": round(time.perf_counter() - start, 3),
+        "queries": len(query_s),
+        "query_ms_median": round(float(np.median(query_s)) * 1e3, 3) if query_s else None,
+        "sim_ms_per_step": round(sim_s / max(steps, 1) * 1e3, 3),
+        "reguide": infos,
+    }

@@ -112,7 +112,9 @@ class HandIO:
         jid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in SLIDES + HINGES + FINGERS]
         self.qadr = np.array([model.jnt_qposadr[j] for j in jid])
         self.vadr = np.array([model.jnt_dofadr[j] for j in jid])
-        self.act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in SLIDES + HINGES + FINGERS])
+        self.act = np.array(
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in SLIDES + HINGES + FINGERS]
+        )
         self.tcp = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "hand/tcp")
         self.pads = {mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{n}_pad") for n in FINGERS}
 

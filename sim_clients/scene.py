@@ -129,18 +129,36 @@ def build_spec(layout: Layout) -> mujoco.MjSpec:
     world = spec.worldbody
 
     if style.checker is not None:
-        spec.add_texture(name="surface", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
-                         rgb1=list(style.checker[0]), rgb2=list(style.checker[1]), width=64, height=64)
+        spec.add_texture(
+            name="surface",
+            type=mujoco.mjtTexture.mjTEXTURE_2D,
+            builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+            rgb1=list(style.checker[0]),
+            rgb2=list(style.checker[1]),
+            width=64,
+            height=64,
+        )
         mat = spec.add_material(name="surface", texrepeat=[6, 6])
         mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "surface"
-    floor = world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.1], pos=[0, 0, -0.75],
-                           rgba=list(style.floor_rgba))
+    floor = world.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.1], pos=[0, 0, -0.75], rgba=list(style.floor_rgba)
+    )
     floor.contype = floor.conaffinity = 0
-    wall = world.add_geom(name="wall", type=mujoco.mjtGeom.mjGEOM_BOX, size=[1.5, 0.02, 1.0], pos=[0, 0.9, 0.2],
-                          rgba=list(style.wall_rgba))
+    wall = world.add_geom(
+        name="wall",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[1.5, 0.02, 1.0],
+        pos=[0, 0.9, 0.2],
+        rgba=list(style.wall_rgba),
+    )
     wall.contype = wall.conaffinity = 0
-    surface = world.add_geom(name="surface", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.55, 0.45, 0.02], pos=[0, 0, -0.02],
-                             rgba=list(style.surface_rgba))
+    surface = world.add_geom(
+        name="surface",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[0.55, 0.45, 0.02],
+        pos=[0, 0, -0.02],
+        rgba=list(style.surface_rgba),
+    )
     surface.friction = [1.0, 0.01, 0.001]
     if style.checker is not None:
         surface.material = "surface"
@@ -165,8 +183,13 @@ def build_spec(layout: Layout) -> mujoco.MjSpec:
         _add_parts(body, spec_e.parts, rgba, e.name, density)
         if e.kind == "fixture":
             for region, (centre, half) in spec_e.regions.items():
-                site = body.add_site(name=f"{e.name}/{region}", pos=list(centre), size=list(half),
-                                     type=mujoco.mjtGeom.mjGEOM_BOX, rgba=[0, 0, 0, 0])
+                site = body.add_site(
+                    name=f"{e.name}/{region}",
+                    pos=list(centre),
+                    size=list(half),
+                    type=mujoco.mjtGeom.mjGEOM_BOX,
+                    rgba=[0, 0, 0, 0],
+                )
                 site.group = 5
     hand.add_to(spec)
     return spec

@@ -73,7 +73,7 @@ class Task:
                 return InitialState(poses)
         raise RuntimeError(f"task {self.name}: no overlap-free placement found for seed {seed}")
 
-    def with_changes(self, **changes) -> "Task":
+    def with_changes(self, **changes) -> Task:
         return replace(self, **changes)
 
 
@@ -124,40 +124,128 @@ def _task(name, suite, host, entities, at, clauses, instruction) -> Task:
     return Task(name, suite, host, entities, at, tuple(clauses), instruction)
 
 
-TRAIN: dict[str, Task] = {t.name: t for t in (
-    _task("spatial_center_bowl_plate", "spatial", "kitchen_table", SPATIAL, SPATIAL_AT,
-          [Clause("akita_black_bowl_1", "plate_1", "plate")],
-          "pick up the black bowl from table center and place it on the plate"),
-    _task("spatial_side_bowl_plate", "spatial", "kitchen_table", SPATIAL, SPATIAL_AT,
-          [Clause("akita_black_bowl_2", "plate_1", "plate")],
-          "pick up the black bowl next to the stove and place it on the plate"),
-    _task("goal_bowl_plate", "goal", "kitchen_counter", GOAL, GOAL_AT,
-          [Clause("akita_black_bowl_1", "plate_1", "plate")], "put the bowl on the plate"),
-    _task("goal_cheese_stove", "goal", "kitchen_counter", GOAL, GOAL_AT,
-          [Clause("cream_cheese_1", "flat_stove_1", "burner")], "put the cream cheese on the stove"),
-    _task("goal_bottle_rack", "goal", "kitchen_counter", GOAL, GOAL_AT,
-          [Clause("wine_bottle_1", "wine_rack_1", "shelf_board")], "put the wine bottle on top of the wine rack"),
-    _task("goal_bowl_stove", "goal", "kitchen_counter", GOAL, GOAL_AT,
-          [Clause("akita_black_bowl_1", "flat_stove_1", "burner")], "put the bowl on the stove"),
-    _task("object_soup_basket", "object", "living_room_table", OBJECT, OBJECT_AT,
-          [Clause("alphabet_soup_1", "basket_1", "basket", "in")],
-          "pick up the alphabet soup and place it in the basket"),
-    _task("object_ketchup_basket", "object", "living_room_table", OBJECT, OBJECT_AT,
-          [Clause("ketchup_1", "basket_1", "basket", "in")], "pick up the ketchup and place it in the basket"),
-    _task("object_milk_basket", "object", "living_room_table", OBJECT, OBJECT_AT,
-          [Clause("milk_1", "basket_1", "basket", "in")], "pick up the milk and place it in the basket"),
-    _task("object_dressing_basket", "object", "living_room_table", OBJECT, OBJECT_AT,
-          [Clause("salad_dressing_1", "basket_1", "basket", "in")],
-          "pick up the salad dressing and place it in the basket"),
-    _task("long_mug_plate_soup_basket", "long", "kitchen_table", LONG, LONG_AT,
-          [Clause("white_mug_1", "plate_1", "plate"), Clause("alphabet_soup_1", "basket_1", "basket", "in")],
-          "put the white mug on the plate and put the alphabet soup in the basket"),
-    _task("long_soup_tray_mug_basket", "long", "kitchen_table", LONG, LONG_AT,
-          [Clause("alphabet_soup_1", "tray_1", "tray"), Clause("white_mug_1", "basket_1", "basket", "in")],
-          "put the alphabet soup on the tray and put the white mug in the basket"),
-    _task("push_block_zone", "push", "living_room_table", PUSH, PUSH_AT,
-          [Clause("wooden_block_1", "target_zone_1", "zone", "push_toward")], "push the wooden block into the yellow zone"),
-)}
+TRAIN: dict[str, Task] = {
+    t.name: t
+    for t in (
+        _task(
+            "spatial_center_bowl_plate",
+            "spatial",
+            "kitchen_table",
+            SPATIAL,
+            SPATIAL_AT,
+            [Clause("akita_black_bowl_1", "plate_1", "plate")],
+            "pick up the black bowl from table center and place it on the plate",
+        ),
+        _task(
+            "spatial_side_bowl_plate",
+            "spatial",
+            "kitchen_table",
+            SPATIAL,
+            SPATIAL_AT,
+            [Clause("akita_black_bowl_2", "plate_1", "plate")],
+            "pick up the black bowl next to the stove and place it on the plate",
+        ),
+        _task(
+            "goal_bowl_plate",
+            "goal",
+            "kitchen_counter",
+            GOAL,
+            GOAL_AT,
+            [Clause("akita_black_bowl_1", "plate_1", "plate")],
+            "put the bowl on the plate",
+        ),
+        _task(
+            "goal_cheese_stove",
+            "goal",
+            "kitchen_counter",
+            GOAL,
+            GOAL_AT,
+            [Clause("cream_cheese_1", "flat_stove_1", "burner")],
+            "put the cream cheese on the stove",
+        ),
+        _task(
+            "goal_bottle_rack",
+            "goal",
+            "kitchen_counter",
+            GOAL,
+            GOAL_AT,
+            [Clause("wine_bottle_1", "wine_rack_1", "shelf_board")],
+            "put the wine bottle on top of the wine rack",
+        ),
+        _task(
+            "goal_bowl_stove",
+            "goal",
+            "kitchen_counter",
+            GOAL,
+            GOAL_AT,
+            [Clause("akita_black_bowl_1", "flat_stove_1", "burner")],
+            "put the bowl on the stove",
+        ),
+        _task(
+            "object_soup_basket",
+            "object",
+            "living_room_table",
+            OBJECT,
+            OBJECT_AT,
+            [Clause("alphabet_soup_1", "basket_1", "basket", "in")],
+            "pick up the alphabet soup and place it in the basket",
+        ),
+        _task(
+            "object_ketchup_basket",
+            "object",
+            "living_room_table",
+            OBJECT,
+            OBJECT_AT,
+            [Clause("ketchup_1", "basket_1", "basket", "in")],
+            "pick up the ketchup and place it in the basket",
+        ),
+        _task(
+            "object_milk_basket",
+            "object",
+            "living_room_table",
+            OBJECT,
+            OBJECT_AT,
+            [Clause("milk_1", "basket_1", "basket", "in")],
+            "pick up the milk and place it in the basket",
+        ),
+        _task(
+            "object_dressing_basket",
+            "object",
+            "living_room_table",
+            OBJECT,
+            OBJECT_AT,
+            [Clause("salad_dressing_1", "basket_1", "basket", "in")],
+            "pick up the salad dressing and place it in the basket",
+        ),
+        _task(
+            "long_mug_plate_soup_basket",
+            "long",
+            "kitchen_table",
+            LONG,
+            LONG_AT,
+            [Clause("white_mug_1", "plate_1", "plate"), Clause("alphabet_soup_1", "basket_1", "basket", "in")],
+            "put the white mug on the plate and put the alphabet soup in the basket",
+        ),
+        _task(
+            "long_soup_tray_mug_basket",
+            "long",
+            "kitchen_table",
+            LONG,
+            LONG_AT,
+            [Clause("alphabet_soup_1", "tray_1", "tray"), Clause("white_mug_1", "basket_1", "basket", "in")],
+            "put the alphabet soup on the tray and put the white mug in the basket",
+        ),
+        _task(
+            "push_block_zone",
+            "push",
+            "living_room_table",
+            PUSH,
+            PUSH_AT,
+            [Clause("wooden_block_1", "target_zone_1", "zone", "push_toward")],
+            "push the wooden block into the yellow zone",
+        ),
+    )
+}
 """Training tasks (13) in five suites; every demonstration comes from one of these."""
 
 

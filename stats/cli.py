@@ -79,21 +79,35 @@ def _show(args) -> None:
           f"(approach), {g['envelope_carry']:.2f} (carry), rotation {g['envelope_rot']:.2f}")
     print("\nobject type        demos  rho[cm]  entry z[cm]  align z[cm]  grip band[cm]  symmetric")
     for name, t in st.raw["types"].items():
-        print(f"{name:<18}{t['demos']:>6}{_fmt(t['commitment_radius'], 100):>9}{_fmt(t['entry_altitude'], 100):>13}"
-              f"{_fmt(t.get('alignment_altitude'), 100):>13}{_fmt(t.get('gripper_band'), 100, 2):>15}  {t['symmetric']}")
-    print("\ndestination class  demos  carry r[cm]  release offset [cm]     tol[cm]  dwell  release  masked  profile bins")
+        print(
+            f"{name:<18}{t['demos']:>6}{_fmt(t['commitment_radius'], 100):>9}{_fmt(t['entry_altitude'], 100):>13}"
+            f"{_fmt(t.get('alignment_altitude'), 100):>13}{_fmt(t.get('gripper_band'), 100, 2):>15}  {t['symmetric']}"
+        )
+    print(
+        "\ndestination class  demos  carry r[cm]  release offset [cm]     tol[cm]  dwell  release  masked  profile bins"
+    )
     for name, k in st.raw["classes"].items():
         off = "(" + ", ".join(_fmt(v, 100) for v in k["release_offset"]) + ")"
         bins = len(k["profile"]["distance"]) if k["profile"] else 0
-        print(f"{name:<18}{k['demos']:>6}{_fmt(k['carry_radius'], 100):>13}  {off:<22}{_fmt(k['release_tolerance'], 100):>8}"
-              f"{_fmt(k['dwell_steps'], 1, 0):>7}{_fmt(k['release_steps'], 1, 0):>9}  {str(k['masked']):<7}{bins:>6}")
+        print(
+            f"{name:<18}{k['demos']:>6}{_fmt(k['carry_radius'], 100):>13}  {off:<22}"
+            f"{_fmt(k['release_tolerance'], 100):>8}"
+            f"{_fmt(k['dwell_steps'], 1, 0):>7}{_fmt(k['release_steps'], 1, 0):>9}  {str(k['masked']):<7}{bins:>6}"
+        )
     print("\ngrasp slices (object type x task)           demos  offset [cm]            tau_R[rad]  yaw tol  r_e[cm]")
     for s in (s for s in st.raw["slices"] if s["level"] == "task"):
         off = "(" + ", ".join(_fmt(v, 100) for v in s["grasp_offset"]) + ")"
-        print(f"{s['type'] + ' x ' + s['task']:<44}{s['demos']:>6}  {off:<22}{_fmt(s['posture_tolerance'], 1, 3):>10}"
-              f"{_fmt(s['yaw_tolerance'], 1, 3):>9}{_fmt(s['lateral_tolerance'], 100, 2):>9}")
-    print("\nscenes: " + "; ".join(f"{k} ({len(v['tasks'])} tasks, embedding of {v.get('embedding_frames', 0)} frames)"
-                                   for k, v in st.raw["scenes"].items()))
+        print(
+            f"{s['type'] + ' x ' + s['task']:<44}{s['demos']:>6}  {off:<22}{_fmt(s['posture_tolerance'], 1, 3):>10}"
+            f"{_fmt(s['yaw_tolerance'], 1, 3):>9}{_fmt(s['lateral_tolerance'], 100, 2):>9}"
+        )
+    print(
+        "\nscenes: "
+        + "; ".join(
+            f"{k} ({len(v['tasks'])} tasks, embedding of {v.get('embedding_frames', 0)} frames)"
+            for k, v in st.raw["scenes"].items()
+        )
+    )
 
 
 def _plot(args) -> None:
@@ -112,8 +126,10 @@ def _bench(args) -> None:
     start = time.perf_counter()
     cpu = time.process_time()
     mine(demos)
-    print(f"mined {args.demos} demonstrations of {args.frames} frames in {time.perf_counter() - start:.2f} s "
-          f"({time.process_time() - cpu:.2f} s of CPU, one core)")
+    print(
+        f"mined {args.demos} demonstrations of {args.frames} frames in {time.perf_counter() - start:.2f} s "
+        f"({time.process_time() - cpu:.2f} s of CPU, one core)"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,9 +17,9 @@ Mining and the proxy must embed the same way: the statistics file names its enco
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -41,7 +41,9 @@ def embed(image: np.ndarray) -> np.ndarray:
     x = img[:h, :w].astype(np.float64) / 255.0
     layout = x.reshape(GRID, h // GRID, GRID, w // GRID, 3).mean(axis=(1, 3)).ravel()
     q = np.minimum((x * BINS).astype(int), BINS - 1)
-    hist = np.bincount(((q[..., 0] * BINS + q[..., 1]) * BINS + q[..., 2]).ravel(), minlength=BINS**3).astype(np.float64)
+    hist = np.bincount(((q[..., 0] * BINS + q[..., 1]) * BINS + q[..., 2]).ravel(), minlength=BINS**3).astype(
+        np.float64
+    )
     parts = [layout - layout.mean(), np.sqrt(hist)]
     return np.concatenate([p / (np.linalg.norm(p) or 1.0) for p in parts]) / np.sqrt(2)
 
@@ -61,7 +63,7 @@ def encoder(spec: str = DEFAULT) -> Callable[[np.ndarray], np.ndarray]:
         return embed
     if not spec.startswith("onnx:"):
         raise ValueError(f"unknown scene encoder {spec!r}: use {DEFAULT!r} or 'onnx:PATH'")
-    path = Path(spec[len("onnx:"):])
+    path = Path(spec[len("onnx:") :])
     if not path.is_file():
         raise ValueError(f"scene encoder {path}: cannot load the ONNX model (no such file)")
     return _onnx(str(path.resolve()), path.stat().st_mtime_ns)

@@ -35,7 +35,9 @@ def symmetric(half_local: np.ndarray, eps: float) -> bool:
     return abs(2 * half_local[0] - 2 * half_local[1]) <= eps
 
 
-def canonical_frame(entity_rot: Rotation, half_local: np.ndarray, eps: float, toward: np.ndarray | None = None) -> Rotation:
+def canonical_frame(
+    entity_rot: Rotation, half_local: np.ndarray, eps: float, toward: np.ndarray | None = None
+) -> Rotation:
     """The gravity-aligned canonical frame R_e C_e (G1): z up, x along the wider horizontal
     extent at rest. For a symmetric footprint the yaw is not observable: x then points at
     `toward` (a horizontal direction, e.g. to the hand), or along world x."""

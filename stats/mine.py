@@ -180,12 +180,16 @@ def mine(demos: list[Demo], config: MiningConfig = MiningConfig()) -> dict:
     }
     g = out["global"]
     g["N"] = g["longest_no_progress"] + 1 if g["longest_no_progress"] is not None else cfg.no_progress_steps
-    g["N_after_clause"] = (g["longest_no_progress_after_clause"] + 1 if g["longest_no_progress_after_clause"] is not None
-                           else cfg.no_progress_steps_after_clause)
+    g["N_after_clause"] = (
+        g["longest_no_progress_after_clause"] + 1
+        if g["longest_no_progress_after_clause"] is not None
+        else cfg.no_progress_steps_after_clause
+    )
     return out
 
 
 # -- per demonstration ------------------------------------------------------------------------
+
 
 def _gains(demo: Demo, cfg: MiningConfig) -> tuple[float | None, float | None]:
     """Least-squares tracking gains of one demo: realised motion against commanded (P1)."""
@@ -223,7 +227,7 @@ def _grasp(demo: Demo, clause, ev: Events, rot: Rotation, cfg: MiningConfig) -> 
     entry_rel = frame.inv() * rot[ev.entry]
     delta = np.maximum(np.abs(demo.ee_pos[ev.entry] - centre) - meta.half_extents, 0.0)
     # Altitude over the top at which the yaw is within tolerance of its value at engagement.
-    yaw = yaw_of(rot[ev.start:ev.engagement + 1])
+    yaw = yaw_of(rot[ev.start : ev.engagement + 1])
     yaw_err = np.abs((yaw - yaw[-1] + math.pi / 2) % math.pi - math.pi / 2)
     aligned = np.flatnonzero(yaw_err < 0.05)
     align = float(demo.ee_pos[ev.start + aligned[0], 2] - top[2]) if len(aligned) else None
@@ -232,9 +236,22 @@ def _grasp(demo: Demo, clause, ev: Events, rot: Rotation, cfg: MiningConfig) -> 
     if ev.termination is not None:
         up = rotations(demo.entity_quat[ev.termination, i]).apply([0.0, 0.0, 1.0])
         tilt = float(np.arccos(np.clip(up[2], -1, 1)))
-    return _Grasp(meta.type, demo.task, clause.destination, _class_of(demo, clause), offset, rel, entry_rel,
-                  float(np.linalg.norm(delta)), float(demo.ee_pos[ev.entry, 2] - top[2]), align,
-                  float(demo.gripper[ev.onset]), float(abs(demo.gripper[ev.onset] - g0)), tilt, bool(yaw_free))
+    return _Grasp(
+        meta.type,
+        demo.task,
+        clause.destination,
+        _class_of(demo, clause),
+        offset,
+        rel,
+        entry_rel,
+        float(np.linalg.norm(delta)),
+        float(demo.ee_pos[ev.entry, 2] - top[2]),
+        align,
+        float(demo.gripper[ev.onset]),
+        float(abs(demo.gripper[ev.onset] - g0)),
+        tilt,
+        bool(yaw_free),
+    )
 
 
 def _carry(demo: Demo, clause, ev: Events) -> dict:
@@ -252,13 +269,19 @@ def _carry(demo: Demo, clause, ev: Events) -> dict:
     fyaw = float(yaw_of(rotations(demo.entity_quat[ev.termination, k])))
     release = obj[-1] - np.r_[centre[-1, :2], surface[-1]]
     release_local = Rotation.from_euler("z", -fyaw).apply(release - np.r_[0, 0, half[2]])
-    after = demo.entity_pos[ev.termination:, i]
+    after = demo.entity_pos[ev.termination :, i]
     speed = np.linalg.norm(np.diff(after, axis=0), axis=1)
     settled = np.flatnonzero(speed < 0.0005)
     up = rotations(demo.entity_quat[ev.termination, i]).apply([0.0, 0.0, 1.0])
-    return {"distance": dist, "height": height, "fixture_top": fixture_top, "release": release_local,
-            "tilt": float(np.arccos(np.clip(up[2], -1.0, 1.0))),
-            "release_steps": int(settled[0]) + 1 if len(settled) else len(speed), "demo": demo.id + demo.source}
+    return {
+        "distance": dist,
+        "height": height,
+        "fixture_top": fixture_top,
+        "release": release_local,
+        "tilt": float(np.arccos(np.clip(up[2], -1.0, 1.0))),
+        "release_steps": int(settled[0]) + 1 if len(settled) else len(speed),
+        "demo": demo.id + demo.source,
+    }
 
 
 def _longest_no_progress(demo: Demo, ev: Events, rot: Rotation, cfg: MiningConfig) -> int:
@@ -284,9 +307,20 @@ def _scene(scenes: dict, demo: Demo, embed) -> None:
         s["frames"].append(embed(demo.first_frame))
     if demo.task not in s["tasks"]:
         s["tasks"][demo.task] = {
-            "task": demo.task, "instruction": demo.instruction,
-            "clauses": [{"object": c.object, "object_type": demo.entity(c.object).type, "destination": c.destination,
-                         "region": c.region, "class": _class_of(demo, c), "relation": c.relation} for c in demo.clauses]}
+            "task": demo.task,
+            "instruction": demo.instruction,
+            "clauses": [
+                {
+                    "object": c.object,
+                    "object_type": demo.entity(c.object).type,
+                    "destination": c.destination,
+                    "region": c.region,
+                    "class": _class_of(demo, c),
+                    "relation": c.relation,
+                }
+                for c in demo.clauses
+            ],
+        }
 
 
 def _finish_scene(s: dict) -> dict:
@@ -297,6 +331,7 @@ def _finish_scene(s: dict) -> dict:
 
 
 # -- pooled ---------------------------------------------------------------------------------
+
 
 def _types(grasps: list[_Grasp], seen: dict, cfg: MiningConfig) -> dict:
     out = {}
@@ -318,8 +353,12 @@ def _types(grasps: list[_Grasp], seen: dict, cfg: MiningConfig) -> dict:
     return out
 
 
-_LEVELS = (("task", ("type", "task")), ("destination", ("type", "destination")), ("class", ("type", "cls")),
-           ("type", ("type",)))
+_LEVELS = (
+    ("task", ("type", "task")),
+    ("destination", ("type", "destination")),
+    ("class", ("type", "cls")),
+    ("type", ("type",)),
+)
 
 
 def _slices(grasps: list[_Grasp], types: dict, cfg: MiningConfig) -> list[dict]:
@@ -352,12 +391,19 @@ def _slices(grasps: list[_Grasp], types: dict, cfg: MiningConfig) -> list[dict]:
                 residual = gripper_angle(ref, entry)
                 yaw_res = np.abs((yaw_of(entry) - yaw_of(ref) + math.pi / 2) % math.pi - math.pi / 2)
             q = ref.as_quat()
-            entry_ = {"level": level, **{("class" if k == "cls" else k): v for k, v in zip(keys, key)},
-                      "demos": len(rows), "grasp_offset": _r(centre), "grasp_rotation": _r([q[3], q[0], q[1], q[2]]),
-                      "yaw_free": bool(yaw_free), "posture_tolerance": _r(_q(residual, cfg.upper)),
-                      "yaw_tolerance": None if yaw_res is None else _r(_q(yaw_res, cfg.upper)),
-                      "closing_scatter": _r(_q(scatter, cfg.upper)), "lateral_tolerance": _r(lateral),
-                      "release_tilt": _r(_q([g.release_tilt for g in rows], cfg.target))}
+            entry_ = {
+                "level": level,
+                **{("class" if k == "cls" else k): v for k, v in zip(keys, key)},
+                "demos": len(rows),
+                "grasp_offset": _r(centre),
+                "grasp_rotation": _r([q[3], q[0], q[1], q[2]]),
+                "yaw_free": bool(yaw_free),
+                "posture_tolerance": _r(_q(residual, cfg.upper)),
+                "yaw_tolerance": None if yaw_res is None else _r(_q(yaw_res, cfg.upper)),
+                "closing_scatter": _r(_q(scatter, cfg.upper)),
+                "lateral_tolerance": _r(lateral),
+                "release_tilt": _r(_q([g.release_tilt for g in rows], cfg.target)),
+            }
             out.append(entry_)
     return out
 
@@ -388,18 +434,28 @@ def _class(rows: list[dict], cfg: MiningConfig) -> dict:
         for b in range(len(edges)):
             sel = which == b
             if sel.sum() >= cfg.min_bin_samples:
-                bins.append((edges[b] + cfg.bin_width / 2, float(np.quantile(height[sel], cfg.target)),
-                             float(np.quantile(height[sel], cfg.lower)), int(sel.sum()),
-                             float(np.median(top[sel]))))
+                bins.append(
+                    (
+                        edges[b] + cfg.bin_width / 2,
+                        float(np.quantile(height[sel], cfg.target)),
+                        float(np.quantile(height[sel], cfg.lower)),
+                        int(sel.sum()),
+                        float(np.median(top[sel])),
+                    )
+                )
         lo, hi = cfg.mask_band
         band = (dist >= lo) & (dist <= hi)
         # Reached from the side: over the final approach the held object stays below the
         # fixture's top (a shelf's top board, not its board) (G7).
         masked = bool(band.sum() >= cfg.min_bin_samples and np.median(height[band] - top[band]) < 0)
         if bins:
-            profile = {"bin_width": cfg.bin_width, "distance": _r([b[0] for b in bins]),
-                       "median": _r([b[1] for b in bins]), "lower": _r([b[2] for b in bins]),
-                       "samples": [b[3] for b in bins]}
+            profile = {
+                "bin_width": cfg.bin_width,
+                "distance": _r([b[0] for b in bins]),
+                "median": _r([b[1] for b in bins]),
+                "lower": _r([b[2] for b in bins]),
+                "samples": [b[3] for b in bins],
+            }
     carry_radius = _q(dist, cfg.trigger)
     return {
         "demos": demos,

@@ -73,9 +73,9 @@ def read_hdf5(path: Path) -> list[Demo]:
                 except KeyError:
                     raise StatsInputError(path, "missing", demo, name) from None
 
-            def attr(name, demo=key):
+            def attr(name, demo=key, group=g):
                 try:
-                    return g.attrs[name]
+                    return group.attrs[name]
                 except KeyError:
                     raise StatsInputError(path, "missing attribute", demo, name) from None
 
@@ -88,14 +88,27 @@ def read_hdf5(path: Path) -> list[Demo]:
             if obs is None:
                 raise StatsInputError(path, "missing", key, "obs")
             gripper = get("gripper", obs)
-            demos.append(Demo(
-                id=key, source=str(path), task=str(attr("task")), instruction=str(attr("instruction")),
-                clauses=clauses, entities=entities, time=np.asarray(get("time"), float),
-                ee_pos=np.asarray(get("ee_pos", obs), float), ee_quat=np.asarray(get("ee_quat", obs), float),
-                gripper=np.asarray(gripper, float).reshape(len(gripper), -1).sum(axis=1) if np.ndim(gripper) > 1 else np.asarray(gripper, float),
-                actions=np.asarray(get("actions"), float), entity_pos=np.asarray(get("entity_pos", obs), float),
-                entity_quat=np.asarray(get("entity_quat", obs), float), scene=str(g.attrs.get("host", "")),
-                first_frame=g["first_frame"][()] if "first_frame" in g else None))
+            demos.append(
+                Demo(
+                    id=key,
+                    source=str(path),
+                    task=str(attr("task")),
+                    instruction=str(attr("instruction")),
+                    clauses=clauses,
+                    entities=entities,
+                    time=np.asarray(get("time"), float),
+                    ee_pos=np.asarray(get("ee_pos", obs), float),
+                    ee_quat=np.asarray(get("ee_quat", obs), float),
+                    gripper=np.asarray(gripper, float).reshape(len(gripper), -1).sum(axis=1)
+                    if np.ndim(gripper) > 1
+                    else np.asarray(gripper, float),
+                    actions=np.asarray(get("actions"), float),
+                    entity_pos=np.asarray(get("entity_pos", obs), float),
+                    entity_quat=np.asarray(get("entity_quat", obs), float),
+                    scene=str(g.attrs.get("host", "")),
+                    first_frame=g["first_frame"][()] if "first_frame" in g else None,
+                )
+            )
     if not demos:
         raise StatsInputError(path, "holds no demonstrations")
     return demos
@@ -131,7 +144,7 @@ def read_table(path: Path) -> list[Demo]:
         entities = _entities(meta_path, demo_id, m.get("entities", []))
         clauses = _clauses(meta_path, demo_id, m.get("clauses", []))
 
-        def column(names):
+        def column(names, frames=frames, demo_id=demo_id):
             try:
                 return np.array([[float(r[c]) for c in names] for _, r in frames])
             except KeyError as exc:
@@ -140,13 +153,36 @@ def read_table(path: Path) -> list[Demo]:
                 bad = next(line for line, r in frames if not all(_is_float(r[c]) for c in names))
                 raise StatsInputError(path, f"line {bad}: {exc}", demo_id) from None
 
-        epos = np.stack([column([f"{e.name}.x", f"{e.name}.y", f"{e.name}.z"]) for e in entities], axis=1) \
-            if entities else np.zeros((len(frames), 0, 3))
-        equat = np.stack([column([f"{e.name}.qw", f"{e.name}.qx", f"{e.name}.qy", f"{e.name}.qz"]) for e in entities], axis=1) \
-            if entities else np.zeros((len(frames), 0, 4))
-        demos.append(Demo(demo_id, str(path), str(m.get("task", "")), str(m.get("instruction", "")), clauses, entities,
-                          column(["t"])[:, 0], column(_EE), column(_EQ), column(["gripper"])[:, 0], column(_ACT),
-                          epos, equat, scene=str(m.get("scene", ""))))
+        epos = (
+            np.stack([column([f"{e.name}.x", f"{e.name}.y", f"{e.name}.z"]) for e in entities], axis=1)
+            if entities
+            else np.zeros((len(frames), 0, 3))
+        )
+        equat = (
+            np.stack(
+                [column([f"{e.name}.qw", f"{e.name}.qx", f"{e.name}.qy", f"{e.name}.qz"]) for e in entities], axis=1
+            )
+            if entities
+            else np.zeros((len(frames), 0, 4))
+        )
+        demos.append(
+            Demo(
+                demo_id,
+                str(path),
+                str(m.get("task", "")),
+                str(m.get("instruction", "")),
+                clauses,
+                entities,
+                column(["t"])[:, 0],
+                column(_EE),
+                column(_EQ),
+                column(["gripper"])[:, 0],
+                column(_ACT),
+                epos,
+                equat,
+                scene=str(m.get("scene", "")),
+            )
+        )
     if not demos:
         raise StatsInputError(path, "holds no frames")
     return demos
@@ -164,7 +200,9 @@ def write_table(path: Path, demos: list[Demo]) -> None:
     """Write demonstrations as a CSV table with its sidecar (the real-robot export format)."""
     path = Path(path)
     names = [e.name for e in demos[0].entities]
-    header = ["demo", "t", *_EE, *_EQ, "gripper", *_ACT] + [f"{n}.{c}" for n in names for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
+    header = ["demo", "t", *_EE, *_EQ, "gripper", *_ACT] + [
+        f"{n}.{c}" for n in names for c in ("x", "y", "z", "qw", "qx", "qy", "qz")
+    ]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(header)
@@ -172,12 +210,29 @@ def write_table(path: Path, demos: list[Demo]) -> None:
             for t in range(len(d.time)):
                 ents = [v for i in range(len(d.entities)) for v in (*d.entity_pos[t, i], *d.entity_quat[t, i])]
                 w.writerow([d.id, d.time[t], *d.ee_pos[t], *d.ee_quat[t], d.gripper[t], *d.actions[t], *ents])
-    meta = {"demos": {d.id: {"task": d.task, "instruction": d.instruction, "scene": d.scene,
-                             "clauses": [c.__dict__ for c in d.clauses],
-                             "entities": [{"name": e.name, "kind": e.kind, "type": e.type, "joint": e.joint,
-                                           "half_extents": e.half_extents.tolist(),
-                                           "half_extents_local": e.half_extents_local.tolist(), "shape": e.shape,
-                                           **({"class": e.cls} if e.cls else {}),
-                                           "regions": {r: [c.tolist(), h.tolist()] for r, (c, h) in e.regions.items()}}
-                                          for e in d.entities]} for d in demos}}
+    meta = {
+        "demos": {
+            d.id: {
+                "task": d.task,
+                "instruction": d.instruction,
+                "scene": d.scene,
+                "clauses": [c.__dict__ for c in d.clauses],
+                "entities": [
+                    {
+                        "name": e.name,
+                        "kind": e.kind,
+                        "type": e.type,
+                        "joint": e.joint,
+                        "half_extents": e.half_extents.tolist(),
+                        "half_extents_local": e.half_extents_local.tolist(),
+                        "shape": e.shape,
+                        **({"class": e.cls} if e.cls else {}),
+                        "regions": {r: [c.tolist(), h.tolist()] for r, (c, h) in e.regions.items()},
+                    }
+                    for e in d.entities
+                ],
+            }
+            for d in demos
+        }
+    }
     path.with_suffix(".meta.json").write_text(json.dumps(meta))

@@ -37,14 +37,37 @@ SCHEMA_JSON: dict[str, Any] = {
         "demos": {"type": "integer", "minimum": 0},
         "config": {
             "type": "object",
-            "required": ["target", "upper", "lower", "trigger", "n_consecutive", "epsilon", "bin_width",
-                         "min_bin_samples", "min_class_demos", "engagement_window", "onset_height",
-                         "transports_per_stage", "pos_scale", "rot_scale"],
+            "required": [
+                "target",
+                "upper",
+                "lower",
+                "trigger",
+                "n_consecutive",
+                "epsilon",
+                "bin_width",
+                "min_bin_samples",
+                "min_class_demos",
+                "engagement_window",
+                "onset_height",
+                "transports_per_stage",
+                "pos_scale",
+                "rot_scale",
+            ],
         },
         "global": {
             "type": "object",
-            "required": ["kappa_p", "kappa_R", "step_approach", "step_carry", "step_rot", "envelope_approach",
-                         "envelope_carry", "envelope_rot", "N", "N_after_clause"],
+            "required": [
+                "kappa_p",
+                "kappa_R",
+                "step_approach",
+                "step_carry",
+                "step_rot",
+                "envelope_approach",
+                "envelope_carry",
+                "envelope_rot",
+                "N",
+                "N_after_clause",
+            ],
             "properties": {
                 "kappa_p": {"type": "number", "exclusiveMinimum": 0, "maximum": 1.5},
                 "kappa_R": {"type": "number", "exclusiveMinimum": 0, "maximum": 1.5},
@@ -68,8 +91,16 @@ SCHEMA_JSON: dict[str, Any] = {
             "type": "array",
             "items": {
                 "type": "object",
-                "required": ["level", "type", "demos", "grasp_offset", "grasp_rotation", "posture_tolerance", "yaw_free",
-                             "lateral_tolerance"],
+                "required": [
+                    "level",
+                    "type",
+                    "demos",
+                    "grasp_offset",
+                    "grasp_rotation",
+                    "posture_tolerance",
+                    "yaw_free",
+                    "lateral_tolerance",
+                ],
                 "properties": {
                     "level": {"enum": ["task", "destination", "class", "type"]},
                     "grasp_offset": _vec3,
@@ -128,11 +159,16 @@ class Stats:
         classes = self.raw["classes"]
         return classes.get(name) or classes.get(POOLED_CLASS)
 
-    def slice(self, type_: str, task: str | None = None, destination: str | None = None, cls: str | None = None) -> dict | None:
+    def slice(
+        self, type_: str, task: str | None = None, destination: str | None = None, cls: str | None = None
+    ) -> dict | None:
         """The grasp reference for an object type, in the fall-back order of App. A.5."""
         rows = [s for s in self.raw["slices"] if s["type"] == type_]
-        for level, key, value in (("task", "task", task), ("destination", "destination", destination),
-                                  ("class", "class", cls)):
+        for level, key, value in (
+            ("task", "task", task),
+            ("destination", "destination", destination),
+            ("class", "class", cls),
+        ):
             for s in rows:
                 if s["level"] == level and value is not None and s.get(key) == value:
                     return s

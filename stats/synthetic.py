@@ -134,5 +134,6 @@ def make_demo(k: int, truth: SyntheticTruth = SyntheticTruth(), frames: int | No
         actions=np.array([r[2] for r in rows]), entity_pos=ent_pos, entity_quat=ent_quat, scene="synthetic")
 
 
-def make_demos(count: int, truth: SyntheticTruth = SyntheticTruth(), frames: int | None = None, seed: int = 0) -> list[Demo]:
+def make_demos(count: int, truth: SyntheticTruth = SyntheticTruth(), frames: int | None = None,
+               seed: int = 0) -> list[Demo]:
     return [make_demo(k, truth, frames, seed) for k in range(count)]

@@ -35,14 +35,29 @@ def test_train_and_serve_through_the_real_openpi_server(tmp_path, backbone):
     assert sim_main(["train-backbone", "--backbone", backbone, "--tasks", "object_soup_basket", "--demos", "2",
                      "--epochs", "20", "--out", str(ckpt)]) == 0
     port = free_port()
-    argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--backbone", backbone, "--checkpoint", str(ckpt),
-            "--chunk", "8", "--port", str(port)]
+    argv = [
+        sys.executable,
+        "-m",
+        "sim_clients.cli",
+        "serve-backbone",
+        "--backbone",
+        backbone,
+        "--checkpoint",
+        str(ckpt),
+        "--chunk",
+        "8",
+        "--port",
+        str(port),
+    ]
     with ManagedProcess("vinn", argv, "127.0.0.1", port).wait_healthy(60):
         client = WebsocketClientPolicy("127.0.0.1", port)
         rng = np.random.default_rng(0)
-        obs = {"observation/image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
-               "observation/wrist_image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
-               "observation/state": np.zeros(8), "prompt": "pick up the alphabet soup and place it in the basket"}
+        obs = {
+            "observation/image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+            "observation/wrist_image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+            "observation/state": np.zeros(8),
+            "prompt": "pick up the alphabet soup and place it in the basket",
+        }
         actions = client.infer(obs)["actions"]
     assert actions.shape == (8, 7) and np.all(np.abs(actions) <= 1.0)
 
@@ -63,10 +78,14 @@ def test_bc_fits_its_training_demonstrations(tmp_path):
     d = demos[0]
     errors, baseline = [], []
     for t in range(0, len(d.actions) - 8, 5):
-        obs = {"observation/image": d.obs["agentview_rgb"][t], "observation/wrist_image": d.obs["eye_in_hand_rgb"][t],
-               "observation/state": d.obs["state"][t], "prompt": d.instruction}
+        obs = {
+            "observation/image": d.obs["agentview_rgb"][t],
+            "observation/wrist_image": d.obs["eye_in_hand_rgb"][t],
+            "observation/state": d.obs["state"][t],
+            "prompt": d.instruction,
+        }
         out = policy.infer(obs)["actions"]
         assert out.shape == (8, 7) and np.all(np.abs(out) <= 1.0)
-        errors.append(np.abs(out - d.actions[t:t + 8]).mean())
-        baseline.append(np.abs(index.chunks[:, :8].mean(axis=0) - d.actions[t:t + 8]).mean())
+        errors.append(np.abs(out - d.actions[t : t + 8]).mean())
+        baseline.append(np.abs(index.chunks[:, :8].mean(axis=0) - d.actions[t : t + 8]).mean())
     assert np.mean(errors) < 0.5 * np.mean(baseline)  # it fits its training data far better than the mean chunk

@@ -38,9 +38,16 @@ def assets(tmp_path_factory):
 
 
 def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path, assets):
-    cfg = BenchConfig(assets / "vinn.npz", assets / "stats.json", cells="O7,D1", trials=2,
-                      methods=("bare", "reguide", "reguide:A2", "reguide:replace=hold"), workers=2, out=tmp_path / "out",
-                      max_steps=40)
+    cfg = BenchConfig(
+        assets / "vinn.npz",
+        assets / "stats.json",
+        cells="O7,D1",
+        trials=2,
+        methods=("bare", "reguide", "reguide:A2", "reguide:replace=hold"),
+        workers=2,
+        out=tmp_path / "out",
+        max_steps=40,
+    )
     results = run(cfg)
     for m in cfg.methods:
         for cell in ("O7", "D1"):

@@ -214,7 +214,7 @@ def test_upstream_api_key_is_sent():
     async def handler(ws):
         seen.append(ws.request.headers.get("Authorization"))
         await ws.send(b"\x80")
-        async for message in ws:
+        async for _message in ws:
             await ws.send(openpi.packb({"actions": np.zeros((2, 2))}))
 
     async def serve():

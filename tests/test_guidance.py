@@ -30,7 +30,9 @@ from stats.synthetic import SyntheticTruth, make_demos
 PROFILE = PROFILES["delta-eef"]
 TRUTH = SyntheticTruth()
 BOX = {"height": 0.04, "widths": [0.08, 0.04], "top_fill": 1.0}
-DEMO_POSTURE = np.array([np.cos(TRUTH.grasp_yaw / 2), 0.0, 0.0, np.sin(TRUTH.grasp_yaw / 2)])  # the grasp yaw, box at yaw 0
+DEMO_POSTURE = np.array(
+    [np.cos(TRUTH.grasp_yaw / 2), 0.0, 0.0, np.sin(TRUTH.grasp_yaw / 2)]
+)  # the grasp yaw, box at yaw 0
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +41,14 @@ def stats() -> Stats:
 
 
 def _entity(name, pos, half=(0.04, 0.02, 0.02), kind="object", shape=BOX, joint="free", cls=None):
-    e = {"name": name, "kind": kind, "pos": np.asarray(pos, float), "quat": np.array([1.0, 0, 0, 0]),
-         "half_extents": np.asarray(half, float), "joint": joint}
+    e = {
+        "name": name,
+        "kind": kind,
+        "pos": np.asarray(pos, float),
+        "quat": np.array([1.0, 0, 0, 0]),
+        "half_extents": np.asarray(half, float),
+        "joint": joint,
+    }
     if shape is not None:
         e["shape"] = shape
     if cls is not None:
@@ -50,11 +58,16 @@ def _entity(name, pos, half=(0.04, 0.02, 0.02), kind="object", shape=BOX, joint=
 
 def _side(ee=(0.0, -0.2, 0.25), box1=(0.1, 0.0, 0.02), box2=(-0.15, 0.0, 0.02), episode="e1", shape1=BOX, grip=0.08):
     return {
-        "reguide/episode": episode, "reguide/step": 10,
-        "reguide/ee_pos": np.asarray(ee, float), "reguide/ee_quat": np.array([1.0, 0, 0, 0]),
+        "reguide/episode": episode,
+        "reguide/step": 10,
+        "reguide/ee_pos": np.asarray(ee, float),
+        "reguide/ee_quat": np.array([1.0, 0, 0, 0]),
         "reguide/gripper": np.array([grip]),
-        "reguide/entities": [_entity("box_1", box1, shape=shape1), _entity("box_2", box2),
-                             _entity("dish_1", (0.15, 0.2, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish")],
+        "reguide/entities": [
+            _entity("box_1", box1, shape=shape1),
+            _entity("box_2", box2),
+            _entity("dish_1", (0.15, 0.2, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish"),
+        ],
         "reguide/task": {"clauses": [{"object": "box_1", "destination": "dish_1", "relation": "on"}]},
     }
 
@@ -78,9 +91,9 @@ def test_S2_endpoint_sums_the_remainder_with_gains():
 def test_S3_commitment_needs_two_axes_inside():
     b = Box("b", np.zeros(3), np.array([0.05, 0.05, 0.05]), rho=0.03)
     far = np.array([0.0, 0.0, 0.3])
-    assert committed(b, far, np.array([0.0, 0.0, 0.07]), 0.004)            # x, y inside, z 2 cm off and closer
-    assert not committed(b, far, np.array([0.0, 0.0, 0.1]), 0.004)         # 5 cm off: beyond rho
-    assert not committed(b, far, np.array([0.1, 0.0, 0.07]), 0.004)        # two axes outside
+    assert committed(b, far, np.array([0.0, 0.0, 0.07]), 0.004)  # x, y inside, z 2 cm off and closer
+    assert not committed(b, far, np.array([0.0, 0.0, 0.1]), 0.004)  # 5 cm off: beyond rho
+    assert not committed(b, far, np.array([0.1, 0.0, 0.07]), 0.004)  # two axes outside
     assert not committed(b, np.array([0.0, 0.0, 0.06]), np.array([0.0, 0.0, 0.07]), 0.004)  # moving away
     assert committed(b, far, np.array([0.0, 0.0, 0.053]), 0.004)  # within epsilon of the box: inside
     boxes = [b, Box("c", np.array([0.3, 0, 0]), np.array([0.05] * 3), 0.03)]
@@ -201,7 +214,7 @@ def test_G6_G8_transport_lands_in_the_precontact_set_and_hands_back(stats):
 def test_G10_a_grasp_dissolves_the_transport(stats):
     engine, side = _wrong_binding_transport(stats)
     assert engine.transport is not None
-    engine.observe(_side(ee=(0.1, 0.0, 0.03)))                   # the hand at the box, which rests
+    engine.observe(_side(ee=(0.1, 0.0, 0.03)))  # the hand at the box, which rests
     d = engine.observe(_side(ee=(0.1, 0.0, 0.1), box1=(0.1, 0.0, 0.09)))  # both lifted together: held (P3)
     assert d.query and engine.transport is None and "premise changed" in d.info.get("event", "")
     assert d.info["stage"] == "carry 0"
@@ -251,13 +264,16 @@ def test_a_new_episode_resets_the_session(stats):
     assert engine.budget == 2 and engine.transport is None
 
 
-@pytest.mark.parametrize("broken, reason", [
-    ({}, "missing reguide/ee_pos"),
-    ({"reguide/ee_quat": np.zeros(4)}, "not a unit quaternion"),
-    ({"reguide/ee_pos": np.array([np.nan, 0, 0])}, "finite"),
-    ({"reguide/task": {"clauses": [{"object": "ghost", "destination": "dish_1"}]}}, "'ghost' is not an entity"),
-    ({"reguide/entities": "nope"}, "missing reguide/entities"),
-])
+@pytest.mark.parametrize(
+    "broken, reason",
+    [
+        ({}, "missing reguide/ee_pos"),
+        ({"reguide/ee_quat": np.zeros(4)}, "not a unit quaternion"),
+        ({"reguide/ee_pos": np.array([np.nan, 0, 0])}, "finite"),
+        ({"reguide/task": {"clauses": [{"object": "ghost", "destination": "dish_1"}]}}, "'ghost' is not an entity"),
+        ({"reguide/entities": "nope"}, "missing reguide/entities"),
+    ],
+)
 def test_bad_grounding_passes_the_chunk_through_with_a_reason(stats, broken, reason):
     engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
     side = _side() | broken if broken else {}
@@ -273,7 +289,8 @@ finite = st.floats(-5, 5, allow_nan=False)
 
 @settings(max_examples=150, deadline=None)
 @given(
-    rows=st.integers(1, 20), dtype=st.sampled_from([np.float32, np.float64]),
+    rows=st.integers(1, 20),
+    dtype=st.sampled_from([np.float32, np.float64]),
     values=st.lists(st.one_of(finite, st.just(np.nan), st.just(np.inf), st.just(-np.inf)), min_size=7, max_size=7),
     ee=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(0.0, 0.4)),
     habitual=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3)),
@@ -293,8 +310,12 @@ def test_safety_same_shape_and_dtype_never_nan_never_beyond_bounds(stats, rows, 
             assert np.all(command * engine.kappa_p * PROFILE.pos_scale <= engine.s * (1 + 1e-5) + 1e-9)
         elif d.info["mode"] != "passthrough":  # G12: the command within the demonstrated envelope
             g = stats.globals
-            assert np.all(command <= g["envelope_carry" if engine.carrying else "envelope_approach"] * (1 + 1e-5) + 1e-9)
-            assert np.all(np.linalg.norm(d.chunk[:, 3:6].astype(float), axis=1) <= g["envelope_rot"] * (1 + 1e-5) + 1e-9)
+            assert np.all(
+                command <= g["envelope_carry" if engine.carrying else "envelope_approach"] * (1 + 1e-5) + 1e-9
+            )
+            assert np.all(
+                np.linalg.norm(d.chunk[:, 3:6].astype(float), axis=1) <= g["envelope_rot"] * (1 + 1e-5) + 1e-9
+            )
 
 
 def test_closed_loop_in_the_simulator_through_the_proxy_with_guidance(tmp_path):
@@ -306,8 +327,10 @@ def test_closed_loop_in_the_simulator_through_the_proxy_with_guidance(tmp_path):
     stats_path = tmp_path / "stats.json"
     stats_path.write_text(json.dumps(mine(read(demos))))
     trace = tmp_path / "trace"
-    with start_reference_upstream() as upstream, \
-            start_proxy([upstream.url], extra=["--stats", str(stats_path), "--trace-dir", str(trace)]) as proxy:
+    with (
+        start_reference_upstream() as upstream,
+        start_proxy([upstream.url], extra=["--stats", str(stats_path), "--trace-dir", str(trace)]) as proxy,
+    ):
         record = run_episode(EpisodeConfig(proxy.url, replan_steps=5, grounding=True, max_steps=120), get_cell("C2"), 0)
     infos = record["reguide"]
     assert infos[0]["scene"] == get_cell("C2").task.host  # S1: the first frame retrieves its training scene
@@ -350,14 +373,18 @@ def _carry_side(ee, episode="c1"):
     """The box held 3 cm under the TCP; dish_1 instructed, dish_2 a rival destination."""
     ee = np.asarray(ee, float)
     side = _side(ee=ee, box1=ee - [0, 0, 0.03], episode=episode, grip=0.04)
-    side["reguide/entities"].append(_entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish"))
+    side["reguide/entities"].append(
+        _entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish")
+    )
     return side
 
 
 def _lifted_engine(stats):
     engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
     rest = _side(ee=(0.1, 0.0, 0.05), episode="c1", grip=0.04)
-    rest["reguide/entities"].append(_entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish"))
+    rest["reguide/entities"].append(
+        _entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish")
+    )
     engine.observe(rest)
     engine.on_chunk(_toward(engine, (0.1, 0.0, 0.05), (0.1, 0.0, 0.05)))
     for z in (0.1, 0.15):  # lifted together with the hand
@@ -514,8 +541,16 @@ def test_G3_the_posture_target_is_the_nearer_half_turn_of_the_demonstrated_one(y
     from proxy.guidance import rot as R
     from proxy.guidance.grounding import Entity
 
-    bowl = Entity("bowl_1", "object", np.array([0.0, 0.0, 0.03]), np.array([1.0, 0, 0, 0]), np.array([0.055, 0.055, 0.03]),
-                  "free", None, None)
+    bowl = Entity(
+        "bowl_1",
+        "object",
+        np.array([0.0, 0.0, 0.03]),
+        np.array([1.0, 0, 0, 0]),
+        np.array([0.055, 0.055, 0.03]),
+        "free",
+        None,
+        None,
+    )
     type_stats = {"half_extents_local": [0.055, 0.055, 0.03], "entry_altitude": 0.1}
     slice_ = {"yaw_free": yaw_free, "grasp_offset": [0.0, 0.055, -0.015], "grasp_rotation": [0.0, 0.0, 0.0, 1.0]}
     hand = R.rz(0.3)
@@ -535,8 +570,9 @@ def test_G6_a_carry_transport_leaves_the_fixture_it_starts_in_the_shortest_way(s
     def in_shelf(ee):
         side = _carry_side(ee)
         box = ee - [0, 0, 0.03]  # its +y face 2 cm into the shelf's open front
-        side["reguide/entities"].append(_entity("shelf_1", (box[0], box[1] + 0.11, 0.2), (0.15, 0.12, 0.2), "fixture",
-                                                None, cls="shelf"))
+        side["reguide/entities"].append(
+            _entity("shelf_1", (box[0], box[1] + 0.11, 0.2), (0.15, 0.12, 0.2), "fixture", None, cls="shelf")
+        )
         return side
 
     ee = np.array([0.1, 0.0, 0.15])
@@ -565,10 +601,18 @@ def test_S1_the_first_frame_retrieves_the_habitual_destinations(stats):
     red, blue = np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64, 3), np.uint8)
     red[..., 0], blue[..., 2] = 200, 200
     raw = json.loads(json.dumps(stats.raw))
-    clause = {"object": "box_2", "object_type": "box", "destination": "dish_2", "region": None, "class": "dish",
-              "relation": "on"}
-    raw["scenes"] = {"red_room": {"embedding": embedding.embed(red).tolist(), "tasks": [{"task": "t", "clauses": [clause]}]},
-                     "blue_room": {"embedding": embedding.embed(blue).tolist(), "tasks": []}}
+    clause = {
+        "object": "box_2",
+        "object_type": "box",
+        "destination": "dish_2",
+        "region": None,
+        "class": "dish",
+        "relation": "on",
+    }
+    raw["scenes"] = {
+        "red_room": {"embedding": embedding.embed(red).tolist(), "tasks": [{"task": "t", "clauses": [clause]}]},
+        "blue_room": {"embedding": embedding.embed(blue).tolist(), "tasks": []},
+    }
     engine = GuidanceEngine(Stats(raw), GuidanceConfig(PROFILE))
     engine.observe(_carry_side((0.1, 0.0, 0.1)))
     assert engine.set_first_frame(blue) == "blue_room"
@@ -633,7 +677,7 @@ def test_G11_escort_descends_and_releases_when_the_object_dwells_over_its_destin
     hover = np.zeros((10, 7))
     hover[:, 6] = PROFILE.grip_close
     dwell = stats.cls("dish")["dwell_steps"]
-    for k in range(int(dwell // 5) + 3):
+    for _ in range(int(dwell // 5) + 3):
         d = engine.observe(_carry_side(ee))
         if not d.query:
             break
@@ -670,8 +714,13 @@ coord = st.floats(-0.3, 0.3, allow_nan=False)
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.lists(st.tuples(coord, coord, st.floats(0.0, 0.2), st.floats(0.01, 0.1), st.floats(0.0, 0.1)), min_size=1, max_size=6),
-       st.tuples(coord, coord, st.floats(0.0, 0.4)), st.tuples(coord, coord, st.floats(0.0, 0.4)))
+@given(
+    st.lists(
+        st.tuples(coord, coord, st.floats(0.0, 0.2), st.floats(0.01, 0.1), st.floats(0.0, 0.1)), min_size=1, max_size=6
+    ),
+    st.tuples(coord, coord, st.floats(0.0, 0.4)),
+    st.tuples(coord, coord, st.floats(0.0, 0.4)),
+)
 def test_S3_the_policy_referent_is_the_nearest_committed_box(boxes, now, hat):
     """The vectorised referent agrees with Eq. 3 applied box by box."""
     bs = [Box(f"b{i}", np.array([x, y, z]), np.full(3, h), rho) for i, (x, y, z, h, rho) in enumerate(boxes)]
@@ -688,9 +737,12 @@ def test_S3_the_policy_referent_is_the_nearest_committed_box(boxes, now, hat):
 def test_P4_committing_to_another_clauses_object_switches_the_instance(stats):
     engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
     side = _side() | {"reguide/ee_quat": DEMO_POSTURE}
-    side["reguide/entities"].append(_entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish"))
-    side["reguide/task"] = {"clauses": [{"object": "box_1", "destination": "dish_1"},
-                                        {"object": "box_2", "destination": "dish_2"}]}
+    side["reguide/entities"].append(
+        _entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish")
+    )
+    side["reguide/task"] = {
+        "clauses": [{"object": "box_1", "destination": "dish_1"}, {"object": "box_2", "destination": "dish_2"}]
+    }
     engine.observe(side)
     d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))  # towards box_2: clause 1's
     assert d.info["mode"] == "policy" and "instance switch" in d.info["cause"] and engine.stage == 1

@@ -43,7 +43,11 @@ def test_metadata_frame_is_relayed_byte_for_byte():
     with start_reference_upstream(extra=["--metadata", meta]) as up, start_proxy([up.url]) as px:
         direct = WebsocketClientPolicy(up.host, up.port)
         proxied = WebsocketClientPolicy(px.host, px.port)
-        assert proxied.get_server_metadata() == direct.get_server_metadata() == {"reset_pose": [0.0, -0.96, 1.16, 0.0, -0.3, 0.0]}
+        assert (
+            proxied.get_server_metadata()
+            == direct.get_server_metadata()
+            == {"reset_pose": [0.0, -0.96, 1.16, 0.0, -0.3, 0.0]}
+        )
 
 
 def test_side_channel_keys_never_reach_the_server(upstream, proxy):
@@ -88,7 +92,9 @@ def test_eight_clients_at_once_each_get_their_own_answers(upstream):
             try:
                 client = WebsocketClientPolicy(px.host, px.port)
                 for _ in range(25):
-                    np.testing.assert_array_equal(client.infer(make_observation("libero", seed))["actions"], expected[seed])
+                    np.testing.assert_array_equal(
+                        client.infer(make_observation("libero", seed))["actions"], expected[seed]
+                    )
             except BaseException as exc:  # reported below
                 errors.append(exc)
 
@@ -125,7 +131,8 @@ def test_latency_bench_runs_end_to_end_with_its_calibration(tmp_path, capsys):
     for row in ("direct_ms", "proxied_ms"):
         assert 0 < report[row]["p50"] <= report[row]["p90"] <= report[row]["p99"]
     assert report["percentile_gap_ms"]["p99"] == pytest.approx(
-        report["proxied_ms"]["p99"] - report["direct_ms"]["p99"], abs=1e-3)
+        report["proxied_ms"]["p99"] - report["direct_ms"]["p99"], abs=1e-3
+    )
     assert 0 < report["proxy_prepare_ms"]["p50"] < report["proxied_ms"]["p50"]
     printed = capsys.readouterr().out
     assert "added (paired)" in printed and "byte relay: gap of percentiles" in printed

@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from test_guidance import PROFILE, _run_transport, _side, _toward, _wxyz, stats  # noqa: F401  (fixture)
 
 from proxy.guidance import GuidanceConfig, GuidanceEngine
 from sim_clients.benchmark.run import proxy_flags
-from test_guidance import PROFILE, _run_transport, _side, _toward, _wxyz, stats  # noqa: F401  (fixture)
 
 
 def _engines(stats, mode):

@@ -42,11 +42,17 @@ def test_each_cell_changes_exactly_one_factor():
         a, c = anchor.clauses[0], cell.task.clauses[0]
         changed = {
             "destination": (a.destination, a.region) != (c.destination, c.region),
-            "object": anchor.layout.entity(a.object).type != cell.task.layout.entity(c.object).type or a.object != c.object,
+            "object": anchor.layout.entity(a.object).type != cell.task.layout.entity(c.object).type
+            or a.object != c.object,
             "scene": anchor.host != cell.task.host,
         }
-        expected = {"Orig": set(), "Target Region": {"destination"}, "Target Object": {"object"},
-                    "Unseen Object": {"object"}, "Task Scene": {"scene"}}[cell.axis]
+        expected = {
+            "Orig": set(),
+            "Target Region": {"destination"},
+            "Target Object": {"object"},
+            "Unseen Object": {"object"},
+            "Task Scene": {"scene"},
+        }[cell.axis]
         assert {k for k, v in changed.items() if v} == expected, cell.name
 
 
@@ -95,7 +101,13 @@ def test_recording_round_trips(tmp_path):
     back = read(path)
     assert len(back) == 2
     for a, b in zip(demos, back):
-        assert (a.task, a.instruction, a.clauses, a.entities, a.success) == (b.task, b.instruction, b.clauses, b.entities, b.success)
+        assert (a.task, a.instruction, a.clauses, a.entities, a.success) == (
+            b.task,
+            b.instruction,
+            b.clauses,
+            b.entities,
+            b.success,
+        )
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.first_frame, b.first_frame)
         assert set(a.obs) == set(b.obs)
@@ -123,11 +135,14 @@ def test_episode_client_against_a_real_openpi_server_and_through_the_proxy():
     assert all(info["mode"] == "passthrough" and info["side_keys"] == 7 for info in proxied["reguide"])
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["run", "--server", "ws://127.0.0.1:9", "--cell", "A1"], "cannot connect to ws://127.0.0.1:9"),
-    (["run", "--server", "ws://127.0.0.1:9", "--cell", "Z9"], "unknown cell 'Z9'"),
-    (["record", "--tasks", "nope", "--demos", "1", "--out", "/tmp/x.hdf5"], "unknown task 'nope'"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["run", "--server", "ws://127.0.0.1:9", "--cell", "A1"], "cannot connect to ws://127.0.0.1:9"),
+        (["run", "--server", "ws://127.0.0.1:9", "--cell", "Z9"], "unknown cell 'Z9'"),
+        (["record", "--tasks", "nope", "--demos", "1", "--out", "/tmp/x.hdf5"], "unknown task 'nope'"),
+    ],
+)
 def test_bad_input_is_a_one_line_error(argv, message, capsys):
     assert sim_main(argv) == 1
     err = capsys.readouterr().err
@@ -138,6 +153,7 @@ def test_reading_a_missing_or_foreign_file_says_what_is_wrong(tmp_path):
     with pytest.raises(FileNotFoundError, match="no demonstrations file"):
         read(tmp_path / "missing.hdf5")
     import h5py
+
     with h5py.File(tmp_path / "foreign.hdf5", "w") as f:
         f.create_dataset("x", data=[1])
     with pytest.raises(ValueError, match="no 'data' group"):

@@ -79,8 +79,16 @@ def test_quantile_levels_are_parameters(synthetic):
 def test_declared_constants_are_in_the_file(synthetic):
     _, s = synthetic
     c = s["config"]
-    assert (c["n_consecutive"], c["epsilon"], c["bin_width"], c["min_bin_samples"], c["min_class_demos"],
-            c["engagement_window"], c["onset_height"], c["transports_per_stage"]) == (3, 0.004, 0.02, 20, 10, 8, 0.03, 2)
+    assert (
+        c["n_consecutive"],
+        c["epsilon"],
+        c["bin_width"],
+        c["min_bin_samples"],
+        c["min_class_demos"],
+        c["engagement_window"],
+        c["onset_height"],
+        c["transports_per_stage"],
+    ) == (3, 0.004, 0.02, 20, 10, 8, 0.03, 2)
     validate(s)
 
 
@@ -134,12 +142,20 @@ def _tiny_onnx_encoder(path):
     colour contrasts (a 1x1 convolution), as an ONNX file like an exported ResNet would be."""
     from onnx import TensorProto, helper, numpy_helper, save
 
-    w = numpy_helper.from_array(np.array([[1, -1, 0], [0, 1, -1], [1, 0, -1], [1, 1, 1]], np.float32).reshape(4, 3, 1, 1), "w")
+    w = numpy_helper.from_array(
+        np.array([[1, -1, 0], [0, 1, -1], [1, 0, -1], [1, 1, 1]], np.float32).reshape(4, 3, 1, 1), "w"
+    )
     graph = helper.make_graph(
-        [helper.make_node("AveragePool", ["x"], ["p"], kernel_shape=[4, 4], strides=[4, 4]),
-         helper.make_node("Conv", ["p", "w"], ["y"]), helper.make_node("Flatten", ["y"], ["z"])],
-        "tiny", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 32, 32])],
-        [helper.make_tensor_value_info("z", TensorProto.FLOAT, [1, 256])], [w])
+        [
+            helper.make_node("AveragePool", ["x"], ["p"], kernel_shape=[4, 4], strides=[4, 4]),
+            helper.make_node("Conv", ["p", "w"], ["y"]),
+            helper.make_node("Flatten", ["y"], ["z"]),
+        ],
+        "tiny",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 32, 32])],
+        [helper.make_tensor_value_info("z", TensorProto.FLOAT, [1, 256])],
+        [w],
+    )
     save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), str(path))
 
 

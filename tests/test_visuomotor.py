@@ -43,7 +43,9 @@ def test_the_training_set_is_what_the_policy_will_be_served(frames):
 
 
 def test_loss_falls_and_the_checkpoint_round_trips(frames, tmp_path):
-    trainer = Trainer(frames, tmp_path, TrainConfig(epochs=15, batch_size=32, lr=1e-3, shift=0, jitter=0.0, seed=1, threads=1))
+    trainer = Trainer(
+        frames, tmp_path, TrainConfig(epochs=15, batch_size=32, lr=1e-3, shift=0, jitter=0.0, seed=1, threads=1)
+    )
     history = trainer.run()
     assert history[-1]["train_loss"] < 0.8 * history[0]["train_loss"]
     assert (tmp_path / "loss.png").stat().st_size > 1000
@@ -55,8 +57,13 @@ def test_loss_falls_and_the_checkpoint_round_trips(frames, tmp_path):
     assert out.shape == (10, 7) and np.all(np.abs(out) <= 1.0)
     with torch.no_grad():  # the loaded network is the trained one
         trainer.net.eval()
-        ref = trainer.net.actions(trainer.net(M.images_tensor(frames.images[5:6]), torch.from_numpy(frames.states[5:6]),
-                                              torch.from_numpy(M.tokens(obs["prompt"], net.config)[None])))
+        ref = trainer.net.actions(
+            trainer.net(
+                M.images_tensor(frames.images[5:6]),
+                torch.from_numpy(frames.states[5:6]),
+                torch.from_numpy(M.tokens(obs["prompt"], net.config)[None]),
+            )
+        )
     np.testing.assert_allclose(out, np.clip(ref[0, :10].numpy(), -1, 1), atol=1e-6)
 
 
@@ -65,7 +72,7 @@ def test_an_interrupted_run_resumes_to_the_same_weights(frames, tmp_path):
     straight = Trainer(frames, tmp_path / "a", cfg)
     straight.run()
     first = Trainer(frames, tmp_path / "b", cfg)
-    first.run(stop_after=2)                      # as if killed after epoch 2
+    first.run(stop_after=2)  # as if killed after epoch 2
     resumed = Trainer(frames, tmp_path / "b", cfg, resume=True)
     assert resumed.epoch == 2
     resumed.run()
@@ -87,8 +94,11 @@ def test_augmentation_shifts_whole_images():
     for n in range(3):
         for c in range(2):
             a, b = images[n, c].numpy(), out[n, c].numpy()
-            assert any(np.array_equal(b[:, 2:-2, 2:-2], a[:, 2 + dy:18 + dy, 2 + dx:18 + dx])
-                       for dy in range(-2, 3) for dx in range(-2, 3))
+            assert any(
+                np.array_equal(b[:, 2:-2, 2:-2], a[:, 2 + dy : 18 + dy, 2 + dx : 18 + dx])
+                for dy in range(-2, 3)
+                for dx in range(-2, 3)
+            )
 
 
 def test_prompt_tokens_map_unseen_words_to_one_token():
@@ -100,15 +110,48 @@ def test_prompt_tokens_map_unseen_words_to_one_token():
 
 def test_cli_trains_and_serves_it_through_the_real_openpi_server_to_the_episode_client(tmp_path):
     ckpt = tmp_path / "visuomotor"
-    assert sim_main(["train-backbone", "--backbone", "visuomotor", "--tasks", "object_soup_basket", "--demos", "2",
-                     "--epochs", "2", "--image-size", "48", "--workers", "1", "--out", str(ckpt)]) == 0
+    assert (
+        sim_main(
+            [
+                "train-backbone",
+                "--backbone",
+                "visuomotor",
+                "--tasks",
+                "object_soup_basket",
+                "--demos",
+                "2",
+                "--epochs",
+                "2",
+                "--image-size",
+                "48",
+                "--workers",
+                "1",
+                "--out",
+                str(ckpt),
+            ]
+        )
+        == 0
+    )
     assert {"model.pt", "config.json", "train_state.pt", "loss.png", "dataset.npz"} <= {p.name for p in ckpt.iterdir()}
     port = free_port()
-    argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--backbone", "visuomotor",
-            "--checkpoint", str(ckpt), "--chunk", "8", "--port", str(port)]
+    argv = [
+        sys.executable,
+        "-m",
+        "sim_clients.cli",
+        "serve-backbone",
+        "--backbone",
+        "visuomotor",
+        "--checkpoint",
+        str(ckpt),
+        "--chunk",
+        "8",
+        "--port",
+        str(port),
+    ]
     with ManagedProcess("visuomotor", argv, "127.0.0.1", port).wait_healthy(60) as server:
-        record = run_episode(EpisodeConfig(server.url, replan_steps=8, grounding=False, max_steps=24),
-                             get_cell("O1"), trial=0)
+        record = run_episode(
+            EpisodeConfig(server.url, replan_steps=8, grounding=False, max_steps=24), get_cell("O1"), trial=0
+        )
     assert record["steps"] == 24 and record["queries"] == 3
 
 

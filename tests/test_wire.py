@@ -15,7 +15,26 @@ from proxy.errors import WireError
 from proxy.payloads import make_observation
 from proxy.session import Session
 
-ACCEPTED_DTYPES = ["|u1", "|i1", "<u2", "<i2", "<i4", "<u4", "<i8", "<u8", "<f2", "<f4", "<f8", "|b1", ">f8", ">i4", "<U3", "|S4", "<M8[s]", "<m8[ms]"]
+ACCEPTED_DTYPES = [
+    "|u1",
+    "|i1",
+    "<u2",
+    "<i2",
+    "<i4",
+    "<u4",
+    "<i8",
+    "<u8",
+    "<f2",
+    "<f4",
+    "<f8",
+    "|b1",
+    ">f8",
+    ">i4",
+    "<U3",
+    "|S4",
+    "<M8[s]",
+    "<m8[ms]",
+]
 
 
 def _arrays():
@@ -24,8 +43,12 @@ def _arrays():
 
 
 scalars = st.one_of(
-    st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1), st.floats(allow_nan=False),
-    st.text(max_size=20), st.binary(max_size=20),
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(allow_nan=False),
+    st.text(max_size=20),
+    st.binary(max_size=20),
     st.builds(np.float32, st.floats(width=32, allow_nan=False)),
     st.builds(np.int64, st.integers(-(2**63), 2**63 - 1)),
     st.builds(np.bool_, st.booleans()),
@@ -74,10 +97,15 @@ def test_robot_payloads_round_trip_byte_for_byte(payload):
             assert not value.flags.writeable  # openpi's decoded arrays are read-only too
 
 
-@pytest.mark.parametrize("value", [
-    np.zeros(3, dtype=np.complex128), np.complex64(1j), np.array([object()], dtype=object),
-    np.zeros(2, dtype=[("a", "<f4")]),
-])
+@pytest.mark.parametrize(
+    "value",
+    [
+        np.zeros(3, dtype=np.complex128),
+        np.complex64(1j),
+        np.array([object()], dtype=object),
+        np.zeros(2, dtype=[("a", "<f4")]),
+    ],
+)
 def test_refused_dtypes_are_refused_like_openpi(value):
     with pytest.raises(ValueError):
         openpi.packb(value)
@@ -96,19 +124,22 @@ def _array_map(dtype="<f4", shape=(2,), data=b"\0" * 8):
     return msgpack.packb({"x": array})
 
 
-@pytest.mark.parametrize("frame, message", [
-    (b"\xc1", "malformed msgpack"),
-    (b"\x82\xa1a", "malformed msgpack"),
-    (msgpack.packb({1: 2}), "int is not allowed for map key"),
-    (_array_map(dtype="|O8"), "unsupported dtype"),
-    (_array_map(dtype="<c8"), "unsupported dtype"),
-    (_array_map(dtype="nonsense"), "malformed ndarray map"),
-    (_array_map(shape=(3,)), "needs 12 bytes, data has 8"),
-    (_array_map(shape=(-1,)), "not a list of sizes"),
-    (_array_map(data="text"), "not bytes"),
-    (msgpack.packb({"x": {b"__ndarray__": True}}), "malformed ndarray map"),
-    (msgpack.packb({"x": {b"__npgeneric__": True, b"data": 1, b"dtype": "<c8"}}), "unsupported dtype"),
-])
+@pytest.mark.parametrize(
+    "frame, message",
+    [
+        (b"\xc1", "malformed msgpack"),
+        (b"\x82\xa1a", "malformed msgpack"),
+        (msgpack.packb({1: 2}), "int is not allowed for map key"),
+        (_array_map(dtype="|O8"), "unsupported dtype"),
+        (_array_map(dtype="<c8"), "unsupported dtype"),
+        (_array_map(dtype="nonsense"), "malformed ndarray map"),
+        (_array_map(shape=(3,)), "needs 12 bytes, data has 8"),
+        (_array_map(shape=(-1,)), "not a list of sizes"),
+        (_array_map(data="text"), "not bytes"),
+        (msgpack.packb({"x": {b"__ndarray__": True}}), "malformed ndarray map"),
+        (msgpack.packb({"x": {b"__npgeneric__": True, b"data": 1, b"dtype": "<c8"}}), "unsupported dtype"),
+    ],
+)
 def test_bad_frames_raise_wire_error_with_a_reason(frame, message):
     with pytest.raises(WireError, match=message):
         wire.unpackb(frame)

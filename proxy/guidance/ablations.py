@@ -31,7 +31,7 @@ class Ablations:
     ids: frozenset[str] = frozenset()
 
     @staticmethod
-    def parse(spec: str | None) -> "Ablations":
+    def parse(spec: str | None) -> Ablations:
         """From a comma list of ids (A1..A6) or names (see `NAMES`); empty: the full method."""
         if not spec:
             return Ablations()
@@ -40,7 +40,9 @@ class Ablations:
         for part in (p.strip() for p in spec.split(",") if p.strip()):
             key = part.upper() if part.upper() in NAMES else by_name.get(part)
             if key is None:
-                raise ValueError(f"unknown ablation {part!r}; choose from " + ", ".join(f"{k} ({v})" for k, v in NAMES.items()))
+                raise ValueError(
+                    f"unknown ablation {part!r}; choose from " + ", ".join(f"{k} ({v})" for k, v in NAMES.items())
+                )
             ids.add(key)
         return Ablations(frozenset(ids))
 

@@ -41,7 +41,9 @@ def posture_mismatch(target: tgt.Target, rot_now: np.ndarray, rot_hat: np.ndarra
     return e_hat > target.posture and e_hat >= tgt.posture_error(target, rot_now) - s_r
 
 
-def corridor(chunk: np.ndarray, ee: np.ndarray, target: tgt.Target, kappa_p: float, profile: ActionProfile) -> np.ndarray:
+def corridor(
+    chunk: np.ndarray, ee: np.ndarray, target: tgt.Target, kappa_p: float, profile: ActionProfile
+) -> np.ndarray:
     """G9: the policy's rows with their translation trimmed so that the predicted TCP stays
     within r_e of the target's approach axis (the line through p* along its tool axis)."""
     out = chunk.copy()

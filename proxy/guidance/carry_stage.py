@@ -43,7 +43,11 @@ class CarryStage:
         if t.escort:
             if float(obj.pos[2] - obj.half[2]) - t.place.surface <= t.place.release_height + self.eps:
                 self._end("escort released")
-                return Decision(False, self._release_chunk(), self._info(Mode.TRANSPORT, "escort: release at the demonstrated height (G11)"))
+                return Decision(
+                    False,
+                    self._release_chunk(),
+                    self._info(Mode.TRANSPORT, "escort: release at the demonstrated height (G11)"),
+                )
             return Decision(False, self._carry_chunk(g, obj, t), self._info(Mode.TRANSPORT, t.cause))
         err = float(np.linalg.norm(obj.pos[:2] - t.place.object_target[:2]))
         t.errors.append(err)
@@ -65,7 +69,11 @@ class CarryStage:
         if p is None:  # the policy carried it over the instructed destination itself: the same certificates
             dest = g.entities[clause.destination]
             cls = self.stats.cls(dest.cls or "")
-            if not cls or cls.get("masked") or not carry.dwelling_at(dest, float(cls.get("carry_radius") or 0.0), obj.pos[:2]):
+            if (
+                not cls
+                or cls.get("masked")
+                or not carry.dwelling_at(dest, float(cls.get("carry_radius") or 0.0), obj.pos[:2])
+            ):
                 return None
             p = self.landed_place = carry.place(dest, cls, scatter_only=self.config.acceptance == "scatter")
             self.dwell = self.outside = self.dwell_outside = 0
@@ -97,10 +105,14 @@ class CarryStage:
         self.outside = self.dwell_outside = 0
         self.dwell = 0 if descending else self.dwell + self.config.replan
         if self.dwell > limit:
-            self.transport = Transport(None, "escort: the object dwells over its destination (G11)", place=p, escort=True)
+            self.transport = Transport(
+                None, "escort: the object dwells over its destination (G11)", place=p, escort=True
+            )
             self.landed_place = None
             self.event = "escort started"
-            return Decision(False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, self.transport.cause))
+            return Decision(
+                False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, self.transport.cause)
+            )
         return None
 
     def _release_chunk(self) -> np.ndarray:
@@ -109,7 +121,7 @@ class CarryStage:
         chunk[:, self.profile.grip] = self.profile.grip_open
         return chunk.astype(self.dtype) if self.dtype is not None else chunk
 
-    def _carry_chunk(self, g: Grounding, obj, t: "Transport") -> np.ndarray:
+    def _carry_chunk(self, g: Grounding, obj, t: Transport) -> np.ndarray:
         rows = self.shape[0] if self.shape else self.config.replan
         held = g.ee_pos - np.array([obj.pos[0], obj.pos[1], obj.pos[2] - obj.half[2]])
         destination = t.place.name.split("/")[0]
@@ -117,11 +129,22 @@ class CarryStage:
         out = None if t.escort or not self.ab.bounded else carry.way_out(obj, others, EXIT_MARGIN)
         if out is not None:  # G6: out of the fixture it is in the shortest way first, not through its walls
             self.event = (self.event + "; " if self.event else "") + f"carry transport: out of {out[0]} first"
-            chunk = plan_line(g.ee_pos, g.ee_pos + out[1], rows, self.profile.grip_close, self.s_carry, self.kappa_p,
-                              self.profile)
+            chunk = plan_line(
+                g.ee_pos, g.ee_pos + out[1], rows, self.profile.grip_close, self.s_carry, self.kappa_p, self.profile
+            )
         elif self.ab.bounded:  # G7, and over the fixtures in the way
-            chunk = plan_carry(g.ee_pos, held, t.place, rows, self.profile.grip_close, self.s_carry, self.kappa_p,
-                               self.profile, carry.obstacles(obj, others, EXIT_MARGIN / 2), EXIT_MARGIN)
+            chunk = plan_carry(
+                g.ee_pos,
+                held,
+                t.place,
+                rows,
+                self.profile.grip_close,
+                self.s_carry,
+                self.kappa_p,
+                self.profile,
+                carry.obstacles(obj, others, EXIT_MARGIN / 2),
+                EXIT_MARGIN,
+            )
         else:
             goal = np.r_[t.place.object_target[:2], t.place.surface + t.place.release_height] + held
             chunk = plan_unbounded(g.ee_pos, g.ee_rot, goal, g.ee_rot, rows, self.profile.grip_close, self.profile)
@@ -135,7 +158,9 @@ class CarryStage:
         dest = g.entities[clause.destination]
         dest_cls = self.stats.cls(dest.cls or "") or {}
         radius = float(dest_cls.get("carry_radius") or 0.0)
-        instructed = carry.heading_to(dest, radius, obj.pos[:2], q_hat[:2]) or carry.dwelling_at(dest, radius, obj.pos[:2])
+        instructed = carry.heading_to(dest, radius, obj.pos[:2], q_hat[:2]) or carry.dwelling_at(
+            dest, radius, obj.pos[:2]
+        )
         rival, dwelling = None, False
         for e in g.entities.values():
             if e.kind not in ("region", "fixture") or e.name in (clause.destination, clause.destination.split("/")[0]):
@@ -185,7 +210,9 @@ class CarryStage:
                 place = carry.fixed_place(dest, FIXED_HEIGHT, self.s_carry)
             self.transport = Transport(None, cause, place=place)
             self.event = "carry transport started: object target " + ", ".join(f"{v:.3f}" for v in place.object_target)
-            return Decision(False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, cause) | info_extra)
+            return Decision(
+                False, self._carry_chunk(g, obj, self.transport), self._info(Mode.TRANSPORT, cause) | info_extra
+            )
         return None
 
     def _floored(self, g: Grounding, clause, obj, chunk: np.ndarray) -> np.ndarray:
@@ -198,5 +225,6 @@ class CarryStage:
         if not cls:
             return chunk
         z = self.profile.pos.start + 2
-        return carry.raise_to_floor(chunk, obj, carry.place(dest, cls), self.kappa_p, self.profile.pos_scale, z,
-                                    self.profile.limit)
+        return carry.raise_to_floor(
+            chunk, obj, carry.place(dest, cls), self.kappa_p, self.profile.pos_scale, z, self.profile.limit
+        )

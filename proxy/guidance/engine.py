@@ -26,8 +26,9 @@ Carry-stage methods live in `carry_stage` (a mixin); ablations in `ablations`.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -162,7 +163,8 @@ class GuidanceEngine(CarryStage):
                 self._switch(g, min((i for i in range(len(g.clauses)) if i not in self.done), default=len(g.clauses)))
                 return Decision(True, info=self._info(Mode.POLICY, "clause done"))
             self.certified = True  # G11: it rests outside the destination, the policy let go
-            self.event = (self.event + "; " if self.event else "") + "certificate: released outside the destination (G11)"
+            released = "certificate: released outside the destination (G11)"
+            self.event = (self.event + "; " if self.event else "") + released
         if self.arming_from is not None:
             prev = g.entities.get(self.arming_from)
             if prev is not None and not box_offset(g.ee_pos, prev.pos, prev.half + 0.02).any():
@@ -171,7 +173,9 @@ class GuidanceEngine(CarryStage):
         other = self._touched_other(g)
         if other is not None and not self.carrying and self.transport is None:
             self._switch(g, other)
-            return Decision(True, info=self._info(Mode.POLICY, f"instance switch: the hand is at clause {other}'s object (P4)"))
+            return Decision(
+                True, info=self._info(Mode.POLICY, f"instance switch: the hand is at clause {other}'s object (P4)")
+            )
         if self.carrying:
             return self._observe_carry(g, clause, obj)
         if self.transport is None:
@@ -182,7 +186,9 @@ class GuidanceEngine(CarryStage):
             self.corridor = t.target
             self._hand_back(g, None if t.target.grasp is None else float(t.target.grasp[2]), after_grasp=False)
             return Decision(True, info=self._info(Mode.POLICY, "hand-back: entered the pre-contact set"))
-        err = float(np.linalg.norm(g.ee_pos - t.target.pos)) + tgt.posture_error(t.target, g.ee_rot) * self.s / max(self.s_r, 1e-6)
+        err = float(np.linalg.norm(g.ee_pos - t.target.pos)) + tgt.posture_error(t.target, g.ee_rot) * self.s / max(
+            self.s_r, 1e-6
+        )
         t.errors.append(err)
         if self._stuck(t):
             self._end("dissolved: no progress")
@@ -217,7 +223,9 @@ class GuidanceEngine(CarryStage):
         base = e.name.split("/")[0]
         if base in self.habitual["destinations"] or e.name in self.habitual["destinations"]:
             return True
-        named = any(d in g.entities or any(x.startswith(d + "/") for x in g.entities) for d in self.habitual["destinations"])
+        named = any(
+            d in g.entities or any(x.startswith(d + "/") for x in g.entities) for d in self.habitual["destinations"]
+        )
         return not named and (e.cls in self.habitual["classes"])
 
     def _contact(self, g: Grounding, obj) -> None:
@@ -262,14 +270,20 @@ class GuidanceEngine(CarryStage):
     def _decide(self, chunk: np.ndarray) -> Decision:
         g = self.grounding
         if g is None or chunk.ndim != 2 or chunk.shape[1] != self.profile.dim:
-            why = "no grounding" if g is None else f"chunk of shape {chunk.shape} does not fit profile {self.profile.name}"
+            why = (
+                "no grounding"
+                if g is None
+                else f"chunk of shape {chunk.shape} does not fit profile {self.profile.name}"
+            )
             return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value, "cause": f"no guidance: {why}"})
         self.shape, self.dtype = chunk.shape, chunk.dtype
         self.decisions += 1
         finite = np.nan_to_num(chunk.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)  # never trust NaN/Inf
         clause = self._clause(g)
         if clause is None:
-            return Decision(False, self._clamped(self._replaced(g, finite), chunk.dtype), self._info(Mode.POLICY, "policy"))
+            return Decision(
+                False, self._clamped(self._replaced(g, finite), chunk.dtype), self._info(Mode.POLICY, "policy")
+            )
         obj = g.entities[clause.object]
         if self.carrying:
             self.decisions_in_carry += 1
@@ -277,16 +291,23 @@ class GuidanceEngine(CarryStage):
             started = self._carry_check(g, clause, obj, finite, extra)
             if started is not None:
                 return started
-            return Decision(False, self._clamped(self._floored(g, clause, obj, self._replaced(g, finite)), chunk.dtype),
-                            self._info(Mode.POLICY, "policy") | extra)
+            return Decision(
+                False,
+                self._clamped(self._floored(g, clause, obj, self._replaced(g, finite)), chunk.dtype),
+                self._info(Mode.POLICY, "policy") | extra,
+            )
         ident = self._identify(obj)
         if ident is None:
-            return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value,
-                                           "cause": "no guidance: statistics hold no object type"})
+            return Decision(
+                False, chunk, {"mode": Mode.PASSTHROUGH.value, "cause": "no guidance: statistics hold no object type"}
+            )
         q_hat, r_hat = endpoint(g.ee_pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
         boxes = self._candidates(g, clause.object)
-        referent = (policy_referent(boxes, g.ee_pos, q_hat, self.eps) if self.ab.commitment
-                    else _nearest_within(boxes, g.ee_pos))  # A3: proximity replaces the endpoint test
+        referent = (
+            policy_referent(boxes, g.ee_pos, q_hat, self.eps)
+            if self.ab.commitment
+            else _nearest_within(boxes, g.ee_pos)
+        )  # A3: proximity replaces the endpoint test
         info_extra = {"referent": referent or "", "instructed": obj.name, "type": ident.type, "seen": ident.seen}
         reference = self._reference(g, obj, ident.type)
         cause = None
@@ -298,8 +319,12 @@ class GuidanceEngine(CarryStage):
         elif referent is not None and referent != obj.name and self._clause_of(g, referent) is not None:
             j = self._clause_of(g, referent)  # P4: another unsatisfied clause's object is a legitimate referent
             self._switch(g, j)
-            return Decision(False, self._clamped(self._replaced(g, finite), chunk.dtype),
-                            self._info(Mode.POLICY, f"instance switch: the policy commits to clause {j}'s object (P4)") | info_extra)
+            return Decision(
+                False,
+                self._clamped(self._replaced(g, finite), chunk.dtype),
+                self._info(Mode.POLICY, f"instance switch: the policy commits to clause {j}'s object (P4)")
+                | info_extra,
+            )
         elif referent is not None and referent != obj.name:
             rho = self._rho(ident.type)
             far = float(np.linalg.norm(box_offset(g.ee_pos, obj.pos, obj.half))) >= rho
@@ -317,17 +342,24 @@ class GuidanceEngine(CarryStage):
             t = self._start(g, obj, reference, cause)
             if t is not None:
                 return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, cause) | info_extra)
-        why = "policy" if cause is None else f"{cause}; " + (
-            "budget spent" if self.budget <= 0 else "a second transport needs a completion certificate")
+        why = (
+            "policy"
+            if cause is None
+            else f"{cause}; "
+            + ("budget spent" if self.budget <= 0 else "a second transport needs a completion certificate")
+        )
         act = self._replaced(g, finite)
         if self.corridor is not None and not self.touched and self.ab.assist:  # G9: the descent after a hand-back
             act = approach.corridor(act, g.ee_pos, self.corridor, self.kappa_p, self.profile)
         return Decision(False, self._clamped(act, chunk.dtype), self._info(Mode.POLICY, why) | info_extra)
 
-    def _stuck(self, t: "Transport") -> bool:
+    def _stuck(self, t: Transport) -> bool:
         """G10: the error has not fallen by more than epsilon over n replans (never under A3)."""
-        return (self.ab.commitment and len(t.errors) > self.n
-                and t.errors[-self.n - 1] - min(t.errors[-self.n:]) <= self.eps)
+        return (
+            self.ab.commitment
+            and len(t.errors) > self.n
+            and t.errors[-self.n - 1] - min(t.errors[-self.n :]) <= self.eps
+        )
 
     def _reference(self, g: Grounding, obj, type_: str) -> tgt.Target | None:
         """The demonstrated pre-contact configuration of the instructed object (G3)."""
@@ -344,8 +376,14 @@ class GuidanceEngine(CarryStage):
         if g.step is None:
             return None
         point = reference.grasp if reference.grasp is not None else reference.pos
-        since = self.progress.update(g.step, float(np.linalg.norm(g.ee_pos - point)),
-                                     tgt.posture_error(reference, g.ee_rot), g.gripper, self.s, self.s_r)
+        since = self.progress.update(
+            g.step,
+            float(np.linalg.norm(g.ee_pos - point)),
+            tgt.posture_error(reference, g.ee_rot),
+            g.gripper,
+            self.s,
+            self.s_r,
+        )
         limit = int(self.stats.globals["N"] if self.stage == 0 else self.stats.globals["N_after_clause"])
         return since if since >= limit else None
 
@@ -405,8 +443,13 @@ class GuidanceEngine(CarryStage):
         """S1: the instructed object and the watch set (every other movable object); under A2
         the instructed object alone."""
         boxes = []
-        objects = [e for e in g.entities.values() if e.kind == "object" and (e.movable or e.name == instructed)
-                   and (self.ab.competitors or e.name == instructed)]
+        objects = [
+            e
+            for e in g.entities.values()
+            if e.kind == "object"
+            and (e.movable or e.name == instructed)
+            and (self.ab.competitors or e.name == instructed)
+        ]
         fresh = [e for e in objects if e.name not in self._identities or self._identities[e.name][0] != e.shape]
         for e, ident in zip(fresh, self.types.identify_many([(e.shape, e.half) for e in fresh])):
             self._identities[e.name] = (e.shape, e.half, ident)
@@ -441,10 +484,22 @@ class GuidanceEngine(CarryStage):
     def _transport_chunk(self, g: Grounding, t: Transport) -> np.ndarray:
         rows = self.shape[0] if self.shape else self.config.replan
         if self.ab.bounded:
-            chunk = plan(g.ee_pos, g.ee_rot, t.target, rows, self.profile.grip_open, self.s, self.s_r,
-                         self.kappa_p, self.kappa_r, self.profile)
+            chunk = plan(
+                g.ee_pos,
+                g.ee_rot,
+                t.target,
+                rows,
+                self.profile.grip_open,
+                self.s,
+                self.s_r,
+                self.kappa_p,
+                self.kappa_r,
+                self.profile,
+            )
         else:
-            chunk = plan_unbounded(g.ee_pos, g.ee_rot, t.target.pos, t.target.rot, rows, self.profile.grip_open, self.profile)
+            chunk = plan_unbounded(
+                g.ee_pos, g.ee_rot, t.target.pos, t.target.rot, rows, self.profile.grip_open, self.profile
+            )
         return chunk.astype(self.dtype) if self.dtype is not None else chunk
 
     def _hand_back(self, g: Grounding, goal_z: float | None, after_grasp: bool) -> None:
@@ -459,20 +514,27 @@ class GuidanceEngine(CarryStage):
     def _replaced(self, g: Grounding, chunk: np.ndarray) -> np.ndarray:
         """The policy's chunk, or after a hand-back under the replacement study the scripted
         one (before the wrapper's constraints; detection has already read the policy's)."""
-        return self.replacement.apply(chunk, g.ee_pos, g.ee_rot, self.profile, self.s, self.s_r, self.kappa_p,
-                                      self.kappa_r, self.eps)
+        return self.replacement.apply(
+            chunk, g.ee_pos, g.ee_rot, self.profile, self.s, self.s_r, self.kappa_p, self.kappa_r, self.eps
+        )
 
     def _clamped(self, chunk: np.ndarray, dtype: np.dtype) -> np.ndarray:
         """G12: the policy's commands within the envelope of the demonstrated commands, in its dtype."""
         if self.config.clamp_policy:
             g = self.stats.globals
-            chunk = clamp_to_envelope(chunk, g["envelope_carry" if self.carrying else "envelope_approach"],
-                                      g["envelope_rot"], self.profile)
+            chunk = clamp_to_envelope(
+                chunk, g["envelope_carry" if self.carrying else "envelope_approach"], g["envelope_rot"], self.profile
+            )
         return chunk.astype(dtype)
 
     def _info(self, mode: Mode, cause: str) -> dict[str, Any]:
-        info = {"mode": mode.value, "cause": cause, "stage": f"{'carry' if self.carrying else 'approach'} {self.stage}",
-                "transports_left": self.budget, "scene": self.scene or ""}
+        info = {
+            "mode": mode.value,
+            "cause": cause,
+            "stage": f"{'carry' if self.carrying else 'approach'} {self.stage}",
+            "transports_left": self.budget,
+            "scene": self.scene or "",
+        }
         if self.first_hand_back is not None:
             info["first_hand_back"] = self.first_hand_back
         if self.event:

@@ -54,4 +54,6 @@ class TypeTable:
         seen = close.any(axis=1)
         pick = np.where(seen, np.argmax(close, axis=1), np.argmin(dist, axis=1))  # the first hit, else the nearest
         gap = dist[np.arange(len(items)), pick]
-        return [Identity(self.names[k], bool(ok), 0.0 if ok else float(d)) for k, ok, d in zip(pick.tolist(), seen, gap)]
+        return [
+            Identity(self.names[k], bool(ok), 0.0 if ok else float(d)) for k, ok, d in zip(pick.tolist(), seen, gap)
+        ]

@@ -73,7 +73,9 @@ def rz(angle_: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def canonical_frame(entity_rot: np.ndarray, half_local: np.ndarray, eps: float, toward: np.ndarray | None) -> np.ndarray:
+def canonical_frame(
+    entity_rot: np.ndarray, half_local: np.ndarray, eps: float, toward: np.ndarray | None
+) -> np.ndarray:
     """G1 canonical frame R_e C_e (see stats.geometry.canonical_frame, whose twin this is)."""
     if abs(2 * half_local[0] - 2 * half_local[1]) <= eps:
         y = 0.0 if toward is None or not np.any(toward[:2]) else math.atan2(toward[1], toward[0])

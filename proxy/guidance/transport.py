@@ -31,7 +31,9 @@ def _steps(total: float, bound: float, rows: int) -> np.ndarray:
     return np.minimum(np.maximum(total - bound * np.arange(rows), 0.0), bound)
 
 
-def _line(pos: np.ndarray, goal: np.ndarray, rows: int, s: float, gain: float, limit: float) -> tuple[np.ndarray, np.ndarray]:
+def _line(
+    pos: np.ndarray, goal: np.ndarray, rows: int, s: float, gain: float, limit: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Commands (rows, 3) of a straight bounded approach from `pos` to `goal`, and where it ends.
     A command keeps its direction: its step is capped so that no component exceeds `limit`."""
     delta = goal - pos
@@ -44,8 +46,9 @@ def _line(pos: np.ndarray, goal: np.ndarray, rows: int, s: float, gain: float, l
     return direction[None, :] * (adv / gain)[:, None], pos + direction * float(adv.sum())
 
 
-def plan_line(pos: np.ndarray, goal: np.ndarray, rows: int, grip: float, s: float, kappa_p: float,
-              profile: ActionProfile) -> np.ndarray:
+def plan_line(
+    pos: np.ndarray, goal: np.ndarray, rows: int, grip: float, s: float, kappa_p: float, profile: ActionProfile
+) -> np.ndarray:
     """(rows, D) bounded commands (Eq. 6) along the straight line from `pos` to `goal`, the
     posture kept."""
     out = np.zeros((rows, profile.dim))
@@ -54,8 +57,18 @@ def plan_line(pos: np.ndarray, goal: np.ndarray, rows: int, grip: float, s: floa
     return out
 
 
-def plan(pos: np.ndarray, rot: np.ndarray, target, rows: int, grip: float, s: float, s_r: float,
-         kappa_p: float, kappa_r: float, profile: ActionProfile) -> np.ndarray:
+def plan(
+    pos: np.ndarray,
+    rot: np.ndarray,
+    target,
+    rows: int,
+    grip: float,
+    s: float,
+    s_r: float,
+    kappa_p: float,
+    kappa_r: float,
+    profile: ActionProfile,
+) -> np.ndarray:
     """(rows, D) bounded commands toward a `target.Target` (Eq. 6), each row starting where the
     previous one is expected to leave the hand (Eq. 2). The rotation error lies about one fixed
     axis and shrinks by s_R a row; the position goes to the raised hover while the predicted
@@ -109,8 +122,18 @@ def clamp_to_envelope(chunk: np.ndarray, pos_bound: float, rot_bound: float, pro
     return out
 
 
-def plan_carry(ee: np.ndarray, held: np.ndarray, place, rows: int, grip: float, s: float,
-               kappa_p: float, profile: ActionProfile, obstacles: list = (), clearance: float = 0.0) -> np.ndarray:
+def plan_carry(
+    ee: np.ndarray,
+    held: np.ndarray,
+    place,
+    rows: int,
+    grip: float,
+    s: float,
+    kappa_p: float,
+    profile: ActionProfile,
+    obstacles: list = (),
+    clearance: float = 0.0,
+) -> np.ndarray:
     """(rows, D) bounded commands that carry the held object to `place` (a `carry.Place`):
     horizontally toward its target, the object's bottom following the class height profile
     with its floor (G7) and coming down to the release height over the target. `held` is the

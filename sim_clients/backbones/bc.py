@@ -26,7 +26,7 @@ class BcModel:
 
     @staticmethod
     def train(features: np.ndarray, chunks: np.ndarray, featurizer: Featurizer, hidden: tuple[int, ...] = (256, 256),
-              epochs: int = 60, seed: int = 0) -> "BcModel":
+              epochs: int = 60, seed: int = 0) -> BcModel:
         from sklearn.neural_network import MLPRegressor
 
         mean, scale = features.mean(axis=0), features.std(axis=0) + 1e-6
@@ -51,14 +51,22 @@ class BcModel:
                             vocabulary=np.asarray(self.featurizer.vocabulary), layers=len(self.weights), **arrays)
 
     @staticmethod
-    def load(path: Path) -> "BcModel":
+    def load(path: Path) -> BcModel:
         path = Path(path)
         if not path.exists():
-            raise FileNotFoundError(f"no BC checkpoint at {path}: make one with `reguide-sim train-backbone --backbone bc`")
+            raise FileNotFoundError(
+                f"no BC checkpoint at {path}: make one with `reguide-sim train-backbone --backbone bc`"
+            )
         with np.load(path) as z:
             n = int(z["layers"])
-            return BcModel([z[f"w{k}"] for k in range(n)], [z[f"b{k}"] for k in range(n)], z["mean"], z["scale"],
-                           int(z["horizon"]), Featurizer.from_saved(z["vocabulary"]))
+            return BcModel(
+                [z[f"w{k}"] for k in range(n)],
+                [z[f"b{k}"] for k in range(n)],
+                z["mean"],
+                z["scale"],
+                int(z["horizon"]),
+                Featurizer.from_saved(z["vocabulary"]),
+            )
 
 
 class BcPolicy:

@@ -33,11 +33,11 @@ class Featurizer:
     w_prompt: float = 4.0
 
     @staticmethod
-    def from_prompts(prompts) -> "Featurizer":
+    def from_prompts(prompts) -> Featurizer:
         return Featurizer(tuple(sorted({w for p in prompts for w in words(p)})))
 
     @staticmethod
-    def from_saved(vocabulary: np.ndarray) -> "Featurizer":
+    def from_saved(vocabulary: np.ndarray) -> Featurizer:
         """The featurizer of a checkpoint, from the vocabulary array it stored."""
         return Featurizer(tuple(str(v) for v in vocabulary))
 

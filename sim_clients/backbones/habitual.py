@@ -66,17 +66,38 @@ def world_state(env) -> dict[str, Any]:
         yaw = _yaw(pose.quat)
         centre, half = env.box(e.name)
         if e.kind == "object":
-            objects.append({"name": e.name, "type": e.type, "pos": list(pose.pos), "yaw": yaw, "centre": centre.tolist(),
-                            "half": half.tolist(), "touching": env.touching_hand(e.name)})
+            objects.append(
+                {
+                    "name": e.name,
+                    "type": e.type,
+                    "pos": list(pose.pos),
+                    "yaw": yaw,
+                    "centre": centre.tolist(),
+                    "half": half.tolist(),
+                    "touching": env.touching_hand(e.name),
+                }
+            )
         else:
             for r in e.spec.regions:
                 c, h = env.region_box(e.name, r)
-                regions.append({"name": f"{e.name}/{r}", "centre": c.tolist(), "half": h.tolist(),
-                                "side": e.spec.side_approach, "box": [centre.tolist(), half.tolist()]})
+                regions.append(
+                    {
+                        "name": f"{e.name}/{r}",
+                        "centre": c.tolist(),
+                        "half": h.tolist(),
+                        "side": e.spec.side_approach,
+                        "box": [centre.tolist(), half.tolist()],
+                    }
+                )
     fingers = env.hand.vadr[6:8]
-    return {"tcp": env.hand.pos(env.data).tolist(), "yaw": float(env.hand.rotation(env.data).as_euler("ZYX")[0]),
-            "opening": env.hand.gripper(env.data), "closing_speed": float(abs(env.data.qvel[fingers].sum())),
-            "objects": objects, "regions": regions}
+    return {
+        "tcp": env.hand.pos(env.data).tolist(),
+        "yaw": float(env.hand.rotation(env.data).as_euler("ZYX")[0]),
+        "opening": env.hand.gripper(env.data),
+        "closing_speed": float(abs(env.data.qvel[fingers].sum())),
+        "objects": objects,
+        "regions": regions,
+    }
 
 
 def _yaw(quat) -> float:
@@ -148,9 +169,11 @@ class HabitualPolicy:
         start = time.monotonic()
         state = obs.get(STATE_KEY)
         if not isinstance(state, dict):
-            raise ValueError(f"the habitual diagnostic backbone reads {STATE_KEY!r} (the simulator's state), which this "
-                             "observation lacks: run it with the benchmark's episode client (reguide-sim bench "
-                             "--backbone habitual)")
+            raise ValueError(
+                f"the habitual diagnostic backbone reads {STATE_KEY!r} (the simulator's state), which this "
+                "observation lacks: run it with the benchmark's episode client (reguide-sim bench "
+                "--backbone habitual)"
+            )
         prompt = str(obs.get("prompt", ""))
         names = frozenset(o["name"] for o in state["objects"]) | {r["name"].split("/")[0] for r in state["regions"]}
         habit = self._habits.get((prompt, names))
@@ -170,10 +193,23 @@ class HabitualPolicy:
         regions = {r["name"]: r for r in state["regions"]}
         clause = next((c for c in habit.clauses if not self._placed(objects.get(c.object), regions)), None)
         relocating = clause is not None and clause.relation != "push_toward"
-        dest = (regions.get(f"{clause.destination}/{clause.region}") or self._trained_region(habit, clause)) if relocating else None
+        dest = (
+            (regions.get(f"{clause.destination}/{clause.region}") or self._trained_region(habit, clause))
+            if relocating
+            else None
+        )
         side = bool(dest and dest["side"])
-        held = next((o for o in objects.values() if o["touching"] and state["opening"] < 2 * hand.FINGER_OPEN - 0.01
-                     and state["closing_speed"] < 0.02 and self._between_fingers(o, tcp)), None)
+        held = next(
+            (
+                o
+                for o in objects.values()
+                if o["touching"]
+                and state["opening"] < 2 * hand.FINGER_OPEN - 0.01
+                and state["closing_speed"] < 0.02
+                and self._between_fingers(o, tcp)
+            ),
+            None,
+        )
         if held is not None:
             return self._carry(state, tcp, held, dest, regions)
         skill = self._local_grasp(state, tcp, objects, regions, side)
@@ -250,7 +286,11 @@ class HabitualPolicy:
         release = np.r_[dest["centre"][:2], surface + RELEASE_DROP] + offset
         if dest["side"]:
             front = release + np.r_[0, -FRONT, 0.012]
-            if tcp[1] < release[1] - 0.02 and np.hypot(*(tcp[:2] - front[:2])) <= 0.015 and abs(tcp[2] - front[2]) <= 0.015:
+            if (
+                tcp[1] < release[1] - 0.02
+                and np.hypot(*(tcp[:2] - front[:2])) <= 0.015
+                and abs(tcp[2] - front[2]) <= 0.015
+            ):
                 return Goal(release + np.r_[0, 0, 0.012], None, 1.0)  # in, at the release height
             if tcp[1] < release[1] - 0.02 and np.hypot(*(tcp[:2] - front[:2])) <= 0.015:
                 return Goal(front, None, 1.0)  # down in front of it
@@ -294,11 +334,23 @@ class HabitualPolicy:
         c, s = math.cos(p.yaw), math.sin(p.yaw)
         centre = [p.x + c * cx - s * cy, p.y + s * cx + c * cy, cz]
         fh = fixture.half_extents
-        return {"name": f"{clause.destination}/{clause.region}", "centre": centre, "half": list(half),
-                "side": fixture.side_approach, "box": [[p.x, p.y, float(fh[2])], fh.tolist()]}
+        return {
+            "name": f"{clause.destination}/{clause.region}",
+            "centre": centre,
+            "half": list(half),
+            "side": fixture.side_approach,
+            "box": [[p.x, p.y, float(fh[2])], fh.tolist()],
+        }
 
-    def _clear_height(self, here: np.ndarray, point: np.ndarray, state: dict, exclude: tuple[str, ...],
-                      carrying: float = 0.0, bands: bool = False) -> float:
+    def _clear_height(
+        self,
+        here: np.ndarray,
+        point: np.ndarray,
+        state: dict,
+        exclude: tuple[str, ...],
+        carrying: float = 0.0,
+        bands: bool = False,
+    ) -> float:
         """A TCP height from which the hand (and what it holds) passes over every object and
         destination near the straight line from here to `point` (shelves are gone around);
         with `bands`, also over every object's pre-contact band, so that the local skill does
@@ -306,11 +358,15 @@ class HabitualPolicy:
         top = 0.0
         for o in state["objects"]:
             c, h = o["centre"], o["half"]
-            if o["name"] not in exclude and near_segment(np.asarray(c[:2]), here[:2], point[:2], float(np.hypot(h[0], h[1])) + 0.06):
+            if o["name"] not in exclude and near_segment(
+                np.asarray(c[:2]), here[:2], point[:2], float(np.hypot(h[0], h[1])) + 0.06
+            ):
                 top = max(top, c[2] + h[2] + CLEAR, _grasp(o, here, False)[0][2] + BAND[1] + 0.02 if bands else 0.0)
         for r in state["regions"]:
             c, h = r["box"]
-            if not r["side"] and near_segment(np.asarray(c[:2]), here[:2], point[:2], float(np.hypot(h[0], h[1])) + 0.06):
+            if not r["side"] and near_segment(
+                np.asarray(c[:2]), here[:2], point[:2], float(np.hypot(h[0], h[1])) + 0.06
+            ):
                 top = max(top, c[2] + h[2] + CLEAR)
         return top + carrying
 
@@ -328,4 +384,3 @@ class HabitualPolicy:
             pos = pos + KAPPA * hand.POS_SCALE * a[:3]
             yaw = yaw + KAPPA * hand.ROT_SCALE * a[5]
         return out
-

@@ -9,9 +9,10 @@ does). Trained on the training demonstrations only.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +27,7 @@ class VinnIndex:
 
     @staticmethod
     def from_frames(frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, str, np.ndarray]], horizon: int,
-                    prompts: Iterable[str] | None = None) -> "VinnIndex":
+                    prompts: Iterable[str] | None = None) -> VinnIndex:
         """`frames`: per demonstration (agent images (T, h, w, 3), wrist images, states (T, 8),
         prompt, actions (T, 7)), consumed one at a time, so that a generator (`demo_frames`)
         keeps one demonstration's images in memory; `prompts`: the training prompts the
@@ -49,7 +50,7 @@ class VinnIndex:
                             vocabulary=np.asarray(self.featurizer.vocabulary))
 
     @staticmethod
-    def load(path: Path) -> "VinnIndex":
+    def load(path: Path) -> VinnIndex:
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"no VINN checkpoint at {path}: make one with `reguide-sim train-backbone`")

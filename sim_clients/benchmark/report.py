@@ -31,48 +31,85 @@ def write(results: dict, out: Path) -> Path:
     out = Path(out)
     methods = results["methods"]
     resumed = results.get("resumed", 0)
-    lines = ["# Paired compositional benchmark\n", f"Configuration: `{results['config']}`; wall time "
-             f"{results['wall_s']} s" + (f" (after resuming {resumed} episodes of an interrupted run)" if resumed else "")
-             + ".\n", "## Success per axis (%, 95% Wilson half-width)\n",
-             "| method | " + " | ".join(AXES) + " | All | Comp. Avg. |", "|---" * (len(AXES) + 3) + "|"]
+    lines = [
+        "# Paired compositional benchmark\n",
+        f"Configuration: `{results['config']}`; wall time "
+        f"{results['wall_s']} s"
+        + (f" (after resuming {resumed} episodes of an interrupted run)" if resumed else "")
+        + ".\n",
+        "## Success per axis (%, 95% Wilson half-width)\n",
+        "| method | " + " | ".join(AXES) + " | All | Comp. Avg. |",
+        "|---" * (len(AXES) + 3) + "|",
+    ]
     for m, cells in methods.items():
-        comp = [wilson(sum(e["success"] for e in _episodes(cells, a)), len(_episodes(cells, a)))[0]
-                for a in COMPOSITIONAL if _episodes(cells, a)]
-        lines.append(f"| {m} | " + " | ".join(_rate(_episodes(cells, a)) for a in AXES) + f" | {_rate(_episodes(cells))} | "
-                     + (f"{100 * np.mean(comp):.1f}" if comp else "-") + " |")
+        comp = [
+            wilson(sum(e["success"] for e in _episodes(cells, a)), len(_episodes(cells, a)))[0]
+            for a in COMPOSITIONAL
+            if _episodes(cells, a)
+        ]
+        lines.append(
+            f"| {m} | "
+            + " | ".join(_rate(_episodes(cells, a)) for a in AXES)
+            + f" | {_rate(_episodes(cells))} | "
+            + (f"{100 * np.mean(comp):.1f}" if comp else "-")
+            + " |"
+        )
     names = list(next(iter(methods.values())))
-    lines += ["\n## Successes per cell\n", "| cell | axis | " + " | ".join(methods) + " |", "|---" * (len(methods) + 2) + "|"]
+    lines += [
+        "\n## Successes per cell\n",
+        "| cell | axis | " + " | ".join(methods) + " |",
+        "|---" * (len(methods) + 2) + "|",
+    ]
     for c in names:
         first = next(iter(methods.values()))[c]
-        lines.append(f"| {c} | {first['axis']} | " + " | ".join(f"{methods[m][c]['successes']}/{methods[m][c]['trials']}"
-                                                                 for m in methods) + " |")
+        lines.append(
+            f"| {c} | {first['axis']} | "
+            + " | ".join(f"{methods[m][c]['successes']}/{methods[m][c]['trials']}" for m in methods)
+            + " |"
+        )
     if "bare" in methods:
-        lines += ["\n## Paired comparison with the bare backbone (exact two-sided McNemar)\n",
-                  "| method | axis | wins | losses | p |", "|---|---|---|---|---|"]
+        lines += [
+            "\n## Paired comparison with the bare backbone (exact two-sided McNemar)\n",
+            "| method | axis | wins | losses | p |",
+            "|---|---|---|---|---|",
+        ]
         for m in (m for m in methods if m != "bare"):
             for a in (*COMPOSITIONAL, "Orig", None):
-                pairs = [(b["success"], g["success"]) for c in names if a is None or methods[m][c]["axis"] == a
-                         for b, g in zip(methods["bare"][c]["episodes"], methods[m][c]["episodes"])]
+                pairs = [
+                    (b["success"], g["success"])
+                    for c in names
+                    if a is None or methods[m][c]["axis"] == a
+                    for b, g in zip(methods["bare"][c]["episodes"], methods[m][c]["episodes"])
+                ]
                 w = sum(1 for b, g in pairs if g and not b)
                 lo = sum(1 for b, g in pairs if b and not g)
                 lines.append(f"| {m} | {a or 'all'} | {w} | {lo} | {mcnemar(w, lo):.3g} |")
     stages = ("grasp", "carry", "after arrival")
-    lines += ["\n## Failure stages (failed episodes: where they stopped)\n",
-              "| method | axis | failed | " + " | ".join(stages) + " |", "|---" * (len(stages) + 3) + "|"]
+    lines += [
+        "\n## Failure stages (failed episodes: where they stopped)\n",
+        "| method | axis | failed | " + " | ".join(stages) + " |",
+        "|---" * (len(stages) + 3) + "|",
+    ]
     for m, cells in methods.items():
         for a in (*AXES, None):
             stage = [e["failure_stage"] for e in _episodes(cells, a) if not e["success"]]
             if a is not None and not _episodes(cells, a):
                 continue
             n = max(len(stage), 1)
-            lines.append(f"| {m} | {a or 'all'} | {len(stage)} | "
-                         + " | ".join(f"{100 * stage.count(s) / n:.0f}%" for s in stages) + " |")
+            lines.append(
+                f"| {m} | {a or 'all'} | {len(stage)} | "
+                + " | ".join(f"{100 * stage.count(s) / n:.0f}%" for s in stages)
+                + " |"
+            )
     guided = [m for m in methods if m != "bare"]
     if guided:
-        lines += ["\n## Interventions (guided methods)\n",
-                  "Episodes with a transport, transports per episode, and the replans spent under transport by "
-                  "the mechanism that started it (share).\n",
-                  "| method | axis | with transport | per episode | replans under transport by trigger |", "|---|---|---|---|---|"]
+        lines += [
+            "\n## Interventions (guided methods)\n",
+            "Episodes with a transport, transports per episode, and the replans spent under transport by "
+            "the mechanism that started it (share).\n",
+            "| method | axis | with transport | per episode | replans under transport by trigger |",
+            "|---|---|---|---|---|",
+        ]
         for m in guided:
             for a in (*AXES, None):
                 eps = _episodes(methods[m], a)
@@ -85,11 +122,16 @@ def write(results: dict, out: Path) -> Path:
                         by[ids[-1] if ids else "other"] += k
                 total = max(sum(by.values()), 1)
                 mix = ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in by.most_common()) or "-"
-                lines.append(f"| {m} | {a or 'all'} | {100 * np.mean([e['transports'] > 0 for e in eps]):.0f}% | "
-                             f"{np.mean([e['transports'] for e in eps]):.2f} | {mix} |")
+                lines.append(
+                    f"| {m} | {a or 'all'} | {100 * np.mean([e['transports'] > 0 for e in eps]):.0f}% | "
+                    f"{np.mean([e['transports'] for e in eps]):.2f} | {mix} |"
+                )
     lines += _hand_back_table(methods)
-    lines += ["\n## Runtime (median / p90)\n", "| method | policy query [ms] | guidance per replan [ms] | simulator step [ms] |",
-              "|---|---|---|---|"]
+    lines += [
+        "\n## Runtime (median / p90)\n",
+        "| method | policy query [ms] | guidance per replan [ms] | simulator step [ms] |",
+        "|---|---|---|---|",
+    ]
     for m, cells in methods.items():
         eps = _episodes(cells)
         q = [e["query_ms_median"] for e in eps if e["query_ms_median"] is not None]
@@ -97,7 +139,11 @@ def write(results: dict, out: Path) -> Path:
         s = [e["sim_ms_per_step"] for e in eps]
         fmt = lambda v: f"{np.median(v):.2f} / {np.percentile(v, 90):.2f}" if v else "-"  # noqa: E731
         lines.append(f"| {m} | {fmt(q)} | {fmt(g)} | {fmt(s)} |")
-    lines += ["\n![per-cell success](cells.png)\n", "![interventions](raster.png)\n", "![episode lengths](lengths.png)\n"]
+    lines += [
+        "\n![per-cell success](cells.png)\n",
+        "![interventions](raster.png)\n",
+        "![episode lengths](lengths.png)\n",
+    ]
     _figures(methods, names, out)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
@@ -114,11 +160,13 @@ def _hand_back_table(methods: dict) -> list[str]:
     guided = [m for m in methods if m != "bare"]
     if not guided:
         return []
-    lines = ["\n## Outcomes by first hand-back (compositional cells)\n",
-             "Successes / episodes by where the first transport handed back; grasp success: the object was lifted; "
-             "arrival: it was over its destination at the end or the goal held.\n",
-             "| method | " + " | ".join(HAND_BACK) + " | grasp success | destination arrival | replans replaced |",
-             "|---" * (len(HAND_BACK) + 4) + "|"]
+    lines = [
+        "\n## Outcomes by first hand-back (compositional cells)\n",
+        "Successes / episodes by where the first transport handed back; grasp success: the object was lifted; "
+        "arrival: it was over its destination at the end or the goal held.\n",
+        "| method | " + " | ".join(HAND_BACK) + " | grasp success | destination arrival | replans replaced |",
+        "|---" * (len(HAND_BACK) + 4) + "|",
+    ]
     for m in guided:
         eps = [e for a in COMPOSITIONAL for e in _episodes(methods[m], a)]
         if not eps:
@@ -131,8 +179,10 @@ def _hand_back_table(methods: dict) -> list[str]:
         arrived = [e["success"] or e["failure_stage"] == "after arrival" for e in eps]
         replans = sum(len(e["timeline"]) for e in eps)
         replaced = sum(e.get("replaced_replans", 0) for e in eps)
-        lines.append(f"| {m} | " + " | ".join(cols) + f" | {100 * np.mean(grasped):.1f}% | {100 * np.mean(arrived):.1f}% | "
-                     f"{100 * replaced / max(replans, 1):.1f}% |")
+        lines.append(
+            f"| {m} | " + " | ".join(cols) + f" | {100 * np.mean(grasped):.1f}% | {100 * np.mean(arrived):.1f}% | "
+            f"{100 * replaced / max(replans, 1):.1f}% |"
+        )
     return lines
 
 
@@ -140,8 +190,12 @@ def _figures(methods: dict, names: list[str], out: Path) -> None:
     fig, ax = plt.subplots(figsize=(max(8, 0.45 * len(names)), 3.5))
     width = 0.8 / len(methods)
     for k, (m, cells) in enumerate(methods.items()):
-        ax.bar(np.arange(len(names)) + k * width, [cells[c]["successes"] / max(cells[c]["trials"], 1) for c in names],
-               width, label=m)
+        ax.bar(
+            np.arange(len(names)) + k * width,
+            [cells[c]["successes"] / max(cells[c]["trials"], 1) for c in names],
+            width,
+            label=m,
+        )
     ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, fontsize=8)
     ax.set_ylabel("success rate")
     ax.legend(fontsize=8)
@@ -166,8 +220,11 @@ def _figures(methods: dict, names: list[str], out: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 3.5))
     if "bare" in methods:
         for m in guided:
-            diff = [g["steps"] - b["steps"] for c in names
-                    for b, g in zip(methods["bare"][c]["episodes"], methods[m][c]["episodes"])]
+            diff = [
+                g["steps"] - b["steps"]
+                for c in names
+                for b, g in zip(methods["bare"][c]["episodes"], methods[m][c]["episodes"])
+            ]
             ax.hist(diff, bins=30, alpha=0.6, label=m)
     ax.set_xlabel("steps (guided - bare), paired trials")
     ax.legend(fontsize=8)

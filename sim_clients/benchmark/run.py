@@ -18,10 +18,10 @@ import multiprocessing as mp
 import sys
 import time
 from collections import Counter
+from collections.abc import Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 from proxy.procs import ManagedProcess, free_port, start_proxy
 

@@ -47,7 +47,7 @@ class FrameSet:
         tmp.replace(path)
 
     @staticmethod
-    def load(path: Path) -> "FrameSet":
+    def load(path: Path) -> FrameSet:
         with np.load(path) as z:
             return FrameSet(z["images"], z["states"], z["chunks"], z["prompt"], z["demo"], z["val"],
                             tuple(str(p) for p in z["prompts"]), json.loads(str(z["manifest"])))

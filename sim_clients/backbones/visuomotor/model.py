@@ -59,7 +59,7 @@ class ModelConfig:
         return asdict(self)
 
     @staticmethod
-    def from_json(data: dict) -> "ModelConfig":
+    def from_json(data: dict) -> ModelConfig:
         known = set(ModelConfig.__dataclass_fields__)
         unknown = sorted(set(data) - known)
         if unknown:

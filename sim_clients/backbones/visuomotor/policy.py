@@ -25,14 +25,21 @@ class VisuomotorPolicy:
             images = np.stack([M.resize(obs[k], cfg.image_size) for k in M.CAMERAS])[None]
             state = np.asarray(obs[M.STATE_KEY], dtype=np.float32).reshape(-1)[: cfg.state_dim]
         except KeyError as exc:
-            raise ValueError(f"observation lacks {exc.args[0]!r} (wanted {', '.join(M.CAMERAS)}, {M.STATE_KEY})") from None
+            raise ValueError(
+                f"observation lacks {exc.args[0]!r} (wanted {', '.join(M.CAMERAS)}, {M.STATE_KEY})"
+            ) from None
         ids = M.tokens(str(obs.get("prompt", "")), cfg)[None]
         with torch.inference_mode():
-            out = self.net(M.images_tensor(images).to(self.device), torch.from_numpy(state)[None].to(self.device),
-                           torch.from_numpy(ids).to(self.device))
+            out = self.net(
+                M.images_tensor(images).to(self.device),
+                torch.from_numpy(state)[None].to(self.device),
+                torch.from_numpy(ids).to(self.device),
+            )
             actions = self.net.actions(out)[0, : self.chunk].cpu().numpy()
-        return {"actions": np.clip(actions, -1.0, 1.0).astype(np.float64),
-                "policy_timing": {"infer_ms": (time.monotonic() - start) * 1e3}}
+        return {
+            "actions": np.clip(actions, -1.0, 1.0).astype(np.float64),
+            "policy_timing": {"infer_ms": (time.monotonic() - start) * 1e3},
+        }
 
     def reset(self) -> None:
         pass

@@ -164,22 +164,33 @@ class Trainer:
             self.epoch += 1
             val, val_per_dim = self._validate()
             entry = {"epoch": self.epoch, "train_loss": total / n_batches, "val_loss": val,
-                     "val_loss_per_dim": val_per_dim, "samples_per_s": len(self.train_idx) / seconds, "seconds": seconds}
+                     "val_loss_per_dim": val_per_dim, "samples_per_s": len(self.train_idx) / seconds,
+                     "seconds": seconds}
             self.history.append(entry)
             self._checkpoint()
             val = "-" if entry["val_loss"] is None else f"{entry['val_loss']:.4f}"
-            print(f"epoch {self.epoch}: train L1 {entry['train_loss']:.4f}, validation L1 {val}, "
-                  f"{entry['samples_per_s']:.0f} samples/s, {seconds:.0f} s", file=sys.stderr, flush=True)
+            print(
+                f"epoch {self.epoch}: train L1 {entry['train_loss']:.4f}, validation L1 {val}, "
+                f"{entry['samples_per_s']:.0f} samples/s, {seconds:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
         return self.history
 
     def _checkpoint(self) -> None:
         self.net.eval()
         M.save(self.net, self.dir)
         self.net.train()
-        state = {"model": self.net.state_dict(), "optimizer": self.opt.state_dict(),
-                 "schedule": self.sched.state_dict(), "generator": self.gen.get_state(),
-                 "torch_rng": torch.get_rng_state(), "epoch": self.epoch, "history": self.history,
-                 "config": self.net.config.to_json()}
+        state = {
+            "model": self.net.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "schedule": self.sched.state_dict(),
+            "generator": self.gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "epoch": self.epoch,
+            "history": self.history,
+            "config": self.net.config.to_json(),
+        }
         tmp = self.dir / (STATE + ".tmp")
         torch.save(state, tmp)
         tmp.replace(self.dir / STATE)
