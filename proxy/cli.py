@@ -48,6 +48,11 @@ def _parser() -> argparse.ArgumentParser:
         choices=("none", "default", "hold"),
         help="hand-back replacement study: scripted actions instead of the policy's after the first hand-back",
     )
+    s.add_argument("--max-sessions", type=int, default=None, metavar="N",
+                   help="most client sessions open at once; beyond it HTTP 503 with the reason")
+    s.add_argument("--relay-tracebacks", action="store_true",
+                   help="send an upstream's traceback on to the client (default: a one-line reason; the traceback "
+                        "goes to the log)")
     s.add_argument("--log-level", default="INFO")
 
     b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
@@ -115,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
                 ablation=args.ablation,
                 acceptance=args.acceptance,
                 replace=args.replace,
+                max_sessions=args.max_sessions,
+                relay_tracebacks=args.relay_tracebacks,
             )
             _keep_freed_memory()
             asyncio.run(_serve(config))

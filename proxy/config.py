@@ -30,6 +30,10 @@ class ProxyConfig:
     ablation: comma list of ablations (A1..A6 or their names, `guidance.ablations`).
     acceptance: the acceptance region Omega_d, ``range_and_scatter`` (paper) or ``scatter`` (V1).
     replace: the hand-back replacement study, ``none``, ``default`` or ``hold`` (`guidance.replacement`).
+    max_sessions: the most client sessions open at once (None: no limit); beyond it a client
+        gets HTTP 503 with the reason.
+    relay_tracebacks: pass an upstream's traceback on to the client (openpi's server sends it);
+        by default the client gets a one-line reason and the traceback goes to the proxy's log.
     """
 
     upstreams: tuple[str, ...]
@@ -47,6 +51,8 @@ class ProxyConfig:
     ablation: str | None = None
     acceptance: str = "range_and_scatter"
     replace: str = "none"
+    max_sessions: int | None = None
+    relay_tracebacks: bool = False
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -79,6 +85,8 @@ class ProxyConfig:
 
         if self.replace not in MODES:
             raise ConfigError(f"--replace {self.replace!r}: choose one of {', '.join(MODES)}")
+        if self.max_sessions is not None and self.max_sessions < 1:
+            raise ConfigError(f"--max-sessions {self.max_sessions} must be at least 1")
         first, largest = self.reconnect_backoff
         if not 0 < first <= largest:
             raise ConfigError(f"reconnect backoff {self.reconnect_backoff} must satisfy 0 < first <= largest")

@@ -160,6 +160,13 @@ class ProxyServer:
                 log_event("client_unauthorized", path=path.decode(errors="replace"))
                 return _http(WSUpgradeResponse.create_error_response(
                     HTTPStatus.UNAUTHORIZED, b"missing or wrong 'Authorization: Api-Key <key>' header\n"))
+        limit = self.config.max_sessions
+        if limit is not None and len(self._clients) >= limit:
+            log_event("client_refused", reason="max_sessions", open=len(self._clients))
+            return _http(WSUpgradeResponse.create_error_response(
+                HTTPStatus.SERVICE_UNAVAILABLE,
+                f"reguide proxy: {limit} sessions are open, the most this proxy takes (--max-sessions {limit}); "
+                "try again when one ends\n".encode()))
         if request.headers.get("Upgrade", "").lower() != "websocket":
             return _http(WSUpgradeResponse.create_error_response(
                 HTTPStatus.UPGRADE_REQUIRED, b"Failed to open a WebSocket connection: this is a websocket endpoint.\n",
@@ -246,7 +253,13 @@ class ProxyServer:
             self.metrics.requests.labels("client_gone").inc()
             return
         if isinstance(result, UpstreamFailed):
-            return self._refuse(client, "upstream_error", result.text)
+            if self.config.relay_tracebacks:
+                return self._refuse(client, "upstream_error", result.text)
+            log_event("upstream_traceback", session=client.session.id, upstream=client.pin.slot.label,
+                      traceback=result.text)
+            return self._refuse(client, "upstream_error",
+                                f"reguide proxy: the policy server {client.pin.slot.label} failed on this request; its "
+                                "traceback is in the proxy's log (--relay-tracebacks sends it to clients)")
         if isinstance(result, UpstreamUnavailable):
             return self._refuse(client, "upstream_unavailable", f"reguide proxy: {result}")
         t_back = time.perf_counter()

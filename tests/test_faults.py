@@ -150,7 +150,8 @@ def test_client_that_leaves_mid_request_disturbs_nobody():
 
 
 def test_upstream_exception_goes_to_that_client_as_openpi_sends_it():
-    with start_reference_upstream(extra=["--raise-on", "fail_me"]) as up, start_proxy([up.url]) as px:
+    with start_reference_upstream(extra=["--raise-on", "fail_me"]) as up, \
+            start_proxy([up.url], extra=["--relay-tracebacks"]) as px:
         bystander = WebsocketClientPolicy(px.host, px.port)
         client = WebsocketClientPolicy(px.host, px.port)
         with pytest.raises(RuntimeError, match="(?s)Error in inference server:\nTraceback.*asked to fail"):
@@ -160,6 +161,44 @@ def test_upstream_exception_goes_to_that_client_as_openpi_sends_it():
         assert closed.value.rcvd.code == 1011 and closed.value.rcvd.reason == OPENPI_ERROR_REASON
         _still_serves(px)
         assert bystander.infer(make_observation("libero"))["actions"].shape == (10, 7)
+
+
+def test_by_default_an_upstream_traceback_stays_in_the_proxys_log():
+    with start_reference_upstream(extra=["--raise-on", "fail_me"]) as up, start_proxy([up.url]) as px:
+        ws = _raw(px)
+        ws.send(openpi.packb({**make_observation("libero"), "fail_me": 1}))
+        reply = ws.recv(timeout=10)
+        assert isinstance(reply, str) and "failed on this request" in reply and "--relay-tracebacks" in reply
+        assert "Traceback" not in reply and "asked to fail" not in reply
+        with pytest.raises(websockets.ConnectionClosed) as closed:
+            ws.recv(timeout=10)
+        assert closed.value.rcvd.code == 1011 and closed.value.rcvd.reason == OPENPI_ERROR_REASON
+        deadline = time.monotonic() + 5
+        while "asked to fail" not in px.log_text() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "upstream_traceback" in px.log_text() and "asked to fail" in px.log_text()
+        _still_serves(px)
+
+
+def test_a_session_beyond_max_sessions_is_refused_with_the_reason(upstream):
+    with start_proxy([upstream.url], extra=["--max-sessions", "1"]) as px:
+        first = _raw(px)
+        with pytest.raises(websockets.InvalidStatus) as refused:
+            _raw(px)
+        assert refused.value.response.status_code == 503
+        assert b"--max-sessions 1" in refused.value.response.body
+        first.close()
+        deadline = time.monotonic() + 5
+        while True:  # the slot frees once the proxy has seen the first session end
+            try:
+                second = _raw(px)
+                break
+            except websockets.InvalidStatus:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+        second.send(openpi.packb(make_observation("libero")))
+        assert openpi.unpackb(second.recv(timeout=10))["actions"].shape == (10, 7)
+        second.close()
 
 
 def test_upstream_killed_and_restarted_loses_no_request():
@@ -235,6 +274,7 @@ def test_upstream_api_key_is_sent():
     (["--upstream", "http://x:1"], "not a ws:// or wss:// URL"),
     (["--upstream", "ws://x:1", "--upstream-timeout", "-1"], "negative"),
     (["--upstream", "ws://x:1", "--max-message-bytes", "10"], "below 1024"),
+    (["--upstream", "ws://x:1", "--max-sessions", "0"], "at least 1"),
 ])
 def test_bad_configuration_is_a_one_line_error(argv, message, capsys):
     from proxy.cli import main
