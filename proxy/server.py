@@ -204,6 +204,7 @@ class ProxyServer:
             client.pin = None
             return
         client.transport.send(WSMsgType.BINARY, client.pin.metadata)
+        client.session.sent(time.perf_counter())
         self._next(client)
 
     def _close(self, client: _Client) -> None:
@@ -242,6 +243,7 @@ class ProxyServer:
         decision = client.session.observe(split)
         if decision is not None and not decision.query:  # a transport chunk of the proxy's own
             client.transport.send(WSMsgType.BINARY, client.session.own_reply(split, decision, t_in))
+            client.session.sent(time.perf_counter())
             self.metrics.requests.labels("guided").inc()
             self._next(client)
             return
@@ -269,7 +271,9 @@ class ProxyServer:
             why = f"reguide proxy: bad reply from upstream {client.pin.slot.label}: {exc}"
             return self._refuse(client, "upstream_error", why)
         client.transport.send(WSMsgType.BINARY, out)
-        self.metrics.observe_ok(t_in, t_up, t_back, time.perf_counter())
+        t_sent = time.perf_counter()
+        client.session.sent(t_sent)
+        self.metrics.observe_ok(t_in, t_up, t_back, t_sent)
         self._next(client)
 
     def _refuse(

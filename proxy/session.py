@@ -50,6 +50,8 @@ class Session:
         self.pending: Decision | None = None  # the engine's verdict on the observation in flight
         self.guidance_ms = 0.0
         self._layout: wire.FrameLayout | None = None  # of the last frame decoded, when relaying
+        self._last_sent: float | None = None  # when this session was last sent a frame (perf_counter)
+        self._prev_total_ms: float | None = None  # openpi's prev_total_ms, of this session alone
         self._trace = None
         if trace_dir is not None:
             path = Path(trace_dir)
@@ -101,22 +103,50 @@ class Session:
             "side_keys": len(split.side),
         }
 
+    def sent(self, t: float) -> None:
+        """The proxy has just sent this session a frame (the metadata, a reply) at `t`.
+
+        openpi's server reports, from the second reply on, ``server_timing.prev_total_ms``: the
+        previous loop of its connection, from when it began waiting for the previous request
+        to when it had sent that reply. Upstream connections are shared between sessions, so
+        the upstream's figure can be another session's; the proxy measures the same span for
+        this session alone, from what it sent this session."""
+        if self._last_sent is not None:
+            self._prev_total_ms = (t - self._last_sent) * 1e3
+        self._last_sent = t
+
+    def _own_timing(self, result: dict) -> None:
+        """Session isolation: ``prev_total_ms`` is this session's own, and absent from its first
+        reply, as on a direct connection."""
+        timing = result.get("server_timing")
+        if isinstance(timing, dict):
+            timing.pop("prev_total_ms", None)
+            if self._prev_total_ms is not None and self.requests > 1:
+                timing["prev_total_ms"] = self._prev_total_ms
+
     def finish(self, reply: bytes, split: wire.SplitFrame, timing: Timing) -> bytes:
         """The frame to send the client for the upstream's `reply`.
 
-        Relayed: the upstream's bytes with the ``reguide`` entry appended, not decoded. Guided:
-        the result decoded, its ``actions`` replaced by the engine's chunk, packed again.
-        Raises `WireError` if the reply is not an openpi result map.
+        Relayed: the upstream's result with the ``reguide`` entry appended; re-packed (the
+        same bytes for the same content) only where its ``server_timing`` is made this
+        session's own. Guided: the result decoded, its ``actions`` replaced by the engine's
+        chunk, packed again. Raises `WireError` if the reply is not an openpi result map.
         """
         if self.engine is None or self.pending is None:
-            if INFO_KEY_PACKED in reply:
-                result = wire.unpackb(reply)
-                if isinstance(result, dict) and INFO_KEY in result:
-                    raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
-            return wire.append_entry(reply, INFO_KEY, self.info(split, timing))
+            if INFO_KEY_PACKED not in reply and b"server_timing" not in reply:
+                return wire.append_entry(reply, INFO_KEY, self.info(split, timing))
+            result = wire.unpackb(reply)
+            if not isinstance(result, dict):
+                raise WireError("upstream result is not a map")
+            if INFO_KEY in result:
+                raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
+            self._own_timing(result)
+            result[INFO_KEY] = self.info(split, timing)
+            return wire.packb(result)
         result = wire.unpackb(reply)
         if not isinstance(result, dict) or not isinstance(result.get("actions"), np.ndarray):
             raise WireError("upstream result has no 'actions' array")
+        self._own_timing(result)
         start = time.perf_counter()
         decision = self.engine.on_chunk(result["actions"])
         self.guidance_ms += (time.perf_counter() - start) * 1e3
@@ -134,8 +164,9 @@ class Session:
         """A result of the proxy's own (a transport chunk), in the shape of openpi's."""
         info = self.info(split, Timing(0.0, (time.perf_counter() - t_in) * 1e3), decision)
         self._write_trace(info)
-        return wire.packb({"actions": decision.chunk, "server_timing": {"infer_ms": round(self.guidance_ms, 4)},
-                           INFO_KEY: info})
+        result = {"actions": decision.chunk, "server_timing": {"infer_ms": round(self.guidance_ms, 4)}}
+        self._own_timing(result)
+        return wire.packb(result | {INFO_KEY: info})
 
     def _write_trace(self, info: dict) -> None:
         if self._trace is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import http.client
 import json
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -36,6 +37,25 @@ def test_actions_and_metadata_match_a_direct_connection(upstream, proxy, payload
         info = got["reguide"]
         assert info["mode"] == "passthrough" and info["request"] == seed + 1
         assert all(isinstance(v, (int, float, str)) for v in info.values())
+
+
+def test_the_second_of_two_sessions_sees_no_timing_of_the_first(upstream, proxy):
+    """Both sessions share the proxy's one upstream connection. openpi's server reports the
+    previous loop of that connection as prev_total_ms, which for the second session's first
+    request would be the first session's last request and the pause after it. Through the
+    proxy each session's timing is its own, as on a direct connection."""
+    direct = WebsocketClientPolicy(upstream.host, upstream.port)
+    direct_first = direct.infer(make_observation("libero"))["server_timing"]
+    assert "prev_total_ms" not in direct_first  # what a first reply looks like
+    first = WebsocketClientPolicy(proxy.host, proxy.port)
+    for seed in range(3):
+        first.infer(make_observation("libero", seed))
+    first._ws.close()
+    time.sleep(1.0)  # the upstream connection idles, as between two users
+    second = WebsocketClientPolicy(proxy.host, proxy.port)
+    replies = [second.infer(make_observation("libero", seed))["server_timing"] for seed in range(3)]
+    assert "prev_total_ms" not in replies[0]
+    assert all(0 < r["prev_total_ms"] < 900 for r in replies[1:])  # its own loops, not the idle second
 
 
 def test_metadata_frame_is_relayed_byte_for_byte():
