@@ -53,6 +53,10 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--relay-tracebacks", action="store_true",
                    help="send an upstream's traceback on to the client (default: a one-line reason; the traceback "
                         "goes to the log)")
+    s.add_argument("--tls-cert", default=None, metavar="PEM", help="serve wss:// with this certificate (chain)")
+    s.add_argument("--tls-key", default=None, metavar="PEM", help="the private key of --tls-cert")
+    s.add_argument("--upstream-ca", default=None, metavar="PEM",
+                   help="CA certificates that wss:// upstreams are checked against (default: the system's)")
     s.add_argument("--log-level", default="INFO")
 
     b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
@@ -122,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
                 replace=args.replace,
                 max_sessions=args.max_sessions,
                 relay_tracebacks=args.relay_tracebacks,
+                tls_cert=args.tls_cert,
+                tls_key=args.tls_key,
+                upstream_ca=args.upstream_ca,
             )
             _keep_freed_memory()
             asyncio.run(_serve(config))

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import ssl
 from dataclasses import dataclass, field
+from pathlib import Path
 from urllib.parse import urlsplit
 
 from .errors import ConfigError
@@ -34,6 +36,10 @@ class ProxyConfig:
         gets HTTP 503 with the reason.
     relay_tracebacks: pass an upstream's traceback on to the client (openpi's server sends it);
         by default the client gets a one-line reason and the traceback goes to the proxy's log.
+    tls_cert, tls_key: a PEM certificate (chain) and its key: clients then connect with wss://
+        (and ``/healthz`` is https).
+    upstream_ca: a PEM file of CA certificates that ``wss://`` upstreams are checked against
+        (default: the system's).
     """
 
     upstreams: tuple[str, ...]
@@ -53,6 +59,9 @@ class ProxyConfig:
     replace: str = "none"
     max_sessions: int | None = None
     relay_tracebacks: bool = False
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    upstream_ca: str | None = None
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -87,9 +96,34 @@ class ProxyConfig:
             raise ConfigError(f"--replace {self.replace!r}: choose one of {', '.join(MODES)}")
         if self.max_sessions is not None and self.max_sessions < 1:
             raise ConfigError(f"--max-sessions {self.max_sessions} must be at least 1")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ConfigError("--tls-cert and --tls-key go together")
+        files = (("--tls-cert", self.tls_cert), ("--tls-key", self.tls_key), ("--upstream-ca", self.upstream_ca))
+        for flag, path in files:
+            if path is not None and not Path(path).is_file():
+                raise ConfigError(f"{flag} {path}: no such file")
+        if self.tls_cert is not None:
+            try:
+                self.server_ssl()
+            except (ssl.SSLError, OSError) as exc:
+                raise ConfigError(f"--tls-cert/--tls-key: cannot load them: {exc}") from None
         first, largest = self.reconnect_backoff
         if not 0 < first <= largest:
             raise ConfigError(f"reconnect backoff {self.reconnect_backoff} must satisfy 0 < first <= largest")
+
+    def server_ssl(self) -> ssl.SSLContext | None:
+        """The TLS context clients connect with (None: plain ws)."""
+        if self.tls_cert is None:
+            return None
+        ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+        ctx.load_cert_chain(self.tls_cert, self.tls_key)
+        return ctx
+
+    def upstream_ssl(self, url: str) -> ssl.SSLContext | None:
+        """The TLS context a ``wss://`` upstream is checked with (None for ws://)."""
+        if not url.startswith("wss://"):
+            return None
+        return ssl.create_default_context(cafile=self.upstream_ca)
 
     @property
     def deadline_s(self) -> float | None:

@@ -10,6 +10,7 @@ import http.client
 import os
 import signal
 import socket
+import ssl
 import subprocess
 import sys
 import tempfile
@@ -28,8 +29,9 @@ def free_port(host: str = "127.0.0.1") -> int:
 class ManagedProcess:
     """A child process whose stdout and stderr go to a log file; stopped on exit of the block."""
 
-    def __init__(self, name: str, argv: Sequence[str], host: str, port: int) -> None:
-        self.name, self.argv, self.host, self.port = name, list(argv), host, port
+    def __init__(self, name: str, argv: Sequence[str], host: str, port: int, tls_ca: str | None = None) -> None:
+        """`tls_ca`: the process serves TLS with a certificate this CA file vouches for."""
+        self.name, self.argv, self.host, self.port, self.tls_ca = name, list(argv), host, port, tls_ca
         self.log_path = Path(tempfile.mkstemp(prefix=f"reguide-{name}-", suffix=".log")[1])
         self._log = open(self.log_path, "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -37,7 +39,7 @@ class ManagedProcess:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.host}:{self.port}"
+        return f"{'wss' if self.tls_ca else 'ws'}://{self.host}:{self.port}"
 
     def log_text(self) -> str:
         return self.log_path.read_text(errors="replace")
@@ -49,7 +51,11 @@ class ManagedProcess:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"{self.name} exited with code {self.proc.returncode}:\n{self.log_text()[-3000:]}")
             try:
-                conn = http.client.HTTPConnection(self.host, self.port, timeout=1.0)
+                if self.tls_ca:
+                    conn = http.client.HTTPSConnection(self.host, self.port, timeout=1.0,
+                                                       context=ssl.create_default_context(cafile=self.tls_ca))
+                else:
+                    conn = http.client.HTTPConnection(self.host, self.port, timeout=1.0)
                 conn.request("GET", "/healthz")
                 if conn.getresponse().status == 200:
                     return self
@@ -117,13 +123,17 @@ def start_proxy(
     host: str = "127.0.0.1",
     extra: Sequence[str] = (),
     wait: bool = True,
+    tls: tuple[str, str] | None = None,
 ) -> ManagedProcess:
-    """``reguide-proxy serve`` in its own process."""
+    """``reguide-proxy serve`` in its own process; `tls`: (certificate, key) PEM files, a
+    self-signed certificate being its own CA."""
     port = port or free_port(host)
     argv = [sys.executable, "-m", "proxy.cli", "serve", "--host", host, "--port", str(port)]
     for url in upstreams:
         argv += ["--upstream", url]
-    proc = ManagedProcess("proxy", [*argv, *extra], host, port)
+    if tls is not None:
+        argv += ["--tls-cert", tls[0], "--tls-key", tls[1]]
+    proc = ManagedProcess("proxy", [*argv, *extra], host, port, tls_ca=tls[0] if tls else None)
     return proc.wait_healthy() if wait else proc
 
 

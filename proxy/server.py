@@ -120,6 +120,7 @@ class ProxyServer:
             auto_ping_idle_timeout=20,
             auto_ping_reply_timeout=20,
             websocket_handshake_timeout=10,
+            ssl=self.config.server_ssl(),
         )
         self.pool.warm()
         log_event("proxy_listening", host=self.config.host, port=self.port, upstreams=list(self.config.upstreams))

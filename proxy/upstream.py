@@ -199,7 +199,8 @@ class Slot:
             try:
                 transport, _ = await asyncio.wait_for(
                     ws_connect(factory, self.url, max_frame_size=2**62, extra_headers=headers,
-                               websocket_handshake_timeout=10, enable_auto_ping=False),
+                               websocket_handshake_timeout=10, enable_auto_ping=False,
+                               ssl_context=self._config.upstream_ssl(self.url)),
                     timeout=10)
             except _CONNECT_ERRORS as exc:
                 self._listener = None

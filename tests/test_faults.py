@@ -275,6 +275,8 @@ def test_upstream_api_key_is_sent():
     (["--upstream", "ws://x:1", "--upstream-timeout", "-1"], "negative"),
     (["--upstream", "ws://x:1", "--max-message-bytes", "10"], "below 1024"),
     (["--upstream", "ws://x:1", "--max-sessions", "0"], "at least 1"),
+    (["--upstream", "ws://x:1", "--tls-cert", "cert.pem"], "go together"),
+    (["--upstream", "ws://x:1", "--tls-cert", "none.pem", "--tls-key", "none.pem"], "no such file"),
 ])
 def test_bad_configuration_is_a_one_line_error(argv, message, capsys):
     from proxy.cli import main
@@ -303,3 +305,69 @@ def test_frames_sent_without_waiting_are_answered_in_order(upstream, proxy):
         ws.send(openpi.packb(obs))
     for obs in observations:
         np.testing.assert_array_equal(openpi.unpackb(ws.recv(timeout=10))["actions"], direct.infer(obs)["actions"])
+
+
+def _self_signed(tmp_path):
+    """A certificate for 127.0.0.1 and its key, made here (PEM files)."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "reguide test")])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=1))
+            .not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), False)
+            .add_extension(x509.BasicConstraints(ca=True, path_length=None), True)
+            .sign(key, hashes.SHA256()))
+    cert_path, key_path = tmp_path / "cert.pem", tmp_path / "key.pem"
+    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    key_path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                           serialization.NoEncryption()))
+    return str(cert_path), str(key_path)
+
+
+def test_wss_end_to_end_with_a_self_signed_certificate(upstream, tmp_path):
+    """A client speaks wss to a TLS proxy, which trusts nothing new; a proxy reaches a wss://
+    upstream checked against the certificate it is given; an untrusting client is refused."""
+    import ssl
+
+    cert, key = _self_signed(tmp_path)
+    obs = make_observation("libero")
+    with start_proxy([upstream.url], tls=(cert, key)) as secure:
+        assert secure.url.startswith("wss://")
+        ws = connect(secure.url, compression=None, max_size=None, ssl=ssl.create_default_context(cafile=cert))
+        assert isinstance(ws.recv(timeout=10), bytes)
+        ws.send(openpi.packb(obs))
+        got = openpi.unpackb(ws.recv(timeout=10))
+        want = WebsocketClientPolicy(upstream.host, upstream.port).infer(obs)["actions"]
+        np.testing.assert_array_equal(got["actions"], want)
+        ws.close()
+        with pytest.raises(ssl.SSLCertVerificationError):
+            connect(secure.url, compression=None, max_size=None, open_timeout=5)  # the system's CAs do not know it
+
+    ready, port = threading.Event(), free_port()
+    served = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    served.load_cert_chain(cert, key)
+
+    async def handler(ws):  # a policy server behind TLS
+        await ws.send(b"\x80")
+        async for _message in ws:
+            await ws.send(openpi.packb({"actions": np.ones((3, 7))}))
+
+    async def serve():
+        async with websockets.serve(handler, "127.0.0.1", port, compression=None, max_size=None, ssl=served):
+            ready.set()
+            await asyncio.sleep(30)
+
+    threading.Thread(target=lambda: asyncio.run(serve()), daemon=True).start()
+    assert ready.wait(10)
+    with start_proxy([f"wss://127.0.0.1:{port}"], extra=["--upstream-ca", cert]) as front:
+        through = WebsocketClientPolicy(front.host, front.port).infer(obs)["actions"]
+        np.testing.assert_array_equal(through, np.ones((3, 7)))
