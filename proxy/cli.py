@@ -19,6 +19,7 @@ from stats.errors import StatsError
 from .config import DEFAULT_MAX_MESSAGE_BYTES, ProxyConfig
 from .errors import ConfigError
 from .logs import configure
+from .recording import RecordingError, file_size_cap
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -57,6 +58,10 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--tls-key", default=None, metavar="PEM", help="the private key of --tls-cert")
     s.add_argument("--upstream-ca", default=None, metavar="PEM",
                    help="CA certificates that wss:// upstreams are checked against (default: the system's)")
+    s.add_argument("--record", default=None, metavar="DIR",
+                   help="record every session (observations, replies, timings, decisions) in DIR")
+    s.add_argument("--record-max-bytes", default="1G", metavar="SIZE",
+                   help="cap on the --record folder (e.g. 500M, 2G); the oldest recordings are dropped")
     s.add_argument("--log-level", default="INFO")
 
     b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
@@ -70,7 +75,31 @@ def _parser() -> argparse.ArgumentParser:
         help="skip the two calibration passes (direct against direct, and against a byte relay)",
     )
     b.add_argument("--json", type=Path, default=None, metavar="OUT")
+
+    r = sub.add_parser("replay", help="send recorded sessions to an upstream; report where the actions differ")
+    r.add_argument("recording", type=Path, help="a --record folder or one of its .rgrec files")
+    r.add_argument("--upstream", required=True, metavar="URL", help="policy server ws://HOST:PORT")
+    r.add_argument("--atol", type=float, default=1e-6, help="largest action difference counted as the same")
+    r.add_argument("--api-key", default=None, help="sent to the upstream as 'Authorization: Api-Key <key>'")
+    r.add_argument("--json", type=Path, default=None, metavar="OUT", help="also write the report as JSON")
     return parser
+
+
+def _replay(args) -> int:
+    """Print per recording how many steps were sent and which differ; 0 when none differs."""
+    import json
+
+    from .recording import replay
+
+    report = replay(args.recording, args.upstream, args.atol, args.api_key)
+    for s in report.sessions:
+        print(f"{s['file']}: {s['sent']} steps sent, {len(s['differing'])} differ")
+        for d in s["differing"][:20]:
+            print(f"  step {d['step']}: {d['why']}")
+    if args.json:
+        args.json.write_text(json.dumps(report.sessions, indent=2))
+    print("identical" if report.identical else "actions differ")
+    return 0 if report.identical else 1
 
 
 def _keep_freed_memory() -> None:
@@ -129,9 +158,13 @@ def main(argv: list[str] | None = None) -> int:
                 tls_cert=args.tls_cert,
                 tls_key=args.tls_key,
                 upstream_ca=args.upstream_ca,
+                record_dir=args.record,
+                record_max_bytes=file_size_cap(args.record_max_bytes),
             )
             _keep_freed_memory()
             asyncio.run(_serve(config))
+        elif args.command == "replay":
+            return _replay(args)
         elif args.command == "bench":
             from .bench import BenchConfig, run
 
@@ -144,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
                     json_out=args.json,
                 )
             )
-    except (ConfigError, ValueError, StatsError) as exc:
+    except (ConfigError, ValueError, StatsError, RecordingError) as exc:
         print(f"reguide-proxy: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:

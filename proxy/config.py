@@ -40,6 +40,8 @@ class ProxyConfig:
         (and ``/healthz`` is https).
     upstream_ca: a PEM file of CA certificates that ``wss://`` upstreams are checked against
         (default: the system's).
+    record_dir: record every session there (`recording`); record_max_bytes caps the folder
+        (the oldest recordings are dropped, and logged).
     """
 
     upstreams: tuple[str, ...]
@@ -62,6 +64,8 @@ class ProxyConfig:
     tls_cert: str | None = None
     tls_key: str | None = None
     upstream_ca: str | None = None
+    record_dir: str | None = None
+    record_max_bytes: int = 2**30
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -107,6 +111,8 @@ class ProxyConfig:
                 self.server_ssl()
             except (ssl.SSLError, OSError) as exc:
                 raise ConfigError(f"--tls-cert/--tls-key: cannot load them: {exc}") from None
+        if self.record_max_bytes < 2**20:
+            raise ConfigError(f"--record-max-bytes {self.record_max_bytes} is below 1M")
         first, largest = self.reconnect_backoff
         if not 0 < first <= largest:
             raise ConfigError(f"reconnect backoff {self.reconnect_backoff} must satisfy 0 < first <= largest")

@@ -36,6 +36,7 @@ from .guidance import PROFILES, GuidanceConfig, GuidanceEngine
 from .guidance.ablations import Ablations
 from .logs import log_event
 from .metrics import ProxyMetrics
+from .recording import Recordings
 from .session import Session, Timing
 from .upstream import Pin, Result, UpstreamPool
 from .ws import OPENPI_ERROR_REASON, MessageReader, MessageTooBig, close_with_error
@@ -94,6 +95,7 @@ class ProxyServer:
         self.config = config
         self.metrics = metrics or ProxyMetrics()
         self.pool = UpstreamPool(config, self.metrics)
+        self.recordings = Recordings(config.record_dir, config.record_max_bytes) if config.record_dir else None
         self._server: asyncio.Server | None = None
         self._ids = itertools.count(1)
         self._clients: set[_Client] = set()
@@ -185,7 +187,9 @@ class ProxyServer:
                                                          replace=self.config.replace))
 
     def _open(self, client: _Client) -> None:
-        client.session = Session(next(self._ids), _peer(client.transport), self._engine(), self.config.trace_dir)
+        session_id, peer = next(self._ids), _peer(client.transport)
+        recorder = self.recordings.session(session_id, peer) if self.recordings is not None else None
+        client.session = Session(session_id, peer, self._engine(), self.config.trace_dir, recorder)
         self._clients.add(client)
         self.metrics.sessions.inc()
         self.metrics.active_sessions.inc()
@@ -206,6 +210,8 @@ class ProxyServer:
             return
         client.transport.send(WSMsgType.BINARY, client.pin.metadata)
         client.session.sent(time.perf_counter())
+        if client.session.recorder is not None:
+            client.session.recorder.start(client.pin.slot.url, client.pin.metadata)
         self._next(client)
 
     def _close(self, client: _Client) -> None:

@@ -20,6 +20,7 @@ import numpy as np
 from . import wire
 from .errors import WireError
 from .guidance import Decision, GuidanceEngine
+from .recording import Recorder
 
 INFO_KEY = "reguide"
 """The result entry in which the proxy says what it did (a map of scalars and strings)."""
@@ -41,7 +42,7 @@ class Session:
     """State of one client connection."""
 
     def __init__(self, session_id: int, peer: str, engine: GuidanceEngine | None = None,
-                 trace_dir: str | None = None) -> None:
+                 trace_dir: str | None = None, recorder: Recorder | None = None) -> None:
         self.id = session_id
         self.peer = peer
         self.requests = 0
@@ -52,6 +53,8 @@ class Session:
         self._layout: wire.FrameLayout | None = None  # of the last frame decoded, when relaying
         self._last_sent: float | None = None  # when this session was last sent a frame (perf_counter)
         self._prev_total_ms: float | None = None  # openpi's prev_total_ms, of this session alone
+        self.recorder = recorder
+        self._frame: bytes | None = None  # the frame in flight, kept for the recording
         self._trace = None
         if trace_dir is not None:
             path = Path(trace_dir)
@@ -72,6 +75,8 @@ class Session:
                 self._layout = wire.FrameLayout.of(frame)
         self.requests += 1
         self.side_keys_seen.update(split.side)
+        if self.recorder is not None:
+            self._frame = bytes(frame)  # it may be a view into the socket's read buffer
         return split
 
     def observe(self, split: wire.SplitFrame) -> Decision | None:
@@ -134,7 +139,8 @@ class Session:
         """
         if self.engine is None or self.pending is None:
             if INFO_KEY_PACKED not in reply and b"server_timing" not in reply:
-                return wire.append_entry(reply, INFO_KEY, self.info(split, timing))
+                info = self.info(split, timing)
+                return self._recorded(reply, wire.append_entry(reply, INFO_KEY, info), info)
             result = wire.unpackb(reply)
             if not isinstance(result, dict):
                 raise WireError("upstream result is not a map")
@@ -142,7 +148,7 @@ class Session:
                 raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
             self._own_timing(result)
             result[INFO_KEY] = self.info(split, timing)
-            return wire.packb(result)
+            return self._recorded(reply, wire.packb(result), result[INFO_KEY])
         result = wire.unpackb(reply)
         if not isinstance(result, dict) or not isinstance(result.get("actions"), np.ndarray):
             raise WireError("upstream result has no 'actions' array")
@@ -158,7 +164,7 @@ class Session:
             decision.info["observation"] = seen["cause"]
         result[INFO_KEY] = self.info(split, timing, decision)
         self._write_trace(result[INFO_KEY])
-        return wire.packb(result)
+        return self._recorded(reply, wire.packb(result), result[INFO_KEY])
 
     def own_reply(self, split: wire.SplitFrame, decision: Decision, t_in: float) -> bytes:
         """A result of the proxy's own (a transport chunk), in the shape of openpi's."""
@@ -166,13 +172,22 @@ class Session:
         self._write_trace(info)
         result = {"actions": decision.chunk, "server_timing": {"infer_ms": round(self.guidance_ms, 4)}}
         self._own_timing(result)
-        return wire.packb(result | {INFO_KEY: info})
+        return self._recorded(None, wire.packb(result | {INFO_KEY: info}), info)
+
+    def _recorded(self, upstream: bytes | None, out: bytes, info: dict) -> bytes:
+        """Write the step to the session's recording (with --record), and pass `out` on."""
+        if self.recorder is not None and self._frame is not None:
+            self.recorder.step(self._frame, upstream, out, info)
+            self._frame = None
+        return out
 
     def _write_trace(self, info: dict) -> None:
         if self._trace is not None:
             self._trace.write(json.dumps({"t": round(time.time(), 3), **info}) + "\n")
 
     def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
         if self._trace is not None:
             self._trace.close()
             self._trace = None
