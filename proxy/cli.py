@@ -62,6 +62,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="record every session (observations, replies, timings, decisions) in DIR")
     s.add_argument("--record-max-bytes", default="1G", metavar="SIZE",
                    help="cap on the --record folder (e.g. 500M, 2G); the oldest recordings are dropped")
+    s.add_argument("--shadow", default=None, metavar="URL",
+                   help="mirror each observation to this policy server too and record its chunk beside the "
+                        "primary's (needs --record; never delays a reply)")
     s.add_argument("--log-level", default="INFO")
 
     b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
@@ -160,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
                 upstream_ca=args.upstream_ca,
                 record_dir=args.record,
                 record_max_bytes=file_size_cap(args.record_max_bytes),
+                shadow=args.shadow,
             )
             _keep_freed_memory()
             asyncio.run(_serve(config))

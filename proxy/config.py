@@ -42,6 +42,8 @@ class ProxyConfig:
         (default: the system's).
     record_dir: record every session there (`recording`); record_max_bytes caps the folder
         (the oldest recordings are dropped, and logged).
+    shadow: a second policy server each observation is mirrored to, its answers recorded
+        beside the primary's (`shadow`; needs record_dir).
     """
 
     upstreams: tuple[str, ...]
@@ -66,6 +68,7 @@ class ProxyConfig:
     upstream_ca: str | None = None
     record_dir: str | None = None
     record_max_bytes: int = 2**30
+    shadow: str | None = None
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -111,6 +114,12 @@ class ProxyConfig:
                 self.server_ssl()
             except (ssl.SSLError, OSError) as exc:
                 raise ConfigError(f"--tls-cert/--tls-key: cannot load them: {exc}") from None
+        if self.shadow is not None:
+            parts = urlsplit(self.shadow)
+            if parts.scheme not in ("ws", "wss") or not parts.hostname:
+                raise ConfigError(f"--shadow {self.shadow!r} is not a ws:// or wss:// URL with a host")
+            if self.record_dir is None:
+                raise ConfigError("--shadow records the shadow's answers: give --record DIR too")
         if self.record_max_bytes < 2**20:
             raise ConfigError(f"--record-max-bytes {self.record_max_bytes} is below 1M")
         first, largest = self.reconnect_backoff

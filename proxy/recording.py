@@ -10,9 +10,10 @@ Each session is one file, ``DIR/session-<id>-<UTC time>.rgrec``: a stream of msg
   ``observation`` (the client's frame, bytes, side channel included), ``upstream`` (the
   upstream's result frame, bytes; nil when the proxy answered with a transport of its own),
   ``reply`` (the frame the client received, bytes), ``upstream_ms``, ``proxy_ms``,
-  ``guidance_ms``, and ``reguide`` (the proxy's decision: the map the reply carries), and, with
-  ``--shadow``, ``shadow`` (the shadow upstream's result frame, bytes, or nil if it had not
-  answered in time) and ``shadow_ms``.
+  ``guidance_ms``, ``reguide`` (the proxy's decision: the map the reply carries), ``shadow``
+  (with ``--shadow``: the shadow upstream's result frame, bytes; nil when the observation was
+  not mirrored, the shadow being busy or down, or when its answer came after the next step)
+  and ``shadow_ms`` (its round trip).
 
 The frames are openpi's msgpack with its numpy encoding: `read` decodes them
 (`proxy.wire.unpackb`, byte-compatible with ``openpi_client.msgpack_numpy``), so images and
@@ -55,20 +56,41 @@ class Recorder:
         self._header = {"format": FORMAT, "version": VERSION, "session": session, "peer": peer,
                         "started": stamp.isoformat()}
         self.steps = 0
+        self._held: dict | None = None  # a step waiting for the shadow's answer
+        self._early: dict[int, tuple[bytes | None, float]] = {}  # shadow answers that beat the primary
 
     def start(self, upstream: str, metadata: bytes) -> None:
         self._write(self._header | {"upstream": upstream, "metadata": bytes(metadata)})
 
     def step(self, observation: bytes | memoryview, upstream: bytes | None, reply: bytes, info: dict[str, Any],
-             shadow: tuple[bytes | None, float | None] | None = None) -> None:
+             shadowed: bool = False) -> None:
+        """One request; `shadowed`: the shadow has its observation, so the record waits for its
+        answer (until it comes, the next step is recorded, or the session ends)."""
+        self._flush()
         self.steps += 1
         record = {"step": self.steps, "t": round(datetime.datetime.now().timestamp(), 6),
                   "observation": bytes(observation), "upstream": None if upstream is None else bytes(upstream),
                   "reply": bytes(reply), "upstream_ms": info.get("upstream_ms"), "proxy_ms": info.get("proxy_ms"),
-                  "guidance_ms": info.get("guidance_ms"), "reguide": info}
-        if shadow is not None:
-            record["shadow"], record["shadow_ms"] = shadow
+                  "guidance_ms": info.get("guidance_ms"), "reguide": info, "shadow": None, "shadow_ms": None}
+        if self.steps in self._early:
+            record["shadow"], record["shadow_ms"] = self._early.pop(self.steps)
+        elif shadowed:
+            self._held = record
+            return
         self._write(record)
+
+    def shadow(self, step: int, frame: bytes | None, ms: float) -> None:
+        """The shadow's answer for `step` (None: it failed or timed out); a late one is dropped."""
+        if self._held is not None and self._held["step"] == step:
+            self._held["shadow"], self._held["shadow_ms"] = frame, round(ms, 4)
+            self._flush()
+        elif step > self.steps:
+            self._early[step] = (frame, round(ms, 4))
+
+    def _flush(self) -> None:
+        if self._held is not None:
+            record, self._held = self._held, None
+            self._write(record)
 
     def _write(self, record: dict) -> None:
         self._file.write(self._packer.pack(record))
@@ -76,6 +98,7 @@ class Recorder:
 
     def close(self) -> None:
         if not self._file.closed:
+            self._flush()
             self._file.close()
             self.folder.finished(self.path)
 

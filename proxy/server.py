@@ -38,6 +38,7 @@ from .logs import log_event
 from .metrics import ProxyMetrics
 from .recording import Recordings
 from .session import Session, Timing
+from .shadow import Shadow
 from .upstream import Pin, Result, UpstreamPool
 from .ws import OPENPI_ERROR_REASON, MessageReader, MessageTooBig, close_with_error
 
@@ -96,6 +97,7 @@ class ProxyServer:
         self.metrics = metrics or ProxyMetrics()
         self.pool = UpstreamPool(config, self.metrics)
         self.recordings = Recordings(config.record_dir, config.record_max_bytes) if config.record_dir else None
+        self.shadow = Shadow(config, self.metrics) if config.shadow else None
         self._server: asyncio.Server | None = None
         self._ids = itertools.count(1)
         self._clients: set[_Client] = set()
@@ -125,6 +127,8 @@ class ProxyServer:
             ssl=self.config.server_ssl(),
         )
         self.pool.warm()
+        if self.shadow is not None:
+            self.shadow.warm()
         log_event("proxy_listening", host=self.config.host, port=self.port, upstreams=list(self.config.upstreams))
         return self.port
 
@@ -143,6 +147,8 @@ class ProxyServer:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         await self.pool.close()
+        if self.shadow is not None:
+            await self.shadow.close()
         if self._server is not None:
             await self._server.wait_closed()
 
@@ -256,6 +262,10 @@ class ProxyServer:
             return
         t_up = time.perf_counter()
         self.pool.submit(client.pin, split.forward, lambda result: self._on_result(client, split, t_in, t_up, result))
+        if self.shadow is not None:  # after the primary's request has gone: it never waits for this
+            session, step = client.session, client.session.requests
+            if self.shadow.mirror(split.forward, lambda result, ms: session.shadow_done(step, result, ms)):
+                session.shadow_pending = step
 
     def _on_result(self, client: _Client, split: wire.SplitFrame, t_in: float, t_up: float, result: Result) -> None:
         if client.closed:

@@ -55,6 +55,7 @@ class Session:
         self._prev_total_ms: float | None = None  # openpi's prev_total_ms, of this session alone
         self.recorder = recorder
         self._frame: bytes | None = None  # the frame in flight, kept for the recording
+        self.shadow_pending: int | None = None  # the step whose observation the shadow has
         self._trace = None
         if trace_dir is not None:
             path = Path(trace_dir)
@@ -177,9 +178,16 @@ class Session:
     def _recorded(self, upstream: bytes | None, out: bytes, info: dict) -> bytes:
         """Write the step to the session's recording (with --record), and pass `out` on."""
         if self.recorder is not None and self._frame is not None:
-            self.recorder.step(self._frame, upstream, out, info)
+            self.recorder.step(self._frame, upstream, out, info, shadowed=self.shadow_pending == self.requests)
             self._frame = None
         return out
+
+    def shadow_done(self, step: int, result, ms: float) -> None:
+        """The shadow's answer to step `step` (bytes, or a failure: recorded as none)."""
+        if self.shadow_pending == step:
+            self.shadow_pending = None
+        if self.recorder is not None:
+            self.recorder.shadow(step, result if isinstance(result, bytes) else None, ms)
 
     def _write_trace(self, info: dict) -> None:
         if self._trace is not None:

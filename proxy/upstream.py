@@ -108,6 +108,11 @@ class Slot:
     def connected(self) -> bool:
         return self._transport is not None and self.metadata is not None and self.connected_event.is_set()
 
+    @property
+    def idle(self) -> bool:
+        """Connected, with nothing in flight or queued."""
+        return self.connected and self._inflight is None and not self.queue
+
     # -- requests --------------------------------------------------------------------------
 
     def enqueue(self, request: Request) -> None:

@@ -13,7 +13,7 @@ from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 from proxy.cli import main as proxy_main
 from proxy.payloads import make_observation
-from proxy.procs import start_proxy, start_reference_upstream
+from proxy.procs import free_port, start_proxy, start_reference_upstream
 from proxy.recording import SUFFIX, RecordingError, Recordings, read, recordings, replay
 
 
@@ -84,3 +84,55 @@ def test_a_file_that_is_not_a_recording_is_named(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(RecordingError, match="no .rgrec recordings"):
         recordings(tmp_path / "empty")
+
+
+def _through(px, seeds, pause_after_first=0.0):
+    """Replies and round trips [s] of `seeds` observations sent through `px`."""
+    client = WebsocketClientPolicy(px.host, px.port)
+    replies, times = [], []
+    for k, seed in enumerate(seeds):
+        t = time.perf_counter()
+        replies.append(client.infer(make_observation("libero", seed)))
+        times.append(time.perf_counter() - t)
+        if k == 0 and pause_after_first:
+            time.sleep(pause_after_first)
+    client._ws.close()
+    return replies, times
+
+
+def _wait_session_end(px):
+    deadline = time.monotonic() + 5
+    while "session_end" not in px.log_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+def test_a_slow_shadow_never_delays_or_changes_the_reply_and_is_recorded_beside_it(upstream, tmp_path):
+    folder = tmp_path / "rec"
+    with start_reference_upstream(extra=["--delay-ms", "400"]) as slow, \
+            start_proxy([upstream.url], extra=["--record", str(folder), "--shadow", slow.url]) as px:
+        time.sleep(0.5)  # let the shadow connect
+        replies, times = _through(px, range(4), pause_after_first=0.8)  # step 1's shadow answers in the pause
+        _wait_session_end(px)
+    direct = WebsocketClientPolicy(upstream.host, upstream.port)
+    for seed, reply in enumerate(replies):
+        np.testing.assert_array_equal(reply["actions"], direct.infer(make_observation("libero", seed))["actions"])
+    assert max(times) < 0.3  # the shadow takes 0.4 s an observation: nothing waited for it
+    steps = list(read(recordings(folder)[0])[1])
+    assert steps[0].shadow is not None and steps[0].raw["shadow_ms"] >= 400
+    np.testing.assert_array_equal(steps[0].shadow["actions"], steps[0].upstream["actions"])  # the same policy
+    assert any(s.shadow is None for s in steps[1:])  # busy with step 2 when step 3 came: not mirrored
+
+
+def test_a_dead_shadow_changes_nothing(upstream, tmp_path):
+    folder = tmp_path / "rec"
+    dead = f"ws://127.0.0.1:{free_port()}"
+    with start_proxy([upstream.url], extra=["--record", str(folder), "--shadow", dead]) as px:
+        replies, times = _through(px, range(3))
+        _wait_session_end(px)
+    assert max(times) < 0.3 and all(r["actions"].shape == (10, 7) for r in replies)
+    assert all(s.shadow is None for s in read(recordings(folder)[0])[1])
+
+
+def test_shadow_needs_a_recording(capsys):
+    assert proxy_main(["serve", "--upstream", "ws://x:1", "--shadow", "ws://y:2"]) == 2
+    assert "--record" in capsys.readouterr().err
