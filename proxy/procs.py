@@ -29,13 +29,15 @@ def free_port(host: str = "127.0.0.1") -> int:
 class ManagedProcess:
     """A child process whose stdout and stderr go to a log file; stopped on exit of the block."""
 
-    def __init__(self, name: str, argv: Sequence[str], host: str, port: int, tls_ca: str | None = None) -> None:
-        """`tls_ca`: the process serves TLS with a certificate this CA file vouches for."""
+    def __init__(self, name: str, argv: Sequence[str], host: str, port: int, tls_ca: str | None = None,
+                 cwd: str | Path | None = None) -> None:
+        """`tls_ca`: the process serves TLS with a certificate this CA file vouches for; `cwd`:
+        where it runs (default: here)."""
         self.name, self.argv, self.host, self.port, self.tls_ca = name, list(argv), host, port, tls_ca
         self.log_path = Path(tempfile.mkstemp(prefix=f"reguide-{name}-", suffix=".log")[1])
         self._log = open(self.log_path, "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env)
+        self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=cwd)
 
     @property
     def url(self) -> str:

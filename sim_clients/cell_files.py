@@ -34,6 +34,7 @@ from pathlib import Path
 
 from .catalog import FIXTURES, OBJECTS
 from .cells import AXES, TRIALS, Cell, generate_states, rounded_state, validate
+from .record import bar
 from .scene import HOSTS, Entity
 from .tasks import TRAIN, Clause, Placement
 
@@ -186,11 +187,13 @@ def load(path: Path) -> dict[str, Cell]:
     return cells
 
 
-def write_states(path: Path, trials: int = TRIALS, progress=None) -> Path:
+def write_states(path: Path, trials: int = TRIALS, progress: bool = False) -> Path:
     """Draw, validate and store every cell's initial states beside the file; a cell that does
-    not validate is refused by name with what failed."""
+    not validate is refused by name with what failed. `progress`: show a progress bar."""
     out: dict[str, list] = {}
-    for k, cell in enumerate(load(Path(path)).values()):
+    cells = load(Path(path))
+    shown = bar(len(cells), "validating cells") if progress else None
+    for cell in cells.values():
         try:
             states = generate_states(cell, trials)
         except RuntimeError as exc:
@@ -199,8 +202,10 @@ def write_states(path: Path, trials: int = TRIALS, progress=None) -> Path:
         if problem:
             raise CellFileError(f"{path}: cell {cell.name}: does not validate: {problem}")
         out[cell.name] = [rounded_state(s) for s in states]
-        if progress is not None:
-            progress(k + 1, len(load(Path(path))), "validating cells")
+        if shown is not None:
+            shown.update()
+    if shown is not None:
+        shown.close()
     target = states_path(path)
     target.write_text(json.dumps(out, separators=(",", ":")) + "\n")
     return target

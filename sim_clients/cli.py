@@ -156,19 +156,20 @@ def _tasks(spec: str):
 
 
 def _record(args) -> None:
-    from .record import demonstrations, progress, write
+    from .record import bar, demonstrations, write
 
     tasks = _tasks(args.tasks)
     if args.demos < 1:
         raise ValueError("--demos must be at least 1")
-    total, counts = len(tasks) * args.demos, {"kept": 0, "failed": 0}
+    counts = {"kept": 0, "failed": 0}
+    with bar(len(tasks) * args.demos, "recording") as shown:
 
-    def seen(demo, failed):
-        counts["failed" if failed else "kept"] += 1
-        if not failed:
-            progress(counts["kept"], total, "recording")
+        def seen(demo, failed):
+            counts["failed" if failed else "kept"] += 1
+            if not failed:
+                shown.update()
 
-    demos = list(demonstrations(tasks, args.demos, args.images, args.keep_failures, seen))
+        demos = list(demonstrations(tasks, args.demos, args.images, args.keep_failures, seen))
     write(args.out, demos)
     print(
         f"wrote {len(demos)} demonstrations of {len(tasks)} tasks to {args.out} "
@@ -245,21 +246,22 @@ def _train_backbone(args) -> None:
     """The same training demonstrations as `record` (same seeds), rendered, into a VINN index,
     a BC network or the visuomotor network."""
     from .backbones.vinn import VinnIndex, demo_frames
-    from .record import demonstrations, progress
+    from .record import bar, demonstrations
 
     if args.backbone == "visuomotor":
         _train_visuomotor(args)
         return
     tasks = _tasks(args.tasks)
-    total, kept = len(tasks) * args.demos, [0]
+    kept = [0]
+    with bar(len(tasks) * args.demos, "demonstrating") as shown:
 
-    def seen(demo, failed):
-        if not failed:
-            kept[0] += 1
-            progress(kept[0], total, "demonstrating")
+        def seen(demo, failed):
+            if not failed:
+                kept[0] += 1
+                shown.update()
 
-    demos = demonstrations(tasks, args.demos, images=True, on_demo=seen)
-    index = VinnIndex.from_frames(demo_frames(demos), args.horizon, prompts=[t.instruction for t in tasks])
+        demos = demonstrations(tasks, args.demos, images=True, on_demo=seen)
+        index = VinnIndex.from_frames(demo_frames(demos), args.horizon, prompts=[t.instruction for t in tasks])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.backbone == "bc":
         from .backbones.bc import BcModel
@@ -354,12 +356,10 @@ def _cells(args) -> None:
 
     if args.file is not None:
         from . import cell_files
-        from .record import progress
-
         cells = cell_files.load(args.file)
         if args.write_states:
             print(
-                f"stored the validated initial states in {cell_files.write_states(args.file, progress=progress)}",
+                f"stored the validated initial states in {cell_files.write_states(args.file, progress=True)}",
                 file=sys.stderr,
             )
     else:

@@ -31,7 +31,7 @@ def main() -> None:
     from .backbones.vinn import VinnIndex, demo_frames
     from .benchmark import report
     from .benchmark.run import BenchConfig, run
-    from .record import demonstrations, progress, write
+    from .record import bar, demonstrations, write
     from .tasks import TRAIN
 
     OUT.mkdir(parents=True, exist_ok=True)
@@ -45,15 +45,9 @@ def main() -> None:
     if not (demos_path.exists() and vinn_path.exists()):
         _say(f"[1/4] recording {DEMOS_PER_TASK} scripted demonstrations of each of the {len(TRAIN)} training tasks "
              "(with camera images, for the backbone)")
-        total = len(TRAIN) * DEMOS_PER_TASK
-        kept = [0]
-
-        def seen(demo, failed):
-            if not failed:
-                kept[0] += 1
-                progress(kept[0], total, "      demonstrations")
-
-        demos = list(demonstrations(list(TRAIN.values()), DEMOS_PER_TASK, images=True, on_demo=seen))
+        with bar(len(TRAIN) * DEMOS_PER_TASK, "      demonstrations") as shown:
+            demos = list(demonstrations(list(TRAIN.values()), DEMOS_PER_TASK, images=True,
+                                        on_demo=lambda demo, failed: failed or shown.update()))
         _say(f"      building the VINN backbone from their {sum(len(d.actions) for d in demos)} frames")
         VinnIndex.from_frames(demo_frames(demos), horizon=16).save(vinn_path)
         for d in demos:  # the statistics file needs no images

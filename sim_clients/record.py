@@ -192,13 +192,11 @@ def read(path: Path) -> list[Demo]:
     return demos
 
 
-def progress(done: int, total: int, label: str, out=sys.stderr) -> None:
-    """A one-line progress bar on a terminal (rewritten in place), plain lines elsewhere."""
-    width = 30
-    filled = int(width * done / max(total, 1))
-    line = f"{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total}"
-    if out.isatty():
-        out.write("\r" + line + ("\n" if done == total else ""))
-    elif done == total or done % max(total // 10, 1) == 0:
-        out.write(line + "\n")
-    out.flush()
+def bar(total: int, desc: str, initial: int = 0):
+    """A tqdm progress bar on stderr: redrawn in place on a terminal; written to a log file at
+    most every 30 s (with plain characters), so that long background runs show where they are."""
+    from tqdm import tqdm
+
+    tty = sys.stderr.isatty()
+    return tqdm(total=total, desc=desc, initial=initial, file=sys.stderr, ascii=not tty,
+                mininterval=0.2 if tty else 30.0, dynamic_ncols=tty)

@@ -28,7 +28,7 @@ from proxy.procs import ManagedProcess, free_port, start_proxy
 from ..cell_files import load as load_cells
 from ..cells import Cell, get_cell, select
 from ..episode import EpisodeConfig, run_episode
-from ..record import progress
+from ..record import bar
 
 
 @dataclass(frozen=True)
@@ -180,15 +180,15 @@ def run(cfg: BenchConfig) -> dict:
         for r in records:
             wins[r["method"]] += r["success"]
         start = time.time()
-        with log.open("a") as out:
+        with log.open("a") as out, bar(len(jobs), "episodes", initial=len(records)) as shown:
             for r in _episodes(cfg, todo):
                 out.write(json.dumps(r) + "\n")
                 out.flush()
                 records.append(r)
                 wins[r["method"]] += r["success"]
                 done = Counter(x["method"] for x in records)
-                rates = ", ".join(f"{m} {wins[m]}/{done[m]}" for m in cfg.methods)
-                progress(len(records), len(jobs), f"episodes ({rates})")
+                shown.set_postfix_str(", ".join(f"{m} {wins[m]}/{done[m]}" for m in cfg.methods), refresh=False)
+                shown.update()
     results = {"config": _config(cfg), "wall_s": round(time.time() - start, 1), "resumed": len(kept), "methods": {}}
     for m in cfg.methods:
         per_cell = {}

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...record import demonstrations, progress
+from ...record import bar, demonstrations
 from ...tasks import Task
 from .model import resize
 
@@ -84,10 +84,11 @@ def build(tasks: list[Task], per_task: int, image_size: int, horizon: int, val_f
     n_val = max(1, round(per_task * val_fraction)) if per_task >= 2 else 0
     jobs = [(t, i, per_task, image_size, horizon) for i, t in enumerate(tasks)]
     parts = []
-    with mp.get_context("spawn").Pool(max(1, min(workers, len(jobs)))) as pool:
+    with mp.get_context("spawn").Pool(max(1, min(workers, len(jobs)))) as pool, \
+            bar(len(jobs), "rendering the demonstrations of each task") as shown:
         for part in pool.imap_unordered(_task_frames, jobs):
             parts.append(part)
-            progress(len(parts), len(jobs), "rendering the demonstrations of each task")
+            shown.update()
     parts.sort(key=lambda p: p["task"])
     prompts = tuple(t.instruction for t in tasks)
     demo_base, fields = 0, {k: [] for k in ("images", "states", "chunks", "prompt", "demo", "val")}

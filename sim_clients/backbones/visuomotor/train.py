@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from ...record import progress
+from ...record import bar
 from ..features import words
 from . import model as M
 from .data import FrameSet
@@ -152,14 +152,15 @@ class Trainer:
         while self.epoch < last:
             start, total = time.perf_counter(), 0.0
             order = self.train_idx[torch.randperm(len(self.train_idx), generator=self.gen)]
-            for b in range(n_batches):
-                loss = self._errors(order[b * bs:(b + 1) * bs], train=True).mean()
-                self.opt.zero_grad(set_to_none=True)
-                loss.backward()
-                self.opt.step()
-                self.sched.step()
-                total += loss.item()
-                progress(b + 1, n_batches, f"epoch {self.epoch + 1}/{self.cfg.epochs}")
+            with bar(n_batches, f"epoch {self.epoch + 1}/{self.cfg.epochs}") as shown:
+                for b in range(n_batches):
+                    loss = self._errors(order[b * bs:(b + 1) * bs], train=True).mean()
+                    self.opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    self.opt.step()
+                    self.sched.step()
+                    total += loss.item()
+                    shown.update()
             seconds = time.perf_counter() - start
             self.epoch += 1
             val, val_per_dim = self._validate()
