@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import ssl
 from dataclasses import dataclass, field
+from pathlib import Path
 from urllib.parse import urlsplit
 
 from .errors import ConfigError
@@ -30,6 +32,18 @@ class ProxyConfig:
     ablation: comma list of ablations (A1..A6 or their names, `guidance.ablations`).
     acceptance: the acceptance region Omega_d, ``range_and_scatter`` (paper) or ``scatter`` (V1).
     replace: the hand-back replacement study, ``none``, ``default`` or ``hold`` (`guidance.replacement`).
+    max_sessions: the most client sessions open at once (None: no limit); beyond it a client
+        gets HTTP 503 with the reason.
+    relay_tracebacks: pass an upstream's traceback on to the client (openpi's server sends it);
+        by default the client gets a one-line reason and the traceback goes to the proxy's log.
+    tls_cert, tls_key: a PEM certificate (chain) and its key: clients then connect with wss://
+        (and ``/healthz`` is https).
+    upstream_ca: a PEM file of CA certificates that ``wss://`` upstreams are checked against
+        (default: the system's).
+    record_dir: record every session there (`recording`); record_max_bytes caps the folder
+        (the oldest recordings are dropped, and logged).
+    shadow: a second policy server each observation is mirrored to, its answers recorded
+        beside the primary's (`shadow`; needs record_dir).
     """
 
     upstreams: tuple[str, ...]
@@ -47,6 +61,14 @@ class ProxyConfig:
     ablation: str | None = None
     acceptance: str = "range_and_scatter"
     replace: str = "none"
+    max_sessions: int | None = None
+    relay_tracebacks: bool = False
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    upstream_ca: str | None = None
+    record_dir: str | None = None
+    record_max_bytes: int = 2**30
+    shadow: str | None = None
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -79,9 +101,44 @@ class ProxyConfig:
 
         if self.replace not in MODES:
             raise ConfigError(f"--replace {self.replace!r}: choose one of {', '.join(MODES)}")
+        if self.max_sessions is not None and self.max_sessions < 1:
+            raise ConfigError(f"--max-sessions {self.max_sessions} must be at least 1")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ConfigError("--tls-cert and --tls-key go together")
+        files = (("--tls-cert", self.tls_cert), ("--tls-key", self.tls_key), ("--upstream-ca", self.upstream_ca))
+        for flag, path in files:
+            if path is not None and not Path(path).is_file():
+                raise ConfigError(f"{flag} {path}: no such file")
+        if self.tls_cert is not None:
+            try:
+                self.server_ssl()
+            except (ssl.SSLError, OSError) as exc:
+                raise ConfigError(f"--tls-cert/--tls-key: cannot load them: {exc}") from None
+        if self.shadow is not None:
+            parts = urlsplit(self.shadow)
+            if parts.scheme not in ("ws", "wss") or not parts.hostname:
+                raise ConfigError(f"--shadow {self.shadow!r} is not a ws:// or wss:// URL with a host")
+            if self.record_dir is None:
+                raise ConfigError("--shadow records the shadow's answers: give --record DIR too")
+        if self.record_max_bytes < 2**20:
+            raise ConfigError(f"--record-max-bytes {self.record_max_bytes} is below 1M")
         first, largest = self.reconnect_backoff
         if not 0 < first <= largest:
             raise ConfigError(f"reconnect backoff {self.reconnect_backoff} must satisfy 0 < first <= largest")
+
+    def server_ssl(self) -> ssl.SSLContext | None:
+        """The TLS context clients connect with (None: plain ws)."""
+        if self.tls_cert is None:
+            return None
+        ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+        ctx.load_cert_chain(self.tls_cert, self.tls_key)
+        return ctx
+
+    def upstream_ssl(self, url: str) -> ssl.SSLContext | None:
+        """The TLS context a ``wss://`` upstream is checked with (None for ws://)."""
+        if not url.startswith("wss://"):
+            return None
+        return ssl.create_default_context(cafile=self.upstream_ca)
 
     @property
     def deadline_s(self) -> float | None:

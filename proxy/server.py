@@ -36,7 +36,9 @@ from .guidance import PROFILES, GuidanceConfig, GuidanceEngine
 from .guidance.ablations import Ablations
 from .logs import log_event
 from .metrics import ProxyMetrics
+from .recording import Recordings
 from .session import Session, Timing
+from .shadow import Shadow
 from .upstream import Pin, Result, UpstreamPool
 from .ws import OPENPI_ERROR_REASON, MessageReader, MessageTooBig, close_with_error
 
@@ -53,7 +55,7 @@ class _Client(WSListener):
     answered waits in `backlog` (openpi clients never do this, but a client may).
     """
 
-    def __init__(self, server: "ProxyServer", limit: int) -> None:
+    def __init__(self, server: ProxyServer, limit: int) -> None:
         self.server = server
         self.transport: WSTransport | None = None
         self.session: Session | None = None
@@ -94,6 +96,8 @@ class ProxyServer:
         self.config = config
         self.metrics = metrics or ProxyMetrics()
         self.pool = UpstreamPool(config, self.metrics)
+        self.recordings = Recordings(config.record_dir, config.record_max_bytes) if config.record_dir else None
+        self.shadow = Shadow(config, self.metrics) if config.shadow else None
         self._server: asyncio.Server | None = None
         self._ids = itertools.count(1)
         self._clients: set[_Client] = set()
@@ -120,8 +124,11 @@ class ProxyServer:
             auto_ping_idle_timeout=20,
             auto_ping_reply_timeout=20,
             websocket_handshake_timeout=10,
+            ssl=self.config.server_ssl(),
         )
         self.pool.warm()
+        if self.shadow is not None:
+            self.shadow.warm()
         log_event("proxy_listening", host=self.config.host, port=self.port, upstreams=list(self.config.upstreams))
         return self.port
 
@@ -140,6 +147,8 @@ class ProxyServer:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         await self.pool.close()
+        if self.shadow is not None:
+            await self.shadow.close()
         if self._server is not None:
             await self._server.wait_closed()
 
@@ -160,6 +169,13 @@ class ProxyServer:
                 log_event("client_unauthorized", path=path.decode(errors="replace"))
                 return _http(WSUpgradeResponse.create_error_response(
                     HTTPStatus.UNAUTHORIZED, b"missing or wrong 'Authorization: Api-Key <key>' header\n"))
+        limit = self.config.max_sessions
+        if limit is not None and len(self._clients) >= limit:
+            log_event("client_refused", reason="max_sessions", open=len(self._clients))
+            return _http(WSUpgradeResponse.create_error_response(
+                HTTPStatus.SERVICE_UNAVAILABLE,
+                f"reguide proxy: {limit} sessions are open, the most this proxy takes (--max-sessions {limit}); "
+                "try again when one ends\n".encode()))
         if request.headers.get("Upgrade", "").lower() != "websocket":
             return _http(WSUpgradeResponse.create_error_response(
                 HTTPStatus.UPGRADE_REQUIRED, b"Failed to open a WebSocket connection: this is a websocket endpoint.\n",
@@ -177,7 +193,9 @@ class ProxyServer:
                                                          replace=self.config.replace))
 
     def _open(self, client: _Client) -> None:
-        client.session = Session(next(self._ids), _peer(client.transport), self._engine(), self.config.trace_dir)
+        session_id, peer = next(self._ids), _peer(client.transport)
+        recorder = self.recordings.session(session_id, peer) if self.recordings is not None else None
+        client.session = Session(session_id, peer, self._engine(), self.config.trace_dir, recorder)
         self._clients.add(client)
         self.metrics.sessions.inc()
         self.metrics.active_sessions.inc()
@@ -197,6 +215,9 @@ class ProxyServer:
             client.pin = None
             return
         client.transport.send(WSMsgType.BINARY, client.pin.metadata)
+        client.session.sent(time.perf_counter())
+        if client.session.recorder is not None:
+            client.session.recorder.start(client.pin.slot.url, client.pin.metadata)
         self._next(client)
 
     def _close(self, client: _Client) -> None:
@@ -235,31 +256,51 @@ class ProxyServer:
         decision = client.session.observe(split)
         if decision is not None and not decision.query:  # a transport chunk of the proxy's own
             client.transport.send(WSMsgType.BINARY, client.session.own_reply(split, decision, t_in))
+            client.session.sent(time.perf_counter())
             self.metrics.requests.labels("guided").inc()
             self._next(client)
             return
         t_up = time.perf_counter()
         self.pool.submit(client.pin, split.forward, lambda result: self._on_result(client, split, t_in, t_up, result))
+        if self.shadow is not None:  # after the primary's request has gone: it never waits for this
+            session, step = client.session, client.session.requests
+            if self.shadow.mirror(split.forward, lambda result, ms: session.shadow_done(step, result, ms)):
+                session.shadow_pending = step
 
     def _on_result(self, client: _Client, split: wire.SplitFrame, t_in: float, t_up: float, result: Result) -> None:
         if client.closed:
             self.metrics.requests.labels("client_gone").inc()
             return
         if isinstance(result, UpstreamFailed):
-            return self._refuse(client, "upstream_error", result.text)
+            if self.config.relay_tracebacks:
+                return self._refuse(client, "upstream_error", result.text)
+            log_event("upstream_traceback", session=client.session.id, upstream=client.pin.slot.label,
+                      traceback=result.text)
+            return self._refuse(client, "upstream_error",
+                                f"reguide proxy: the policy server {client.pin.slot.label} failed on this request; its "
+                                "traceback is in the proxy's log (--relay-tracebacks sends it to clients)")
         if isinstance(result, UpstreamUnavailable):
             return self._refuse(client, "upstream_unavailable", f"reguide proxy: {result}")
         t_back = time.perf_counter()
         try:
             out = client.session.finish(result, split, Timing((t_back - t_up) * 1e3, (t_up - t_in) * 1e3))
         except WireError as exc:
-            return self._refuse(client, "upstream_error", f"reguide proxy: bad reply from upstream {client.pin.slot.label}: {exc}")
+            why = f"reguide proxy: bad reply from upstream {client.pin.slot.label}: {exc}"
+            return self._refuse(client, "upstream_error", why)
         client.transport.send(WSMsgType.BINARY, out)
-        self.metrics.observe_ok(t_in, t_up, t_back, time.perf_counter())
+        t_sent = time.perf_counter()
+        client.session.sent(t_sent)
+        self.metrics.observe_ok(t_in, t_up, t_back, t_sent)
         self._next(client)
 
-    def _refuse(self, client: _Client, outcome: str, text: str, code: WSCloseCode = WSCloseCode.INTERNAL_ERROR,
-                reason: str = OPENPI_ERROR_REASON) -> None:
+    def _refuse(
+        self,
+        client: _Client,
+        outcome: str,
+        text: str,
+        code: WSCloseCode = WSCloseCode.INTERNAL_ERROR,
+        reason: str = OPENPI_ERROR_REASON,
+    ) -> None:
         """End this client's session with an error, the openpi way."""
         self.metrics.requests.labels(outcome).inc()
         client.end = outcome

@@ -20,6 +20,7 @@ import numpy as np
 from . import wire
 from .errors import WireError
 from .guidance import Decision, GuidanceEngine
+from .recording import Recorder
 
 INFO_KEY = "reguide"
 """The result entry in which the proxy says what it did (a map of scalars and strings)."""
@@ -41,7 +42,7 @@ class Session:
     """State of one client connection."""
 
     def __init__(self, session_id: int, peer: str, engine: GuidanceEngine | None = None,
-                 trace_dir: str | None = None) -> None:
+                 trace_dir: str | None = None, recorder: Recorder | None = None) -> None:
         self.id = session_id
         self.peer = peer
         self.requests = 0
@@ -50,6 +51,11 @@ class Session:
         self.pending: Decision | None = None  # the engine's verdict on the observation in flight
         self.guidance_ms = 0.0
         self._layout: wire.FrameLayout | None = None  # of the last frame decoded, when relaying
+        self._last_sent: float | None = None  # when this session was last sent a frame (perf_counter)
+        self._prev_total_ms: float | None = None  # openpi's prev_total_ms, of this session alone
+        self.recorder = recorder
+        self._frame: bytes | None = None  # the frame in flight, kept for the recording
+        self.shadow_pending: int | None = None  # the step whose observation the shadow has
         self._trace = None
         if trace_dir is not None:
             path = Path(trace_dir)
@@ -70,6 +76,8 @@ class Session:
                 self._layout = wire.FrameLayout.of(frame)
         self.requests += 1
         self.side_keys_seen.update(split.side)
+        if self.recorder is not None:
+            self._frame = bytes(frame)  # it may be a view into the socket's read buffer
         return split
 
     def observe(self, split: wire.SplitFrame) -> Decision | None:
@@ -101,22 +109,51 @@ class Session:
             "side_keys": len(split.side),
         }
 
+    def sent(self, t: float) -> None:
+        """The proxy has just sent this session a frame (the metadata, a reply) at `t`.
+
+        openpi's server reports, from the second reply on, ``server_timing.prev_total_ms``: the
+        previous loop of its connection, from when it began waiting for the previous request
+        to when it had sent that reply. Upstream connections are shared between sessions, so
+        the upstream's figure can be another session's; the proxy measures the same span for
+        this session alone, from what it sent this session."""
+        if self._last_sent is not None:
+            self._prev_total_ms = (t - self._last_sent) * 1e3
+        self._last_sent = t
+
+    def _own_timing(self, result: dict) -> None:
+        """Session isolation: ``prev_total_ms`` is this session's own, and absent from its first
+        reply, as on a direct connection."""
+        timing = result.get("server_timing")
+        if isinstance(timing, dict):
+            timing.pop("prev_total_ms", None)
+            if self._prev_total_ms is not None and self.requests > 1:
+                timing["prev_total_ms"] = self._prev_total_ms
+
     def finish(self, reply: bytes, split: wire.SplitFrame, timing: Timing) -> bytes:
         """The frame to send the client for the upstream's `reply`.
 
-        Relayed: the upstream's bytes with the ``reguide`` entry appended, not decoded. Guided:
-        the result decoded, its ``actions`` replaced by the engine's chunk, packed again.
-        Raises `WireError` if the reply is not an openpi result map.
+        Relayed: the upstream's result with the ``reguide`` entry appended; re-packed (the
+        same bytes for the same content) only where its ``server_timing`` is made this
+        session's own. Guided: the result decoded, its ``actions`` replaced by the engine's
+        chunk, packed again. Raises `WireError` if the reply is not an openpi result map.
         """
         if self.engine is None or self.pending is None:
-            if INFO_KEY_PACKED in reply:
-                result = wire.unpackb(reply)
-                if isinstance(result, dict) and INFO_KEY in result:
-                    raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
-            return wire.append_entry(reply, INFO_KEY, self.info(split, timing))
+            if INFO_KEY_PACKED not in reply and b"server_timing" not in reply:
+                info = self.info(split, timing)
+                return self._recorded(reply, wire.append_entry(reply, INFO_KEY, info), info)
+            result = wire.unpackb(reply)
+            if not isinstance(result, dict):
+                raise WireError("upstream result is not a map")
+            if INFO_KEY in result:
+                raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
+            self._own_timing(result)
+            result[INFO_KEY] = self.info(split, timing)
+            return self._recorded(reply, wire.packb(result), result[INFO_KEY])
         result = wire.unpackb(reply)
         if not isinstance(result, dict) or not isinstance(result.get("actions"), np.ndarray):
             raise WireError("upstream result has no 'actions' array")
+        self._own_timing(result)
         start = time.perf_counter()
         decision = self.engine.on_chunk(result["actions"])
         self.guidance_ms += (time.perf_counter() - start) * 1e3
@@ -128,20 +165,37 @@ class Session:
             decision.info["observation"] = seen["cause"]
         result[INFO_KEY] = self.info(split, timing, decision)
         self._write_trace(result[INFO_KEY])
-        return wire.packb(result)
+        return self._recorded(reply, wire.packb(result), result[INFO_KEY])
 
     def own_reply(self, split: wire.SplitFrame, decision: Decision, t_in: float) -> bytes:
         """A result of the proxy's own (a transport chunk), in the shape of openpi's."""
         info = self.info(split, Timing(0.0, (time.perf_counter() - t_in) * 1e3), decision)
         self._write_trace(info)
-        return wire.packb({"actions": decision.chunk, "server_timing": {"infer_ms": round(self.guidance_ms, 4)},
-                           INFO_KEY: info})
+        result = {"actions": decision.chunk, "server_timing": {"infer_ms": round(self.guidance_ms, 4)}}
+        self._own_timing(result)
+        return self._recorded(None, wire.packb(result | {INFO_KEY: info}), info)
+
+    def _recorded(self, upstream: bytes | None, out: bytes, info: dict) -> bytes:
+        """Write the step to the session's recording (with --record), and pass `out` on."""
+        if self.recorder is not None and self._frame is not None:
+            self.recorder.step(self._frame, upstream, out, info, shadowed=self.shadow_pending == self.requests)
+            self._frame = None
+        return out
+
+    def shadow_done(self, step: int, result, ms: float) -> None:
+        """The shadow's answer to step `step` (bytes, or a failure: recorded as none)."""
+        if self.shadow_pending == step:
+            self.shadow_pending = None
+        if self.recorder is not None:
+            self.recorder.shadow(step, result if isinstance(result, bytes) else None, ms)
 
     def _write_trace(self, info: dict) -> None:
         if self._trace is not None:
             self._trace.write(json.dumps({"t": round(time.time(), 3), **info}) + "\n")
 
     def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
         if self._trace is not None:
             self._trace.close()
             self._trace = None

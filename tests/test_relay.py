@@ -5,6 +5,7 @@ from __future__ import annotations
 import http.client
 import json
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -38,12 +39,35 @@ def test_actions_and_metadata_match_a_direct_connection(upstream, proxy, payload
         assert all(isinstance(v, (int, float, str)) for v in info.values())
 
 
+def test_the_second_of_two_sessions_sees_no_timing_of_the_first(upstream, proxy):
+    """Both sessions share the proxy's one upstream connection. openpi's server reports the
+    previous loop of that connection as prev_total_ms, which for the second session's first
+    request would be the first session's last request and the pause after it. Through the
+    proxy each session's timing is its own, as on a direct connection."""
+    direct = WebsocketClientPolicy(upstream.host, upstream.port)
+    direct_first = direct.infer(make_observation("libero"))["server_timing"]
+    assert "prev_total_ms" not in direct_first  # what a first reply looks like
+    first = WebsocketClientPolicy(proxy.host, proxy.port)
+    for seed in range(3):
+        first.infer(make_observation("libero", seed))
+    first._ws.close()
+    time.sleep(1.0)  # the upstream connection idles, as between two users
+    second = WebsocketClientPolicy(proxy.host, proxy.port)
+    replies = [second.infer(make_observation("libero", seed))["server_timing"] for seed in range(3)]
+    assert "prev_total_ms" not in replies[0]
+    assert all(0 < r["prev_total_ms"] < 900 for r in replies[1:])  # its own loops, not the idle second
+
+
 def test_metadata_frame_is_relayed_byte_for_byte():
     meta = '{"reset_pose": [0.0, -0.96, 1.16, 0.0, -0.3, 0.0]}'
     with start_reference_upstream(extra=["--metadata", meta]) as up, start_proxy([up.url]) as px:
         direct = WebsocketClientPolicy(up.host, up.port)
         proxied = WebsocketClientPolicy(px.host, px.port)
-        assert proxied.get_server_metadata() == direct.get_server_metadata() == {"reset_pose": [0.0, -0.96, 1.16, 0.0, -0.3, 0.0]}
+        assert (
+            proxied.get_server_metadata()
+            == direct.get_server_metadata()
+            == {"reset_pose": [0.0, -0.96, 1.16, 0.0, -0.3, 0.0]}
+        )
 
 
 def test_side_channel_keys_never_reach_the_server(upstream, proxy):
@@ -88,7 +112,9 @@ def test_eight_clients_at_once_each_get_their_own_answers(upstream):
             try:
                 client = WebsocketClientPolicy(px.host, px.port)
                 for _ in range(25):
-                    np.testing.assert_array_equal(client.infer(make_observation("libero", seed))["actions"], expected[seed])
+                    np.testing.assert_array_equal(
+                        client.infer(make_observation("libero", seed))["actions"], expected[seed]
+                    )
             except BaseException as exc:  # reported below
                 errors.append(exc)
 
@@ -125,7 +151,8 @@ def test_latency_bench_runs_end_to_end_with_its_calibration(tmp_path, capsys):
     for row in ("direct_ms", "proxied_ms"):
         assert 0 < report[row]["p50"] <= report[row]["p90"] <= report[row]["p99"]
     assert report["percentile_gap_ms"]["p99"] == pytest.approx(
-        report["proxied_ms"]["p99"] - report["direct_ms"]["p99"], abs=1e-3)
+        report["proxied_ms"]["p99"] - report["direct_ms"]["p99"], abs=1e-3
+    )
     assert 0 < report["proxy_prepare_ms"]["p50"] < report["proxied_ms"]["p50"]
     printed = capsys.readouterr().out
     assert "added (paired)" in printed and "byte relay: gap of percentiles" in printed
