@@ -477,6 +477,19 @@ def test_G7_G11_carry_transport_follows_the_profile_and_ends_with_the_escorted_r
     assert max(heights) < 0.2 and min(heights) > -1e-6  # over the table, under the profile's reach
 
 
+def _until_the_carry_transport(engine, scene):
+    """Carry toward dish_2 in `scene(ee)` (a side channel) until S5 starts the placement
+    transport; its decision and where the hand is then."""
+    ee = np.array([0.1, 0.0, 0.15])
+    for _ in range(engine.n):
+        engine.observe(scene(ee))
+        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
+        if d.info["mode"] == "transport":
+            return d, ee
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    raise AssertionError(f"no carry transport: {d.info}")
+
+
 def test_G11_a_policy_that_hovers_over_the_instructed_destination_itself_gets_the_escort(stats):
     """Found by the habitual diagnostic (D1): the policy carried the object over the instructed
     basket on its own, held it there without descending and never let go; with no transport
@@ -509,14 +522,7 @@ def test_G7_a_carry_transport_goes_over_a_fixture_in_its_way(stats):
         side["reguide/entities"].append(_entity("rack_1", wall_c, wall_h, "fixture", None, cls="shelf"))
         return side
 
-    ee = np.array([0.1, 0.0, 0.15])
-    for _ in range(stats.config["n_consecutive"]):
-        d = engine.observe(with_wall(ee))
-        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
-        if d.info["mode"] == "transport":
-            break
-        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
-    assert d.info["mode"] == "transport"
+    d, ee = _until_the_carry_transport(engine, with_wall)
     first = engine.kappa_p * PROFILE.pos_scale * d.chunk[:, :3]
     assert np.allclose(first[:, :2], 0.0) and np.all(first[:, 2] > 0)  # straight up first
     box_half = np.array([0.04, 0.02])
@@ -575,14 +581,8 @@ def test_G6_a_carry_transport_leaves_the_fixture_it_starts_in_the_shortest_way(s
         )
         return side
 
-    ee = np.array([0.1, 0.0, 0.15])
-    for _ in range(stats.config["n_consecutive"]):
-        d = engine.observe(in_shelf(ee))
-        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
-        if d.info["mode"] == "transport":
-            break
-        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
-    assert d.info["mode"] == "transport" and "out of shelf_1 first" in d.info.get("event", "")
+    d, _ = _until_the_carry_transport(engine, in_shelf)
+    assert "out of shelf_1 first" in d.info.get("event", "")
     move = engine.kappa_p * PROFILE.pos_scale * d.chunk[:, :3].sum(axis=0)
     assert move[1] == pytest.approx(-0.03 - 0.02, abs=1e-6) and abs(move[0]) < 1e-9 and abs(move[2]) < 1e-9
     assert np.all(d.chunk[:, 6] == PROFILE.grip_close)
