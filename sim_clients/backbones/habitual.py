@@ -51,8 +51,8 @@ HOVER = 0.08         # where the habit descends to over its object's grasp point
 CLEAR = 0.07         # clearance over the tops along the way (the demonstrator's median) [m]
 RELEASE_DROP = 0.014  # the habit lowers a held object to this height over its destination [m]
 FRONT = 0.16         # a shelf is entered from this far in front of its region (-y) [m]
-GAIN, KAPPA = 1.0, 1.0
-AT_GRASP, YAW_TOL = 0.007, 0.12
+GAIN, KAPPA = 1.0, 1.0  # the rollout's P gain, and the share of a command a step realises (1: no overshoot)
+AT_GRASP, YAW_TOL = 0.007, 0.12  # the TCP this near the grasp point [m], the yaw this near its own [rad]: close
 ROUND = frozenset({"bowl", "white_bowl", "mug", "bottle", "can", "jar"})
 """Types whose grasp is the same all round their axis (the grasp point may turn with the hand)."""
 TRAINED_TYPES = frozenset(t.layout.entity(c.object).type for t in TRAIN.values() for c in t.clauses)
