@@ -3,13 +3,11 @@ server process."""
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import pytest
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from proxy.procs import ManagedProcess, free_port
+from sim_clients.backbones import serve
 from sim_clients.backbones.vinn import VinnIndex, VinnPolicy, demo_frames
 from sim_clients.cli import main as sim_main
 from sim_clients.record import demonstrations
@@ -34,23 +32,8 @@ def test_train_and_serve_through_the_real_openpi_server(tmp_path, backbone):
     ckpt = tmp_path / f"{backbone}.npz"
     assert sim_main(["train-backbone", "--backbone", backbone, "--tasks", "object_soup_basket", "--demos", "2",
                      "--epochs", "20", "--out", str(ckpt)]) == 0
-    port = free_port()
-    argv = [
-        sys.executable,
-        "-m",
-        "sim_clients.cli",
-        "serve-backbone",
-        "--backbone",
-        backbone,
-        "--checkpoint",
-        str(ckpt),
-        "--chunk",
-        "8",
-        "--port",
-        str(port),
-    ]
-    with ManagedProcess("vinn", argv, "127.0.0.1", port).wait_healthy(60):
-        client = WebsocketClientPolicy("127.0.0.1", port)
+    with serve(backbone, 8, ckpt).wait_healthy(60) as server:
+        client = WebsocketClientPolicy(server.host, server.port)
         rng = np.random.default_rng(0)
         obs = {
             "observation/image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),

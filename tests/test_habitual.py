@@ -5,11 +5,11 @@ process; bare it replays the habit, through the real proxy ReGuide rebinds it.""
 from __future__ import annotations
 
 import json
-import sys
 
 import pytest
 
-from proxy.procs import ManagedProcess, free_port, start_proxy
+from proxy.procs import start_proxy
+from sim_clients.backbones import serve
 from sim_clients.backbones.habitual import STATE_KEY, HabitualPolicy, habit_for, world_state
 from sim_clients.cells import get_cell, initial_state
 from sim_clients.env import TabletopEnv
@@ -24,10 +24,7 @@ ONE_PER_AXIS = ("A1", "B2", "C1", "D2")
 
 @pytest.fixture(scope="module")
 def habitual():
-    port = free_port()
-    argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--backbone", "habitual", "--chunk", "10",
-            "--port", str(port)]
-    with ManagedProcess("habitual", argv, "127.0.0.1", port).wait_healthy(60) as server:
+    with serve("habitual", 10).wait_healthy(60) as server:
         yield server
 
 

@@ -4,13 +4,12 @@ served by the real openpi server to the episode client."""
 from __future__ import annotations
 
 import json
-import sys
 
 import numpy as np
 import pytest
 import torch
 
-from proxy.procs import ManagedProcess, free_port
+from sim_clients.backbones import serve
 from sim_clients.backbones.visuomotor import data
 from sim_clients.backbones.visuomotor import model as M
 from sim_clients.backbones.visuomotor.policy import VisuomotorPolicy
@@ -133,22 +132,7 @@ def test_cli_trains_and_serves_it_through_the_real_openpi_server_to_the_episode_
         == 0
     )
     assert {"model.pt", "config.json", "train_state.pt", "loss.png", "dataset.npz"} <= {p.name for p in ckpt.iterdir()}
-    port = free_port()
-    argv = [
-        sys.executable,
-        "-m",
-        "sim_clients.cli",
-        "serve-backbone",
-        "--backbone",
-        "visuomotor",
-        "--checkpoint",
-        str(ckpt),
-        "--chunk",
-        "8",
-        "--port",
-        str(port),
-    ]
-    with ManagedProcess("visuomotor", argv, "127.0.0.1", port).wait_healthy(60) as server:
+    with serve("visuomotor", 8, ckpt).wait_healthy(60) as server:
         record = run_episode(
             EpisodeConfig(server.url, replan_steps=8, grounding=False, max_steps=24), get_cell("O1"), trial=0
         )

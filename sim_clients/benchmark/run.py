@@ -23,8 +23,9 @@ from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
-from proxy.procs import ManagedProcess, free_port, start_proxy
+from proxy.procs import start_proxy
 
+from ..backbones import serve
 from ..cell_files import load as load_cells
 from ..cells import Cell, get_cell, select
 from ..episode import EpisodeConfig, run_episode
@@ -150,12 +151,7 @@ def run(cfg: BenchConfig) -> dict:
     flags = {m: proxy_flags(m) for m in cfg.methods if m != "bare"}
     cfg.out.mkdir(parents=True, exist_ok=True)
     with ExitStack() as stack:
-        port = free_port()
-        argv = [sys.executable, "-m", "sim_clients.cli", "serve-backbone", "--backbone", cfg.backbone,
-                "--chunk", str(cfg.chunk), "--port", str(port), "--host", cfg.serve_host]
-        if cfg.checkpoint is not None:
-            argv += ["--checkpoint", str(cfg.checkpoint)]
-        backbone = stack.enter_context(ManagedProcess("backbone", argv, cfg.serve_host, port)).wait_healthy(120)
+        backbone = stack.enter_context(serve(cfg.backbone, cfg.chunk, cfg.checkpoint, cfg.serve_host)).wait_healthy(120)
         urls = {}
         for method in cfg.methods:
             if method == "bare":
