@@ -31,7 +31,9 @@ class Part:
 class ObjectType:
     """A movable object. `grasp` is where the fingertip centre goes to hold it, in the object
     frame [m], with `grasp_yaw` the turn of the closing axis about z [rad] (0: closing along
-    the object's y axis). `mass` [kg]."""
+    the object's y axis). `mass` [kg]. A `round` type looks the same at every turn about its
+    vertical axis, so nobody who sees it can tell its yaw: the demonstrator holds it in the
+    table's frame."""
 
     name: str
     parts: tuple[Part, ...]
@@ -39,6 +41,7 @@ class ObjectType:
     grasp_yaw: float = 0.0
     mass: float = 0.15
     rgba: tuple[float, float, float, float] = (0.6, 0.6, 0.6, 1.0)
+    round: bool = False
 
     @property
     def half_extents(self) -> np.ndarray:
@@ -113,7 +116,8 @@ def _walls(hx: float, hy: float, height: float, t: float, z0: float, rgba=None) 
 def _bowl(rgba) -> ObjectType:
     r, wall_h, t = 0.055, 0.045, 0.006
     parts = (Part("cylinder", (0.035, 0.004), (0, 0, 0.004), rgba=rgba),) + _ring(r, wall_h, t, 14, 0.004, rgba)
-    return ObjectType("bowl", parts, grasp=(r, 0.0, 0.03), grasp_yaw=math.pi / 2, mass=0.12, rgba=rgba)
+    return ObjectType("bowl", parts, grasp=(r, 0.0, 0.03), grasp_yaw=math.pi / 2, mass=0.12, rgba=rgba,
+                      round=True)
 
 
 OBJECTS: dict[str, ObjectType] = {t.name: t for t in (
@@ -121,12 +125,12 @@ OBJECTS: dict[str, ObjectType] = {t.name: t for t in (
     replace(_bowl((0.93, 0.93, 0.9, 1)), name="white_bowl"),
     ObjectType("mug", (Part("cylinder", (0.032, 0.04), (0, 0, 0.04)),
                        Part("box", (0.012, 0.005, 0.025), (0.042, 0, 0.045))),
-               grasp=(0.0, 0.0, 0.055), mass=0.15, rgba=(0.95, 0.95, 0.95, 1)),
+               grasp=(0.0, 0.0, 0.055), mass=0.15, rgba=(0.95, 0.95, 0.95, 1), round=True),
     ObjectType("bottle", (Part("cylinder", (0.03, 0.065), (0, 0, 0.065)),
                           Part("cylinder", (0.014, 0.03), (0, 0, 0.16))),
-               grasp=(0.0, 0.0, 0.16), mass=0.2, rgba=(0.35, 0.05, 0.1, 1)),
+               grasp=(0.0, 0.0, 0.16), mass=0.2, rgba=(0.35, 0.05, 0.1, 1), round=True),
     ObjectType("can", (Part("cylinder", (0.033, 0.05), (0, 0, 0.05)),),
-               grasp=(0.0, 0.0, 0.07), mass=0.15, rgba=(0.85, 0.2, 0.1, 1)),
+               grasp=(0.0, 0.0, 0.07), mass=0.15, rgba=(0.85, 0.2, 0.1, 1), round=True),
     ObjectType("carton", (Part("box", (0.035, 0.035, 0.09), (0, 0, 0.09)),),
                grasp=(0.0, 0.0, 0.15), mass=0.18, rgba=(0.92, 0.92, 0.85, 1)),
     ObjectType("book", (Part("box", (0.05, 0.03, 0.0125), (0, 0, 0.0125)),),
@@ -139,7 +143,7 @@ OBJECTS: dict[str, ObjectType] = {t.name: t for t in (
                grasp=(0.0, 0.0, 0.09), mass=0.12, rgba=(0.95, 0.55, 0.1, 1)),
     ObjectType("jar", (Part("cylinder", (0.028, 0.03), (0, 0, 0.03)),
                        Part("cylinder", (0.031, 0.008), (0, 0, 0.068))),
-               grasp=(0.0, 0.0, 0.055), mass=0.12, rgba=(0.55, 0.3, 0.15, 1)),
+               grasp=(0.0, 0.0, 0.055), mass=0.12, rgba=(0.55, 0.3, 0.15, 1), round=True),
     ObjectType("pudding", (Part("box", (0.025, 0.025, 0.022), (0, 0, 0.022)),),
                grasp=(0.0, 0.0, 0.014), mass=0.06, rgba=(0.35, 0.2, 0.1, 1)),
 )}

@@ -123,7 +123,8 @@ class Demonstrator:
         (along y), the fingers close along x, so that they can leave it the way they came."""
         spec = OBJECTS[self.env.layout.entity(name).type]
         pose = self.env.pose(name)
-        rot = Rotation.from_quat(np.r_[pose.quat[1:], pose.quat[0]])
+        # A round object's yaw cannot be seen: it is held in the table's frame, not its own.
+        rot = Rotation.identity() if spec.round else Rotation.from_quat(np.r_[pose.quat[1:], pose.quat[0]])
         point = np.asarray(pose.pos) + rot.apply(np.asarray(spec.grasp) + self.style.grasp_jitter)
         yaw = math.pi / 2 if side_approach else rot.as_euler("ZYX")[0] + spec.grasp_yaw
         return point, yaw
@@ -166,7 +167,7 @@ class Demonstrator:
             a[:3] = np.clip(self.style.gain * err / hand.POS_SCALE, -1, 1)
             yaw_err = 0.0
             if yaw is not None:
-                yaw_err = (yaw - self._yaw() + math.pi / 2) % math.pi - math.pi / 2  # half-turn symmetry
+                yaw_err = turn(yaw, self._yaw())
                 a[5] = np.clip(self.style.gain * yaw_err / hand.ROT_SCALE, -1, 1)
             a[:6] += self.rng.normal(0, self.noise, 6) * (np.abs(a[:6]) > 0.05)
             # A teleoperator's wrist wobbles and is brought back upright: tilt noise with a
@@ -183,6 +184,19 @@ class Demonstrator:
     def _hold(self, grip: float, steps: int) -> Iterator[np.ndarray]:
         for _ in range(steps):
             yield np.r_[np.zeros(6), grip]
+
+
+TURN_HABIT = 0.4
+"""How far past a quarter turn [rad] the demonstrator still turns clockwise (see `turn`)."""
+
+
+def turn(target: float, yaw: float) -> float:
+    """The yaw error [rad] from `yaw` to `target` for a hand that is the same after a half turn,
+    in [-pi/2 - TURN_HABIT, pi/2 - TURN_HABIT). Near a quarter turn, where the two ways round are
+    about equal, an operator keeps one habit (clockwise) instead of letting noise in the hand's
+    yaw pick the sense: demonstrations whose sense flipped on what cannot be seen would teach a
+    policy the mean of two turns, none."""
+    return (target - yaw + math.pi / 2 + TURN_HABIT) % math.pi - math.pi / 2 - TURN_HABIT
 
 
 def near_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> bool:

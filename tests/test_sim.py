@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from sim_clients import hand
 from sim_clients.catalog import FIXTURES, OBJECTS
 from sim_clients.cells import CELLS, get_cell, initial_state, validate
 from sim_clients.cli import main as sim_main
+from sim_clients.demonstrator import Demonstrator, turn
 from sim_clients.env import InitialState, Pose, TabletopEnv
 from sim_clients.episode import EpisodeConfig, run_episode
 from sim_clients.record import demonstrate, read, write
@@ -79,6 +81,31 @@ def test_every_cell_validates(name):
 def test_demonstrator_succeeds_on_training_tasks():
     results = [demonstrate(task, seed).success for task in TRAIN.values() for seed in range(5)]
     assert sum(results) / len(results) >= 0.95, f"{sum(results)}/{len(results)}"
+
+
+def test_the_demonstrator_turns_one_way_where_both_ways_are_about_a_quarter_turn():
+    """Near a quarter turn the sense must not follow the noise in the hand's yaw: demonstrations
+    that turn either way on what cannot be seen teach a policy their mean, no turn at all."""
+    for target in (math.pi / 2, -math.pi / 2, math.pi / 2 + 0.3, math.pi / 2 - 0.3, -math.pi / 2 + 0.3):
+        assert {bool(turn(target, yaw) < 0) for yaw in np.linspace(-0.05, 0.05, 11)} == {True}, target
+        assert all(abs(turn(target, yaw) - (target - yaw)) % math.pi < 1e-9 for yaw in (-0.05, 0.05))
+    for target in (0.3, -1.0, math.pi + 0.2):  # away from a quarter turn it is the shorter way round
+        assert turn(target, 0.0) == pytest.approx((target + math.pi / 2) % math.pi - math.pi / 2)
+
+
+def test_a_round_object_is_grasped_in_the_frame_of_the_table_and_a_box_in_its_own():
+    """A bowl's yaw cannot be seen, so the demonstrated grasp must not follow it; a box's can."""
+    objects = (Entity("bowl", "object", "bowl"), Entity("box", "object", "cheese_box"))
+    env = TabletopEnv(Layout("kitchen_table", objects))
+    grasps = []
+    for yaw in (-0.2, 0.2):
+        env.reset(InitialState({"bowl": Pose.planar(0.1, 0.0, yaw), "box": Pose.planar(-0.1, 0.0, yaw)}))
+        demo = Demonstrator(env, TRAIN["goal_bowl_plate"], np.random.default_rng(0))
+        grasps.append([(demo._grasp_target(n)[0] - env.pose(n).pos, demo._grasp_target(n)[1]) for n in ("bowl", "box")])
+    (bowl_a, box_a), (bowl_b, box_b) = grasps
+    np.testing.assert_allclose(bowl_a[0], bowl_b[0], atol=2e-3)
+    assert bowl_a[1] == pytest.approx(bowl_b[1], abs=1e-6)
+    assert box_b[1] - box_a[1] == pytest.approx(0.4, abs=1e-3)
 
 
 def test_tracking_lags_the_command():

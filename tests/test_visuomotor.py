@@ -4,10 +4,12 @@ served by the real openpi server to the episode client."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from sim_clients.backbones import serve
 from sim_clients.backbones.visuomotor import data
@@ -98,6 +100,18 @@ def test_augmentation_shifts_whole_images():
                 for dy in range(-2, 3)
                 for dx in range(-2, 3)
             )
+
+
+def test_the_state_rotation_is_read_continuously_through_the_axis_angle_flip():
+    """A downward hand is near a half turn, where the smallest tilt flips the axis-angle's sign:
+    two hand poses 0.02 rad apart must reach the network as nearly the same features."""
+    net = M.VisuomotorNet(M.ModelConfig(vocabulary=("a",)))
+    a, b = (Rotation.from_euler("x", sign * (math.pi - 0.01)).as_rotvec() for sign in (1, -1))
+    assert np.abs(a - b).max() > 6
+    fa, fb = (net.state_features(torch.tensor([[0.1, 0.0, 0.2, *r, 0.04, 0.04]], dtype=torch.float32)) for r in (a, b))
+    assert fa.shape == (1, 11) and (fa - fb).abs().max() < 0.03
+    np.testing.assert_allclose(M.rotation_matrix(torch.tensor(np.r_[a, b].reshape(2, 3), dtype=torch.float32)).numpy(),
+                               Rotation.from_rotvec(np.r_[a, b].reshape(2, 3)).as_matrix(), atol=1e-5)
 
 
 def test_prompt_tokens_map_unseen_words_to_one_token():

@@ -53,8 +53,6 @@ RELEASE_DROP = 0.014  # the habit lowers a held object to this height over its d
 FRONT = 0.16         # a shelf is entered from this far in front of its region (-y) [m]
 GAIN, KAPPA = 1.0, 1.0  # the rollout's P gain, and the share of a command a step realises (1: no overshoot)
 AT_GRASP, YAW_TOL = 0.007, 0.12  # the TCP this near the grasp point [m], the yaw this near its own [rad]: close
-ROUND = frozenset({"bowl", "white_bowl", "mug", "bottle", "can", "jar"})
-"""Types whose grasp is the same all round their axis (the grasp point may turn with the hand)."""
 TRAINED_TYPES = frozenset(t.layout.entity(c.object).type for t in TRAIN.values() for c in t.clauses)
 
 
@@ -132,12 +130,13 @@ class Goal:
 
 
 def _grasp(obj: dict, tcp: np.ndarray, side: bool) -> tuple[np.ndarray, float | None]:
-    """Where the fingertips hold `obj`, and the yaw (None: any). A round type's grasp point
-    turns about its axis towards the hand; a shelf-bound grasp on the axis closes along x."""
+    """Where the fingertips hold `obj`, and the yaw (None: any). A round type's grasp is the
+    same all round its axis, so its grasp point turns about the axis towards the hand; a
+    shelf-bound grasp on the axis closes along x."""
     spec = OBJECTS[obj["type"]]
     offset = np.asarray(spec.grasp, dtype=float)
     pos = np.asarray(obj["pos"], dtype=float)
-    if obj["type"] in ROUND:
+    if spec.round:
         toward = tcp[:2] - pos[:2]
         angle = math.atan2(toward[1], toward[0]) if np.hypot(*toward) > 1e-4 else obj["yaw"]
         yaw = None if not offset[:2].any() else angle + spec.grasp_yaw

@@ -4,8 +4,9 @@ observation into its input tensors.
 The family is robomimic's behaviour-cloning baseline (a convolutional encoder per camera read
 out by a spatial softmax, Levine et al. 2016) with language conditioning and action chunking as
 VLA action heads and ACT have them: every conv block is modulated by the prompt (FiLM, Perez et
-al. 2018), the 8-D state goes through a small MLP, and an MLP head predicts a chunk of H actions
-at once, trained with an L1 loss on standardised actions.
+al. 2018), the 8-D state goes through a small MLP (its axis-angle read as a rotation
+matrix), and an MLP head predicts a chunk of H actions at once, trained with an L1 loss on
+standardised actions.
 
 Inputs are what a VLA sees and nothing else: the agent-view and wrist images, openpi's LIBERO
 state and the prompt as word tokens over the training vocabulary (a word it never saw is one
@@ -156,7 +157,7 @@ class VisuomotorNet(nn.Module):
         self.config = config
         self.prompt = PromptEncoder(config)
         self.cameras = nn.ModuleList(CameraEncoder(config.channels, config.strides, config.prompt_dim) for _ in CAMERAS)
-        self.state = nn.Sequential(nn.Linear(config.state_dim, 64), nn.ReLU(), nn.Linear(64, 64))
+        self.state = nn.Sequential(nn.Linear(config.state_dim + 3, 64), nn.ReLU(), nn.Linear(64, 64))
         width = sum(c.out_dim for c in self.cameras) + 64 + config.prompt_dim
         self.head = nn.Sequential(nn.Linear(width, config.hidden), nn.ReLU(), nn.Dropout(config.dropout),
                                   nn.Linear(config.hidden, config.hidden), nn.ReLU(),
@@ -169,13 +170,33 @@ class VisuomotorNet(nn.Module):
         """`images`: (N, 2, 3, S, S) float in [0, 1]; `state`: (N, 8) raw; `ids`: (N, T)."""
         p = self.prompt(ids)
         feats = [enc(images[:, k], p) for k, enc in enumerate(self.cameras)]
-        s = self.state((state - self.state_mean) / self.state_std)
+        s = self.state(self.state_features(state))
         out = self.head(torch.cat([*feats, s, p], dim=1))
         return out.view(-1, self.config.horizon, self.config.action_dim)
+
+    def state_features(self, state: torch.Tensor) -> torch.Tensor:
+        """openpi's LIBERO state (TCP position, axis-angle, fingers) as the network reads it:
+        position and fingers standardised, the rotation as the first two columns of its matrix
+        (Zhou et al. 2019), shape (N, state_dim + 3). A hand that points down is near a half
+        turn, where the axis-angle flips sign under the smallest tilt; the matrix does not."""
+        z = (state - self.state_mean) / self.state_std
+        rotation = rotation_matrix(state[:, 3:6])
+        return torch.cat([z[:, :3], rotation[:, :, 0], rotation[:, :, 1], z[:, 6:]], dim=1)
 
     def actions(self, normalised: torch.Tensor) -> torch.Tensor:
         """Standardised chunk -> actions in the backbone's layout."""
         return normalised * self.action_std + self.action_mean
+
+
+def rotation_matrix(rotvec: torch.Tensor) -> torch.Tensor:
+    """Axis-angle (N, 3) -> rotation matrices (N, 3, 3), by Rodrigues' formula."""
+    angle = rotvec.norm(dim=1, keepdim=True)
+    k = rotvec / angle.clamp(min=1e-8)
+    zero = torch.zeros_like(k[:, 0])
+    x, y, z = k.unbind(1)
+    cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=1).view(-1, 3, 3)
+    sin, cos = angle.sin().unsqueeze(-1), angle.cos().unsqueeze(-1)
+    return torch.eye(3, device=rotvec.device) + sin * cross + (1 - cos) * (cross @ cross)
 
 
 def images_tensor(images: np.ndarray) -> torch.Tensor:
