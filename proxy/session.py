@@ -87,7 +87,6 @@ class Session:
         start = time.perf_counter()
         self.pending = self.engine.observe(split.side)
         if self.engine.wants_first_frame:  # S1: once an episode, the first settled frame
-            self.engine.wants_first_frame = False
             image = split.observation.get(self.engine.config.image_key)
             if isinstance(image, np.ndarray):
                 self.engine.set_first_frame(image)

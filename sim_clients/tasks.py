@@ -12,18 +12,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from stats.model import Clause
+
 from .env import InitialState, Pose
 from .scene import Entity, Layout
-
-
-@dataclass(frozen=True)
-class Clause:
-    """Relocate `object` onto or into `region` of fixture `destination`."""
-
-    object: str
-    destination: str
-    region: str
-    relation: str = "on"
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,8 @@ import sys
 import time
 from pathlib import Path
 
+from .constants import MiningConfig
 from .errors import StatsError
-from .mine import MiningConfig
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -69,45 +69,39 @@ def _show(args) -> None:
 
     st = load(args.stats)
     g, c = st.globals, st.config
-    print(f"{args.stats}: {st.raw.get('demos')} demonstrations from {', '.join(st.raw.get('sources', []))}")
-    print(f"levels: target Q{c['target']}, upper Q{c['upper']}, lower Q{c['lower']}, trigger Q{c['trigger']}; "
-          f"n={c['n_consecutive']}, epsilon={c['epsilon'] * 1000:.0f} mm, bins {c['bin_width'] * 100:.0f} cm")
-    print(f"tracking gains kappa_p={g['kappa_p']:.3f} kappa_R={g['kappa_R']:.3f}; step bounds "
-          f"s={_fmt(g['step_approach'], 100, 2)} cm (approach), {_fmt(g['step_carry'], 100, 2)} cm (carry), "
-          f"s_R={g['step_rot']:.3f} rad; failure to bind N={g['N']} ({g['N_after_clause']} after a clause)")
-    print(f"action envelope (G12, Q{c['envelope']} of the commands): translation {g['envelope_approach']:.2f} "
-          f"(approach), {g['envelope_carry']:.2f} (carry), rotation {g['envelope_rot']:.2f}")
+    print(f"{args.stats}: {st.demos} demonstrations from {', '.join(st.sources)}")
+    print(f"levels: target Q{c.target}, upper Q{c.upper}, lower Q{c.lower}, trigger Q{c.trigger}; "
+          f"n={c.n_consecutive}, epsilon={c.epsilon * 1000:.0f} mm, bins {c.bin_width * 100:.0f} cm")
+    print(f"tracking gains kappa_p={g.kappa_p:.3f} kappa_R={g.kappa_R:.3f}; step bounds "
+          f"s={_fmt(g.step_approach, 100, 2)} cm (approach), {_fmt(g.step_carry, 100, 2)} cm (carry), "
+          f"s_R={g.step_rot:.3f} rad; failure to bind N={g.N} ({g.N_after_clause} after a clause)")
+    print(f"action envelope (G12, Q{c.envelope} of the commands): translation {g.envelope_approach:.2f} "
+          f"(approach), {g.envelope_carry:.2f} (carry), rotation {g.envelope_rot:.2f}")
     print("\nobject type        demos  rho[cm]  entry z[cm]  align z[cm]  grip band[cm]  symmetric")
-    for name, t in st.raw["types"].items():
+    for name, t in st.types.items():
         print(
-            f"{name:<18}{t['demos']:>6}{_fmt(t['commitment_radius'], 100):>9}{_fmt(t['entry_altitude'], 100):>13}"
-            f"{_fmt(t.get('alignment_altitude'), 100):>13}{_fmt(t.get('gripper_band'), 100, 2):>15}  {t['symmetric']}"
+            f"{name:<18}{t.demos:>6}{_fmt(t.commitment_radius, 100):>9}{_fmt(t.entry_altitude, 100):>13}"
+            f"{_fmt(t.alignment_altitude, 100):>13}{_fmt(t.gripper_band, 100, 2):>15}  {t.symmetric}"
         )
     print(
         "\ndestination class  demos  carry r[cm]  release offset [cm]     tol[cm]  dwell  release  masked  profile bins"
     )
-    for name, k in st.raw["classes"].items():
-        off = "(" + ", ".join(_fmt(v, 100) for v in k["release_offset"]) + ")"
-        bins = len(k["profile"]["distance"]) if k["profile"] else 0
+    for name, k in st.classes.items():
+        off = "(" + ", ".join(_fmt(v, 100) for v in k.release_offset) + ")"
+        bins = len(k.profile.distance) if k.profile else 0
         print(
-            f"{name:<18}{k['demos']:>6}{_fmt(k['carry_radius'], 100):>13}  {off:<22}"
-            f"{_fmt(k['release_tolerance'], 100):>8}"
-            f"{_fmt(k['dwell_steps'], 1, 0):>7}{_fmt(k['release_steps'], 1, 0):>9}  {str(k['masked']):<7}{bins:>6}"
+            f"{name:<18}{k.demos:>6}{_fmt(k.carry_radius, 100):>13}  {off:<22}{_fmt(k.release_tolerance, 100):>8}"
+            f"{_fmt(k.dwell_steps, 1, 0):>7}{_fmt(k.release_steps, 1, 0):>9}  {str(k.masked):<7}{bins:>6}"
         )
     print("\ngrasp slices (object type x task)           demos  offset [cm]            tau_R[rad]  yaw tol  r_e[cm]")
-    for s in (s for s in st.raw["slices"] if s["level"] == "task"):
-        off = "(" + ", ".join(_fmt(v, 100) for v in s["grasp_offset"]) + ")"
+    for s in (s for s in st.slices if s.level == "task"):
+        off = "(" + ", ".join(_fmt(v, 100) for v in s.grasp_offset) + ")"
         print(
-            f"{s['type'] + ' x ' + s['task']:<44}{s['demos']:>6}  {off:<22}{_fmt(s['posture_tolerance'], 1, 3):>10}"
-            f"{_fmt(s['yaw_tolerance'], 1, 3):>9}{_fmt(s['lateral_tolerance'], 100, 2):>9}"
+            f"{s.type + ' x ' + s.task:<44}{s.demos:>6}  {off:<22}{_fmt(s.posture_tolerance, 1, 3):>10}"
+            f"{_fmt(s.yaw_tolerance, 1, 3):>9}{_fmt(s.lateral_tolerance, 100, 2):>9}"
         )
-    print(
-        "\nscenes: "
-        + "; ".join(
-            f"{k} ({len(v['tasks'])} tasks, embedding of {v.get('embedding_frames', 0)} frames)"
-            for k, v in st.raw["scenes"].items()
-        )
-    )
+    scenes = (f"{k} ({len(v.tasks)} tasks, embedding of {v.embedding_frames} frames)" for k, v in st.scenes.items())
+    print("\nscenes: " + "; ".join(scenes))
 
 
 def _plot(args) -> None:

@@ -1,6 +1,7 @@
 """Every statistic ReGuide reads, mined from the demonstrations (paper Table 'Demonstration
 statistics read by ReGuide', App. A.5-A.7). Quantile levels and declared constants are
-parameters (`MiningConfig`), so the ablations and the sensitivity study can vary them.
+parameters (`constants.MiningConfig`), so the ablations and the sensitivity study can vary
+them; they are written into the file beside what they produced.
 """
 
 from __future__ import annotations
@@ -14,49 +15,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import embedding
+from .constants import GRIPPER_REST, MiningConfig
 from .events import Events, demo_events
 from .geometry import canonical_frame, gripper_angle, medoid, rotations, symmetric, yaw_of
 from .model import Demo
-from .schema import POOLED_CLASS
+from .schema import POOLED_CLASS, SCHEMA, VERSION
 
-SCHEMA = "reguide-stats"
-VERSION = 1
-
-
-@dataclass(frozen=True)
-class MiningConfig:
-    """Quantile levels (paper Sec. 3.1) and declared constants (App. A.7)."""
-
-    target: float = 0.5
-    upper: float = 0.95
-    lower: float = 0.05
-    trigger: float = 0.25
-    envelope: float = 1.0  # G12: the quantile of the commanded actions that bounds the policy's (1.0: their range)
-    n_consecutive: int = 3
-    epsilon: float = 0.004
-    bin_width: float = 0.02
-    min_bin_samples: int = 20
-    min_class_demos: int = 10
-    engagement_window: int = 8
-    onset_height: float = 0.03
-    transports_per_stage: int = 2
-    no_progress_steps: int = 40
-    no_progress_steps_after_clause: int = 75
-    pos_scale: float = 0.05
-    rot_scale: float = 0.5
-    mask_band: tuple[float, float] = (0.04, 0.12)
-    lateral: str = "min"   # V1: r_e as the min (paper) or the max of the closing scatter and the half-extent
-    scene_encoder: str = embedding.DEFAULT  # S1: the first-frame embedding ("onnx:PATH" for a pretrained model)
-
-    def __post_init__(self) -> None:
-        for name in ("target", "upper", "lower", "trigger", "envelope"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"quantile level {name}={getattr(self, name)} is outside [0, 1]")
-        if self.epsilon <= 0 or self.bin_width <= 0:
-            raise ValueError("epsilon and bin_width must be positive")
-        if self.lateral not in ("min", "max"):
-            raise ValueError(f"lateral={self.lateral!r}: choose 'min' or 'max'")
-        embedding.encoder(self.scene_encoder)  # fails here, naming the problem, before any mining
+__all__ = ["MiningConfig", "mine"]
 
 
 def _q(values, level: float) -> float | None:
@@ -112,11 +77,12 @@ def _class_of(demo: Demo, clause) -> str:
     return f.cls or f.type
 
 
-def mine(demos: list[Demo], config: MiningConfig = MiningConfig()) -> dict:
-    """The statistics file's content (a JSON-ready dict) mined from `demos`."""
+def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
+    """The statistics file's content (a JSON-ready dict) mined from `demos` (with the default
+    `MiningConfig` unless one is given)."""
     if not demos:
         raise ValueError("no demonstrations to mine")
-    cfg = config
+    cfg = config or MiningConfig()
     embed = embedding.encoder(cfg.scene_encoder)
     kappa_p, kappa_r = [], []
     steps_approach, steps_carry, steps_rot = [], [], []
@@ -294,7 +260,7 @@ def _longest_no_progress(demo: Demo, ev: Events, rot: Rotation, cfg: MiningConfi
     grip = demo.gripper[seg]
     best_p, best_r, best_g, run, longest = np.inf, np.inf, np.inf, 0, 0
     for p, r, g in zip(pos_res, rot_res, grip):
-        progress = p < best_p - cfg.epsilon or r < best_r - 0.02 or g < best_g - 0.002
+        progress = p < best_p - cfg.epsilon or r < best_r - 0.02 or g < best_g - GRIPPER_REST
         best_p, best_r, best_g = min(best_p, p), min(best_r, r), min(best_g, g)
         run = 0 if progress else run + 1
         longest = max(longest, run)

@@ -41,6 +41,12 @@ class EntityMeta:
 
 @dataclass(frozen=True)
 class Clause:
+    """One goal clause, the same type in the simulator, the statistics and the guidance:
+    relocate (or push) `object` onto or into `destination`. Where the destination is a fixture
+    with several areas, `region` names the area; in the side channel the destination is the
+    area's own entity (``fixture/area``) and `region` is None. `relation`: on, in or
+    push_toward."""
+
     object: str
     destination: str
     region: str | None = None

@@ -22,7 +22,7 @@ def plot_all(stats: Stats, out: Path) -> list[Path]:
 
 
 def _types(stats: Stats, path: Path) -> Path | None:
-    types = {k: v for k, v in stats.raw["types"].items() if v["demos"]}
+    types = {k: v for k, v in stats.types.items() if v.demos}
     if not types:
         return None
     names = list(types)
@@ -32,13 +32,13 @@ def _types(stats: Stats, path: Path) -> Path | None:
     fig, axes = plt.subplots(1, 3, figsize=(14, 0.35 * len(names) + 1.8), sharey=True)
     y = np.arange(len(names))
     for ax, (key, label) in zip(axes, fields):
-        values = [100 * (types[n][key] or 0.0) for n in names]
+        values = [100 * (getattr(types[n], key) or 0.0) for n in names]
         ax.barh(y, values, color="#4C72B0")
         ax.set_xlabel(label)
         ax.grid(axis="x", alpha=0.3)
-    axes[0].set_yticks(y, [f"{n} ({types[n]['demos']})" for n in names])
+    axes[0].set_yticks(y, [f"{n} ({types[n].demos})" for n in names])
     axes[0].invert_yaxis()
-    fig.suptitle(f"Per-type demonstration statistics ({stats.raw.get('demos', '?')} demonstrations)")
+    fig.suptitle(f"Per-type demonstration statistics ({stats.demos} demonstrations)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -46,7 +46,7 @@ def _types(stats: Stats, path: Path) -> Path | None:
 
 
 def _profiles(stats: Stats, path: Path) -> Path | None:
-    classes = stats.raw["classes"]
+    classes = stats.classes
     if not classes:
         return None
     names = list(classes)
@@ -55,12 +55,12 @@ def _profiles(stats: Stats, path: Path) -> Path | None:
     fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 3.2 * rows), squeeze=False)
     for ax, name in zip(axes.ravel(), names):
         c = classes[name]
-        prof = c["profile"]
-        title = f"{name} ({c['demos']})" + (" masked" if c["masked"] else "")
+        prof = c.profile
+        title = f"{name} ({c.demos})" + (" masked" if c.masked else "")
         if prof:
-            d = 100 * np.asarray(prof["distance"])
-            ax.plot(d, 100 * np.asarray(prof["median"]), "o-", ms=3, color="#4C72B0", label="median $m_f$")
-            ax.plot(d, 100 * np.asarray(prof["lower"]), "o--", ms=3, color="#C44E52", label="lower $Q_{.05}$")
+            d = 100 * np.asarray(prof.distance)
+            ax.plot(d, 100 * np.asarray(prof.median), "o-", ms=3, color="#4C72B0", label="median $m_f$")
+            ax.plot(d, 100 * np.asarray(prof.lower), "o--", ms=3, color="#C44E52", label="lower $Q_{.05}$")
         else:
             ax.text(0.5, 0.5, "too little evidence", ha="center", va="center", transform=ax.transAxes)
         ax.axhline(0, color="k", lw=0.6)
@@ -78,15 +78,15 @@ def _profiles(stats: Stats, path: Path) -> Path | None:
 
 
 def _shapes(stats: Stats, path: Path) -> Path | None:
-    types = {k: v for k, v in stats.raw["types"].items() if v.get("shape")}
+    types = {k: v for k, v in stats.types.items() if v.shape}
     if not types:
         return None
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for name, t in types.items():
-        shape = t["shape"]
-        ax.scatter(100 * shape["widths"][0], 100 * shape["height"], s=30 + 120 * shape["top_fill"],
-                   color="#4C72B0" if t["demos"] else "#999999")
-        ax.annotate(name, (100 * shape["widths"][0], 100 * shape["height"]), fontsize=8, xytext=(4, 3),
+        shape = t.shape
+        ax.scatter(100 * shape.widths[0], 100 * shape.height, s=30 + 120 * shape.top_fill,
+                   color="#4C72B0" if t.demos else "#999999")
+        ax.annotate(name, (100 * shape.widths[0], 100 * shape.height), fontsize=8, xytext=(4, 3),
                     textcoords="offset points")
     ax.set_xlabel("largest width [cm]")
     ax.set_ylabel("height [cm]")

@@ -24,7 +24,7 @@ from sim_clients.record import demonstrate, write
 from sim_clients.tasks import TRAIN
 from stats.mine import MiningConfig, mine
 from stats.readers import read
-from stats.schema import Stats
+from stats.schema import Shape, SliceStats, Stats, TypeStats
 from stats.synthetic import SyntheticTruth, make_demos
 
 PROFILE = PROFILES["delta-eef"]
@@ -37,7 +37,7 @@ DEMO_POSTURE = np.array(
 
 @pytest.fixture(scope="module")
 def stats() -> Stats:
-    return Stats(mine(make_demos(30), MiningConfig(pos_scale=TRUTH.pos_scale, rot_scale=TRUTH.rot_scale)))
+    return Stats.from_json(mine(make_demos(30), MiningConfig(pos_scale=TRUTH.pos_scale, rot_scale=TRUTH.rot_scale)))
 
 
 def _entity(name, pos, half=(0.04, 0.02, 0.02), kind="object", shape=BOX, joint="free", cls=None):
@@ -102,9 +102,9 @@ def test_S3_commitment_needs_two_axes_inside():
 
 
 def test_G2_identity_by_geometry_not_name(stats):
-    types = stats.raw["types"]
-    assert TypeTable(types, 0.004).identify(BOX, np.zeros(3)).seen
-    tall = {"height": 0.12, "widths": [0.09, 0.04], "top_fill": 1.0}
+    types = stats.types
+    assert TypeTable(types, 0.004).identify(Shape(**BOX), np.zeros(3)).seen
+    tall = Shape(0.12, (0.09, 0.04), 1.0)
     ident = TypeTable(types, 0.004).identify(tall, np.zeros(3))
     assert ident.type == "box" and not ident.seen and ident.distance > 0
 
@@ -115,7 +115,7 @@ def test_S4_chunk_heading_to_a_habitual_object_triggers_a_transport(stats):
     assert engine.observe(side).query
     d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
     assert d.info["mode"] == "transport" and "wrong binding" in d.info["cause"] and "box_2" in d.info["cause"]
-    assert d.info["transports_left"] == stats.config["transports_per_stage"] - 1
+    assert d.info["transports_left"] == stats.config.transports_per_stage - 1
     assert d.chunk.shape == (10, 7) and np.all(d.chunk[:, 6] == PROFILE.grip_open)
 
 
@@ -127,7 +127,7 @@ def test_S4_chunk_heading_to_the_instructed_object_triggers_nothing(stats):
     d = engine.on_chunk(chunk)
     assert d.info["mode"] == "policy" and d.info["referent"] == "box_1"
     g = stats.globals
-    np.testing.assert_allclose(d.chunk, clamp_to_envelope(chunk, g["envelope_approach"], g["envelope_rot"], PROFILE))
+    np.testing.assert_allclose(d.chunk, clamp_to_envelope(chunk, g.envelope_approach, g.envelope_rot, PROFILE))
 
 
 def test_S6_approaching_without_the_demonstrated_posture_triggers_a_transport(stats):
@@ -141,7 +141,7 @@ def test_S6_approaching_without_the_demonstrated_posture_triggers_a_transport(st
 
 def test_S7_no_progress_for_N_steps_triggers_a_transport(stats):
     engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
-    n = int(stats.globals["N"])
+    n = int(stats.globals.N)
     hold = np.zeros((10, 7))
     hold[:, 6] = -1
     for k in range(0, n + 10, 5):  # the hand hovers in place, far from anything
@@ -208,7 +208,7 @@ def test_G6_G8_transport_lands_in_the_precontact_set_and_hands_back(stats):
     # G3: the target is the demonstrated grasp point raised by the entry altitude, yaw from the slice
     grasp = np.array([0.1, 0.0, 0.04]) + np.asarray(TRUTH.grasp_offset)
     np.testing.assert_allclose(target.pos[:2], grasp[:2], atol=2e-3)
-    assert target.pos[2] == pytest.approx(0.04 + stats.type("box")["entry_altitude"], abs=1e-6)
+    assert target.pos[2] == pytest.approx(0.04 + stats.type("box").entry_altitude, abs=1e-6)
 
 
 def test_G10_a_grasp_dissolves_the_transport(stats):
@@ -234,7 +234,7 @@ def test_G10_no_progress_dissolves_and_the_budget_holds(stats):
     d = engine.on_chunk(wrong)
     assert d.info["mode"] == "policy" and "needs a completion certificate" in d.info["cause"]
     hold = np.zeros((10, 7))
-    n = int(stats.globals["N"])
+    n = int(stats.globals.N)
     for k in range(0, 3 * n + 20, 5):  # no progress for N steps: a certificate, and the second transport
         engine.observe(side | {"reguide/step": 100 + k})
         d = engine.on_chunk(hold)
@@ -311,10 +311,10 @@ def test_safety_same_shape_and_dtype_never_nan_never_beyond_bounds(stats, rows, 
         elif d.info["mode"] != "passthrough":  # G12: the command within the demonstrated envelope
             g = stats.globals
             assert np.all(
-                command <= g["envelope_carry" if engine.carrying else "envelope_approach"] * (1 + 1e-5) + 1e-9
+                command <= (g.envelope_carry if engine.carrying else g.envelope_approach) * (1 + 1e-5) + 1e-9
             )
             assert np.all(
-                np.linalg.norm(d.chunk[:, 3:6].astype(float), axis=1) <= g["envelope_rot"] * (1 + 1e-5) + 1e-9
+                np.linalg.norm(d.chunk[:, 3:6].astype(float), axis=1) <= g.envelope_rot * (1 + 1e-5) + 1e-9
             )
 
 
@@ -345,7 +345,7 @@ def test_S7_a_hand_that_touched_the_object_and_left_is_watched_again(stats):
     """Contact holds the S7 counter only while it lasts: a failed grasp followed by hovering
     far away still ends in a failure-to-bind transport."""
     engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
-    n = int(stats.globals["N"])
+    n = int(stats.globals.N)
     hold = np.zeros((10, 7))
     hold[:, 6] = -1
     engine.observe(_side(ee=(0.1, 0.0, 0.03)) | {"reguide/ee_quat": DEMO_POSTURE})  # at the object
@@ -362,10 +362,13 @@ def test_S7_a_hand_that_touched_the_object_and_left_is_watched_again(stats):
 def test_P3_a_resting_object_far_under_a_hand_at_rest_is_not_held(stats):
     """Both still keep their offset; held also needs the object within the hand's reach."""
     engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
-    engine.observe(_side(ee=(0.1, 0.0, 0.45)))
-    engine.lifted = True  # as after a lift and a drop in this stage
+    engine.observe(_side(ee=(0.1, 0.0, 0.05), episode="c1"))
+    engine.observe(_carry_side((0.1, 0.0, 0.1)))  # lifted with the hand: held
+    assert engine.carrying
+    engine.observe(_side(ee=(0.1, 0.0, 0.45), episode="c1"))  # dropped back onto its rest, lifted in this stage
+    assert not engine.carrying
     for _ in range(3):
-        d = engine.observe(_side(ee=(0.1, 0.0, 0.45)))
+        d = engine.observe(_side(ee=(0.1, 0.0, 0.45), episode="c1"))
     assert not engine.carrying and d.info["stage"] == "approach 0"
 
 
@@ -406,7 +409,7 @@ def _head_for_dish_2(engine, ee, chunks):
 def _masked(stats):
     raw = json.loads(json.dumps(stats.raw))
     raw["classes"]["dish"]["masked"] = True
-    return Stats(raw)
+    return Stats.from_json(raw)
 
 
 def _carried_to_hand_back(stats):
@@ -428,7 +431,7 @@ def test_S5_carry_heading_to_another_destination_triggers_a_placement_transport(
     engine = _lifted_engine(stats)
     ee = np.array([0.1, 0.0, 0.15])
     decisions = []
-    for _ in range(stats.config["n_consecutive"]):
+    for _ in range(stats.config.n_consecutive):
         engine.observe(_carry_side(ee))
         d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
         decisions.append(d.info["mode"])
@@ -440,10 +443,12 @@ def test_S5_carry_heading_to_another_destination_triggers_a_placement_transport(
 
 
 def test_S5_carry_heading_to_the_instructed_destination_triggers_nothing(stats):
-    engine = _lifted_engine(stats)
+    # A class reached from the side, so that no completion certificate (G11) watches the carry
+    # once it nears the destination: S5 alone is under test.
+    engine = _lifted_engine(_masked(stats))
     ee = np.array([0.1, 0.0, 0.15])
     for _ in range(5):
-        engine.observe(_carry_side(ee))
+        assert engine.observe(_carry_side(ee)).query
         d = engine.on_chunk(_toward(engine, ee, (0.15, 0.2, 0.15)))
         assert d.info["mode"] == "policy"
         ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
@@ -472,7 +477,7 @@ def test_G7_G11_carry_transport_follows_the_profile_and_ends_with_the_escorted_r
     assert np.all(d.chunk[:, 6] == PROFILE.grip_open) and np.all(d.chunk[:, :6] == 0) and engine.transport is None
     bottom = ee - [0, 0, 0.05]
     place = np.array([0.15, 0.2]) + TRUTH.release_offset
-    release = stats.cls("dish")["release_height"]
+    release = stats.cls("dish").release_height
     assert np.linalg.norm(bottom[:2] - place) <= 0.006 and bottom[2] <= release + engine.eps + 1e-9
     assert max(heights) < 0.2 and min(heights) > -1e-6  # over the table, under the profile's reach
 
@@ -497,7 +502,7 @@ def test_G11_a_policy_that_hovers_over_the_instructed_destination_itself_gets_th
     than the Q.95 dwell now starts the escorted release whoever brought it there."""
     engine = _lifted_engine(stats)
     over = np.r_[np.array([0.15, 0.2]) + TRUTH.release_offset, 0.12]  # the box 6 cm over dish_1's target
-    limit = stats.cls("dish")["dwell_steps"]
+    limit = stats.cls("dish").dwell_steps
     modes = []
     for _ in range(int(limit // 5) + 3):
         d = engine.observe(_carry_side(over))
@@ -557,8 +562,8 @@ def test_G3_the_posture_target_is_the_nearer_half_turn_of_the_demonstrated_one(y
         None,
         None,
     )
-    type_stats = {"half_extents_local": [0.055, 0.055, 0.03], "entry_altitude": 0.1}
-    slice_ = {"yaw_free": yaw_free, "grasp_offset": [0.0, 0.055, -0.015], "grasp_rotation": [0.0, 0.0, 0.0, 1.0]}
+    type_stats = TypeStats(0, (0.055, 0.055, 0.03), True, None, 0.1)
+    slice_ = SliceStats("type", "bowl", 0, (0.0, 0.055, -0.015), (0.0, 0.0, 0.0, 1.0), None, yaw_free, None)
     hand = R.rz(0.3)
     t = tgt.approach_target(bowl, type_stats, slice_, np.array([0.0, 0.05, 0.25]), hand, 0.05, 0.004)
     assert R.angle(t.rot.T @ hand) == pytest.approx(R.gripper_angle(t.rot, hand))  # the nearer half turn
@@ -613,12 +618,14 @@ def test_S1_the_first_frame_retrieves_the_habitual_destinations(stats):
         "red_room": {"embedding": embedding.embed(red).tolist(), "tasks": [{"task": "t", "clauses": [clause]}]},
         "blue_room": {"embedding": embedding.embed(blue).tolist(), "tasks": []},
     }
-    engine = GuidanceEngine(Stats(raw), GuidanceConfig(PROFILE))
-    engine.observe(_carry_side((0.1, 0.0, 0.1)))
+    engine = GuidanceEngine(Stats.from_json(raw), GuidanceConfig(PROFILE))
+    side = _carry_side((0.1, 0.0, 0.1))
+    engine.observe(side)
     assert engine.set_first_frame(blue) == "blue_room"
-    assert not engine._habitual_destination(engine.grounding.entities["dish_2"], engine.grounding)
+    assert not engine.habits.habitual(engine.grounding.entities["dish_2"], engine.grounding)
+    engine.observe(side | {"reguide/episode": "the next one"})  # S1 retrieves once an episode
     assert engine.set_first_frame(red) == "red_room"
-    assert engine._habitual_destination(engine.grounding.entities["dish_2"], engine.grounding)
+    assert engine.habits.habitual(engine.grounding.entities["dish_2"], engine.grounding)
 
 
 def _ablated(stats, spec):
@@ -676,7 +683,7 @@ def test_G11_escort_descends_and_releases_when_the_object_dwells_over_its_destin
     ee = ee + [0, 0, 0.03]  # the policy lifts a little and then hovers there, never letting go
     hover = np.zeros((10, 7))
     hover[:, 6] = PROFILE.grip_close
-    dwell = stats.cls("dish")["dwell_steps"]
+    dwell = stats.cls("dish").dwell_steps
     for _ in range(int(dwell // 5) + 3):
         d = engine.observe(_carry_side(ee))
         if not d.query:
@@ -691,7 +698,7 @@ def test_G11_escort_descends_and_releases_when_the_object_dwells_over_its_destin
             break
     assert "escort released" in d.info["event"] and np.all(d.chunk[:, 6] == PROFILE.grip_open)
     assert np.all(d.chunk[:, :6] == 0)
-    assert ee[2] - 0.05 <= stats.cls("dish")["release_height"] + engine.eps + 1e-6
+    assert ee[2] - 0.05 <= stats.cls("dish").release_height + engine.eps + 1e-6
 
 
 def test_G9_while_carrying_the_policy_cannot_drag_the_object_under_the_floor(stats):
@@ -702,7 +709,7 @@ def test_G9_while_carrying_the_policy_cannot_drag_the_object_under_the_floor(sta
     out = engine.on_chunk(down)
     assert out.info["mode"] == "policy"
     bottom = 0.1  # the box's bottom over the table, 5 cm under the TCP
-    floor = max(stats.cls("dish")["profile"]["lower"][:5])
+    floor = max(stats.cls("dish").profile.lower[:5])
     for row in out.chunk:
         bottom += engine.kappa_p * PROFILE.pos_scale * row[2]
         assert bottom >= min(floor, 0.1) - 1e-6
@@ -746,17 +753,18 @@ def test_P4_committing_to_another_clauses_object_switches_the_instance(stats):
     engine.observe(side)
     d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))  # towards box_2: clause 1's
     assert d.info["mode"] == "policy" and "instance switch" in d.info["cause"] and engine.stage == 1
-    assert d.info["transports_left"] == stats.config["transports_per_stage"]
+    assert d.info["transports_left"] == stats.config.transports_per_stage
 
 
 def test_G11_a_release_outside_the_destination_certifies_a_second_transport(stats):
     engine = _lifted_engine(stats)
-    engine.budget = 1  # one transport already spent in this stage
+    _head_for_dish_2(engine, np.array([0.1, 0.0, 0.15]), 3)  # one transport spent in this stage
+    assert engine.transport is not None and engine.budget == 1
     away = _carry_side((0.0, -0.1, 0.2))
     away["reguide/entities"][0]["pos"] = np.array([0.0, -0.1, 0.02])  # it fell, away from any dish
     d = engine.observe(away)
     assert not engine.carrying and engine.certified and "released outside" in d.info["event"]
-    assert engine._may_start()
+    assert engine.may_start
 
 
 def test_G11_dwelling_beside_the_acceptance_region_transports_again(stats):
@@ -764,7 +772,7 @@ def test_G11_dwelling_beside_the_acceptance_region_transports_again(stats):
     ee = ee + [0.075, 0.0, 0.03]  # the policy slides it to the dish's rim, outside Omega_d, and stays
     hover = np.zeros((10, 7))
     hover[:, 6] = PROFILE.grip_close
-    for _ in range(int(stats.cls("dish")["dwell_steps"] // 5) + 3):
+    for _ in range(int(stats.cls("dish").dwell_steps // 5) + 3):
         d = engine.observe(_carry_side(ee))
         if not d.query:
             break
@@ -775,7 +783,8 @@ def test_G11_dwelling_beside_the_acceptance_region_transports_again(stats):
 def test_G10_a_regrasp_does_not_refill_the_stage_budget(stats):
     engine = _lifted_engine(stats)
     approach_left = engine.budgets[(0, False)]
-    engine.budget = 1  # one carry transport spent
+    _head_for_dish_2(engine, np.array([0.1, 0.0, 0.15]), 3)  # one carry transport spent
+    assert engine.transport is not None and engine.budget == 1
     dropped = _carry_side((0.0, -0.1, 0.2))
     dropped["reguide/entities"][0]["pos"] = np.array([0.0, -0.1, 0.02])
     engine.observe(dropped)

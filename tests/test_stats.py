@@ -176,7 +176,7 @@ def test_S1_a_pretrained_onnx_encoder_embeds_for_mining_and_retrieval(tmp_path, 
     from proxy.guidance.profiles import PROFILES
 
     engine = GuidanceEngine(load(path), GuidanceConfig(PROFILES["delta-eef"]))
-    hits = [engine.set_first_frame(d.first_frame) == d.scene for d in demos]
+    hits = [engine.habits.retrieve(d.first_frame) == d.scene for d in demos]
     assert np.mean(hits) >= 0.9, hits
     with pytest.raises(ValueError, match="cannot load the ONNX model"):
         MiningConfig(scene_encoder=f"onnx:{tmp_path / 'missing.onnx'}")
@@ -189,14 +189,14 @@ def test_slice_fall_back_order(tmp_path, sim_file):
     path = tmp_path / "stats.json"
     path.write_text(json.dumps(mine(read(sim_file))))
     st = load(path)
-    assert st.slice("bowl", task="goal_bowl_plate")["level"] == "task"
-    assert st.slice("bowl", task="unknown", destination="plate_1")["level"] == "destination"
-    assert st.slice("bowl", task="unknown", destination="nowhere", cls="stove")["level"] == "class"
+    assert st.slice("bowl", task="goal_bowl_plate").level == "task"
+    assert st.slice("bowl", task="unknown", destination="plate_1").level == "destination"
+    assert st.slice("bowl", task="unknown", destination="nowhere", cls="stove").level == "class"
     # A class the bowl never went to, but others did: the bowl's class with the closest release tilt.
     closest = st.slice("bowl", task="unknown", cls="basket")
-    assert closest["level"] == "class" and closest["class"] in ("plate", "stove")
-    assert st.slice("bowl", task="unknown", cls="drawer")["level"] == "type"  # no statistics for that class at all
-    assert st.slice("bowl")["level"] == "type"
+    assert closest.level == "class" and closest.cls in ("plate", "stove")
+    assert st.slice("bowl", task="unknown", cls="drawer").level == "type"  # no statistics for that class at all
+    assert st.slice("bowl").level == "type"
     assert st.slice("no_such_type") is None
 
 
@@ -227,14 +227,14 @@ def test_malformed_files_say_what_is_wrong(tmp_path, sim_file):
     bad = mine(read(sim_file))
     del bad["global"]["kappa_p"]
     (tmp_path / "s.json").write_text(json.dumps(bad))
-    with pytest.raises(StatsInputError, match=r"s\.json, field global: 'kappa_p' is a required property"):
+    with pytest.raises(StatsInputError, match=r"s\.json, field global/kappa_p: missing"):
         load(tmp_path / "s.json")
 
 
 def test_cli_mine_show_plot(tmp_path, sim_file, capsys):
     out = tmp_path / "stats.json"
     assert stats_main(["mine", str(sim_file), "-o", str(out), "--upper", "0.9"]) == 0
-    assert load(out).config["upper"] == 0.9
+    assert load(out).config.upper == 0.9
     assert stats_main(["show", str(out)]) == 0
     shown = capsys.readouterr().out
     assert "tracking gains" in shown and "bowl" in shown and "basket" in shown

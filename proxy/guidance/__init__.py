@@ -2,7 +2,10 @@
 
 Modules, one concept each: `profiles` (action layouts), `grounding` (the side channel),
 `identity` (G2), `predict` (S2), `commit` (S3), `target` (G3, G4), `transport` (G6, G12),
-`engine` (Algorithm 1: triggers, transports, hand-back, budget).
+`carry` (G5, G7), `approach` (S6, G9), `replacement` (the hand-back study), `margins` (the
+core's engineering margins), `phases` (the phases, their transitions, the driver contract),
+`monitors` (the mechanisms as components), `planner` (the chunks the engine sends itself),
+`engine` (Algorithm 1: the state machine that composes them).
 """
 
 from .engine import Decision, GuidanceConfig, GuidanceEngine

@@ -1,13 +1,14 @@
 """Ablations of the paper (Sec. 4.3, App. C.3) as configuration: each id switches mechanisms
 off in one place, the engine asks `Ablations` rather than branching on ids.
 
-A1 naive transport: once to 0.25 m over the instructed object at the start, once to 0.25 m
-   over the destination after the grasp, then hand back; no other trigger.
+A1 naive transport: once to the fixed height (``fixed_height`` of the statistics file's
+   constants, 0.25 m) over the instructed object at the start, once to it over the destination
+   after the grasp, then hand back; no other trigger.
 A2 without competing referents: no habitual or watch set (the instructed referent alone).
 A3 without chunk commitment: proximity replaces the endpoint test; suppression on the
    instructed object, carry gates, the first-decision unseen rule, dissolution and failure to
    bind go too.
-A4 without pre-contact sets: a fixed target 0.25 m over the referent, no posture target,
+A4 without pre-contact sets: a fixed target at the fixed height over the referent, no posture target,
    descent tolerance or acceptance region.
 A5 without bounded transport: clipped residual commands, no step bounds, gains, height
    profile or floor.
@@ -22,9 +23,6 @@ NAMES = {
     "A1": "naive-transport", "A2": "no-competing-referents", "A3": "no-chunk-commitment",
     "A4": "no-precontact-sets", "A5": "no-bounded-transport", "A6": "no-hand-back-assistance",
 }
-FIXED_HEIGHT = 0.25
-"""The fixed hover of A1 and A4 over the referent [m]."""
-
 
 @dataclass(frozen=True)
 class Ablations:

@@ -38,7 +38,7 @@ EPISODE = 104
 
 def run(replans: int = 4160, entities: int = 10) -> dict:
     truth = SyntheticTruth()
-    stats = Stats(mine(make_demos(30), MiningConfig(pos_scale=truth.pos_scale, rot_scale=truth.rot_scale)))
+    stats = Stats.from_json(mine(make_demos(30), MiningConfig(pos_scale=truth.pos_scale, rot_scale=truth.rot_scale)))
     profile = PROFILES["delta-eef"]
     rng = np.random.default_rng(0)
     times, first = [], []

@@ -14,8 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stats.schema import ClassStats, Profile
+
 from . import rot as R
 from .grounding import Entity
+from .margins import ACCEPT_MIN
 
 
 @dataclass(frozen=True)
@@ -29,27 +32,26 @@ class Place:
     tolerance: float
     surface: float
     release_height: float
-    profile: dict | None
+    profile: Profile | None
     masked: bool
     carry_radius: float
 
 
-def place(dest: Entity, cls_stats: dict, scatter_only: bool = False) -> Place:
+def place(dest: Entity, cls_stats: ClassStats, scatter_only: bool = False) -> Place:
     """G5: the median release offset in the fixture frame (rotated by its yaw) from the
     destination area's centre, on its supporting surface (the area's bottom face). The
     acceptance region is the Q.95 release scatter within the destination's footprint, or the
     scatter alone (V1 variant)."""
     yaw = R.yaw(dest.rot)
-    off = np.asarray(cls_stats.get("release_offset") or (0.0, 0.0, 0.0), dtype=float)
+    off = np.asarray(cls_stats.release_offset, dtype=float)
     c, s = math.cos(yaw), math.sin(yaw)
     xy = dest.pos[:2] + np.array([c * off[0] - s * off[1], s * off[0] + c * off[1]])
     surface = float(dest.pos[2] - dest.half[2])
-    tol = float(cls_stats.get("release_tolerance") or 0.0)
+    tol = cls_stats.release_tolerance or 0.0
     if not scatter_only and min(dest.half[:2]) > 0:
-        tol = min(max(tol, 0.005), float(min(dest.half[:2])))
-    return Place(dest.name, np.array([xy[0], xy[1], surface]), tol, surface,
-                 float(cls_stats.get("release_height") or 0.0), cls_stats.get("profile"), bool(cls_stats.get("masked")),
-                 float(cls_stats.get("carry_radius") or 0.0))
+        tol = min(max(tol, ACCEPT_MIN), float(min(dest.half[:2])))
+    return Place(dest.name, np.array([xy[0], xy[1], surface]), tol, surface, cls_stats.release_height or 0.0,
+                 cls_stats.profile, cls_stats.masked, cls_stats.carry_radius or 0.0)
 
 
 def fixed_place(dest: Entity, height: float, step: float) -> Place:
@@ -82,9 +84,7 @@ def target_height(place_: Place, distance: float, here: float) -> float | None:
     prof = place_.profile
     if place_.masked or not prof:
         return None
-    d = np.asarray(prof["distance"])
-    med = np.asarray(prof["median"])
-    return max(float(np.interp(distance, d, med)), floor_height(place_, here))
+    return max(float(np.interp(distance, prof.distance, prof.median)), floor_height(place_, here))
 
 
 def floor_height(place_: Place, here: float) -> float | None:
@@ -93,10 +93,10 @@ def floor_height(place_: Place, here: float) -> float | None:
     prof = place_.profile
     if place_.masked or not prof:
         return None
-    d = np.asarray(prof["distance"])
-    peak = d[int(np.argmax(np.asarray(prof["median"])))]
+    d = np.asarray(prof.distance)
+    peak = d[int(np.argmax(prof.median))]
     reach = min(here, peak)
-    return float(np.asarray(prof["lower"])[d <= max(reach, d[0])].max())
+    return float(np.asarray(prof.lower)[d <= max(reach, d[0])].max())
 
 
 def raise_to_floor(chunk: np.ndarray, obj: Entity, place_: Place, kappa_p: float, pos_scale: float,

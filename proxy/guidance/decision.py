@@ -30,8 +30,10 @@ class Decision:
 
 @dataclass
 class Transport:
+    """A running transport: toward a pre-contact configuration (approach) or a placement
+    (carry; its escorted release is the phase ESCORT). `errors`: its error per replan (G10)."""
+
     target: Target | None      # approach: the pre-contact configuration
     cause: str
     errors: list[float] = field(default_factory=list)
     place: Place | None = None  # carry: the placement
-    escort: bool = False              # G11: the descent and release over an accepted placement

@@ -1,27 +1,39 @@
-"""The per-session state machine of Algorithm 1 (paper Sec. 3, App. A).
+"""The per-session guidance of Algorithm 1 (paper Sec. 3, App. A), as an explicit state machine.
 
-Per observation (`observe`): read the side channel; track the interaction state (P3: held
-when lifted and moving with the hand within its reach; contact while the hand is at the
-object) and the active clause (P4); while a transport runs, end it on entering the
-pre-contact set (G8: the frozen policy is then queried on the true observation), dissolve it
-when its premise changes or its error stops falling (G10), else answer with the next bounded
-transport chunk without querying the policy (G6).
+The engine's state is a `phases.Phase` (the flow of Algorithm 1 for the active clause) and a
+`phases.Interaction` (P3); `phases.TRANSITIONS` lists every change of phase, and `Machine.go`,
+called only from this module, refuses any other. The mechanisms are the components of
+`monitors` and `planner`; the engine feeds them, reads their verdicts and changes the phase.
 
-Per policy chunk (`on_chunk`), approaching: predict the endpoint (S2), find the policy's
-referent (S3); start a transport to the instructed object's pre-contact configuration (G3, G4)
-on a wrong binding (S4), a posture mismatch (S6), a failure to bind (S7) or an unseen object at
-the first decision (S8); keep the descent after a hand-back in the lateral corridor (G9).
-Carrying: a commitment to another (habitual, S1) destination (S5) starts a transport to the
-instructed placement (G5) along the class height profile (G7), which ends with the escorted
-descent and release onto a supporting surface, or hands back one step above the release
-height where the class is approached from the side (G8, G11); the policy's actions keep the
-height floor (G9); after a carry hand-back, completion certificates re-arm a transport or
-escort the descent and release (G11). At most two transports per stage, the second with a
-certificate (G10). The policy's commands are held within the envelope of the demonstrated
-commands (G12).
+Driver contract (the proxy's session is the driver; `phases.Contract` enforces it, raising
+`DriverOrderError`):
+
+1. `observe(side)` for every observation, with its ``reguide/*`` keys. It returns a `Decision`:
+   ``query`` asks for the policy's chunk; otherwise ``chunk`` is the reply (a transport).
+2. When `wants_first_frame` is true after an `observe` (the first observation of an episode),
+   `set_first_frame(image)` with the observation's first camera image (S1), once; a driver
+   without an image skips it.
+3. When the decision asked for the policy, `on_chunk(actions)` once with the policy's chunk; it
+   returns the chunk to send. If the policy fails, the next call is `observe` again.
+
+Per observation: track the interaction state (P3) and the active clause (P4); while a transport
+runs, end it on entering the pre-contact set (G8: the frozen policy is then queried on the true
+observation), dissolve it when its premise changes or its error stops falling (G10), else answer
+with the next bounded transport chunk without querying the policy (G6).
+
+Per policy chunk, approaching: predict the endpoint (S2), find the policy's referent (S3); start
+a transport to the instructed object's pre-contact configuration (G3, G4) on a wrong binding
+(S4), a posture mismatch (S6), a failure to bind (S7) or an unseen object at the first decision
+(S8); keep the descent after a hand-back in the lateral corridor (G9). Carrying: a commitment to
+another (habitual, S1) destination (S5) starts a transport to the instructed placement (G5)
+along the class height profile (G7), which ends with the escorted descent and release onto a
+supporting surface, or hands back one step above the release height where the class is
+approached from the side (G8, G11); the policy's actions keep the height floor (G9); after a
+carry hand-back, completion certificates re-arm a transport or escort the descent and release
+(G11). At most two transports per stage, the second with a certificate (G10). The policy's
+commands are held within the envelope of the demonstrated commands (G12).
 
 Missing or malformed input gives a pass-through decision with its reason, never an exception.
-Carry-stage methods live in `carry_stage` (a mixin); ablations in `ablations`.
 """
 
 from __future__ import annotations
@@ -32,25 +44,34 @@ from typing import Any
 
 import numpy as np
 
-from stats import embedding
 from stats.geometry import box_offset
 from stats.schema import Stats
 
 from . import approach, carry
 from . import target as tgt
-from .ablations import FIXED_HEIGHT, Ablations
-from .carry_stage import CarryStage
-from .commit import Box, policy_referent
+from .ablations import Ablations
+from .commit import policy_referent
 from .decision import Decision, Mode, Transport
-from .grounding import Grounding, GroundingError, parse
-from .identity import TypeTable
+from .grounding import Entity, Grounding, GroundingError, parse
+from .margins import CONTACT, LEFT
+from .monitors import (
+    ApproachMonitor,
+    Budget,
+    CarryMonitor,
+    Contact,
+    Gains,
+    Habits,
+    PlacementWatch,
+    Referents,
+    Watch,
+    nearest_within,
+)
+from .phases import Contract, Interaction, Machine, Phase
+from .planner import Planner
 from .predict import endpoint
 from .profiles import ActionProfile
 from .replacement import MODES as REPLACE_MODES
 from .replacement import Replacement
-from .transport import clamp_to_envelope, plan, plan_unbounded
-
-ONSET = 0.03
 
 
 @dataclass(frozen=True)
@@ -70,437 +91,401 @@ class GuidanceConfig:
             raise ValueError(f"replace={self.replace!r}: choose one of {', '.join(REPLACE_MODES)}")
 
 
-class GuidanceEngine(CarryStage):
+class GuidanceEngine:
     """One session's guidance. Pure: it is handed observations and chunks, never a socket."""
 
     def __init__(self, stats: Stats, config: GuidanceConfig) -> None:
         self.stats, self.config, self.profile = stats, config, config.profile
-        g, c = stats.globals, stats.config
-        self.kappa_p, self.kappa_r = float(g["kappa_p"]), float(g["kappa_R"])
-        self.s, self.s_r = float(g["step_approach"]), float(g["step_rot"])
-        self.s_carry = float(g["step_carry"])
-        self.eps, self.n = float(c["epsilon"]), int(c["n_consecutive"])
-        self.budget_per_stage = int(c["transports_per_stage"])
+        self.gains = k = Gains.of(stats)
+        self.kappa_p, self.kappa_r, self.s, self.s_r, self.s_carry, self.eps, self.n = (
+            k.kappa_p, k.kappa_r, k.s, k.s_r, k.s_carry, k.eps, k.n)
         self.ab = config.ablations
-        self.types = TypeTable(stats.raw["types"], self.eps)
-        self.embed = embedding.encoder(c.get("scene_encoder", embedding.DEFAULT))  # S1: the encoder mining used
-        self._rhos: dict[str, float] = {}  # commitment radius per training type (fixed by the statistics)
-        self.episode: str | None = None
-        self.scene: str | None = None
-        self.habitual: dict | None = None
-        self.reset()
-        self.wants_first_frame = True  # also for clients that send no reguide/episode
+        g = stats.globals
+        self.planner = Planner(self.profile, k, self.ab, (g.envelope_approach, g.envelope_carry, g.envelope_rot))
+        self.habits = Habits(stats)
+        self._referents = Referents(stats, k.eps)
+        self._contract = Contract()
+        self._episode: str | None = None
+        self._first_call = True
+        self._start_episode()
 
-    def reset(self) -> None:
-        self.stage = 0
-        self.carrying = False
-        self.budget = self.budget_per_stage
-        self.transport: Transport | None = None
-        self.decisions = 0
-        self.rest_z: dict[str, float] = {}
-        self.budgets: dict[tuple[int, bool], int] = {}
-        self.grounding: Grounding | None = None
-        self.shape: tuple[int, ...] | None = None
-        self.dtype: np.dtype | None = None
-        self.touched = False
-        self.event = ""
-        self._identities: dict = {}
-        self.prev_rel: np.ndarray | None = None
-        self.prev_gripper: float | None = None
-        self.lifted = False
-        self.verdicts = 0
-        self.progress = approach.Progress()
-        self.corridor: tgt.Target | None = None
-        self.wants_first_frame = False
-        self.decisions_in_carry = 0
-        self.certified = False
-        self.done: set[int] = set()
-        self.arming_from: str | None = None
-        self.carry_progress = approach.Progress()
-        self.landed_place: carry.Place | None = None
-        self.dwell = self.outside = self.dwell_outside = 0
-        self.prev_bottom: float | None = None
-        self.replacement = Replacement(self.config.replace)
+    def _start_episode(self) -> None:
+        c, g = self.stats.config, self.stats.globals
+        self._machine = Machine()
+        self._interaction = Interaction.FREE
+        self._contact = Contact(c.onset_height)
+        self._budget = Budget(c.transports_per_stage)
+        self._approach = ApproachMonitor(self.gains, self.ab, (g.N, g.N_after_clause))
+        self._carry = CarryMonitor(self.gains, self.ab, g.N)
+        self._watch = PlacementWatch(self.gains, self.config.replan)
+        self._replacement = Replacement(self.config.replace)
+        self._referents.clear()
+        self._stage = 0
+        self._done: set[int] = set()
+        self._arming_from: str | None = None
+        self._transport: Transport | None = None
+        self._corridor: tgt.Target | None = None   # G9: the target of the last approach hand-back
+        self._at_object = False
+        self._decisions = self._decisions_in_carry = 0
+        self._grounding: Grounding | None = None
+        self._rows: int | None = None
+        self._dtype: np.dtype | None = None
+        self._events: list[str] = []
         self.first_hand_back: str | None = None  # "before grasp" or "after grasp", for the report
+
+    # -- what a driver or a test may read ------------------------------------------------------
+
+    phase = property(lambda self: self._machine.phase)
+    interaction = property(lambda self: self._interaction)
+    stage = property(lambda self: self._stage, doc="index of the active clause")
+    carrying = property(lambda self: self._machine.phase.carrying)
+    transport = property(lambda self: self._transport)
+    budget = property(lambda self: self._budget.left, doc="transports left in this stage (G10)")
+    budgets = property(lambda self: dict(self._budget.saved), doc="transports left per (clause, carrying) left")
+    certified = property(lambda self: self._budget.certified, doc="a completion certificate holds (G10, G11)")
+    may_start = property(lambda self: self._budget.may_start(), doc="a transport may start now (G10)")
+    touched = property(lambda self: self._at_object, doc="the hand is at the instructed object (P3)")
+    landed_place = property(lambda self: self._watch.place, doc="the placement the certificates watch (G11)")
+    grounding = property(lambda self: self._grounding)
+    corridor = property(lambda self: self._corridor, doc="the target whose axis the descent keeps to (G9)")
+    replacement = property(lambda self: self._replacement, doc="the hand-back replacement study's state")
+    scene = property(lambda self: self.habits.scene)
+    wants_first_frame = property(lambda self: self._contract.first_frame)
 
     # -- per observation -----------------------------------------------------------------------
 
     def observe(self, side: Mapping[str, Any]) -> Decision:
+        fresh, self._first_call = self._first_call, False
         try:
             g = parse(side)
         except GroundingError as exc:
-            self.grounding = None
-            return Decision(True, info={"mode": Mode.PASSTHROUGH.value, "cause": f"no guidance: {exc}"})
-        if g.episode is not None and g.episode != self.episode:
-            self.episode = g.episode
-            self.reset()
-            self.scene = self.habitual = None
-            self.wants_first_frame = True
-        self.grounding = g
-        clause = self._clause(g)
-        if clause is None:
-            return Decision(True, info=self._info(Mode.POLICY, "all clauses done"))
-        obj = g.entities[clause.object]
-        self._contact(g, obj)
-        held = self._held(g, obj)
-        if held and not self.carrying:
-            self._phase(carrying=True)
-            self.corridor = None
-            self.decisions_in_carry = 0
-            self.certified = False
-            self.verdicts = 0
-            if self.transport is not None:
-                self._end("dissolved: object grasped (premise changed)")
-        elif self.carrying and not held:
-            self._phase(carrying=False)
-            self.landed_place = None
-            if self.transport is not None:
-                self._end("dissolved: object released or dropped (premise changed)")
-            if self._placed(g, clause, obj):  # P4: the next clause arms once the hand has left
-                self.done.add(self.stage)
-                self.arming_from = obj.name
-                self.event = (self.event + "; " if self.event else "") + f"clause {self.stage} done"
-                self._switch(g, min((i for i in range(len(g.clauses)) if i not in self.done), default=len(g.clauses)))
-                return Decision(True, info=self._info(Mode.POLICY, "clause done"))
-            self.certified = True  # G11: it rests outside the destination, the policy let go
-            released = "certificate: released outside the destination (G11)"
-            self.event = (self.event + "; " if self.event else "") + released
-        if self.arming_from is not None:
-            prev = g.entities.get(self.arming_from)
-            if prev is not None and not box_offset(g.ee_pos, prev.pos, prev.half + 0.02).any():
-                return Decision(True, info=self._info(Mode.POLICY, "next instance arms once the hand has left"))
-            self.arming_from = None
-        other = self._touched_other(g)
-        if other is not None and not self.carrying and self.transport is None:
-            self._switch(g, other)
-            return Decision(
-                True, info=self._info(Mode.POLICY, f"instance switch: the hand is at clause {other}'s object (P4)")
-            )
-        if self.carrying:
-            return self._observe_carry(g, clause, obj)
-        if self.transport is None:
-            return Decision(True, info=self._info(Mode.POLICY, "policy"))
-        t = self.transport
-        if tgt.in_precontact(t.target, g.ee_pos, g.ee_rot):
-            self._end("landed")
-            self.corridor = t.target
-            self._hand_back(g, None if t.target.grasp is None else float(t.target.grasp[2]), after_grasp=False)
-            return Decision(True, info=self._info(Mode.POLICY, "hand-back: entered the pre-contact set"))
-        err = float(np.linalg.norm(g.ee_pos - t.target.pos)) + tgt.posture_error(t.target, g.ee_rot) * self.s / max(
-            self.s_r, 1e-6
-        )
-        t.errors.append(err)
-        if self._stuck(t):
-            self._end("dissolved: no progress")
-            return Decision(True, info=self._info(Mode.POLICY, "transport dissolved: no progress"))
-        return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, t.cause))
+            self._grounding = None
+            decision = Decision(True, info={"mode": Mode.PASSTHROUGH.value, "cause": f"no guidance: {exc}"})
+        else:
+            if g.episode is not None and g.episode != self._episode:
+                self._episode = g.episode
+                self._start_episode()
+                self.habits.clear()
+                fresh = True
+            self._grounding = g
+            decision = self._observe(g)
+        self._contract.observe(decision.query, fresh)
+        return decision
 
     def set_first_frame(self, image: np.ndarray) -> str | None:
-        """S1: retrieve the training scene nearest to the episode's first settled frame; the
-        goal predicates of its tasks give the habitual destinations (names and classes), every
-        clause of every task counting. (Habitual objects need no list of their own here: every
-        movable object is a candidate referent, as the watch set.) Returns the scene, or None
-        when the statistics hold no scene embeddings."""
-        library = {k: np.asarray(v["embedding"]) for k, v in self.stats.raw["scenes"].items() if v.get("embedding")}
-        if not library:
-            return None
-        try:
-            scene, _ = embedding.nearest(self.embed(image), library)
-        except ValueError:
-            return None
-        self.scene = scene
-        self.habitual = {"destinations": set(), "classes": set()}
-        for task in self.stats.raw["scenes"][scene]["tasks"]:
-            for c in task["clauses"]:
-                self.habitual["destinations"].add(c["destination"])
-                self.habitual["classes"].add(c["class"])
-        return scene
+        """S1 (`monitors.Habits.retrieve`): the training scene nearest to the episode's first
+        settled frame, or None when the statistics hold no scene embeddings."""
+        self._contract.frame()
+        return self.habits.retrieve(image)
 
-    def _habitual_destination(self, e, g: Grounding) -> bool:
-        """Whether a destination entity is habitual: by name if the scene has it, else by class."""
-        if self.habitual is None:
-            return True  # no retrieval: every other destination competes
-        base = e.name.split("/")[0]
-        if base in self.habitual["destinations"] or e.name in self.habitual["destinations"]:
-            return True
-        named = any(
-            d in g.entities or any(x.startswith(d + "/") for x in g.entities) for d in self.habitual["destinations"]
-        )
-        return not named and (e.cls in self.habitual["classes"])
-
-    def _contact(self, g: Grounding, obj) -> None:
-        """P3 near/attached: the hand at the object now (not latched: a hand that touched and
-        left is free again, and S4/S7 watch it again). Contact ends the G9 corridor, and the
-        S7 counter does not run while in contact."""
-        self.touched = not box_offset(g.ee_pos, obj.pos, obj.half + 0.005).any()
-        if self.touched:
-            self.corridor = None
+    def _observe(self, g: Grounding) -> Decision:
+        clause = self._clause(g)
+        if clause is None:
+            return self._decision(True, Mode.POLICY, "all clauses done")
+        obj = g.entities[clause.object]
+        carrying = self.phase.carrying
+        reading = self._contact.read(g, obj, carrying)
+        self._interaction, self._at_object = reading.state, reading.at_object
+        if reading.at_object:  # contact ends the G9 corridor, and S7 does not count meanwhile
+            self._corridor = None
+            if self.phase is Phase.DESCENT:
+                self._machine.go(Phase.APPROACH, "contact with the object")
             if g.step is not None:
-                self.progress.since_step = g.step
+                self._approach.progress.touch(g.step)
+        if reading.held and not carrying:
+            self._grasped()
+        elif carrying and not reading.held:
+            if self._released(g, clause, obj):
+                return self._decision(True, Mode.POLICY, "clause done")
+        if self.phase is Phase.ARMING:
+            prev = g.entities.get(self._arming_from)
+            if prev is not None and not box_offset(g.ee_pos, prev.pos, prev.half + LEFT).any():
+                return self._decision(True, Mode.POLICY, "next instance arms once the hand has left")
+            self._arming_from = None
+            self._machine.go(Phase.APPROACH, "the hand left the completed clause's object")
+        if self.phase in (Phase.APPROACH, Phase.DESCENT):
+            other = self._touched_other(g)
+            if other is not None:
+                self._switch(g, other, Phase.APPROACH)
+                why = f"instance switch: the hand is at clause {other}'s object (P4)"
+                return self._decision(True, Mode.POLICY, why)
+        if self.phase.carrying:
+            return self._observe_carry(g, clause, obj)
+        if self.phase is not Phase.TRANSPORT:
+            return self._decision(True, Mode.POLICY, "policy")
+        t = self._transport
+        if tgt.in_precontact(t.target, g.ee_pos, g.ee_rot):
+            self._corridor = t.target
+            self._end("landed", Phase.DESCENT)
+            self._hand_back(g, None if t.target.grasp is None else float(t.target.grasp[2]), after_grasp=False)
+            return self._decision(True, Mode.POLICY, "hand-back: entered the pre-contact set")
+        err = float(np.linalg.norm(g.ee_pos - t.target.pos))
+        err += tgt.posture_error(t.target, g.ee_rot) * self.s / self.s_r
+        t.errors.append(err)
+        if self._stuck(t):
+            self._end("dissolved: no progress", Phase.DESCENT if self._corridor is not None else Phase.APPROACH)
+            return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
+        return self._decision(False, Mode.TRANSPORT, t.cause, self.planner.approach(g, t, self._chunk_rows()))
 
-    def _held(self, g: Grounding, obj) -> bool:
-        """P3 held: the object was lifted clear of its rest in this stage and moves with the
-        hand (its offset to the TCP kept since the last observation)."""
-        self.rest_z.setdefault(obj.name, float(obj.pos[2]))
-        rel = obj.pos - g.ee_pos
-        # Hysteresis: 1 cm of drift to become held, 3 cm to stop being held (a swinging load
-        # between two observations is still held).
-        tolerance = 0.03 if self.carrying else 0.01
-        with_hand = self.prev_rel is not None and float(np.linalg.norm(rel - self.prev_rel)) < tolerance
-        # ... and within the hand's reach: a hand at rest far above a resting object keeps its
-        # offset too.
-        with_hand = with_hand and not box_offset(g.ee_pos, obj.pos, obj.half + tolerance + 0.02).any()
-        self.prev_rel = rel
-        if obj.pos[2] > self.rest_z[obj.name] + ONSET:
-            self.lifted = True
-        return self.lifted and with_hand
+    def _grasped(self) -> None:
+        """P3: the object became held; the carry stage begins with its own budget (G10)."""
+        self._budget.move((self._stage, False), (self._stage, True))
+        self._budget.certified = False
+        self._corridor, self._arming_from, self._decisions_in_carry = None, None, 0
+        self._carry.restart()
+        if self._transport is not None:
+            self._end("dissolved: object grasped (premise changed)", Phase.CARRY)
+        self._machine.go(Phase.CARRY, "the object is held")
 
-    def _placed(self, g: Grounding, clause, obj) -> bool:
+    def _released(self, g: Grounding, clause, obj: Entity) -> bool:
+        """P3: the object stopped being held. Placed: the clause is done and the next arms once
+        the hand has left (P4; returns True); elsewhere: a certificate (G11), the approach again."""
+        self._budget.move((self._stage, True), (self._stage, False))
+        self._watch.stop()
+        if self._transport is not None:
+            self._end("dissolved: object released or dropped (premise changed)", None)
         dest = g.entities[clause.destination]
-        return not np.any(np.maximum(np.abs(obj.pos[:2] - dest.pos[:2]) - dest.half[:2], 0.0) > 0.0)
+        if not np.any(np.maximum(np.abs(obj.pos[:2] - dest.pos[:2]) - dest.half[:2], 0.0) > 0.0):
+            self._done.add(self._stage)
+            self._arming_from = obj.name
+            self._note(f"clause {self._stage} done")
+            index = min((i for i in range(len(g.clauses)) if i not in self._done), default=len(g.clauses))
+            self._switch(g, index, Phase.DONE if index >= len(g.clauses) else Phase.ARMING)
+            return True
+        self._budget.certified = True
+        self._note("certificate: released outside the destination (G11)")
+        self._machine.go(Phase.APPROACH, "released outside the destination")
+        return False
+
+    def _observe_carry(self, g: Grounding, clause, obj: Entity) -> Decision:
+        t = self._transport
+        if t is None:
+            escort = self._certify_placement(g, clause, obj)
+            return escort if escort is not None else self._decision(True, Mode.POLICY, "policy")
+        if self.phase is Phase.PLACEMENT and carry.landed(t.place, obj, self.s_carry):
+            release_z = t.place.surface + t.place.release_height + float(g.ee_pos[2] - (obj.pos[2] - obj.half[2]))
+            self._hand_back(g, release_z, after_grasp=True)
+            if not (self.ab.assist and not t.place.masked):  # masked classes (side approach) and A6: the policy places
+                self._watch.watch(t.place, outside_too=False)
+                self._end("landed", Phase.PLACING)
+                return self._decision(True, Mode.POLICY, "hand-back: one step above the release height")
+            # G11: every transport onto a supporting surface ends with the escorted release
+            t.cause = "escort: a transport onto a supporting surface ends with the release (G11)"
+            self._note("transport landed: escort to the release height")
+            self._machine.go(Phase.ESCORT, "landed onto a supporting surface")
+        if self.phase is Phase.ESCORT:
+            if float(obj.pos[2] - obj.half[2]) - t.place.surface <= t.place.release_height + self.eps:
+                self._end("escort released", self._after_carry_transport())
+                return self._decision(False, Mode.TRANSPORT, "escort: release at the demonstrated height (G11)",
+                                      self.planner.release(self._chunk_rows()))
+            return self._decision(False, Mode.TRANSPORT, t.cause, self._carry_chunk(g, obj, t))
+        t.errors.append(float(np.linalg.norm(obj.pos[:2] - t.place.object_target[:2])))
+        if self._stuck(t):
+            self._end("dissolved: no progress", self._after_carry_transport())
+            return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
+        return self._decision(False, Mode.TRANSPORT, t.cause, self._carry_chunk(g, obj, t))
+
+    def _certify_placement(self, g: Grounding, clause, obj: Entity) -> Decision | None:
+        """G11 (`monitors.PlacementWatch`) after a carry hand-back, or once the policy has carried
+        the object over its instructed destination (an unmasked class) itself."""
+        if not self.ab.assist or self.ab.naive:
+            return None
+        dest = g.entities[clause.destination]
+        cls = self.stats.cls(dest.cls)
+        if self._watch.place is None:
+            if not cls or cls.masked or not carry.dwelling_at(dest, cls.carry_radius or 0.0, obj.pos[:2]):
+                return None
+            self._watch.watch(carry.place(dest, cls, scatter_only=self.config.acceptance == "scatter"), True)
+            self._machine.go(Phase.PLACING, "the policy carried it over its destination")
+        left, action = self._watch.update(obj, dest, cls)
+        if left:
+            self._budget.certified = True
+            self._note("certificate: the object left the acceptance region (G11)")
+        if action is Watch.AGAIN and self._budget.may_start():  # dwelling beside it: transport again
+            self._budget.certified = True
+            cause = "certificate: the object dwells outside the acceptance region (G11)"
+            self._budget.spend()
+            self._transport = Transport(None, cause, place=self._watch.place)
+            self._watch.stop(outside_too=True)
+            self._note("carry transport started again")
+            self._machine.go(Phase.PLACEMENT, cause)
+            return self._decision(False, Mode.TRANSPORT, cause, self._carry_chunk(g, obj, self._transport))
+        if action is Watch.ESCORT:
+            self._transport = Transport(None, "escort: the object dwells over its destination (G11)",
+                                        place=self._watch.place)
+            self._watch.stop()
+            self._note("escort started")
+            self._machine.go(Phase.ESCORT, "the object dwells over its destination")
+            return self._decision(False, Mode.TRANSPORT, self._transport.cause,
+                                  self._carry_chunk(g, obj, self._transport))
+        return None
 
     # -- per policy chunk ---------------------------------------------------------------------
 
     def on_chunk(self, chunk: np.ndarray) -> Decision:
+        self._contract.chunk()
         decision = self._decide(np.asarray(chunk))
-        if self.replacement.active and decision.info.get("mode") == Mode.POLICY.value:
-            decision.info["replaced"] = self.replacement.mode  # every policy path went through _replaced
+        if self._replacement.active and decision.info.get("mode") == Mode.POLICY.value:
+            decision.info["replaced"] = self._replacement.mode  # every policy path went through _replaced
         return decision
 
     def _decide(self, chunk: np.ndarray) -> Decision:
-        g = self.grounding
+        g = self._grounding
         if g is None or chunk.ndim != 2 or chunk.shape[1] != self.profile.dim:
-            why = (
-                "no grounding"
-                if g is None
-                else f"chunk of shape {chunk.shape} does not fit profile {self.profile.name}"
-            )
+            why = "no grounding" if g is None else (
+                f"chunk of shape {chunk.shape} does not fit profile {self.profile.name}")
             return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value, "cause": f"no guidance: {why}"})
-        self.shape, self.dtype = chunk.shape, chunk.dtype
-        self.decisions += 1
+        self._rows, self._dtype = chunk.shape[0], chunk.dtype
+        self._decisions += 1
         finite = np.nan_to_num(chunk.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)  # never trust NaN/Inf
         clause = self._clause(g)
         if clause is None:
-            return Decision(
-                False, self._clamped(self._replaced(g, finite), chunk.dtype), self._info(Mode.POLICY, "policy")
-            )
+            return self._decision(False, Mode.POLICY, "policy", self._clamped(self._replaced(g, finite)))
         obj = g.entities[clause.object]
-        if self.carrying:
-            self.decisions_in_carry += 1
+        if self.phase.carrying:
+            self._decisions_in_carry += 1
             extra: dict = {"instructed": clause.destination}
             started = self._carry_check(g, clause, obj, finite, extra)
             if started is not None:
                 return started
-            return Decision(
-                False,
-                self._clamped(self._floored(g, clause, obj, self._replaced(g, finite)), chunk.dtype),
-                self._info(Mode.POLICY, "policy") | extra,
-            )
-        ident = self._identify(obj)
+            act = self._clamped(self._floored(g, clause, obj, self._replaced(g, finite)))
+            return self._decision(False, Mode.POLICY, "policy", act, extra)
+        ident = self._referents.identify(obj)
         if ident is None:
-            return Decision(
-                False, chunk, {"mode": Mode.PASSTHROUGH.value, "cause": "no guidance: statistics hold no object type"}
-            )
+            return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value,
+                                           "cause": "no guidance: statistics hold no object type"})
         q_hat, r_hat = endpoint(g.ee_pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
-        boxes = self._candidates(g, clause.object)
-        referent = (
-            policy_referent(boxes, g.ee_pos, q_hat, self.eps)
-            if self.ab.commitment
-            else _nearest_within(boxes, g.ee_pos)
-        )  # A3: proximity replaces the endpoint test
-        info_extra = {"referent": referent or "", "instructed": obj.name, "type": ident.type, "seen": ident.seen}
+        boxes = self._referents.candidates(g, clause.object, self.ab.competitors)
+        # A3: proximity replaces the endpoint test
+        referent = policy_referent(boxes, g.ee_pos, q_hat, self.eps) if self.ab.commitment else nearest_within(
+            boxes, g.ee_pos)
+        extra = {"referent": referent or "", "instructed": obj.name, "type": ident.type, "seen": ident.seen}
         reference = self._reference(g, obj, ident.type)
-        cause = None
-        if self.ab.naive:
-            if self.decisions == 1:
-                cause = "naive transport: over the instructed object at the start (A1)"
-        elif not ident.seen and self.decisions == 1 and self.ab.commitment:
-            cause = "unseen object: first decision (S8)"
-        elif referent is not None and referent != obj.name and self._clause_of(g, referent) is not None:
-            j = self._clause_of(g, referent)  # P4: another unsatisfied clause's object is a legitimate referent
-            self._switch(g, j)
-            return Decision(
-                False,
-                self._clamped(self._replaced(g, finite), chunk.dtype),
-                self._info(Mode.POLICY, f"instance switch: the policy commits to clause {j}'s object (P4)")
-                | info_extra,
-            )
-        elif referent is not None and referent != obj.name:
-            rho = self._rho(ident.type)
-            far = float(np.linalg.norm(box_offset(g.ee_pos, obj.pos, obj.half))) >= rho
-            if (far and not self.touched) or not self.ab.commitment:
-                cause = f"wrong binding: policy commits to {referent} (S4)"
-        if cause is None and reference is not None and not self.touched and self.ab.commitment and not self.ab.naive:
-            stalled = self._stalled(g, reference)
-            if stalled is not None:
-                cause = f"failure to bind: {stalled} steps without progress (S7)"
-            elif g.ee_pos[2] > reference.top and approach.posture_mismatch(reference, g.ee_rot, r_hat, self.s_r):
-                cause = "posture mismatch: the chunk does not turn the hand to the demonstrated posture (S6)"
+        other = self._clause_of(g, referent) if referent is not None and referent != obj.name else None
+        verdict = self._approach.verdict(g, obj, ident, referent, other, reference, r_hat, self._decisions == 1,
+                                         self._at_object, self._stage != 0, self._referents.rho(ident.type))
+        if verdict.switch_to is not None:  # P4: another unsatisfied clause's object is a legitimate referent
+            self._switch(g, verdict.switch_to, Phase.APPROACH)
+            return self._decision(False, Mode.POLICY,
+                                  f"instance switch: the policy commits to clause {verdict.switch_to}'s object (P4)",
+                                  self._clamped(self._replaced(g, finite)), extra)
+        cause = verdict.cause
         if cause is not None and cause.startswith("failure to bind"):
-            self.certified = True  # no progress for N steps certifies a second transport (G10, G11)
-        if cause is not None and self._may_start():
+            self._budget.certified = True  # no progress for N steps certifies a second transport (G10, G11)
+        if cause is not None and self._budget.may_start():
             t = self._start(g, obj, reference, cause)
             if t is not None:
-                return Decision(False, self._transport_chunk(g, t), self._info(Mode.TRANSPORT, cause) | info_extra)
-        why = (
-            "policy"
-            if cause is None
-            else f"{cause}; "
-            + ("budget spent" if self.budget <= 0 else "a second transport needs a completion certificate")
-        )
+                return self._decision(False, Mode.TRANSPORT, cause, self.planner.approach(g, t, self._chunk_rows()),
+                                      extra)
+        why = "policy" if cause is None else f"{cause}; " + (
+            "budget spent" if self._budget.left <= 0 else "a second transport needs a completion certificate")
         act = self._replaced(g, finite)
-        if self.corridor is not None and not self.touched and self.ab.assist:  # G9: the descent after a hand-back
-            act = approach.corridor(act, g.ee_pos, self.corridor, self.kappa_p, self.profile)
-        return Decision(False, self._clamped(act, chunk.dtype), self._info(Mode.POLICY, why) | info_extra)
+        if self.phase is Phase.DESCENT and not self._at_object and self.ab.assist:  # G9: the descent after a hand-back
+            act = approach.corridor(act, g.ee_pos, self._corridor, self.kappa_p, self.profile)
+        return self._decision(False, Mode.POLICY, why, self._clamped(act), extra)
 
-    def _stuck(self, t: Transport) -> bool:
-        """G10: the error has not fallen by more than epsilon over n replans (never under A3)."""
-        return (
-            self.ab.commitment
-            and len(t.errors) > self.n
-            and t.errors[-self.n - 1] - min(t.errors[-self.n :]) <= self.eps
-        )
+    def _carry_check(self, g: Grounding, clause, obj: Entity, finite: np.ndarray, extra: dict) -> Decision | None:
+        """S5 and the carry's failure to progress (`monitors.CarryMonitor`): a transport to the
+        instructed placement (G5)."""
+        q_hat, _ = endpoint(obj.pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
+        dest = g.entities[clause.destination]
+        dest_cls = self.stats.cls(dest.cls)
+        verdict = self._carry.verdict(g, obj, dest, dest_cls, q_hat, self._rivals(g, clause),
+                                      self._decisions_in_carry == 1)
+        extra["destination_referent"] = verdict.rival
+        if verdict.certifies:
+            self._budget.certified = True  # G11: no progress toward the destination for N steps
+        if verdict.cause is None or not self._budget.may_start() or not (dest_cls or not self.ab.precontact):
+            return None
+        self._budget.spend()
+        if self.ab.precontact:
+            place = carry.place(dest, dest_cls, scatter_only=self.config.acceptance == "scatter")
+        else:
+            place = carry.fixed_place(dest, self.stats.config.fixed_height, self.s_carry)
+        self._transport = Transport(None, verdict.cause, place=place)
+        self._note("carry transport started: object target " + ", ".join(f"{v:.3f}" for v in place.object_target))
+        self._machine.go(Phase.PLACEMENT, verdict.cause)
+        return self._decision(False, Mode.TRANSPORT, verdict.cause, self._carry_chunk(g, obj, self._transport), extra)
 
-    def _reference(self, g: Grounding, obj, type_: str) -> tgt.Target | None:
+    def _rivals(self, g: Grounding, clause) -> list[tuple[Entity, float]]:
+        """S5's competing destinations: the habitual (S1) regions and fixtures other than the
+        instructed one (a fixture with regions stands through them), with their carry radii."""
+        out = []
+        for e in g.entities.values():
+            if e.kind not in ("region", "fixture") or e.name in (clause.destination, clause.destination.split("/")[0]):
+                continue
+            if e.kind == "fixture" and any(x.name.startswith(e.name + "/") for x in g.entities.values()):
+                continue
+            if self.habits.habitual(e, g):
+                cls = self.stats.cls(e.cls)
+                out.append((e, (cls.carry_radius if cls else None) or 0.0))
+        return out
+
+    def _floored(self, g: Grounding, clause, obj: Entity, chunk: np.ndarray) -> np.ndarray:
+        """G9: while carrying, the policy's rows keep the held object over the height floor of
+        the destination class (not under A6, nor for masked classes)."""
+        if not self.ab.assist or self.ab.naive:
+            return chunk
+        dest = g.entities[clause.destination]
+        cls = self.stats.cls(dest.cls)
+        if not cls:
+            return chunk
+        z = self.profile.pos.start + 2
+        return carry.raise_to_floor(chunk, obj, carry.place(dest, cls), self.kappa_p, self.profile.pos_scale, z,
+                                    self.profile.limit)
+
+    def _reference(self, g: Grounding, obj: Entity, type_: str) -> tgt.Target | None:
         """The demonstrated pre-contact configuration of the instructed object (G3)."""
         type_stats = self.stats.type(type_)
-        clause = self._clause(g)
-        dest = g.entities[clause.destination]
-        slice_ = self.stats.slice(type_, destination=clause.destination.split("/")[0], cls=dest.cls)
+        dest = g.entities[self._clause(g).destination]
+        slice_ = self.stats.slice(type_, destination=dest.name.split("/")[0], cls=dest.cls)
         if type_stats is None or slice_ is None:
             return None
         return tgt.approach_target(obj, type_stats, slice_, g.ee_pos, g.ee_rot, self.s, self.eps)
 
-    def _stalled(self, g: Grounding, reference: tgt.Target) -> int | None:
-        """S7: steps without progress once they reach N (N after a completed clause), else None."""
-        if g.step is None:
-            return None
-        point = reference.grasp if reference.grasp is not None else reference.pos
-        since = self.progress.update(
-            g.step,
-            float(np.linalg.norm(g.ee_pos - point)),
-            tgt.posture_error(reference, g.ee_rot),
-            g.gripper,
-            self.s,
-            self.s_r,
-        )
-        limit = int(self.stats.globals["N"] if self.stage == 0 else self.stats.globals["N_after_clause"])
-        return since if since >= limit else None
+    # -- transitions and their bookkeeping ----------------------------------------------------
 
-    # -- internals ----------------------------------------------------------------------------
-
-    def _clause(self, g: Grounding):
-        return g.clauses[self.stage] if self.stage < len(g.clauses) else None
-
-    def _phase(self, carrying: bool) -> None:
-        """Enter the approach or carry stage of the active clause. Each stage keeps its own
-        budget of transports (G10) across re-entries: a regrasp does not refill it."""
-        self.budgets[(self.stage, self.carrying)] = self.budget
-        self.carrying = carrying
-        self.budget = self.budgets.get((self.stage, carrying), self.budget_per_stage)
-
-    def _switch(self, g: Grounding, index: int) -> None:
-        """P4: make clause `index` the active instance, with a fresh stage."""
-        self.budgets[(self.stage, self.carrying)] = self.budget
-        self.stage = index
-        self.budget = self.budgets.get((index, self.carrying), self.budget_per_stage)
-        self.touched = self.lifted = self.certified = False
-        self.corridor = None
-        self.progress = approach.Progress()
-        self.carry_progress = approach.Progress()
-
-    def _touched_other(self, g: Grounding) -> int | None:
-        """The index of another unsatisfied clause whose object the hand is at, if any."""
-        for i, c in enumerate(g.clauses):
-            if i != self.stage and i not in self.done:
-                e = g.entities[c.object]
-                if not box_offset(g.ee_pos, e.pos, e.half + 0.005).any():
-                    return i
-        return None
-
-    def _clause_of(self, g: Grounding, name: str) -> int | None:
-        for i, c in enumerate(g.clauses):
-            if c.object == name and i not in self.done:
-                return i
-        return None
-
-    def _identify(self, e):
-        """G2 identity of an entity, cached for the episode (geometry does not change)."""
-        known = self._identities.get(e.name)
-        if known is None or known[0] != e.shape or (e.shape is None and not np.allclose(known[1], e.half, atol=1e-3)):
-            known = (e.shape, e.half, self.types.identify(e.shape, e.half))
-            self._identities[e.name] = known
-        return known[2]
-
-    def _rho(self, type_: str) -> float:
-        rho = self._rhos.get(type_)
-        if rho is None:
-            t = self.stats.type(type_) or {}
-            rho = self._rhos[type_] = float(t.get("commitment_radius") or 0.0)
-        return rho
-
-    def _candidates(self, g: Grounding, instructed: str) -> list[Box]:
-        """S1: the instructed object and the watch set (every other movable object); under A2
-        the instructed object alone."""
-        boxes = []
-        objects = [
-            e
-            for e in g.entities.values()
-            if e.kind == "object"
-            and (e.movable or e.name == instructed)
-            and (self.ab.competitors or e.name == instructed)
-        ]
-        fresh = [e for e in objects if e.name not in self._identities or self._identities[e.name][0] != e.shape]
-        for e, ident in zip(fresh, self.types.identify_many([(e.shape, e.half) for e in fresh])):
-            self._identities[e.name] = (e.shape, e.half, ident)
-        for e in objects:
-            ident = self._identify(e)
-            boxes.append(Box(e.name, e.pos, e.half, self._rho(ident.type) if ident else 0.0))
-        return boxes
-
-    def _start(self, g: Grounding, obj, reference: tgt.Target | None, cause: str) -> Transport | None:
+    def _start(self, g: Grounding, obj: Entity, reference: tgt.Target | None, cause: str) -> Transport | None:
         """A transport to `reference` (this replan's pre-contact target), or under A4 to the fixed one."""
-        target = reference if self.ab.precontact else tgt.fixed_target(obj, g.ee_rot, FIXED_HEIGHT, self.s)
+        if self.ab.precontact:
+            target = reference
+        else:
+            target = tgt.fixed_target(obj, g.ee_rot, self.stats.config.fixed_height, self.s)
         if target is None:
             return None
-        self._spend()
-        self.progress = approach.Progress()
-        self.transport = Transport(target, cause)
-        self.event = "transport started: target " + ", ".join(f"{v:.3f}" for v in target.pos)
-        return self.transport
+        self._budget.spend()
+        self._approach.progress = self._approach.fresh()
+        self._transport = Transport(target, cause)
+        self._note("transport started: target " + ", ".join(f"{v:.3f}" for v in target.pos))
+        self._machine.go(Phase.TRANSPORT, cause)
+        return self._transport
 
-    def _may_start(self) -> bool:
-        """G10: two transports per stage at most, the second only with a completion certificate."""
-        return self.budget > 0 and (self.budget == self.budget_per_stage or self.certified)
+    def _end(self, why: str, to: Phase | None) -> None:
+        """The transport ends (landed, dissolved); `to`: the phase after it (None: the caller's)."""
+        self._transport = None
+        self._note(f"transport {why}")
+        if to is not None:
+            self._machine.go(to, f"transport {why}")
 
-    def _spend(self) -> None:
-        self.budget -= 1
-        self.certified = False
+    def _after_carry_transport(self) -> Phase:
+        return Phase.PLACING if self._watch.place is not None else Phase.CARRY
 
-    def _end(self, why: str) -> None:
-        self.transport = None
-        self.event = (self.event + "; " if self.event else "") + f"transport {why}"
+    def _switch(self, g: Grounding, index: int, to: Phase) -> None:
+        """P4: make clause `index` the active instance, with a fresh approach stage (a switch
+        happens while approaching, or as a carry ends)."""
+        self._budget.move((self._stage, False), (index, False))
+        self._stage = index
+        self._budget.certified = self._at_object = False
+        self._contact.new_stage()
+        self._corridor = None
+        self._approach.progress = self._approach.fresh()
+        self._carry.new_clause()
+        self._machine.go(to, f"clause {index}")
 
-    def _transport_chunk(self, g: Grounding, t: Transport) -> np.ndarray:
-        rows = self.shape[0] if self.shape else self.config.replan
-        if self.ab.bounded:
-            chunk = plan(
-                g.ee_pos,
-                g.ee_rot,
-                t.target,
-                rows,
-                self.profile.grip_open,
-                self.s,
-                self.s_r,
-                self.kappa_p,
-                self.kappa_r,
-                self.profile,
-            )
-        else:
-            chunk = plan_unbounded(
-                g.ee_pos, g.ee_rot, t.target.pos, t.target.rot, rows, self.profile.grip_open, self.profile
-            )
-        return chunk.astype(self.dtype) if self.dtype is not None else chunk
+    def _stuck(self, t: Transport) -> bool:
+        """G10: the error has not fallen by more than epsilon over n replans (never under A3)."""
+        n = self.n
+        return self.ab.commitment and len(t.errors) > n and t.errors[-n - 1] - min(t.errors[-n:]) <= self.eps
 
     def _hand_back(self, g: Grounding, goal_z: float | None, after_grasp: bool) -> None:
         """G8: a transport handed control back (or, onto a supporting surface, began its
@@ -509,44 +494,63 @@ class GuidanceEngine(CarryStage):
         if self.first_hand_back is None:
             self.first_hand_back = "after grasp" if after_grasp else "before grasp"
         grip = self.profile.grip_close if after_grasp else self.profile.grip_open  # the landed transport's command
-        self.replacement.landed(g.ee_pos, g.ee_rot, goal_z, after_grasp, grip)
+        self._replacement.landed(g.ee_pos, g.ee_rot, goal_z, after_grasp, grip)
+
+    # -- helpers --------------------------------------------------------------------------------
+
+    def _clause(self, g: Grounding):
+        return g.clauses[self._stage] if self._stage < len(g.clauses) else None
+
+    def _touched_other(self, g: Grounding) -> int | None:
+        """The index of another unsatisfied clause whose object the hand is at, if any."""
+        for i, c in enumerate(g.clauses):
+            if i != self._stage and i not in self._done:
+                e = g.entities[c.object]
+                if not box_offset(g.ee_pos, e.pos, e.half + CONTACT).any():
+                    return i
+        return None
+
+    def _clause_of(self, g: Grounding, name: str) -> int | None:
+        return next((i for i, c in enumerate(g.clauses) if c.object == name and i not in self._done), None)
+
+    def _chunk_rows(self) -> int:
+        return self._rows or self.config.replan
+
+    def _carry_chunk(self, g: Grounding, obj: Entity, t: Transport) -> np.ndarray:
+        chunk, note = self.planner.carry(g, obj, t, self.phase is Phase.ESCORT, self._chunk_rows())
+        if note:
+            self._note(note)
+        return chunk
 
     def _replaced(self, g: Grounding, chunk: np.ndarray) -> np.ndarray:
         """The policy's chunk, or after a hand-back under the replacement study the scripted
         one (before the wrapper's constraints; detection has already read the policy's)."""
-        return self.replacement.apply(
-            chunk, g.ee_pos, g.ee_rot, self.profile, self.s, self.s_r, self.kappa_p, self.kappa_r, self.eps
-        )
+        return self._replacement.apply(chunk, g.ee_pos, g.ee_rot, self.profile, self.s, self.s_r, self.kappa_p,
+                                       self.kappa_r, self.eps)
 
-    def _clamped(self, chunk: np.ndarray, dtype: np.dtype) -> np.ndarray:
-        """G12: the policy's commands within the envelope of the demonstrated commands, in its dtype."""
-        if self.config.clamp_policy:
-            g = self.stats.globals
-            chunk = clamp_to_envelope(
-                chunk, g["envelope_carry" if self.carrying else "envelope_approach"], g["envelope_rot"], self.profile
-            )
-        return chunk.astype(dtype)
+    def _clamped(self, chunk: np.ndarray) -> np.ndarray:
+        return self.planner.clamped(chunk, self.phase.carrying, self.config.clamp_policy)
 
-    def _info(self, mode: Mode, cause: str) -> dict[str, Any]:
+    def _note(self, text: str) -> None:
+        self._events.append(text)
+
+    def _decision(self, query: bool, mode: Mode, cause: str, chunk: np.ndarray | None = None,
+                  extra: dict | None = None) -> Decision:
+        """A decision with the ``reguide`` info: the mode, its cause, the stage and the phase,
+        and what happened since the last one (``event``). A chunk goes out in the backbone's dtype."""
+        if chunk is not None and self._dtype is not None:
+            chunk = chunk.astype(self._dtype)
         info = {
             "mode": mode.value,
             "cause": cause,
-            "stage": f"{'carry' if self.carrying else 'approach'} {self.stage}",
-            "transports_left": self.budget,
-            "scene": self.scene or "",
+            "stage": f"{'carry' if self.phase.carrying else 'approach'} {self._stage}",
+            "phase": self.phase.value,
+            "transports_left": self._budget.left,
+            "scene": self.habits.scene or "",
         }
         if self.first_hand_back is not None:
             info["first_hand_back"] = self.first_hand_back
-        if self.event:
-            info["event"], self.event = self.event, ""
-        return info
-
-
-def _nearest_within(boxes: list[Box], q: np.ndarray) -> str | None:
-    """A3: the referent by proximity: the nearest box whose distance is within its radius."""
-    best, best_d = None, np.inf
-    for b in boxes:
-        d = float(np.linalg.norm(box_offset(q, b.centre, b.half)))
-        if d <= b.rho and d < best_d:
-            best, best_d = b.name, d
-    return best
+        if self._events:
+            info["event"] = "; ".join(self._events)
+            self._events = []
+        return Decision(query, chunk, info | (extra or {}))

@@ -13,6 +13,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from stats.model import Clause
+from stats.schema import Shape
+
 from ..errors import ProxyError
 from . import rot as R
 
@@ -28,7 +31,7 @@ class Entity(NamedTuple):
     quat: np.ndarray         # orientation (w, x, y, z), world
     half: np.ndarray         # half-extents of that box [m]
     joint: str
-    shape: dict | None
+    shape: Shape | None      # the geometric identity descriptor (G2), where the side channel gives one
     cls: str | None
 
     @property
@@ -39,13 +42,6 @@ class Entity(NamedTuple):
     def rot(self) -> np.ndarray:
         """Orientation as a 3x3 matrix (computed when asked: most entities never are)."""
         return R.from_quat(self.quat)
-
-
-@dataclass(frozen=True)
-class Clause:
-    object: str
-    destination: str
-    relation: str
 
 
 @dataclass(frozen=True)
@@ -71,9 +67,14 @@ def _vec(side: Mapping, key: str, n: int) -> np.ndarray:
     return v
 
 
+QUAT_NORM = (0.5, 2.0)
+"""A quaternion whose norm lies outside this is refused, not normalised: it is not a rotation
+that lost precision on the way, it is something else."""
+
+
 def _quat(v: np.ndarray, what: str) -> np.ndarray:
     norm = math.sqrt(float(v @ v))
-    if not 0.5 < norm < 2.0:
+    if not QUAT_NORM[0] < norm < QUAT_NORM[1]:
         raise GroundingError(f"{what} is not a unit quaternion (norm {norm:.3g})")
     return R.from_quat(v)
 
@@ -90,6 +91,21 @@ def _culprit(raw: list) -> None:
             except GroundingError as exc:
                 raise GroundingError(f"entity {e['name']!r}: {exc}") from None
     raise GroundingError("reguide/entities could not be read")
+
+
+def _shape(e: dict) -> Shape | None:
+    """An entity's descriptor: a map of `height`, two `widths` and optionally `top_fill`."""
+    shape = e.get("shape")
+    if not isinstance(shape, dict):
+        return None
+    try:
+        widths = tuple(float(w) for w in shape["widths"])
+        out = Shape(float(shape["height"]), widths, float(shape.get("top_fill", 1.0)))
+    except (KeyError, TypeError, ValueError):
+        out = None
+    if out is None or len(widths) != 2 or not math.isfinite(out.height + sum(widths) + out.top_fill):
+        raise GroundingError(f"entity {e['name']!r}: shape must hold a height, two widths and optionally a top_fill")
+    return out
 
 
 def parse(side: Mapping[str, Any]) -> Grounding:
@@ -115,15 +131,14 @@ def parse(side: Mapping[str, Any]) -> Grounding:
     if not ok:
         _culprit(raw)
     q2 = np.einsum("ij,ij->i", quat, quat)
-    if np.any((q2 < 0.25) | (q2 > 4.0)):
-        bad = raw[int(np.argmax((q2 < 0.25) | (q2 > 4.0)))]["name"]
+    off = (q2 <= QUAT_NORM[0] ** 2) | (q2 >= QUAT_NORM[1] ** 2)
+    if np.any(off):
+        bad = raw[int(np.argmax(off))]["name"]
         raise GroundingError(f"entity {bad!r} quat is not a unit quaternion")
     entities: dict[str, Entity] = {}
     for i, e in enumerate(raw):
-        shape = e.get("shape")
         entities[e["name"]] = Entity(e["name"], str(e.get("kind", "object")), pos[i], quat[i], half[i],
-                                     str(e.get("joint", "none")), shape if isinstance(shape, dict) else None,
-                                     e.get("class"))
+                                     str(e.get("joint", "none")), _shape(e), e.get("class"))
     task = side.get("reguide/task")
     if not isinstance(task, dict) or not isinstance(task.get("clauses"), list) or not task["clauses"]:
         raise GroundingError("missing reguide/task with a non-empty clauses list")
@@ -134,7 +149,7 @@ def parse(side: Mapping[str, Any]) -> Grounding:
         for role in ("object", "destination"):
             if c.get(role) not in entities:
                 raise GroundingError(f"clause {role} {c.get(role)!r} is not an entity of the scene")
-        clauses.append(Clause(c["object"], c["destination"], str(c.get("relation", "on"))))
+        clauses.append(Clause(c["object"], c["destination"], relation=str(c.get("relation", "on"))))
     step = side.get("reguide/step")
     return Grounding(side.get("reguide/episode") if isinstance(side.get("reguide/episode"), str) else None,
                      int(step) if isinstance(step, (int, np.integer)) else None, ee_pos, ee_rot, gripper, entities,

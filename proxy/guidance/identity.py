@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stats.schema import Shape, TypeStats
+
 FILL_FLOOR = 0.02
 """Top fill below this counts as this, so that the log stays finite."""
 
@@ -22,32 +24,31 @@ class Identity:
     distance: float
 
 
-def _phi(shape: dict) -> np.ndarray:
-    w = sorted(shape["widths"], reverse=True)
-    return np.array([shape["height"], w[0], w[1], max(shape.get("top_fill", 1.0), FILL_FLOOR)], dtype=float)
+def _phi(shape: Shape) -> np.ndarray:
+    w = sorted(shape.widths, reverse=True)
+    return np.array([shape.height, w[0], w[1], max(shape.top_fill, FILL_FLOOR)], dtype=float)
 
 
 class TypeTable:
     """The descriptors of the training types that have demonstrations, for fast lookups."""
 
-    def __init__(self, types: dict[str, dict], eps: float) -> None:
-        rows = [(k, _phi(v["shape"])) for k, v in types.items() if v.get("shape") and v.get("demos")]
+    def __init__(self, types: dict[str, TypeStats], eps: float) -> None:
+        rows = [(k, _phi(v.shape)) for k, v in types.items() if v.shape and v.demos]
         self.names = [k for k, _ in rows]
         self.phi = np.array([p for _, p in rows]).reshape(-1, 4)
         self.log_phi = np.log(np.maximum(self.phi, 1e-6))
         self.eps = eps
 
-    def identify(self, shape: dict | None, half: np.ndarray) -> Identity | None:
+    def identify(self, shape: Shape | None, half: np.ndarray) -> Identity | None:
         """The training type of an entity with descriptor `shape` (or, lacking one, box `half`)."""
         out = self.identify_many([(shape, half)])
         return out[0] if out else None
 
-    def identify_many(self, items: list[tuple[dict | None, np.ndarray]]) -> list[Identity]:
+    def identify_many(self, items: list[tuple[Shape | None, np.ndarray]]) -> list[Identity]:
         """`identify` for several entities at once (one array operation for all)."""
         if not self.names or not items:
             return []
-        phi = np.array([_phi(shape if shape is not None else
-                             {"height": 2 * half[2], "widths": [2 * half[0], 2 * half[1]], "top_fill": 1.0})
+        phi = np.array([_phi(shape if shape is not None else Shape(2 * half[2], (2 * half[0], 2 * half[1])))
                         for shape, half in items])
         close = np.all(np.abs(phi[:, None, :3] - self.phi[None, :, :3]) <= self.eps, axis=2)  # (items, types)
         dist = np.linalg.norm(np.log(np.maximum(phi, 1e-6))[:, None, :] - self.log_phi[None], axis=2)

@@ -17,8 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stats.schema import SliceStats, TypeStats
+
 from . import rot as R
 from .grounding import Entity
+from .margins import ANY_POSTURE
 
 
 @dataclass(frozen=True)
@@ -39,16 +42,16 @@ class Target:
         return np.array([self.pos[0], self.pos[1], max(self.pos[2], self.top + self.hover)])
 
 
-def approach_target(entity: Entity, type_stats: dict, slice_: dict, ee_pos: np.ndarray, ee_rot: np.ndarray,
-                    step: float, eps: float) -> Target:
-    half_local = np.asarray(type_stats["half_extents_local"])
+def approach_target(entity: Entity, type_stats: TypeStats, slice_: SliceStats, ee_pos: np.ndarray,
+                    ee_rot: np.ndarray, step: float, eps: float) -> Target:
+    half_local = np.asarray(type_stats.half_extents_local)
     toward = ee_pos - entity.pos
-    yaw_free = bool(slice_["yaw_free"])
+    yaw_free = slice_.yaw_free
     if yaw_free:
         toward = ee_rot[:, 0]
     frame = R.canonical_frame(entity.rot, half_local, eps, toward)
     top = float(entity.pos[2] + entity.half[2])
-    offset = np.asarray(slice_["grasp_offset"], dtype=float)
+    offset = np.asarray(slice_.grasp_offset, dtype=float)
     shift = frame @ offset
     xy = entity.pos[:2] + shift[:2]
     if yaw_free:  # the hand's yaw holds up to a half turn: take the nearer of the two grasp points
@@ -57,23 +60,23 @@ def approach_target(entity: Entity, type_stats: dict, slice_: dict, ee_pos: np.n
         if np.linalg.norm(entity.pos[:2] + other[:2] - ee_pos[:2]) < np.linalg.norm(xy - ee_pos[:2]):
             frame, shift = turned, other
             xy = entity.pos[:2] + shift[:2]
-    z = top + float(type_stats.get("entry_altitude") or 0.0)
-    rot = frame @ R.from_quat(slice_["grasp_rotation"])
+    entry = type_stats.entry_altitude or 0.0
+    z = top + entry
+    rot = frame @ R.from_quat(slice_.grasp_rotation)
     if R.angle((rot @ R.HALF_TURN_Z).T @ ee_rot) < R.angle(rot.T @ ee_rot):
         rot = rot @ R.HALF_TURN_Z  # the jaws are symmetric under a half turn: the nearer of the two (G4)
-    align = type_stats.get("alignment_altitude")
-    return Target(np.array([xy[0], xy[1], z]), rot, yaw_free, step, float(slice_.get("lateral_tolerance") or step),
-                  float(slice_.get("posture_tolerance") or math.pi), slice_.get("yaw_tolerance"),
-                  float(align) if align is not None else float(type_stats.get("entry_altitude") or 0.0), top,
-                  np.array([xy[0], xy[1], top + shift[2]]))
+    align = type_stats.alignment_altitude
+    return Target(np.array([xy[0], xy[1], z]), rot, yaw_free, step, slice_.lateral_tolerance or step,
+                  slice_.posture_tolerance or ANY_POSTURE, slice_.yaw_tolerance,
+                  align if align is not None else entry, top, np.array([xy[0], xy[1], top + shift[2]]))
 
 
 def fixed_target(entity: Entity, ee_rot: np.ndarray, height: float, step: float) -> Target:
     """A1/A4: `height` over the referent's box centre, keeping the hand's posture; landing is
     coming within one step of it (no posture target, no descent tolerance)."""
     top = float(entity.pos[2] + entity.half[2])
-    return Target(np.array([entity.pos[0], entity.pos[1], top + height]), ee_rot, True, step, step, math.pi, None,
-                  height, top)
+    return Target(np.array([entity.pos[0], entity.pos[1], top + height]), ee_rot, True, step, step, ANY_POSTURE,
+                  None, height, top)
 
 
 def yaw_residual(target: Target, rot: np.ndarray) -> float:

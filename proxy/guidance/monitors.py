@@ -1,0 +1,403 @@
+"""The mechanisms the engine composes. Each is handed what it needs and returns a verdict; none
+changes the engine's phase (only `engine.GuidanceEngine` does, through `phases.Machine`).
+
+* `Contact`: the interaction state of the hand and the instructed object (P3).
+* `Budget`: transports per stage and the completion certificate of a second one (G10).
+* `Habits`: the retrieved training scene and its habitual destinations (S1).
+* `Referents`: geometric identity (G2) and the candidates of the commitment test (S1, S3).
+* `ApproachMonitor`: wrong binding, posture mismatch, failure to bind, unseen object (S4, S6-S8).
+* `CarryMonitor`: destination mismatch (S5) and the carry's own failure to progress (G11).
+* `PlacementWatch`: the completion certificates while the policy places (G11).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from stats import embedding
+from stats.constants import GRIPPER_REST, Progress
+from stats.geometry import box_offset
+from stats.schema import ClassStats, Stats
+
+from . import approach, carry
+from . import target as tgt
+from .ablations import Ablations
+from .commit import Box
+from .grounding import Entity, Grounding
+from .identity import Identity, TypeTable
+from .margins import CONTACT, HELD_DRIFT, HELD_SWING, REACH, SAME_BOX
+from .phases import Interaction
+
+
+@dataclass(frozen=True)
+class Gains:
+    """The statistics every mechanism steps with (read once from the file)."""
+
+    kappa_p: float      # tracking gain of translation (P1)
+    kappa_r: float      # ... of rotation
+    s: float            # approach step bound [m] (Eq. 6)
+    s_r: float          # rotation step bound [rad]
+    s_carry: float      # carry step bound [m]
+    eps: float          # epsilon [m]
+    n: int              # consecutive replans of a verdict (n)
+
+    @staticmethod
+    def of(stats: Stats) -> Gains:
+        g, c = stats.globals, stats.config
+        return Gains(g.kappa_p, g.kappa_R, g.step_approach, g.step_rot, g.step_carry, c.epsilon, c.n_consecutive)
+
+
+# -- P3 --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Reading:
+    state: Interaction
+    at_object: bool     # the hand is at the instructed object (near, attached, or holding it)
+    held: bool
+
+
+class Contact:
+    """P3 from relative motion: held when the object was lifted `onset` clear of its rest in
+    this stage and keeps its offset to the TCP within the hand's reach; the hand is at it within
+    `margins.CONTACT` of its box. Not latched: a hand that touched and left is free again."""
+
+    def __init__(self, onset: float) -> None:
+        self.onset = onset
+        self.rest_z: dict[str, float] = {}
+        self.prev_rel: np.ndarray | None = None
+        self.lifted = False
+
+    def new_stage(self) -> None:
+        self.lifted = False
+
+    def read(self, g: Grounding, obj: Entity, carrying: bool) -> Reading:
+        at = not box_offset(g.ee_pos, obj.pos, obj.half + CONTACT).any()
+        self.rest_z.setdefault(obj.name, float(obj.pos[2]))
+        rel = obj.pos - g.ee_pos
+        drift = HELD_SWING if carrying else HELD_DRIFT  # hysteresis
+        with_hand = self.prev_rel is not None and float(np.linalg.norm(rel - self.prev_rel)) < drift
+        with_hand = with_hand and not box_offset(g.ee_pos, obj.pos, obj.half + drift + REACH).any()
+        self.prev_rel = rel
+        if obj.pos[2] > self.rest_z[obj.name] + self.onset:
+            self.lifted = True
+        held = self.lifted and with_hand
+        if held:
+            state = Interaction.EFFECTING
+        elif carrying:
+            state = Interaction.DETACHING
+        elif at:
+            state = Interaction.ATTACHED if with_hand else Interaction.NEAR
+        else:
+            state = Interaction.FREE
+        return Reading(state, at, held)
+
+
+# -- G10 -------------------------------------------------------------------------------------
+
+
+class Budget:
+    """G10: each stage (clause, approach or carry) has `per_stage` transports, kept across
+    re-entries (a regrasp does not refill it); a second one needs a completion certificate."""
+
+    def __init__(self, per_stage: int) -> None:
+        self.per_stage = per_stage
+        self.left = per_stage
+        self.saved: dict[tuple[int, bool], int] = {}
+        self.certified = False
+
+    def move(self, old: tuple[int, bool], new: tuple[int, bool]) -> None:
+        """Leave stage `old` (clause index, carrying) for `new`."""
+        self.saved[old] = self.left
+        self.left = self.saved.get(new, self.per_stage)
+
+    def may_start(self) -> bool:
+        return self.left > 0 and (self.left == self.per_stage or self.certified)
+
+    def spend(self) -> None:
+        self.left -= 1
+        self.certified = False
+
+
+# -- S1 --------------------------------------------------------------------------------------
+
+
+class Habits:
+    """S1: the training scene nearest to the episode's first settled frame; the goal predicates
+    of its tasks give the habitual destinations (names and classes), every clause of every task
+    counting. (Habitual objects need no list of their own: every movable object is a candidate
+    referent, as the watch set.)"""
+
+    def __init__(self, stats: Stats) -> None:
+        self.stats = stats
+        self.embed = embedding.encoder(stats.config.scene_encoder)  # the encoder mining used
+        self.library = {k: np.asarray(v.embedding) for k, v in stats.scenes.items() if v.embedding}
+        self.clear()
+
+    def clear(self) -> None:
+        self.scene: str | None = None
+        self.destinations: set[str] | None = None
+        self.classes: set[str] = set()
+
+    def retrieve(self, image: np.ndarray) -> str | None:
+        """The scene, or None when the statistics hold no scene embeddings."""
+        if not self.library:
+            return None
+        try:
+            scene, _ = embedding.nearest(self.embed(image), self.library)
+        except ValueError:
+            return None
+        self.scene = scene
+        self.destinations, self.classes = set(), set()
+        for task in self.stats.scenes[scene].tasks:
+            for c in task.clauses:
+                self.destinations.add(c.destination)
+                self.classes.add(c.cls)
+        return scene
+
+    def habitual(self, e: Entity, g: Grounding) -> bool:
+        """Whether a destination entity is habitual: by name if the scene has it, else by class
+        (without a retrieval every other destination competes)."""
+        if self.destinations is None:
+            return True
+        if e.name.split("/")[0] in self.destinations or e.name in self.destinations:
+            return True
+        named = any(d in g.entities or any(x.startswith(d + "/") for x in g.entities) for d in self.destinations)
+        return not named and e.cls in self.classes
+
+
+# -- G2, S3 ----------------------------------------------------------------------------------
+
+
+class Referents:
+    """G2 identities, cached for the episode (geometry does not change), and the boxes of the
+    commitment test with their radii rho_e."""
+
+    def __init__(self, stats: Stats, eps: float) -> None:
+        self.stats = stats
+        self.types = TypeTable(stats.types, eps)
+        self.rhos = {k: t.commitment_radius or 0.0 for k, t in stats.types.items()}
+        self.known: dict[str, tuple] = {}
+
+    def clear(self) -> None:
+        self.known = {}
+
+    def identify(self, e: Entity) -> Identity | None:
+        known = self.known.get(e.name)
+        moved = e.shape is None and known is not None and not np.allclose(known[1], e.half, atol=SAME_BOX)
+        if known is None or known[0] != e.shape or moved:
+            known = (e.shape, e.half, self.types.identify(e.shape, e.half))
+            self.known[e.name] = known
+        return known[2]
+
+    def rho(self, type_: str) -> float:
+        return self.rhos.get(type_, 0.0)
+
+    def candidates(self, g: Grounding, instructed: str, competitors: bool) -> list[Box]:
+        """S1: the instructed object and the watch set (every other movable object); without
+        `competitors` (A2) the instructed object alone."""
+        objects = [e for e in g.entities.values() if e.kind == "object"
+                   and (e.movable or e.name == instructed) and (competitors or e.name == instructed)]
+        fresh = [e for e in objects if e.name not in self.known or self.known[e.name][0] != e.shape]
+        for e, ident in zip(fresh, self.types.identify_many([(e.shape, e.half) for e in fresh])):
+            self.known[e.name] = (e.shape, e.half, ident)
+        boxes = []
+        for e in objects:
+            ident = self.identify(e)
+            boxes.append(Box(e.name, e.pos, e.half, self.rho(ident.type) if ident else 0.0))
+        return boxes
+
+
+def nearest_within(boxes: list[Box], q: np.ndarray) -> str | None:
+    """A3: the referent by proximity: the nearest box whose distance is within its radius."""
+    best, best_d = None, np.inf
+    for b in boxes:
+        d = float(np.linalg.norm(box_offset(q, b.centre, b.half)))
+        if d <= b.rho and d < best_d:
+            best, best_d = b.name, d
+    return best
+
+
+# -- S4, S6, S7, S8 --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ApproachVerdict:
+    cause: str | None = None         # a trigger that wants a transport
+    switch_to: int | None = None     # P4: the policy commits to another unsatisfied clause's object
+
+
+class ApproachMonitor:
+    """The approach-stage triggers, in the order of Algorithm 1."""
+
+    def __init__(self, gains: Gains, ablations: Ablations, windows: tuple[int, int]) -> None:
+        self.gains, self.ab = gains, ablations
+        self.windows = windows   # N and N after a completed clause [steps]
+        self.progress = self.fresh()
+
+    def fresh(self) -> Progress:
+        return Progress(self.gains.s, self.gains.s_r)
+
+    def verdict(self, g: Grounding, obj: Entity, ident: Identity, referent: str | None, other_clause: int | None,
+                reference: tgt.Target | None, r_hat: np.ndarray, first: bool, at_object: bool,
+                after_clause: bool, rho: float) -> ApproachVerdict:
+        """`first`: the episode's first decision; `other_clause`: the unsatisfied clause whose
+        object `referent` is, if any."""
+        ab, cause = self.ab, None
+        if ab.naive:
+            if first:
+                cause = "naive transport: over the instructed object at the start (A1)"
+        elif not ident.seen and first and ab.commitment:
+            cause = "unseen object: first decision (S8)"
+        elif referent is not None and referent != obj.name and other_clause is not None:
+            return ApproachVerdict(switch_to=other_clause)
+        elif referent is not None and referent != obj.name:
+            far = float(np.linalg.norm(box_offset(g.ee_pos, obj.pos, obj.half))) >= rho
+            if (far and not at_object) or not ab.commitment:
+                cause = f"wrong binding: policy commits to {referent} (S4)"
+        if cause is None and reference is not None and not at_object and ab.commitment and not ab.naive:
+            stalled = self._stalled(g, reference, after_clause)
+            if stalled is not None:
+                cause = f"failure to bind: {stalled} steps without progress (S7)"
+            elif g.ee_pos[2] > reference.top and approach.posture_mismatch(reference, g.ee_rot, r_hat, self.gains.s_r):
+                cause = "posture mismatch: the chunk does not turn the hand to the demonstrated posture (S6)"
+        return ApproachVerdict(cause)
+
+    def _stalled(self, g: Grounding, reference: tgt.Target, after_clause: bool) -> int | None:
+        """S7: steps without progress once they reach N, else None."""
+        if g.step is None:
+            return None
+        point = reference.grasp if reference.grasp is not None else reference.pos
+        since = self.progress.update(g.step, float(np.linalg.norm(g.ee_pos - point)),
+                                     tgt.posture_error(reference, g.ee_rot), g.gripper)
+        limit = self.windows[1] if after_clause else self.windows[0]
+        return since if since >= limit else None
+
+
+# -- S5, G11 (carrying) ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CarryVerdict:
+    cause: str | None
+    rival: str          # the destination the carry commits to instead ("" if none)
+    certifies: bool     # G11: no progress toward the destination for N steps
+
+
+class CarryMonitor:
+    """S5: a carry that commits to another (habitual) destination, by heading for n consecutive
+    chunks or by dwelling over it, without committing to the instructed one, with a stable grasp
+    (S5 gate) and the held object inside the demonstrated height envelope; and the carry's own
+    failure to progress toward its destination for N steps (G11)."""
+
+    def __init__(self, gains: Gains, ablations: Ablations, window: int) -> None:
+        self.gains, self.ab, self.window = gains, ablations, window
+        self.verdicts = 0
+        self.prev_gripper: float | None = None   # the finger opening at the previous chunk
+        self.new_clause()
+
+    def restart(self) -> None:
+        """The object was grasped: heading verdicts count afresh."""
+        self.verdicts = 0
+
+    def new_clause(self) -> None:
+        self.progress = Progress(self.gains.s_carry, self.gains.s_r)
+
+    def verdict(self, g: Grounding, obj: Entity, dest: Entity, dest_cls: ClassStats | None, q_hat: np.ndarray,
+                rivals: list[tuple[Entity, float]], first: bool) -> CarryVerdict:
+        """`rivals`: the habitual destinations other than the instructed one, with their carry
+        radii; `first`: the stage's first chunk."""
+        ab, eps = self.ab, self.gains.eps
+        radius = (dest_cls.carry_radius or 0.0) if dest_cls else 0.0
+        instructed = carry.heading_to(dest, radius, obj.pos[:2], q_hat[:2]) or carry.dwelling_at(
+            dest, radius, obj.pos[:2])
+        rival, dwelling = None, False
+        for e, r in rivals:
+            if carry.dwelling_at(e, r, obj.pos[:2]):
+                rival, dwelling = e.name, True
+                break
+            if carry.heading_to(e, r, obj.pos[:2], q_hat[:2]):
+                rival = e.name
+        if not ab.competitors:
+            rival = None
+        self.verdicts = self.verdicts + 1 if rival and not instructed else 0
+        stable = self.prev_gripper is not None and abs(g.gripper - self.prev_gripper) < GRIPPER_REST
+        self.prev_gripper = g.gripper
+        if ab.commitment:
+            wrong = bool(rival) and not instructed and (dwelling or self.verdicts >= self.gains.n) and stable
+        else:  # A3: no consecutive verdicts, no grasp gate
+            wrong = bool(rival) and not instructed
+        place_ = carry.place(dest, dest_cls) if dest_cls else None
+        bottom = float(obj.pos[2] - obj.half[2])
+        if place_ is not None and ab.commitment:  # S5 gate: inside the height envelope (else the floor lifts it)
+            floor = carry.floor_height(place_, float(np.linalg.norm(obj.pos[:2] - place_.object_target[:2])))
+            wrong = wrong and (floor is None or bottom - place_.surface >= floor - eps)
+        cause, certifies = None, False
+        if ab.naive and first:
+            cause = "naive transport: over the destination after the grasp (A1)"
+        elif wrong:
+            cause = f"wrong destination: carry {'dwells at' if dwelling else 'heads to'} {rival} (S5)"
+        elif place_ is not None and g.step is not None and ab.commitment and not ab.naive:
+            dist = float(np.linalg.norm(obj.pos[:2] - place_.object_target[:2]))
+            since = self.progress.update(g.step, dist, 0.0, 0.0)
+            if since >= self.window and not carry.dwelling_at(dest, radius, obj.pos[:2]):
+                certifies = True
+                cause = f"carry: no progress toward the destination for {since} steps (G11)"
+        return CarryVerdict(cause, rival or "", certifies)
+
+
+# -- G11 (placing) ---------------------------------------------------------------------------
+
+
+class Watch(enum.Enum):
+    QUIET = "quiet"
+    AGAIN = "again"      # the object dwells beside Omega_d longer than the demonstrated dwell: transport again
+    ESCORT = "escort"    # it dwells over Omega_d without descending for that long: escort the release
+
+
+class PlacementWatch:
+    """G11 after a carry hand-back, or once the policy has carried the object over its
+    instructed destination (an unmasked class) itself: leaving Omega_d for n observations
+    certifies a second transport; dwelling outside it within the carry radius for longer than
+    the Q.95 demonstrated dwell transports it again; staying inside it without descending for
+    that long starts the escort (descend to the release height over the target, then open)."""
+
+    def __init__(self, gains: Gains, replan: int) -> None:
+        self.gains, self.replan = gains, replan
+        self.place: carry.Place | None = None
+        self.dwell = self.outside = self.dwell_outside = 0
+        self.prev_bottom: float | None = None
+
+    def watch(self, place: carry.Place, outside_too: bool) -> None:
+        """Start watching `place` (`outside_too`: also restart the count of dwelling beside it)."""
+        self.place, self.dwell, self.outside, self.prev_bottom = place, 0, 0, None
+        if outside_too:
+            self.dwell_outside = 0
+
+    def stop(self, outside_too: bool = False) -> None:
+        self.place = None
+        if outside_too:
+            self.dwell_outside = 0
+
+    def update(self, obj: Entity, dest: Entity, cls: ClassStats | None) -> tuple[bool, Watch]:
+        """(whether the object has been outside Omega_d for n observations: a certificate, what
+        to do)."""
+        p, eps = self.place, self.gains.eps
+        bottom = float(obj.pos[2] - obj.half[2])
+        inside = float(np.linalg.norm(obj.pos[:2] - p.object_target[:2])) <= p.tolerance
+        descending = self.prev_bottom is not None and bottom < self.prev_bottom - eps
+        self.prev_bottom = bottom
+        limit = (cls.dwell_steps if cls else None) or math.inf
+        if not inside:
+            self.dwell = 0
+            self.outside += 1
+            near = carry.dwelling_at(dest, (cls.carry_radius if cls else None) or 0.0, obj.pos[:2])
+            self.dwell_outside = self.dwell_outside + self.replan if near else 0
+            return self.outside >= self.gains.n, Watch.AGAIN if self.dwell_outside > limit else Watch.QUIET
+        self.outside = self.dwell_outside = 0
+        self.dwell = 0 if descending else self.dwell + self.replan
+        return False, Watch.ESCORT if self.dwell > limit else Watch.QUIET

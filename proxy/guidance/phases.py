@@ -1,0 +1,127 @@
+"""The engine's phases, the one table of the transitions between them, and the driver contract.
+
+Two state variables describe a session, and nothing else encodes them:
+
+* `Phase`, the flow of Algorithm 1 for the active clause. An approach stage (`APPROACH`, a
+  `TRANSPORT` to the pre-contact set, the `DESCENT` after its hand-back) is followed by a carry
+  stage (`CARRY`, a `PLACEMENT` transport, the policy `PLACING` under the completion
+  certificates, the `ESCORT` of the release); `ARMING` waits for the hand to leave a completed
+  clause's object, and `DONE` follows the last clause.
+* `Interaction`, the execution state of App. A.4 that the same detector tracks (P3): free,
+  near, attached, effecting (held) and detaching.
+
+`Machine.go` is the only place a phase changes, and it refuses a transition that `TRANSITIONS`
+does not list (a bug in the engine, raised as `TransitionError`). `Contract` enforces the order
+in which a driver calls the engine (see `engine.GuidanceEngine`).
+"""
+
+from __future__ import annotations
+
+import enum
+
+from ..errors import ProxyError
+
+
+class Phase(enum.Enum):
+    APPROACH = "approach"      # the policy approaches the instructed object
+    TRANSPORT = "transport"    # a bounded transport to its pre-contact configuration (G3, G4, G6)
+    DESCENT = "descent"        # after that transport's hand-back: the policy descends in the corridor (G8, G9)
+    CARRY = "carry"            # the object is held and the policy carries it (S5)
+    PLACEMENT = "placement"    # a transport carries it to the instructed placement (G5, G7)
+    PLACING = "placing"        # the policy places it, watched by the completion certificates (G8, G11)
+    ESCORT = "escort"          # the escorted descent and release over the placement (G11)
+    ARMING = "arming"          # a clause is done; the next arms once the hand has left its object (P4)
+    DONE = "done"              # every clause is done
+
+    @property
+    def carrying(self) -> bool:
+        return self in CARRY_STAGE
+
+    @property
+    def transporting(self) -> bool:
+        return self in (Phase.TRANSPORT, Phase.PLACEMENT, Phase.ESCORT)
+
+
+CARRY_STAGE = frozenset({Phase.CARRY, Phase.PLACEMENT, Phase.PLACING, Phase.ESCORT})
+APPROACH_STAGE = frozenset({Phase.APPROACH, Phase.TRANSPORT, Phase.DESCENT})
+
+
+class Interaction(enum.Enum):
+    """P3, App. A.4: the hand and the instructed object."""
+
+    FREE = "free"              # the hand is away from it
+    NEAR = "near"              # the hand is at it (within the contact margin of its box)
+    ATTACHED = "attached"      # at it, and it moves with the hand, not yet lifted
+    EFFECTING = "effecting"    # held: lifted clear of its rest in this stage and moving with the hand
+    DETACHING = "detaching"    # it stopped moving with the hand this observation (released or dropped)
+
+
+_FROM_APPROACH = {Phase.APPROACH, Phase.TRANSPORT, Phase.DESCENT, Phase.CARRY}
+_FROM_CARRY = {Phase.CARRY, Phase.PLACEMENT, Phase.PLACING, Phase.ESCORT, Phase.APPROACH, Phase.ARMING, Phase.DONE}
+TRANSITIONS: dict[Phase, frozenset[Phase]] = {
+    # an instance switch (P4) re-enters APPROACH for another clause
+    Phase.APPROACH: frozenset(_FROM_APPROACH - {Phase.DESCENT}),
+    Phase.TRANSPORT: frozenset(_FROM_APPROACH - {Phase.TRANSPORT}),  # landed, dissolved, or grasped
+    Phase.DESCENT: frozenset(_FROM_APPROACH),
+    Phase.CARRY: frozenset(_FROM_CARRY - {Phase.CARRY}),
+    Phase.PLACEMENT: frozenset(_FROM_CARRY - {Phase.PLACEMENT}),
+    Phase.PLACING: frozenset(_FROM_CARRY - {Phase.PLACING}),
+    Phase.ESCORT: frozenset(_FROM_CARRY - {Phase.ESCORT, Phase.PLACEMENT}),
+    Phase.ARMING: frozenset({Phase.APPROACH, Phase.CARRY}),
+    Phase.DONE: frozenset(),
+}
+"""Phase -> the phases it may go to. A new episode starts over in APPROACH (`Machine.restart`)."""
+
+
+class TransitionError(ProxyError, RuntimeError):
+    """The engine asked for a transition its machine does not have (a bug, never bad input)."""
+
+
+class DriverOrderError(ProxyError, RuntimeError):
+    """The engine was called out of the order its driver contract states."""
+
+
+class Machine:
+    """The current phase and the log of its transitions (for the trace)."""
+
+    def __init__(self) -> None:
+        self.phase = Phase.APPROACH
+        self.changes: list[str] = []
+
+    def go(self, to: Phase, why: str) -> None:
+        """Enter `to` (staying is allowed and logs nothing); raises `TransitionError` for a
+        transition the table does not list."""
+        if to is self.phase:
+            return
+        if to not in TRANSITIONS[self.phase]:
+            raise TransitionError(f"no transition {self.phase.value} -> {to.value} ({why})")
+        self.changes.append(f"{self.phase.value} -> {to.value}: {why}")
+        self.phase = to
+
+    def restart(self) -> None:
+        """A new episode: back to APPROACH, whatever the phase."""
+        self.phase = Phase.APPROACH
+        self.changes.clear()
+
+
+class Contract:
+    """The driver contract: `observe` for every observation; then, when the engine wants the
+    episode's first frame, `set_first_frame` once; then `on_chunk` once, only if the decision
+    asked for the policy (the policy may also fail, and the next `observe` comes instead)."""
+
+    def __init__(self) -> None:
+        self.observed = False       # an observation is waiting for its chunk
+        self.first_frame = False    # ... and for the episode's first frame
+
+    def observe(self, query: bool, wants_first_frame: bool) -> None:
+        self.observed, self.first_frame = query, wants_first_frame
+
+    def frame(self) -> None:
+        if not self.first_frame:
+            raise DriverOrderError("set_first_frame: the engine did not ask for a first frame since the last observe")
+        self.first_frame = False
+
+    def chunk(self) -> None:
+        if not self.observed:
+            raise DriverOrderError("on_chunk without an observe whose decision asked for the policy")
+        self.observed = self.first_frame = False
