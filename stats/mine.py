@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import embedding
-from .constants import GRIPPER_REST, MiningConfig
+from .constants import MiningConfig, Progress
 from .events import Events, demo_events
 from .geometry import canonical_frame, gripper_angle, medoid, rotations, symmetric, yaw_of
 from .model import Demo
@@ -118,11 +118,17 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
             commands["rot"].append(a_rot[ev.start:ev.termination])
             grasps.append(_grasp(demo, clause, ev, rot, cfg))
             carries[_class_of(demo, clause)].append(_carry(demo, clause, ev))
-            run = _longest_no_progress(demo, ev, rot, cfg)
-            (no_progress if k == 0 and len(demo.clauses) == 1 else no_progress_after if k > 0 else []).append(run)
+            if k == 0 and len(demo.clauses) == 1:
+                no_progress.append((demo, ev, rot))
+            elif k > 0:
+                no_progress_after.append((demo, ev, rot))
     if not grasps:
         raise ValueError("no demonstration had a complete grasp-and-carry (entry, engagement, lift, release)")
     s_rot = _q(steps_rot, cfg.upper)
+    s_approach = _q(steps_approach, cfg.upper)
+    # S7: the runs are measured with the rule the engine applies, in its units (s, s_R)
+    no_progress = [_longest_no_progress(*a, s_approach, s_rot) for a in no_progress]
+    no_progress_after = [_longest_no_progress(*a, s_approach, s_rot) for a in no_progress_after]
     out = {
         "schema": SCHEMA,
         "version": VERSION,
@@ -133,7 +139,7 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "global": {
             "kappa_p": _r(_q(kappa_p, cfg.target)), "kappa_R": _r(_q(kappa_r, cfg.target)),
-            "step_approach": _r(_q(steps_approach, cfg.upper)), "step_carry": _r(_q(steps_carry, cfg.upper)),
+            "step_approach": _r(s_approach), "step_carry": _r(_q(steps_carry, cfg.upper)),
             "step_rot": _r(s_rot),
             **{f"envelope_{k}": _r(_q(np.concatenate(v), cfg.envelope)) for k, v in commands.items()},
             "longest_no_progress": int(max(no_progress)) if no_progress else None,
@@ -250,21 +256,16 @@ def _carry(demo: Demo, clause, ev: Events) -> dict:
     }
 
 
-def _longest_no_progress(demo: Demo, ev: Events, rot: Rotation, cfg: MiningConfig) -> int:
-    """Longest run of approach frames with no demonstrated step of progress on any of three
-    channels: position residual to the grasp point, posture residual, gripper closing (S7)."""
+def _longest_no_progress(demo: Demo, ev: Events, rot: Rotation, s: float, s_r: float) -> int:
+    """S7: the longest run of approach frames without a step of progress, by the engine's own
+    rule (`constants.Progress` in units of s and s_R) on its three channels: the position
+    residual to the grasp point, the posture residual, the gripper closing."""
     seg = slice(ev.start, ev.engagement + 1)
     goal_p, goal_r = demo.ee_pos[ev.engagement], rot[ev.engagement]
     pos_res = np.linalg.norm(demo.ee_pos[seg] - goal_p, axis=1)
     rot_res = gripper_angle(goal_r, rot[seg])
-    grip = demo.gripper[seg]
-    best_p, best_r, best_g, run, longest = np.inf, np.inf, np.inf, 0, 0
-    for p, r, g in zip(pos_res, rot_res, grip):
-        progress = p < best_p - cfg.epsilon or r < best_r - 0.02 or g < best_g - GRIPPER_REST
-        best_p, best_r, best_g = min(best_p, p), min(best_r, r), min(best_g, g)
-        run = 0 if progress else run + 1
-        longest = max(longest, run)
-    return longest
+    progress = Progress(s, s_r)
+    return max(progress.update(t, p, r, g) for t, (p, r, g) in enumerate(zip(pos_res, rot_res, demo.gripper[seg])))
 
 
 def _scene(scenes: dict, demo: Demo, embed) -> None:

@@ -13,7 +13,10 @@ from sim_clients.record import demonstrate, write
 from sim_clients.tasks import TRAIN
 from stats import embedding
 from stats.cli import main as stats_main
+from stats.constants import Progress
 from stats.errors import StatsInputError
+from stats.events import demo_events
+from stats.geometry import gripper_angle, rotations
 from stats.mine import MiningConfig, mine
 from stats.readers import read, read_table, write_table
 from stats.schema import load, validate
@@ -106,6 +109,27 @@ def sim_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("demos") / "sim.hdf5"
     write(path, [demonstrate(task, seed) for task in TRAIN.values() for seed in range(5)])
     return path
+
+
+def test_S7_the_engines_progress_rule_never_stalls_for_N_steps_on_a_demonstration(sim_file):
+    """N is one more than the longest stall of the approach demonstrations, measured with the
+    rule the engine applies (`Progress`, in units of s and s_R): replayed through that rule, no
+    demonstrated approach reaches N, and the longest one reaches N - 1."""
+    demos = read(sim_file)
+    s = mine(demos)
+    g, cfg = s["global"], MiningConfig()
+    longest = 0
+    for demo in (d for d in demos if len(d.clauses) == 1 and d.clauses[0].relation != "push_toward"):
+        ev = demo_events(demo, cfg.engagement_window, cfg.onset_height)[0]
+        if not ev.complete:
+            continue
+        rot = rotations(demo.ee_quat)
+        rule = Progress(g["step_approach"], g["step_rot"])
+        for t in range(ev.start, ev.engagement + 1):
+            since = rule.update(t, float(np.linalg.norm(demo.ee_pos[t] - demo.ee_pos[ev.engagement])),
+                                float(gripper_angle(rot[ev.engagement], rot[t : t + 1])[0]), float(demo.gripper[t]))
+            longest = max(longest, since)
+    assert longest == g["N"] - 1
 
 
 def test_mining_the_simulators_demonstrations(sim_file):
