@@ -54,3 +54,19 @@ def test_the_checks_catch_what_they_look_for():
     assert OUTSIDE.search(f"see {SHARED}/design/mechanisms.md")
     assert LINK.findall("the [schema](docs/side-channel.md#keys) and [paper](https://arxiv.org)") == [
         "docs/side-channel.md#keys", "https://arxiv.org"]
+
+
+def test_the_statistics_file_is_documented_field_by_field():
+    """docs/statistics.md names every key the loader reads, so that a user can write or check a
+    file from the repository alone."""
+    from dataclasses import fields
+
+    from stats import schema
+    from stats.constants import MiningConfig
+
+    doc = (ROOT / "docs" / "statistics.md").read_text()
+    records = (MiningConfig, schema.Globals, schema.TypeStats, schema.Shape, schema.SliceStats, schema.ClassStats,
+               schema.Profile, schema.SceneStats, schema.SceneTask, schema.SceneClause)
+    missing = [f"{r.__name__}.{f.metadata.get('key', f.name)}" for r in records for f in fields(r)
+               if f"`{f.metadata.get('key', f.name)}`" not in doc]
+    assert not missing
