@@ -52,7 +52,7 @@ def test_every_phase_has_its_transitions_and_the_machine_refuses_any_other():
     with pytest.raises(TransitionError, match="transport -> placing"):
         m.go(Phase.PLACING, "placing what was never grasped")
     m.go(Phase.DESCENT, "landed")
-    assert m.phase is Phase.DESCENT and m.changes == ["approach -> transport: S4", "transport -> descent: landed"]
+    assert m.phase is Phase.DESCENT and list(m.changes) == ["approach -> transport: S4", "transport -> descent: landed"]
     for phase, targets in TRANSITIONS.items():
         for other in set(Phase) - targets - {phase}:
             m.phase = phase

@@ -18,6 +18,7 @@ in which a driver calls the engine (see `engine.GuidanceEngine`).
 from __future__ import annotations
 
 import enum
+from collections import deque
 
 from ..errors import ProxyError
 
@@ -82,11 +83,11 @@ class DriverOrderError(ProxyError, RuntimeError):
 
 
 class Machine:
-    """The current phase and the log of its transitions (for the trace)."""
+    """The current phase and its latest transitions (for a person debugging a session)."""
 
     def __init__(self) -> None:
         self.phase = Phase.APPROACH
-        self.changes: list[str] = []
+        self.changes: deque[str] = deque(maxlen=64)
 
     def go(self, to: Phase, why: str) -> None:
         """Enter `to` (staying is allowed and logs nothing); raises `TransitionError` for a
