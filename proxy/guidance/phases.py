@@ -82,12 +82,16 @@ class DriverOrderError(ProxyError, RuntimeError):
     """The engine was called out of the order its driver contract states."""
 
 
+RECENT = 64
+"""How many of its latest transitions a machine keeps for a person debugging a session."""
+
+
 class Machine:
-    """The current phase and its latest transitions (for a person debugging a session)."""
+    """The current phase and its latest transitions."""
 
     def __init__(self) -> None:
         self.phase = Phase.APPROACH
-        self.changes: deque[str] = deque(maxlen=64)
+        self.changes: deque[str] = deque(maxlen=RECENT)
 
     def go(self, to: Phase, why: str) -> None:
         """Enter `to` (staying is allowed and logs nothing); raises `TransitionError` for a
