@@ -68,7 +68,9 @@ def test_a_guided_episode_walks_the_phases_of_algorithm_1(stats):
     d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
     assert d.info["mode"] == "transport" and engine.phase is Phase.TRANSPORT and d.info["phase"] == "transport"
     carried = _lifted_engine(stats)
-    assert carried.phase is Phase.CARRY
+    d = carried.observe(_carry_side((0.1, 0.0, 0.15)))
+    assert carried.phase is Phase.CARRY and d.info["interaction"] == "effecting" and d.query
+    carried.on_chunk(_toward(carried, (0.1, 0.0, 0.15), (0.1, 0.0, 0.15)))
     _head_for_dish_2(carried, np.array([0.1, 0.0, 0.15]), 3)
     assert carried.phase is Phase.PLACEMENT and carried.transport.place is not None
 
