@@ -537,7 +537,8 @@ class GuidanceEngine:
     def _decision(self, query: bool, mode: Mode, cause: str, chunk: np.ndarray | None = None,
                   extra: dict | None = None) -> Decision:
         """A decision with the ``reguide`` info: the mode, its cause, the stage and the phase,
-        the interaction state (P3), and what happened since the last one (``event``). A chunk goes out in the backbone's dtype."""
+        the interaction state (P3), and what happened since the last one (``event``). A chunk
+        goes out in the backbone's dtype."""
         if chunk is not None and self._dtype is not None:
             chunk = chunk.astype(self._dtype)
         info = {
