@@ -9,6 +9,7 @@
     reguide-sim serve-backbone --backbone vinn --checkpoint vinn.npz --chunk 10 --port 8000
     reguide-sim bench --backbone habitual --stats stats.json --trials 20   (the diagnostic: no checkpoint)
     reguide-sim backbone-speed --checkpoint visuomotor/ [--queries 200]
+    reguide-sim compare RUN_A RUN_B [-o comparison.md]   (two bench folders, episode by episode)
 """
 
 from __future__ import annotations
@@ -112,6 +113,10 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--checkpoint", type=Path, required=True)
     q.add_argument("--queries", type=int, default=200)
     q.add_argument("--cell", default="O1", help="cell whose rendered observations are fed")
+    k = sub.add_parser("compare", help="two bench runs compared episode by episode (same method, cell, trial)")
+    k.add_argument("a", type=Path, help="a folder `bench --out` wrote")
+    k.add_argument("b", type=Path)
+    k.add_argument("-o", "--out", type=Path, default=None, help="also write the comparison (markdown) here")
     b = sub.add_parser("speed", help="control steps per second of the episode client, renders included")
     b.add_argument("--cell", default="A1")
     b.add_argument("--steps", type=int, default=2000)
@@ -180,6 +185,16 @@ def _record(args) -> None:
 def _checkpoint(args) -> None:
     if args.checkpoint is None and args.backbone != "habitual":
         raise ValueError(f"--checkpoint is needed for the {args.backbone} backbone (make one with train-backbone)")
+
+
+def _compare(args) -> None:
+    from .benchmark.compare import compare, markdown
+
+    text = markdown(compare(args.a, args.b))
+    print(text, end="")
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
 
 
 def _bench(args) -> None:
@@ -413,6 +428,7 @@ def main(argv: list[str] | None = None) -> int:
             "serve-backbone": _serve_backbone,
             "backbone-speed": _backbone_speed,
             "bench": _bench,
+            "compare": _compare,
         }[args.command](args)
     except (KeyError, ValueError, IndexError, FileNotFoundError, EpisodeError, RuntimeError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc

@@ -10,6 +10,7 @@ from sim_clients.backbones.vinn import VinnIndex, demo_frames
 from sim_clients.benchmark import report
 from sim_clients.benchmark.run import BenchConfig, run
 from sim_clients.benchmark.stats_tests import mcnemar, wilson
+from sim_clients.cli import main as sim_main
 from sim_clients.record import demonstrations, write
 from sim_clients.tasks import TRAIN
 from stats.mine import mine
@@ -94,3 +95,24 @@ def test_resume_keeps_the_logged_episodes_and_runs_the_rest(tmp_path, assets):
         assert [[e[k] for k in keys] for e in a] == [[e[k] for k in keys] for e in b]
     with pytest.raises(ValueError, match="chunk"):
         run(BenchConfig(assets / "vinn.npz", assets / "stats.json", resume=True, chunk=8, **kw))
+
+
+def _results(folder, outcomes):
+    """A results.json of method 'reguide' on cell A1 with the given (success, steps) per trial."""
+    folder.mkdir()
+    episodes = [{"trial": t, "success": s, "steps": n, "transports": 1, "causes": {"S4": 1}}
+                for t, (s, n) in enumerate(outcomes)]
+    (folder / "results.json").write_text(json.dumps({"methods": {"reguide": {"A1": {"episodes": episodes}}}}))
+    return folder
+
+
+def test_compare_pairs_episodes_by_method_cell_and_trial(tmp_path, capsys):
+    a = _results(tmp_path / "a", [(True, 60), (False, 520), (True, 80)])
+    b = _results(tmp_path / "b", [(True, 60), (True, 300), (True, 81)])
+    assert sim_main(["compare", str(a), str(b), "-o", str(tmp_path / "c.md")]) == 0
+    shown = capsys.readouterr().out
+    assert "| reguide | 3 | 2 | 3 | 2 | 1 | 3 | 3 | 1 | 0 |" in shown
+    assert "A1 trial 1: success False -> True; steps 520 -> 300" in shown and "A1 trial 2: steps 80 -> 81" in shown
+    assert (tmp_path / "c.md").read_text() == shown
+    assert sim_main(["compare", str(a), str(tmp_path / "none")]) == 1
+    assert "no such file" in capsys.readouterr().err
