@@ -191,7 +191,7 @@ class GuidanceEngine:
             if self.phase is Phase.DESCENT:
                 self._machine.go(Phase.APPROACH, "contact with the object")
             if g.step is not None:
-                self._approach.progress.touch(g.step)
+                self._approach.touch(g.step)
         if reading.held and not carrying:
             self._grasped()
         elif carrying and not reading.held:
@@ -454,7 +454,7 @@ class GuidanceEngine:
         if target is None:
             return None
         self._budget.spend()
-        self._approach.progress = self._approach.fresh()
+        self._approach.restart()
         self._transport = Transport(target, cause)
         self._note("transport started: target " + ", ".join(f"{v:.3f}" for v in target.pos))
         self._machine.go(Phase.TRANSPORT, cause)
@@ -478,7 +478,7 @@ class GuidanceEngine:
         self._budget.certified = self._at_object = False
         self._contact.new_stage()
         self._corridor = None
-        self._approach.progress = self._approach.fresh()
+        self._approach.restart()
         self._carry.new_clause()
         self._machine.go(to, f"clause {index}")
 

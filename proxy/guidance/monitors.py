@@ -237,10 +237,15 @@ class ApproachMonitor:
     def __init__(self, gains: Gains, ablations: Ablations, windows: tuple[int, int]) -> None:
         self.gains, self.ab = gains, ablations
         self.windows = windows   # N and N after a completed clause [steps]
-        self.progress = self.fresh()
+        self.restart()
 
-    def fresh(self) -> Progress:
-        return Progress(self.gains.s, self.gains.s_r)
+    def restart(self) -> None:
+        """S7 counts afresh (a new clause, a new transport)."""
+        self.progress = Progress(self.gains.s, self.gains.s_r)
+
+    def touch(self, step: int) -> None:
+        """The hand is at the instructed object: S7 does not count meanwhile."""
+        self.progress.touch(step)
 
     def verdict(self, g: Grounding, obj: Entity, ident: Identity, referent: str | None, other_clause: int | None,
                 reference: tgt.Target | None, r_hat: np.ndarray, first: bool, at_object: bool,
