@@ -21,6 +21,11 @@ from .catalog import FIXTURES, OBJECTS
 from .env import TabletopEnv
 from .tasks import Clause, Task
 
+VERSION = 2
+"""Bumped whenever what the demonstrator does changes: caches of rendered demonstrations (the
+visuomotor training set) are rebuilt for another version. 2: round objects in the table's frame,
+one turning sense near a quarter turn."""
+
 
 @dataclass(frozen=True)
 class Style:

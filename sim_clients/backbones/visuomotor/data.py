@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...demonstrator import VERSION as DEMONSTRATOR
 from ...record import bar, demonstrations
 from ...tasks import Task
 from .model import resize
@@ -54,9 +55,10 @@ class FrameSet:
 
 
 def manifest(tasks: list[Task], per_task: int, image_size: int, horizon: int, val_fraction: float) -> dict:
-    """What a cached frame set was built from (a cache is reused only for the same)."""
+    """What a cached frame set was built from, the demonstrator's version included (a cache is
+    reused only for the same)."""
     return {"tasks": [t.name for t in tasks], "per_task": per_task, "image_size": image_size,
-            "horizon": horizon, "val_fraction": val_fraction}
+            "horizon": horizon, "val_fraction": val_fraction, "demonstrator": DEMONSTRATOR}
 
 
 def _task_frames(job: tuple) -> dict:
