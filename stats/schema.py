@@ -271,8 +271,6 @@ def _convert(hint, value, where: str, path: str):
         if not isinstance(value, hint):
             raise StatsInputError(path, f"expected a {hint.__name__}, got {value!r}", field=where)
         return value
-    if hint is dict:
-        return value
     raise TypeError(f"no conversion for {hint!r} ({where})")  # a field type this loader does not know
 
 

@@ -38,13 +38,8 @@ class Phase(enum.Enum):
     def carrying(self) -> bool:
         return self in CARRY_STAGE
 
-    @property
-    def transporting(self) -> bool:
-        return self in (Phase.TRANSPORT, Phase.PLACEMENT, Phase.ESCORT)
-
 
 CARRY_STAGE = frozenset({Phase.CARRY, Phase.PLACEMENT, Phase.PLACING, Phase.ESCORT})
-APPROACH_STAGE = frozenset({Phase.APPROACH, Phase.TRANSPORT, Phase.DESCENT})
 
 
 class Interaction(enum.Enum):
@@ -71,7 +66,7 @@ TRANSITIONS: dict[Phase, frozenset[Phase]] = {
     Phase.ARMING: frozenset({Phase.APPROACH, Phase.CARRY}),
     Phase.DONE: frozenset(),
 }
-"""Phase -> the phases it may go to. A new episode starts over in APPROACH (`Machine.restart`)."""
+"""Phase -> the phases it may go to. A new episode starts with a new machine, in APPROACH."""
 
 
 class TransitionError(ProxyError, RuntimeError):
@@ -102,11 +97,6 @@ class Machine:
             raise TransitionError(f"no transition {self.phase.value} -> {to.value} ({why})")
         self.changes.append(f"{self.phase.value} -> {to.value}: {why}")
         self.phase = to
-
-    def restart(self) -> None:
-        """A new episode: back to APPROACH, whatever the phase."""
-        self.phase = Phase.APPROACH
-        self.changes.clear()
 
 
 class Contract:
