@@ -37,7 +37,13 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key <key>' from clients")
     s.add_argument("--upstream-api-key", default=None, help="send this key to the upstreams")
     s.add_argument("--stats", default=None, help="statistics file from reguide-stats mine: turns guidance on")
-    s.add_argument("--profile", default="delta-eef", help="action profile of the backbone")
+    s.add_argument("--profile", default="delta-eef", choices=("delta-eef", "abs-eef", "joint"),
+                   help="action layout of the backbone (P1): LIBERO deltas, absolute TCP poses, or joint targets")
+    s.add_argument("--robot-model", default=None, metavar="MJCF",
+                   help="the arm's MJCF, for --profile joint (forward and inverse kinematics)")
+    s.add_argument("--robot-site", default="tcp", help="the tool site of --robot-model (default: tcp)")
+    s.add_argument("--robot-joints", default=None, metavar="J1,J2,..",
+                   help="the arm's joints in action order (default: every hinge and slide joint of the model)")
     s.add_argument("--replan-steps", type=int, default=5, help="actions the client executes per chunk")
     s.add_argument("--trace-dir", default=None, help="write one JSON-lines trace per session here")
     s.add_argument("--ablation", default=None, help="comma list of ablations A1..A6 (see proxy/guidance/ablations.py)")
@@ -151,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
                 upstream_api_key=args.upstream_api_key,
                 stats=args.stats,
                 profile=args.profile,
+                robot_model=args.robot_model,
+                robot_site=args.robot_site,
+                robot_joints=tuple(args.robot_joints.split(",")) if args.robot_joints else None,
                 replan_steps=args.replan_steps,
                 trace_dir=args.trace_dir,
                 ablation=args.ablation,

@@ -26,7 +26,10 @@ class ProxyConfig:
     upstream_api_key: sent to the upstreams the same way.
     reconnect_backoff: first and largest wait between upstream connection attempts [s].
     stats: the statistics file (``reguide-stats mine``); without it the proxy only relays.
-    profile: the action profile of the backbone (`guidance.PROFILES`).
+    profile: the action layout of the backbone (P1, `guidance.profiles`): ``delta-eef``,
+        ``abs-eef`` or ``joint``.
+    robot_model, robot_site, robot_joints: for ``joint``, the arm's MJCF, its tool site and its
+        joints in action order (default: every hinge and slide joint).
     replan_steps: actions the client executes per chunk (h).
     trace_dir: where each session writes its JSON-lines trace of decisions.
     ablation: comma list of ablations (A1..A6 or their names, `guidance.ablations`).
@@ -56,6 +59,9 @@ class ProxyConfig:
     reconnect_backoff: tuple[float, float] = field(default=(0.05, 2.0))
     stats: str | None = None
     profile: str = "delta-eef"
+    robot_model: str | None = None
+    robot_site: str = "tcp"
+    robot_joints: tuple[str, ...] | None = None
     replan_steps: int = 5
     trace_dir: str | None = None
     ablation: str | None = None
@@ -83,10 +89,12 @@ class ProxyConfig:
             raise ConfigError(f"--max-message-bytes {self.max_message_bytes} is below 1024")
         if self.upstream_timeout < 0:
             raise ConfigError(f"--upstream-timeout {self.upstream_timeout} is negative (0 waits forever)")
-        from .guidance.profiles import PROFILES
+        from .guidance.profiles import NAMES
 
-        if self.profile not in PROFILES:
-            raise ConfigError(f"--profile {self.profile!r} is unknown; profiles: {', '.join(PROFILES)}")
+        if self.profile not in NAMES:
+            raise ConfigError(f"--profile {self.profile!r} is unknown; profiles: {', '.join(NAMES)}")
+        if (self.profile == "joint") != (self.robot_model is not None):
+            raise ConfigError("--robot-model goes with --profile joint, and --profile joint needs it")
         if self.replan_steps < 1:
             raise ConfigError(f"--replan-steps {self.replan_steps} must be at least 1")
         from .guidance.ablations import Ablations

@@ -31,8 +31,8 @@ from picows import (
 
 from . import wire
 from .config import ProxyConfig
-from .errors import UpstreamFailed, UpstreamUnavailable, WireError
-from .guidance import PROFILES, GuidanceConfig, GuidanceEngine
+from .errors import ConfigError, UpstreamFailed, UpstreamUnavailable, WireError
+from .guidance import GuidanceConfig, GuidanceEngine, make
 from .guidance.ablations import Ablations
 from .logs import log_event
 from .metrics import ProxyMetrics
@@ -107,6 +107,11 @@ class ProxyServer:
             from stats.schema import load
 
             self.stats = load(config.stats)  # a bad file fails here, before anything listens
+            try:  # the joint profile's arm too
+                self.profile = make(config.profile, config.robot_model, config.robot_site,
+                                    list(config.robot_joints) if config.robot_joints else None)
+            except ValueError as exc:
+                raise ConfigError(f"--profile {config.profile}: {exc}") from None
 
     @property
     def port(self) -> int:
@@ -187,7 +192,7 @@ class ProxyServer:
     def _engine(self) -> GuidanceEngine | None:
         if self.stats is None:
             return None
-        return GuidanceEngine(self.stats, GuidanceConfig(PROFILES[self.config.profile], self.config.replan_steps,
+        return GuidanceEngine(self.stats, GuidanceConfig(self.profile, self.config.replan_steps,
                                                          ablations=Ablations.parse(self.config.ablation),
                                                          acceptance=self.config.acceptance,
                                                          replace=self.config.replace))

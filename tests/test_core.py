@@ -156,7 +156,7 @@ def test_the_core_holds_no_number_of_its_own():
     structural = {0, 1, 2, 3, 4, 1e-6, 1e-9, 1e-12}
     found = {}
     for path in sorted(CORE.glob("*.py")):
-        if path.name in ("bench.py", "profiles.py"):  # a benchmark, and data
+        if path.name == "bench.py":  # a benchmark
             continue
         tree = ast.parse(path.read_text())
         named = set()  # module constants, and defaults of configuration fields

@@ -1,8 +1,8 @@
 """Kinematics for a joint-space profile (the guidance-core issue, item 4): forward kinematics of
 an MJCF arm against an independent product of its joint transforms, inverse kinematics that
-round-trips reachable poses and never leaves the joint limits. The arm is a small 6-DOF one
-written for these tests, after a free-floating object so that its joints do not start the
-model's coordinates."""
+round-trips reachable poses and never leaves the joint limits. The arm is the small six-joint
+one of the guidance benchmark (`proxy.guidance.bench.ARM`), after a free-floating object so
+that its joints do not start the model's coordinates."""
 
 from __future__ import annotations
 
@@ -12,25 +12,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from proxy.guidance.bench import ARM, ARM_BASE, ARM_TOOL, arm_xml
 from proxy.guidance.kinematics import Chain
 
-# (body offset from its parent [m], joint axis, joint range [rad]) for each link
-LINKS = [((0, 0, 0.267), (0, 0, 1), (-3.1, 3.1)), ((0, 0, 0), (0, 1, 0), (-2.0, 2.0)),
-         ((0.0535, 0, 0.2845), (0, 1, 0), (-3.9, 0.19)), ((0.0775, 0, -0.3425), (1, 0, 0), (-3.1, 3.1)),
-         ((0, 0, 0), (0, 1, 0), (-1.69, 3.14)), ((0.076, 0, -0.097), (1, 0, 0), (-3.1, 3.1))]
-TOOL = (0.0, 0.0, -0.17)
+BOX = '<body name="box" pos="0.5 0 0.1"><freejoint/><geom type="box" size="0.02 0.02 0.02"/></body>'
 
 
 def _xml() -> str:
-    bodies, close = "", ""
-    for k, (pos, axis, (lo, hi)) in enumerate(LINKS):
-        bodies += (f'<body name="link{k}" pos="{pos[0]} {pos[1]} {pos[2]}"><joint name="j{k}" type="hinge" '
-                   f'axis="{axis[0]} {axis[1]} {axis[2]}" limited="true" range="{lo} {hi}"/>'
-                   '<geom type="sphere" size="0.03"/>')
-        close += "</body>"
-    tool = f'<site name="tcp" pos="{TOOL[0]} {TOOL[1]} {TOOL[2]}"/>'
-    return (f'<mujoco><worldbody><body name="box" pos="0.5 0 0.1"><freejoint/><geom type="box" size="0.02 0.02 0.02"/>'
-            f'</body><body name="base" pos="0.1 -0.2 0.0">{bodies}{tool}{close}</body></worldbody></mujoco>')
+    return arm_xml(before=BOX)
 
 
 @pytest.fixture(scope="module")
@@ -42,11 +31,11 @@ def chain(tmp_path_factory) -> Chain:
 
 def _product(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """FK by hand: the base's offset, then per link its offset and its turn about its axis."""
-    pos, rot = np.array([0.1, -0.2, 0.0]), np.eye(3)
-    for (offset, axis, _), angle in zip(LINKS, q):
+    pos, rot = np.array(ARM_BASE), np.eye(3)
+    for (offset, axis, _), angle in zip(ARM, q):
         pos = pos + rot @ np.asarray(offset, float)
         rot = rot @ Rotation.from_rotvec(np.asarray(axis, float) * angle).as_matrix()
-    return pos + rot @ np.asarray(TOOL), rot
+    return pos + rot @ np.asarray(ARM_TOOL), rot
 
 
 def _random(chain: Chain, rng: np.random.Generator) -> np.ndarray:
@@ -92,7 +81,7 @@ def test_inverse_kinematics_never_leaves_the_joint_limits(chain, target, turn, s
     the limits: the answer is inside them, and an unreached pose says so."""
     r = chain.ik(np.asarray(target), Rotation.from_rotvec(turn).as_matrix(), np.asarray(start))
     assert chain.within_limits(r.q)
-    if np.linalg.norm(np.asarray(target) - [0.1, -0.2, 0.267]) > 1.3:
+    if np.linalg.norm(np.asarray(target) - np.add(ARM_BASE, [0, 0, 0.267])) > 1.3:
         assert not r.ok
 
 

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from . import target as tgt
-from .profiles import ActionProfile
+from .profiles import DeltaEef
 
 
 def posture_mismatch(target: tgt.Target, rot_now: np.ndarray, rot_hat: np.ndarray, s_r: float) -> bool:
@@ -19,7 +19,7 @@ def posture_mismatch(target: tgt.Target, rot_now: np.ndarray, rot_hat: np.ndarra
 
 
 def corridor(
-    chunk: np.ndarray, ee: np.ndarray, target: tgt.Target, kappa_p: float, profile: ActionProfile
+    chunk: np.ndarray, ee: np.ndarray, target: tgt.Target, kappa_p: float, profile: DeltaEef
 ) -> np.ndarray:
     """G9: the policy's rows with their translation trimmed so that the predicted TCP stays
     within r_e of the target's approach axis (the line through p* along its tool axis)."""

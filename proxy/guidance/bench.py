@@ -1,24 +1,59 @@
-"""Benchmark of the guidance computation per replan on a scene of 10 entities (issue target:
-p99 at most 0.5 ms). It mines synthetic demonstrations for statistics, then times
-`observe` + `on_chunk` of sessions whose policy heads for a habitual object, including the
-transports that this starts and their hand-back, as the proxy runs them. An episode is 104
-replans, as many as a 520-step LIBERO episode at 5 actions a replan; the first replan of an
-episode (geometric identities, the first transport) is also reported on its own."""
+"""Benchmark of the guidance computation per replan on a scene of 10 entities (issue targets:
+p99 at most 0.5 ms for ``delta-eef``, at most 1.0 ms for ``joint`` with its inverse
+kinematics). It mines synthetic demonstrations for statistics, then times `observe` +
+`on_chunk` of sessions whose policy heads for a habitual object, including the transports that
+this starts and their hand-back, as the proxy runs them. An episode is 104 replans, as many as
+a 520-step LIBERO episode at 5 actions a replan; the first replan of an episode (geometric
+identities, the first transport) is also reported on its own.
+
+``--profile joint`` runs the same sessions on `ARM`, a small six-joint arm (not a real robot's
+model: the xArm6's comes with the robot client): the policy's chunks are joint targets, the
+side channel carries the joint state, and every transport row is solved by inverse kinematics.
+
+    python -m proxy.guidance.bench [--profile delta-eef|joint] [--replans N]
+"""
 
 from __future__ import annotations
 
+import argparse
 import time
 
+import mujoco
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from stats.mine import MiningConfig, mine
 from stats.schema import Stats
 from stats.synthetic import SyntheticTruth, make_demos
 
 from .engine import GuidanceConfig, GuidanceEngine
-from .profiles import PROFILES
+from .grounding import parse
+from .kinematics import Chain
+from .profiles import DELTA_EEF, Joint, ProfileError
 
 BOX = {"height": 0.04, "widths": [0.08, 0.04], "top_fill": 1.0}
+
+ARM = [((0, 0, 0.267), (0, 0, 1), (-3.1, 3.1)), ((0, 0, 0), (0, 1, 0), (-2.0, 2.0)),
+       ((0.0535, 0, 0.2845), (0, 1, 0), (-3.9, 0.19)), ((0.0775, 0, -0.3425), (1, 0, 0), (-3.1, 3.1)),
+       ((0, 0, 0), (0, 1, 0), (-1.69, 3.14)), ((0.076, 0, -0.097), (1, 0, 0), (-3.1, 3.1))]
+"""A small six-joint arm, per link (offset from its parent [m], hinge axis, range [rad]), with
+link lengths of the xArm6's order; its base sits at `ARM_BASE`, its tool site at `ARM_TOOL`."""
+ARM_BASE, ARM_TOOL = (-0.4, -0.2, 0.0), (0.0, 0.0, -0.17)
+
+
+def arm_xml(before: str = "") -> str:
+    """`ARM` as MJCF, its joints j0..j5 and its tool site ``tcp``; `before`: bodies that come
+    first in the model (so that the arm's joints need not start its coordinates)."""
+    bodies, close = "", ""
+    for k, (pos, axis, (lo, hi)) in enumerate(ARM):
+        bodies += (f'<body name="link{k}" pos="{pos[0]} {pos[1]} {pos[2]}"><joint name="j{k}" type="hinge" '
+                   f'axis="{axis[0]} {axis[1]} {axis[2]}" limited="true" range="{lo} {hi}"/>'
+                   '<geom type="sphere" size="0.03"/>')
+        close += "</body>"
+    base = " ".join(str(v) for v in ARM_BASE)
+    tool = f'<site name="tcp" pos="{ARM_TOOL[0]} {ARM_TOOL[1]} {ARM_TOOL[2]}"/>'
+    return (f'<mujoco><compiler angle="radian"/><worldbody>{before}<body name="base" pos="{base}">'
+            f'{bodies}{tool}{close}</body></worldbody></mujoco>')
 
 
 def _scene(rng: np.random.Generator, entities: int) -> dict:
@@ -36,41 +71,81 @@ def _scene(rng: np.random.Generator, entities: int) -> dict:
 EPISODE = 104
 
 
-def run(replans: int = 4160, entities: int = 10) -> dict:
+START = np.array([0.0, -0.27, -0.97, 0.0, 1.24, 0.0])
+"""[rad] An elbow-up configuration of `ARM` that the inverse kinematics of the start pose begins from."""
+
+
+class _Arm:
+    """The joint bench's arm state: joints, and the side channel they give."""
+
+    def __init__(self, profile: Joint, side: dict) -> None:
+        self.profile = profile
+        res = profile.chain.ik(side["reguide/ee_pos"], np.eye(3), START)
+        assert res.ok, "the bench's start pose is out of the arm's reach"
+        self.q = res.q
+
+    def show(self, side: dict) -> None:
+        pos, rot = self.profile.chain.fk(self.q)
+        w = Rotation.from_matrix(rot).as_quat()  # x, y, z, w
+        side.update({"reguide/ee_pos": pos, "reguide/ee_quat": np.r_[w[3], w[:3]], "reguide/joints": self.q})
+
+
+def run(replans: int = 4160, entities: int = 10, profile: str = "delta-eef") -> dict:
     truth = SyntheticTruth()
     stats = Stats.from_json(mine(make_demos(30), MiningConfig(pos_scale=truth.pos_scale, rot_scale=truth.rot_scale)))
-    profile = PROFILES["delta-eef"]
+    joint = Joint(Chain(mujoco.MjModel.from_xml_string(arm_xml()), "tcp")) if profile == "joint" else None
     rng = np.random.default_rng(0)
-    times, first = [], []
+    times, first, passthrough = [], [], 0
     for episode in range(max(replans // EPISODE, 1)):
         side = _scene(rng, entities)
         side["reguide/episode"] = f"bench-{episode}"
-        engine = GuidanceEngine(stats, GuidanceConfig(profile))
+        engine = GuidanceEngine(stats, GuidanceConfig(joint or DELTA_EEF))
+        arm = _Arm(joint, side) if joint else None
         ee = side["reguide/ee_pos"].copy()
         habitual = side["reguide/entities"][1]["pos"]
         for k in range(EPISODE):
-            side["reguide/ee_pos"] = ee
+            if arm:
+                arm.show(side)
+                ee = side["reguide/ee_pos"]
+            else:
+                side["reguide/ee_pos"] = ee
             chunk = np.zeros((10, 7))
             chunk[:, :3] = np.clip((habitual + [0, 0, 0.05] - ee) / 10 / (engine.kappa_p * 0.05), -1, 1)
+            if arm:  # the same motion as joint targets (out of reach: the arm holds)
+                chunk[:, :3] *= engine.kappa_p * 0.05
+                try:
+                    chunk = joint.from_delta(chunk, parse(side))
+                except ProfileError:
+                    chunk = np.tile(np.r_[arm.q, 0.0], (10, 1))
             start = time.perf_counter()
             d = engine.observe(side)
             if d.query:
                 d = engine.on_chunk(chunk)
             times.append((time.perf_counter() - start) * 1e3)
+            passthrough += d.info["mode"] == "passthrough"
             if k == 0:
                 first.append(times[-1])
-            ee = ee + engine.kappa_p * 0.05 * d.chunk[:5, :3].sum(axis=0)
+            if arm:
+                arm.q = d.chunk[4, :6]
+            else:
+                ee = ee + engine.kappa_p * 0.05 * d.chunk[:5, :3].sum(axis=0)
     t = np.asarray(times)
-    return {"replans": len(t), "entities": entities, "p50_ms": float(np.percentile(t, 50)),
+    return {"profile": profile, "replans": len(t), "entities": entities, "p50_ms": float(np.percentile(t, 50)),
             "p99_ms": float(np.percentile(t, 99)), "max_ms": float(t.max()),
-            "first_p50_ms": float(np.percentile(first, 50)), "first_p99_ms": float(np.percentile(first, 99))}
+            "first_p50_ms": float(np.percentile(first, 50)), "first_p99_ms": float(np.percentile(first, 99)),
+            "passthrough": passthrough}
 
 
 def main() -> None:
-    r = run()
-    print(f"guidance per replan, {r['entities']} entities, {r['replans']} replans in episodes of {EPISODE}: "
-          f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms; "
-          f"first replan of an episode: p50 {r['first_p50_ms']:.3f} ms, p99 {r['first_p99_ms']:.3f} ms")
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--profile", choices=("delta-eef", "joint"), default="delta-eef")
+    p.add_argument("--replans", type=int, default=4160)
+    a = p.parse_args()
+    r = run(a.replans, profile=a.profile)
+    print(f"guidance per replan, profile {r['profile']}, {r['entities']} entities, {r['replans']} replans in "
+          f"episodes of {EPISODE}: p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms; "
+          f"first replan of an episode: p50 {r['first_p50_ms']:.3f} ms, p99 {r['first_p99_ms']:.3f} ms; "
+          f"{r['passthrough']} pass-through decisions")
 
 
 if __name__ == "__main__":

@@ -39,8 +39,8 @@ Missing or malformed input gives a pass-through decision with its reason, never 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -68,15 +68,14 @@ from .monitors import (
 )
 from .phases import Contract, Interaction, Machine, Phase
 from .planner import Planner
-from .predict import endpoint
-from .profiles import ActionProfile
+from .profiles import Profile, ProfileError
 from .replacement import MODES as REPLACE_MODES
 from .replacement import Replacement
 
 
 @dataclass(frozen=True)
 class GuidanceConfig:
-    profile: ActionProfile
+    profile: Profile
     replan: int = 5
     clamp_policy: bool = True   # G12
     image_key: str = "observation/image"  # the camera whose first frame retrieves the training scene (S1)
@@ -91,17 +90,23 @@ class GuidanceConfig:
             raise ValueError(f"replace={self.replace!r}: choose one of {', '.join(REPLACE_MODES)}")
 
 
+class _PolicyChunk(NamedTuple):
+    chunk: np.ndarray   # the policy's chunk, NaN and Inf zeroed, in the backbone's layout
+    delta: np.ndarray   # the same in the layout the core reasons in (`profiles`)
+
+
 class GuidanceEngine:
     """One session's guidance. Pure: it is handed observations and chunks, never a socket."""
 
     def __init__(self, stats: Stats, config: GuidanceConfig) -> None:
-        self.stats, self.config, self.profile = stats, config, config.profile
-        self.gains = k = Gains.of(stats)
+        self.stats, self.config = stats, config
+        core = config.profile.core(stats)
+        self.profile, self.layout = core.profile, core.layout  # P1: the backbone's actions, the layout planned in
+        self.gains = k = replace(Gains.of(stats), kappa_p=self.layout.kappa_p, kappa_r=self.layout.kappa_r)
         self.kappa_p, self.kappa_r, self.s, self.s_r, self.s_carry, self.eps, self.n = (
             k.kappa_p, k.kappa_r, k.s, k.s_r, k.s_carry, k.eps, k.n)
         self.ab = config.ablations
-        g = stats.globals
-        self.planner = Planner(self.profile, k, self.ab, (g.envelope_approach, g.envelope_carry, g.envelope_rot))
+        self.planner = Planner(self.layout, k, self.ab, core.envelopes)
         self.habits = Habits(stats)
         self._referents = Referents(stats, k.eps)
         self._contract = Contract()
@@ -225,7 +230,7 @@ class GuidanceEngine:
         if self._stuck(t):
             self._end("dissolved: no progress", Phase.DESCENT if self._corridor is not None else Phase.APPROACH)
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
-        return self._decision(False, Mode.TRANSPORT, t.cause, self.planner.approach(g, t, self._chunk_rows()))
+        return self._send(g, t.cause, self.planner.approach(g, t, self._chunk_rows()))
 
     def _grasped(self) -> None:
         """P3: the object became held; the carry stage begins with its own budget (G10)."""
@@ -276,14 +281,14 @@ class GuidanceEngine:
         if self.phase is Phase.ESCORT:
             if float(obj.pos[2] - obj.half[2]) - t.place.surface <= t.place.release_height + self.eps:
                 self._end("escort released", self._after_carry_transport())
-                return self._decision(False, Mode.TRANSPORT, "escort: release at the demonstrated height (G11)",
-                                      self.planner.release(self._chunk_rows()))
-            return self._decision(False, Mode.TRANSPORT, t.cause, self._carry_chunk(g, obj, t))
+                return self._send(g, "escort: release at the demonstrated height (G11)",
+                                  self.planner.release(self._chunk_rows()))
+            return self._send(g, t.cause, self._carry_chunk(g, obj, t))
         t.errors.append(float(np.linalg.norm(obj.pos[:2] - t.place.object_target[:2])))
         if self._stuck(t):
             self._end("dissolved: no progress", self._after_carry_transport())
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
-        return self._decision(False, Mode.TRANSPORT, t.cause, self._carry_chunk(g, obj, t))
+        return self._send(g, t.cause, self._carry_chunk(g, obj, t))
 
     def _certify_placement(self, g: Grounding, clause, obj: Entity) -> Decision | None:
         """G11 (`monitors.PlacementWatch`) after a carry hand-back, or once the policy has carried
@@ -309,15 +314,14 @@ class GuidanceEngine:
             self._watch.stop(outside_too=True)
             self._note("carry transport started again")
             self._machine.go(Phase.PLACEMENT, cause)
-            return self._decision(False, Mode.TRANSPORT, cause, self._carry_chunk(g, obj, self._transport))
+            return self._send(g, cause, self._carry_chunk(g, obj, self._transport))
         if action is Watch.ESCORT:
             self._transport = Transport(None, "escort: the object dwells over its destination (G11)",
                                         place=self._watch.place)
             self._watch.stop()
             self._note("escort started")
             self._machine.go(Phase.ESCORT, "the object dwells over its destination")
-            return self._decision(False, Mode.TRANSPORT, self._transport.cause,
-                                  self._carry_chunk(g, obj, self._transport))
+            return self._send(g, self._transport.cause, self._carry_chunk(g, obj, self._transport))
         return None
 
     # -- per policy chunk ---------------------------------------------------------------------
@@ -334,27 +338,33 @@ class GuidanceEngine:
         if g is None or chunk.ndim != 2 or chunk.shape[1] != self.profile.dim:
             why = "no grounding" if g is None else (
                 f"chunk of shape {chunk.shape} does not fit profile {self.profile.name}")
+            if chunk.ndim == 2 and chunk.shape[1] == self.profile.dim:
+                chunk = self.profile.safe(chunk)
             return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value, "cause": f"no guidance: {why}"})
         self._rows, self._dtype = chunk.shape[0], chunk.dtype
         self._decisions += 1
         finite = np.nan_to_num(chunk.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)  # never trust NaN/Inf
+        try:
+            delta = self.profile.to_delta(finite, g)  # P1: the chunk in the layout the core reasons in
+        except ProfileError as exc:
+            return self._decision(False, Mode.PASSTHROUGH, f"no guidance: {exc}", finite)
+        policy = _PolicyChunk(finite, delta)
         clause = self._clause(g)
         if clause is None:
-            return self._decision(False, Mode.POLICY, "policy", self._clamped(self._replaced(g, finite)))
+            return self._policy(policy, g, "policy", self._clamped(self._replaced(g, delta)))
         obj = g.entities[clause.object]
         if self.phase.carrying:
             self._decisions_in_carry += 1
             extra: dict = {"instructed": clause.destination}
-            started = self._carry_check(g, clause, obj, finite, extra)
+            started = self._carry_check(g, clause, obj, policy, extra)
             if started is not None:
                 return started
-            act = self._clamped(self._floored(g, clause, obj, self._replaced(g, finite)))
-            return self._decision(False, Mode.POLICY, "policy", act, extra)
+            act = self._clamped(self._floored(g, clause, obj, self._replaced(g, delta)))
+            return self._policy(policy, g, "policy", act, extra)
         ident = self._referents.identify(obj)
         if ident is None:
-            return Decision(False, chunk, {"mode": Mode.PASSTHROUGH.value,
-                                           "cause": "no guidance: statistics hold no object type"})
-        q_hat, r_hat = endpoint(g.ee_pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
+            return self._decision(False, Mode.PASSTHROUGH, "no guidance: statistics hold no object type", finite)
+        q_hat, r_hat = self.profile.endpoint(finite, g, g.ee_pos)
         boxes = self._referents.candidates(g, clause.object, self.ab.competitors)
         # A3: proximity replaces the endpoint test
         referent = policy_referent(boxes, g.ee_pos, q_hat, self.eps) if self.ab.commitment else nearest_within(
@@ -366,28 +376,28 @@ class GuidanceEngine:
                                          self._at_object, self._stage != 0, self._referents.rho(ident.type))
         if verdict.switch_to is not None:  # P4: another unsatisfied clause's object is a legitimate referent
             self._switch(g, verdict.switch_to, Phase.APPROACH)
-            return self._decision(False, Mode.POLICY,
-                                  f"instance switch: the policy commits to clause {verdict.switch_to}'s object (P4)",
-                                  self._clamped(self._replaced(g, finite)), extra)
+            return self._policy(policy, g,
+                                f"instance switch: the policy commits to clause {verdict.switch_to}'s object (P4)",
+                                self._clamped(self._replaced(g, delta)), extra)
         cause = verdict.cause
         if cause is not None and cause.startswith("failure to bind"):
             self._budget.certified = True  # no progress for N steps certifies a second transport (G10, G11)
         if cause is not None and self._budget.may_start():
             t = self._start(g, obj, reference, cause)
             if t is not None:
-                return self._decision(False, Mode.TRANSPORT, cause, self.planner.approach(g, t, self._chunk_rows()),
-                                      extra)
+                return self._send(g, cause, self.planner.approach(g, t, self._chunk_rows()), extra, finite)
         why = "policy" if cause is None else f"{cause}; " + (
             "budget spent" if self._budget.left <= 0 else "a second transport needs a completion certificate")
-        act = self._replaced(g, finite)
+        act = self._replaced(g, delta)
         if self.phase is Phase.DESCENT and not self._at_object and self.ab.assist:  # G9: the descent after a hand-back
-            act = approach.corridor(act, g.ee_pos, self._corridor, self.kappa_p, self.profile)
-        return self._decision(False, Mode.POLICY, why, self._clamped(act), extra)
+            act = approach.corridor(act, g.ee_pos, self._corridor, self.kappa_p, self.layout)
+        return self._policy(policy, g, why, self._clamped(act), extra)
 
-    def _carry_check(self, g: Grounding, clause, obj: Entity, finite: np.ndarray, extra: dict) -> Decision | None:
+    def _carry_check(self, g: Grounding, clause, obj: Entity, policy: _PolicyChunk,
+                     extra: dict) -> Decision | None:
         """S5 and the carry's failure to progress (`monitors.CarryMonitor`): a transport to the
         instructed placement (G5)."""
-        q_hat, _ = endpoint(obj.pos, g.ee_rot, finite, self.profile, self.kappa_p, self.kappa_r)
+        q_hat, _ = self.profile.endpoint(policy.chunk, g, obj.pos)
         dest = g.entities[clause.destination]
         dest_cls = self.stats.cls(dest.cls)
         verdict = self._carry.verdict(g, obj, dest, dest_cls, q_hat, self._rivals(g, clause),
@@ -405,7 +415,7 @@ class GuidanceEngine:
         self._transport = Transport(None, verdict.cause, place=place)
         self._note("carry transport started: object target " + ", ".join(f"{v:.3f}" for v in place.object_target))
         self._machine.go(Phase.PLACEMENT, verdict.cause)
-        return self._decision(False, Mode.TRANSPORT, verdict.cause, self._carry_chunk(g, obj, self._transport), extra)
+        return self._send(g, verdict.cause, self._carry_chunk(g, obj, self._transport), extra, policy.chunk)
 
     def _rivals(self, g: Grounding, clause) -> list[tuple[Entity, float]]:
         """S5's competing destinations: the habitual (S1) regions and fixtures other than the
@@ -430,9 +440,9 @@ class GuidanceEngine:
         cls = self.stats.cls(dest.cls)
         if not cls:
             return chunk
-        z = self.profile.pos.start + 2
-        return carry.raise_to_floor(chunk, obj, carry.place(dest, cls), self.kappa_p, self.profile.pos_scale, z,
-                                    self.profile.limit)
+        z = self.layout.pos.start + 2
+        return carry.raise_to_floor(chunk, obj, carry.place(dest, cls), self.kappa_p, self.layout.pos_scale, z,
+                                    self.layout.limit)
 
     def _reference(self, g: Grounding, obj: Entity, type_: str) -> tgt.Target | None:
         """The demonstrated pre-contact configuration of the instructed object (G3)."""
@@ -493,7 +503,7 @@ class GuidanceEngine:
         TCP height the default replacement descends to (None: none demonstrated)."""
         if self.first_hand_back is None:
             self.first_hand_back = "after grasp" if after_grasp else "before grasp"
-        grip = self.profile.grip_close if after_grasp else self.profile.grip_open  # the landed transport's command
+        grip = self.layout.grip_close if after_grasp else self.layout.grip_open  # the landed transport's command
         self._replacement.landed(g.ee_pos, g.ee_rot, goal_z, after_grasp, grip)
 
     # -- helpers --------------------------------------------------------------------------------
@@ -525,11 +535,45 @@ class GuidanceEngine:
     def _replaced(self, g: Grounding, chunk: np.ndarray) -> np.ndarray:
         """The policy's chunk, or after a hand-back under the replacement study the scripted
         one (before the wrapper's constraints; detection has already read the policy's)."""
-        return self._replacement.apply(chunk, g.ee_pos, g.ee_rot, self.profile, self.s, self.s_r, self.kappa_p,
+        return self._replacement.apply(chunk, g.ee_pos, g.ee_rot, self.layout, self.s, self.s_r, self.kappa_p,
                                        self.kappa_r, self.eps)
 
     def _clamped(self, chunk: np.ndarray) -> np.ndarray:
         return self.planner.clamped(chunk, self.phase.carrying, self.config.clamp_policy)
+
+    def _send(self, g: Grounding, cause: str, rows: np.ndarray, extra: dict | None = None,
+              fallback: np.ndarray | None = None) -> Decision:
+        """A transport's `rows` (the core's layout) as the backbone's actions (P1). Where the
+        profile cannot express them (no joint state, no inverse kinematics within the limits)
+        the transport dissolves and the policy acts: its chunk `fallback`, or without one the
+        policy is queried."""
+        try:
+            chunk = self.profile.from_delta(rows, g)
+        except ProfileError as exc:
+            if self._transport is not None:
+                self._end(f"dissolved: {exc}", self._after_transport())
+            why = f"no guidance: {exc}"
+            if fallback is None:
+                return self._decision(True, Mode.PASSTHROUGH, why, extra=extra)
+            return self._decision(False, Mode.PASSTHROUGH, why, fallback, extra)
+        return self._decision(False, Mode.TRANSPORT, cause, chunk, extra)
+
+    def _policy(self, policy: _PolicyChunk, g: Grounding, cause: str, rows: np.ndarray,
+                extra: dict | None = None) -> Decision:
+        """The policy's chunk after the corridor, the floor and the envelope (`rows`, the core's
+        layout): as the policy sent it where they changed nothing, else converted back (P1)."""
+        if np.array_equal(rows, policy.delta):
+            return self._decision(False, Mode.POLICY, cause, policy.chunk, extra)
+        try:
+            chunk = self.profile.from_delta(rows, g)
+        except ProfileError as exc:
+            return self._decision(False, Mode.PASSTHROUGH, f"no guidance: {exc}", policy.chunk, extra)
+        return self._decision(False, Mode.POLICY, cause, chunk, extra)
+
+    def _after_transport(self) -> Phase:
+        if self.phase.carrying:
+            return self._after_carry_transport()
+        return Phase.DESCENT if self._corridor is not None else Phase.APPROACH
 
     def _note(self, text: str) -> None:
         self._events.append(text)
@@ -539,8 +583,10 @@ class GuidanceEngine:
         """A decision with the ``reguide`` info: the mode, its cause, the stage and the phase,
         the interaction state (P3), and what happened since the last one (``event``). A chunk
         goes out in the backbone's dtype."""
-        if chunk is not None and self._dtype is not None:
-            chunk = chunk.astype(self._dtype)
+        if chunk is not None:
+            chunk = self.profile.safe(chunk)
+            if self._dtype is not None:
+                chunk = chunk.astype(self._dtype)
         info = {
             "mode": mode.value,
             "cause": cause,

@@ -53,6 +53,7 @@ class Grounding:
     gripper: float
     entities: dict[str, Entity]
     clauses: tuple[Clause, ...]
+    joints: np.ndarray | None = None  # the arm's joint positions, for the joint profile [rad or m]
 
 
 def _vec(side: Mapping, key: str, n: int) -> np.ndarray:
@@ -151,6 +152,14 @@ def parse(side: Mapping[str, Any]) -> Grounding:
                 raise GroundingError(f"clause {role} {c.get(role)!r} is not an entity of the scene")
         clauses.append(Clause(c["object"], c["destination"], relation=str(c.get("relation", "on"))))
     step = side.get("reguide/step")
+    joints = None
+    if side.get("reguide/joints") is not None:
+        try:
+            joints = np.asarray(side["reguide/joints"], dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise GroundingError("reguide/joints must be numbers") from None
+        if not np.all(np.isfinite(joints)):
+            raise GroundingError("reguide/joints must be finite")
     return Grounding(side.get("reguide/episode") if isinstance(side.get("reguide/episode"), str) else None,
                      int(step) if isinstance(step, (int, np.integer)) else None, ee_pos, ee_rot, gripper, entities,
-                     tuple(clauses))
+                     tuple(clauses), joints)

@@ -19,17 +19,19 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from . import rot as R
-
 DAMPING = 0.01
 """[m] lambda of the damped least squares: under it the step of a near-singular arm is bounded
 rather than thrown across the joint range."""
 MAX_STEP = 0.2
 """[rad or m] The largest change of any joint in one iteration, so that an iteration cannot
 leap over the basin of the configuration it starts from."""
-TOL_POS, TOL_ROT = 1e-4, 1e-3
-"""[m], [rad] The pose errors at which the inverse kinematics stops as converged."""
+TOL_POS, TOL_ROT = 5e-4, 5e-3
+"""[m], [rad] The pose errors at which the inverse kinematics stops as converged: half a
+millimetre and a third of a degree, well under what a grasp of the demonstrations resolves, so
+that a row planned a step from the previous one converges in one iteration."""
 ITERATIONS = 100
+TWIST = 6
+"""The size of a pose error: three of translation [m], three of rotation [rad]."""
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,7 @@ class Chain:
         self.joints = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in ids]
         self.qadr = np.array([m.jnt_qposadr[j] for j in ids])
         self.dadr = np.array([m.jnt_dofadr[j] for j in ids])
+        self._q, self._d = _run(self.qadr), _run(self.dadr)
         limited = np.array([bool(m.jnt_limited[j]) for j in ids])
         ranges = np.array([m.jnt_range[j] for j in ids], dtype=float)
         self.lower = np.where(limited, ranges[:, 0], -np.inf)
@@ -83,6 +86,9 @@ class Chain:
         self.data = mujoco.MjData(m)
         self._jacp = np.zeros((3, m.nv))
         self._jacr = np.zeros((3, m.nv))
+        self._jac = np.zeros((TWIST, self.dof))
+        self._damp = DAMPING**2 * np.eye(TWIST)
+        self._at: np.ndarray | None = None   # the last answer of `ik`: `data` holds its kinematics
 
     @property
     def dof(self) -> int:
@@ -93,7 +99,8 @@ class Chain:
         return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
 
     def _set(self, q: np.ndarray) -> None:
-        self.data.qpos[self.qadr] = q
+        self._at = None
+        self.data.qpos[self._q] = q
         mujoco.mj_kinematics(self.model, self.data)
 
     def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -107,24 +114,47 @@ class Chain:
     def ik(self, pos: np.ndarray, rot: np.ndarray, q0: np.ndarray) -> IkResult:
         """Joint positions that put the tool site at (`pos`, `rot`), from `q0` (clipped into the
         limits first): damped least squares on the site's Jacobian, each iterate projected onto
-        the limits."""
-        q = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
-        pos, rot = np.asarray(pos, dtype=float), np.asarray(rot, dtype=float)
+        the limits. The orientation error is MuJoCo's quaternion difference, in the world frame.
+        Solving a row of a plan from the previous row's answer (`q0` the array `ik` returned
+        last) reuses its kinematics."""
+        m, d, site = self.model, self.data, self.site
+        warm = q0 is self._at and q0 is not None
+        q = q0 if warm else np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
+        pos = np.asarray(pos, dtype=float)
+        want, have, local = np.empty(4), np.empty(4), np.empty(3)
+        mujoco.mju_mat2Quat(want, np.asarray(rot, dtype=float).ravel())
+        err, x, jac = np.empty(TWIST), np.empty(TWIST), self._jac
         e_pos = e_rot = math.inf
         for k in range(ITERATIONS + 1):
-            here, turn = self.fk(q)
-            err = np.r_[pos - here, R.log(rot @ turn.T)]
-            e_pos, e_rot = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
+            if not (warm and k == 0):
+                self._set(q)
+            err[:3] = pos - d.site_xpos[site]
+            mujoco.mju_mat2Quat(have, d.site_xmat[site])
+            mujoco.mju_subQuat(local, want, have)          # have * exp(local) = want
+            err[3:] = d.site_xmat[site].reshape(3, 3) @ local
+            e_pos = math.sqrt(err[0] * err[0] + err[1] * err[1] + err[2] * err[2])
+            e_rot = math.sqrt(local[0] * local[0] + local[1] * local[1] + local[2] * local[2])
             if e_pos <= TOL_POS and e_rot <= TOL_ROT:
+                self._at = q
                 return IkResult(q, True, e_pos, e_rot, k)
             if k == ITERATIONS:
                 break
-            mujoco.mj_comPos(self.model, self.data)
-            mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site)
-            jac = np.vstack([self._jacp[:, self.dadr], self._jacr[:, self.dadr]])
-            step = jac.T @ np.linalg.solve(jac @ jac.T + DAMPING**2 * np.eye(len(err)), err)
-            biggest = float(np.max(np.abs(step)))
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_jacSite(m, d, self._jacp, self._jacr, site)
+            jac[:3], jac[3:] = self._jacp[:, self._d], self._jacr[:, self._d]
+            gram = jac @ jac.T + self._damp                # (J J^T + lambda^2 I) x = e, by Cholesky
+            mujoco.mju_cholFactor(gram, 0.0)
+            mujoco.mju_cholSolve(x, gram, err)
+            step = jac.T @ x
+            biggest = float(np.abs(step).max())
             if biggest > MAX_STEP:
                 step *= MAX_STEP / biggest
             q = np.clip(q + step, self.lower, self.upper)
         return IkResult(q, False, e_pos, e_rot, ITERATIONS)
+
+
+def _run(index: np.ndarray) -> np.ndarray | slice:
+    """An index array as a slice where it is a run of consecutive indices (a view, not a copy)."""
+    if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
+        return slice(int(index[0]), int(index[0]) + len(index))
+    return index

@@ -12,12 +12,12 @@ from .decision import Transport
 from .grounding import Entity, Grounding
 from .margins import EXIT
 from .monitors import Gains
-from .profiles import ActionProfile
+from .profiles import DeltaEef
 from .transport import clamp_to_envelope, plan, plan_carry, plan_line, plan_unbounded
 
 
 class Planner:
-    def __init__(self, profile: ActionProfile, gains: Gains, ablations: Ablations,
+    def __init__(self, profile: DeltaEef, gains: Gains, ablations: Ablations,
                  envelopes: tuple[float, float, float]) -> None:
         self.profile, self.gains, self.ab = profile, gains, ablations
         self.envelopes = envelopes   # G12: translation approaching, translation carrying, rotation

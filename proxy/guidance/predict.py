@@ -5,13 +5,17 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from . import rot as R
-from .profiles import ActionProfile
+
+if TYPE_CHECKING:
+    from .profiles import DeltaEef
 
 
-def endpoint(q: np.ndarray, rot: np.ndarray, remainder: np.ndarray, profile: ActionProfile,
+def endpoint(q: np.ndarray, rot: np.ndarray, remainder: np.ndarray, profile: DeltaEef,
              kappa_p: float, kappa_r: float) -> tuple[np.ndarray, np.ndarray]:
     """Predicted moving point [m] and end-effector orientation (3x3) after `remainder` (rows, D)."""
     a = np.clip(np.asarray(remainder, dtype=float), -profile.limit, profile.limit)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .profiles import ActionProfile
+from .profiles import DeltaEef
 from .target import Target
 from .transport import plan
 
@@ -64,7 +64,7 @@ class Replacement:
         self.anchor = Anchor(np.array(pos, dtype=float), np.array(rot, dtype=float), goal_z, after_grasp, grip)
         self.closed = after_grasp or goal_z is None
 
-    def apply(self, chunk: np.ndarray, pos: np.ndarray, rot: np.ndarray, profile: ActionProfile, step: float,
+    def apply(self, chunk: np.ndarray, pos: np.ndarray, rot: np.ndarray, profile: DeltaEef, step: float,
               step_rot: float, kappa_p: float, kappa_r: float, eps: float) -> np.ndarray:
         """The replaced chunk (same shape as `chunk`), or `chunk` itself before any hand-back."""
         if not self.active:

@@ -13,11 +13,11 @@ import math
 import numpy as np
 
 from . import rot as R
-from .profiles import ActionProfile
+from .profiles import DeltaEef
 
 
 def plan_unbounded(pos: np.ndarray, rot: np.ndarray, goal: np.ndarray, goal_rot: np.ndarray, rows: int, grip: float,
-                   profile: ActionProfile) -> np.ndarray:
+                   profile: DeltaEef) -> np.ndarray:
     """A5: the residual clipped to the action range, with no step bound and no gains."""
     out = np.zeros((rows, profile.dim))
     out[:, profile.grip] = grip
@@ -47,7 +47,7 @@ def _line(
 
 
 def plan_line(
-    pos: np.ndarray, goal: np.ndarray, rows: int, grip: float, s: float, kappa_p: float, profile: ActionProfile
+    pos: np.ndarray, goal: np.ndarray, rows: int, grip: float, s: float, kappa_p: float, profile: DeltaEef
 ) -> np.ndarray:
     """(rows, D) bounded commands (Eq. 6) along the straight line from `pos` to `goal`, the
     posture kept."""
@@ -67,7 +67,7 @@ def plan(
     s_r: float,
     kappa_p: float,
     kappa_r: float,
-    profile: ActionProfile,
+    profile: DeltaEef,
 ) -> np.ndarray:
     """(rows, D) bounded commands toward a `target.Target` (Eq. 6), each row starting where the
     previous one is expected to leave the hand (Eq. 2). The rotation error lies about one fixed
@@ -103,7 +103,7 @@ def plan(
     return out
 
 
-def clamp_to_envelope(chunk: np.ndarray, pos_bound: float, rot_bound: float, profile: ActionProfile) -> np.ndarray:
+def clamp_to_envelope(chunk: np.ndarray, pos_bound: float, rot_bound: float, profile: DeltaEef) -> np.ndarray:
     """G12: scale each row's translation and rotation command so that its norm stays within the
     demonstrated envelope of commanded actions (`action_envelope` of the statistics, in the
     profile's action units); the gripper is untouched. NaN/Inf become 0.
@@ -130,7 +130,7 @@ def plan_carry(
     grip: float,
     s: float,
     kappa_p: float,
-    profile: ActionProfile,
+    profile: DeltaEef,
     obstacles: list = (),
     clearance: float = 0.0,
 ) -> np.ndarray:
