@@ -59,6 +59,18 @@ def _new_destination(name, anchor, destination, region, relation, instruction) -
                 task.with_changes(name=name, clauses=(clause,), instruction=instruction))
 
 
+def _added_destination(name, anchor, entity: Entity, at: Placement, region, instruction) -> Cell:
+    """The anchor's object to `entity`, a destination added to the scene at `at` (the anchor's
+    own destination stays where it was trained: the habitual one)."""
+    task = TRAIN[anchor]
+    c = task.clauses[0]
+    return Cell(name, "Target Region", anchor, f"destination is a second {entity.type}, {entity.name}",
+                task.with_changes(name=name, entities=task.entities + (entity,),
+                                  placements=task.placements + ((entity.name, at),),
+                                  clauses=(Clause(c.object, entity.name, region, c.relation),),
+                                  instruction=instruction))
+
+
 def _other_object(name, anchor, target, instruction) -> Cell:
     task = TRAIN[anchor]
     c = task.clauses[0]
@@ -160,13 +172,21 @@ def _build() -> dict[str, Cell]:
         _moved_scene("D3", "object_soup_basket", "goal_bowl_plate"),
         _moved_scene("D4", "object_milk_basket", "spatial_center_bowl_plate"),
     ]
-    anchors = sorted({c.anchor for c in cells})
+    pushes = [  # the push cells (U1, U2), after the relocation cells so that their names stay
+        _added_destination("A5", "push_block_zone", Entity("target_zone_2", "fixture", "zone"),
+                           Placement(0.22, -0.08, yaw_jitter=0.0), "zone",
+                           "push the wooden block into the zone on the right"),
+        _other_object("B5", "push_block_zone", "ketchup_1", "push the ketchup into the yellow zone"),
+    ]
+    relocations = sorted({c.anchor for c in cells})
+    anchors = relocations + sorted({c.anchor for c in pushes} - set(relocations))
     orig = [Cell(f"O{i + 1}", "Orig", a, "none", TRAIN[a]) for i, a in enumerate(anchors)]
-    return {c.name: c for c in orig + cells}
+    return {c.name: c for c in orig + cells + pushes}
 
 
 CELLS: dict[str, Cell] = _build()
-"""Every cell by name: O1.. (Orig, the anchors), A1-A4, B1-B4, C1-C4, D1-D4."""
+"""Every cell by name: O1-O9 (Orig, the anchors; O9 the push task's), A1-A5, B1-B5, C1-C4,
+D1-D4 (A5 and B5 are pushes)."""
 
 
 def get_cell(name: str) -> Cell:

@@ -16,7 +16,7 @@ OUT = Path("out/demo")
 DEMOS_PER_TASK = 10
 CELLS = "O2,O7,A1,A3,B2,B3,C1,C2,D1,D3"
 TRIALS = 3
-DATA_VERSION = "4"
+DATA_VERSION = "5"
 """Bumped whenever the demonstrator, the scenes or the statistics file change, so that a stale
 cache is rebuilt."""
 

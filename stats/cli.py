@@ -100,6 +100,17 @@ def _show(args) -> None:
             f"{s.type + ' x ' + s.task:<44}{s.demos:>6}  {off:<22}{_fmt(s.posture_tolerance, 1, 3):>10}"
             f"{_fmt(s.yaw_tolerance, 1, 3):>9}{_fmt(s.lateral_tolerance, 100, 2):>9}"
         )
+    p = st.push
+    if p is None:
+        print("\npushes: none demonstrated")
+    else:
+        print(f"\npushes ({p.demos}, U1/U2): pre-contact {_fmt(p.gap, 100)} cm behind the rear face, "
+              f"{_fmt(p.lateral, 100)} cm lateral, {_fmt(p.height, 100)} cm over the bottom, tolerance "
+              f"{_fmt(p.tolerance, 100)} cm, yaw {p.yaw:.3f} rad (tau_R {p.posture:.3f}), "
+              f"hover {_fmt(p.hover, 100)} cm; "
+              f"band {_fmt(p.band, 100)} cm, step {_fmt(p.step, 100)} cm; travel Q.05/.5/.95 "
+              + "/".join(_fmt(v, 100) for v in p.displacement) + " cm, stop from the destination's centre "
+              + "/".join(_fmt(v, 100) for v in p.end_offset) + " cm")
     scenes = (f"{k} ({len(v.tasks)} tasks, embedding of {v.embedding_frames} frames)" for k, v in st.scenes.items())
     print("\nscenes: " + "; ".join(scenes))
 

@@ -41,6 +41,7 @@ class MiningConfig:
     rot_scale: float = 0.5       # sigma_R [rad per action unit]
     mask_band: tuple[float, float] = (0.04, 0.12)  # distances [m] over which a side-approached class is told (G7)
     fixed_height: float = 0.25   # [m] the fixed hover of the ablations A1 and A4 over their referent
+    hover_radius: float = 0.02   # [m] a push's hover: the TCP's height while within this of the pre-contact point
     lateral: str = "min"   # V1: r_e as the min (paper) or the max of the closing scatter and the half-extent
     scene_encoder: str = embedding.DEFAULT  # S1: the first-frame embedding ("onnx:PATH" for a pretrained model)
 

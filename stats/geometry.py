@@ -5,6 +5,8 @@ Quaternions are (w, x, y, z). Paper references: Eq. 3 (box offset), App. A.6 (ca
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -65,3 +67,20 @@ def medoid(rots: Rotation) -> Rotation:
         return rots[0]
     cost = np.array([gripper_angle(rots[i], rots).sum() for i in range(n)])
     return rots[int(np.argmin(cost))]
+
+
+def push_frame(rest: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """U1: the push frame's axes as rows (longitudinal, lateral, vertical): the horizontal unit
+    vector from the object's centre `rest` to the destination's centre `goal`, the table's
+    vertical, and the lateral completing them (to the left of the push)."""
+    d = np.r_[np.asarray(goal[:2], float) - np.asarray(rest[:2], float), 0.0]
+    n = math.hypot(d[0], d[1])
+    x = d / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+    z = np.array([0.0, 0.0, 1.0])
+    return np.array([x, np.cross(z, x), z])
+
+
+def rear(half: np.ndarray, axes: np.ndarray) -> float:
+    """How far an axis-aligned box of half-extents `half` reaches behind its centre along the
+    push's longitudinal axis (the first row of `axes`) [m]."""
+    return float(abs(axes[0, 0]) * half[0] + abs(axes[0, 1]) * half[1])

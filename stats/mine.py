@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from . import embedding
 from .constants import MiningConfig, Progress
 from .events import Events, demo_events
-from .geometry import canonical_frame, gripper_angle, medoid, rotations, symmetric, yaw_of
+from .geometry import canonical_frame, gripper_angle, medoid, push_frame, rear, rotations, symmetric, yaw_of
 from .model import Demo
 from .schema import POOLED_CLASS, SCHEMA, VERSION
 
@@ -92,6 +92,7 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
     no_progress, no_progress_after = [], []
     types_seen: dict[str, dict] = {}
     scenes: dict[str, dict] = {}
+    pushes: list[dict] = []
     complete = 0
     for demo in demos:
         kp, kr = _gains(demo, cfg)
@@ -107,7 +108,10 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
             if e.kind == "object":
                 types_seen.setdefault(e.type, {"shape": e.shape, "half_extents_local": e.half_extents_local.tolist()})
         for k, (clause, ev) in enumerate(zip(demo.clauses, events)):
-            if clause.relation == "push_toward" or not ev.complete:
+            if clause.relation == "push_toward":
+                pushes += [p for p in [_push(demo, clause, rot, cfg)] if p is not None]
+                continue
+            if not ev.complete:
                 continue
             complete += 1
             steps_approach += list(step[ev.start:ev.engagement])
@@ -145,10 +149,11 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
             "longest_no_progress": int(max(no_progress)) if no_progress else None,
             "longest_no_progress_after_clause": int(max(no_progress_after)) if no_progress_after else None,
         },
-        "types": _types(grasps, types_seen, cfg),
+        "types": _types(grasps, pushes, types_seen, cfg),
         "slices": _slices(grasps, types_seen, cfg),
         "classes": _classes(carries, cfg),
         "scenes": {k: _finish_scene(v) for k, v in sorted(scenes.items())},
+        "push": _pushes(pushes, cfg),
     }
     g = out["global"]
     g["N"] = g["longest_no_progress"] + 1 if g["longest_no_progress"] is not None else cfg.no_progress_steps
@@ -256,6 +261,75 @@ def _carry(demo: Demo, clause, ev: Events) -> dict:
     }
 
 
+def _push(demo: Demo, clause, rot: Rotation, cfg: MiningConfig) -> dict | None:
+    """One demonstrated push in its frame (U1): contact is the first frame the object has moved
+    more than epsilon from rest; the pre-contact configuration is the first frame of the run
+    before it with the TCP within epsilon of the push height (the end of the descent); the push
+    ends where the object travelled furthest along the line. None where the object never moved."""
+    i = demo.index(clause.object)
+    half = demo.entities[i].half_extents
+    obj = demo.entity_pos[:, i]
+    rest = obj[0]
+    goal = _destination(demo, clause, 0)[0]
+    axes = push_frame(rest, goal)
+    moved = np.flatnonzero(np.linalg.norm(obj[:, :2] - rest[:2], axis=1) > cfg.epsilon)
+    if not len(moved) or moved[0] == 0:
+        return None
+    contact = int(moved[0])
+    travel = (obj - rest) @ axes[0]
+    end = int(np.argmax(travel))
+    if end <= contact:
+        return None
+    tcp = (demo.ee_pos - rest) @ axes.T   # (T, 3): longitudinal, lateral, vertical from the centre
+    push_z = float(np.median(tcp[contact:end + 1, 2]))
+    pre = contact
+    while pre > 0 and tcp[pre - 1, 2] <= push_z + cfg.epsilon:
+        pre -= 1
+    near = pre
+    while near > 0 and np.hypot(*(demo.ee_pos[near - 1, :2] - demo.ee_pos[pre, :2])) <= cfg.hover_radius:
+        near -= 1
+    line_yaw = math.atan2(axes[0, 1], axes[0, 0])
+    yaw = (float(yaw_of(rot[pre])) - line_yaw + math.pi / 2) % math.pi - math.pi / 2
+    steps = np.linalg.norm(np.diff(demo.ee_pos[contact:end + 1], axis=0), axis=1)
+    return {
+        "type": demo.entities[i].type,
+        "gap": -tcp[pre, 0] - rear(half, axes),
+        "lateral": tcp[pre, 1],
+        "height": tcp[pre, 2] + half[2],
+        "yaw": yaw,
+        "rot": Rotation.from_euler("z", -line_yaw) * rot[pre],   # the TCP's rotation in the push frame
+        "hover": float(np.max(tcp[near:pre + 1, 2])) - half[2],
+        "band": np.abs(tcp[pre:end + 1, 1]),
+        "steps": steps,
+        "grip": demo.actions[pre:end, 6],
+        "displacement": travel[end],
+        "end_offset": float((obj[end] - goal) @ axes[0]),
+    }
+
+
+def _pushes(pushes: list[dict], cfg: MiningConfig) -> dict | None:
+    """The push statistics (`schema.PushStats`) pooled over the demonstrated pushes."""
+    if not pushes:
+        return None
+    med = {k: _q([p[k] for p in pushes], cfg.target) for k in ("gap", "lateral", "height", "yaw", "hover")}
+    spread = [math.dist((p["gap"], p["lateral"], p["height"]), (med["gap"], med["lateral"], med["height"]))
+              for p in pushes]
+    levels = (cfg.lower, cfg.target, cfg.upper)
+    return {
+        "demos": len(pushes),
+        **{k: _r(v) for k, v in med.items() if k != "hover"},
+        "tolerance": _r(max(_q(spread, cfg.upper), cfg.epsilon)),
+        "posture": _r(_q([gripper_angle(Rotation.from_euler("z", med["yaw"]), p["rot"]) for p in pushes],
+                         cfg.upper)),
+        "hover": _r(med["hover"]),
+        "band": _r(_q(np.concatenate([p["band"] for p in pushes]), cfg.upper)),
+        "step": _r(_q(np.concatenate([p["steps"] for p in pushes]), cfg.upper)),
+        "grip": _r(_q(np.concatenate([p["grip"] for p in pushes]), cfg.target)),
+        "displacement": [_r(_q([p["displacement"] for p in pushes], q)) for q in levels],
+        "end_offset": [_r(_q([p["end_offset"] for p in pushes], q)) for q in levels],
+    }
+
+
 def _longest_no_progress(demo: Demo, ev: Events, rot: Rotation, s: float, s_r: float) -> int:
     """S7: the longest run of approach frames without a step of progress, by the engine's own
     rule (`constants.Progress` in units of s and s_R) on its three channels: the position
@@ -300,7 +374,7 @@ def _finish_scene(s: dict) -> dict:
 # -- pooled ---------------------------------------------------------------------------------
 
 
-def _types(grasps: list[_Grasp], seen: dict, cfg: MiningConfig) -> dict:
+def _types(grasps: list[_Grasp], pushes: list[dict], seen: dict, cfg: MiningConfig) -> dict:
     out = {}
     for t, meta in sorted(seen.items()):
         rows = [g for g in grasps if g.type == t]
@@ -316,6 +390,7 @@ def _types(grasps: list[_Grasp], seen: dict, cfg: MiningConfig) -> dict:
             "alignment_altitude": _r(_q([g.align_altitude for g in rows], cfg.target)),
             "gripper_band": _r(_q([g.gripper_at_onset for g in rows], cfg.upper)),
             "gripper_change_band": _r(_q([g.gripper_change for g in rows], cfg.upper)),
+            "pushed": sum(p["type"] == t for p in pushes),
         }
     return out
 

@@ -52,6 +52,14 @@ class Clause:
     region: str | None = None
     relation: str = "on"
 
+    @property
+    def push(self) -> bool:
+        return self.relation == PUSH
+
+
+PUSH = "push_toward"
+"""The relation of a push clause: the object's centre is to come to rest over the destination."""
+
 
 @dataclass(frozen=True)
 class Demo:

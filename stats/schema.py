@@ -26,9 +26,10 @@ from .errors import StatsInputError
 from .model import Clause
 
 SCHEMA = "reguide-stats"
-VERSION = 2
-"""Version 2: typed records, the constant `fixed_height`, and the S7 window N measured with the
-run time's progress rule (`constants.Progress`)."""
+VERSION = 3
+"""Version 3: the push statistics (`PushStats`, U1, U2). Version 2: typed records, the constant
+`fixed_height`, and the S7 window N measured with the run time's progress rule
+(`constants.Progress`)."""
 POOLED_CLASS = "*"
 """The destination class pooled over every class approached from above: the reference for a
 destination class no demonstration placed onto."""
@@ -84,6 +85,7 @@ class TypeStats:
     alignment_altitude: float | None = None   # [m] Q.5 of the TCP over its top where the yaw is aligned (G3)
     gripper_band: float | None = None         # [m] Q.95 of the finger opening at carry start
     gripper_change_band: float | None = None  # [m] Q.95 of its change over the three frames before
+    pushed: int = 0                           # pushes of this type that were mined (its push identity, U2)
 
 
 @dataclass(frozen=True)
@@ -142,6 +144,32 @@ class ClassStats:
 
 
 @dataclass(frozen=True)
+class PushStats:
+    """The demonstrated pushes (App. "Pushing"), in the push frame of each (U1): longitudinal
+    along the line from the object's centre at rest to its destination's centre, vertical up,
+    lateral completing them."""
+
+    demos: int
+    gap: float                 # [m] Q.5 of the TCP behind the object's rear face along the line, at pre-contact
+    lateral: float             # [m] Q.5 of the TCP's lateral offset from the line at pre-contact
+    height: float              # [m] Q.5 of the TCP over the object's bottom at pre-contact
+    tolerance: float           # [m] Q.95 distance of a pre-contact TCP from that median configuration
+    yaw: float                 # [rad] Q.5 of the TCP yaw relative to the line's direction (mod a half turn)
+    posture: float             # [rad] Q.95 of the pre-contact posture's angle from that yaw's: tau_R of the push
+    hover: float               # [m] Q.5 of the TCP over the object's top as it came over the pre-contact point
+    band: float                # [m] Q.95 of the TCP's lateral offset from the line while pushing
+    step: float                # [m] Q.95 of the TCP's step per control step while pushing
+    grip: float                # [action units] Q.5 of the gripper command while pushing
+    displacement: tuple[float, float, float]   # [m] Q.05, Q.5, Q.95 of the object's travel along the line
+    end_offset: tuple[float, float, float]     # [m] Q.05, Q.5, Q.95 of where it stopped along the line,
+    #                                            from the destination's centre (negative: short of it)
+
+    def __post_init__(self) -> None:
+        _check(self.demos >= 1 and self.tolerance > 0 and self.step > 0 and self.posture >= 0,
+               "a push needs demos, a positive tolerance and step, a non-negative posture tolerance")
+
+
+@dataclass(frozen=True)
 class SceneClause(Clause):
     """A clause of a training task as mining recorded it: the shared `Clause`, with the
     demonstrated object's type and the destination's class."""
@@ -176,6 +204,7 @@ class Stats:
     slices: tuple[SliceStats, ...]
     classes: dict[str, ClassStats]
     scenes: dict[str, SceneStats]
+    push: PushStats | None = None   # None: the demonstrations held no push
     demos: int = 0
     sources: tuple[str, ...] = ()
     path: str = ""
@@ -201,6 +230,9 @@ class Stats:
             if key not in data:
                 raise StatsInputError(path, "missing", field=key)
             parts[name] = _convert(_HINTS[name], data[key], key, path)
+        if "push" not in data:
+            raise StatsInputError(path, "missing (null where the demonstrations held no push)", field="push")
+        parts["push"] = None if data["push"] is None else _convert(PushStats, data["push"], "push", path)
         return Stats(**parts, demos=int(data.get("demos") or 0), sources=tuple(data.get("sources") or ()),
                      path=str(path), raw=data)
 

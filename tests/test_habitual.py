@@ -82,3 +82,19 @@ def test_reguide_rebinds_it_on_each_axis(habitual, stats_path):
         config = EpisodeConfig(proxy.url, replan_steps=5, grounding=True, diagnostic=True)
         results = {c: run_episode(config, get_cell(c), 0) for c in ONE_PER_AXIS}
     assert all(r["success"] for r in results.values()), {c: r["failure_stage"] for c, r in results.items()}
+
+
+def test_its_pushes_bare_and_guided_through_the_proxy(habitual, stats_path):
+    """U1, U2 in closed loop: bare, its push habit succeeds on the push task (O9) and pushes
+    the trained block toward the trained zone in the push cells A5 and B5; through the real
+    proxy with guidance on, both succeed, and O9 still needs no transport."""
+    bare = EpisodeConfig(habitual.url, replan_steps=5, grounding=False, diagnostic=True)
+    assert run_episode(bare, get_cell("O9"), 0)["success"]
+    assert not any(run_episode(bare, get_cell(c), 0)["success"] for c in ("A5", "B5"))
+    with start_proxy([habitual.url], extra=["--stats", str(stats_path), "--replan-steps", "5"]) as proxy:
+        config = EpisodeConfig(proxy.url, replan_steps=5, grounding=True, diagnostic=True)
+        results = {c: run_episode(config, get_cell(c), 0) for c in ("O9", "A5", "B5")}
+    assert all(r["success"] for r in results.values()), {c: r["failure_stage"] for c, r in results.items()}
+    started = {c: [i["cause"] for i in r["reguide"] if "started" in i.get("event", "")] for c, r in results.items()}
+    assert not started["O9"] and started["A5"] and started["B5"], started
+    assert any(i.get("phase") == "pushing" for i in results["A5"]["reguide"])

@@ -37,3 +37,4 @@ class Transport:
     cause: str
     errors: list[float] = field(default_factory=list)
     place: Place | None = None  # carry: the placement
+    push: bool = False          # approach: to a push's pre-contact configuration (U2)

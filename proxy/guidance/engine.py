@@ -47,7 +47,7 @@ import numpy as np
 from stats.geometry import box_offset
 from stats.schema import Stats
 
-from . import approach, carry
+from . import approach, carry, push
 from . import target as tgt
 from .ablations import Ablations
 from .commit import policy_referent
@@ -130,6 +130,8 @@ class GuidanceEngine:
         self._arming_from: str | None = None
         self._transport: Transport | None = None
         self._corridor: tgt.Target | None = None   # G9: the target of the last approach hand-back
+        self._push: push.Watch | None = None        # U2: the push under way
+        self._rest: dict[str, np.ndarray] = {}      # U1: where each object rested when its stage began
         self._at_object = False
         self._decisions = self._decisions_in_carry = 0
         self._grounding: Grounding | None = None
@@ -216,12 +218,22 @@ class GuidanceEngine:
                 return self._decision(True, Mode.POLICY, why)
         if self.phase.carrying:
             return self._observe_carry(g, clause, obj)
+        if clause.push:
+            rest = self._rest.setdefault(obj.name, obj.pos.copy())
+            if self.phase in (Phase.APPROACH, Phase.TRANSPORT, Phase.DESCENT) and self.stats.push is not None \
+                    and push.pushing(obj, rest, g.ee_pos, self.stats.push, self.eps):
+                self._pushed(g, clause, rest)
+            if self.phase in (Phase.PUSHING, Phase.PUSH_TRANSPORT):
+                return self._observe_push(g, obj)
         if self.phase is not Phase.TRANSPORT:
             return self._decision(True, Mode.POLICY, "policy")
         t = self._transport
         if tgt.in_precontact(t.target, g.ee_pos, g.ee_rot):
-            self._corridor = t.target
-            self._end("landed", Phase.DESCENT)
+            if t.push:  # the policy pushes from here: no descent corridor
+                self._end("landed", Phase.APPROACH)
+            else:
+                self._corridor = t.target
+                self._end("landed", Phase.DESCENT)
             self._hand_back(g, None if t.target.grasp is None else float(t.target.grasp[2]), after_grasp=False)
             return self._decision(True, Mode.POLICY, "hand-back: entered the pre-contact set")
         err = float(np.linalg.norm(g.ee_pos - t.target.pos))
@@ -230,7 +242,53 @@ class GuidanceEngine:
         if self._stuck(t):
             self._end("dissolved: no progress", Phase.DESCENT if self._corridor is not None else Phase.APPROACH)
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
-        return self._send(g, t.cause, self.planner.approach(g, t, self._chunk_rows()))
+        return self._send(g, t.cause, self._approach_rows(g, t))
+
+    def _pushed(self, g: Grounding, clause, rest: np.ndarray) -> None:
+        """U2: the object moved from rest with the hand at it: the push stage begins, on the
+        line from where it rested to the instructed destination (U1), with its own budget."""
+        self._budget.move((self._stage, False), (self._stage, True))
+        self._budget.certified = False
+        self._corridor = None
+        self._push = push.Watch(push.Line.of(rest, g.entities[clause.destination]), self.stats.push, self.n)
+        if self._transport is not None:
+            self._end("dissolved: the push began (premise changed)", None)
+        self._machine.go(Phase.PUSHING, "the object moves with the hand")
+
+    def _observe_push(self, g: Grounding, obj: Entity) -> Decision:
+        """U2 per observation: completion (the object stopped where the demonstrations stopped
+        it, for n observations) ends the clause; a running push transport goes on along the
+        line, or dissolves when it stops making progress (G10)."""
+        self._interaction = Interaction.EFFECTING
+        w = self._push
+        if w.reached(obj):
+            if self._transport is not None:
+                self._end("push complete", None)
+            self._done.add(self._stage)
+            self._arming_from = obj.name
+            self._note(f"clause {self._stage} done")
+            index = min((i for i in range(len(g.clauses)) if i not in self._done), default=len(g.clauses))
+            self._switch(g, index, Phase.DONE if index >= len(g.clauses) else Phase.ARMING)
+            return self._decision(True, Mode.POLICY, "clause done")
+        if self.phase is Phase.PUSHING:
+            return self._decision(True, Mode.POLICY, "policy")
+        t = self._transport
+        t.errors.append(abs(w.remaining(obj)))
+        if self._stuck(t):
+            self._end("dissolved: no progress", Phase.PUSHING)
+            return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
+        return self._send(g, t.cause, self._push_rows(g, obj))
+
+    def _push_rows(self, g: Grounding, obj: Entity) -> np.ndarray:
+        return self._push.plan(g.ee_pos, obj, self._chunk_rows(), self.stats.push.grip, self.kappa_p, self.layout)
+
+    def _approach_rows(self, g: Grounding, t: Transport) -> np.ndarray:
+        """G6 toward the pre-contact target; a push's over its hover altitude (U2)."""
+        if t.push and self.ab.bounded:
+            k, lay = self.gains, self.layout
+            return push.plan_approach(g.ee_pos, g.ee_rot, t.target, self._chunk_rows(), self.stats.push.grip,
+                                      k.s, k.s_r, k.kappa_p, k.kappa_r, lay)
+        return self.planner.approach(g, t, self._chunk_rows())
 
     def _grasped(self) -> None:
         """P3: the object became held; the carry stage begins with its own budget (G10)."""
@@ -353,6 +411,8 @@ class GuidanceEngine:
         if clause is None:
             return self._policy(policy, g, "policy", self._clamped(self._replaced(g, delta)))
         obj = g.entities[clause.object]
+        if self.phase in (Phase.PUSHING, Phase.PUSH_TRANSPORT):
+            return self._push_check(g, clause, obj, policy)
         if self.phase.carrying:
             self._decisions_in_carry += 1
             extra: dict = {"instructed": clause.destination}
@@ -361,7 +421,7 @@ class GuidanceEngine:
                 return started
             act = self._clamped(self._floored(g, clause, obj, self._replaced(g, delta)))
             return self._policy(policy, g, "policy", act, extra)
-        ident = self._referents.identify(obj)
+        ident = self._referents.identify(obj, push=clause.push)
         if ident is None:
             return self._decision(False, Mode.PASSTHROUGH, "no guidance: statistics hold no object type", finite)
         q_hat, r_hat = self.profile.endpoint(finite, g, g.ee_pos)
@@ -380,18 +440,46 @@ class GuidanceEngine:
                                 f"instance switch: the policy commits to clause {verdict.switch_to}'s object (P4)",
                                 self._clamped(self._replaced(g, delta)), extra)
         cause = verdict.cause
+        if cause is None and clause.push and reference is not None and self.ab.commitment and not self._at_object:
+            line = push.Line.of(obj.pos, g.entities[clause.destination])
+            if push.off_line(line, obj, reference, g.ee_pos, q_hat):
+                cause = "direction mismatch: the chunk sets the hand down off the instructed push line (U2)"
         if cause is not None and cause.startswith("failure to bind"):
             self._budget.certified = True  # no progress for N steps certifies a second transport (G10, G11)
         if cause is not None and self._budget.may_start():
-            t = self._start(g, obj, reference, cause)
+            t = self._start(g, obj, reference, cause, pushing=clause.push)
             if t is not None:
-                return self._send(g, cause, self.planner.approach(g, t, self._chunk_rows()), extra, finite)
+                return self._send(g, cause, self._approach_rows(g, t), extra, finite)
         why = "policy" if cause is None else f"{cause}; " + (
             "budget spent" if self._budget.left <= 0 else "a second transport needs a completion certificate")
         act = self._replaced(g, delta)
         if self.phase is Phase.DESCENT and not self._at_object and self.ab.assist:  # G9: the descent after a hand-back
             act = approach.corridor(act, g.ee_pos, self._corridor, self.kappa_p, self.layout)
         return self._policy(policy, g, why, self._clamped(act), extra)
+
+    def _push_check(self, g: Grounding, clause, obj: Entity, policy: _PolicyChunk) -> Decision:
+        """U2 while the policy pushes: a chunk that leaves the instructed line for n consecutive
+        replans starts a transport along it; otherwise the policy's rows, kept on the line's
+        demonstrated band and height."""
+        w, extra = self._push, {"instructed": clause.destination}
+        q_hat, _ = self.profile.endpoint(policy.chunk, g, g.ee_pos)
+        if self.phase is Phase.PUSHING and self.ab.commitment and w.heading_off(obj, g.ee_pos, q_hat, self.eps) \
+                and self._budget.may_start():
+            rivals = [e for e, _ in self._rivals(g, clause)]
+            rival = w.rival(q_hat, g.ee_pos, rivals)
+            cause = ("direction mismatch: the push " + (f"heads for {rival}" if rival else "leaves the instructed line")
+                     + " (U2)")
+            extra["destination_referent"] = rival or ""
+            self._budget.spend()
+            self._transport = Transport(None, cause)
+            self._note("push transport started")
+            self._machine.go(Phase.PUSH_TRANSPORT, cause)
+            return self._send(g, cause, self._push_rows(g, obj), extra, policy.chunk)
+        act = self._replaced(g, policy.delta)
+        if self.ab.assist and not self.ab.naive:
+            act = push.keep_on_line(act, g.ee_pos, w.line, self.stats.push, float(w.line.origin[2] - obj.half[2]),
+                                    self.kappa_p, self.layout)
+        return self._policy(policy, g, "policy", self._clamped(act), extra)
 
     def _carry_check(self, g: Grounding, clause, obj: Entity, policy: _PolicyChunk,
                      extra: dict) -> Decision | None:
@@ -445,9 +533,15 @@ class GuidanceEngine:
                                     self.layout.limit)
 
     def _reference(self, g: Grounding, obj: Entity, type_: str) -> tgt.Target | None:
-        """The demonstrated pre-contact configuration of the instructed object (G3)."""
+        """The demonstrated pre-contact configuration of the instructed object (G3); for a push,
+        on the instructed line (U1)."""
+        clause = self._clause(g)
+        dest = g.entities[clause.destination]
+        if clause.push:
+            if self.stats.push is None:
+                return None
+            return push.target(push.Line.of(obj.pos, dest), obj, self.stats.push, g.ee_rot)
         type_stats = self.stats.type(type_)
-        dest = g.entities[self._clause(g).destination]
         slice_ = self.stats.slice(type_, destination=dest.name.split("/")[0], cls=dest.cls)
         if type_stats is None or slice_ is None:
             return None
@@ -455,7 +549,8 @@ class GuidanceEngine:
 
     # -- transitions and their bookkeeping ----------------------------------------------------
 
-    def _start(self, g: Grounding, obj: Entity, reference: tgt.Target | None, cause: str) -> Transport | None:
+    def _start(self, g: Grounding, obj: Entity, reference: tgt.Target | None, cause: str,
+               pushing: bool = False) -> Transport | None:
         """A transport to `reference` (this replan's pre-contact target), or under A4 to the fixed one."""
         if self.ab.precontact:
             target = reference
@@ -465,7 +560,7 @@ class GuidanceEngine:
             return None
         self._budget.spend()
         self._approach.restart()
-        self._transport = Transport(target, cause)
+        self._transport = Transport(target, cause, push=pushing and self.ab.precontact)
         self._note("transport started: target " + ", ".join(f"{v:.3f}" for v in target.pos))
         self._machine.go(Phase.TRANSPORT, cause)
         return self._transport
@@ -487,7 +582,8 @@ class GuidanceEngine:
         self._stage = index
         self._budget.certified = self._at_object = False
         self._contact.new_stage()
-        self._corridor = None
+        self._corridor, self._push = None, None
+        self._rest.clear()
         self._approach.restart()
         self._carry.new_clause()
         self._machine.go(to, f"clause {index}")
@@ -571,6 +667,8 @@ class GuidanceEngine:
         return self._decision(False, Mode.POLICY, cause, chunk, extra)
 
     def _after_transport(self) -> Phase:
+        if self.phase is Phase.PUSH_TRANSPORT:
+            return Phase.PUSHING
         if self.phase.carrying:
             return self._after_carry_transport()
         return Phase.DESCENT if self._corridor is not None else Phase.APPROACH

@@ -30,10 +30,11 @@ def _phi(shape: Shape) -> np.ndarray:
 
 
 class TypeTable:
-    """The descriptors of the training types that have demonstrations, for fast lookups."""
+    """The descriptors of the training types that have demonstrations (grasps; with `pushed`,
+    pushes), for fast lookups."""
 
-    def __init__(self, types: dict[str, TypeStats], eps: float) -> None:
-        rows = [(k, _phi(v.shape)) for k, v in types.items() if v.shape and v.demos]
+    def __init__(self, types: dict[str, TypeStats], eps: float, pushed: bool = False) -> None:
+        rows = [(k, _phi(v.shape)) for k, v in types.items() if v.shape and (v.pushed if pushed else v.demos)]
         self.names = [k for k, _ in rows]
         self.phi = np.array([p for _, p in rows]).reshape(-1, 4)
         self.log_phi = np.log(np.maximum(self.phi, 1e-6))

@@ -180,13 +180,17 @@ class Referents:
     def __init__(self, stats: Stats, eps: float) -> None:
         self.stats = stats
         self.types = TypeTable(stats.types, eps)
+        self.pushed = TypeTable(stats.types, eps, pushed=True)
         self.rhos = {k: t.commitment_radius or 0.0 for k, t in stats.types.items()}
         self.known: dict[str, tuple] = {}
 
     def clear(self) -> None:
         self.known = {}
 
-    def identify(self, e: Entity) -> Identity | None:
+    def identify(self, e: Entity, push: bool = False) -> Identity | None:
+        """G2 for a grasp; with `push`, against the types the demonstrations pushed (U2)."""
+        if push:
+            return self.pushed.identify(e.shape, e.half)
         known = self.known.get(e.name)
         moved = e.shape is None and known is not None and not np.allclose(known[1], e.half, atol=SAME_BOX)
         if known is None or known[0] != e.shape or moved:

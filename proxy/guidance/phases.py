@@ -5,8 +5,9 @@ Two state variables describe a session, and nothing else encodes them:
 * `Phase`, the flow of Algorithm 1 for the active clause. An approach stage (`APPROACH`, a
   `TRANSPORT` to the pre-contact set, the `DESCENT` after its hand-back) is followed by a carry
   stage (`CARRY`, a `PLACEMENT` transport, the policy `PLACING` under the completion
-  certificates, the `ESCORT` of the release); `ARMING` waits for the hand to leave a completed
-  clause's object, and `DONE` follows the last clause.
+  certificates, the `ESCORT` of the release); a push clause's approach stage is followed by the
+  policy `PUSHING` and the `PUSH_TRANSPORT` along the instructed line (U2); `ARMING` waits for
+  the hand to leave a completed clause's object, and `DONE` follows the last clause.
 * `Interaction`, the execution state of App. A.4 that the same detector tracks (P3): free,
   near, attached, effecting (held) and detaching.
 
@@ -31,6 +32,8 @@ class Phase(enum.Enum):
     PLACEMENT = "placement"    # a transport carries it to the instructed placement (G5, G7)
     PLACING = "placing"        # the policy places it, watched by the completion certificates (G8, G11)
     ESCORT = "escort"          # the escorted descent and release over the placement (G11)
+    PUSHING = "pushing"        # the policy pushes the object, watched for a direction mismatch (U2)
+    PUSH_TRANSPORT = "push transport"  # a transport pushes it along the instructed line (U2)
     ARMING = "arming"          # a clause is done; the next arms once the hand has left its object (P4)
     DONE = "done"              # every clause is done
 
@@ -52,7 +55,8 @@ class Interaction(enum.Enum):
     DETACHING = "detaching"    # it stopped moving with the hand this observation (released or dropped)
 
 
-_FROM_APPROACH = {Phase.APPROACH, Phase.TRANSPORT, Phase.DESCENT, Phase.CARRY}
+_FROM_APPROACH = {Phase.APPROACH, Phase.TRANSPORT, Phase.DESCENT, Phase.CARRY, Phase.PUSHING}
+_FROM_PUSH = {Phase.PUSHING, Phase.PUSH_TRANSPORT, Phase.APPROACH, Phase.ARMING, Phase.DONE}
 _FROM_CARRY = {Phase.CARRY, Phase.PLACEMENT, Phase.PLACING, Phase.ESCORT, Phase.APPROACH, Phase.ARMING, Phase.DONE}
 TRANSITIONS: dict[Phase, frozenset[Phase]] = {
     # an instance switch (P4) re-enters APPROACH for another clause
@@ -63,7 +67,9 @@ TRANSITIONS: dict[Phase, frozenset[Phase]] = {
     Phase.PLACEMENT: frozenset(_FROM_CARRY - {Phase.PLACEMENT}),
     Phase.PLACING: frozenset(_FROM_CARRY - {Phase.PLACING}),
     Phase.ESCORT: frozenset(_FROM_CARRY - {Phase.ESCORT, Phase.PLACEMENT}),
-    Phase.ARMING: frozenset({Phase.APPROACH, Phase.CARRY}),
+    Phase.PUSHING: frozenset(_FROM_PUSH - {Phase.PUSHING}),
+    Phase.PUSH_TRANSPORT: frozenset(_FROM_PUSH - {Phase.PUSH_TRANSPORT}),
+    Phase.ARMING: frozenset({Phase.APPROACH, Phase.CARRY, Phase.PUSHING}),
     Phase.DONE: frozenset(),
 }
 """Phase -> the phases it may go to. A new episode starts with a new machine, in APPROACH."""

@@ -46,6 +46,13 @@ def _line(
     return direction[None, :] * (adv / gain)[:, None], pos + direction * float(adv.sum())
 
 
+def step_line(pos: np.ndarray, goal: np.ndarray, s: float, gain: float, limit: float) -> tuple[np.ndarray, np.ndarray]:
+    """One row of `_line`: the command (3,) of a bounded step from `pos` toward `goal`, and
+    where it leaves the hand."""
+    cmd, end = _line(pos, goal, 1, s, gain, limit)
+    return cmd[0], end
+
+
 def plan_line(
     pos: np.ndarray, goal: np.ndarray, rows: int, grip: float, s: float, kappa_p: float, profile: DeltaEef
 ) -> np.ndarray:

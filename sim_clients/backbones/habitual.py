@@ -17,13 +17,17 @@ local manipulation skill. `HabitualPolicy` is that premise written as a scripted
   it aligns, descends, closes and lifts that object; with an object held over *any* destination
   region, inside its box (where the goal predicate would hold once it rests), it lets go. An
   object resting in a region is done and is not grasped again.
+- **Pushes.** The push habit closes the hand, comes over the spot behind its object on the line
+  to its destination, as the demonstrations did, and goes down. The local push skill: with the
+  closed hand low beside *any* object (under the middle of its upper half, within `PUSH_REACH` of its side), it
+  pushes that object away from the hand, until the object's centre is over a region.
 
 It reads the simulator's state, which the episode client sends as ``diagnostic/state``
 (`world_state`) when the benchmark runs this backbone; the proxy relays that key to the
 backbone untouched, as it relays every key outside ``reguide/*``. The proxy's guidance never
 reads it. Stateless: each chunk is planned from the state it comes with, towards one waypoint,
 rolled out on an ideal integrator of the hand (translation per step = `KAPPA` x POS_SCALE x
-action), as a chunking policy predicts. A habitual push (the push task) holds still.
+action), as a chunking policy predicts.
 """
 
 from __future__ import annotations
@@ -53,6 +57,8 @@ RELEASE_DROP = 0.014  # the habit lowers a held object to this height over its d
 FRONT = 0.16         # a shelf is entered from this far in front of its region (-y) [m]
 GAIN, KAPPA = 1.0, 1.0  # the rollout's P gain, and the share of a command a step realises (1: no overshoot)
 AT_GRASP, YAW_TOL = 0.007, 0.12  # the TCP this near the grasp point [m], the yaw this near its own [rad]: close
+PUSH_GAP, PUSH_STEP, PUSH_REACH = 0.03, 0.04, 0.05  # the push habit: behind the object's side by this [m],
+#   a push step [m]; the local push skill: the hand within this of an object's side, low [m]
 TRAINED_TYPES = frozenset(t.layout.entity(c.object).type for t in TRAIN.values() for c in t.clauses)
 
 
@@ -191,6 +197,8 @@ class HabitualPolicy:
         objects = {o["name"]: o for o in state["objects"]}
         regions = {r["name"]: r for r in state["regions"]}
         clause = next((c for c in habit.clauses if not self._placed(objects.get(c.object), regions)), None)
+        if clause is not None and clause.relation == "push_toward":
+            return self._push(state, tcp, habit, clause, objects, regions)
         relocating = clause is not None and clause.relation != "push_toward"
         dest = (
             (regions.get(f"{clause.destination}/{clause.region}") or self._trained_region(habit, clause))
@@ -230,6 +238,43 @@ class HabitualPolicy:
         if tcp[2] < transit - 0.03:
             return Goal(np.r_[tcp[:2], transit], None, -1.0)  # up first
         return Goal(np.r_[hover[:2], transit], yaw, -1.0)  # over it, clear of every other object's pre-contact band
+
+    def _push(self, state: dict, tcp: np.ndarray, habit: Task, clause, objects: dict, regions: dict) -> Goal:
+        """The push habit toward its spot behind its object, unless the local push skill acts."""
+        skill = self._local_push(tcp, objects, regions)
+        if skill is not None:
+            return skill
+        target = self._bound(habit, clause, objects, regions)
+        dest = regions.get(f"{clause.destination}/{clause.region}") or self._trained_region(habit, clause)
+        if target is None:
+            return self._retreat(tcp, regions)
+        c, h = np.asarray(target["centre"]), np.asarray(target["half"])
+        line = np.asarray(dest["centre"][:2]) - c[:2]
+        u = line / max(float(np.hypot(*line)), 1e-6)
+        behind = c[:2] - u * (float(max(h[:2])) + PUSH_GAP)
+        yaw, low = math.atan2(u[1], u[0]), max(c[2] - 0.3 * h[2], 0.012)
+        hover = c[2] + h[2] + HOVER
+        if np.hypot(*(behind - tcp[:2])) <= 0.01:
+            return Goal(np.r_[behind, low], yaw, 1.0)  # down behind it
+        transit = max(hover, self._clear_height(tcp, np.r_[behind, hover], state, exclude=(target["name"],)))
+        if tcp[2] < transit - 0.03:
+            return Goal(np.r_[tcp[:2], transit], None, 1.0)  # up first
+        return Goal(np.r_[behind, transit], yaw, 1.0)
+
+    def _local_push(self, tcp: np.ndarray, objects: dict, regions: dict) -> Goal | None:
+        """Local skill: the closed hand low behind an object pushes it away from the hand; an
+        object whose centre is over a region is pushed no further."""
+        for o in objects.values():
+            c, h = np.asarray(o["centre"]), np.asarray(o["half"])
+            d = float(np.hypot(*(c[:2] - tcp[:2])))
+            side = float(max(h[:2]))
+            if not (c[2] - h[2] <= tcp[2] <= c[2] + h[2] / 2 and d <= side + PUSH_REACH):
+                continue
+            if any(_inside(c[:2], r) for r in regions.values()):
+                return Goal(tcp, None, 1.0)  # there: hold still
+            away = (c[:2] - tcp[:2]) / max(d, 1e-6)
+            return Goal(np.r_[tcp[:2] + away * PUSH_STEP, tcp[2]], None, 1.0)
+        return None
 
     def _between_fingers(self, obj: dict, tcp: np.ndarray) -> bool:
         c, h = np.asarray(obj["centre"]), np.asarray(obj["half"])
