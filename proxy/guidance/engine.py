@@ -33,6 +33,18 @@ carry hand-back, completion certificates re-arm a transport or escort the descen
 (G11). At most two transports per stage, the second with a certificate (G10). The policy's
 commands are held within the envelope of the demonstrated commands (G12).
 
+A push clause (relation ``push_toward``, `push`): approaching, the pre-contact configuration is
+the demonstrated one on the instructed object-destination line (U1), and a chunk that sets the
+hand down at the object off that line is a direction mismatch (U2), beside S4, S6-S8. Once the
+object moves with the hand at it the push stage begins (`PUSHING`): a chunk that leaves the
+line's demonstrated band for n replans starts a transport along the line (`PUSH_TRANSPORT`),
+the policy's rows keep the band and the push height, and the clause is done when the object has
+come as far as the demonstrations stopped it.
+
+The backbone's own actions are read and written through its action profile (P1, `profiles`):
+the core plans in one delta layout, and a profile that cannot express a plan (no joint state,
+no inverse kinematics within the limits) makes the decision a pass-through that says why.
+
 Missing or malformed input gives a pass-through decision with its reason, never an exception.
 """
 
@@ -264,11 +276,7 @@ class GuidanceEngine:
         if w.reached(obj):
             if self._transport is not None:
                 self._end("push complete", None)
-            self._done.add(self._stage)
-            self._arming_from = obj.name
-            self._note(f"clause {self._stage} done")
-            index = min((i for i in range(len(g.clauses)) if i not in self._done), default=len(g.clauses))
-            self._switch(g, index, Phase.DONE if index >= len(g.clauses) else Phase.ARMING)
+            self._complete(g, obj)
             return self._decision(True, Mode.POLICY, "clause done")
         if self.phase is Phase.PUSHING:
             return self._decision(True, Mode.POLICY, "policy")
@@ -309,11 +317,7 @@ class GuidanceEngine:
             self._end("dissolved: object released or dropped (premise changed)", None)
         dest = g.entities[clause.destination]
         if not np.any(np.maximum(np.abs(obj.pos[:2] - dest.pos[:2]) - dest.half[:2], 0.0) > 0.0):
-            self._done.add(self._stage)
-            self._arming_from = obj.name
-            self._note(f"clause {self._stage} done")
-            index = min((i for i in range(len(g.clauses)) if i not in self._done), default=len(g.clauses))
-            self._switch(g, index, Phase.DONE if index >= len(g.clauses) else Phase.ARMING)
+            self._complete(g, obj)
             return True
         self._budget.certified = True
         self._note("certificate: released outside the destination (G11)")
@@ -571,6 +575,15 @@ class GuidanceEngine:
         self._note(f"transport {why}")
         if to is not None:
             self._machine.go(to, f"transport {why}")
+
+    def _complete(self, g: Grounding, obj: Entity) -> None:
+        """P4: the active clause is done; the next unsatisfied one arms once the hand has left
+        `obj` (or every clause is done)."""
+        self._done.add(self._stage)
+        self._arming_from = obj.name
+        self._note(f"clause {self._stage} done")
+        index = min((i for i in range(len(g.clauses)) if i not in self._done), default=len(g.clauses))
+        self._switch(g, index, Phase.DONE if index >= len(g.clauses) else Phase.ARMING)
 
     def _after_carry_transport(self) -> Phase:
         return Phase.PLACING if self._watch.place is not None else Phase.CARRY
