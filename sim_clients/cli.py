@@ -117,6 +117,10 @@ def _parser() -> argparse.ArgumentParser:
     k.add_argument("a", type=Path, help="a folder `bench --out` wrote")
     k.add_argument("b", type=Path)
     k.add_argument("-o", "--out", type=Path, default=None, help="also write the comparison (markdown) here")
+    gr = sub.add_parser("grounding", help="the perception grounding of one episode's first scene, drawn")
+    gr.add_argument("--cell", required=True)
+    gr.add_argument("--trial", type=int, default=0)
+    gr.add_argument("-o", "--out", type=Path, required=True, help="folder for registration.png and .json")
     b = sub.add_parser("speed", help="control steps per second of the episode client, renders included")
     b.add_argument("--cell", default="A1")
     b.add_argument("--steps", type=int, default=2000)
@@ -185,6 +189,15 @@ def _record(args) -> None:
 def _checkpoint(args) -> None:
     if args.checkpoint is None and args.backbone != "habitual":
         raise ValueError(f"--checkpoint is needed for the {args.backbone} backbone (make one with train-backbone)")
+
+
+def _grounding(args) -> None:
+    from .perception import picture
+
+    r = picture(args.cell, args.trial, args.out)
+    errors = ", ".join(f"{n} {100 * e:.1f} cm" for n, e in r["horizontal_error_m"].items())
+    print(f"{r['cell']} trial {r['trial']}: {r['failure'] or 'registered'}; horizontal errors: {errors}")
+    print(f"wrote {args.out / 'registration.png'} and {args.out / 'registration.json'}")
 
 
 def _compare(args) -> None:
@@ -429,6 +442,7 @@ def main(argv: list[str] | None = None) -> int:
             "backbone-speed": _backbone_speed,
             "bench": _bench,
             "compare": _compare,
+            "grounding": _grounding,
         }[args.command](args)
     except (KeyError, ValueError, IndexError, FileNotFoundError, EpisodeError, RuntimeError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc

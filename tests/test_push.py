@@ -159,3 +159,28 @@ def test_U2_the_push_completes_where_the_demonstrations_stopped_the_object(stats
         if k < stats.config.n_consecutive - 1:
             engine.on_chunk(_rows(engine, ee, ee))
     assert d.info["cause"] == "clause done" and engine.phase.value == "done"
+
+
+def test_U2_after_a_push_hand_back_a_chunk_that_slides_across_the_line_gets_the_push_transport(stats):
+    """Found by the learned backbone on A5: handed back behind the block on the instructed line,
+    it slid the hand along its trained push direction (+y), past the block, which never moved.
+    The push stage begins at the hand-back, so that drift is a direction mismatch (U2)."""
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    ee = (0.0, -0.16, 0.12)
+    side = _side(ee)
+    engine.observe(side)
+    engine.on_chunk(_rows(engine, ee, (0.0, -0.155, 0.01)))   # sets down beside it: a transport
+    target = engine.transport.target
+    d = engine.observe(_side(target.pos, step=15) | {"reguide/ee_quat": _quat_of(target.rot)})
+    assert "hand-back" in d.info["cause"] and engine.phase.value == "pushing"
+    for k in range(stats.config.n_consecutive):
+        d = engine.on_chunk(_rows(engine, target.pos, target.pos + [0.0, 0.02, 0.0]))  # across, not along
+        if d.info["mode"] == "policy":
+            engine.observe(_side(target.pos, step=20 + 5 * k) | {"reguide/ee_quat": _quat_of(target.rot)})
+    assert d.info["mode"] == "transport" and "direction mismatch: the push" in d.info["cause"]
+
+
+def _quat_of(rot: np.ndarray) -> np.ndarray:
+    w = np.sqrt(max(1e-12, 1 + np.trace(rot))) / 2
+    return np.array([w, (rot[2, 1] - rot[1, 2]) / (4 * w), (rot[0, 2] - rot[2, 0]) / (4 * w),
+                     (rot[1, 0] - rot[0, 1]) / (4 * w)])

@@ -234,15 +234,17 @@ class GuidanceEngine:
             rest = self._rest.setdefault(obj.name, obj.pos.copy())
             if self.phase in (Phase.APPROACH, Phase.TRANSPORT, Phase.DESCENT) and self.stats.push is not None \
                     and push.pushing(obj, rest, g.ee_pos, self.stats.push, self.eps):
-                self._pushed(g, clause, rest)
+                self._begin_push(g, clause, rest, "the object moves with the hand")
             if self.phase in (Phase.PUSHING, Phase.PUSH_TRANSPORT):
                 return self._observe_push(g, obj)
         if self.phase is not Phase.TRANSPORT:
             return self._decision(True, Mode.POLICY, "policy")
         t = self._transport
         if tgt.in_precontact(t.target, g.ee_pos, g.ee_rot):
-            if t.push:  # the policy pushes from here: no descent corridor
-                self._end("landed", Phase.APPROACH)
+            if t.push:  # the push stage begins here, on the instructed line (U2): no descent corridor
+                self._end("landed", None)
+                rest = self._rest.get(obj.name, obj.pos)
+                self._begin_push(g, clause, rest, "landed at the pre-contact configuration")
             else:
                 self._corridor = t.target
                 self._end("landed", Phase.DESCENT)
@@ -256,16 +258,17 @@ class GuidanceEngine:
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
         return self._send(g, t.cause, self._approach_rows(g, t))
 
-    def _pushed(self, g: Grounding, clause, rest: np.ndarray) -> None:
-        """U2: the object moved from rest with the hand at it: the push stage begins, on the
-        line from where it rested to the instructed destination (U1), with its own budget."""
+    def _begin_push(self, g: Grounding, clause, rest: np.ndarray, why: str) -> None:
+        """U2: the push stage begins (the object moved from rest with the hand at it, or a
+        transport landed at its pre-contact configuration), on the line from where it rested to
+        the instructed destination (U1), with its own budget."""
         self._budget.move((self._stage, False), (self._stage, True))
         self._budget.certified = False
         self._corridor = None
         self._push = push.Watch(push.Line.of(rest, g.entities[clause.destination]), self.stats.push, self.n)
         if self._transport is not None:
             self._end("dissolved: the push began (premise changed)", None)
-        self._machine.go(Phase.PUSHING, "the object moves with the hand")
+        self._machine.go(Phase.PUSHING, why)
 
     def _observe_push(self, g: Grounding, obj: Entity) -> Decision:
         """U2 per observation: completion (the object stopped where the demonstrations stopped
@@ -281,14 +284,24 @@ class GuidanceEngine:
         if self.phase is Phase.PUSHING:
             return self._decision(True, Mode.POLICY, "policy")
         t = self._transport
-        t.errors.append(abs(w.remaining(obj)))
+        rows, back = self._push_rows(g, obj)
+        t.errors.append(abs(w.remaining(obj)) + back)
         if self._stuck(t):
             self._end("dissolved: no progress", Phase.PUSHING)
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
-        return self._send(g, t.cause, self._push_rows(g, obj))
+        return self._send(g, t.cause, rows)
 
-    def _push_rows(self, g: Grounding, obj: Entity) -> np.ndarray:
-        return self._push.plan(g.ee_pos, obj, self._chunk_rows(), self.stats.push.grip, self.kappa_p, self.layout)
+    def _push_rows(self, g: Grounding, obj: Entity) -> tuple[np.ndarray, float]:
+        """U2's transport: along the line with the object ahead of the hand; where the hand is
+        not behind it (it slid past, or the object turned away), back over the hover altitude
+        to the pre-contact configuration of where the object is now, and how far that is [m]."""
+        w, rows, grip = self._push, self._chunk_rows(), self.stats.push.grip
+        if w.behind(obj, g.ee_pos):
+            return w.plan(g.ee_pos, obj, rows, grip, self.kappa_p, self.layout), 0.0
+        t = push.target(push.Line.of(obj.pos, g.entities[self._clause(g).destination]), obj, self.stats.push, g.ee_rot)
+        k = self.gains
+        out = push.plan_approach(g.ee_pos, g.ee_rot, t, rows, grip, k.s, k.s_r, k.kappa_p, k.kappa_r, self.layout)
+        return out, float(np.linalg.norm(g.ee_pos - t.pos))
 
     def _approach_rows(self, g: Grounding, t: Transport) -> np.ndarray:
         """G6 toward the pre-contact target; a push's over its hover altitude (U2)."""
@@ -446,7 +459,8 @@ class GuidanceEngine:
         cause = verdict.cause
         if cause is None and clause.push and reference is not None and self.ab.commitment and not self._at_object:
             line = push.Line.of(obj.pos, g.entities[clause.destination])
-            if push.off_line(line, obj, reference, g.ee_pos, q_hat):
+            down = push.set_down(g.ee_pos, delta, reference.top, self.kappa_p, self.layout)
+            if push.off_line(line, obj, reference, g.ee_pos, down):
                 cause = "direction mismatch: the chunk sets the hand down off the instructed push line (U2)"
         if cause is not None and cause.startswith("failure to bind"):
             self._budget.certified = True  # no progress for N steps certifies a second transport (G10, G11)
@@ -478,7 +492,7 @@ class GuidanceEngine:
             self._transport = Transport(None, cause)
             self._note("push transport started")
             self._machine.go(Phase.PUSH_TRANSPORT, cause)
-            return self._send(g, cause, self._push_rows(g, obj), extra, policy.chunk)
+            return self._send(g, cause, self._push_rows(g, obj)[0], extra, policy.chunk)
         act = self._replaced(g, policy.delta)
         if self.ab.assist and not self.ab.naive:
             act = push.keep_on_line(act, g.ee_pos, w.line, self.stats.push, float(w.line.origin[2] - obj.half[2]),

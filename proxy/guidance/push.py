@@ -102,17 +102,27 @@ def pushing(obj: Entity, rest: np.ndarray, ee: np.ndarray, push: PushStats, eps:
     return not box_offset(ee, obj.pos, obj.half + np.array([reach, reach, push.tolerance])).any()
 
 
-def off_line(line: Line, obj: Entity, t: tgt.Target, ee: np.ndarray, predicted: np.ndarray) -> bool:
+def set_down(ee: np.ndarray, rows: np.ndarray, top: float, kappa_p: float, layout: DeltaEef) -> np.ndarray | None:
+    """Where the chunk's predicted TCP (Eq. 2, row by row) first goes under `top`, or None."""
+    gain, pos = kappa_p * layout.pos_scale, np.asarray(ee, dtype=float)
+    for row in rows:
+        pos = pos + gain * np.clip(row[layout.pos], -layout.limit, layout.limit)
+        if pos[2] < top:
+            return pos
+    return None
+
+
+def off_line(line: Line, obj: Entity, t: tgt.Target, ee: np.ndarray, down: np.ndarray | None) -> bool:
     """U2 approaching: the chunk brings the hand, still over the object's top, down at the
-    object (below its top, within the gap and tolerance of its box) but not behind it on the
-    instructed line."""
-    if ee[2] <= t.top:
+    object (`down`, where it goes under the top, within the gap and tolerance of its box) but
+    not behind it on the instructed line: in front of its rear face, or wholly beside it."""
+    if ee[2] <= t.top or down is None:
         return False
-    c = line.coords(predicted)
-    behind = rear(obj.half, line.axes)
-    reach = float(np.linalg.norm(t.pos[:2] - obj.pos[:2])) + t.lateral
-    at = math.hypot(*(predicted[:2] - obj.pos[:2])) <= reach and predicted[2] < t.top
-    return at and (c[0] > -behind or abs(c[1]) > t.lateral + abs(line.coords(t.pos)[1]))
+    if math.hypot(*(down[:2] - obj.pos[:2])) > float(np.linalg.norm(t.pos[:2] - obj.pos[:2])) + t.lateral:
+        return False
+    c = line.coords(down)
+    side = float(abs(line.axes[1, 0]) * obj.half[0] + abs(line.axes[1, 1]) * obj.half[1])
+    return c[0] > -rear(obj.half, line.axes) or abs(c[1]) > side + t.lateral
 
 
 class Watch:
@@ -126,13 +136,28 @@ class Watch:
         """Where the object is to stop, along the line from the destination's centre [m] (Q.5)."""
         return self.push.end_offset[1]
 
+    def behind(self, obj: Entity, ee: np.ndarray) -> bool:
+        """The TCP is where a push goes on from: low behind the object on the line from where it
+        is now to the destination, within the demonstrated band, no farther behind its rear face
+        than the demonstrated gap and tolerance (and at most a tolerance into it)."""
+        line = Line(obj.pos, push_frame(obj.pos, self.line.goal), self.line.goal)
+        c = line.coords(ee)
+        gap = -c[0] - rear(obj.half, line.axes)
+        tol = self.push.tolerance
+        low = ee[2] < obj.pos[2] + obj.half[2]
+        return abs(c[1]) <= self.push.band and -tol <= gap <= self.push.gap + 2 * tol and low
+
     def remaining(self, obj: Entity) -> float:
         """How far the object still is from where it is to stop, along the line [m]."""
         return self.stop_at() - float(self.line.axes[0] @ (obj.pos - self.line.goal))
 
     def reached(self, obj: Entity) -> bool:
-        """The object has come as far as the demonstrations' lower quantile for n observations."""
-        at = float(self.line.axes[0] @ (obj.pos - self.line.goal)) >= self.push.end_offset[0]
+        """The object has stopped where the demonstrations stopped it, for n observations: as
+        far as their lower quantile along the line from the destination's centre, no farther
+        than their upper one and a tolerance (an object that went past has not arrived)."""
+        lo, _, hi = self.push.end_offset
+        along = float(self.line.axes[0] @ (obj.pos - self.line.goal))
+        at = lo <= along <= hi + self.push.tolerance
         self.reached_for = self.reached_for + 1 if at else 0
         return self.reached_for >= self.n
 
@@ -142,13 +167,15 @@ class Watch:
         return self.off_for >= self.n
 
     def mismatch(self, obj: Entity, ee: np.ndarray, predicted: np.ndarray, eps: float) -> bool:
-        """U2 pushing: the chunk pushes (its TCP moves more than eps) but its predicted TCP
-        leaves the demonstrated lateral band of the line, or goes back along it."""
+        """U2 pushing: the chunk moves the TCP (more than eps) but not along the line: its
+        predicted TCP leaves the demonstrated lateral band, goes back, or moves more across the
+        line than along it."""
         move = predicted - ee
         if math.hypot(move[0], move[1]) <= eps:
             return False
         c, now = self.line.coords(predicted), self.line.coords(ee)
-        return abs(c[1]) > self.push.band or c[0] < now[0] - eps
+        along, across = c[0] - now[0], abs(c[1] - now[1])
+        return abs(c[1]) > self.push.band or along < -eps or (across > eps and across > along)
 
     def rival(self, predicted: np.ndarray, ee: np.ndarray, rivals: list[Entity]) -> str | None:
         """The habitual destination the chunk's push direction is nearer to than the instructed

@@ -1,0 +1,100 @@
+"""A calibrated pinhole camera and the back-projection of a depth image to world points.
+
+Conventions: pixel (u, v) is column u, row v, its centre at (u + 0.5, v + 0.5); the camera frame
+is OpenCV's (x right, y down, z forward along the optical axis); `depth` is the z-depth along
+the optical axis [m], as RealSense and MuJoCo's depth renderer give it. `world_from_camera` is
+the camera's pose, a 4x4 rigid transform.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ProxyError
+
+ROTATION_TOLERANCE = 1e-6
+"""How far R^T R may be from the identity (and det R from 1) for a pose to count as a rotation."""
+
+
+class GroundingError(ProxyError, ValueError):
+    """Input the grounding cannot use (a camera pose that is not a rigid transform, an image of
+    the wrong shape), named in the message."""
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Intrinsics fx, fy, cx, cy [px], the image size [px], and the camera's pose."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    world_from_camera: np.ndarray   # (4, 4)
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.world_from_camera, dtype=float)
+        if t.shape != (4, 4) or not np.all(np.isfinite(t)):
+            raise GroundingError(f"camera pose must be a finite 4x4 matrix, got shape {t.shape}")
+        r = t[:3, :3]
+        if (np.abs(r.T @ r - np.eye(3)).max() > ROTATION_TOLERANCE or abs(np.linalg.det(r) - 1) > ROTATION_TOLERANCE
+                or np.abs(t[3] - [0, 0, 0, 1]).max() > ROTATION_TOLERANCE):
+            raise GroundingError("camera pose is not a rigid transform (its rotation is not orthonormal with det 1)")
+        if not (self.fx > 0 and self.fy > 0 and self.width > 0 and self.height > 0
+                and math.isfinite(self.cx + self.cy)):
+            raise GroundingError("camera intrinsics need positive focal lengths and image size")
+        object.__setattr__(self, "world_from_camera", t)
+
+    @property
+    def rotation(self) -> np.ndarray:
+        return self.world_from_camera[:3, :3]
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.world_from_camera[:3, 3]
+
+    @staticmethod
+    def from_mujoco(model, data, camera: str, width: int, height: int) -> Camera:
+        """The camera `camera` of a MuJoCo model as rendered at `width` x `height`: MuJoCo's
+        vertical field of view, square pixels, its frame (x right, y up, looking along -z)
+        turned to OpenCV's."""
+        import mujoco
+
+        cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cid < 0:
+            raise GroundingError(f"the model has no camera {camera!r}")
+        f = 0.5 * height / math.tan(math.radians(float(model.cam_fovy[cid])) / 2)
+        pose = np.eye(4)
+        pose[:3, :3] = data.cam_xmat[cid].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+        pose[:3, 3] = data.cam_xpos[cid]
+        return Camera(f, f, width / 2, height / 2, width, height, pose)
+
+    def rays(self) -> np.ndarray:
+        """(H, W, 3) directions in the camera frame of every pixel's centre, at unit z-depth."""
+        u = (np.arange(self.width) + 0.5 - self.cx) / self.fx
+        v = (np.arange(self.height) + 0.5 - self.cy) / self.fy
+        out = np.ones((self.height, self.width, 3))
+        out[..., 0], out[..., 1] = u[None, :], v[:, None]
+        return out
+
+    def back_project(self, depth: np.ndarray) -> np.ndarray:
+        """World points (H, W, 3) [m] of a z-depth image (H, W) [m]; a pixel without a valid
+        depth (NaN, infinite, zero or negative) gives NaN."""
+        d = np.asarray(depth, dtype=float)
+        if d.shape != (self.height, self.width):
+            raise GroundingError(f"depth image of shape {d.shape} for a {self.width} x {self.height} camera")
+        d = np.where(np.isfinite(d) & (d > 0), d, np.nan)
+        local = self.rays() * d[..., None]
+        return local @ self.rotation.T + self.position
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (N, 2) (u, v, continuous) and z-depths (N,) of world points (N, 3)."""
+        local = (np.asarray(points, dtype=float) - self.position) @ self.rotation
+        z = local[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.c_[self.fx * local[:, 0] / z + self.cx, self.fy * local[:, 1] / z + self.cy]
+        return uv, z

@@ -1,0 +1,112 @@
+"""Registration of the declared instances to point-cloud segments (the grounding appendix):
+once, when the instruction is issued, every declared instance of the scene is assigned at most
+one segment, one to one, by maximum weight under gates on its resting top height and its
+footprint (`scipy.optimize.linear_sum_assignment`; a gated-out pair gets a large finite cost
+and is dropped afterwards, since scipy refuses an infeasible matrix). An object's position is
+the centre of its segment's top-surface slice, a fixture's the centre of its segment's box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .camera import GroundingError
+from .segment import Plane, Segment
+
+HEIGHT_GATE = (0.015, 0.3)
+"""A segment's top may differ from the declared height by at most the larger of 1.5 cm and 30 %
+of it (occlusion by the hand or a neighbour lowers a measured top; the depth of a thin rim is
+noisy)."""
+FOOTPRINT_GATE = (0.4, 1.35, 0.015)
+"""A measured side may be 40 % to 135 % of the declared one, plus 1.5 cm (occlusion shortens
+what the camera sees; a segment's pixel fringe lengthens it)."""
+TOP_SLICE = 0.01
+"""[m] The points within this of a segment's top are its top surface."""
+GATED = 1e6
+"""The cost of a pair the gates exclude: large and finite."""
+
+
+class RegistrationError(GroundingError):
+    """An instructed object or destination that no segment registers (no oracle fallback)."""
+
+
+@dataclass(frozen=True)
+class Declared:
+    """What the user declares of an instance: its name, kind (``object`` or ``fixture``), its
+    resting height and footprint sides (longer first) [m], and optionally its colour (RGB in
+    [0, 1]) and its destination class."""
+
+    name: str
+    kind: str
+    height: float
+    footprint: tuple[float, float]
+    colour: tuple[float, float, float] | None = None
+    cls: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("object", "fixture"):
+            raise GroundingError(f"declared instance {self.name!r}: kind {self.kind!r} is not object or fixture")
+        if not (self.height > 0 and min(self.footprint) > 0):
+            raise GroundingError(f"declared instance {self.name!r} needs a positive height and footprint")
+
+
+@dataclass(frozen=True)
+class Registered:
+    name: str
+    pos: np.ndarray      # the centre of its box, world [m]
+    half: np.ndarray     # its half-extents [m] (the declared size)
+    segment: int         # the index of its segment
+    cost: float
+
+
+def _cost(d: Declared, s: Segment) -> float:
+    floor, share = HEIGHT_GATE
+    if abs(s.top - d.height) > max(floor, share * d.height):
+        return GATED
+    lo, hi, pad = FOOTPRINT_GATE
+    for seen, want in zip(s.footprint, d.footprint):
+        if not lo * want <= seen <= hi * want + pad:
+            return GATED
+    cost = abs(s.top - d.height) / d.height + sum(abs(a - b) / b for a, b in zip(s.footprint, d.footprint))
+    if d.colour is not None:
+        cost += float(np.linalg.norm(s.colour - np.asarray(d.colour)))
+    return cost
+
+
+def register(segments: list[Segment], plane: Plane, declared: list[Declared],
+             required: tuple[str, ...] = ()) -> dict[str, Registered]:
+    """The one-to-one assignment of `declared` instances to `segments`; raises
+    `RegistrationError` naming every `required` instance (the instructed object and
+    destination) that it leaves out."""
+    if not declared:
+        raise GroundingError("nothing is declared to register")
+    out: dict[str, Registered] = {}
+    if segments:
+        cost = np.array([[_cost(d, s) for s in segments] for d in declared])
+        for i, j in zip(*linear_sum_assignment(cost)):
+            if cost[i, j] >= GATED:
+                continue
+            d, s = declared[i], segments[j]
+            out[d.name] = Registered(d.name, _position(d, s, plane), _half(d), int(j), float(cost[i, j]))
+    missing = [n for n in required if n not in out]
+    if missing:
+        raise RegistrationError(f"not registered: {', '.join(missing)} (no segment passes the gates of its "
+                                "declared height and footprint)")
+    return out
+
+
+def _position(d: Declared, s: Segment, plane: Plane) -> np.ndarray:
+    if d.kind == "object":
+        top = s.points[plane.height(s.points) >= s.top - TOP_SLICE]
+        xy = top[:, :2].mean(axis=0) if len(top) else s.centre[:2]
+    else:
+        xy = s.centre[:2]
+    z = plane.a * xy[0] + plane.b * xy[1] + plane.c + d.height / 2
+    return np.array([xy[0], xy[1], z])
+
+
+def _half(d: Declared) -> np.ndarray:
+    return np.array([d.footprint[0] / 2, d.footprint[1] / 2, d.height / 2])
