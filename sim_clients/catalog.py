@@ -74,6 +74,12 @@ class FixtureClass:
         lo, hi = _bounds(self.parts)
         return (hi - lo) / 2
 
+    @property
+    def centre(self) -> np.ndarray:
+        """Centre of the axis-aligned box around the parts, fixture frame [m]."""
+        lo, hi = _bounds(self.parts)
+        return (hi + lo) / 2
+
 
 def _bounds(parts: tuple[Part, ...]) -> tuple[np.ndarray, np.ndarray]:
     los, his = [], []

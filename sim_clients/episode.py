@@ -38,9 +38,12 @@ class EpisodeError(RuntimeError):
 
 @dataclass(frozen=True)
 class EpisodeConfig:
+    """`grounding`: the ``reguide/*`` side channel from the simulator (True, oracle), from
+    perception (``"perception"``: `perception.PerceivedScene`), or none (False)."""
+
     server: str
     replan_steps: int = 5
-    grounding: bool = True
+    grounding: bool | str = True
     max_steps: int = MAX_STEPS
     api_key: str | None = None
     diagnostic: bool = False  # also send the simulator's state, ``diagnostic/state`` (the habitual backbone reads it)
@@ -94,14 +97,18 @@ def failure_stage(env: TabletopEnv, cell: Cell, lifted: bool) -> str:
 
 
 def observation(env: TabletopEnv, cell: Cell, episode: str, step: int, grounding: bool,
-                diagnostic: bool = False) -> dict[str, Any]:
+                diagnostic: bool = False, scene=None) -> dict[str, Any]:
+    """The observation sent; with `scene` (a `perception.PerceivedScene`) its side channel is
+    perception's rather than the simulator's."""
     obs = {
         "observation/image": env.render("agentview"),
         "observation/wrist_image": env.render("wrist"),
         "observation/state": env.proprio(),
         "prompt": cell.instruction,
     }
-    if grounding:
+    if scene is not None:
+        obs |= scene.side_channel(env, episode, step)
+    elif grounding:
         obs |= side_channel(env, cell, episode, step)
     if diagnostic:
         obs[STATE_KEY] = world_state(env)
@@ -127,10 +134,22 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
             wire.unpackb(ws.recv(timeout=60))  # the server's metadata comes first
             for _ in range(IDLE_STEPS):
                 env.step(IDLE_ACTION)
+            scene = None
+            if config.grounding == "perception":
+                from proxy.grounding.register import RegistrationError
+
+                from .perception import PerceivedScene
+
+                try:
+                    scene = PerceivedScene(env, cell)
+                except RegistrationError as exc:  # the episode fails; no oracle fallback
+                    return _record(cell, trial, False, 0, "registration", start, query_s, 0.0, infos) | {
+                        "registration": str(exc)}
             pending: list[np.ndarray] = []
             while steps < config.max_steps:
                 if not pending:
-                    obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding, config.diagnostic)
+                    obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding, config.diagnostic,
+                                      scene)
                     t = time.perf_counter()
                     ws.send(wire.packb(obs))
                     reply = ws.recv(timeout=600)
@@ -157,13 +176,20 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
             raise EpisodeError(f"server closed the connection: {exc}") from None
         except (KeyError, wire.WireError) as exc:
             raise EpisodeError(f"bad reply from the server: {exc}") from None
+    record = _record(cell, trial, success, steps, None if success else failure_stage(env, cell, lifted), start,
+                     query_s, sim_s, infos)
+    return record | ({"registrations": scene.registrations} if scene is not None else {})
+
+
+def _record(cell: Cell, trial: int, success: bool, steps: int, stage: str | None, start: float, query_s: list,
+            sim_s: float, infos: list) -> dict[str, Any]:
     return {
         "cell": cell.name,
         "axis": cell.axis,
         "trial": trial,
         "success": success,
         "steps": steps,
-        "failure_stage": None if success else failure_stage(env, cell, lifted),
+        "failure_stage": stage,
         "wall_s": round(time.perf_counter() - start, 3),
         "queries": len(query_s),
         "query_ms_median": round(float(np.median(query_s)) * 1e3, 3) if query_s else None,

@@ -46,8 +46,116 @@ def declared(layout: Layout) -> list[Declared]:
         footprint = tuple(sorted((2 * float(half[0]), 2 * float(half[1])), reverse=True))
         out.append(Declared(e.name, "object" if e.kind == "object" else "fixture", 2 * float(half[2]), footprint,
                             None if rgba is None else tuple(float(c) for c in rgba[:3]),
-                            None if e.kind == "object" else e.type))
+                            None if e.kind == "object" else e.type, "x" if half[0] >= half[1] else "y"))
     return out
+
+
+GRASP_MARGIN = 0.015
+"""[m] The hand holds an object when its closed fingers are this near its declared width and
+its TCP this near the object's box."""
+NEAR = 0.06
+"""[m] With the TCP this near an object it does not hold (and this low over its top), the hand
+may be moving it: the scene is registered again."""
+OVER = 0.02
+"""[m] A hand whose TCP is over an object's footprint grown by this occludes it from the agent
+view: a new registration of that object is not taken."""
+
+
+class PerceivedScene:
+    """The side channel of one episode from perception (`--grounding perception:geometric`,
+    the method ``reguide:perception``), reading no simulator state: the scene is registered
+    from the agent-view RGB-D at the episode's first observation (`RegistrationError` if the
+    instructed object or destination is not); an object the closed hand holds moves with the
+    hand (its offset at the grasp, from proprioception); while the hand is near an object it
+    does not hold, or just let one go, the scene is registered again from a fresh view; an
+    instance that a view does not register, or that the hand is over (occluding it), keeps its
+    last pose."""
+
+    def __init__(self, env: TabletopEnv, cell) -> None:
+        from proxy.grounding.scene import phrased, scene_segments
+
+        self._phrased, self._segments = phrased, scene_segments
+        self.cell, self.declared = cell, {d.name: d for d in declared(cell.task.layout)}
+        self.required = tuple(n for c in cell.task.clauses for n in (c.object, c.destination))
+        self.poses: dict[str, tuple[np.ndarray, float]] = {}
+        self.held: tuple[str, np.ndarray, float] | None = None   # name, offset in the hand frame, yaw offset
+        self.registrations = 0
+        self._register(env, self.required)
+
+    def _register(self, env: TabletopEnv, required: tuple[str, ...] = ()) -> None:
+        from proxy.grounding.register import register
+
+        rgb, depth, cam = render_rgbd(env)
+        decl = list(self.declared.values())
+        plane, segs = self._segments(rgb, depth, cam, decl)
+        reg = self._phrased(register(segs, plane, decl, required), decl, self.required, self.cell.instruction)
+        self.registrations += 1
+        tcp = env.hand.pos(env.data)
+        for name, r in reg.items():
+            held = self.held is not None and name == self.held[0]
+            old = self.poses.get(name)
+            over = old is not None and bool(np.all(np.abs(tcp[:2] - old[0][:2])
+                                                   <= np.asarray(self.declared[name].footprint) / 2 + OVER))
+            if not held and not over:
+                self.poses[name] = (r.pos, r.yaw)
+
+    def _track(self, env: TabletopEnv) -> None:
+        tcp, rot = env.hand.pos(env.data), env.hand.rotation(env.data).as_matrix()
+        hand_yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
+        opening = env.hand.gripper(env.data)
+        if self.held is not None:
+            name, offset, dyaw = self.held
+            if opening > self.declared[name].footprint[1] + GRASP_MARGIN:   # let go
+                self.held = None
+                self._register(env)
+            else:
+                self.poses[name] = (tcp + rot @ offset, hand_yaw + dyaw)
+            return
+        near = False
+        for name, (pos, yaw) in self.poses.items():
+            d = self.declared[name]
+            if d.kind != "object":
+                continue
+            half = np.array([*d.footprint, d.height]) / 2
+            inside = np.all(np.abs(tcp - pos) <= half.max() + GRASP_MARGIN)
+            if inside and opening <= d.footprint[1] + GRASP_MARGIN:
+                self.held = (name, rot.T @ (pos - tcp), yaw - hand_yaw)
+                return
+            near |= bool(np.hypot(*(tcp[:2] - pos[:2])) <= half[:2].max() + NEAR and tcp[2] <= pos[2] + half[2] + NEAR)
+        if near:
+            self._register(env)
+
+    def side_channel(self, env: TabletopEnv, episode: str, step: int) -> dict:
+        """The ``reguide/*`` keys of this observation (as `episode.side_channel`, from perception)."""
+        from .catalog import FIXTURES
+        from .record import type_shape
+
+        self._track(env)
+        entities = []
+        for e in self.cell.task.layout.entities:
+            if e.name not in self.poses:
+                continue
+            pos, yaw = self.poses[e.name]
+            c, s = np.cos(yaw), np.sin(yaw)
+            turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            local = e.spec.half_extents
+            quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+            entry = {"name": e.name, "kind": e.kind, "pos": pos, "quat": quat, "half_extents": np.abs(turn) @ local,
+                     "joint": "free" if e.movable else "none", "shape": type_shape(e.kind, e.type)}
+            if e.kind == "fixture":
+                entry["class"] = e.type
+                origin = pos - turn @ e.spec.centre
+                for region, (centre, half) in FIXTURES[e.type].regions.items():
+                    entities.append({"name": f"{e.name}/{region}", "kind": "region", "pos": origin + turn @ centre,
+                                     "quat": quat, "half_extents": np.abs(turn) @ np.asarray(half), "joint": "none",
+                                     "class": e.type})
+            entities.append(entry)
+        rot = env.hand.rotation(env.data).as_quat()
+        clauses = [{"object": c.object, "destination": f"{c.destination}/{c.region}", "relation": c.relation}
+                   for c in self.cell.task.clauses]
+        return {"reguide/episode": episode, "reguide/step": step, "reguide/ee_pos": env.hand.pos(env.data),
+                "reguide/ee_quat": np.r_[rot[3], rot[:3]], "reguide/gripper": np.array([env.hand.gripper(env.data)]),
+                "reguide/entities": entities, "reguide/task": {"clauses": clauses}}
 
 
 def picture(cell_name: str, trial: int, out) -> dict:

@@ -98,3 +98,14 @@ def test_its_pushes_bare_and_guided_through_the_proxy(habitual, stats_path):
     started = {c: [i["cause"] for i in r["reguide"] if "started" in i.get("event", "")] for c, r in results.items()}
     assert not started["O9"] and started["A5"] and started["B5"], started
     assert any(i.get("phase") == "pushing" for i in results["A5"]["reguide"])
+
+
+def test_an_episode_runs_guided_on_perception_through_the_proxy(habitual, stats_path):
+    """The grounding issue: the side channel from the perception grounding (registration from
+    the agent-view RGB-D, the held object carried with the hand), no simulator state read for
+    it; through the real proxy the habit is rebound on a Target Object cell as with the oracle."""
+    with start_proxy([habitual.url], extra=["--stats", str(stats_path), "--replan-steps", "5"]) as proxy:
+        config = EpisodeConfig(proxy.url, replan_steps=5, grounding="perception", diagnostic=True)
+        record = run_episode(config, get_cell("B2"), 0)
+    assert record["success"] and record["registrations"] >= 2, record["failure_stage"]
+    assert any("wrong destination" in i.get("cause", "") for i in record["reguide"] if i)

@@ -8,6 +8,7 @@ the centre of its segment's top-surface slice, a fixture's the centre of its seg
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +38,8 @@ class RegistrationError(GroundingError):
 class Declared:
     """What the user declares of an instance: its name, kind (``object`` or ``fixture``), its
     resting height and footprint sides (longer first) [m], and optionally its colour (RGB in
-    [0, 1]) and its destination class."""
+    [0, 1]), its destination class, and which axis of its own frame the longer side lies along
+    (``x`` or ``y``, for its yaw)."""
 
     name: str
     kind: str
@@ -45,6 +47,7 @@ class Declared:
     footprint: tuple[float, float]
     colour: tuple[float, float, float] | None = None
     cls: str | None = None
+    long_axis: str = "x"
 
     def __post_init__(self) -> None:
         if self.kind not in ("object", "fixture"):
@@ -57,9 +60,10 @@ class Declared:
 class Registered:
     name: str
     pos: np.ndarray      # the centre of its box, world [m]
-    half: np.ndarray     # its half-extents [m] (the declared size)
+    half: np.ndarray     # its half-extents [m] (the declared size, in its own frame)
     segment: int         # the index of its segment
     cost: float
+    yaw: float = 0.0     # [rad] its turn about the vertical, in (-pi/2, pi/2] (0 for a square footprint)
 
 
 def _cost(d: Declared, s: Segment) -> float:
@@ -90,7 +94,8 @@ def register(segments: list[Segment], plane: Plane, declared: list[Declared],
             if cost[i, j] >= GATED:
                 continue
             d, s = declared[i], segments[j]
-            out[d.name] = Registered(d.name, _position(d, s, plane), _half(d), int(j), float(cost[i, j]))
+            out[d.name] = Registered(d.name, _position(d, s, plane), _half(d), int(j), float(cost[i, j]),
+                                     _yaw(d, s, plane))
     missing = [n for n in required if n not in out]
     if missing:
         raise RegistrationError(f"not registered: {', '.join(missing)} (no segment passes the gates of its "
@@ -108,5 +113,24 @@ def _position(d: Declared, s: Segment, plane: Plane) -> np.ndarray:
     return np.array([xy[0], xy[1], z])
 
 
+SQUARE = 1.15
+"""A footprint whose sides differ by less than this ratio shows no yaw."""
+
+
+def _yaw(d: Declared, s: Segment, plane: Plane) -> float:
+    """The turn of the declared long axis: the principal axis of the segment's top surface (an
+    object) or of all its points (a fixture), seen from above, modulo a half turn."""
+    if d.footprint[0] < SQUARE * d.footprint[1]:
+        return 0.0
+    pts = s.points if d.kind == "fixture" else s.points[plane.height(s.points) >= s.top - TOP_SLICE]
+    xy = pts[:, :2] - pts[:, :2].mean(axis=0)
+    if len(xy) < 3:
+        return 0.0
+    _, vecs = np.linalg.eigh(xy.T @ xy)
+    angle = math.atan2(vecs[1, 1], vecs[0, 1]) - (math.pi / 2 if d.long_axis == "y" else 0.0)
+    return (angle + math.pi / 2) % math.pi - math.pi / 2
+
+
 def _half(d: Declared) -> np.ndarray:
-    return np.array([d.footprint[0] / 2, d.footprint[1] / 2, d.height / 2])
+    long, short = d.footprint[0] / 2, d.footprint[1] / 2
+    return np.array([long, short, d.height / 2] if d.long_axis == "x" else [short, long, d.height / 2])

@@ -3,8 +3,10 @@ own processes, episodes in worker processes, results as JSON.
 
 A method is ``bare`` (the client straight to the backbone, no side channel) or ``reguide``
 (through the proxy with guidance), ``reguide:ABL`` for an ablation (``A1``..``A6``, or a
-comma-free ``+`` list such as ``A1+A6``), or ``reguide:replace=default`` / ``reguide:replace=hold``
-for the hand-back replacement study (`proxy.guidance.replacement`).
+comma-free ``+`` list such as ``A1+A6``), ``reguide:replace=default`` / ``reguide:replace=hold``
+for the hand-back replacement study (`proxy.guidance.replacement`), or ``reguide:perception``: the
+full method with the side channel from the perception grounding (`perception.PerceivedScene`)
+instead of the simulator.
 
 Episodes run in a pool of local worker processes, or, with ``ray`` set, as tasks on a Ray
 cluster (``"local"`` starts a Ray instance on this machine; an address joins a running
@@ -64,7 +66,7 @@ def proxy_flags(method: str) -> list[str]:
     name, _, variant = method.partition(":")
     if name != "reguide" or (":" in method and not variant):
         raise ValueError(f"method {method!r}: choose bare, reguide, reguide:A1..A6 or reguide:replace=default|hold")
-    if not variant:
+    if variant in ("", "perception"):   # perception: the full method, grounded by perception (the client's)
         return []
     if variant.startswith("replace="):
         mode = variant.split("=", 1)[1]
@@ -160,7 +162,7 @@ def run(cfg: BenchConfig) -> dict:
             extra = ["--stats", str(cfg.stats), "--replan-steps", str(cfg.replan_steps)] + flags[method]
             proxy = stack.enter_context(start_proxy([backbone.url] * max(cfg.workers, 1), host=cfg.serve_host,
                                                     extra=extra))
-            urls[method] = (proxy.url, True)
+            urls[method] = (proxy.url, "perception" if method == "reguide:perception" else True)
         cells_file = str(cfg.cells_file) if cfg.cells_file else None
         diagnostic = cfg.backbone == "habitual"  # it reads the simulator's state (diagnostic/state)
         jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps, cells_file, diagnostic)
