@@ -136,9 +136,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                 env.step(IDLE_ACTION)
             scene = None
             if config.grounding == "perception":
-                from proxy.grounding.register import RegistrationError
-
-                from .perception import PerceivedScene
+                from .perception import PerceivedScene, RegistrationError
 
                 try:
                     scene = PerceivedScene(env, cell)

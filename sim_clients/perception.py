@@ -8,7 +8,8 @@ import mujoco
 import numpy as np
 
 from proxy.grounding import Camera
-from proxy.grounding.register import Declared
+from proxy.grounding.register import Declared, RegistrationError, register
+from proxy.grounding.scene import phrased, scene_segments
 
 from .env import TabletopEnv
 from .scene import Layout
@@ -62,8 +63,8 @@ view: a new registration of that object is not taken."""
 
 
 class PerceivedScene:
-    """The side channel of one episode from perception (`--grounding perception:geometric`,
-    the method ``reguide:perception``), reading no simulator state: the scene is registered
+    """The side channel of one episode from perception (`EpisodeConfig(grounding="perception")`,
+    the benchmark method ``reguide:perception``), reading no simulator state: the scene is registered
     from the agent-view RGB-D at the episode's first observation (`RegistrationError` if the
     instructed object or destination is not); an object the closed hand holds moves with the
     hand (its offset at the grasp, from proprioception); while the hand is near an object it
@@ -72,9 +73,6 @@ class PerceivedScene:
     last pose."""
 
     def __init__(self, env: TabletopEnv, cell) -> None:
-        from proxy.grounding.scene import phrased, scene_segments
-
-        self._phrased, self._segments = phrased, scene_segments
         self.cell, self.declared = cell, {d.name: d for d in declared(cell.task.layout)}
         self.required = tuple(n for c in cell.task.clauses for n in (c.object, c.destination))
         self.poses: dict[str, tuple[np.ndarray, float]] = {}
@@ -83,12 +81,10 @@ class PerceivedScene:
         self._register(env, self.required)
 
     def _register(self, env: TabletopEnv, required: tuple[str, ...] = ()) -> None:
-        from proxy.grounding.register import register
-
         rgb, depth, cam = render_rgbd(env)
         decl = list(self.declared.values())
-        plane, segs = self._segments(rgb, depth, cam, decl)
-        reg = self._phrased(register(segs, plane, decl, required), decl, self.required, self.cell.instruction)
+        plane, segs = scene_segments(rgb, depth, cam, decl)
+        reg = phrased(register(segs, plane, decl, required), decl, self.required, self.cell.instruction)
         self.registrations += 1
         tcp = env.hand.pos(env.data)
         for name, r in reg.items():
@@ -170,9 +166,6 @@ def picture(cell_name: str, trial: int, out) -> dict:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from proxy.grounding.register import RegistrationError, register
-    from proxy.grounding.scene import phrased, scene_segments
 
     from .cells import get_cell, initial_state
 

@@ -481,7 +481,7 @@ class GuidanceEngine:
         demonstrated band and height."""
         w, extra = self._push, {"instructed": clause.destination}
         q_hat, _ = self.profile.endpoint(policy.chunk, g, g.ee_pos)
-        if self.phase is Phase.PUSHING and self.ab.commitment and w.heading_off(obj, g.ee_pos, q_hat, self.eps) \
+        if self.phase is Phase.PUSHING and self.ab.commitment and w.heading_off(g.ee_pos, q_hat, self.eps) \
                 and self._budget.may_start():
             rivals = [e for e, _ in self._rivals(g, clause)]
             rival = w.rival(q_hat, g.ee_pos, rivals)

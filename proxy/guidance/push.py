@@ -8,11 +8,14 @@
   the line), reached by a bounded transport over the hover altitude (`plan_approach`); a chunk
   that sets the hand down on the object off the instructed line is a direction mismatch
   (`off_line`).
-* U2, pushing: a chunk whose predicted push leaves the line, or goes back, commits to another
-  direction (`Watch.mismatch`, which names the habitual destination it heads for where there
-  is one); a transport then pushes along the instructed line (`plan_push`) until the object
-  stops where the demonstrations stopped it relative to the destination (`Watch.reached`, for
-  n observations). Meanwhile the policy's rows keep the tool within the demonstrated lateral
+* U2, pushing (from the moment the object moves with the hand at it, `pushing`, or a transport
+  landed behind it): a chunk whose predicted TCP leaves the line's band, goes back, or moves
+  more across the line than along it, for n replans, commits to another direction
+  (`Watch.heading_off`; `Watch.rival` names the habitual destination it heads for where there
+  is one); a transport then pushes along the instructed line (`Watch.plan`), first going back
+  behind the object where the hand is not (`Watch.behind`), until the object stops where the
+  demonstrations stopped it relative to the destination (`Watch.reached`, for n
+  observations). Meanwhile the policy's rows keep the tool within the demonstrated lateral
   band and height (`keep_on_line`).
 """
 
@@ -126,7 +129,7 @@ def off_line(line: Line, obj: Entity, t: tgt.Target, ee: np.ndarray, down: np.nd
 
 
 class Watch:
-    """One push: its line frozen at contact, the completion count (U2)."""
+    """One push: its line, frozen where the push stage began; the completion and mismatch counts (U2)."""
 
     def __init__(self, line: Line, push: PushStats, n: int) -> None:
         self.line, self.push, self.n = line, push, n
@@ -161,12 +164,12 @@ class Watch:
         self.reached_for = self.reached_for + 1 if at else 0
         return self.reached_for >= self.n
 
-    def heading_off(self, obj: Entity, ee: np.ndarray, predicted: np.ndarray, eps: float) -> bool:
+    def heading_off(self, ee: np.ndarray, predicted: np.ndarray, eps: float) -> bool:
         """`mismatch` for n consecutive chunks."""
-        self.off_for = self.off_for + 1 if self.mismatch(obj, ee, predicted, eps) else 0
+        self.off_for = self.off_for + 1 if self.mismatch(ee, predicted, eps) else 0
         return self.off_for >= self.n
 
-    def mismatch(self, obj: Entity, ee: np.ndarray, predicted: np.ndarray, eps: float) -> bool:
+    def mismatch(self, ee: np.ndarray, predicted: np.ndarray, eps: float) -> bool:
         """U2 pushing: the chunk moves the TCP (more than eps) but not along the line: its
         predicted TCP leaves the demonstrated lateral band, goes back, or moves more across the
         line than along it."""
