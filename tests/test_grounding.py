@@ -87,9 +87,6 @@ def test_bad_camera_input_is_named():
 REGISTRATION_ERROR = (0.01, 0.026)
 """[m] The median and p90 of the horizontal registration error the issue states (the paper's
 robot figure)."""
-CABINET = ("A2", "A3")
-"""The cells whose destination is the wooden cabinet: its segment merges with the taller
-structure it stands against, and registration names it as not registered (a known gap)."""
 
 
 @pytest.fixture(scope="module")
@@ -112,11 +109,12 @@ def registered():
 
 
 def test_the_geometric_registration_finds_the_instructed_referents_within_the_stated_error(registered):
-    errors = [e for name, r in registered.items() if name not in CABINET for e in r.values()]
-    assert all(isinstance(r, dict) for n, r in registered.items() if n not in CABINET), registered
+    """Every cell's instructed object and destination register; the wooden cabinet too, though
+    it stands against the wall behind the table (what stands beyond the table's extent is not
+    on it)."""
+    assert all(isinstance(r, dict) for r in registered.values()), registered
+    errors = [e for r in registered.values() for e in r.values()]
     assert np.median(errors) <= REGISTRATION_ERROR[0] and np.percentile(errors, 90) <= REGISTRATION_ERROR[1]
-    for name in CABINET:
-        assert isinstance(registered[name], RegistrationError) and "wooden_cabinet_1" in str(registered[name])
 
 
 def test_a_spatial_phrase_picks_the_instructed_one_of_two_bowls(registered):

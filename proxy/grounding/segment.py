@@ -75,7 +75,7 @@ def segments(points: np.ndarray, rgb: np.ndarray, plane: Plane) -> list[Segment]
     if rgb.shape[:2] != (h, w):
         raise GroundingError(f"colour image of shape {rgb.shape} for a depth image of {h} x {w}")
     height = plane.height(points)
-    standing = np.isfinite(height) & (height > ABOVE)
+    standing = np.isfinite(height) & (height > ABOVE) & _over_table(points, height)
     flat = points.reshape(-1, 3)
     index = np.arange(h * w).reshape(h, w)
     rows, cols = [], []
@@ -131,6 +131,23 @@ def flat_segments(points: np.ndarray, rgb: np.ndarray, plane: Plane,
         out.append(Segment(pix, float(np.quantile(height.ravel()[pix], 0.95)), _footprint(pts[:, :2]),
                            (lo + hi) / 2, (hi - lo) / 2, colours.reshape(-1, 3)[pix].mean(axis=0), pts))
     return sorted(out, key=lambda s: -len(s.pixels))
+
+
+TABLE_EDGE = 0.005
+"""The share of the table's points beyond each edge of its box that the box leaves out (stray
+points at the rim)."""
+
+
+def _over_table(points: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """Which pixels lie over the table's extent (the box of its visible points, seen from above):
+    what stands behind its far edge (a wall, a backsplash) is not on it, even where it touches
+    something that is."""
+    table = points[np.isfinite(height) & (np.abs(height) <= BAND)]
+    lo = np.quantile(table[:, :2], TABLE_EDGE, axis=0)
+    hi = np.quantile(table[:, :2], 1 - TABLE_EDGE, axis=0)
+    xy = points[..., :2]
+    with np.errstate(invalid="ignore"):
+        return np.all((xy >= lo) & (xy <= hi), axis=-1)
 
 
 def _footprint(xy: np.ndarray) -> tuple[float, float]:
