@@ -9,7 +9,7 @@ import numpy as np
 
 from proxy.grounding import Camera
 from proxy.grounding.register import Declared, RegistrationError, register
-from proxy.grounding.scene import phrased, scene_segments
+from proxy.grounding.scene import phrased, register_scene, scene_segments
 
 from .env import TabletopEnv
 from .scene import Layout
@@ -78,13 +78,12 @@ class PerceivedScene:
         self.poses: dict[str, tuple[np.ndarray, float]] = {}
         self.held: tuple[str, np.ndarray, float] | None = None   # name, offset in the hand frame, yaw offset
         self.registrations = 0
-        self._register(env, self.required)
+        self._register(env, strict=True)
 
-    def _register(self, env: TabletopEnv, required: tuple[str, ...] = ()) -> None:
+    def _register(self, env: TabletopEnv, strict: bool = False) -> None:
         rgb, depth, cam = render_rgbd(env)
-        decl = list(self.declared.values())
-        plane, segs = scene_segments(rgb, depth, cam, decl)
-        reg = phrased(register(segs, plane, decl, required), decl, self.required, self.cell.instruction)
+        reg = register_scene(rgb, depth, cam, list(self.declared.values()), self.required, self.cell.instruction,
+                             strict)
         self.registrations += 1
         tcp = env.hand.pos(env.data)
         for name, r in reg.items():

@@ -103,9 +103,14 @@ def register(segments: list[Segment], plane: Plane, declared: list[Declared],
     return out
 
 
+def _top(s: Segment, plane: Plane) -> np.ndarray:
+    """The points of `s` on its top surface."""
+    return s.points[plane.height(s.points) >= s.top - TOP_SLICE]
+
+
 def _position(d: Declared, s: Segment, plane: Plane) -> np.ndarray:
     if d.kind == "object":
-        top = s.points[plane.height(s.points) >= s.top - TOP_SLICE]
+        top = _top(s, plane)
         xy = top[:, :2].mean(axis=0) if len(top) else s.centre[:2]
     else:
         xy = s.centre[:2]
@@ -122,7 +127,7 @@ def _yaw(d: Declared, s: Segment, plane: Plane) -> float:
     object) or of all its points (a fixture), seen from above, modulo a half turn."""
     if d.footprint[0] < SQUARE * d.footprint[1]:
         return 0.0
-    pts = s.points if d.kind == "fixture" else s.points[plane.height(s.points) >= s.top - TOP_SLICE]
+    pts = s.points if d.kind == "fixture" else _top(s, plane)
     xy = pts[:, :2] - pts[:, :2].mean(axis=0)
     if len(xy) < 3:
         return 0.0

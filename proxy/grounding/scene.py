@@ -37,11 +37,14 @@ def scene_segments(rgb: np.ndarray, depth: np.ndarray, camera: Camera,
 
 
 def register_scene(rgb: np.ndarray, depth: np.ndarray, camera: Camera, declared: list[Declared],
-                   required: tuple[str, ...], instruction: str) -> dict[str, Registered]:
-    """Every declared instance that a segment registers, by name; `RegistrationError` names a
-    `required` one (the instructed object and destination) that none registers."""
+                   instructed: tuple[str, ...], instruction: str, strict: bool = True) -> dict[str, Registered]:
+    """Every declared instance that a segment registers, by name, the `instructed` ones (the
+    instructed object and destination) placed by the instruction's spatial phrases;
+    `RegistrationError` names an instructed one that none registers (`strict`), or it is left
+    out."""
     plane, segs = scene_segments(rgb, depth, camera, declared)
-    return phrased(register(segs, plane, declared, required), declared, required, instruction)
+    out = register(segs, plane, declared, instructed if strict else ())
+    return phrased(out, declared, instructed, instruction)
 
 
 def phrased(out: dict[str, Registered], declared: list[Declared], required: tuple[str, ...],

@@ -90,16 +90,24 @@ def segments(points: np.ndarray, rgb: np.ndarray, plane: Plane) -> list[Segment]
     graph = sparse.coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(h * w, h * w))
     _, labels = connected_components(graph, directed=False)
     labels = np.where(standing.ravel(), labels, -1)
-    colours = rgb.reshape(-1, rgb.shape[-1])[:, :3].astype(float) / (255.0 if rgb.dtype == np.uint8 else 1.0)
-    out = []
+    colours = _colours(rgb).reshape(-1, 3)
     ids, counts = np.unique(labels[labels >= 0], return_counts=True)
-    for k in ids[counts >= MIN_PIXELS]:
-        pix = np.flatnonzero(labels == k)
-        pts = flat[pix]
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        out.append(Segment(pix, float(np.quantile(height.ravel()[pix], 0.95)), _footprint(pts[:, :2]),
-                           (lo + hi) / 2, (hi - lo) / 2, colours[pix].mean(axis=0), pts))
+    out = [_segment(np.flatnonzero(labels == k), flat, height, colours) for k in ids[counts >= MIN_PIXELS]]
     return sorted(out, key=lambda s: -len(s.pixels))
+
+
+def _colours(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) RGB in [0, 1], from 8-bit or float images (an alpha channel dropped)."""
+    return rgb[..., :3].astype(float) / (255.0 if rgb.dtype == np.uint8 else 1.0)
+
+
+def _segment(pix: np.ndarray, flat: np.ndarray, height: np.ndarray, colours: np.ndarray) -> Segment:
+    """The segment of the flat pixel indices `pix`, from the image's points (N, 3), heights
+    over the table (H, W) and colours (N, 3)."""
+    pts = flat[pix]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    return Segment(pix, float(np.quantile(height.ravel()[pix], 0.95)), _footprint(pts[:, :2]), (lo + hi) / 2,
+                   (hi - lo) / 2, colours[pix].mean(axis=0), pts)
 
 
 CHROMA_MATCH, DARK = 0.05, 0.15
@@ -115,21 +123,15 @@ def flat_segments(points: np.ndarray, rgb: np.ndarray, plane: Plane,
     from scipy import ndimage
 
     height = plane.height(points)
-    colours = rgb[..., :3].astype(float) / (255.0 if rgb.dtype == np.uint8 else 1.0)
+    colours = _colours(rgb)
     want = np.asarray(colour, dtype=float) / max(float(np.sum(colour)), 1e-9)
     chroma = colours / np.maximum(colours.sum(axis=-1, keepdims=True), 1e-9)
     match = (np.isfinite(height) & (np.abs(height) <= ABOVE) & (colours.max(axis=-1) >= DARK)
              & (np.linalg.norm(chroma - want, axis=-1) <= CHROMA_MATCH))
     labels, n = ndimage.label(match)
-    flat, out = points.reshape(-1, 3), []
-    for k in range(1, n + 1):
-        pix = np.flatnonzero(labels.ravel() == k)
-        if len(pix) < MIN_PIXELS:
-            continue
-        pts = flat[pix]
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        out.append(Segment(pix, float(np.quantile(height.ravel()[pix], 0.95)), _footprint(pts[:, :2]),
-                           (lo + hi) / 2, (hi - lo) / 2, colours.reshape(-1, 3)[pix].mean(axis=0), pts))
+    flat, labels = points.reshape(-1, 3), labels.ravel()
+    pixels = (np.flatnonzero(labels == k) for k in range(1, n + 1))
+    out = [_segment(pix, flat, height, colours.reshape(-1, 3)) for pix in pixels if len(pix) >= MIN_PIXELS]
     return sorted(out, key=lambda s: -len(s.pixels))
 
 

@@ -177,6 +177,9 @@ class _PoseTargets:
         p, r = self._pose(chunk[-1], g)
         return origin + (p - start), r
 
+    def safe(self, chunk: np.ndarray) -> np.ndarray:
+        return chunk
+
     def _poses(self, rows: np.ndarray, g: Grounding):
         """The TCP poses the planned `rows` (unit layout) step through, from the start pose."""
         pos, rot = self._start(g)
@@ -207,9 +210,6 @@ class AbsEef(_PoseTargets):
             out[k, POS], out[k, ROT] = pos, R.log(rot)
         out[:, self.grip] = rows[:, GRIP]
         return out
-
-    def safe(self, chunk: np.ndarray) -> np.ndarray:
-        return chunk
 
 
 class Joint(_PoseTargets):
