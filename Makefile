@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml Makefile
 	  apt-get update -qq && apt-get install -y -qq python3-venv; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev,ray,encoder,learned]'
+	$(PY) -m pip install -q -e '.[dev,ray,encoder,learned,detector]'
 	$(PY) -m pip install -q $(OPENPI_NEEDS)
 	$(PY) -m pip install -q --no-deps $(OPENPI)
 	touch $(STAMP)

@@ -37,6 +37,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key <key>' from clients")
     s.add_argument("--upstream-api-key", default=None, help="send this key to the upstreams")
     s.add_argument("--stats", default=None, help="statistics file from reguide-stats mine: turns guidance on")
+    s.add_argument("--tolerance-floor", type=float, default=None, metavar="M",
+                   help="raise every horizontal tolerance of the statistics below M [m] to it: the grounding's "
+                        "measured horizontal error (p90), e.g. 0.026 for a detector with depth on a robot")
     s.add_argument("--profile", default="delta-eef", choices=("delta-eef", "abs-eef", "joint"),
                    help="action layout of the backbone (P1): LIBERO deltas, absolute TCP poses, or joint targets")
     s.add_argument("--robot-model", default=None, metavar="MJCF",
@@ -156,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                 api_key=args.api_key,
                 upstream_api_key=args.upstream_api_key,
                 stats=args.stats,
+                tolerance_floor=args.tolerance_floor,
                 profile=args.profile,
                 robot_model=args.robot_model,
                 robot_site=args.robot_site,

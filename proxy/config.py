@@ -26,6 +26,8 @@ class ProxyConfig:
     upstream_api_key: sent to the upstreams the same way.
     reconnect_backoff: first and largest wait between upstream connection attempts [s].
     stats: the statistics file (``reguide-stats mine``); without it the proxy only relays.
+    tolerance_floor: [m] every horizontal tolerance of the statistics below it is raised to it
+        (the grounding's measured horizontal error, `stats.schema.Stats.floored`).
     profile: the action layout of the backbone (P1, `guidance.profiles`): ``delta-eef``,
         ``abs-eef`` or ``joint``.
     robot_model, robot_site, robot_joints: for ``joint``, the arm's MJCF, its tool site and its
@@ -58,6 +60,7 @@ class ProxyConfig:
     upstream_api_key: str | None = None
     reconnect_backoff: tuple[float, float] = field(default=(0.05, 2.0))
     stats: str | None = None
+    tolerance_floor: float | None = None
     profile: str = "delta-eef"
     robot_model: str | None = None
     robot_site: str = "tcp"
@@ -95,6 +98,9 @@ class ProxyConfig:
             raise ConfigError(f"--profile {self.profile!r} is unknown; profiles: {', '.join(NAMES)}")
         if (self.profile == "joint") != (self.robot_model is not None):
             raise ConfigError("--robot-model goes with --profile joint, and --profile joint needs it")
+        if self.tolerance_floor is not None and not (self.tolerance_floor >= 0 and self.stats is not None):
+            raise ConfigError(f"--tolerance-floor {self.tolerance_floor} must be a non-negative length [m], "
+                              "with --stats")
         if self.replan_steps < 1:
             raise ConfigError(f"--replan-steps {self.replan_steps} must be at least 1")
         from .guidance.ablations import Ablations

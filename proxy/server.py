@@ -107,6 +107,8 @@ class ProxyServer:
             from stats.schema import load
 
             self.stats = load(config.stats)  # a bad file fails here, before anything listens
+            if config.tolerance_floor is not None:  # the grounding's measured horizontal error
+                self.stats = self.stats.floored(config.tolerance_floor)
             try:  # the joint profile's arm too
                 self.profile = make(config.profile, config.robot_model, config.robot_site,
                                     list(config.robot_joints) if config.robot_joints else None)

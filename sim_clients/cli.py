@@ -56,6 +56,11 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--replan-steps", type=int, default=5)
     e.add_argument("--max-steps", type=int, default=520)
     e.add_argument("--no-grounding", action="store_true", help="send no reguide/* keys (bare runs)")
+    e.add_argument("--grounding", default="oracle", metavar="oracle|perception:SPEC",
+                   help="where the reguide/* keys come from: the simulator (oracle) or the perception grounding "
+                        "with detector SPEC (geometric, oracle-seg, grounding-dino:DIR, owlv2:DIR)")
+    e.add_argument("--no-refine", action="store_true",
+                   help="perception: register once from the agent view, no wrist refinement or arrival correction")
     e.add_argument("--api-key", default=None)
     e.add_argument("--out", type=Path, default=None, help="JSON lines file (default: stdout)")
     t = sub.add_parser("train-backbone", help="build a stand-in backbone from the training demonstrations")
@@ -91,7 +96,13 @@ def _parser() -> argparse.ArgumentParser:
         "--cells-file", type=Path, default=None, help="take the cells from this file (reguide-sim cells --file)"
     )
     m.add_argument("--trials", type=int, default=50)
-    m.add_argument("--methods", default="bare,reguide", help="bare, reguide, reguide:A1 ... (comma list)")
+    m.add_argument("--methods", default="bare,reguide",
+                   help="bare, reguide, reguide:A1, reguide:perception, reguide:perception=oracle-seg ... (comma list)")
+    m.add_argument("--tolerance-floor", type=float, default=None, metavar="M",
+                   help="perception methods: the proxy floors horizontal tolerances at M [m] (the grounding's p90 "
+                        "horizontal error)")
+    m.add_argument("--no-refine", action="store_true",
+                   help="perception methods: register once, no wrist refinement or arrival correction")
     m.add_argument("--workers", type=int, default=2)
     m.add_argument("--max-steps", type=int, default=520)
     m.add_argument("--out", type=Path, default=Path("out/bench"))
@@ -121,6 +132,8 @@ def _parser() -> argparse.ArgumentParser:
     gr.add_argument("--cell", required=True)
     gr.add_argument("--trial", type=int, default=0)
     gr.add_argument("-o", "--out", type=Path, required=True, help="folder for registration.png and .json")
+    gr.add_argument("--detector", default="geometric",
+                    help="geometric, oracle-seg, grounding-dino:DIR or owlv2:DIR (default: geometric)")
     b = sub.add_parser("speed", help="control steps per second of the episode client, renders included")
     b.add_argument("--cell", default="A1")
     b.add_argument("--steps", type=int, default=2000)
@@ -194,7 +207,7 @@ def _checkpoint(args) -> None:
 def _grounding(args) -> None:
     from .perception import picture
 
-    r = picture(args.cell, args.trial, args.out)
+    r = picture(args.cell, args.trial, args.out, args.detector)
     errors = ", ".join(f"{n} {100 * e:.1f} cm" for n, e in r["horizontal_error_m"].items())
     print(f"{r['cell']} trial {r['trial']}: {r['failure'] or 'registered'}; horizontal errors: {errors}")
     print(f"wrote {args.out / 'registration.png'} and {args.out / 'registration.json'}")
@@ -231,6 +244,8 @@ def _bench(args) -> None:
         args.serve_host,
         args.resume,
         args.cells_file,
+        args.tolerance_floor,
+        not args.no_refine,
     )
     print(f"report: {report.write(run(cfg), args.out)}")
 
@@ -407,10 +422,13 @@ def _run(args) -> None:
     from .cell_files import load
     from .cells import select
     from .env import TabletopEnv
-    from .episode import EpisodeConfig, run_episode
+    from .episode import EpisodeConfig, grounding_source, run_episode
 
     cells = select(args.cell, load(args.cells_file) if args.cells_file else None)
-    config = EpisodeConfig(args.server, args.replan_steps, not args.no_grounding, args.max_steps, args.api_key)
+    grounding = False if args.no_grounding else True if args.grounding == "oracle" else args.grounding
+    grounding_source(grounding)   # a bad --grounding is refused before the first episode
+    config = EpisodeConfig(args.server, args.replan_steps, grounding, args.max_steps, args.api_key,
+                           refine=not args.no_refine)
     out = open(args.out, "w") if args.out else sys.stdout
     try:
         for cell in cells:

@@ -39,7 +39,9 @@ class EpisodeError(RuntimeError):
 @dataclass(frozen=True)
 class EpisodeConfig:
     """`grounding`: the ``reguide/*`` side channel from the simulator (True, oracle), from
-    perception (``"perception"``: `perception.PerceivedScene`), or none (False)."""
+    perception (``"perception:SPEC"``, SPEC a detector of `proxy.grounding.detect`, plain
+    ``"perception"`` its default ``geometric``: `perception.PerceivedScene`), or none (False).
+    `refine`: perception refines its estimates from the wrist camera and on arrival."""
 
     server: str
     replan_steps: int = 5
@@ -47,6 +49,19 @@ class EpisodeConfig:
     max_steps: int = MAX_STEPS
     api_key: str | None = None
     diagnostic: bool = False  # also send the simulator's state, ``diagnostic/state`` (the habitual backbone reads it)
+    refine: bool = True
+
+
+def grounding_source(grounding: bool | str) -> str:
+    """The grounding an episode record names: ``oracle``, ``none`` or ``perception:SPEC``."""
+    if grounding is True:
+        return "oracle"
+    if not grounding:
+        return "none"
+    kind, _, spec = str(grounding).partition(":")
+    if kind != "perception":
+        raise ValueError(f"grounding {grounding!r}: choose oracle, none or perception:SPEC")
+    return f"perception:{spec or 'geometric'}"
 
 
 def side_channel(env: TabletopEnv, cell: Cell, episode: str, step: int) -> dict[str, Any]:
@@ -126,7 +141,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
         ws = connect(config.server, compression=None, max_size=None, additional_headers=headers, open_timeout=10)
     except (OSError, websockets.InvalidHandshake, TimeoutError) as exc:
         raise EpisodeError(f"cannot connect to {config.server}: {exc}") from None
-    infos, query_s, sim_s = [], [], 0.0
+    infos, query_s, sim_s, errors = [], [], 0.0, []
     success, steps, lifted = False, 0, False
     rest = {c.object: env.box(c.object)[0][2] for c in cell.task.clauses}
     with ws:
@@ -135,19 +150,22 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
             for _ in range(IDLE_STEPS):
                 env.step(IDLE_ACTION)
             scene = None
-            if config.grounding == "perception":
+            source = grounding_source(config.grounding)
+            if source.startswith("perception:"):
                 from .perception import PerceivedScene, RegistrationError
 
                 try:
-                    scene = PerceivedScene(env, cell)
+                    scene = PerceivedScene(env, cell, source.split(":", 1)[1], config.refine)
                 except RegistrationError as exc:  # the episode fails; no oracle fallback
                     return _record(cell, trial, False, 0, "registration", start, query_s, 0.0, infos) | {
-                        "registration": str(exc)}
+                        "registration": str(exc), "grounding": source}
             pending: list[np.ndarray] = []
             while steps < config.max_steps:
                 if not pending:
                     obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding, config.diagnostic,
                                       scene)
+                    if scene is not None:   # for the report only: the estimates against the simulator
+                        errors.append(scene_error(env, cell, scene))
                     t = time.perf_counter()
                     ws.send(wire.packb(obs))
                     reply = ws.recv(timeout=600)
@@ -161,6 +179,8 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                             f"action chunk of shape {chunk.shape} has fewer than {config.replan_steps} rows")
                     pending = list(chunk[: config.replan_steps])
                     infos.append(result.get("reguide"))
+                    if scene is not None:
+                        scene.reply(env, result.get("reguide"))
                 t = time.perf_counter()
                 env.step(pending.pop(0))
                 steps += 1
@@ -176,7 +196,20 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
             raise EpisodeError(f"bad reply from the server: {exc}") from None
     record = _record(cell, trial, success, steps, None if success else failure_stage(env, cell, lifted), start,
                      query_s, sim_s, infos)
-    return record | ({"registrations": scene.registrations} if scene is not None else {})
+    if scene is None:
+        return record | {"grounding": source}
+    return record | {"grounding": source, "registrations": scene.registrations,
+                     "estimate_errors_m": [round(e, 4) for row in errors for e in row],
+                     "updates": [[u.name, u.source, round(u.shift, 4), u.accepted] for u in scene.estimates.updates]}
+
+
+def scene_error(env: TabletopEnv, cell: Cell, scene) -> list[float]:
+    """The horizontal errors [m] of perception's estimates of the instructed objects (not while
+    held) and destinations, against the simulator: measured for the report, never sent."""
+    held = scene.held[0] if scene.held is not None else None
+    names = {n for c in cell.task.clauses for n in (c.object, c.destination)} - {held}
+    return [float(np.linalg.norm(scene.poses[n][0][:2] - env.box(n)[0][:2])) for n in sorted(names)
+            if n in scene.poses]
 
 
 def _record(cell: Cell, trial: int, success: bool, steps: int, stage: str | None, start: float, query_s: list,

@@ -8,7 +8,9 @@ import mujoco
 import numpy as np
 
 from proxy.grounding import Camera
-from proxy.grounding.register import Declared, RegistrationError, register
+from proxy.grounding.detect import GEOMETRIC, Detection, make
+from proxy.grounding.refine import GATES, Estimates, in_view, tool_camera
+from proxy.grounding.register import Declared, Registered, RegistrationError, half_extents, register
 from proxy.grounding.scene import phrased, register_scene, scene_segments
 
 from .env import TabletopEnv
@@ -52,38 +54,117 @@ def declared(layout: Layout) -> list[Declared]:
 
 
 GRASP_MARGIN = 0.015
-"""[m] The hand holds an object when its closed fingers are this near its declared width and
-its TCP this near the object's box."""
+"""[m] The hand holds an object when its fingers have closed by this from the widest they opened
+(not merely open around it, which would take the offset in the hand too early), are this near
+its declared width, and its TCP is this near the object's box; it has let go once its fingers opened this far beyond the
+narrowest they were since the grasp (a rim grasp of a wide bowl never opens past its width)."""
 NEAR = 0.06
 """[m] With the TCP this near an object it does not hold (and this low over its top), the hand
 may be moving it: the scene is registered again."""
 OVER = 0.02
 """[m] A hand whose TCP is over an object's footprint grown by this occludes it from the agent
 view: a new registration of that object is not taken."""
+WRIST_SIZE = 256
+"""[px] The wrist camera's image for refinement."""
+
+
+def _tool_pose(env: TabletopEnv) -> np.ndarray:
+    """The tool (TCP) pose, 4x4, as the hand's proprioception gives it."""
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = env.hand.rotation(env.data).as_matrix(), env.hand.pos(env.data)
+    return out
+
+
+def _hand_eye(env: TabletopEnv) -> np.ndarray:
+    """The wrist camera's pose in the tool frame (what a hand-eye calibration gives), 4x4."""
+    world_from_cam = Camera.from_mujoco(env.model, env.data, "wrist", WRIST_SIZE, WRIST_SIZE).world_from_camera
+    return np.linalg.inv(_tool_pose(env)) @ world_from_cam
+
+
+def _box_half(d: Declared, yaw: float) -> np.ndarray:
+    """The world half-extents of a declared instance's box turned by `yaw`."""
+    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
+    return np.array([[c, s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ half_extents(d)
+
+
+class OracleSeg:
+    """The ``oracle-seg`` detector: MuJoCo's segmentation render of the current state, one
+    detection (score 1, with its mask) for each declared instance whose phrase is asked for.
+    What a perfect detector would see; everything after detection is then measured alone."""
+
+    spec = "oracle-seg"
+
+    def __init__(self, env: TabletopEnv, declared: dict[str, Declared], camera: str = "agentview") -> None:
+        self.env, self.declared, self.camera = env, declared, camera
+
+    def detect(self, rgb: np.ndarray, vocabulary) -> list[Detection]:
+        h, w = rgb.shape[:2]
+        renderer = mujoco.Renderer(self.env.model, h, w)
+        try:
+            renderer.enable_segmentation_rendering()
+            renderer.update_scene(self.env.data, camera=self.camera)
+            seg = renderer.render()
+        finally:
+            renderer.close()
+        m = self.env.model
+        geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+        body = np.where(geom >= 0, m.geom_bodyid[np.maximum(geom, 0)], -1)
+        out = []
+        for name, d in self.declared.items():
+            bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+            mask = body == bid
+            if bid < 0 or d.word not in vocabulary or not mask.any():
+                continue
+            v, u = np.nonzero(mask)
+            out.append(Detection(d.word, 1.0, (float(u.min()), float(v.min()), float(u.max() + 1), float(v.max() + 1)),
+                                 mask))
+        return out
 
 
 class PerceivedScene:
-    """The side channel of one episode from perception (`EpisodeConfig(grounding="perception")`,
-    the benchmark method ``reguide:perception``), reading no simulator state: the scene is registered
-    from the agent-view RGB-D at the episode's first observation (`RegistrationError` if the
-    instructed object or destination is not); an object the closed hand holds moves with the
-    hand (its offset at the grasp, from proprioception); while the hand is near an object it
-    does not hold, or just let one go, the scene is registered again from a fresh view; an
-    instance that a view does not register, or that the hand is over (occluding it), keeps its
-    last pose."""
+    """The side channel of one episode from perception (`EpisodeConfig(grounding="perception:SPEC")`,
+    the benchmark method ``reguide:perception``), reading no simulator state but the images:
 
-    def __init__(self, env: TabletopEnv, cell) -> None:
+    - the scene is registered from the agent-view RGB-D at the episode's first observation with
+      the detector `detector` (`RegistrationError` if the instructed object or destination is
+      not): the base estimates;
+    - an object the closed hand holds moves with the hand (its offset at the grasp, from
+      proprioception); while the hand is near an object it does not hold, or just let one go,
+      the scene is registered again from a fresh agent view; an instance that a view does not
+      register, that the hand is over (occluding it), or that it registers farther from its
+      last pose than the refinement's gate (another segment taken for it), keeps its last pose;
+    - with `wrist`, the robot's protocol (`proxy.grounding.refine`): at every observation the
+      wrist camera, posed by the tool pose at capture and the hand-eye transform, refines the
+      instances wholly in its view (gated against the base estimates), and when the proxy
+      reports a transport landed the stage's target is measured once more (corrected by at
+      most 60 mm)."""
+
+    def __init__(self, env: TabletopEnv, cell, detector: str = GEOMETRIC, wrist: bool = True) -> None:
         self.cell, self.declared = cell, {d.name: d for d in declared(cell.task.layout)}
         self.required = tuple(n for c in cell.task.clauses for n in (c.object, c.destination))
-        self.poses: dict[str, tuple[np.ndarray, float]] = {}
-        self.held: tuple[str, np.ndarray, float] | None = None   # name, offset in the hand frame, yaw offset
+        self.pushed = {c.object for c in cell.task.clauses if c.relation == "push_toward"}   # never held
+        self.spec, self.wrist = detector, wrist
+        self.detector = make(detector, oracle_seg=lambda: OracleSeg(env, self.declared))
+        self.wrist_detector = make(detector, oracle_seg=lambda: OracleSeg(env, self.declared, "wrist"))
+        self.estimates = Estimates({n: d.kind for n, d in self.declared.items()})
+        # name, offset in the hand frame, yaw offset, the narrowest finger opening since the grasp
+        self.held: tuple[str, np.ndarray, float, float] | None = None
         self.registrations = 0
+        self.plane = None
+        self._widest = 0.0   # the widest finger opening seen: a grasp is taken once they closed from it
+        self._hand_eye = _hand_eye(env)
         self._register(env, strict=True)
+
+    @property
+    def poses(self) -> dict[str, tuple[np.ndarray, float]]:
+        return self.estimates.now
 
     def _register(self, env: TabletopEnv, strict: bool = False) -> None:
         rgb, depth, cam = render_rgbd(env)
-        reg = register_scene(rgb, depth, cam, list(self.declared.values()), self.required, self.cell.instruction,
-                             strict)
+        plane, segs, _ = scene_segments(rgb, depth, cam, list(self.declared.values()), self.detector)
+        reg = phrased(register(segs, plane, list(self.declared.values()), self.required if strict else ()),
+                      list(self.declared.values()), self.required, self.cell.instruction)
+        self.plane = self.plane or plane
         self.registrations += 1
         tcp = env.hand.pos(env.data)
         for name, r in reg.items():
@@ -91,20 +172,59 @@ class PerceivedScene:
             old = self.poses.get(name)
             over = old is not None and bool(np.all(np.abs(tcp[:2] - old[0][:2])
                                                    <= np.asarray(self.declared[name].footprint) / 2 + OVER))
-            if not held and not over:
-                self.poses[name] = (r.pos, r.yaw)
+            jump = old is not None and float(np.linalg.norm(r.pos[:2] - old[0][:2])) > GATES[self.declared[name].kind]
+            if not held and not over and not jump:
+                self.estimates.set_base(name, r.pos, r.yaw)
+
+    def _wrist_view(self, env: TabletopEnv, names=None) -> dict[str, Registered]:
+        """The instances (of `names`, or all) wholly in the wrist camera's view and not held,
+        registered from its RGB-D on the base registration's table plane."""
+        world_from_tool = _tool_pose(env)   # the tool pose at the image's capture
+        rgb, depth, cam = render_rgbd(env, "wrist", WRIST_SIZE)
+        cam = tool_camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, world_from_tool, self._hand_eye)
+        held = self.held[0] if self.held is not None else None
+        view = [d for n, d in self.declared.items() if n in self.poses and n != held and (names is None or n in names)
+                and in_view(cam, self.poses[n][0], _box_half(d, self.poses[n][1]))]
+        if not view:
+            return {}
+        plane, segs, _ = scene_segments(rgb, depth, cam, view, self.wrist_detector, self.plane)
+        return register(segs, plane, view)
+
+    def _refine(self, env: TabletopEnv) -> None:
+        for name, r in self._wrist_view(env).items():
+            self.estimates.fix(name, r.pos, r.yaw)
+
+    def reply(self, env: TabletopEnv, info: dict | None) -> None:
+        """What the proxy answered: when a transport landed, its target (the stage's instructed
+        referent) is measured once more, from the wrist if it is in view, else from a fresh
+        agent view, and the estimate corrected by at most 60 mm."""
+        if not self.wrist or not info or "transport landed" not in str(info.get("event", "")):
+            return
+        target = str(info.get("instructed", "")).split("/")[0]
+        if target not in self.poses:
+            return
+        seen = self._wrist_view(env, {target}).get(target)
+        if seen is None:
+            rgb, depth, cam = render_rgbd(env)
+            seen = register_scene(rgb, depth, cam, list(self.declared.values()), (), self.cell.instruction, False,
+                                  self.detector).get(target)
+        if seen is not None:
+            self.estimates.arrive(target, seen.pos)
 
     def _track(self, env: TabletopEnv) -> None:
         tcp, rot = env.hand.pos(env.data), env.hand.rotation(env.data).as_matrix()
         hand_yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
         opening = env.hand.gripper(env.data)
+        self._widest = max(self._widest, opening)
+        closed = opening <= self._widest - GRASP_MARGIN
         if self.held is not None:
-            name, offset, dyaw = self.held
-            if opening > self.declared[name].footprint[1] + GRASP_MARGIN:   # let go
+            name, offset, dyaw, narrowest = self.held
+            if opening > narrowest + GRASP_MARGIN:   # the fingers opened: let go
                 self.held = None
                 self._register(env)
             else:
-                self.poses[name] = (tcp + rot @ offset, hand_yaw + dyaw)
+                self.held = (name, offset, dyaw, min(narrowest, opening))
+                self.estimates.set_base(name, tcp + rot @ offset, hand_yaw + dyaw)
             return
         near = False
         for name, (pos, yaw) in self.poses.items():
@@ -113,12 +233,14 @@ class PerceivedScene:
                 continue
             half = np.array([*d.footprint, d.height]) / 2
             inside = np.all(np.abs(tcp - pos) <= half.max() + GRASP_MARGIN)
-            if inside and opening <= d.footprint[1] + GRASP_MARGIN:
-                self.held = (name, rot.T @ (pos - tcp), yaw - hand_yaw)
+            if inside and closed and opening <= d.footprint[1] + GRASP_MARGIN and name not in self.pushed:
+                self.held = (name, rot.T @ (pos - tcp), yaw - hand_yaw, opening)
                 return
             near |= bool(np.hypot(*(tcp[:2] - pos[:2])) <= half[:2].max() + NEAR and tcp[2] <= pos[2] + half[2] + NEAR)
         if near:
             self._register(env)
+        if self.wrist:
+            self._refine(env)
 
     def side_channel(self, env: TabletopEnv, episode: str, step: int) -> dict:
         """The ``reguide/*`` keys of this observation (as `episode.side_channel`, from perception)."""
@@ -153,10 +275,11 @@ class PerceivedScene:
                 "reguide/entities": entities, "reguide/task": {"clauses": clauses}}
 
 
-def picture(cell_name: str, trial: int, out) -> dict:
-    """`reguide-sim grounding`: register one episode's first scene and draw it: the agent view
-    with the matched segments outlined and named, and a top view of the estimated against the
-    true positions. Writes ``registration.png`` and ``registration.json`` (the horizontal errors)
+def picture(cell_name: str, trial: int, out, detector: str = GEOMETRIC) -> dict:
+    """`reguide-sim grounding`: register one episode's first scene with `detector` and draw it:
+    the agent view with the image detections boxed (none for ``geometric``) and the matched
+    segments outlined and named, and a top view of the estimated against the true positions.
+    Writes ``registration.png`` and ``registration.json`` (the detector, the horizontal errors)
     into `out`; returns what the JSON holds."""
     import json
     from pathlib import Path
@@ -173,7 +296,8 @@ def picture(cell_name: str, trial: int, out) -> dict:
     env.reset(initial_state(cell, trial))
     rgb, depth, cam = render_rgbd(env)
     decl = declared(cell.task.layout)
-    plane, segs = scene_segments(rgb, depth, cam, decl)
+    plane, segs, found = scene_segments(rgb, depth, cam, decl,
+                                        make(detector, oracle_seg=lambda: OracleSeg(env, {d.name: d for d in decl})))
     required = tuple(n for c in cell.task.clauses for n in (c.object, c.destination))
     try:
         reg = phrased(register(segs, plane, decl, required), decl, required, cell.instruction)
@@ -183,13 +307,18 @@ def picture(cell_name: str, trial: int, out) -> dict:
     errors = {n: float(np.linalg.norm(r.pos[:2] - env.box(n)[0][:2])) for n, r in reg.items()}
     fig, (ax, top) = plt.subplots(1, 2, figsize=(13, 6.2))
     ax.imshow(rgb)
+    for x in found:
+        u0, v0, u1, v1 = x.box
+        ax.add_patch(plt.Rectangle((u0, v0), u1 - u0, v1 - v0, fill=False, ec="y", lw=0.8))
+        ax.text(u0, v1 + 8, f"{x.label} {x.score:.2f}", fontsize=6, color="y")
     for name, r in reg.items():
         s = segs[r.segment]
         v, u = np.divmod(s.pixels, rgb.shape[1])
         ax.scatter(u[::7], v[::7], s=0.3, alpha=0.35)
         ax.text(float(u.mean()), float(v.min()) - 4, name, fontsize=7, color="w",
                 bbox={"facecolor": "k", "alpha": 0.5, "pad": 1})
-    ax.set_title(f"{cell.name} trial {trial}: {len(reg)} of {len(decl)} instances registered", fontsize=9)
+    ax.set_title(f"{cell.name} trial {trial} ({detector}): {len(reg)} of {len(decl)} instances registered",
+                 fontsize=9)
     ax.axis("off")
     for d in decl:
         true = env.box(d.name)[0]
@@ -208,7 +337,7 @@ def picture(cell_name: str, trial: int, out) -> dict:
     fig.tight_layout()
     fig.savefig(out / "registration.png", dpi=110)
     plt.close(fig)
-    result = {"cell": cell.name, "trial": trial, "instruction": cell.instruction, "failure": failure,
-              "horizontal_error_m": errors}
+    result = {"cell": cell.name, "trial": trial, "instruction": cell.instruction, "detector": detector,
+              "detections": len(found), "failure": failure, "horizontal_error_m": errors}
     (out / "registration.json").write_text(json.dumps(result, indent=1) + "\n")
     return result

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import difflib
 import json
+import math
 import types
 import typing
-from dataclasses import MISSING, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 
 from .constants import MiningConfig
-from .errors import StatsInputError
+from .errors import StatsError, StatsInputError
 from .model import Clause
 
 SCHEMA = "reguide-stats"
@@ -235,6 +236,23 @@ class Stats:
         parts["push"] = None if data["push"] is None else _convert(PushStats, data["push"], "push", path)
         return Stats(**parts, demos=int(data.get("demos") or 0), sources=tuple(data.get("sources") or ()),
                      path=str(path), raw=data)
+
+    def floored(self, horizontal: float) -> Stats:
+        """These statistics with every horizontal tolerance the demonstrations set lower than
+        `horizontal` [m] raised to it: the grasp's lateral tolerance r_e (Eq. 5), a class's
+        release tolerance (G5) and carry radius (S5). A grounding's measured horizontal error
+        (the 90th percentile of the refined estimate, the grounding appendix) goes here, so
+        that no tolerance asks for more than the perception can see."""
+        if not (math.isfinite(horizontal) and horizontal >= 0):
+            raise StatsError(f"a tolerance floor must be a non-negative length in metres, got {horizontal!r}")
+
+        def up(v: float | None) -> float | None:
+            return None if v is None else max(v, horizontal)
+
+        slices = tuple(replace(s, lateral_tolerance=up(s.lateral_tolerance)) for s in self.slices)
+        classes = {k: replace(c, release_tolerance=up(c.release_tolerance), carry_radius=up(c.carry_radius))
+                   for k, c in self.classes.items()}
+        return replace(self, slices=slices, classes=classes)
 
     def type(self, name: str) -> TypeStats | None:
         return self.types.get(name)

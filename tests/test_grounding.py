@@ -4,16 +4,20 @@ state, spatial phrases, and bad input named."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import mujoco
 import numpy as np
 import pytest
 
 from proxy.grounding import Camera, GroundingError, phrases
+from proxy.grounding.detect import Detection, make, vocabulary
+from proxy.grounding.refine import ARRIVAL_STEP, Estimates, in_view, tool_camera
 from proxy.grounding.register import Declared, RegistrationError
 from proxy.grounding.scene import register_scene
 from sim_clients.cells import CELLS, get_cell, initial_state
 from sim_clients.env import TabletopEnv
-from sim_clients.perception import declared, render_rgbd
+from sim_clients.perception import OracleSeg, declared, render_rgbd
 
 SIZE = 224
 
@@ -89,23 +93,30 @@ REGISTRATION_ERROR = (0.01, 0.026)
 robot figure)."""
 
 
-@pytest.fixture(scope="module")
-def registered():
-    """The first initial state of every cell, rendered at 512 px and registered."""
+def _register_all(spec: str) -> dict:
+    """The first initial state of every cell, rendered at 512 px and registered with detector
+    `spec`: the instructed object's and destination's horizontal errors [m], or the failure."""
     out = {}
     for name, cell in CELLS.items():
         env = TabletopEnv(cell.task.layout)
         env.reset(initial_state(cell, 0))
         rgb, depth, cam = render_rgbd(env)
         c = cell.task.clauses[0]
+        decl = declared(cell.task.layout)
+        detector = make(spec, oracle_seg=lambda env=env, decl=decl: OracleSeg(env, {d.name: d for d in decl}))
         try:
-            reg = register_scene(rgb, depth, cam, declared(cell.task.layout), (c.object, c.destination),
-                                 cell.instruction)
+            reg = register_scene(rgb, depth, cam, decl, (c.object, c.destination), cell.instruction,
+                                 detector=detector)
         except RegistrationError as exc:
             out[name] = exc
             continue
         out[name] = {n: float(np.linalg.norm(reg[n].pos[:2] - env.box(n)[0][:2])) for n in (c.object, c.destination)}
     return out
+
+
+@pytest.fixture(scope="module")
+def registered():
+    return _register_all("geometric")
 
 
 def test_the_geometric_registration_finds_the_instructed_referents_within_the_stated_error(registered):
@@ -115,6 +126,61 @@ def test_the_geometric_registration_finds_the_instructed_referents_within_the_st
     assert all(isinstance(r, dict) for r in registered.values()), registered
     errors = [e for r in registered.values() for e in r.values()]
     assert np.median(errors) <= REGISTRATION_ERROR[0] and np.percentile(errors, 90) <= REGISTRATION_ERROR[1]
+
+
+def test_the_oracle_segmentation_detector_registers_every_cell_too():
+    """``oracle-seg``: the simulator's segmentation as the detections (masks, one phrase each),
+    everything after detection as with ``geometric``; within the same stated error."""
+    out = _register_all("oracle-seg")
+    assert all(isinstance(r, dict) for r in out.values()), out
+    errors = [e for r in out.values() for e in r.values()]
+    assert np.median(errors) <= REGISTRATION_ERROR[0] and np.percentile(errors, 90) <= REGISTRATION_ERROR[1]
+
+
+def test_detector_specs_and_vocabularies_are_checked():
+    assert make("geometric") is None
+    for spec, why in (("yolo", "unknown detector 'yolo'"), ("oracle-seg", "only a simulated client"),
+                      ("owlv2:", "needs its checkpoint folder"),
+                      ("grounding-dino:/no/such/dir", "no checkpoint folder")):
+        with pytest.raises(GroundingError, match=why):
+            make(spec)
+    with pytest.raises(GroundingError, match="vocabulary is empty"):
+        vocabulary([])
+    with pytest.raises(GroundingError, match="non-empty string"):
+        vocabulary(["bowl", " "])
+    assert vocabulary(["Black Bowl", "plate", "black bowl"]) == ["black bowl", "plate"]
+    box = Detection("bowl", 0.9, (1.0, 0.0, 3.0, 2.0))
+    assert box.region(3, 4).sum() == 4 and box.region(3, 4)[0, 1:3].all()
+
+
+def test_a_detection_of_another_phrase_does_not_register_an_instance(scene):
+    """A declared bowl takes no segment an image detector labelled ``plate``, however well its
+    geometry fits (the identity comes from the detector), and takes it when labelled ``bowl``."""
+    layout = get_cell("O2").task.layout
+    decl = declared(layout)
+    rgb, depth, cam = render_rgbd(scene)
+    truth = OracleSeg(scene, {d.name: d for d in decl}).detect(rgb, vocabulary([d.word for d in decl]))
+    bowl = next(d for d in decl if d.word == "bowl")
+
+    class Relabel:
+        spec = "test"
+
+        def __init__(self, label):
+            self.label = label
+
+        def detect(self, rgb, vocab):
+            return [replace(x, label=self.label) if x.label == "bowl" else x for x in truth]
+
+    assert bowl.name in register_scene(rgb, depth, cam, decl, (), "", False, Relabel("bowl"))
+    assert bowl.name not in register_scene(rgb, depth, cam, decl, (), "", False, Relabel("plate"))
+
+
+def test_depth_without_valid_points_is_named():
+    cam = Camera(300, 300, 112, 112, SIZE, SIZE, np.eye(4))
+    decl = [Declared("bowl_1", "object", 0.05, (0.1, 0.1))]
+    for depth in (np.zeros((SIZE, SIZE)), np.full((SIZE, SIZE), np.nan)):
+        with pytest.raises(GroundingError, match="too few valid points"):
+            register_scene(np.zeros((SIZE, SIZE, 3), np.uint8), depth, cam, decl, ("bowl_1",), "")
 
 
 def test_a_spatial_phrase_picks_the_instructed_one_of_two_bowls(registered):
@@ -131,6 +197,46 @@ def test_bad_declarations_are_named():
         Declared("x", "shelf", 0.1, (0.1, 0.1))
     with pytest.raises(GroundingError, match="positive height"):
         Declared("x", "object", 0.0, (0.1, 0.1))
+    with pytest.raises(GroundingError, match="declares no geometry"):
+        Declared("x", "object", float("nan"), (0.1,))
     with pytest.raises(GroundingError, match="nothing is declared"):
         register_scene(np.zeros((SIZE, SIZE, 3), np.uint8), np.ones((SIZE, SIZE)),
                        Camera(300, 300, 112, 112, SIZE, SIZE, np.eye(4)), [], (), "")
+
+
+def test_wrist_fixes_are_gated_and_arrival_corrections_bounded():
+    """The robot's protocol (the grounding appendix): a wrist fix is taken within 0.10 m of the
+    base estimate for an object and 0.25 m for a destination, never beyond; at arrival the
+    estimate moves toward the measurement by at most 60 mm."""
+    est = Estimates({"mug_1": "object", "plate_1": "fixture"})
+    est.set_base("mug_1", np.zeros(3), 0.0)
+    est.set_base("plate_1", np.zeros(3), 0.0)
+    assert est.fix("mug_1", np.array([0.09, 0.0, 0.0]), 0.1) and est.now["mug_1"][1] == 0.1
+    assert not est.fix("mug_1", np.array([0.0, 0.11, 0.0]), 0.0)
+    np.testing.assert_allclose(est.now["mug_1"][0], [0.09, 0.0, 0.0])
+    assert est.fix("plate_1", np.array([0.0, 0.24, 0.0]), 0.0) and not est.fix("plate_1", np.array([0.26, 0, 0]), 0)
+    assert not est.fix("unknown", np.zeros(3), 0.0)
+    moved = est.arrive("mug_1", np.array([0.09, 0.2, 0.0]))
+    assert moved == pytest.approx(ARRIVAL_STEP)
+    np.testing.assert_allclose(est.now["mug_1"][0], [0.09, ARRIVAL_STEP, 0.0])
+    assert est.arrive("mug_1", np.array([0.09, 0.07, 0.0])) == pytest.approx(0.01)
+    assert [u.accepted for u in est.updates] == [True, False, True, False, True, True]
+
+
+def test_the_wrist_camera_posed_from_the_tool_is_mujocos_wrist_camera():
+    """The wrist image paired with the tool pose at its capture: the tool pose composed with the
+    hand-eye transform is the camera MuJoCo renders, and what lies under it is in view."""
+    from sim_clients.perception import _hand_eye, _tool_pose
+
+    scene = TabletopEnv(get_cell("A1").task.layout)
+    scene.reset(initial_state(get_cell("A1"), 0))
+    hand_eye = _hand_eye(scene)
+    scene.step(np.r_[0.5, 0.3, -0.2, 0.0, 0.0, 0.3, -1.0])   # the hand moves and turns
+    tool = _tool_pose(scene)
+    truth = Camera.from_mujoco(scene.model, scene.data, "wrist", 64, 64)
+    cam = tool_camera(truth.fx, truth.fy, truth.cx, truth.cy, 64, 64, tool, hand_eye)
+    np.testing.assert_allclose(cam.world_from_camera, truth.world_from_camera, atol=1e-9)
+    below = cam.position + cam.rotation[:, 2] * 0.2
+    assert in_view(cam, below, np.full(3, 0.01)) and not in_view(cam, cam.position - cam.rotation[:, 2] * 0.2,
+                                                                  np.full(3, 0.01))
+

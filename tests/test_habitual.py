@@ -105,7 +105,27 @@ def test_an_episode_runs_guided_on_perception_through_the_proxy(habitual, stats_
     the agent-view RGB-D, the held object carried with the hand), no simulator state read for
     it; through the real proxy the habit is rebound on a Target Object cell as with the oracle."""
     with start_proxy([habitual.url], extra=["--stats", str(stats_path), "--replan-steps", "5"]) as proxy:
-        config = EpisodeConfig(proxy.url, replan_steps=5, grounding="perception", diagnostic=True)
+        config = EpisodeConfig(proxy.url, replan_steps=5, grounding="perception:geometric", diagnostic=True)
         record = run_episode(config, get_cell("B2"), 0)
     assert record["success"] and record["registrations"] >= 2, record["failure_stage"]
     assert any("wrong destination" in i.get("cause", "") for i in record["reguide"] if i)
+
+
+def test_the_tolerance_floor_raises_only_the_horizontal_tolerances_below_it(stats_path):
+    """The grounding's measured horizontal error floors every horizontal tolerance the
+    demonstrations set lower (r_e, the release tolerance, the carry radius); the others stay."""
+    from stats.errors import StatsError
+    from stats.schema import load
+
+    stats = load(stats_path)
+    floor = 0.02
+    up = stats.floored(floor)
+    for a, b in zip(stats.slices, up.slices):
+        assert b.lateral_tolerance == (None if a.lateral_tolerance is None else max(a.lateral_tolerance, floor))
+        assert b.posture_tolerance == a.posture_tolerance
+    for k, c in stats.classes.items():
+        assert up.classes[k].carry_radius == (None if c.carry_radius is None else max(c.carry_radius, floor))
+        assert up.classes[k].release_tolerance == max(c.release_tolerance, floor) or c.release_tolerance is None
+    assert any(a.lateral_tolerance < floor for a in stats.slices if a.lateral_tolerance)
+    with pytest.raises(StatsError, match="non-negative length"):
+        stats.floored(-0.01)

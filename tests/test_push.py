@@ -149,6 +149,24 @@ def test_U2_a_push_that_leaves_the_line_for_n_chunks_starts_a_transport_along_it
     assert np.all(np.linalg.norm(np.diff(np.vstack([ee, path]), axis=0), axis=1) <= stats.push.step + 1e-9)
 
 
+def test_U2_a_pushed_object_read_as_in_the_closed_hand_is_not_a_grasp(stats):
+    """Found by the perception grounding on A5: pushing with closed fingers, the hand's TCP came
+    within the block's box, so the contact reader saw it held. A push clause's object is never
+    grasped: the push transport goes on (it used to end in an illegal push transport -> carry
+    transition, a failed request)."""
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    side, ee = _pushing(stats, engine)
+    for k in range(stats.config.n_consecutive):
+        d = engine.on_chunk(_rows(engine, ee, ee + [0.0, 0.12, 0.0]))
+        if d.info["mode"] == "policy":
+            engine.observe(side | {"reguide/step": 20 + 5 * k})
+    assert engine.phase.value == "push transport"
+    for k in range(3):   # the block read in the hand, lifted with it
+        up = ee + [0.0, 0.0, 0.02 * (k + 1)]
+        d = engine.observe(_side(up, block=up - [0.0, 0.0, 0.01], step=60 + 5 * k))
+    assert engine.phase.value in ("push transport", "pushing") and d.info.get("mode") != "passthrough"
+
+
 def test_U2_the_push_completes_where_the_demonstrations_stopped_the_object(stats):
     engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
     side, ee = _pushing(stats, engine)

@@ -9,6 +9,7 @@ the centre of its segment's top-surface slice, a fixture's the centre of its seg
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,12 +35,19 @@ class RegistrationError(GroundingError):
     """An instructed object or destination that no segment registers (no oracle fallback)."""
 
 
+def noun(name: str) -> str:
+    """The category word of an instance name: ``akita_black_bowl_1`` -> ``bowl``."""
+    words = [w for w in re.split(r"[_\W]+", name.lower()) if w and not w.isdigit()]
+    return words[-1] if words else name
+
+
 @dataclass(frozen=True)
 class Declared:
     """What the user declares of an instance: its name, kind (``object`` or ``fixture``), its
     resting height and footprint sides (longer first) [m], and optionally its colour (RGB in
-    [0, 1]), its destination class, and which axis of its own frame the longer side lies along
-    (``x`` or ``y``, for its yaw)."""
+    [0, 1]), its destination class, which axis of its own frame the longer side lies along
+    (``x`` or ``y``, for its yaw), and the phrase an image detector is asked for (its
+    vocabulary entry; by default the category word of its name, `noun`)."""
 
     name: str
     kind: str
@@ -48,12 +56,20 @@ class Declared:
     colour: tuple[float, float, float] | None = None
     cls: str | None = None
     long_axis: str = "x"
+    phrase: str | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("object", "fixture"):
             raise GroundingError(f"declared instance {self.name!r}: kind {self.kind!r} is not object or fixture")
-        if not (self.height > 0 and min(self.footprint) > 0):
-            raise GroundingError(f"declared instance {self.name!r} needs a positive height and footprint")
+        if len(self.footprint) != 2 or not all(math.isfinite(v) and v > 0 for v in (self.height, *self.footprint)):
+            raise GroundingError(f"declared instance {self.name!r} needs a positive height and two footprint sides "
+                                 f"(its category declares no geometry: height {self.height!r}, footprint "
+                                 f"{self.footprint!r})")
+
+    @property
+    def word(self) -> str:
+        """Its phrase in a detector's vocabulary."""
+        return (self.phrase or noun(self.name)).lower().strip()
 
 
 @dataclass(frozen=True)
@@ -67,6 +83,8 @@ class Registered:
 
 
 def _cost(d: Declared, s: Segment) -> float:
+    if s.label is not None and s.label != d.word:   # an image detection of another category
+        return GATED
     floor, share = HEIGHT_GATE
     if abs(s.top - d.height) > max(floor, share * d.height):
         return GATED
@@ -77,7 +95,7 @@ def _cost(d: Declared, s: Segment) -> float:
     cost = abs(s.top - d.height) / d.height + sum(abs(a - b) / b for a, b in zip(s.footprint, d.footprint))
     if d.colour is not None:
         cost += float(np.linalg.norm(s.colour - np.asarray(d.colour)))
-    return cost
+    return cost + (1.0 - s.score)
 
 
 def register(segments: list[Segment], plane: Plane, declared: list[Declared],
@@ -94,7 +112,7 @@ def register(segments: list[Segment], plane: Plane, declared: list[Declared],
             if cost[i, j] >= GATED:
                 continue
             d, s = declared[i], segments[j]
-            out[d.name] = Registered(d.name, _position(d, s, plane), _half(d), int(j), float(cost[i, j]),
+            out[d.name] = Registered(d.name, _position(d, s, plane), half_extents(d), int(j), float(cost[i, j]),
                                      _yaw(d, s, plane))
     missing = [n for n in required if n not in out]
     if missing:
@@ -136,6 +154,7 @@ def _yaw(d: Declared, s: Segment, plane: Plane) -> float:
     return (angle + math.pi / 2) % math.pi - math.pi / 2
 
 
-def _half(d: Declared) -> np.ndarray:
+def half_extents(d: Declared) -> np.ndarray:
+    """The half-extents of a declared instance's box in its own frame."""
     long, short = d.footprint[0] / 2, d.footprint[1] / 2
     return np.array([long, short, d.height / 2] if d.long_axis == "x" else [short, long, d.height / 2])

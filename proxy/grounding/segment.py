@@ -53,6 +53,8 @@ class Segment:
     half: np.ndarray         # (3,) [m] the half-extents of that box
     colour: np.ndarray       # (3,) mean RGB in [0, 1]
     points: np.ndarray       # (n, 3) [m]
+    label: str | None = None   # the phrase of the image detection it came from (None: depth alone)
+    score: float = 1.0         # that detection's confidence in [0, 1]
 
 
 def table_plane(points: np.ndarray) -> Plane:
@@ -69,30 +71,38 @@ def table_plane(points: np.ndarray) -> Plane:
     return Plane(float(a), float(b), float(c))
 
 
-def segments(points: np.ndarray, rgb: np.ndarray, plane: Plane) -> list[Segment]:
-    """The segments standing on `plane`, largest first."""
+def segments(points: np.ndarray, rgb: np.ndarray, plane: Plane, within: np.ndarray | None = None) -> list[Segment]:
+    """The segments standing on `plane`, largest first; with `within` (H, W) bool (a
+    detection's mask or box), of those pixels only."""
     h, w, _ = points.shape
     if rgb.shape[:2] != (h, w):
         raise GroundingError(f"colour image of shape {rgb.shape} for a depth image of {h} x {w}")
     height = plane.height(points)
     standing = np.isfinite(height) & (height > ABOVE) & _over_table(points, height)
-    flat = points.reshape(-1, 3)
-    index = np.arange(h * w).reshape(h, w)
-    rows, cols = [], []
+    if within is not None:
+        standing &= within
+    if not standing.any():
+        return []
+    # the graph on the smallest window that holds every standing pixel (a detection's box)
+    rows, cols = np.flatnonzero(standing.any(axis=1)), np.flatnonzero(standing.any(axis=0))
+    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    win, pts = standing[r0:r1, c0:c1], points[r0:r1, c0:c1].reshape(-1, 3)
+    index = np.arange(win.size).reshape(win.shape)
+    edges = []
     for a, b in ((index[:, :-1], index[:, 1:]), (index[:-1, :], index[1:, :])):
         a, b = a.ravel(), b.ravel()
-        keep = standing.ravel()[a] & standing.ravel()[b]
+        keep = win.ravel()[a] & win.ravel()[b]
         a, b = a[keep], b[keep]
-        near = np.linalg.norm(flat[a] - flat[b], axis=1) <= JUMP
-        rows.append(a[near])
-        cols.append(b[near])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = sparse.coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(h * w, h * w))
+        near = np.linalg.norm(pts[a] - pts[b], axis=1) <= JUMP
+        edges.append((a[near], b[near]))
+    r, c = np.concatenate([e[0] for e in edges]), np.concatenate([e[1] for e in edges])
+    graph = sparse.coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(win.size, win.size))
     _, labels = connected_components(graph, directed=False)
-    labels = np.where(standing.ravel(), labels, -1)
-    colours = _colours(rgb).reshape(-1, 3)
+    labels = np.where(win.ravel(), labels, -1)
+    to_image = ((index // win.shape[1] + r0) * w + index % win.shape[1] + c0).ravel()
+    flat, colours = points.reshape(-1, 3), _colours(rgb).reshape(-1, 3)
     ids, counts = np.unique(labels[labels >= 0], return_counts=True)
-    out = [_segment(np.flatnonzero(labels == k), flat, height, colours) for k in ids[counts >= MIN_PIXELS]]
+    out = [_segment(to_image[labels == k], flat, height, colours) for k in ids[counts >= MIN_PIXELS]]
     return sorted(out, key=lambda s: -len(s.pixels))
 
 
@@ -116,18 +126,22 @@ CHROMA_MATCH of the colour's (lighting scales brightness, not chromaticity), unl
 than DARK in every channel (where chromaticity is noise)."""
 
 
-def flat_segments(points: np.ndarray, rgb: np.ndarray, plane: Plane,
-                  colour: tuple[float, float, float]) -> list[Segment]:
+def flat_segments(points: np.ndarray, rgb: np.ndarray, plane: Plane, colour: tuple[float, float, float] | None,
+                  within: np.ndarray | None = None) -> list[Segment]:
     """Segments of a flat fixture (a marked zone of the table, no taller than `ABOVE`): the
-    table pixels of its declared colour, joined as 4-neighbours on the image grid."""
+    table pixels of its declared `colour` (any colour with `within`, a detection's mask or
+    box, which then bounds them), joined as 4-neighbours on the image grid."""
     from scipy import ndimage
 
     height = plane.height(points)
     colours = _colours(rgb)
-    want = np.asarray(colour, dtype=float) / max(float(np.sum(colour)), 1e-9)
-    chroma = colours / np.maximum(colours.sum(axis=-1, keepdims=True), 1e-9)
-    match = (np.isfinite(height) & (np.abs(height) <= ABOVE) & (colours.max(axis=-1) >= DARK)
-             & (np.linalg.norm(chroma - want, axis=-1) <= CHROMA_MATCH))
+    match = np.isfinite(height) & (np.abs(height) <= ABOVE)
+    if colour is not None:
+        want = np.asarray(colour, dtype=float) / max(float(np.sum(colour)), 1e-9)
+        chroma = colours / np.maximum(colours.sum(axis=-1, keepdims=True), 1e-9)
+        match &= (colours.max(axis=-1) >= DARK) & (np.linalg.norm(chroma - want, axis=-1) <= CHROMA_MATCH)
+    if within is not None:
+        match &= within
     labels, n = ndimage.label(match)
     flat, labels = points.reshape(-1, 3), labels.ravel()
     pixels = (np.flatnonzero(labels == k) for k in range(1, n + 1))

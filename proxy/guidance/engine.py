@@ -211,7 +211,7 @@ class GuidanceEngine:
                 self._machine.go(Phase.APPROACH, "contact with the object")
             if g.step is not None:
                 self._approach.touch(g.step)
-        if reading.held and not carrying:
+        if reading.held and not carrying and not clause.push:   # a pushed object is never grasped (U2)
             self._grasped()
         elif carrying and not reading.held:
             if self._released(g, clause, obj):

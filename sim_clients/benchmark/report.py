@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..cells import AXES  # noqa: E402
-from .stats_tests import mcnemar, wilson  # noqa: E402
+from .stats_tests import mcnemar, paired_bootstrap, wilson  # noqa: E402
 
 COMPOSITIONAL = AXES[1:]
 
@@ -127,6 +127,7 @@ def write(results: dict, out: Path) -> Path:
                     f"{np.mean([e['transports'] for e in eps]):.2f} | {mix} |"
                 )
     lines += _hand_back_table(methods)
+    lines += _grounding_table(methods, names, out)
     lines += [
         "\n## Runtime (median / p90)\n",
         "| method | policy query [ms] | guidance per replan [ms] | simulator step [ms] |",
@@ -183,6 +184,69 @@ def _hand_back_table(methods: dict) -> list[str]:
             f"| {m} | " + " | ".join(cols) + f" | {100 * np.mean(grasped):.1f}% | {100 * np.mean(arrived):.1f}% | "
             f"{100 * replaced / max(replans, 1):.1f}% |"
         )
+    return lines
+
+
+def _perception(m: str) -> bool:
+    return m == "reguide:perception" or m.startswith("reguide:perception=")
+
+
+def _grounding_table(methods: dict, names: list[str], out: Path) -> list[str]:
+    """The grounding appendix's table: ReGuide with oracle grounding against each perception
+    method per composition axis (registration failures counted as failures), the paired
+    difference on Comp. Avg. with its 95% paired bootstrap interval (pairs resampled within each
+    axis), and perception's own figures: registration failures, the horizontal error of its
+    estimates of the instructed referents over the episodes (measured against the simulator
+    for the report), and the updates of the refinement; with a figure of those updates."""
+    perceived = [m for m in methods if _perception(m)]
+    if "reguide" not in methods or not perceived:
+        return []
+    axes = [a for a in COMPOSITIONAL if _episodes(methods["reguide"], a)]
+    lines = [
+        "\n## Grounding: oracle against perception (ReGuide, compositional cells)\n",
+        "Success per axis (%, 95% Wilson half-width), registration failures included.\n",
+        "| grounding | " + " | ".join(axes) + " | Comp. Avg. |",
+        "|---" * (len(axes) + 2) + "|",
+    ]
+    for m in ("reguide", *perceived):
+        rates = [wilson(sum(e["success"] for e in _episodes(methods[m], a)), len(_episodes(methods[m], a)))[0]
+                 for a in axes]
+        label = "oracle" if m == "reguide" else m.replace("reguide:", "")
+        lines.append(f"| {label} | " + " | ".join(_rate(_episodes(methods[m], a)) for a in axes)
+                     + f" | {100 * np.mean(rates):.1f} |")
+    lines += ["", "| perception method | difference to oracle on Comp. Avg. [points] | 95% paired bootstrap | "
+              "perception only | oracle only | registration failures | estimate error p50 / p90 [mm] | "
+              "wrist fixes taken / refused | arrival corrections (median) |", "|---" * 9 + "|"]
+    shifts = {}
+    for m in perceived:
+        pairs = {a: [(o["success"], p["success"]) for c in names if methods[m][c]["axis"] == a
+                     for o, p in zip(methods["reguide"][c]["episodes"], methods[m][c]["episodes"])] for a in axes}
+        d, lo, hi = paired_bootstrap(pairs)
+        flat = [x for p in pairs.values() for x in p]
+        eps = [e for a in axes for e in _episodes(methods[m], a)]
+        errors = [x for e in eps for x in e.get("estimate_errors_m") or []]
+        updates = [u for e in eps for u in e.get("updates") or []]
+        wrist = [u for u in updates if u[1] == "wrist"]
+        arrival = [u[2] for u in updates if u[1] == "arrival"]
+        shifts[m] = [u[2] for u in updates if u[3]]
+        err = f"{1e3 * np.median(errors):.1f} / {1e3 * np.percentile(errors, 90):.1f}" if errors else "-"
+        arrived = f"{len(arrival)} ({1e3 * np.median(arrival):.1f} mm)" if arrival else "0"
+        lines.append(
+            f"| {m} | {100 * d:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | {sum(1 for o, p in flat if p and not o)} | "
+            f"{sum(1 for o, p in flat if o and not p)} | {sum(e['failure_stage'] == 'registration' for e in eps)} | "
+            f"{err} | {sum(u[3] for u in wrist)} / {sum(not u[3] for u in wrist)} | {arrived} |")
+    if any(shifts.values()):
+        fig, ax = plt.subplots(figsize=(6, 3))
+        for m, v in shifts.items():
+            if v:
+                ax.hist(1e3 * np.asarray(v), bins=40, range=(0, 100), histtype="step", label=m)
+        ax.set_xlabel("update of an estimate [mm] (wrist fixes taken, arrival corrections)")
+        ax.set_ylabel("updates")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "grounding.png", dpi=110)
+        plt.close(fig)
+        lines.append("\n![updates of the perception estimates](grounding.png)\n")
     return lines
 
 

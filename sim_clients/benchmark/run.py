@@ -4,9 +4,11 @@ own processes, episodes in worker processes, results as JSON.
 A method is ``bare`` (the client straight to the backbone, no side channel) or ``reguide``
 (through the proxy with guidance), ``reguide:ABL`` for an ablation (``A1``..``A6``, or a
 comma-free ``+`` list such as ``A1+A6``), ``reguide:replace=default`` / ``reguide:replace=hold``
-for the hand-back replacement study (`proxy.guidance.replacement`), or ``reguide:perception``: the
-full method with the side channel from the perception grounding (`perception.PerceivedScene`)
-instead of the simulator.
+for the hand-back replacement study (`proxy.guidance.replacement`), or ``reguide:perception``
+(``reguide:perception=SPEC`` for a detector other than ``geometric``: ``oracle-seg``,
+``grounding-dino:DIR``, ``owlv2:DIR``): the full method with the side channel from the
+perception grounding (`perception.PerceivedScene`) instead of the simulator, its proxy's
+horizontal tolerances floored by `BenchConfig.tolerance_floor`.
 
 Episodes run in a pool of local worker processes, or, with ``ray`` set, as tasks on a Ray
 cluster (``"local"`` starts a Ray instance on this machine; an address joins a running
@@ -51,9 +53,12 @@ class BenchConfig:
     serve_host: str = "127.0.0.1"    # where the backbone and the proxies listen (and are reached)
     resume: bool = False             # keep the episodes already in out/episodes.jsonl, run the rest
     cells_file: Path | None = None   # cells defined in a file (`cell_files`) instead of the built-in ones
+    tolerance_floor: float | None = None   # [m] the perception methods' proxies: --tolerance-floor
+    refine: bool = True              # perception methods: wrist refinement and arrival correction
 
 
-SAME_RUN = ("checkpoint", "stats", "chunk", "replan_steps", "max_steps", "backbone", "cells_file")
+SAME_RUN = ("checkpoint", "stats", "chunk", "replan_steps", "max_steps", "backbone", "cells_file", "tolerance_floor",
+            "refine")
 """What must agree for the episodes of an interrupted run to be kept by --resume."""
 
 
@@ -65,8 +70,9 @@ def proxy_flags(method: str) -> list[str]:
 
     name, _, variant = method.partition(":")
     if name != "reguide" or (":" in method and not variant):
-        raise ValueError(f"method {method!r}: choose bare, reguide, reguide:A1..A6 or reguide:replace=default|hold")
-    if variant in ("", "perception"):   # perception: the full method, grounded by perception (the client's)
+        raise ValueError(f"method {method!r}: choose bare, reguide, reguide:A1..A6, reguide:replace=default|hold "
+                         "or reguide:perception[=SPEC]")
+    if variant == "" or perception(method):   # perception: the full method, grounded by perception (the client's)
         return []
     if variant.startswith("replace="):
         mode = variant.split("=", 1)[1]
@@ -76,6 +82,20 @@ def proxy_flags(method: str) -> list[str]:
     ablation = variant.replace("+", ",")
     Ablations.parse(ablation)
     return ["--ablation", ablation]
+
+
+def perception(method: str) -> str | None:
+    """The episode grounding ``perception:SPEC`` of a perception method, else None; an unknown
+    detector is refused before anything starts."""
+    from proxy.grounding.detect import GEOMETRIC, SPECS
+
+    variant = method.partition(":")[2]
+    if variant != "perception" and not variant.startswith("perception="):
+        return None
+    spec = variant.partition("=")[2] or GEOMETRIC
+    if spec not in SPECS[:2] and spec.partition(":")[0] not in ("grounding-dino", "owlv2"):
+        raise ValueError(f"method {method!r}: the detector is one of {', '.join(SPECS)}")
+    return f"perception:{spec}"
 
 
 def _config(cfg: BenchConfig) -> dict:
@@ -107,9 +127,10 @@ def _resumed(cfg: BenchConfig, log: Path) -> list[dict]:
 
 
 def _episode(job: tuple) -> dict:
-    method, url, grounding, cell_name, trial, replan, max_steps, cells_file, diagnostic = job
+    method, url, grounding, cell_name, trial, replan, max_steps, cells_file, diagnostic, refine = job
     cell = load_cells(Path(cells_file))[cell_name] if cells_file else get_cell(cell_name)
-    record = run_episode(EpisodeConfig(url, replan, grounding, max_steps, diagnostic=diagnostic), cell, trial)
+    record = run_episode(EpisodeConfig(url, replan, grounding, max_steps, diagnostic=diagnostic, refine=refine), cell,
+                         trial)
     infos = [i for i in record.pop("reguide") if i]
     record["method"] = method
     record["transports"] = sum("started" in i.get("event", "") for i in infos)
@@ -151,6 +172,12 @@ def run(cfg: BenchConfig) -> dict:
     """Run every (method, cell, trial) once; write and return ``results.json``'s content."""
     cells: list[Cell] = select(cfg.cells, load_cells(cfg.cells_file) if cfg.cells_file else None)
     flags = {m: proxy_flags(m) for m in cfg.methods if m != "bare"}
+    for m in flags:
+        spec = (perception(m) or "").partition(":")[2]
+        if spec.startswith(("grounding-dino:", "owlv2:")):
+            from proxy.grounding.detect import make
+
+            make(spec)   # a checkpoint folder that does not load fails before anything starts
     cfg.out.mkdir(parents=True, exist_ok=True)
     with ExitStack() as stack:
         backbone = stack.enter_context(serve(cfg.backbone, cfg.chunk, cfg.checkpoint, cfg.serve_host)).wait_healthy(120)
@@ -160,12 +187,16 @@ def run(cfg: BenchConfig) -> dict:
                 urls[method] = (backbone.url, False)
                 continue
             extra = ["--stats", str(cfg.stats), "--replan-steps", str(cfg.replan_steps)] + flags[method]
+            grounding = perception(method)
+            if grounding and cfg.tolerance_floor is not None:
+                extra += ["--tolerance-floor", str(cfg.tolerance_floor)]
             proxy = stack.enter_context(start_proxy([backbone.url] * max(cfg.workers, 1), host=cfg.serve_host,
                                                     extra=extra))
-            urls[method] = (proxy.url, "perception" if method == "reguide:perception" else True)
+            urls[method] = (proxy.url, grounding or True)
         cells_file = str(cfg.cells_file) if cfg.cells_file else None
         diagnostic = cfg.backbone == "habitual"  # it reads the simulator's state (diagnostic/state)
-        jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps, cells_file, diagnostic)
+        jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps, cells_file, diagnostic,
+                 cfg.refine)
                 for c in cells for t in range(cfg.trials) for m in cfg.methods]
         log = cfg.out / "episodes.jsonl"
         wanted = {(j[0], j[3], j[4]) for j in jobs}
