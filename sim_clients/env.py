@@ -63,7 +63,7 @@ class TabletopEnv:
                 j = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, f"{e.name}/joint")
                 self._qadr[e.name] = self.model.jnt_qposadr[j]
         self._geoms = {n: np.flatnonzero(self.model.geom_bodyid == b) for n, b in self.body.items()}
-        self._renderer: mujoco.Renderer | None = None
+        self._renderers: dict[int, mujoco.Renderer] = {}   # by image size: making one costs ~0.1 s
         self.steps = 0
 
     # -- state -----------------------------------------------------------------------------
@@ -157,12 +157,20 @@ class TabletopEnv:
 
     # -- observations ----------------------------------------------------------------------
 
+    def renderer(self, size: int = IMAGE_SIZE) -> mujoco.Renderer:
+        """This scene's renderer of square `size` px images (kept; its offscreen buffer is grown
+        to fit), in RGB mode."""
+        if size not in self._renderers:
+            vis = self.model.vis.global_
+            vis.offwidth, vis.offheight = max(vis.offwidth, size), max(vis.offheight, size)
+            self._renderers[size] = mujoco.Renderer(self.model, size, size)
+        return self._renderers[size]
+
     def render(self, camera: str) -> np.ndarray:
         """An RGB image, uint8 (224, 224, 3)."""
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
-        self._renderer.update_scene(self.data, camera=camera)
-        return self._renderer.render()
+        renderer = self.renderer()
+        renderer.update_scene(self.data, camera=camera)
+        return renderer.render()
 
     def proprio(self) -> np.ndarray:
         """openpi's LIBERO state: TCP position (3), axis-angle (3), finger positions (2); float64 (8,)."""
@@ -171,6 +179,6 @@ class TabletopEnv:
         return np.concatenate([self.hand.pos(self.data), rot.as_rotvec(), fingers])
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()

@@ -152,11 +152,13 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
             scene = None
             source = grounding_source(config.grounding)
             if source.startswith("perception:"):
-                from .perception import PerceivedScene, RegistrationError
+                from proxy.grounding import GroundingError
+
+                from .perception import PerceivedScene
 
                 try:
                     scene = PerceivedScene(env, cell, source.split(":", 1)[1], config.refine)
-                except RegistrationError as exc:  # the episode fails; no oracle fallback
+                except GroundingError as exc:  # not registered, or unusable input: the episode fails; no fallback
                     return _record(cell, trial, False, 0, "registration", start, query_s, 0.0, infos) | {
                         "registration": str(exc), "grounding": source}
             pending: list[np.ndarray] = []

@@ -4,14 +4,17 @@ catalog's categories, as a user declares them: height, footprint and colour, nev
 
 from __future__ import annotations
 
+import time
+
 import mujoco
 import numpy as np
 
-from proxy.grounding import Camera
+from proxy.grounding import Camera, GroundingError
 from proxy.grounding.detect import GEOMETRIC, Detection, make
-from proxy.grounding.refine import GATES, Estimates, in_view, tool_camera
+from proxy.grounding.refine import GATES, Estimates, in_view, tool_camera, without_tool
 from proxy.grounding.register import Declared, Registered, RegistrationError, half_extents, register
-from proxy.grounding.scene import phrased, register_scene, scene_segments
+from proxy.grounding.scene import phrased, scene_segments
+from proxy.grounding.segment import MIN_PIXELS
 
 from .env import TabletopEnv
 from .scene import Layout
@@ -23,17 +26,15 @@ RGBD_SIZE = 512
 def render_rgbd(env: TabletopEnv, camera: str = "agentview", size: int = RGBD_SIZE
                 ) -> tuple[np.ndarray, np.ndarray, Camera]:
     """RGB (size, size, 3) uint8, z-depth (size, size) [m] and the camera, as rendered now."""
-    vis = env.model.vis.global_
-    vis.offwidth, vis.offheight = max(vis.offwidth, size), max(vis.offheight, size)
-    renderer = mujoco.Renderer(env.model, size, size)
+    renderer = env.renderer(size)
+    renderer.update_scene(env.data, camera=camera)
+    rgb = renderer.render()
+    renderer.enable_depth_rendering()
     try:
-        renderer.update_scene(env.data, camera=camera)
-        rgb = renderer.render()
-        renderer.enable_depth_rendering()
         renderer.update_scene(env.data, camera=camera)
         depth = renderer.render()
     finally:
-        renderer.close()
+        renderer.disable_depth_rendering()
     return rgb, depth, Camera.from_mujoco(env.model, env.data, camera, size, size)
 
 
@@ -64,6 +65,9 @@ may be moving it: the scene is registered again."""
 OVER = 0.02
 """[m] A hand whose TCP is over an object's footprint grown by this occludes it from the agent
 view: a new registration of that object is not taken."""
+HAND_BOX = (np.array([-0.03, -0.06, -0.006]), np.array([0.03, 0.06, 0.16]))
+"""[m] The box of the hand (palm, fingers open or closed, wrist) in the tool frame: its pixels
+are cut from every view before segmentation (`refine.without_tool`)."""
 WRIST_SIZE = 256
 """[px] The wrist camera's image for refinement."""
 
@@ -98,14 +102,13 @@ class OracleSeg:
         self.env, self.declared, self.camera = env, declared, camera
 
     def detect(self, rgb: np.ndarray, vocabulary) -> list[Detection]:
-        h, w = rgb.shape[:2]
-        renderer = mujoco.Renderer(self.env.model, h, w)
+        renderer = self.env.renderer(rgb.shape[0])
+        renderer.enable_segmentation_rendering()
         try:
-            renderer.enable_segmentation_rendering()
             renderer.update_scene(self.env.data, camera=self.camera)
             seg = renderer.render()
         finally:
-            renderer.close()
+            renderer.disable_segmentation_rendering()
         m = self.env.model
         geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
         body = np.where(geom >= 0, m.geom_bodyid[np.maximum(geom, 0)], -1)
@@ -130,9 +133,11 @@ class PerceivedScene:
       not): the base estimates;
     - an object the closed hand holds moves with the hand (its offset at the grasp, from
       proprioception); while the hand is near an object it does not hold, or just let one go,
-      the scene is registered again from a fresh agent view; an instance that a view does not
-      register, that the hand is over (occluding it), or that it registers farther from its
-      last pose than the refinement's gate (another segment taken for it), keeps its last pose;
+      the scene is registered again from a fresh agent view (the hand cut out, each instance
+      taking the segment nearest its estimate); an instance the hand is over (occluding it),
+      or one registered farther from its last pose than the refinement's gate (another segment
+      taken for it), keeps its last pose, and an object no segment registers (resting on a
+      fixture) has its height measured from the depth over it;
     - with `wrist`, the robot's protocol (`proxy.grounding.refine`): at every observation the
       wrist camera, posed by the tool pose at capture and the hand-eye transform, refines the
       instances wholly in its view (gated against the base estimates), and when the proxy
@@ -160,21 +165,54 @@ class PerceivedScene:
         return self.estimates.now
 
     def _register(self, env: TabletopEnv, strict: bool = False) -> None:
-        rgb, depth, cam = render_rgbd(env)
-        plane, segs, _ = scene_segments(rgb, depth, cam, list(self.declared.values()), self.detector)
-        reg = phrased(register(segs, plane, list(self.declared.values()), self.required if strict else ()),
-                      list(self.declared.values()), self.required, self.cell.instruction)
-        self.plane = self.plane or plane
+        """A registration from the agent view: at the start (`strict`: the instructed referents
+        must register), or again in motion, where a view that cannot be used (no table seen)
+        changes nothing."""
+        try:
+            reg, points = self._agent_view(env, strict)
+        except GroundingError:
+            if strict:
+                raise
+            return
         self.registrations += 1
         tcp = env.hand.pos(env.data)
-        for name, r in reg.items():
-            held = self.held is not None and name == self.held[0]
-            old = self.poses.get(name)
-            over = old is not None and bool(np.all(np.abs(tcp[:2] - old[0][:2])
-                                                   <= np.asarray(self.declared[name].footprint) / 2 + OVER))
-            jump = old is not None and float(np.linalg.norm(r.pos[:2] - old[0][:2])) > GATES[self.declared[name].kind]
-            if not held and not over and not jump:
+        held = self.held[0] if self.held is not None else None
+        for name, d in self.declared.items():
+            old, r = self.poses.get(name), reg.get(name)
+            at = r.pos if r is not None else old[0] if old is not None else None   # where it is now
+            if name == held or (old is not None and bool(np.all(np.abs(tcp[:2] - at[:2])
+                                                                 <= np.asarray(d.footprint) / 2 + OVER))):
+                continue   # in the hand, or under it (occluded)
+            if r is not None and (old is None or float(np.linalg.norm(r.pos[:2] - old[0][:2])) <= GATES[d.kind]):
                 self.estimates.set_base(name, r.pos, r.yaw)
+            elif old is not None and d.kind == "object":
+                self._settle(name, points)
+
+    def _agent_view(self, env: TabletopEnv, strict: bool = False) -> tuple[dict[str, Registered], np.ndarray]:
+        """The instances a fresh agent view registers (the hand cut out; `strict`: the instructed
+        referents must be among them), and the view's world points."""
+        rgb, depth, cam = render_rgbd(env)
+        depth = without_tool(depth, cam, _tool_pose(env), *HAND_BOX)
+        decl = list(self.declared.values())
+        plane, segs, _ = scene_segments(rgb, depth, cam, decl, self.detector, self.plane)
+        self.plane = self.plane or plane
+        if strict:   # the registration when the instruction is issued: spatial phrases, no priors
+            reg = phrased(register(segs, plane, decl, self.required), decl, self.required, self.cell.instruction)
+        else:        # in motion: each instance keeps the segment nearest its estimate
+            reg = register(segs, plane, decl, prior={n: p for n, (p, _) in self.poses.items()})
+        return reg, cam.back_project(depth)
+
+    def _settle(self, name: str, points: np.ndarray) -> None:
+        """An object no segment on the table registers (it rests on a fixture: a shelf, a
+        basket, a plate) keeps its position, and its height is measured: the top of the points
+        over its footprint (their Q.95) less half its declared height."""
+        pos, yaw = self.poses[name]
+        d = self.declared[name]
+        column = points[np.all(np.abs(points[..., :2] - pos[:2]) <= _box_half(d, yaw)[:2], axis=-1)]
+        column = column[np.isfinite(column[:, 2])]
+        if len(column) >= MIN_PIXELS:
+            top = float(np.quantile(column[:, 2], 0.95))
+            self.estimates.set_base(name, np.array([pos[0], pos[1], top - d.height / 2]), yaw)
 
     def _wrist_view(self, env: TabletopEnv, names=None) -> dict[str, Registered]:
         """The instances (of `names`, or all) wholly in the wrist camera's view and not held,
@@ -182,13 +220,17 @@ class PerceivedScene:
         world_from_tool = _tool_pose(env)   # the tool pose at the image's capture
         rgb, depth, cam = render_rgbd(env, "wrist", WRIST_SIZE)
         cam = tool_camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, world_from_tool, self._hand_eye)
+        depth = without_tool(depth, cam, world_from_tool, *HAND_BOX)
         held = self.held[0] if self.held is not None else None
         view = [d for n, d in self.declared.items() if n in self.poses and n != held and (names is None or n in names)
                 and in_view(cam, self.poses[n][0], _box_half(d, self.poses[n][1]))]
         if not view:
             return {}
-        plane, segs, _ = scene_segments(rgb, depth, cam, view, self.wrist_detector, self.plane)
-        return register(segs, plane, view)
+        try:
+            plane, segs, _ = scene_segments(rgb, depth, cam, view, self.wrist_detector, self.plane)
+        except GroundingError:   # a view that cannot be used refines nothing
+            return {}
+        return register(segs, plane, view, prior={d.name: self.poses[d.name][0] for d in view})
 
     def _refine(self, env: TabletopEnv) -> None:
         for name, r in self._wrist_view(env).items():
@@ -205,9 +247,10 @@ class PerceivedScene:
             return
         seen = self._wrist_view(env, {target}).get(target)
         if seen is None:
-            rgb, depth, cam = render_rgbd(env)
-            seen = register_scene(rgb, depth, cam, list(self.declared.values()), (), self.cell.instruction, False,
-                                  self.detector).get(target)
+            try:
+                seen = self._agent_view(env)[0].get(target)
+            except GroundingError:
+                return
         if seen is not None:
             self.estimates.arrive(target, seen.pos)
 
@@ -296,6 +339,7 @@ def picture(cell_name: str, trial: int, out, detector: str = GEOMETRIC) -> dict:
     env.reset(initial_state(cell, trial))
     rgb, depth, cam = render_rgbd(env)
     decl = declared(cell.task.layout)
+    started = time.perf_counter()
     plane, segs, found = scene_segments(rgb, depth, cam, decl,
                                         make(detector, oracle_seg=lambda: OracleSeg(env, {d.name: d for d in decl})))
     required = tuple(n for c in cell.task.clauses for n in (c.object, c.destination))
@@ -304,6 +348,7 @@ def picture(cell_name: str, trial: int, out, detector: str = GEOMETRIC) -> dict:
         failure = None
     except RegistrationError as exc:
         reg, failure = register(segs, plane, decl), str(exc)
+    seconds = time.perf_counter() - started
     errors = {n: float(np.linalg.norm(r.pos[:2] - env.box(n)[0][:2])) for n, r in reg.items()}
     fig, (ax, top) = plt.subplots(1, 2, figsize=(13, 6.2))
     ax.imshow(rgb)
@@ -338,6 +383,7 @@ def picture(cell_name: str, trial: int, out, detector: str = GEOMETRIC) -> dict:
     fig.savefig(out / "registration.png", dpi=110)
     plt.close(fig)
     result = {"cell": cell.name, "trial": trial, "instruction": cell.instruction, "detector": detector,
-              "detections": len(found), "failure": failure, "horizontal_error_m": errors}
+              "detections": len(found), "failure": failure, "registration_s": round(seconds, 3),
+              "instructed": list(required), "horizontal_error_m": errors}
     (out / "registration.json").write_text(json.dumps(result, indent=1) + "\n")
     return result

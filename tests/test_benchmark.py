@@ -8,8 +8,8 @@ import pytest
 
 from sim_clients.backbones.vinn import VinnIndex, demo_frames
 from sim_clients.benchmark import report
-from sim_clients.benchmark.run import BenchConfig, run
-from sim_clients.benchmark.stats_tests import mcnemar, wilson
+from sim_clients.benchmark.run import BenchConfig, perception, run
+from sim_clients.benchmark.stats_tests import mcnemar, paired_bootstrap, wilson
 from sim_clients.cli import main as sim_main
 from sim_clients.record import demonstrations, write
 from sim_clients.tasks import TRAIN
@@ -25,6 +25,25 @@ def test_wilson_and_mcnemar_match_known_values():
     assert wilson(0, 0) == (0.0, 0.0)
     assert mcnemar(10, 0) == pytest.approx(2 * 0.5 ** 10)
     assert mcnemar(5, 5) == 1.0 and mcnemar(0, 0) == 1.0
+
+
+def test_the_paired_bootstrap_of_a_difference_of_axis_means():
+    """Every pair won by b: +1 with a degenerate interval; on two axes the point estimate is the
+    mean of the axes' differences, and the interval holds it and stays inside [-1, 1]."""
+    assert paired_bootstrap({"A": [(False, True)] * 10}) == (1.0, 1.0, 1.0)
+    pairs = {"A": [(True, True)] * 8 + [(True, False)] * 2, "B": [(False, True)] * 6 + [(False, False)] * 4}
+    d, lo, hi = paired_bootstrap(pairs, seed=1)
+    assert d == pytest.approx((-0.2 + 0.6) / 2) and -1 <= lo < d < hi <= 1
+    assert paired_bootstrap(pairs, seed=1) == (d, lo, hi)   # seeded: the report is reproducible
+
+
+def test_perception_methods_name_their_detector():
+    assert perception("reguide:perception") == "perception:geometric"
+    assert perception("reguide:perception=oracle-seg") == "perception:oracle-seg"
+    assert perception("reguide:perception=owlv2:/ckpt") == "perception:owlv2:/ckpt"
+    assert perception("reguide") is None and perception("reguide:A1") is None
+    with pytest.raises(ValueError, match="the detector is one of"):
+        perception("reguide:perception=yolo")
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +63,7 @@ def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path, assets):
         assets / "stats.json",
         cells="O7,D1",
         trials=2,
-        methods=("bare", "reguide", "reguide:A2", "reguide:replace=hold"),
+        methods=("bare", "reguide", "reguide:A2", "reguide:replace=hold", "reguide:perception"),
         workers=2,
         out=tmp_path / "out",
         max_steps=40,
@@ -59,6 +78,9 @@ def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path, assets):
     text = path.read_text()
     assert "Success per axis" in text and "McNemar" in text and "| reguide:A2 |" in text
     assert "Outcomes by first hand-back" in text and "| reguide:replace=hold |" in text
+    assert "Grounding: oracle against perception" in text and "| perception |" in text
+    assert all(e["grounding"] == "perception:geometric" and e["estimate_errors_m"]
+               for c in results["methods"]["reguide:perception"].values() for e in c["episodes"])
     for e in (e for c in results["methods"]["reguide:replace=hold"].values() for e in c["episodes"]):
         assert e["first_hand_back"] is not None or e["replaced_replans"] == 0  # nothing replaced before a hand-back
     assert all((cfg.out / f).stat().st_size > 5000 for f in ("cells.png", "raster.png", "lengths.png"))

@@ -232,6 +232,7 @@ def test_the_wrist_camera_posed_from_the_tool_is_mujocos_wrist_camera():
     scene.reset(initial_state(get_cell("A1"), 0))
     hand_eye = _hand_eye(scene)
     scene.step(np.r_[0.5, 0.3, -0.2, 0.0, 0.0, 0.3, -1.0])   # the hand moves and turns
+    mujoco.mj_forward(scene.model, scene.data)   # the cameras' poses at the state the hand reads
     tool = _tool_pose(scene)
     truth = Camera.from_mujoco(scene.model, scene.data, "wrist", 64, 64)
     cam = tool_camera(truth.fx, truth.fy, truth.cx, truth.cy, 64, 64, tool, hand_eye)

@@ -129,3 +129,9 @@ def test_the_tolerance_floor_raises_only_the_horizontal_tolerances_below_it(stat
     assert any(a.lateral_tolerance < floor for a in stats.slices if a.lateral_tolerance)
     with pytest.raises(StatsError, match="non-negative length"):
         stats.floored(-0.01)
+    from proxy.config import ProxyConfig
+    from proxy.errors import ConfigError
+
+    for bad in ({"tolerance_floor": 0.02}, {"tolerance_floor": -0.01, "stats": str(stats_path)}):
+        with pytest.raises(ConfigError, match="--tolerance-floor"):
+            ProxyConfig(upstreams=("ws://localhost:1",), **bad)

@@ -92,3 +92,16 @@ class Estimates:
         moved = float(np.linalg.norm(step[:2]))
         self.updates.append(Update(name, "arrival", moved, True))
         return moved
+
+
+def without_tool(depth: np.ndarray, camera: Camera, world_from_tool: np.ndarray, lo: np.ndarray,
+                 hi: np.ndarray) -> np.ndarray:
+    """`depth` with the robot's own hand cut out (self-filtering): every pixel whose point lies
+    in the box [lo, hi] of the tool frame (the gripper and what it holds) becomes invalid, so
+    that the fingers do not join the segment of an object they touch or push."""
+    points = camera.back_project(depth)
+    inv = np.linalg.inv(np.asarray(world_from_tool, dtype=float))
+    local = points @ inv[:3, :3].T + inv[:3, 3]
+    with np.errstate(invalid="ignore"):
+        inside = np.all((local >= lo) & (local <= hi), axis=-1)
+    return np.where(inside, np.nan, depth)

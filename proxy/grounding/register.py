@@ -29,6 +29,10 @@ TOP_SLICE = 0.01
 """[m] The points within this of a segment's top are its top surface."""
 GATED = 1e6
 """The cost of a pair the gates exclude: large and finite."""
+PRIOR_SCALE = 0.05
+"""[m] With prior estimates (a registration in motion), each this far of a segment from an
+instance's estimate costs as much as a whole footprint's mismatch: of identical instances,
+each keeps the segment nearest its estimate."""
 
 
 class RegistrationError(GroundingError):
@@ -99,15 +103,20 @@ def _cost(d: Declared, s: Segment) -> float:
 
 
 def register(segments: list[Segment], plane: Plane, declared: list[Declared],
-             required: tuple[str, ...] = ()) -> dict[str, Registered]:
+             required: tuple[str, ...] = (), prior: dict[str, np.ndarray] | None = None) -> dict[str, Registered]:
     """The one-to-one assignment of `declared` instances to `segments`; raises
     `RegistrationError` naming every `required` instance (the instructed object and
-    destination) that it leaves out."""
+    destination) that it leaves out. `prior`: the instances' current positions, where they are
+    known (a registration in motion), which then weigh the horizontal distance to them."""
     if not declared:
         raise GroundingError("nothing is declared to register")
     out: dict[str, Registered] = {}
     if segments:
         cost = np.array([[_cost(d, s) for s in segments] for d in declared])
+        for i, d in enumerate(declared):
+            if prior and d.name in prior:
+                far = np.array([np.linalg.norm(s.centre[:2] - np.asarray(prior[d.name])[:2]) for s in segments])
+                cost[i] += np.where(cost[i] < GATED, far / PRIOR_SCALE, 0.0)
         for i, j in zip(*linear_sum_assignment(cost)):
             if cost[i, j] >= GATED:
                 continue

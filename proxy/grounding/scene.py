@@ -30,9 +30,8 @@ def scene_segments(rgb: np.ndarray, depth: np.ndarray, camera: Camera, declared:
     flat = {d.word for d in declared if d.kind == "fixture" and d.height <= ABOVE}
     if detector is None:
         segs = segments(points, rgb, plane)
-        for d in declared:
-            if d.word in flat and d.colour is not None:
-                segs += flat_segments(points, rgb, plane, d.colour)
+        for colour in dict.fromkeys(d.colour for d in declared if d.word in flat and d.colour is not None):
+            segs += flat_segments(points, rgb, plane, colour)   # once per colour: twins share the candidates
         return plane, segs, []
     words = vocabulary([d.word for d in declared])
     found = [x for x in detector.detect(rgb, words) if x.label in words]

@@ -159,6 +159,8 @@ def _over_table(points: np.ndarray, height: np.ndarray) -> np.ndarray:
     what stands behind its far edge (a wall, a backsplash) is not on it, even where it touches
     something that is."""
     table = points[np.isfinite(height) & (np.abs(height) <= BAND)]
+    if len(table) < MIN_PIXELS:   # a view without the table (a close-up): its extent is unknown
+        return np.ones(height.shape, dtype=bool)
     lo = np.quantile(table[:, :2], TABLE_EDGE, axis=0)
     hi = np.quantile(table[:, :2], 1 - TABLE_EDGE, axis=0)
     xy = points[..., :2]
