@@ -44,6 +44,12 @@ def test_perception_methods_name_their_detector():
     assert perception("reguide") is None and perception("reguide:A1") is None
     with pytest.raises(ValueError, match="the detector is one of"):
         perception("reguide:perception=yolo")
+    from sim_clients.episode import grounding_source
+
+    assert [grounding_source(g) for g in (True, False, "perception", "perception:oracle-seg")] == [
+        "oracle", "none", "perception:geometric", "perception:oracle-seg"]
+    with pytest.raises(ValueError, match="choose oracle, none or perception:SPEC"):
+        grounding_source("detector:geometric")
 
 
 @pytest.fixture(scope="module")
