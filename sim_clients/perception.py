@@ -12,7 +12,7 @@ import numpy as np
 from proxy.grounding import Camera, GroundingError
 from proxy.grounding.detect import GEOMETRIC, Detection, make
 from proxy.grounding.refine import GATES, Estimates, in_view, tool_camera, without_tool
-from proxy.grounding.register import Declared, Registered, RegistrationError, half_extents, register
+from proxy.grounding.register import HEIGHT_GATE, Declared, Registered, RegistrationError, half_extents, register
 from proxy.grounding.scene import phrased, scene_segments
 from proxy.grounding.segment import MIN_PIXELS
 
@@ -68,6 +68,10 @@ view: a new registration of that object is not taken."""
 HAND_BOX = (np.array([-0.03, -0.06, -0.006]), np.array([0.03, 0.06, 0.16]))
 """[m] The box of the hand (palm, fingers open or closed, wrist) in the tool frame: its pixels
 are cut from every view before segmentation (`refine.without_tool`)."""
+LIFT_CHECK = 0.04
+"""[m] When the hand holding an object has risen this far over its grasp height (and farther
+than the registration's height gate allows for it), the agent view checks that the object left
+the table with it (a grasp that missed leaves it there)."""
 WRIST_SIZE = 256
 """[px] The wrist camera's image for refinement."""
 
@@ -154,6 +158,7 @@ class PerceivedScene:
         self.estimates = Estimates({n: d.kind for n, d in self.declared.items()})
         # name, offset in the hand frame, yaw offset, the narrowest finger opening since the grasp
         self.held: tuple[str, np.ndarray, float, float] | None = None
+        self._grasped_at: tuple[np.ndarray, float] | None = None   # the object's pose and the TCP height at the grasp
         self.registrations = 0
         self.plane = None
         self._widest = 0.0   # the widest finger opening seen: a grasp is taken once they closed from it
@@ -254,6 +259,24 @@ class PerceivedScene:
         if seen is not None:
             self.estimates.arrive(target, seen.pos)
 
+    def _missed(self, env: TabletopEnv, name: str, tcp: np.ndarray) -> bool:
+        """Once, when the hand has lifted `LIFT_CHECK` over its grasp height: whether a fresh
+        agent view still registers the object where it was grasped (the fingers closed beside
+        it, or it slipped out). Then it keeps that registered pose."""
+        floor, share = HEIGHT_GATE   # lifted beyond what the height gate could take for resting on the table
+        lift = max(LIFT_CHECK, floor, share * self.declared[name].height) + LIFT_CHECK / 2
+        if self._grasped_at is None or tcp[2] < self._grasped_at[1] + lift:
+            return False
+        rest, self._grasped_at = self._grasped_at[0], None
+        try:
+            r = self._agent_view(env)[0].get(name)
+        except GroundingError:
+            return False
+        if r is None or float(np.linalg.norm(r.pos[:2] - rest[:2])) > GATES["object"] / 2:
+            return False
+        self.estimates.set_base(name, r.pos, r.yaw)
+        return True
+
     def _track(self, env: TabletopEnv) -> None:
         tcp, rot = env.hand.pos(env.data), env.hand.rotation(env.data).as_matrix()
         hand_yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
@@ -265,6 +288,8 @@ class PerceivedScene:
             if opening > narrowest + GRASP_MARGIN:   # the fingers opened: let go
                 self.held = None
                 self._register(env)
+            elif self._missed(env, name, tcp):   # lifted, yet seen where it was grasped: the grasp missed
+                self.held = None
             else:
                 self.held = (name, offset, dyaw, min(narrowest, opening))
                 self.estimates.set_base(name, tcp + rot @ offset, hand_yaw + dyaw)
@@ -278,6 +303,7 @@ class PerceivedScene:
             inside = np.all(np.abs(tcp - pos) <= half.max() + GRASP_MARGIN)
             if inside and closed and opening <= d.footprint[1] + GRASP_MARGIN and name not in self.pushed:
                 self.held = (name, rot.T @ (pos - tcp), yaw - hand_yaw, opening)
+                self._grasped_at = (pos, float(tcp[2]))
                 return
             near |= bool(np.hypot(*(tcp[:2] - pos[:2])) <= half[:2].max() + NEAR and tcp[2] <= pos[2] + half[2] + NEAR)
         if near:
