@@ -241,3 +241,25 @@ def test_the_wrist_camera_posed_from_the_tool_is_mujocos_wrist_camera():
     assert in_view(cam, below, np.full(3, 0.01)) and not in_view(cam, cam.position - cam.rotation[:, 2] * 0.2,
                                                                   np.full(3, 0.01))
 
+
+
+def test_a_grasp_that_missed_is_seen_once_the_hand_has_lifted():
+    """Perception in the episode client: fingers closed beside the object looked like a grasp
+    (the estimate would have flown with the hand); once the hand has risen, the agent view
+    still registers the object where it was, so it is no longer held, and stays there."""
+    from sim_clients.perception import PerceivedScene
+
+    cell = get_cell("O2")
+    env = TabletopEnv(cell.task.layout)
+    env.reset(initial_state(cell, 0))
+    scene = PerceivedScene(env, cell, wrist=False)
+    name = cell.task.clauses[0].object
+    rest = scene.poses[name][0].copy()
+    env.data.qpos[env.hand.qadr[:3]] = rest + [0.12, 0.0, 0.0]   # beside it, fingers closing on nothing
+    mujoco.mj_forward(env.model, env.data)
+    scene.held = (name, np.array([-0.12, 0.0, 0.0]), 0.0, 0.0)
+    scene._grasped_at = (rest, float(rest[2]))
+    env.data.qpos[env.hand.qadr[2]] = rest[2] + 0.12   # lifted
+    mujoco.mj_forward(env.model, env.data)
+    scene._track(env)
+    assert scene.held is None and np.linalg.norm(scene.poses[name][0][:2] - rest[:2]) <= 0.01
