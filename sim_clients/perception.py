@@ -154,7 +154,8 @@ class PerceivedScene:
         self.pushed = {c.object for c in cell.task.clauses if c.relation == "push_toward"}   # never held
         self.spec, self.wrist = detector, wrist
         self.detector = make(detector, oracle_seg=lambda: OracleSeg(env, self.declared))
-        self.wrist_detector = make(detector, oracle_seg=lambda: OracleSeg(env, self.declared, "wrist"))
+        # one model for both views; only the simulator's segmentation is rendered per camera
+        self.wrist_detector = OracleSeg(env, self.declared, "wrist") if detector == "oracle-seg" else self.detector
         self.estimates = Estimates({n: d.kind for n, d in self.declared.items()})
         # name, offset in the hand frame, yaw offset, the narrowest finger opening since the grasp
         self.held: tuple[str, np.ndarray, float, float] | None = None
@@ -263,8 +264,8 @@ class PerceivedScene:
         """Once, when the hand has lifted `LIFT_CHECK` over its grasp height: whether a fresh
         agent view still registers the object where it was grasped (the fingers closed beside
         it, or it slipped out). Then it keeps that registered pose."""
-        floor, share = HEIGHT_GATE   # lifted beyond what the height gate could take for resting on the table
-        lift = max(LIFT_CHECK, floor, share * self.declared[name].height) + LIFT_CHECK / 2
+        share = HEIGHT_GATE[1]   # lifted beyond what the height gate could take for resting on the table
+        lift = max(LIFT_CHECK, share * self.declared[name].height) + LIFT_CHECK / 2
         if self._grasped_at is None or tcp[2] < self._grasped_at[1] + lift:
             return False
         rest, self._grasped_at = self._grasped_at[0], None

@@ -69,21 +69,32 @@ def vocabulary(words: Sequence[str]) -> list[str]:
     return out
 
 
+CHECKPOINTS = ("grounding-dino", "owlv2")
+"""The detectors read from a checkpoint folder (``KIND:DIR``)."""
+
+
+def kind(spec: str) -> str:
+    """The detector a spec names (``geometric``, ``oracle-seg`` or one of `CHECKPOINTS`);
+    `GroundingError` for any other."""
+    name = spec.partition(":")[0]
+    if spec in (GEOMETRIC, "oracle-seg") or name in CHECKPOINTS:
+        return spec if spec in (GEOMETRIC, "oracle-seg") else name
+    raise GroundingError(f"unknown detector {spec!r}: choose one of {', '.join(SPECS)}")
+
+
 def make(spec: str, oracle_seg: Callable[[], Detector] | None = None) -> Detector | None:
     """The detector of `spec` (None for ``geometric``, which has no image detector);
     `oracle_seg` builds the simulator's, where there is one. `GroundingError` names a spec that
     cannot be had."""
-    kind, _, folder = spec.partition(":")
-    if spec == GEOMETRIC:
+    what, folder = kind(spec), spec.partition(":")[2]
+    if what == GEOMETRIC:
         return None
-    if spec == "oracle-seg":
+    if what == "oracle-seg":
         if oracle_seg is None:
             raise GroundingError("detector oracle-seg reads a simulator's segmentation: only a simulated client has it")
         return oracle_seg()
-    if kind in ("grounding-dino", "owlv2"):
-        if not folder:
-            raise GroundingError(f"detector {kind} needs its checkpoint folder: {kind}:DIR")
-        from . import hf
+    if not folder:
+        raise GroundingError(f"detector {what} needs its checkpoint folder: {what}:DIR")
+    from . import hf
 
-        return (hf.GroundingDino if kind == "grounding-dino" else hf.Owlv2)(folder)
-    raise GroundingError(f"unknown detector {spec!r}: choose one of {', '.join(SPECS)}")
+    return (hf.GroundingDino if what == "grounding-dino" else hf.Owlv2)(folder)

@@ -87,14 +87,17 @@ def proxy_flags(method: str) -> list[str]:
 def perception(method: str) -> str | None:
     """The episode grounding ``perception:SPEC`` of a perception method, else None; an unknown
     detector is refused before anything starts."""
-    from proxy.grounding.detect import GEOMETRIC, SPECS
+    from proxy.grounding import GroundingError
+    from proxy.grounding.detect import GEOMETRIC, SPECS, kind
 
     variant = method.partition(":")[2]
     if variant != "perception" and not variant.startswith("perception="):
         return None
     spec = variant.partition("=")[2] or GEOMETRIC
-    if spec not in SPECS[:2] and spec.partition(":")[0] not in ("grounding-dino", "owlv2"):
-        raise ValueError(f"method {method!r}: the detector is one of {', '.join(SPECS)}")
+    try:
+        kind(spec)
+    except GroundingError:
+        raise ValueError(f"method {method!r}: the detector is one of {', '.join(SPECS)}") from None
     return f"perception:{spec}"
 
 
@@ -172,11 +175,11 @@ def run(cfg: BenchConfig) -> dict:
     """Run every (method, cell, trial) once; write and return ``results.json``'s content."""
     cells: list[Cell] = select(cfg.cells, load_cells(cfg.cells_file) if cfg.cells_file else None)
     flags = {m: proxy_flags(m) for m in cfg.methods if m != "bare"}
+    from proxy.grounding.detect import CHECKPOINTS, kind, make
+
     for m in flags:
         spec = (perception(m) or "").partition(":")[2]
-        if spec.startswith(("grounding-dino:", "owlv2:")):
-            from proxy.grounding.detect import make
-
+        if spec and kind(spec) in CHECKPOINTS:
             make(spec)   # a checkpoint folder that does not load fails before anything starts
     cfg.out.mkdir(parents=True, exist_ok=True)
     with ExitStack() as stack:
