@@ -5,6 +5,7 @@ catalog's categories, as a user declares them: height, footprint and colour, nev
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -95,6 +96,20 @@ def _box_half(d: Declared, yaw: float) -> np.ndarray:
     return np.array([[c, s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ half_extents(d)
 
 
+@dataclass
+class Hold:
+    """An object the hand has closed on: its offset in the hand frame and its yaw offset, the
+    narrowest finger opening since the grasp, and, until the lift check (`PerceivedScene._missed`)
+    has run, where it rested and the TCP height at the grasp."""
+
+    name: str
+    offset: np.ndarray
+    dyaw: float
+    narrowest: float
+    rest: np.ndarray | None
+    grasp_z: float
+
+
 class OracleSeg:
     """The ``oracle-seg`` detector: MuJoCo's segmentation render of the current state, one
     detection (score 1, with its mask) for each declared instance whose phrase is asked for.
@@ -157,9 +172,7 @@ class PerceivedScene:
         # one model for both views; only the simulator's segmentation is rendered per camera
         self.wrist_detector = OracleSeg(env, self.declared, "wrist") if detector == "oracle-seg" else self.detector
         self.estimates = Estimates({n: d.kind for n, d in self.declared.items()})
-        # name, offset in the hand frame, yaw offset, the narrowest finger opening since the grasp
-        self.held: tuple[str, np.ndarray, float, float] | None = None
-        self._grasped_at: tuple[np.ndarray, float] | None = None   # the object's pose and the TCP height at the grasp
+        self.held: Hold | None = None
         self.registrations = 0
         self.plane = None
         self._widest = 0.0   # the widest finger opening seen: a grasp is taken once they closed from it
@@ -182,7 +195,7 @@ class PerceivedScene:
             return
         self.registrations += 1
         tcp = env.hand.pos(env.data)
-        held = self.held[0] if self.held is not None else None
+        held = self.held.name if self.held is not None else None
         for name, d in self.declared.items():
             old, r = self.poses.get(name), reg.get(name)
             at = r.pos if r is not None else old[0] if old is not None else None   # where it is now
@@ -227,7 +240,7 @@ class PerceivedScene:
         rgb, depth, cam = render_rgbd(env, "wrist", WRIST_SIZE)
         cam = tool_camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, world_from_tool, self._hand_eye)
         depth = without_tool(depth, cam, world_from_tool, *HAND_BOX)
-        held = self.held[0] if self.held is not None else None
+        held = self.held.name if self.held is not None else None
         view = [d for n, d in self.declared.items() if n in self.poses and n != held and (names is None or n in names)
                 and in_view(cam, self.poses[n][0], _box_half(d, self.poses[n][1]))]
         if not view:
@@ -260,22 +273,22 @@ class PerceivedScene:
         if seen is not None:
             self.estimates.arrive(target, seen.pos)
 
-    def _missed(self, env: TabletopEnv, name: str, tcp: np.ndarray) -> bool:
+    def _missed(self, env: TabletopEnv, hold: Hold, tcp: np.ndarray) -> bool:
         """Once, when the hand has lifted `LIFT_CHECK` over its grasp height: whether a fresh
         agent view still registers the object where it was grasped (the fingers closed beside
         it, or it slipped out). Then it keeps that registered pose."""
         share = HEIGHT_GATE[1]   # lifted beyond what the height gate could take for resting on the table
-        lift = max(LIFT_CHECK, share * self.declared[name].height) + LIFT_CHECK / 2
-        if self._grasped_at is None or tcp[2] < self._grasped_at[1] + lift:
+        lift = max(LIFT_CHECK, share * self.declared[hold.name].height) + LIFT_CHECK / 2
+        if hold.rest is None or tcp[2] < hold.grasp_z + lift:
             return False
-        rest, self._grasped_at = self._grasped_at[0], None
+        rest, hold.rest = hold.rest, None   # checked once
         try:
-            r = self._agent_view(env)[0].get(name)
+            r = self._agent_view(env)[0].get(hold.name)
         except GroundingError:
             return False
         if r is None or float(np.linalg.norm(r.pos[:2] - rest[:2])) > GATES["object"] / 2:
             return False
-        self.estimates.set_base(name, r.pos, r.yaw)
+        self.estimates.set_base(hold.name, r.pos, r.yaw)
         return True
 
     def _track(self, env: TabletopEnv) -> None:
@@ -284,16 +297,16 @@ class PerceivedScene:
         opening = env.hand.gripper(env.data)
         self._widest = max(self._widest, opening)
         closed = opening <= self._widest - GRASP_MARGIN
-        if self.held is not None:
-            name, offset, dyaw, narrowest = self.held
-            if opening > narrowest + GRASP_MARGIN:   # the fingers opened: let go
+        hold = self.held
+        if hold is not None:
+            if opening > hold.narrowest + GRASP_MARGIN:   # the fingers opened: let go
                 self.held = None
                 self._register(env)
-            elif self._missed(env, name, tcp):   # lifted, yet seen where it was grasped: the grasp missed
+            elif self._missed(env, hold, tcp):   # lifted, yet seen where it was grasped: the grasp missed
                 self.held = None
             else:
-                self.held = (name, offset, dyaw, min(narrowest, opening))
-                self.estimates.set_base(name, tcp + rot @ offset, hand_yaw + dyaw)
+                hold.narrowest = min(hold.narrowest, opening)
+                self.estimates.set_base(hold.name, tcp + rot @ hold.offset, hand_yaw + hold.dyaw)
             return
         near = False
         for name, (pos, yaw) in self.poses.items():
@@ -303,8 +316,7 @@ class PerceivedScene:
             half = np.array([*d.footprint, d.height]) / 2
             inside = np.all(np.abs(tcp - pos) <= half.max() + GRASP_MARGIN)
             if inside and closed and opening <= d.footprint[1] + GRASP_MARGIN and name not in self.pushed:
-                self.held = (name, rot.T @ (pos - tcp), yaw - hand_yaw, opening)
-                self._grasped_at = (pos, float(tcp[2]))
+                self.held = Hold(name, rot.T @ (pos - tcp), yaw - hand_yaw, opening, pos, float(tcp[2]))
                 return
             near |= bool(np.hypot(*(tcp[:2] - pos[:2])) <= half[:2].max() + NEAR and tcp[2] <= pos[2] + half[2] + NEAR)
         if near:

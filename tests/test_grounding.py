@@ -247,7 +247,7 @@ def test_a_grasp_that_missed_is_seen_once_the_hand_has_lifted():
     """Perception in the episode client: fingers closed beside the object looked like a grasp
     (the estimate would have flown with the hand); once the hand has risen, the agent view
     still registers the object where it was, so it is no longer held, and stays there."""
-    from sim_clients.perception import PerceivedScene
+    from sim_clients.perception import Hold, PerceivedScene
 
     cell = get_cell("O2")
     env = TabletopEnv(cell.task.layout)
@@ -257,8 +257,7 @@ def test_a_grasp_that_missed_is_seen_once_the_hand_has_lifted():
     rest = scene.poses[name][0].copy()
     env.data.qpos[env.hand.qadr[:3]] = rest + [0.12, 0.0, 0.0]   # beside it, fingers closing on nothing
     mujoco.mj_forward(env.model, env.data)
-    scene.held = (name, np.array([-0.12, 0.0, 0.0]), 0.0, 0.0)
-    scene._grasped_at = (rest, float(rest[2]))
+    scene.held = Hold(name, np.array([-0.12, 0.0, 0.0]), 0.0, 0.0, rest, float(rest[2]))
     env.data.qpos[env.hand.qadr[2]] = rest[2] + 0.12   # lifted
     mujoco.mj_forward(env.model, env.data)
     scene._track(env)
