@@ -68,6 +68,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--epochs", type=int, default=None, help="training epochs (default: bc 60, visuomotor 30)")
     t.add_argument("--tasks", default="train")
     t.add_argument("--demos", type=int, default=50, help="demonstrations per task (the seeds of `record`)")
+    t.add_argument("--perturbed-demos", type=int, default=None, metavar="N",
+                   help="visuomotor: also N perturbed demonstrations a task (DART: disturbed executions labelled "
+                        "with the demonstrator's corrections; default as many as --demos, 0 for none)")
     t.add_argument("--horizon", type=int, default=16, help="longest chunk it will be asked for")
     t.add_argument("--out", type=Path, required=True, help="checkpoint file (vinn, bc) or folder (visuomotor)")
     t.add_argument("--image-size", type=int, default=96, help="visuomotor: image resolution [px]")
@@ -278,16 +281,18 @@ def _train_visuomotor(args) -> None:
     from .backbones.visuomotor.train import TrainConfig, Trainer, with_device
 
     tasks = _tasks(args.tasks)
-    if args.demos < 1 or args.image_size < 32 or args.horizon < 1:
-        raise ValueError("--demos must be at least 1, --image-size at least 32 and --horizon at least 1")
+    perturbed = args.demos if args.perturbed_demos is None else args.perturbed_demos
+    if args.demos < 1 or perturbed < 0 or args.image_size < 32 or args.horizon < 1:
+        raise ValueError("--demos must be at least 1, --perturbed-demos at least 0, --image-size at least 32 "
+                         "and --horizon at least 1")
     cfg = with_device(
         TrainConfig(epochs=30 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr),
         args.device,
     )
     frames = data.cached(
         args.out / data.CACHE,
-        data.manifest(tasks, args.demos, args.image_size, args.horizon, 0.1),
-        lambda: data.build(tasks, args.demos, args.image_size, args.horizon, 0.1, args.workers),
+        data.manifest(tasks, args.demos, args.image_size, args.horizon, 0.1, perturbed),
+        lambda: data.build(tasks, args.demos, args.image_size, args.horizon, 0.1, args.workers, perturbed),
     )
     print(
         f"training on {int((~frames.val).sum())} frames, validating on {int(frames.val.sum())} "

@@ -39,6 +39,27 @@ from .tasks import Task
 MAX_DEMO_STEPS = 600
 
 
+@dataclass(frozen=True)
+class Perturbation:
+    """Disturbances injected into the executed actions of a demonstration while the recorded
+    action stays the demonstrator's own (DART, Laskey et al. 2017): the demonstration visits
+    states a little off its path and shows how it comes back to it, which a behaviour-cloning
+    policy needs once its own errors take it there. The kicks are sparse (a share `rate` of the
+    moving steps, none while the hand is still) so that every phase still converges."""
+
+    scale: float = 0.3    # std of a kick on x, y, z and yaw, action units (0.3 is 15 mm, 0.15 rad)
+    rate: float = 0.15    # share of the moving steps that get a kick
+    seed_offset: int = 5_000   # perturbed demonstrations start from initial states of their own
+
+    def kick(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The action executed for the demonstrator's `action`."""
+        if not np.any(action[:6]) or rng.random() >= self.rate:
+            return action
+        out = action.copy()
+        out[[0, 1, 2, 5]] += rng.normal(0.0, self.scale, 4)
+        return np.clip(out, -1.0, 1.0)
+
+
 @dataclass
 class Demo:
     """One demonstration in memory (what a file stores for one ``demo_k``)."""
@@ -81,11 +102,14 @@ def entity_metadata(env: TabletopEnv) -> list[dict]:
     return out
 
 
-def demonstrate(task: Task, seed: int, images: bool = False, env: TabletopEnv | None = None) -> Demo:
-    """Run the scripted demonstrator on `task` from its initial state `seed`."""
+def demonstrate(task: Task, seed: int, images: bool = False, env: TabletopEnv | None = None,
+                perturb: Perturbation | None = None) -> Demo:
+    """Run the scripted demonstrator on `task` from its initial state `seed`; with `perturb`,
+    the executed actions are disturbed and the recorded ones are the demonstrator's."""
     env = env if env is not None and env.layout == task.layout else TabletopEnv(task.layout)
     env.reset(task.sample(seed))
     rng = np.random.default_rng(seed + 7_919)
+    kicks = np.random.default_rng(seed + 104_729)
     names = [e.name for e in task.entities]
     rows: dict[str, list] = {k: [] for k in ("ee_pos", "ee_quat", "gripper", "state", "entity_pos", "entity_quat")}
     if images:
@@ -97,7 +121,7 @@ def demonstrate(task: Task, seed: int, images: bool = False, env: TabletopEnv | 
         _observe(env, names, rows, images)
         actions.append(action)
         times.append(env.time)
-        env.step(action)
+        env.step(action if perturb is None else perturb.kick(action, kicks))
         if len(actions) >= MAX_DEMO_STEPS:
             break
     for _ in range(5):  # let go and let the object settle before judging
@@ -108,16 +132,18 @@ def demonstrate(task: Task, seed: int, images: bool = False, env: TabletopEnv | 
 
 
 def demonstrations(tasks: list[Task], per_task: int, images: bool = False, keep_failures: bool = False,
-                   on_demo=None, first_index: int = 0):
+                   on_demo=None, first_index: int = 0, perturb: Perturbation | None = None):
     """The training demonstrations, task by task: `per_task` successful ones each (every
     failure counted and dropped), from the fixed seeds ``10000 * task index + k``, so that every
     tool that regenerates them gets the same ones (the index of ``tasks[j]`` is
     ``first_index + j``: a worker that makes one task's demonstrations passes that task's index).
+    With `perturb`, perturbed ones from the seeds ``10000 * task index + perturb.seed_offset + k``.
     Yields `Demo`s; `on_demo(demo, failed)` is called after each."""
+    base = 0 if perturb is None else perturb.seed_offset
     for i, task in enumerate(tasks, start=first_index):
         kept, seed = 0, 0
         while kept < per_task:
-            demo = demonstrate(task, seed=10_000 * i + seed, images=images)
+            demo = demonstrate(task, seed=10_000 * i + base + seed, images=images, perturb=perturb)
             seed += 1
             if demo.success or keep_failures:
                 kept += 1

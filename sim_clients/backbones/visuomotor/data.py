@@ -1,23 +1,27 @@
 """The training set of the visuomotor backbone: the training demonstrations (the same seeds as
-`reguide-sim record`), rendered, resized once to the network's resolution and cached.
+`reguide-sim record`) and as many perturbed ones (`record.Perturbation`, DART: disturbed
+executions labelled with the demonstrator's corrections, from initial states of their own),
+rendered, resized once to the network's resolution and cached.
 
 Per frame it keeps exactly what the policy will be served: both camera images, openpi's LIBERO
 state and the prompt, with the next H demonstrated actions as the target (the last action
-repeated past a demonstration's end). A held-out share of each task's demonstrations (the last
-ones) is the validation split.
+repeated past a demonstration's end). A held-out share of each task's unperturbed
+demonstrations (the last ones) is the validation split, so that its loss is measured on the
+demonstrator's own paths.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import multiprocessing as mp
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ...demonstrator import VERSION as DEMONSTRATOR
-from ...record import bar, demonstrations
+from ...record import Perturbation, bar, demonstrations
 from ...tasks import Task
 from .model import resize
 
@@ -54,11 +58,15 @@ class FrameSet:
                             tuple(str(p) for p in z["prompts"]), json.loads(str(z["manifest"])))
 
 
-def manifest(tasks: list[Task], per_task: int, image_size: int, horizon: int, val_fraction: float) -> dict:
+def manifest(tasks: list[Task], per_task: int, image_size: int, horizon: int, val_fraction: float,
+             perturbed: int = 0, perturb: Perturbation | None = None) -> dict:
     """What a cached frame set was built from, the demonstrator's version included (a cache is
     reused only for the same)."""
-    return {"tasks": [t.name for t in tasks], "per_task": per_task, "image_size": image_size,
-            "horizon": horizon, "val_fraction": val_fraction, "demonstrator": DEMONSTRATOR}
+    out = {"tasks": [t.name for t in tasks], "per_task": per_task, "image_size": image_size,
+           "horizon": horizon, "val_fraction": val_fraction, "demonstrator": DEMONSTRATOR}
+    if perturbed:
+        out |= {"perturbed_per_task": perturbed, "perturbation": asdict(perturb or Perturbation())}
+    return out
 
 
 def _task_frames(job: tuple) -> dict:
@@ -66,9 +74,11 @@ def _task_frames(job: tuple) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    task, index, per_task, image_size, horizon = job
+    task, index, per_task, image_size, horizon, perturbed, perturb = job
     out = {k: [] for k in ("images", "states", "chunks", "k")}
-    for k, d in enumerate(demonstrations([task], per_task, images=True, first_index=index)):
+    clean = demonstrations([task], per_task, images=True, first_index=index)
+    disturbed = demonstrations([task], perturbed, images=True, first_index=index, perturb=perturb) if perturbed else ()
+    for k, d in enumerate(itertools.chain(clean, disturbed)):
         T = len(d.actions)
         padded = np.concatenate([d.actions, np.repeat(d.actions[-1:], horizon, axis=0)]).astype(np.float32)
         out["images"].append(np.stack([resize(d.obs["agentview_rgb"], image_size),
@@ -80,11 +90,12 @@ def _task_frames(job: tuple) -> dict:
 
 
 def build(tasks: list[Task], per_task: int, image_size: int, horizon: int, val_fraction: float = 0.1,
-          workers: int = 2) -> FrameSet:
+          workers: int = 2, perturbed: int = 0, perturb: Perturbation | None = None) -> FrameSet:
     """Render the demonstrations of `tasks` (task `i` with the seeds `record` gives the i-th
-    task) in `workers` processes."""
+    task), and `perturbed` perturbed ones a task, in `workers` processes."""
+    perturb = perturb or Perturbation()
     n_val = max(1, round(per_task * val_fraction)) if per_task >= 2 else 0
-    jobs = [(t, i, per_task, image_size, horizon) for i, t in enumerate(tasks)]
+    jobs = [(t, i, per_task, image_size, horizon, perturbed, perturb) for i, t in enumerate(tasks)]
     parts = []
     with mp.get_context("spawn").Pool(max(1, min(workers, len(jobs)))) as pool, \
             bar(len(jobs), "rendering the demonstrations of each task") as shown:
@@ -100,10 +111,10 @@ def build(tasks: list[Task], per_task: int, image_size: int, horizon: int, val_f
         fields["chunks"].append(p["chunks"])
         fields["prompt"].append(np.full(len(p["k"]), j))
         fields["demo"].append(demo_base + p["k"])
-        fields["val"].append(p["k"] >= per_task - n_val)
-        demo_base += per_task
+        fields["val"].append((p["k"] >= per_task - n_val) & (p["k"] < per_task))
+        demo_base += per_task + perturbed
     return FrameSet(**{k: np.concatenate(v) for k, v in fields.items()}, prompts=prompts,
-                    manifest=manifest(tasks, per_task, image_size, horizon, val_fraction))
+                    manifest=manifest(tasks, per_task, image_size, horizon, val_fraction, perturbed, perturb))
 
 
 def cached(path: Path, wanted: dict, make) -> FrameSet:
