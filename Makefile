@@ -18,9 +18,12 @@ $(STAMP): pyproject.toml Makefile
 	@$(PYTHON) -c 'import venv, ensurepip' 2>/dev/null || { \
 	  echo "installing python3-venv (Debian)"; \
 	  apt-get update -qq && apt-get install -y -qq python3-venv; }
+	@ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || { \
+	  echo "installing libusb-1.0-0 (Debian; pyrealsense2 needs it)"; \
+	  apt-get update -qq && apt-get install -y -qq libusb-1.0-0; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev,ray,encoder,learned,detector]'
+	$(PY) -m pip install -q -e '.[dev,ray,encoder,learned,detector,robot]'
 	$(PY) -m pip install -q $(OPENPI_NEEDS)
 	$(PY) -m pip install -q --no-deps $(OPENPI)
 	touch $(STAMP)

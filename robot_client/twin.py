@@ -81,10 +81,11 @@ class TwinObject:
     fixture: bool = False  # a destination (a mat, a tray): it stays put
 
 
-def arm_spec(limits=None) -> mujoco.MjSpec:
+def arm_spec(limits=None, fingers: bool = True) -> mujoco.MjSpec:
     """The xArm6 and the xArm gripper alone, as MjSpec: links ``link1..link6``, hinges
     ``joint1..joint6`` with the given limits (default: the SDK's for the X4 model), position
-    actuators, the ``tcp`` site 0.172 m past the flange, the ``wrist`` camera."""
+    actuators, the ``tcp`` site 0.172 m past the flange, the ``wrist`` camera. Without
+    `fingers` the gripper has no joints: the arm the proxy's joint profile loads."""
     limits = limits or xarm6.joint_limits()
     spec = mujoco.MjSpec()
     spec.modelname = "xarm6_twin"
@@ -124,21 +125,26 @@ def arm_spec(limits=None) -> mujoco.MjSpec:
         a.ctrlrange = [lo, hi]
         a.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
         parent = body
-    _add_gripper(spec, parent)
+    _add_gripper(spec, parent, fingers)
     return spec
 
 
-def _add_gripper(spec: mujoco.MjSpec, flange: mujoco.MjsBody) -> None:
+def _add_gripper(spec: mujoco.MjSpec, flange: mujoco.MjsBody, fingers: bool = True) -> None:
     palm = flange.add_body(name="gripper")
     palm.gravcomp = 1.0
     g = palm.add_geom(name="gripper/palm", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.045, 0.055],
                       pos=[0, 0, 0.055], rgba=[0.2, 0.2, 0.2, 1])
     g.mass = xarm6.GRIPPER_MASS - 0.1
     g.contype, g.conaffinity = 0, 0
-    tcp = palm.add_site(name="tcp", pos=[0, 0, xarm6.TCP_OFFSET], size=[0.004, 0, 0], rgba=[1, 0, 0, 0.6])
+    # The site's frame is ReGuide's tool convention (identity: fingers down, closing along the
+    # world y axis): the flange turned half round its x axis, so that it is the identity at HOME.
+    tcp = palm.add_site(name="tcp", pos=[0, 0, xarm6.TCP_OFFSET], quat=[0, 1, 0, 0], size=[0.004, 0, 0],
+                        rgba=[1, 0, 0, 0.6])
     tcp.group = 5   # never in the cameras' images
     cam = palm.add_camera(name="wrist", fovy=_fovy())
     _look_at(cam, *WRIST_MOUNT)
+    if not fingers:
+        return
     for name, side in (("finger_left", 1), ("finger_right", -1)):
         finger = palm.add_body(name=name, pos=[0, side * 0.0, 0])
         finger.gravcomp = 1.0
