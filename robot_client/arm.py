@@ -70,9 +70,19 @@ class Arm:
 
     def __init__(self, sdk, safety: SafetyLayer | None = None) -> None:
         self.sdk = sdk
-        self.safety = safety or SafetyLayer(xarm6.joint_limits(getattr(sdk, "device_type", None),
-                                                               getattr(sdk, "sn", None)))
+        self._own_safety = safety is None
+        self.safety = safety or self._safety_for_model()
         self._gripper_target: float | None = None
+
+    def _safety_for_model(self) -> SafetyLayer:
+        """The safety layer on the limits of the arm's model number (known once connected;
+        before that, the SDK's default xArm6 row)."""
+        if not getattr(self.sdk, "connected", False):
+            return SafetyLayer(xarm6.joint_limits())
+        axis = getattr(self.sdk, "axis", xarm6.JOINTS)
+        if axis != xarm6.JOINTS:
+            raise ArmError(f"this client drives an xArm6; the controller reports {axis} axes")
+        return SafetyLayer(xarm6.joint_limits(getattr(self.sdk, "device_type", None), getattr(self.sdk, "sn", None)))
 
     # -- reading -------------------------------------------------------------------------------
 
@@ -105,6 +115,8 @@ class Arm:
         """Configure the controller's backstops, enable the motors and enter mode 6. Refuses an
         arm with an error: clearing one is the operator's decision (`recover`)."""
         status = self.status()
+        if self._own_safety:
+            self.safety = self._safety_for_model()
         if status.error:
             raise ArmError(f"the arm reports {status.describe()}; check the arm, then run `reguide-robot recover`")
         if status.warn:

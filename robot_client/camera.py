@@ -214,6 +214,11 @@ class TwinCamera:
             self._renderer.disable_depth_rendering()
         return Frame(rgb, depth, self.intrinsics, stamp)
 
-    def close(self) -> None:
+    def release(self) -> None:
+        """Free the renderer (from the thread that read: its GL context is that thread's); a
+        later read makes a new one."""
         if self._renderer is not None:
             self._renderer.close()
+            self._renderer = None
+
+    close = release

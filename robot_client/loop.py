@@ -24,9 +24,9 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -83,7 +83,10 @@ class TickLog:
 
     def summary(self) -> dict:
         j, q = self.jitter_ms(), np.asarray(self.query_ms)
-        pct = (lambda a, p: float(np.percentile(a, p)) if len(a) else None)
+
+        def pct(a, p):
+            return float(np.percentile(a, p)) if len(a) else None
+
         return {"ticks": len(self.start), "jitter_p50_ms": pct(j, 50), "jitter_p99_ms": pct(j, 99),
                 "tick_busy_p99_ms": pct(np.asarray(self.busy_ms), 99), "query_p50_ms": pct(q, 50),
                 "query_p99_ms": pct(q, 99), "rows_dropped": int(sum(self.dropped)),
@@ -96,17 +99,25 @@ class Observer:
     the prompt and the ``reguide/*`` side channel (kinematics, and what `grounding` adds)."""
 
     def __init__(self, arm: Arm, cameras: dict[str, Camera], prompt: str, episode: str,
-                 metadata: dict | None = None, grounding: Callable[[dict, int], dict] | None = None) -> None:
+                 metadata: dict | None = None, grounding: Callable[[dict, int], dict] | None = None,
+                 camera_timeout: float = 0.25) -> None:
         metadata = metadata or {}
+        self.camera_timeout = camera_timeout   # [s] 7 frames at 30 fps: a camera later than this has stalled
         self.arm, self.cameras, self.prompt, self.episode = arm, cameras, prompt, episode
         self.keys = {**DEFAULT_KEYS, **(metadata.get("observation_keys") or {})}
         self.size = metadata.get("image_size", 224)
         self.grounding = grounding
 
+    def release(self) -> None:
+        """Let the cameras free what belongs to the thread that read them."""
+        for cam in self.cameras.values():
+            if hasattr(cam, "release"):
+                cam.release()
+
     def __call__(self, step: int) -> dict[str, Any]:
         from .twin import GRIPPER_STROKE
 
-        frames = {name: cam.read() for name, cam in self.cameras.items()}
+        frames = {name: cam.read(self.camera_timeout) for name, cam in self.cameras.items()}
         q = self.arm.joints()
         opening = self.arm.gripper_opening()
         pos, quat = tool_pose(q)
@@ -199,6 +210,12 @@ class ControlLoop:
             self.arm.stop()
             raise LoopStopped(f"{exc}; the arm is stopped") from exc
         finally:
+            # the cameras' rendering contexts are the query thread's: released there
+            release = self._pool.submit(self.observe.release)
+            try:
+                release.result(timeout=2.0)
+            except Exception as exc:   # the query thread is stuck (a hung camera): leave it
+                log.warning("cameras not released: %s", exc)
             self._pool.shutdown(wait=False, cancel_futures=True)
         return self.log
 
@@ -225,7 +242,8 @@ class ControlLoop:
             if row >= len(chunk):
                 if query is not None and time.monotonic() - query.sent_at > self.timeout:
                     raise LoopStopped(f"no reply from the server in {self.timeout:.0f} s")
-                raise LoopStopped(f"the chunk ran out at tick {tick} (a reply came too late); stopping")
+                waiting = "no query" if query is None else f"the next query still at its {query.stage}"
+                raise LoopStopped(f"the chunk ran out at tick {tick} ({waiting})")
             self.arm.command(chunk[row, :xarm6.JOINTS], chunk[row, xarm6.JOINTS])
             if self.log.first_action_s is None:
                 self.log.first_action_s = time.monotonic() - first_observed
