@@ -3,7 +3,9 @@
     reguide-robot check --robot xarm6 --ip 192.168.1.222 --base-camera SERIAL --wrist-camera SERIAL
     reguide-robot check --robot twin [--move]
     reguide-robot home  --robot twin
-    reguide-robot run   --robot twin --server ws://127.0.0.1:8100 --prompt "pick up the red cube" --ticks 200
+    reguide-robot run   --robot twin --server ws://127.0.0.1:8100 --cell R1 --layout 0
+    reguide-robot run   --robot xarm6 --ip IP --base-camera S1 --wrist-camera S2 --server ws://GPU:8100 --prompt "..."
+    reguide-robot record --robot twin --demos 50 --out twin/demos.csv   (then reguide-stats mine ... --actions pose)
     reguide-robot recover --robot xarm6 --ip IP          (after a controller error: the operator's step)
     reguide-robot model -o xarm6.xml                     (the arm for reguide-proxy --profile joint --robot-model)
     reguide-robot serve-scripted --port 8000             (a scripted reach, to check the chain)
@@ -44,12 +46,20 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="an episode: 10 Hz joint targets from the server's chunks")
     _robot_args(r)
     r.add_argument("--server", required=True, help="ws://HOST:PORT of the proxy (or a policy server)")
-    r.add_argument("--prompt", required=True)
+    r.add_argument("--prompt", default=None, help="the instruction (default: the --cell's)")
+    r.add_argument("--cell", default=None, help="twin: a cell of the robot protocol (T1..T5, R1..R8, U1, U2)")
+    r.add_argument("--layout", type=int, default=0, help="twin: which of the cell's 10 layouts")
+    r.add_argument("--no-grounding", action="store_true", help="twin: send no reguide/entities or reguide/task")
     r.add_argument("--episode", default=None, help="episode id sent as reguide/episode (default: a timestamp)")
     r.add_argument("--ticks", type=int, default=300, help="longest episode [ticks of 0.1 s]")
     r.add_argument("--replan-steps", type=int, default=5, help="rows executed per chunk")
     r.add_argument("--api-key", default=None)
     r.add_argument("--log", type=Path, default=None, help="write the episode's timing and replies here (JSON)")
+    d = sub.add_parser("record", help="demonstrations of the training tasks in the CSV table reguide-stats mines")
+    _robot_args(d, cameras=False)
+    d.add_argument("--demos", type=int, default=50, help="successful demonstrations per task")
+    d.add_argument("--tasks", default="all", help="comma list of training tasks (default: all five)")
+    d.add_argument("--out", type=Path, required=True, help="the table (.csv; its sidecar .meta.json beside it)")
     v = sub.add_parser("recover", help="clear a controller error and make the arm ready (an operator's decision)")
     _robot_args(v, cameras=False)
     m = sub.add_parser("model", help="write the arm's MJCF for reguide-proxy --profile joint --robot-model")
@@ -61,10 +71,10 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _arm(args):
+def _arm(args, objects=()):
     from .arm import Arm, open_arm
 
-    return Arm(open_arm(args.robot, args.ip))
+    return Arm(open_arm(args.robot, args.ip, objects))
 
 
 def _cameras(args, arm) -> dict:
@@ -108,14 +118,35 @@ def _run(args) -> dict:
 
     from .loop import ControlLoop, LoopStopped, Observer
 
+    cell = grounding = done = None
+    if args.cell is not None:
+        from . import tasks
+        from .demonstrator import placed
+
+        if args.robot != "twin":
+            raise ValueError("--cell lays out the twin's table; on the real arm lay the table out and give --prompt")
+        if args.cell not in tasks.CELLS:
+            raise ValueError(f"--cell {args.cell!r}: the cells are {', '.join(tasks.CELLS)}")
+        cell = tasks.CELLS[args.cell]
+        objects = tasks.layout(cell, args.layout)
+    elif args.prompt is None:
+        raise ValueError("give --prompt (or, on the twin, --cell)")
+    else:
+        objects = ()
     host, _, port = args.server.removeprefix("ws://").partition(":")
     client = WebsocketClientPolicy(host, int(port or 8000), api_key=args.api_key)
-    arm = _arm(args)
+    arm = _arm(args, objects)
+    if cell is not None:
+        from .grounding import TwinOracle
+
+        grounding = None if args.no_grounding else TwinOracle(arm.sdk, objects, cell.task)
+        done = lambda: placed(arm.sdk, cell.task)   # noqa: E731
     cameras = _cameras(args, arm)
-    episode = args.episode or f"robot-{int(time.time())}"
-    observe = Observer(arm, cameras, args.prompt, episode, client.get_server_metadata())
+    episode = args.episode or (f"{cell.name}-{args.layout}" if cell else f"robot-{int(time.time())}")
+    prompt = args.prompt or cell.task.instruction
+    observe = Observer(arm, cameras, prompt, episode, client.get_server_metadata(), grounding)
     arm.start()
-    loop = ControlLoop(arm, client, observe, args.replan_steps)
+    loop = ControlLoop(arm, client, observe, args.replan_steps, done=done)
     stopped = None
     try:
         loop.run(args.ticks)
@@ -124,7 +155,8 @@ def _run(args) -> dict:
         logging.getLogger("reguide.robot").error("%s", exc)
     finally:
         arm.stop()
-    out = {"episode": episode, "stopped": stopped, "timing": loop.log.summary(),
+    out = {"episode": episode, "prompt": prompt, "success": bool(done()) if done else None, "stopped": stopped,
+           "timing": loop.log.summary(),
            "safety": dict(arm.safety.counts), "replies": loop.replies}
     if args.log:
         args.log.parent.mkdir(parents=True, exist_ok=True)
@@ -154,6 +186,25 @@ def main(argv=None) -> int:
             result = _run(args)
             print(json.dumps(result, indent=1))
             return 0 if result["stopped"] is None else 1
+        elif args.command == "record":
+            if args.robot != "twin":
+                raise ValueError("record drives the twin's scripted demonstrator; on the real arm record by "
+                                 "teleoperation and export the same table (README, real robot)")
+            from . import tasks
+            from .demonstrator import record
+
+            chosen = list(tasks.TRAIN) if args.tasks == "all" else args.tasks.split(",")
+            unknown = [t for t in chosen if t not in tasks.TRAIN]
+            if unknown:
+                raise ValueError(f"--tasks: unknown {', '.join(unknown)}; the tasks are {', '.join(tasks.TRAIN)}")
+            from sim_clients.record import bar
+
+            with bar(len(chosen) * args.demos, "twin demonstrations") as shown:
+                failed = []
+                kept = record(args.out, [tasks.TRAIN[t] for t in chosen], args.demos,
+                              on_demo=lambda d: shown.update() if d.success else failed.append(d.seed))
+            print(f"{len(kept)} demonstrations ({len(failed)} failed and dropped) -> {args.out}; mine them with "
+                  f"reguide-stats mine {args.out} --actions pose -o STATS", file=sys.stderr)
         elif args.command == "recover":
             before = _arm(args).recover()
             print(f"cleared: {before.describe()}; the arm is ready", file=sys.stderr)

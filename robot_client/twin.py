@@ -79,6 +79,7 @@ class TwinObject:
     rgba: tuple[float, float, float, float]
     mass: float = 0.1
     fixture: bool = False  # a destination (a mat, a tray): it stays put
+    yaw: float = 0.0       # [rad] about the vertical
 
 
 def arm_spec(limits=None, fingers: bool = True) -> mujoco.MjSpec:
@@ -181,7 +182,8 @@ def cell_spec(objects: tuple[TwinObject, ...] = (), limits=None) -> mujoco.MjSpe
     _look_at(cam, *BASE_CAMERA)
     for o in objects:
         height = o.size[2] if o.shape == "box" else o.size[1]
-        body = world.add_body(name=o.name, pos=[*o.pos, TABLE_TOP + height])
+        body = world.add_body(name=o.name, pos=[*o.pos, TABLE_TOP + height],
+                              quat=[math.cos(o.yaw / 2), 0, 0, math.sin(o.yaw / 2)])
         if not o.fixture:
             body.add_freejoint(name=f"{o.name}/joint")
         g = body.add_geom(name=f"{o.name}/g", rgba=list(o.rgba))

@@ -39,6 +39,7 @@ class MiningConfig:
     no_progress_steps_after_clause: int = 75  # N [steps] for an instance issued after a completed clause
     pos_scale: float = 0.05      # sigma_p [m per action unit]
     rot_scale: float = 0.5       # sigma_R [rad per action unit]
+    actions: str = "delta"       # "delta": LIBERO-style delta commands; "pose": absolute targets (abs-eef, joint)
     mask_band: tuple[float, float] = (0.04, 0.12)  # distances [m] over which a side-approached class is told (G7)
     fixed_height: float = 0.25   # [m] the fixed hover of the ablations A1 and A4 over their referent
     hover_radius: float = 0.02   # [m] a push's hover: the TCP's height while within this of the pre-contact point
@@ -51,6 +52,8 @@ class MiningConfig:
                 raise ValueError(f"quantile level {name}={getattr(self, name)} is outside [0, 1]")
         if self.epsilon <= 0 or self.bin_width <= 0:
             raise ValueError("epsilon and bin_width must be positive")
+        if self.actions not in ("delta", "pose"):
+            raise ValueError(f"actions={self.actions!r}: choose 'delta' or 'pose'")
         if self.lateral not in ("min", "max"):
             raise ValueError(f"lateral={self.lateral!r}: choose 'min' or 'max'")
         try:

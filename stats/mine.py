@@ -9,7 +9,7 @@ from __future__ import annotations
 import datetime as _dt
 import math
 from collections import defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -83,6 +83,8 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
     if not demos:
         raise ValueError("no demonstrations to mine")
     cfg = config or MiningConfig()
+    if cfg.actions == "pose":   # absolute targets: the commanded motion is the realised one, in m and rad
+        cfg = replace(cfg, pos_scale=1.0, rot_scale=1.0)
     embed = embedding.encoder(cfg.scene_encoder)
     kappa_p, kappa_r = [], []
     steps_approach, steps_carry, steps_rot = [], [], []
@@ -95,13 +97,17 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
     pushes: list[dict] = []
     complete = 0
     for demo in demos:
-        kp, kr = _gains(demo, cfg)
-        kappa_p += [kp] if kp is not None else []
-        kappa_r += [kr] if kr is not None else []
         rot = rotations(demo.ee_quat)
         step = np.linalg.norm(np.diff(demo.ee_pos, axis=0), axis=1)
         rstep = (rot[1:] * rot[:-1].inv()).magnitude()
-        a_pos, a_rot = np.linalg.norm(demo.actions[:, 0:3], axis=1), np.linalg.norm(demo.actions[:, 3:6], axis=1)
+        if cfg.actions == "pose":   # P1 with unit gains (the paper's robot appendix)
+            kp, kr = 1.0, 1.0
+            a_pos, a_rot = np.r_[step, 0.0], np.r_[rstep, 0.0]
+        else:
+            kp, kr = _gains(demo, cfg)
+            a_pos, a_rot = np.linalg.norm(demo.actions[:, 0:3], axis=1), np.linalg.norm(demo.actions[:, 3:6], axis=1)
+        kappa_p += [kp] if kp is not None else []
+        kappa_r += [kr] if kr is not None else []
         events = demo_events(demo, cfg.engagement_window, cfg.onset_height)
         _scene(scenes, demo, embed)
         for e in demo.entities:

@@ -4,6 +4,8 @@ and a plain per-frame CSV table with a JSON sidecar, for real-robot exports.
 CSV layout (one row per frame, rows of a demonstration in order):
     demo, t, ee_x, ee_y, ee_z, ee_qw, ee_qx, ee_qy, ee_qz, gripper, a0..a6,
     and for every entity NAME: NAME.x, NAME.y, NAME.z (box centre), NAME.qw, NAME.qx, NAME.qy, NAME.qz
+    (a file of several scenes has every scene's columns; a demonstration leaves the columns of
+    entities not in its scene empty)
 Sidecar ``FILE.meta.json``: {"demos": {DEMO: {"task", "instruction", "scene", "clauses": [...],
 "entities": [...]}}}, entity and clause maps as in the HDF5 attributes.
 """
@@ -199,7 +201,7 @@ def _is_float(text: str) -> bool:
 def write_table(path: Path, demos: list[Demo]) -> None:
     """Write demonstrations as a CSV table with its sidecar (the real-robot export format)."""
     path = Path(path)
-    names = [e.name for e in demos[0].entities]
+    names = list(dict.fromkeys(e.name for d in demos for e in d.entities))   # every scene's, first seen first
     header = ["demo", "t", *_EE, *_EQ, "gripper", *_ACT] + [
         f"{n}.{c}" for n in names for c in ("x", "y", "z", "qw", "qx", "qy", "qz")
     ]
@@ -207,8 +209,10 @@ def write_table(path: Path, demos: list[Demo]) -> None:
         w = csv.writer(f)
         w.writerow(header)
         for d in demos:
+            index = {e.name: i for i, e in enumerate(d.entities)}
             for t in range(len(d.time)):
-                ents = [v for i in range(len(d.entities)) for v in (*d.entity_pos[t, i], *d.entity_quat[t, i])]
+                ents = [v for n in names for v in ((*d.entity_pos[t, index[n]], *d.entity_quat[t, index[n]])
+                                                   if n in index else ("",) * 7)]
                 w.writerow([d.id, d.time[t], *d.ee_pos[t], *d.ee_quat[t], d.gripper[t], *d.actions[t], *ents])
     meta = {
         "demos": {

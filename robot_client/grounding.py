@@ -1,0 +1,39 @@
+"""The side channel's grounding on the twin: what a perfect detector would report of the table
+(every entity's box, its shape descriptor, the destinations' areas) and the instructed task,
+read from the twin's state. On the real arm the same keys come from the perception library
+(`proxy.grounding`) on the RealSense frames; the twin's oracle is the reference it is measured
+against.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .demonstrator import box, entity_metadata
+from .tasks import TwinTask
+
+
+class TwinOracle:
+    """``reguide/entities`` and ``reguide/task`` for `task` on the twin `arm`."""
+
+    def __init__(self, arm, objects, task: TwinTask) -> None:
+        self.arm, self.task = arm, task
+        self.meta = entity_metadata(arm, objects)
+
+    def __call__(self, frames: dict, step: int) -> dict:
+        entities = []
+        for meta in self.meta:
+            centre, half, yaw = box(self.arm, meta["name"])
+            quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+            entry = {"name": meta["name"], "kind": meta["kind"], "pos": centre, "quat": quat, "half_extents": half,
+                     "joint": meta["joint"], "shape": meta["shape"]}
+            if "class" in meta:
+                entry["class"] = meta["class"]
+            entities.append(entry)
+            for region, (r_centre, r_half) in meta.get("regions", {}).items():
+                entities.append({"name": f"{meta['name']}/{region}", "kind": "region", "pos": np.asarray(r_centre),
+                                 "quat": quat, "half_extents": np.asarray(r_half), "joint": "none",
+                                 "class": meta["class"]})
+        clause = {"object": self.task.object, "destination": f"{self.task.destination}/surface",
+                  "relation": self.task.relation}
+        return {"reguide/entities": entities, "reguide/task": {"clauses": [clause]}}

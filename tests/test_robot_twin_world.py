@@ -1,0 +1,95 @@
+"""The twin's tabletop, its demonstrator and its statistics, and a guided episode through the
+proxy's joint profile (#14)."""
+
+import sys
+
+import numpy as np
+import pytest
+
+from proxy.procs import ManagedProcess, free_port, start_proxy
+from robot_client import demonstrator as D
+from robot_client import tasks as T
+from robot_client import twin
+from robot_client.arm import Arm
+from robot_client.camera import TwinCamera
+from robot_client.grounding import TwinOracle
+from robot_client.loop import ControlLoop, Observer
+
+
+def test_the_protocol_has_15_cells_of_10_layouts_none_solved_at_the_start():
+    axes = [c.axis for c in T.CELLS.values()]
+    assert (axes.count("train"), axes.count("recombined"), axes.count("unseen")) == (5, 8, 2)
+    trained = {(t.object, t.destination) for t in T.TRAIN.values()}
+    for cell in T.CELLS.values():
+        pairing = (cell.task.object, cell.task.destination)
+        assert (pairing in trained) == (cell.axis == "train"), cell.name
+        for k in (0, T.LAYOUTS - 1):
+            objects = T.layout(cell, k)
+            assert {o.name for o in objects} >= {cell.task.object, cell.task.destination}
+            arm = twin.TwinArm(objects, realtime=False)
+            arm.advance(0.3)
+            assert not D.placed(arm, cell.task), (cell.name, k)
+            arm.disconnect()
+    assert T.layout(T.CELLS["R1"], 3) == T.layout(T.CELLS["R1"], 3)   # shared by every method
+    with pytest.raises(ValueError, match="layouts 0..9"):
+        T.layout(T.CELLS["R1"], 10)
+
+
+@pytest.mark.parametrize("task", list(T.TRAIN))
+def test_the_demonstrator_does_each_training_task(task):
+    results = [D.demonstrate(T.TRAIN[task], T.demo_seed(T.TRAIN[task], k)).success for k in range(3)]
+    assert sum(results) >= 2, results
+
+
+@pytest.fixture(scope="module")
+def twin_stats(tmp_path_factory):
+    import json
+
+    from stats.constants import MiningConfig
+    from stats.mine import mine
+    from stats.readers import read
+
+    out = tmp_path_factory.mktemp("twin")
+    D.record(out / "demos.csv", list(T.TRAIN.values()), 4)
+    demos = read(out / "demos.csv")
+    path = out / "stats.json"
+    path.write_text(json.dumps(mine(demos, MiningConfig(actions="pose"))))
+    return path
+
+
+def test_twin_demonstrations_mine_into_statistics_with_unit_gains(twin_stats):
+    from stats.schema import load
+
+    stats = load(twin_stats)
+    assert stats.globals.kappa_p == 1.0 and stats.config.pos_scale == 1.0 and stats.config.actions == "pose"
+    assert 0.005 < stats.globals.envelope_approach < 0.05     # metres a tick: the demonstrator's 12-18 cm/s
+    assert {"red_cube", "green_bar", "yellow_can"} <= set(stats.types)
+
+
+def test_a_guided_twin_episode_through_the_joint_profile(twin_stats, tmp_path):
+    model = tmp_path / "xarm6.xml"
+    model.write_text(twin.arm_spec(fingers=False).to_xml())
+    port = free_port()
+    argv = [sys.executable, "-m", "robot_client.cli", "serve-scripted", "--port", str(port)]
+    with ManagedProcess("scripted", argv, "127.0.0.1", port).wait_healthy() as server, \
+            start_proxy([server.url], extra=["--profile", "joint", "--robot-model", str(model), "--stats",
+                                             str(twin_stats), "--replan-steps", "5"]) as proxy:
+        from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+        cell = T.CELLS["R1"]
+        objects = T.layout(cell, 0)
+        arm = Arm(twin.TwinArm(objects))
+        cams = {"base": TwinCamera(arm.sdk, "base"), "wrist": TwinCamera(arm.sdk, "wrist")}
+        client = WebsocketClientPolicy("127.0.0.1", proxy.port)
+        observe = Observer(arm, cams, cell.task.instruction, "R1-0", client.get_server_metadata(),
+                           TwinOracle(arm.sdk, objects, cell.task))
+        arm.start()
+        loop = ControlLoop(arm, client, observe, 5)
+        loop.run(30)
+        arm.sdk.disconnect()
+    modes = {r.get("mode") for r in loop.replies}
+    assert modes and modes <= {"policy", "transport", "passthrough"}
+    # the guidance read the twin's side channel and the task: the instructed referent is the cube
+    assert {r.get("instructed") for r in loop.replies} == {"red_cube"}, loop.replies
+    assert all(r.get("phase") for r in loop.replies)
+    assert all(np.isfinite(loop.log.query_ms))
