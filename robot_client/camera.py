@@ -69,7 +69,7 @@ def policy_image(rgb: np.ndarray, size: int | None) -> np.ndarray:
         return np.ascontiguousarray(square)
     from PIL import Image
 
-    return np.asarray(Image.fromarray(square).resize((size, size), Image.Resampling.BOX))
+    return np.array(Image.fromarray(square).resize((size, size), Image.Resampling.BOX))
 
 
 class RealSenseCamera:

@@ -64,6 +64,21 @@ def _parser() -> argparse.ArgumentParser:
     _robot_args(v, cameras=False)
     m = sub.add_parser("model", help="write the arm's MJCF for reguide-proxy --profile joint --robot-model")
     m.add_argument("-o", "--out", type=Path, required=True)
+    t = sub.add_parser("train-backbone", help="the visuomotor backbone on the twin's demonstrations (joint actions)")
+    t.add_argument("--demos", type=int, default=50, help="demonstrations per training task (the seeds of record)")
+    t.add_argument("--tasks", default="all")
+    t.add_argument("--epochs", type=int, default=20)
+    t.add_argument("--image-size", type=int, default=96)
+    t.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    t.add_argument("--workers", type=int, default=2, help="processes rendering the training set")
+    t.add_argument("--resume", action="store_true")
+    t.add_argument("--out", type=Path, required=True, help="checkpoint folder")
+    b = sub.add_parser("serve-backbone", help="serve the twin's trained backbone with openpi's WebsocketPolicyServer")
+    b.add_argument("--checkpoint", type=Path, required=True)
+    b.add_argument("--chunk", type=int, default=10)
+    b.add_argument("--threads", type=int, default=1)
+    b.add_argument("--host", default="127.0.0.1")
+    b.add_argument("--port", type=int, default=8000)
     s = sub.add_parser("serve-scripted", help="serve the scripted reach with openpi's WebsocketPolicyServer")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
@@ -86,6 +101,16 @@ def _cameras(args, arm) -> dict:
         raise ValueError("--robot xarm6 needs --base-camera SERIAL and --wrist-camera SERIAL (rs-enumerate-devices "
                          "lists them)")
     return {"base": RealSenseCamera(serial=args.base_camera), "wrist": RealSenseCamera(serial=args.wrist_camera)}
+
+
+def _task_names(spec: str) -> list[str]:
+    from . import tasks
+
+    chosen = list(tasks.TRAIN) if spec == "all" else spec.split(",")
+    unknown = [t for t in chosen if t not in tasks.TRAIN]
+    if unknown:
+        raise ValueError(f"--tasks: unknown {', '.join(unknown)}; the tasks are {', '.join(tasks.TRAIN)}")
+    return chosen
 
 
 def _check(args) -> dict:
@@ -193,10 +218,7 @@ def main(argv=None) -> int:
             from . import tasks
             from .demonstrator import record
 
-            chosen = list(tasks.TRAIN) if args.tasks == "all" else args.tasks.split(",")
-            unknown = [t for t in chosen if t not in tasks.TRAIN]
-            if unknown:
-                raise ValueError(f"--tasks: unknown {', '.join(unknown)}; the tasks are {', '.join(tasks.TRAIN)}")
+            chosen = _task_names(args.tasks)
             from sim_clients.record import bar
 
             with bar(len(chosen) * args.demos, "twin demonstrations") as shown:
@@ -205,6 +227,27 @@ def main(argv=None) -> int:
                               on_demo=lambda d: shown.update() if d.success else failed.append(d.seed))
             print(f"{len(kept)} demonstrations ({len(failed)} failed and dropped) -> {args.out}; mine them with "
                   f"reguide-stats mine {args.out} --actions pose -o STATS", file=sys.stderr)
+        elif args.command == "train-backbone":
+            from .backbone import train
+
+            history = train(args.out, _task_names(args.tasks), args.demos, args.epochs, args.image_size,
+                            device=args.device, workers=args.workers, resume=args.resume)
+            last = history[-1] if history else {}
+            print(f"twin backbone -> {args.out} (validation L1 {last.get('val_loss')}; loss curve "
+                  f"{args.out / 'loss.png'})", file=sys.stderr)
+        elif args.command == "serve-backbone":
+            import torch
+            from openpi_server import WebsocketPolicyServer
+
+            from sim_clients.backbones.visuomotor.model import load
+            from sim_clients.backbones.visuomotor.policy import VisuomotorPolicy
+
+            torch.set_num_threads(args.threads)
+            policy = VisuomotorPolicy(load(args.checkpoint), args.chunk)
+            print(f"serving the twin backbone (chunk {args.chunk}) on {args.host}:{args.port}", file=sys.stderr,
+                  flush=True)
+            WebsocketPolicyServer(policy, host=args.host, port=args.port,
+                                  metadata={"image_size": policy.net.config.image_size}).serve_forever()
         elif args.command == "recover":
             before = _arm(args).recover()
             print(f"cleared: {before.describe()}; the arm is ready", file=sys.stderr)

@@ -30,6 +30,9 @@ from .safety import SafetyLayer
 from .twin import GRIPPER_STROKE, TwinArm, arm_spec
 
 MAX_TICKS = 400
+VERSION = 1
+"""Bumped whenever what the demonstrator does changes: the twin backbone's cached training set
+is rebuilt for another version."""
 
 
 @dataclass(frozen=True)
@@ -192,10 +195,17 @@ class TwinDemo:
     entities: list[dict]
 
 
-def demonstrate(task: T.TwinTask, seed: int) -> TwinDemo:
-    """One demonstration of `task` from the layout of `seed`, the twin stepped in lockstep."""
+def demonstrate(task: T.TwinTask, seed: int, images: int | None = None) -> TwinDemo:
+    """One demonstration of `task` from the layout of `seed`, the twin stepped in lockstep; with
+    `images`, both cameras as the policy sees them (`camera.policy_image` at that size) and the
+    state it is served (six joints, the opening as a fraction) are kept per frame too."""
     objects = T.draw(task, seed)
     arm = TwinArm(objects, realtime=False)
+    cameras = None
+    if images:
+        from .camera import TwinCamera, policy_image
+
+        cameras = [TwinCamera(arm, "base"), TwinCamera(arm, "wrist")]
     arm.motion_enable(True)
     arm.set_mode(6)
     arm.set_state(0)
@@ -203,6 +213,8 @@ def demonstrate(task: T.TwinTask, seed: int) -> TwinDemo:
     arm.advance(0.3)   # let the objects settle
     names = [o.name for o in objects]
     rows = {k: [] for k in ("time", "ee_pos", "ee_quat", "gripper", "actions", "entity_pos", "entity_quat")}
+    if cameras:
+        rows |= {"images": [], "state": []}
     entities = entity_metadata(arm, objects)
     demo = Demonstrator(arm, task, np.random.default_rng(seed + 1))
     t = 0.0
@@ -213,6 +225,9 @@ def demonstrate(task: T.TwinTask, seed: int) -> TwinDemo:
         rows["ee_pos"].append(pos)
         rows["ee_quat"].append(quat)
         rows["gripper"].append(arm.get_gripper_position()[1] / xarm6.GRIPPER_OPEN_PULSE * GRIPPER_STROKE)
+        if cameras:
+            rows["images"].append([policy_image(c.read().rgb, images) for c in cameras])
+            rows["state"].append(np.r_[q, rows["gripper"][-1] / GRIPPER_STROKE])
         rows["actions"].append(action)
         centres, quats = [], []
         for n in names:
@@ -230,7 +245,10 @@ def demonstrate(task: T.TwinTask, seed: int) -> TwinDemo:
     arm.advance(0.5)
     ok = placed(arm, task)
     arm.disconnect()
-    return TwinDemo(task, seed, ok, {k: np.asarray(v, dtype=float) for k, v in rows.items()}, entities)
+    for c in cameras or ():
+        c.close()
+    frames = {k: np.asarray(v, dtype=np.uint8 if k == "images" else float) for k, v in rows.items()}
+    return TwinDemo(task, seed, ok, frames, entities)
 
 
 def entity_metadata(arm: TwinArm, objects) -> list[dict]:
@@ -249,25 +267,30 @@ def entity_metadata(arm: TwinArm, objects) -> list[dict]:
     return out
 
 
+def successful(task: T.TwinTask, per_task: int, images: int | None = None, on_demo=None) -> Iterator[TwinDemo]:
+    """The first `per_task` successful demonstrations of `task` (from its demonstration seeds,
+    so that every tool gets the same ones; a failure is dropped and reported to `on_demo`)."""
+    k = n = 0
+    while k < per_task:
+        d = demonstrate(task, T.demo_seed(task, n), images)
+        n += 1
+        if on_demo is not None:
+            on_demo(d)
+        if d.success:
+            k += 1
+            yield d
+        if n > 3 * per_task:
+            raise RuntimeError(f"task {task.name}: only {k} of {n} demonstrations succeeded")
+
+
 def record(path: Path, tasks: list[T.TwinTask], per_task: int, on_demo=None) -> list[TwinDemo]:
     """`per_task` successful demonstrations of each task (failures dropped and counted), written
     as the CSV table and its sidecar that `reguide-stats mine` reads."""
     from stats.model import Clause, Demo, EntityMeta
     from stats.readers import write_table
 
-    kept, demos = [], []
-    for task in tasks:
-        k = n = 0
-        while k < per_task:
-            d = demonstrate(task, T.demo_seed(task, n))
-            n += 1
-            if on_demo is not None:
-                on_demo(d)
-            if d.success:
-                kept.append(d)
-                k += 1
-            if n > 3 * per_task:
-                raise RuntimeError(f"task {task.name}: only {k} of {n} demonstrations succeeded")
+    kept = [d for task in tasks for d in successful(task, per_task, on_demo=on_demo)]
+    demos = []
     for i, d in enumerate(kept):
         f = d.frames
         entities = tuple(EntityMeta(e["name"], e["kind"], e["type"], e["joint"], np.asarray(e["half_extents"]),

@@ -93,3 +93,23 @@ def test_a_guided_twin_episode_through_the_joint_profile(twin_stats, tmp_path):
     assert {r.get("instructed") for r in loop.replies} == {"red_cube"}, loop.replies
     assert all(r.get("phase") for r in loop.replies)
     assert all(np.isfinite(loop.log.query_ms))
+
+
+def test_the_twin_backbone_learns_joint_actions_and_answers_absolute_targets(tmp_path):
+    from robot_client import backbone, xarm6
+    from sim_clients.backbones.visuomotor.model import load
+    from sim_clients.backbones.visuomotor.policy import VisuomotorPolicy
+
+    history = backbone.train(tmp_path, ["cube_plate"], 2, epochs=4, image_size=64, workers=1, lr=1e-3)
+    losses = [h["train_loss"] for h in history]
+    assert losses[-1] < losses[0], losses
+    net = load(tmp_path)
+    assert net.config.state_layout == "plain" and net.config.relative_actions == 6
+    arm = Arm(twin.TwinArm(T.layout(T.CELLS["T1"], 0), realtime=False))
+    cams = {"base": TwinCamera(arm.sdk, "base"), "wrist": TwinCamera(arm.sdk, "wrist")}
+    obs = Observer(arm, cams, T.TRAIN["cube_plate"].instruction, "x", {"image_size": 64})(0)
+    actions = VisuomotorPolicy(net, 10).infer(obs)["actions"]
+    assert actions.shape == (10, 7)
+    # absolute joint targets about the current joints (the relative columns added back), unclipped
+    assert np.max(np.abs(actions[:, :6] - np.asarray(xarm6.HOME))) < 1.0
+    assert np.max(np.abs(actions[:, :6])) > 1.0     # joint 5 sits at 1.4 rad: not clipped into [-1, 1]

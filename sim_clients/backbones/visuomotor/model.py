@@ -54,6 +54,9 @@ class ModelConfig:
     state_std: tuple[float, ...] = (1.0,) * 8
     action_mean: tuple[float, ...] = (0.0,) * 7
     action_std: tuple[float, ...] = (1.0,) * 7
+    state_layout: str = "libero"       # "libero": openpi's LIBERO state (TCP, axis-angle, fingers); "plain": as is
+    relative_actions: int = 0          # leading action columns predicted relative to the same state columns
+    clip_actions: bool = True          # served actions clipped into [-1, 1] (delta commands)
     extra: dict = field(default_factory=dict)   # how it was trained (for the record)
 
     def to_json(self) -> dict:
@@ -157,7 +160,10 @@ class VisuomotorNet(nn.Module):
         self.config = config
         self.prompt = PromptEncoder(config)
         self.cameras = nn.ModuleList(CameraEncoder(config.channels, config.strides, config.prompt_dim) for _ in CAMERAS)
-        self.state = nn.Sequential(nn.Linear(config.state_dim + 3, 64), nn.ReLU(), nn.Linear(64, 64))
+        if config.state_layout not in ("libero", "plain"):
+            raise ValueError(f"state_layout {config.state_layout!r}: choose libero or plain")
+        features = config.state_dim + 3 if config.state_layout == "libero" else config.state_dim
+        self.state = nn.Sequential(nn.Linear(features, 64), nn.ReLU(), nn.Linear(64, 64))
         width = sum(c.out_dim for c in self.cameras) + 64 + config.prompt_dim
         self.head = nn.Sequential(nn.Linear(width, config.hidden), nn.ReLU(), nn.Dropout(config.dropout),
                                   nn.Linear(config.hidden, config.hidden), nn.ReLU(),
@@ -180,12 +186,30 @@ class VisuomotorNet(nn.Module):
         (Zhou et al. 2019), shape (N, state_dim + 3). A hand that points down is near a half
         turn, where the axis-angle flips sign under the smallest tilt; the matrix does not."""
         z = (state - self.state_mean) / self.state_std
+        if self.config.state_layout == "plain":   # joints and the like: continuous as they come
+            return z
         rotation = rotation_matrix(state[:, 3:6])
         return torch.cat([z[:, :3], rotation[:, :, 0], rotation[:, :, 1], z[:, 6:]], dim=1)
 
-    def actions(self, normalised: torch.Tensor) -> torch.Tensor:
-        """Standardised chunk -> actions in the backbone's layout."""
-        return normalised * self.action_std + self.action_mean
+    def actions(self, normalised: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """Standardised chunk -> actions in the backbone's layout (the relative columns added to
+        the state they are relative to, as openpi's delta-action transforms do)."""
+        out = normalised * self.action_std + self.action_mean
+        r = self.config.relative_actions
+        if r:
+            if state is None:
+                raise ValueError("a model with relative actions needs the state to give absolute ones")
+            out = torch.cat([out[..., :r] + state[:, None, :r], out[..., r:]], dim=-1)
+        return out
+
+
+def relative_targets(chunks: np.ndarray, states: np.ndarray, relative: int) -> np.ndarray:
+    """Training targets: the chunks with their first `relative` columns minus the state's."""
+    if not relative:
+        return chunks
+    out = chunks.copy()
+    out[..., :relative] -= states[:, None, :relative]
+    return out
 
 
 def rotation_matrix(rotvec: torch.Tensor) -> torch.Tensor:

@@ -30,14 +30,13 @@ class VisuomotorPolicy:
             ) from None
         ids = M.tokens(str(obs.get("prompt", "")), cfg)[None]
         with torch.inference_mode():
-            out = self.net(
-                M.images_tensor(images).to(self.device),
-                torch.from_numpy(state)[None].to(self.device),
-                torch.from_numpy(ids).to(self.device),
-            )
-            actions = self.net.actions(out)[0, : self.chunk].cpu().numpy()
+            s = torch.from_numpy(state)[None].to(self.device)
+            out = self.net(M.images_tensor(images).to(self.device), s, torch.from_numpy(ids).to(self.device))
+            actions = self.net.actions(out, s)[0, : self.chunk].cpu().numpy()
+        if cfg.clip_actions:
+            actions = np.clip(actions, -1.0, 1.0)
         return {
-            "actions": np.clip(actions, -1.0, 1.0).astype(np.float64),
+            "actions": actions.astype(np.float64),
             "policy_timing": {"infer_ms": (time.monotonic() - start) * 1e3},
         }
 

@@ -63,7 +63,8 @@ def augment(images: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> tor
 def model_config(frames: FrameSet, cfg: TrainConfig, **overrides) -> M.ModelConfig:
     """The network's configuration: vocabulary and standardisation from the training split."""
     train = ~frames.val
-    actions = frames.chunks[train].reshape(-1, frames.chunks.shape[-1])
+    targets = M.relative_targets(frames.chunks, frames.states, overrides.get("relative_actions", 0))
+    actions = targets[train].reshape(-1, frames.chunks.shape[-1])
     states = frames.states[train]
     return M.ModelConfig(
         vocabulary=tuple(sorted({w for p in frames.prompts for w in words(p)})),
@@ -113,7 +114,8 @@ class Trainer:
             print(f"resuming {self.dir} after epoch {self.epoch} of {cfg.epochs}", file=sys.stderr, flush=True)
         self.images = torch.from_numpy(frames.images)        # uint8, on the CPU: batches move to the device
         self.states = torch.from_numpy(frames.states)
-        self.targets = (torch.from_numpy(frames.chunks) - self.net.action_mean.cpu()) / self.net.action_std.cpu()
+        chunks = M.relative_targets(frames.chunks, frames.states, config.relative_actions)
+        self.targets = (torch.from_numpy(chunks) - self.net.action_mean.cpu()) / self.net.action_std.cpu()
         ids = np.stack([M.tokens(p, config) for p in frames.prompts])
         self.ids = torch.from_numpy(ids[frames.prompt])
         self.train_idx = torch.from_numpy(np.flatnonzero(~frames.val))
