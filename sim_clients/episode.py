@@ -208,7 +208,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
 def scene_error(env: TabletopEnv, cell: Cell, scene) -> list[float]:
     """The horizontal errors [m] of perception's estimates of the instructed objects (not while
     held) and destinations, against the simulator: measured for the report, never sent."""
-    held = scene.held.name if scene.held is not None else None
+    held = scene.tracker.held.name if scene.tracker.held is not None else None
     names = {n for c in cell.task.clauses for n in (c.object, c.destination)} - {held}
     return [float(np.linalg.norm(scene.poses[n][0][:2] - env.box(n)[0][:2])) for n in sorted(names)
             if n in scene.poses]

@@ -257,8 +257,8 @@ def test_a_grasp_that_missed_is_seen_once_the_hand_has_lifted():
     rest = scene.poses[name][0].copy()
     env.data.qpos[env.hand.qadr[:3]] = rest + [0.12, 0.0, 0.0]   # beside it, fingers closing on nothing
     mujoco.mj_forward(env.model, env.data)
-    scene.held = Hold(name, np.array([-0.12, 0.0, 0.0]), 0.0, 0.0, rest, float(rest[2]))
+    scene.tracker.held = Hold(name, np.array([-0.12, 0.0, 0.0]), 0.0, 0.0, rest, float(rest[2]))
     env.data.qpos[env.hand.qadr[2]] = rest[2] + 0.12   # lifted
     mujoco.mj_forward(env.model, env.data)
-    scene._track(env)
-    assert scene.held is None and np.linalg.norm(scene.poses[name][0][:2] - rest[:2]) <= 0.01
+    scene.tracker.track()
+    assert scene.tracker.held is None and np.linalg.norm(scene.poses[name][0][:2] - rest[:2]) <= 0.01

@@ -1,0 +1,255 @@
+"""Perception over an episode: the scene registered from the base view when the instruction is
+issued, then kept up to date while the robot moves, from its images and its proprioception only.
+The same tracker serves the simulated episode client and the robot client; what differs is the
+`Rig`, the robot's eyes and sense of itself.
+
+- **Registration** from the base RGB-D at the start (strict: the instructed object and
+  destination must register; `RegistrationError` otherwise): the base estimates.
+- **A held object** moves with the hand: a grasp is taken once the fingers have closed from the
+  widest they opened near an object (`GRASP_MARGIN`), at the object's offset in the tool frame;
+  it is let go when they open again past the narrowest since. A pushed object is never held.
+- **A grasp that missed**: once the hand has lifted past what the height gate could take for
+  resting (`LIFT_CHECK`), a fresh base view checks that the object left its place.
+- **Re-registration** while the hand is near an object it does not hold, or has just let go:
+  each instance takes the segment nearest its estimate, gated (`refine.GATES`); an instance under
+  the hand (occluded) keeps its last pose, and an object no segment registers (it rests on a
+  fixture) has its height measured from the depth over it.
+- **The wrist** (the robot's protocol, `refine`): at every observation the wrist view, posed by
+  the tool pose at capture and the hand-eye transform, refines the instances wholly in it; when
+  the proxy reports a transport landed, the stage's target is measured once more and corrected
+  by at most 60 mm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .camera import Camera, GroundingError
+from .detect import Detector
+from .refine import GATES, Estimates, in_view, without_tool
+from .register import HEIGHT_GATE, Declared, Registered, half_extents, register
+from .scene import phrased, scene_segments
+from .segment import MIN_PIXELS
+
+GRASP_MARGIN = 0.015
+"""[m] The hand holds an object when its fingers have closed by this from the widest they opened
+(not merely open around it, which would take the offset in the hand too early), are this near
+its declared width, and its TCP is this near the object's box; it has let go once its fingers
+opened this far beyond the narrowest they were since the grasp (a rim grasp of a wide bowl never
+opens past its width)."""
+NEAR = 0.06
+"""[m] With the TCP this near an object it does not hold (and this low over its top), the hand
+may be moving it: the scene is registered again."""
+OVER = 0.02
+"""[m] A hand whose TCP is over an object's footprint grown by this occludes it from the base
+view: a new registration of that object is not taken."""
+LIFT_CHECK = 0.04
+"""[m] When the hand holding an object has risen this far over its grasp height (and farther
+than the registration's height gate allows for it), the base view checks that the object left
+the table with it (a grasp that missed leaves it there)."""
+
+
+class Rig(Protocol):
+    """What perception reads of a robot: a view of a camera, ``base`` or ``wrist``, as (RGB,
+    z-depth [m], the camera posed in the world, the tool pose at its capture); the tool pose now
+    (4 x 4, ReGuide's tool frame); the fingers' opening [m]; the hand's box in the tool frame
+    (cut out of every view before segmentation); and the detector of each camera."""
+
+    hand_box: tuple[np.ndarray, np.ndarray]
+
+    def view(self, camera: str) -> tuple[np.ndarray, np.ndarray, Camera, np.ndarray]: ...
+
+    def tool(self) -> np.ndarray: ...
+
+    def opening(self) -> float: ...
+
+    def detector(self, camera: str) -> Detector | None: ...
+
+
+@dataclass
+class Hold:
+    """An object the hand has closed on: its offset in the hand frame and its yaw offset, the
+    narrowest finger opening since the grasp, and, until the lift check has run, where it rested
+    and the TCP height at the grasp."""
+
+    name: str
+    offset: np.ndarray
+    dyaw: float
+    narrowest: float
+    rest: np.ndarray | None
+    grasp_z: float
+
+
+def box_half(d: Declared, yaw: float) -> np.ndarray:
+    """The world half-extents of a declared instance's box turned by `yaw`."""
+    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
+    return np.array([[c, s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ half_extents(d)
+
+
+class Tracker:
+    """The scene of one episode, tracked from `rig` (see the module's docstring). `required`:
+    the instructed object and destination of every clause; `pushed`: the objects of push
+    clauses; `instruction`: the prompt, for its spatial phrases; `wrist`: refine from the wrist
+    camera and at arrival."""
+
+    def __init__(self, rig: Rig, declared: list[Declared], required: tuple[str, ...], instruction: str,
+                 pushed: frozenset[str] = frozenset(), wrist: bool = True) -> None:
+        self.rig, self.declared = rig, {d.name: d for d in declared}
+        self.required, self.pushed, self.instruction, self.wrist = required, pushed, instruction, wrist
+        self.estimates = Estimates({n: d.kind for n, d in self.declared.items()})
+        self.held: Hold | None = None
+        self.registrations = 0
+        self.plane = None
+        self._widest = 0.0   # the widest finger opening seen: a grasp is taken once they closed from it
+        self._register(strict=True)
+
+    @property
+    def poses(self) -> dict[str, tuple[np.ndarray, float]]:
+        return self.estimates.now
+
+    # -- the views ---------------------------------------------------------------------------
+
+    def _base_view(self, strict: bool = False) -> tuple[dict[str, Registered], np.ndarray]:
+        """The instances a fresh base view registers (the hand cut out; `strict`: the instructed
+        referents must be among them), and the view's world points."""
+        rgb, depth, cam, tool = self.rig.view("base")
+        depth = without_tool(depth, cam, tool, *self.rig.hand_box)
+        decl = list(self.declared.values())
+        plane, segs, _ = scene_segments(rgb, depth, cam, decl, self.rig.detector("base"), self.plane)
+        self.plane = self.plane or plane
+        if strict:   # the registration when the instruction is issued: spatial phrases, no priors
+            reg = phrased(register(segs, plane, decl, self.required), decl, self.required, self.instruction)
+        else:        # in motion: each instance keeps the segment nearest its estimate
+            reg = register(segs, plane, decl, prior={n: p for n, (p, _) in self.poses.items()})
+        return reg, cam.back_project(depth)
+
+    def _wrist_view(self, names=None) -> dict[str, Registered]:
+        """The instances (of `names`, or all) wholly in the wrist camera's view and not held,
+        registered from its RGB-D on the base registration's table plane."""
+        rgb, depth, cam, tool = self.rig.view("wrist")
+        depth = without_tool(depth, cam, tool, *self.rig.hand_box)
+        held = self.held.name if self.held is not None else None
+        view = [d for n, d in self.declared.items() if n in self.poses and n != held and (names is None or n in names)
+                and in_view(cam, self.poses[n][0], box_half(d, self.poses[n][1]))]
+        if not view:
+            return {}
+        try:
+            plane, segs, _ = scene_segments(rgb, depth, cam, view, self.rig.detector("wrist"), self.plane)
+        except GroundingError:   # a view that cannot be used refines nothing
+            return {}
+        return register(segs, plane, view, prior={d.name: self.poses[d.name][0] for d in view})
+
+    # -- registration ----------------------------------------------------------------------
+
+    def _register(self, strict: bool = False) -> None:
+        """A registration from the base view: at the start (`strict`: the instructed referents
+        must register), or again in motion, where a view that cannot be used (no table seen)
+        changes nothing."""
+        try:
+            reg, points = self._base_view(strict)
+        except GroundingError:
+            if strict:
+                raise
+            return
+        self.registrations += 1
+        tcp = self.rig.tool()[:3, 3]
+        held = self.held.name if self.held is not None else None
+        for name, d in self.declared.items():
+            old, r = self.poses.get(name), reg.get(name)
+            at = r.pos if r is not None else old[0] if old is not None else None   # where it is now
+            if name == held or (old is not None and bool(np.all(np.abs(tcp[:2] - at[:2])
+                                                                 <= np.asarray(d.footprint) / 2 + OVER))):
+                continue   # in the hand, or under it (occluded)
+            if r is not None and (old is None or float(np.linalg.norm(r.pos[:2] - old[0][:2])) <= GATES[d.kind]):
+                self.estimates.set_base(name, r.pos, r.yaw)
+            elif old is not None and d.kind == "object":
+                self._settle(name, points)
+
+    def _settle(self, name: str, points: np.ndarray) -> None:
+        """An object no segment on the table registers (it rests on a fixture: a shelf, a
+        basket, a plate) keeps its position, and its height is measured: the top of the points
+        over its footprint (their Q.95) less half its declared height."""
+        pos, yaw = self.poses[name]
+        d = self.declared[name]
+        column = points[np.all(np.abs(points[..., :2] - pos[:2]) <= box_half(d, yaw)[:2], axis=-1)]
+        column = column[np.isfinite(column[:, 2])]
+        if len(column) >= MIN_PIXELS:
+            top = float(np.quantile(column[:, 2], 0.95))
+            self.estimates.set_base(name, np.array([pos[0], pos[1], top - d.height / 2]), yaw)
+
+    # -- over the episode --------------------------------------------------------------------
+
+    def reply(self, info: dict | None) -> None:
+        """What the proxy answered: when a transport landed, its target (the stage's instructed
+        referent) is measured once more, from the wrist if it is in view, else from a fresh
+        base view, and the estimate corrected by at most 60 mm."""
+        if not self.wrist or not info or "transport landed" not in str(info.get("event", "")):
+            return
+        target = str(info.get("instructed", "")).split("/")[0]
+        if target not in self.poses:
+            return
+        seen = self._wrist_view({target}).get(target)
+        if seen is None:
+            try:
+                seen = self._base_view()[0].get(target)
+            except GroundingError:
+                return
+        if seen is not None:
+            self.estimates.arrive(target, seen.pos)
+
+    def _missed(self, hold: Hold, tcp: np.ndarray) -> bool:
+        """Once, when the hand has lifted `LIFT_CHECK` over its grasp height: whether a fresh
+        base view still registers the object where it was grasped (the fingers closed beside
+        it, or it slipped out). Then it keeps that registered pose."""
+        share = HEIGHT_GATE[1]   # lifted beyond what the height gate could take for resting on the table
+        lift = max(LIFT_CHECK, share * self.declared[hold.name].height) + LIFT_CHECK / 2
+        if hold.rest is None or tcp[2] < hold.grasp_z + lift:
+            return False
+        rest, hold.rest = hold.rest, None   # checked once
+        try:
+            r = self._base_view()[0].get(hold.name)
+        except GroundingError:
+            return False
+        if r is None or float(np.linalg.norm(r.pos[:2] - rest[:2])) > GATES["object"] / 2:
+            return False
+        self.estimates.set_base(hold.name, r.pos, r.yaw)
+        return True
+
+    def track(self) -> None:
+        """Bring the estimates up to date with the robot's state now (call once per observation)."""
+        tool = self.rig.tool()
+        tcp, rot = tool[:3, 3], tool[:3, :3]
+        hand_yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
+        opening = self.rig.opening()
+        self._widest = max(self._widest, opening)
+        closed = opening <= self._widest - GRASP_MARGIN
+        hold = self.held
+        if hold is not None:
+            if opening > hold.narrowest + GRASP_MARGIN:   # the fingers opened: let go
+                self.held = None
+                self._register()
+            elif self._missed(hold, tcp):   # lifted, yet seen where it was grasped: the grasp missed
+                self.held = None
+            else:
+                hold.narrowest = min(hold.narrowest, opening)
+                self.estimates.set_base(hold.name, tcp + rot @ hold.offset, hand_yaw + hold.dyaw)
+            return
+        near = False
+        for name, (pos, yaw) in self.poses.items():
+            d = self.declared[name]
+            if d.kind != "object":
+                continue
+            half = np.array([*d.footprint, d.height]) / 2
+            inside = np.all(np.abs(tcp - pos) <= half.max() + GRASP_MARGIN)
+            if inside and closed and opening <= d.footprint[1] + GRASP_MARGIN and name not in self.pushed:
+                self.held = Hold(name, rot.T @ (pos - tcp), yaw - hand_yaw, opening, pos, float(tcp[2]))
+                return
+            near |= bool(np.hypot(*(tcp[:2] - pos[:2])) <= half[:2].max() + NEAR and tcp[2] <= pos[2] + half[2] + NEAR)
+        if near:
+            self._register()
+        if self.wrist:
+            for name, r in self._wrist_view().items():
+                self.estimates.fix(name, r.pos, r.yaw)
