@@ -62,7 +62,10 @@ def open_arm(robot: str, ip: str | None = None, objects=(), realtime: bool = Tru
         raise ValueError("--robot xarm6 needs --ip, the controller's address")
     from xarm.wrapper import XArmAPI
 
-    return XArmAPI(ip, is_radian=True)
+    try:
+        return XArmAPI(ip, is_radian=True)
+    except Exception as exc:   # the SDK raises a bare Exception when the controller does not answer
+        raise ArmError(f"cannot connect to the xArm controller at {ip}: {exc}") from None
 
 
 class Arm:

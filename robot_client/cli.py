@@ -49,7 +49,13 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--prompt", default=None, help="the instruction (default: the --cell's)")
     r.add_argument("--cell", default=None, help="twin: a cell of the robot protocol (T1..T5, R1..R8, U1, U2)")
     r.add_argument("--layout", type=int, default=0, help="twin: which of the cell's 10 layouts")
-    r.add_argument("--no-grounding", action="store_true", help="twin: send no reguide/entities or reguide/task")
+    r.add_argument("--grounding", default=None, metavar="oracle|perception[:SPEC]|none",
+                   help="where reguide/entities and reguide/task come from: the twin's state (oracle, the twin's "
+                        "default), perception with detector SPEC (geometric, grounding-dino:DIR, owlv2:DIR; the "
+                        "real arm's default), or nothing (bare runs)")
+    r.add_argument("--scene", type=Path, default=None, help="xarm6 with perception: the scene file (README)")
+    r.add_argument("--calibration", type=Path, default=None,
+                   help="xarm6 with perception: base camera pose and hand-eye transform (README)")
     r.add_argument("--episode", default=None, help="episode id sent as reguide/episode (default: a timestamp)")
     r.add_argument("--ticks", type=int, default=300, help="longest episode [ticks of 0.1 s]")
     r.add_argument("--replan-steps", type=int, default=5, help="rows executed per chunk")
@@ -154,21 +160,39 @@ def _run(args) -> dict:
             raise ValueError(f"--cell {args.cell!r}: the cells are {', '.join(tasks.CELLS)}")
         cell = tasks.CELLS[args.cell]
         objects = tasks.layout(cell, args.layout)
-    elif args.prompt is None:
-        raise ValueError("give --prompt (or, on the twin, --cell)")
     else:
         objects = ()
     host, _, port = args.server.removeprefix("ws://").partition(":")
     client = WebsocketClientPolicy(host, int(port or 8000), api_key=args.api_key)
     arm = _arm(args, objects)
-    if cell is not None:
+    source = args.grounding or ("oracle" if args.robot == "twin" else "perception")
+    kind, _, spec = source.partition(":")
+    if kind == "oracle":
+        if cell is None:
+            raise ValueError("--grounding oracle reads the twin's state: give --robot twin --cell C")
         from .grounding import TwinOracle
 
-        grounding = None if args.no_grounding else TwinOracle(arm.sdk, objects, cell.task)
+        grounding = TwinOracle(arm.sdk, objects, cell.task)
+    elif kind == "perception":
+        from .perception import Calibration, RobotPerception, SceneFile, twin_scene
+
+        if args.robot == "twin" and cell is not None:
+            scene, calibration = twin_scene(objects, cell.task), Calibration.twin(arm.sdk)
+        elif args.scene is None or args.calibration is None:
+            raise ValueError("perception on the real arm needs --scene FILE and --calibration FILE (README)")
+        else:
+            scene, calibration = SceneFile.load(args.scene), Calibration.load(args.calibration)
+        grounding = RobotPerception(arm, scene, calibration, spec or "geometric")
+    elif kind != "none":
+        raise ValueError(f"--grounding {source!r}: choose oracle, perception[:SPEC] or none")
+    if cell is not None:
         done = lambda: placed(arm.sdk, cell.task)   # noqa: E731
     cameras = _cameras(args, arm)
     episode = args.episode or (f"{cell.name}-{args.layout}" if cell else f"robot-{int(time.time())}")
-    prompt = args.prompt or cell.task.instruction
+    prompt = args.prompt or (cell.task.instruction if cell else getattr(getattr(grounding, "scene", None),
+                                                                        "instruction", None))
+    if prompt is None:
+        raise ValueError("give --prompt (or a --scene file with its instruction, or on the twin a --cell)")
     observe = Observer(arm, cameras, prompt, episode, client.get_server_metadata(), grounding)
     arm.start()
     loop = ControlLoop(arm, client, observe, args.replan_steps, done=done)

@@ -195,7 +195,11 @@ class ControlLoop:
             raise SafetyStop(f"an action chunk of shape {actions.shape}; the joint profile sends (H, 7)")
         if not np.all(np.isfinite(actions)):
             raise SafetyStop("a NaN or infinite value in the action chunk")
-        self.replies.append(query.result.get("reguide") or {})
+        info = query.result.get("reguide") or {}
+        self.replies.append(info)
+        hook = getattr(self.observe.grounding, "reply", None)
+        if hook is not None:   # perception applies it at the next observation, on that one's frames
+            hook(info)
         self.log.query_ms.append(query.rtt * 1e3)
         return actions, query.tick
 

@@ -14,6 +14,7 @@ from robot_client.arm import Arm
 from robot_client.camera import TwinCamera
 from robot_client.grounding import TwinOracle
 from robot_client.loop import ControlLoop, Observer
+from robot_client.perception import Calibration, RobotPerception, SceneFile, twin_scene
 
 
 def test_the_protocol_has_15_cells_of_10_layouts_none_solved_at_the_start():
@@ -66,7 +67,8 @@ def test_twin_demonstrations_mine_into_statistics_with_unit_gains(twin_stats):
     assert {"red_cube", "green_bar", "yellow_can"} <= set(stats.types)
 
 
-def test_a_guided_twin_episode_through_the_joint_profile(twin_stats, tmp_path):
+@pytest.mark.parametrize("source", ["oracle", "perception"])
+def test_a_guided_twin_episode_through_the_joint_profile(twin_stats, tmp_path, source):
     model = tmp_path / "xarm6.xml"
     model.write_text(twin.arm_spec(fingers=False).to_xml())
     port = free_port()
@@ -81,8 +83,11 @@ def test_a_guided_twin_episode_through_the_joint_profile(twin_stats, tmp_path):
         arm = Arm(twin.TwinArm(objects))
         cams = {"base": TwinCamera(arm.sdk, "base"), "wrist": TwinCamera(arm.sdk, "wrist")}
         client = WebsocketClientPolicy("127.0.0.1", proxy.port)
-        observe = Observer(arm, cams, cell.task.instruction, "R1-0", client.get_server_metadata(),
-                           TwinOracle(arm.sdk, objects, cell.task))
+        if source == "oracle":
+            grounding = TwinOracle(arm.sdk, objects, cell.task)
+        else:
+            grounding = RobotPerception(arm, twin_scene(objects, cell.task), Calibration.twin(arm.sdk))
+        observe = Observer(arm, cams, cell.task.instruction, "R1-0", client.get_server_metadata(), grounding)
         arm.start()
         loop = ControlLoop(arm, client, observe, 5)
         loop.run(30)
@@ -113,3 +118,42 @@ def test_the_twin_backbone_learns_joint_actions_and_answers_absolute_targets(tmp
     # absolute joint targets about the current joints (the relative columns added back), unclipped
     assert np.max(np.abs(actions[:, :6] - np.asarray(xarm6.HOME))) < 1.0
     assert np.max(np.abs(actions[:, :6])) > 1.0     # joint 5 sits at 1.4 rad: not clipped into [-1, 1]
+
+
+def test_perception_on_the_twin_registers_the_table_as_the_oracle_sees_it():
+    cell = T.CELLS["T1"]
+    objects = T.layout(cell, 0)
+    arm = Arm(twin.TwinArm(objects, realtime=False))
+    arm.sdk.advance(0.3)
+    cams = {"base": TwinCamera(arm.sdk, "base"), "wrist": TwinCamera(arm.sdk, "wrist")}
+    frames = {n: c.read() for n, c in cams.items()}
+    got = RobotPerception(arm, twin_scene(objects, cell.task), Calibration.twin(arm.sdk))(frames, 0)
+    truth = {e["name"]: e["pos"] for e in TwinOracle(arm.sdk, objects, cell.task)({}, 0)["reguide/entities"]}
+    seen = {e["name"]: e["pos"] for e in got["reguide/entities"]}
+    assert set(seen) == set(truth)
+    errors = {n: float(np.linalg.norm(seen[n][:2] - truth[n][:2])) for n in truth}
+    assert max(errors.values()) < 0.01, errors
+    assert got["reguide/task"]["clauses"][0]["destination"] == "blue_plate/surface"
+
+
+def test_a_bad_scene_or_calibration_file_is_refused_naming_what_is_wrong(tmp_path):
+    import json
+
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps({"instruction": "put the cube on the plate",
+                                 "entities": [{"name": "cube", "kind": "object", "height": 0.04}],
+                                 "clauses": [{"object": "cube", "destination": "plate"}]}))
+    with pytest.raises(ValueError, match="entity 0 has no field 'footprint'"):
+        SceneFile.load(scene)
+    scene.write_text(json.dumps({"instruction": "x", "entities": [
+        {"name": "cube", "kind": "object", "height": 0.04, "footprint": [0.04, 0.04]}],
+        "clauses": [{"object": "cube", "destination": "plate"}]}))
+    with pytest.raises(ValueError, match="destination 'plate' is not a declared entity"):
+        SceneFile.load(scene)
+    calibration = tmp_path / "calibration.json"
+    calibration.write_text(json.dumps({"base_camera": np.eye(4).tolist(), "hand_eye": (2 * np.eye(4)).tolist()}))
+    with pytest.raises(ValueError, match="not a rigid transform"):
+        Calibration.load(calibration)
+    calibration.write_text(json.dumps({"base_camera": np.eye(4).tolist()}))
+    with pytest.raises(ValueError, match="hand_eye"):
+        Calibration.load(calibration)
