@@ -12,7 +12,6 @@ same demonstrations `reguide-robot record` writes (the same seeds), rendered and
 
 from __future__ import annotations
 
-import multiprocessing as mp
 from pathlib import Path
 
 import numpy as np
@@ -53,28 +52,12 @@ def build(tasks: list[str], per_task: int, image_size: int = 96, horizon: int = 
           workers: int = 2):
     """The frame set of the twin's training demonstrations (the last `val_fraction` of each
     task's held out), rendered in `workers` processes."""
-    from sim_clients.backbones.visuomotor.data import FrameSet
-    from sim_clients.record import bar
+    from sim_clients.backbones.visuomotor.data import assemble, render
 
-    n_val = max(1, round(per_task * val_fraction)) if per_task >= 2 else 0
     jobs = [(name, i, per_task, image_size, horizon) for i, name in enumerate(tasks)]
-    parts = []
-    with mp.get_context("spawn").Pool(max(1, min(workers, len(jobs)))) as pool, \
-            bar(len(jobs), "rendering the twin's demonstrations") as shown:
-        for part in pool.imap_unordered(_task_frames, jobs):
-            parts.append(part)
-            shown.update()
-    parts.sort(key=lambda p: p["task"])
-    fields = {k: [] for k in ("images", "states", "chunks", "prompt", "demo", "val")}
-    for j, p in enumerate(parts):
-        for key in ("images", "states", "chunks"):
-            fields[key].append(p[key])
-        fields["prompt"].append(np.full(len(p["k"]), j))
-        fields["demo"].append(j * per_task + p["k"])
-        fields["val"].append(p["k"] >= per_task - n_val)
-    return FrameSet(**{k: np.concatenate(v) for k, v in fields.items()},
-                    prompts=tuple(T.TRAIN[n].instruction for n in tasks),
-                    manifest=manifest(tasks, per_task, image_size, horizon, val_fraction))
+    parts = render(_task_frames, jobs, workers, "rendering the twin's demonstrations")
+    return assemble(parts, per_task, 0, val_fraction, tuple(T.TRAIN[n].instruction for n in tasks),
+                    manifest(tasks, per_task, image_size, horizon, val_fraction))
 
 
 MODEL = {"state_layout": "plain", "relative_actions": 6, "clip_actions": False}

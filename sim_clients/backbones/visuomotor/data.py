@@ -94,27 +94,37 @@ def build(tasks: list[Task], per_task: int, image_size: int, horizon: int, val_f
     """Render the demonstrations of `tasks` (task `i` with the seeds `record` gives the i-th
     task), and `perturbed` perturbed ones a task, in `workers` processes."""
     perturb = perturb or Perturbation()
-    n_val = max(1, round(per_task * val_fraction)) if per_task >= 2 else 0
     jobs = [(t, i, per_task, image_size, horizon, perturbed, perturb) for i, t in enumerate(tasks)]
+    parts = render(_task_frames, jobs, workers, "rendering the demonstrations of each task")
+    return assemble(parts, per_task, perturbed, val_fraction, tuple(t.instruction for t in tasks),
+                    manifest(tasks, per_task, image_size, horizon, val_fraction, perturbed, perturb))
+
+
+def render(task_frames, jobs: list[tuple], workers: int, label: str) -> list[dict]:
+    """`task_frames(job)` for every job in `workers` spawned processes, with a progress bar; the
+    parts in task order (each part's ``task``)."""
     parts = []
-    with mp.get_context("spawn").Pool(max(1, min(workers, len(jobs)))) as pool, \
-            bar(len(jobs), "rendering the demonstrations of each task") as shown:
-        for part in pool.imap_unordered(_task_frames, jobs):
+    with mp.get_context("spawn").Pool(max(1, min(workers, len(jobs)))) as pool, bar(len(jobs), label) as shown:
+        for part in pool.imap_unordered(task_frames, jobs):
             parts.append(part)
             shown.update()
-    parts.sort(key=lambda p: p["task"])
-    prompts = tuple(t.instruction for t in tasks)
-    demo_base, fields = 0, {k: [] for k in ("images", "states", "chunks", "prompt", "demo", "val")}
+    return sorted(parts, key=lambda p: p["task"])
+
+
+def assemble(parts: list[dict], per_task: int, extra: int, val_fraction: float, prompts: tuple[str, ...],
+             made_from: dict) -> FrameSet:
+    """One frame set from the tasks' parts (``images``, ``states``, ``chunks``, and ``k``, the
+    demonstration's number in its task: `per_task` of the demonstrator's own, then `extra` more);
+    the last `val_fraction` of each task's own demonstrations are the validation split."""
+    n_val = max(1, round(per_task * val_fraction)) if per_task >= 2 else 0
+    fields = {k: [] for k in ("images", "states", "chunks", "prompt", "demo", "val")}
     for j, p in enumerate(parts):
-        fields["images"].append(p["images"])
-        fields["states"].append(p["states"])
-        fields["chunks"].append(p["chunks"])
+        for key in ("images", "states", "chunks"):
+            fields[key].append(p[key])
         fields["prompt"].append(np.full(len(p["k"]), j))
-        fields["demo"].append(demo_base + p["k"])
+        fields["demo"].append(j * (per_task + extra) + p["k"])
         fields["val"].append((p["k"] >= per_task - n_val) & (p["k"] < per_task))
-        demo_base += per_task + perturbed
-    return FrameSet(**{k: np.concatenate(v) for k, v in fields.items()}, prompts=prompts,
-                    manifest=manifest(tasks, per_task, image_size, horizon, val_fraction, perturbed, perturb))
+    return FrameSet(**{k: np.concatenate(v) for k, v in fields.items()}, prompts=prompts, manifest=made_from)
 
 
 def cached(path: Path, wanted: dict, make) -> FrameSet:
