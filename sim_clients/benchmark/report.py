@@ -16,6 +16,8 @@ from ..cells import AXES  # noqa: E402
 from .stats_tests import mcnemar, paired_bootstrap, wilson  # noqa: E402
 
 COMPOSITIONAL = AXES[1:]
+"""The simulated benchmark's axes; a results file may name its own (``axes``, the first the
+training tasks'), as the robot protocol does."""
 
 
 def _episodes(cells: dict, axis: str | None = None) -> list[dict]:
@@ -30,6 +32,8 @@ def _rate(eps: list[dict]) -> str:
 def write(results: dict, out: Path) -> Path:
     out = Path(out)
     methods = results["methods"]
+    axes = tuple(results.get("axes") or AXES)
+    compositional, orig = axes[1:], axes[0]
     resumed = results.get("resumed", 0)
     lines = [
         "# Paired compositional benchmark\n",
@@ -38,18 +42,18 @@ def write(results: dict, out: Path) -> Path:
         + (f" (after resuming {resumed} episodes of an interrupted run)" if resumed else "")
         + ".\n",
         "## Success per axis (%, 95% Wilson half-width)\n",
-        "| method | " + " | ".join(AXES) + " | All | Comp. Avg. |",
-        "|---" * (len(AXES) + 3) + "|",
+        "| method | " + " | ".join(axes) + " | All | Comp. Avg. |",
+        "|---" * (len(axes) + 3) + "|",
     ]
     for m, cells in methods.items():
         comp = [
             wilson(sum(e["success"] for e in _episodes(cells, a)), len(_episodes(cells, a)))[0]
-            for a in COMPOSITIONAL
+            for a in compositional
             if _episodes(cells, a)
         ]
         lines.append(
             f"| {m} | "
-            + " | ".join(_rate(_episodes(cells, a)) for a in AXES)
+            + " | ".join(_rate(_episodes(cells, a)) for a in axes)
             + f" | {_rate(_episodes(cells))} | "
             + (f"{100 * np.mean(comp):.1f}" if comp else "-")
             + " |"
@@ -74,7 +78,7 @@ def write(results: dict, out: Path) -> Path:
             "|---|---|---|---|---|",
         ]
         for m in (m for m in methods if m != "bare"):
-            for a in (*COMPOSITIONAL, "Orig", None):
+            for a in (*compositional, orig, None):
                 pairs = [
                     (b["success"], g["success"])
                     for c in names
@@ -91,7 +95,7 @@ def write(results: dict, out: Path) -> Path:
         "|---" * (len(stages) + 3) + "|",
     ]
     for m, cells in methods.items():
-        for a in (*AXES, None):
+        for a in (*axes, None):
             stage = [e["failure_stage"] for e in _episodes(cells, a) if not e["success"]]
             if a is not None and not _episodes(cells, a):
                 continue
@@ -111,7 +115,7 @@ def write(results: dict, out: Path) -> Path:
             "|---|---|---|---|---|",
         ]
         for m in guided:
-            for a in (*AXES, None):
+            for a in (*axes, None):
                 eps = _episodes(methods[m], a)
                 if not eps:
                     continue
@@ -126,8 +130,8 @@ def write(results: dict, out: Path) -> Path:
                     f"| {m} | {a or 'all'} | {100 * np.mean([e['transports'] > 0 for e in eps]):.0f}% | "
                     f"{np.mean([e['transports'] for e in eps]):.2f} | {mix} |"
                 )
-    lines += _hand_back_table(methods)
-    lines += _grounding_table(methods, names, out)
+    lines += _hand_back_table(methods, compositional)
+    lines += _grounding_table(methods, names, out, compositional)
     lines += [
         "\n## Runtime (median / p90)\n",
         "| method | policy query [ms] | guidance per replan [ms] | simulator step [ms] |",
@@ -154,7 +158,7 @@ def write(results: dict, out: Path) -> Path:
 HAND_BACK = ("no hand-back", "before grasp", "after grasp")
 
 
-def _hand_back_table(methods: dict) -> list[str]:
+def _hand_back_table(methods: dict, comp: tuple[str, ...] = COMPOSITIONAL) -> list[str]:
     """Outcomes by the stage of the first hand-back (the replacement study's split), with grasp
     success (the object was lifted) and destination arrival (lifted and over the destination),
     over the compositional cells."""
@@ -169,7 +173,7 @@ def _hand_back_table(methods: dict) -> list[str]:
         "|---" * (len(HAND_BACK) + 4) + "|",
     ]
     for m in guided:
-        eps = [e for a in COMPOSITIONAL for e in _episodes(methods[m], a)]
+        eps = [e for a in comp for e in _episodes(methods[m], a)]
         if not eps:
             continue
         cols = []
@@ -191,7 +195,8 @@ def _perception(m: str) -> bool:
     return m == "reguide:perception" or m.startswith("reguide:perception=")
 
 
-def _grounding_table(methods: dict, names: list[str], out: Path) -> list[str]:
+def _grounding_table(methods: dict, names: list[str], out: Path,
+                     comp: tuple[str, ...] = COMPOSITIONAL) -> list[str]:
     """The grounding appendix's table: ReGuide with oracle grounding against each perception
     method per composition axis (registration failures counted as failures), the paired
     difference on Comp. Avg. with its 95% paired bootstrap interval (pairs resampled within each
@@ -201,7 +206,7 @@ def _grounding_table(methods: dict, names: list[str], out: Path) -> list[str]:
     perceived = [m for m in methods if _perception(m)]
     if "reguide" not in methods or not perceived:
         return []
-    axes = [a for a in COMPOSITIONAL if _episodes(methods["reguide"], a)]
+    axes = [a for a in comp if _episodes(methods["reguide"], a)]
     lines = [
         "\n## Grounding: oracle against perception (ReGuide, compositional cells)\n",
         "Success per axis (%, 95% Wilson half-width), registration failures included.\n",

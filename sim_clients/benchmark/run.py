@@ -134,15 +134,23 @@ def _episode(job: tuple) -> dict:
     cell = load_cells(Path(cells_file))[cell_name] if cells_file else get_cell(cell_name)
     record = run_episode(EpisodeConfig(url, replan, grounding, max_steps, diagnostic=diagnostic, refine=refine), cell,
                          trial)
-    infos = [i for i in record.pop("reguide") if i]
-    record["method"] = method
-    record["transports"] = sum("started" in i.get("event", "") for i in infos)
-    record["causes"] = dict(Counter(i["cause"] for i in infos if i.get("mode") == "transport"))
-    record["guidance_ms"] = [i.get("guidance_ms", 0.0) for i in infos]
-    record["timeline"] = [i.get("mode", "") for i in infos]
-    record["first_hand_back"] = next((i["first_hand_back"] for i in infos if "first_hand_back" in i), None)
-    record["replaced_replans"] = sum("replaced" in i for i in infos)
-    return record
+    replies = record.pop("reguide")
+    return record | {"method": method} | summarise(replies)
+
+
+def summarise(replies: list[dict | None]) -> dict:
+    """What the report reads of an episode's reply infos: transports started, replans under
+    transport by cause, guidance time per replan, the mode of each replan, the first hand-back's
+    stage and the replans the replacement study replaced."""
+    infos = [i for i in replies if i]
+    return {
+        "transports": sum("started" in i.get("event", "") for i in infos),
+        "causes": dict(Counter(i["cause"] for i in infos if i.get("mode") == "transport")),
+        "guidance_ms": [i.get("guidance_ms", 0.0) for i in infos],
+        "timeline": [i.get("mode", "") for i in infos],
+        "first_hand_back": next((i["first_hand_back"] for i in infos if "first_hand_back" in i), None),
+        "replaced_replans": sum("replaced" in i for i in infos),
+    }
 
 
 def _episodes(cfg: BenchConfig, jobs: list[tuple]) -> Iterator[dict]:
