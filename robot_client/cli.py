@@ -85,6 +85,15 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--threads", type=int, default=1)
     b.add_argument("--host", default="127.0.0.1")
     b.add_argument("--port", type=int, default=8000)
+    n = sub.add_parser("bench", help="the robot protocol on the twin: cells x layouts, bare and ReGuide, a report")
+    n.add_argument("--checkpoint", type=Path, default=None, help="the twin backbone (default: the scripted reach)")
+    n.add_argument("--stats", type=Path, required=True, help="statistics mined from the twin's demonstrations")
+    n.add_argument("--cells", default="all", help="all, train, recombined, unseen, or a comma list (T1,R3,...)")
+    n.add_argument("--layouts", type=int, default=10)
+    n.add_argument("--methods", default="bare,reguide")
+    n.add_argument("--ticks", type=int, default=300)
+    n.add_argument("--grounding", default="oracle", help="ReGuide's side channel: oracle or perception[:SPEC]")
+    n.add_argument("--out", type=Path, required=True)
     s = sub.add_parser("serve-scripted", help="serve the scripted reach with openpi's WebsocketPolicyServer")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
@@ -272,6 +281,16 @@ def main(argv=None) -> int:
                   flush=True)
             WebsocketPolicyServer(policy, host=args.host, port=args.port,
                                   metadata={"image_size": policy.net.config.image_size}).serve_forever()
+        elif args.command == "bench":
+            from .bench import RobotBenchConfig, run
+
+            results = run(RobotBenchConfig(args.stats, args.out, args.checkpoint, args.cells, args.layouts,
+                                           tuple(args.methods.split(",")), ticks=args.ticks,
+                                           grounding=args.grounding))
+            for m, cells in results["methods"].items():
+                won = sum(c["successes"] for c in cells.values())
+                print(f"{m}: {won}/{sum(c['trials'] for c in cells.values())}", file=sys.stderr)
+            print(f"report: {args.out / 'report.md'}", file=sys.stderr)
         elif args.command == "recover":
             before = _arm(args).recover()
             print(f"cleared: {before.describe()}; the arm is ready", file=sys.stderr)

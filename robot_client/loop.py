@@ -172,9 +172,14 @@ class ControlLoop:
     """One episode: `run(max_ticks)` drives the arm until the budget, `done()` or a stop."""
 
     def __init__(self, arm: Arm, client, observe: Observer, replan_steps: int = 5, tick: float = TICK,
-                 server_timeout: float = 10.0, done: Callable[[], bool] | None = None) -> None:
+                 server_timeout: float = 10.0, done: Callable[[], bool] | None = None, lockstep=None) -> None:
+        """`lockstep`: a twin without its real-time thread (`TwinArm(realtime=False)`) that the
+        loop itself advances a tick at a time, each query answered before time goes on: the
+        benchmark's mode, as fast as the machine allows and the same on any machine (its
+        timing figures say nothing of real time)."""
         if replan_steps < 1:
             raise ValueError("--replan-steps must be at least 1")
+        self.lockstep = lockstep
         self.arm, self.client, self.observe = arm, client, observe
         self.replan, self.tick_s, self.timeout = replan_steps, tick, server_timeout
         self.done = done or (lambda: False)
@@ -233,7 +238,7 @@ class ControlLoop:
         query, next_at = None, time.monotonic()
         for tick in range(max_ticks):
             delay = next_at - time.monotonic()
-            if delay > 0:
+            if delay > 0 and self.lockstep is None:
                 time.sleep(delay)
             start = time.monotonic()
             self.log.start.append(start)
@@ -251,9 +256,15 @@ class ControlLoop:
             self.arm.command(chunk[row, :xarm6.JOINTS], chunk[row, xarm6.JOINTS])
             if self.log.first_action_s is None:
                 self.log.first_action_s = time.monotonic() - first_observed
-            lead = math.ceil(np.median(self.log.query_ms) / 1e3 / self.tick_s) if self.log.query_ms else 1
+            if self.lockstep is not None:   # the tick's motion, then the next tick's observation
+                self.lockstep.advance(self.tick_s)
+                lead = 0
+            else:
+                lead = math.ceil(np.median(self.log.query_ms) / 1e3 / self.tick_s) if self.log.query_ms else 1
             if query is None and row + 1 >= max(1, self.replan - lead):
                 query = _Query(self._pool, self.client, self.observe, tick + 1)
+                if self.lockstep is not None:
+                    query.join(self.timeout)
             self.log.busy_ms.append((time.monotonic() - start) * 1e3)
             if self.done():
                 break

@@ -157,3 +157,19 @@ def test_a_bad_scene_or_calibration_file_is_refused_naming_what_is_wrong(tmp_pat
     calibration.write_text(json.dumps({"base_camera": np.eye(4).tolist()}))
     with pytest.raises(ValueError, match="hand_eye"):
         Calibration.load(calibration)
+
+
+def test_the_robot_protocol_bench_writes_the_shared_report(twin_stats, tmp_path):
+    """The protocol's runner end to end on one cell with the scripted reach behind the real
+    servers, in lockstep with the twin: the same results and report as the simulated bench."""
+    import json
+
+    from robot_client.bench import AXES, RobotBenchConfig, run
+
+    results = run(RobotBenchConfig(twin_stats, tmp_path, cells="R1", layouts=1, ticks=30))
+    assert set(results["methods"]) == {"bare", "reguide"}
+    episode = results["methods"]["reguide"]["R1"]["episodes"][0]
+    assert episode["steps"] == 30 and episode["stopped"] is None and len(episode["timeline"]) >= 5
+    report = (tmp_path / "report.md").read_text()
+    assert "| method | " + " | ".join(AXES.values()) in report
+    assert json.loads((tmp_path / "results.json").read_text())["axes"] == list(AXES.values())
