@@ -65,7 +65,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--out", type=Path, default=None, help="JSON lines file (default: stdout)")
     t = sub.add_parser("train-backbone", help="build a stand-in backbone from the training demonstrations")
     t.add_argument("--backbone", choices=TRAINED, default="vinn")
-    t.add_argument("--epochs", type=int, default=None, help="training epochs (default: bc 60, visuomotor 30)")
+    t.add_argument("--epochs", type=int, default=None, help="training epochs (default: bc 60, visuomotor 15)")
     t.add_argument("--tasks", default="train")
     t.add_argument("--demos", type=int, default=50, help="demonstrations per task (the seeds of `record`)")
     t.add_argument("--perturbed-demos", type=int, default=None, metavar="N",
@@ -286,7 +286,7 @@ def _train_visuomotor(args) -> None:
         raise ValueError("--demos must be at least 1, --perturbed-demos at least 0, --image-size at least 32 "
                          "and --horizon at least 1")
     cfg = with_device(
-        TrainConfig(epochs=30 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr),
+        TrainConfig(epochs=15 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr),
         args.device,
     )
     frames = data.cached(

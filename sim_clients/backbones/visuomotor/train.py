@@ -30,7 +30,7 @@ STATE, HISTORY, CURVE = "train_state.pt", "history.json", "loss.png"
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 30
+    epochs: int = 15
     batch_size: int = 64
     lr: float = 3e-4
     weight_decay: float = 1e-4
