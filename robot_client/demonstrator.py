@@ -59,7 +59,7 @@ class Demonstrator:
         self.habits = Habits.draw(rng)
         self.chain = Chain(arm_spec(arm.limits, fingers=False).compile(), "tcp", [f"joint{k}" for k in range(1, 7)])
         self.safety = SafetyLayer(arm.limits)
-        self.q = arm.joints() if hasattr(arm, "joints") else np.asarray(arm.get_servo_angle()[1][:6])
+        self.q = np.asarray(arm.get_servo_angle()[1][:6])   # the last target sent: where IK starts from
 
     # -- what it sees ------------------------------------------------------------------------
 
