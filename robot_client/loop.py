@@ -41,10 +41,6 @@ log = logging.getLogger("reguide.robot.loop")
 
 TICK = 0.1
 """[s] The control period (10 Hz)."""
-DOWN = np.diag([1.0, -1.0, -1.0])
-"""The flange's orientation when ReGuide's tool frame is the identity (fingers down, closing
-along the world y axis): `tool_pose` turns the one into the other."""
-
 DEFAULT_KEYS = {"image": "observation/image", "wrist_image": "observation/wrist_image",
                 "state": "observation/state"}
 """Observation keys when the server's metadata names none (``observation_keys`` there wins)."""
@@ -58,10 +54,9 @@ def tool_pose(q) -> tuple[np.ndarray, np.ndarray]:
     """The tool centre point [m] and ReGuide's tool orientation (w, x, y, z) for joints `q`."""
     from scipy.spatial.transform import Rotation
 
-    flange = xarm6.fk_urdf(q)
-    pos = xarm6.tcp(flange)[:3, 3]
-    x, y, z, w = Rotation.from_matrix(flange[:3, :3] @ DOWN).as_quat()
-    return pos, np.array([w, x, y, z])
+    t = xarm6.tool_frame(q)
+    x, y, z, w = Rotation.from_matrix(t[:3, :3]).as_quat()
+    return t[:3, 3], np.array([w, x, y, z])
 
 
 @dataclass

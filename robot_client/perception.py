@@ -35,7 +35,7 @@ from proxy.grounding.refine import tool_camera
 from proxy.grounding.register import Declared
 from proxy.grounding.track import Tracker, box_half
 
-from .loop import tool_pose
+from .xarm6 import tool_frame
 
 HAND_BOX = (np.array([-0.04, -0.065, -0.01]), np.array([0.04, 0.065, 0.2]))
 """[m] The xArm gripper (fingers open or closed, its body to the flange) and the wrist camera's
@@ -43,16 +43,6 @@ mount as a box in the tool frame: cut out of every view before segmentation."""
 REGION = "surface"
 REGION_HEIGHT = 0.01
 """[m] Half the height of a fixture's destination area over its top."""
-
-
-def tool_matrix(q) -> np.ndarray:
-    """The tool pose (4 x 4, ReGuide's tool frame) for joints `q`."""
-    from scipy.spatial.transform import Rotation
-
-    pos, (w, x, y, z) = tool_pose(q)
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = Rotation.from_quat([x, y, z, w]).as_matrix(), pos
-    return out
 
 
 def _matrix(value, what: str, path) -> np.ndarray:
@@ -90,7 +80,7 @@ class Calibration:
             base = Camera.from_mujoco(arm.model, arm.data, "base", WIDTH, HEIGHT).world_from_camera
             wrist = Camera.from_mujoco(arm.model, arm.data, "wrist", WIDTH, HEIGHT).world_from_camera
             q = arm.data.qpos[arm._q_adr].copy()
-        return Calibration(base, np.linalg.inv(tool_matrix(q)) @ wrist)
+        return Calibration(base, np.linalg.inv(tool_frame(q)) @ wrist)
 
 
 @dataclass(frozen=True)
@@ -142,7 +132,7 @@ class RobotRig:
 
     def use(self, frames: dict, q) -> None:
         """The frames of this observation and the joints read with them."""
-        self._frames, self._tool = frames, tool_matrix(q)
+        self._frames, self._tool = frames, tool_frame(q)
 
     def view(self, camera: str):
         if self._frames is None:

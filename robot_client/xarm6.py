@@ -127,6 +127,19 @@ def tcp(flange: np.ndarray, offset: float = TCP_OFFSET) -> np.ndarray:
     return flange @ t
 
 
+DOWN = np.diag([1.0, -1.0, -1.0])
+"""The flange's orientation when ReGuide's tool frame is the identity (fingers down, closing
+along the world y axis)."""
+
+
+def tool_frame(q) -> np.ndarray:
+    """The tool centre point's pose (4 x 4) in ReGuide's tool convention for joints `q`: the
+    flange's frame turned half round its x axis, the identity at `HOME`."""
+    t = tcp(fk_urdf(q))
+    t[:3, :3] = t[:3, :3] @ DOWN
+    return t
+
+
 def _joints(q) -> np.ndarray:
     q = np.asarray(q, dtype=float).reshape(-1)
     if q.shape != (JOINTS,):
