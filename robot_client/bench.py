@@ -62,9 +62,8 @@ def episode(url: str, cell: T.RobotCell, layout: int, cfg: RobotBenchConfig, gui
     from .arm import Arm
     from .camera import TwinCamera
     from .demonstrator import box, placed
-    from .grounding import TwinOracle
+    from .grounding import make
     from .loop import ControlLoop, LoopStopped, Observer
-    from .perception import Calibration, RobotPerception, twin_scene
     from .twin import TwinArm
 
     objects = T.layout(cell, layout)
@@ -72,11 +71,7 @@ def episode(url: str, cell: T.RobotCell, layout: int, cfg: RobotBenchConfig, gui
     sdk.advance(0.3)   # the objects settle
     arm = Arm(sdk)
     cams = {"base": TwinCamera(sdk, "base"), "wrist": TwinCamera(sdk, "wrist")}
-    grounding = None
-    if guided:
-        kind, _, spec = cfg.grounding.partition(":")
-        grounding = (TwinOracle(sdk, objects, cell.task) if kind == "oracle" else
-                     RobotPerception(arm, twin_scene(objects, cell.task), Calibration.twin(sdk), spec or "geometric"))
+    grounding = make(cfg.grounding if guided else "none", arm, objects, cell.task)
     host, port = url.removeprefix("ws://").split(":")
     client = WebsocketClientPolicy(host, int(port))
     rest = box(sdk, cell.task.object)[0][2]

@@ -174,26 +174,11 @@ def _run(args) -> dict:
     host, _, port = args.server.removeprefix("ws://").partition(":")
     client = WebsocketClientPolicy(host, int(port or 8000), api_key=args.api_key)
     arm = _arm(args, objects)
-    source = args.grounding or ("oracle" if args.robot == "twin" else "perception")
-    kind, _, spec = source.partition(":")
-    if kind == "oracle":
-        if cell is None:
-            raise ValueError("--grounding oracle reads the twin's state: give --robot twin --cell C")
-        from .grounding import TwinOracle
+    from .grounding import make
 
-        grounding = TwinOracle(arm.sdk, objects, cell.task)
-    elif kind == "perception":
-        from .perception import Calibration, RobotPerception, SceneFile, twin_scene
-
-        if args.robot == "twin" and cell is not None:
-            scene, calibration = twin_scene(objects, cell.task), Calibration.twin(arm.sdk)
-        elif args.scene is None or args.calibration is None:
-            raise ValueError("perception on the real arm needs --scene FILE and --calibration FILE (README)")
-        else:
-            scene, calibration = SceneFile.load(args.scene), Calibration.load(args.calibration)
-        grounding = RobotPerception(arm, scene, calibration, spec or "geometric")
-    elif kind != "none":
-        raise ValueError(f"--grounding {source!r}: choose oracle, perception[:SPEC] or none")
+    default = "perception" if args.robot == "xarm6" else "oracle" if cell else "none"
+    grounding = make(args.grounding or default, arm, objects, cell.task if cell else None, args.scene,
+                     args.calibration)
     if cell is not None:
         done = lambda: placed(arm.sdk, cell.task)   # noqa: E731
     cameras = _cameras(args, arm)

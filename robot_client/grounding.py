@@ -13,6 +13,30 @@ from .demonstrator import box, entity_metadata
 from .tasks import TwinTask
 
 
+def make(source: str, arm, objects=(), task: TwinTask | None = None, scene_file=None, calibration_file=None):
+    """The Observer's grounding hook for ``--grounding SOURCE``: ``oracle`` (the twin's state),
+    ``perception[:SPEC]`` (the twin's cell declared as a lab would, posed by the twin's own
+    calibration; on the real arm `scene_file` and `calibration_file`), or ``none``."""
+    kind, _, spec = source.partition(":")
+    if kind == "none":
+        return None
+    if kind == "oracle":
+        if task is None:
+            raise ValueError("--grounding oracle reads the twin's state: give --robot twin --cell C")
+        return TwinOracle(arm.sdk, objects, task)
+    if kind != "perception":
+        raise ValueError(f"--grounding {source!r}: choose oracle, perception[:SPEC] or none")
+    from .perception import Calibration, RobotPerception, SceneFile, twin_scene
+
+    if task is not None:
+        scene, calibration = twin_scene(objects, task), Calibration.twin(arm.sdk)
+    elif scene_file is None or calibration_file is None:
+        raise ValueError("perception on the real arm needs --scene FILE and --calibration FILE (README)")
+    else:
+        scene, calibration = SceneFile.load(scene_file), Calibration.load(calibration_file)
+    return RobotPerception(arm, scene, calibration, spec or "geometric")
+
+
 class TwinOracle:
     """``reguide/entities`` and ``reguide/task`` for `task` on the twin `arm`."""
 

@@ -13,10 +13,11 @@ meant for tick k + i, so the rows already past when it arrives are dropped. A qu
 the current chunk has `replan_steps - lead` rows executed, `lead` being the measured round trip
 in ticks (rounded up), so that the next chunk is there when it is due.
 
-What stops the arm (a clean stop: `Arm.stop`, then the reason raised as `LoopStopped`): a lost
-connection to the server, a malformed chunk or a NaN in it (`safety.SafetyStop`), a camera that
-stops delivering (`camera.CameraStalled`), a controller error, running out of chunk rows, and
-Ctrl-C.
+A reply later than the chunk's last row leaves the arm holding its last target (mode 6 keeps it
+there) and the tick counted as starved; what stops the arm (a clean stop: `Arm.stop`, then the
+reason raised as `LoopStopped`) is a lost connection to the server or no reply within
+`server_timeout`, a malformed chunk or a NaN in it (`safety.SafetyStop`), a camera that stops
+delivering (`camera.CameraStalled`), a controller error, and Ctrl-C.
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ class TickLog:
     query_ms: list[float] = field(default_factory=list)   # round trip of each query
     dropped: list[int] = field(default_factory=list)      # rows of each chunk already past on arrival
     first_action_s: float | None = None                   # first observation to first executed action
+    starved: int = 0                                      # ticks with no row left (a late reply): the arm held
 
     def jitter_ms(self) -> np.ndarray:
         """|actual - scheduled| start of every tick after the first [ms]."""
@@ -84,7 +86,7 @@ class TickLog:
 
         return {"ticks": len(self.start), "jitter_p50_ms": pct(j, 50), "jitter_p99_ms": pct(j, 99),
                 "tick_busy_p99_ms": pct(np.asarray(self.busy_ms), 99), "query_p50_ms": pct(q, 50),
-                "query_p99_ms": pct(q, 99), "rows_dropped": int(sum(self.dropped)),
+                "query_p99_ms": pct(q, 99), "rows_dropped": int(sum(self.dropped)), "ticks_starved": self.starved,
                 "first_action_s": self.first_action_s}
 
 
@@ -243,11 +245,18 @@ class ControlLoop:
                 self.log.dropped.append(max(0, min(tick - origin, len(chunk))))
                 query = None
             row = tick - origin
-            if row >= len(chunk):
-                if query is not None and time.monotonic() - query.sent_at > self.timeout:
-                    raise LoopStopped(f"no reply from the server in {self.timeout:.0f} s")
-                waiting = "no query" if query is None else f"the next query still at its {query.stage}"
-                raise LoopStopped(f"the chunk ran out at tick {tick} ({waiting})")
+            if row >= len(chunk):   # starved: the arm holds its last target while the reply is late
+                if query is None:
+                    query = _Query(self._pool, self.client, self.observe, tick)
+                elif time.monotonic() - query.sent_at > self.timeout:
+                    raise LoopStopped(f"no reply from the server in {self.timeout:.0f} s (the query at its "
+                                      f"{query.stage})")
+                self.log.starved += 1
+                self.log.busy_ms.append((time.monotonic() - start) * 1e3)
+                next_at += self.tick_s
+                if self.lockstep is not None:
+                    query.join(self.timeout)
+                continue
             self.arm.command(chunk[row, :xarm6.JOINTS], chunk[row, xarm6.JOINTS])
             if self.log.first_action_s is None:
                 self.log.first_action_s = time.monotonic() - first_observed
