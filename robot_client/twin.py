@@ -216,7 +216,6 @@ class _Controller:
     tcp_boundary: list | None = None        # [x_max, x_min, y_max, y_min, z_max, z_min] [m]
     tcp_offset: list = field(default_factory=lambda: [0.0] * 6)
     tcp_load: tuple = (0.0, (0.0, 0.0, 0.0))
-    commands: int = 0
 
 
 class TwinArm:
@@ -392,7 +391,7 @@ class TwinArm:
             if c.reduced and c.reduced_speed is not None and v > c.reduced_speed + 1e-9:
                 self._fault(24)
                 return 1
-            c.target, c.speed, c.commands = q, v, c.commands + 1
+            c.target, c.speed = q, v
         return 0
 
     def get_servo_angle(self, servo_id=None, is_radian=None, is_real=False) -> tuple[int, list[float]]:
