@@ -215,6 +215,9 @@ class ControlLoop:
         except (CameraStalled, SafetyStop, ArmError, LoopStopped) as exc:
             self.arm.stop()
             raise LoopStopped(f"{exc}; the arm is stopped") from exc
+        except BaseException:   # anything else (a scene that does not register, a bug): stop, then say it
+            self.arm.stop()
+            raise
         finally:
             # the cameras' rendering contexts are the query thread's: released there
             release = self._pool.submit(self.observe.release)

@@ -172,3 +172,21 @@ def test_an_arm_with_a_controller_error_is_not_started_and_says_what_it_is():
         arm.start()
     assert arm.recover().error == 23 and arm.status().error == 0
     sdk.disconnect()
+
+
+def test_a_scene_that_does_not_register_stops_before_any_motion():
+    from proxy.grounding.register import Declared, RegistrationError
+    from robot_client.perception import Calibration, RobotPerception, SceneFile
+
+    arm = Arm(twin.TwinArm((CUBE,)))
+    cams = {"base": camera.TwinCamera(arm.sdk, "base"), "wrist": camera.TwinCamera(arm.sdk, "wrist")}
+    ghost = SceneFile("put the blue ball on the mat", (
+        Declared("blue_ball", "object", 0.2, (0.2, 0.2)), Declared("mat", "fixture", 0.004, (0.3, 0.3))),
+        ({"object": "blue_ball", "destination": "mat", "relation": "on"},))
+    observe = Observer(arm, cams, ghost.instruction, "x", {}, RobotPerception(arm, ghost, Calibration.twin(arm.sdk)))
+    arm.start()
+    loop = ControlLoop(arm, _Replies([_hold()]), observe)
+    with pytest.raises(RegistrationError, match="blue_ball|mat"):
+        loop.run(20)
+    assert arm.sdk.state == 4 and len(loop.log.start) == 0 and arm.sdk._ctl.target is None
+    arm.sdk.disconnect()
