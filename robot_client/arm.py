@@ -14,6 +14,7 @@ it with the SDK's own meaning of the code; `recover` is the operator's explicit 
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,12 +106,10 @@ class Arm:
 
     def gripper_opening(self) -> float:
         """[m] The fingers' opening, from the gripper's pulses (850 open, 0 closed)."""
-        from .twin import GRIPPER_STROKE
-
         code, pulse = self.sdk.get_gripper_position()
         if code != 0 or pulse is None:
             raise ArmError(f"cannot read the gripper (SDK code {code})")
-        return float(pulse) / xarm6.GRIPPER_OPEN_PULSE * GRIPPER_STROKE
+        return xarm6.gripper_opening(pulse)
 
     # -- starting, stopping, recovering ----------------------------------------------------------
 
@@ -165,22 +164,19 @@ class Arm:
         self._ok(self.sdk.set_servo_angle(angle=[*map(float, sent)], speed=speed, mvacc=10 * speed,
                                           is_radian=True, wait=False), "set_servo_angle")
         if gripper is not None:
-            pulse = xarm6.GRIPPER_CLOSED_PULSE if gripper > 0.5 else xarm6.GRIPPER_OPEN_PULSE
+            pulse = xarm6.gripper_pulse(gripper)
             if pulse != self._gripper_target:
                 self._ok(self.sdk.set_gripper_position(pulse, wait=False), "set_gripper_position")
                 self._gripper_target = pulse
         return sent
 
-    def move_to(self, q, seconds: float = 6.0, tick: float = 0.1, wait=None) -> bool:
+    def move_to(self, q, seconds: float = 6.0, tick: float = 0.1) -> bool:
         """Go to `q` through the safety layer, tick by tick (home); True once within 1 mrad."""
-        import time
-
-        wait = wait or time.sleep
         for _ in range(int(seconds / tick)):
             if np.max(np.abs(self.joints() - q)) < 1e-3:
                 return True
             self.command(q)
-            wait(tick)
+            time.sleep(tick)
         return bool(np.max(np.abs(self.joints() - q)) < 1e-3)
 
     def _ok(self, code, call: str) -> None:

@@ -14,7 +14,7 @@ import json
 import sys
 import time
 from contextlib import ExitStack
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +37,6 @@ class RobotBenchConfig:
     replan_steps: int = 5
     ticks: int = 300
     grounding: str = "oracle"           # or "perception[:SPEC]"
-    extra_proxy: tuple[str, ...] = field(default_factory=tuple)
 
 
 def select(spec: str) -> list[T.RobotCell]:
@@ -138,7 +137,7 @@ def run(cfg: RobotBenchConfig) -> dict:
         if "reguide" in cfg.methods:
             proxy = stack.enter_context(start_proxy([backbone.url], extra=[
                 "--profile", "joint", "--robot-model", str(model), "--stats", str(cfg.stats),
-                "--replan-steps", str(cfg.replan_steps), *cfg.extra_proxy]))
+                "--replan-steps", str(cfg.replan_steps)]))
             urls["reguide"] = proxy.url
         log = (cfg.out / "episodes.jsonl").open("w")
         jobs = [(m, c, k) for c in cells for k in range(cfg.layouts) for m in cfg.methods]

@@ -14,6 +14,7 @@ and the gripper, 0 open, 1 closed) and every entity's box centre and orientation
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -27,7 +28,7 @@ from . import tasks as T
 from . import xarm6
 from .loop import TICK, tool_pose
 from .safety import SafetyLayer
-from .twin import GRIPPER_STROKE, TwinArm, arm_spec
+from .twin import TwinArm, arm_spec
 
 MAX_TICKS = 400
 VERSION = 1
@@ -53,11 +54,9 @@ class Demonstrator:
     """Joint targets for one task on the twin `arm` (stepped by the caller, 0.1 s a tick)."""
 
     def __init__(self, arm: TwinArm, task: T.TwinTask, rng: np.random.Generator) -> None:
-        from proxy.guidance.kinematics import Chain
-
         self.arm, self.task, self.rng = arm, task, rng
         self.habits = Habits.draw(rng)
-        self.chain = Chain(arm_spec(arm.limits, fingers=False).compile(), "tcp", [f"joint{k}" for k in range(1, 7)])
+        self.chain = _chain(tuple(arm.limits))
         self.safety = SafetyLayer(arm.limits)
         self.q = np.asarray(arm.get_servo_angle()[1][:6])   # the last target sent: where IK starts from
 
@@ -68,7 +67,8 @@ class Demonstrator:
         return box(self.arm, name)
 
     def tool(self) -> np.ndarray:
-        return tool_pose(np.asarray(self.arm.get_servo_angle()[1][:6]))[0]
+        """[m] The tool centre point now."""
+        return xarm6.tool_frame(self.arm.get_servo_angle()[1][:6])[:3, 3]
 
     # -- the plan ----------------------------------------------------------------------------
 
@@ -139,11 +139,11 @@ class Demonstrator:
         contact), the yaw turned on the way; ends once the tool is within 4 mm."""
         goal = np.asarray(goal, dtype=float)
         step = self.habits.speed * TICK / (3.0 if slow else 1.0)
-        _, start_yaw = self._current_yaw()
+        start_yaw = self._target_yaw()
         turn = (yaw - start_yaw + math.pi / 2) % math.pi - math.pi / 2   # the nearer half turn
-        path = goal - self.tool()
-        n = max(1, math.ceil(float(np.linalg.norm(path)) / step))
         origin = self.tool()
+        path = goal - origin
+        n = max(1, math.ceil(float(np.linalg.norm(path)) / step))
         for k in range(1, n + 1):
             yield self._target(origin + path * k / n, start_yaw + turn * k / n, grip)
         for _ in range(max_ticks):
@@ -155,10 +155,19 @@ class Demonstrator:
         for _ in range(ticks):
             yield self._target(pos, yaw, grip)
 
-    def _current_yaw(self) -> tuple[np.ndarray, float]:
+    def _target_yaw(self) -> float:
+        """[rad] The tool's yaw at the last target sent."""
         _, quat = tool_pose(self.q)
         w, x, y, z = quat
-        return quat, float(Rotation.from_quat([x, y, z, w]).as_euler("ZYX")[0])
+        return float(Rotation.from_quat([x, y, z, w]).as_euler("ZYX")[0])
+
+
+@functools.lru_cache(maxsize=4)
+def _chain(limits: tuple):
+    """The arm's kinematic chain for the demonstrator's inverse kinematics (compiled once)."""
+    from proxy.guidance.kinematics import Chain
+
+    return Chain(arm_spec(limits, fingers=False).compile(), "tcp", [f"joint{k}" for k in range(1, 7)])
 
 
 def box(arm: TwinArm, name: str) -> tuple[np.ndarray, np.ndarray, float]:
@@ -224,10 +233,10 @@ def demonstrate(task: T.TwinTask, seed: int, images: int | None = None) -> TwinD
         rows["time"].append(t)
         rows["ee_pos"].append(pos)
         rows["ee_quat"].append(quat)
-        rows["gripper"].append(arm.get_gripper_position()[1] / xarm6.GRIPPER_OPEN_PULSE * GRIPPER_STROKE)
+        rows["gripper"].append(xarm6.gripper_opening(arm.get_gripper_position()[1]))
         if cameras:
             rows["images"].append([policy_image(c.read().rgb, images) for c in cameras])
-            rows["state"].append(np.r_[q, rows["gripper"][-1] / GRIPPER_STROKE])
+            rows["state"].append(np.r_[q, rows["gripper"][-1] / xarm6.GRIPPER_STROKE])
         rows["actions"].append(action)
         centres, quats = [], []
         for n in names:
@@ -237,7 +246,7 @@ def demonstrate(task: T.TwinTask, seed: int, images: int | None = None) -> TwinD
         rows["entity_pos"].append(centres)
         rows["entity_quat"].append(quats)
         arm.set_servo_angle(angle=list(action[:6]), speed=demo.safety.max_speed, wait=False)
-        arm.set_gripper_position(0 if action[6] > 0.5 else 850, wait=False)
+        arm.set_gripper_position(xarm6.gripper_pulse(action[6]), wait=False)
         arm.advance(TICK)
         t += TICK
         if len(rows["time"]) >= MAX_TICKS:
@@ -262,7 +271,8 @@ def entity_metadata(arm: TwinArm, objects) -> list[dict]:
                 "half_extents_local": size.tolist(), "shape": T.shape(o)}
         if o.fixture:
             meta["class"] = T.CLASSES[o.name]
-            meta["regions"] = {"surface": [[*centre[:2], centre[2] + half[2] + 0.01], [half[0], half[1], 0.01]]}
+            top = centre[2] + half[2] + T.REGION_HEIGHT
+            meta["regions"] = {T.REGION: [[*centre[:2], top], [half[0], half[1], T.REGION_HEIGHT]]}
         out.append(meta)
     return out
 
@@ -297,7 +307,7 @@ def record(path: Path, tasks: list[T.TwinTask], per_task: int, on_demo=None) -> 
                                     np.asarray(e["half_extents_local"]), e["shape"], e.get("class"),
                                     {r: (np.asarray(c), np.asarray(h)) for r, (c, h) in e.get("regions", {}).items()})
                          for e in d.entities)
-        clause = Clause(d.task.object, d.task.destination, "surface", d.task.relation)
+        clause = Clause(d.task.object, d.task.destination, T.REGION, d.task.relation)
         demos.append(Demo(f"demo_{i}", str(path), d.task.name, d.task.instruction, (clause,), entities, f["time"],
                           f["ee_pos"], f["ee_quat"], f["gripper"], f["actions"], f["entity_pos"], f["entity_quat"],
                           scene=d.task.scene))

@@ -10,7 +10,30 @@ from __future__ import annotations
 import numpy as np
 
 from .demonstrator import box, entity_metadata
-from .tasks import TwinTask
+from .tasks import REGION, TwinTask
+
+
+def entries(name: str, kind: str, pos, yaw: float, half, shape: dict, cls: str | None = None,
+            region: tuple | None = None) -> list[dict]:
+    """An entity of the side channel as the robot client sends it (an object free, a fixture
+    fixed), and for a fixture its destination area ``NAME/surface`` (`region`: its centre and
+    half extents), both turned by `yaw` about the vertical."""
+    quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    entry = {"name": name, "kind": kind, "pos": np.asarray(pos), "quat": quat, "half_extents": np.asarray(half),
+             "joint": "free" if kind == "object" else "none", "shape": shape}
+    out = [entry]
+    if kind == "fixture":
+        entry["class"] = cls or name
+        if region is not None:
+            out.append({"name": f"{name}/{REGION}", "kind": "region", "pos": np.asarray(region[0]), "quat": quat,
+                        "half_extents": np.asarray(region[1]), "joint": "none", "class": entry["class"]})
+    return out
+
+
+def task_channel(clauses) -> dict:
+    """``reguide/task`` for clauses of (object, destination fixture, relation): each destination
+    is the fixture's area."""
+    return {"clauses": [{"object": o, "destination": f"{d}/{REGION}", "relation": r} for o, d, r in clauses]}
 
 
 def make(source: str, arm, objects=(), task: TwinTask | None = None, scene_file=None, calibration_file=None):
@@ -44,20 +67,11 @@ class TwinOracle:
         self.arm, self.task = arm, task
         self.meta = entity_metadata(arm, objects)
 
-    def __call__(self, frames: dict, step: int) -> dict:
+    def __call__(self, frames: dict, step: int, q=None) -> dict:
         entities = []
         for meta in self.meta:
             centre, half, yaw = box(self.arm, meta["name"])
-            quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-            entry = {"name": meta["name"], "kind": meta["kind"], "pos": centre, "quat": quat, "half_extents": half,
-                     "joint": meta["joint"], "shape": meta["shape"]}
-            if "class" in meta:
-                entry["class"] = meta["class"]
-            entities.append(entry)
-            for region, (r_centre, r_half) in meta.get("regions", {}).items():
-                entities.append({"name": f"{meta['name']}/{region}", "kind": "region", "pos": np.asarray(r_centre),
-                                 "quat": quat, "half_extents": np.asarray(r_half), "joint": "none",
-                                 "class": meta["class"]})
-        clause = {"object": self.task.object, "destination": f"{self.task.destination}/surface",
-                  "relation": self.task.relation}
-        return {"reguide/entities": entities, "reguide/task": {"clauses": [clause]}}
+            entities += entries(meta["name"], meta["kind"], centre, yaw, half, meta["shape"], meta.get("class"),
+                                meta.get("regions", {}).get(REGION))
+        t = self.task
+        return {"reguide/entities": entities, "reguide/task": task_channel([(t.object, t.destination, t.relation)])}

@@ -96,7 +96,7 @@ class Observer:
     the prompt and the ``reguide/*`` side channel (kinematics, and what `grounding` adds)."""
 
     def __init__(self, arm: Arm, cameras: dict[str, Camera], prompt: str, episode: str,
-                 metadata: dict | None = None, grounding: Callable[[dict, int], dict] | None = None,
+                 metadata: dict | None = None, grounding: Callable[[dict, int, np.ndarray], dict] | None = None,
                  camera_timeout: float = 0.25) -> None:
         metadata = metadata or {}
         self.camera_timeout = camera_timeout   # [s] 7 frames at 30 fps: a camera later than this has stalled
@@ -112,8 +112,6 @@ class Observer:
                 cam.release()
 
     def __call__(self, step: int) -> dict[str, Any]:
-        from .twin import GRIPPER_STROKE
-
         frames = {name: cam.read(self.camera_timeout) for name, cam in self.cameras.items()}
         q = self.arm.joints()
         opening = self.arm.gripper_opening()
@@ -121,7 +119,7 @@ class Observer:
         obs = {
             self.keys["image"]: policy_image(frames["base"].rgb, self.size),
             self.keys["wrist_image"]: policy_image(frames["wrist"].rgb, self.size),
-            self.keys["state"]: np.r_[q, opening / GRIPPER_STROKE].astype(np.float32),
+            self.keys["state"]: np.r_[q, opening / xarm6.GRIPPER_STROKE].astype(np.float32),
             "prompt": self.prompt,
             "reguide/episode": self.episode,
             "reguide/step": step,
@@ -131,7 +129,7 @@ class Observer:
             "reguide/gripper": np.array([opening]),
         }
         if self.grounding is not None:
-            obs |= self.grounding(frames, step)
+            obs |= self.grounding(frames, step, q)   # the frames and the joints read with them
         return obs
 
 

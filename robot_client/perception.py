@@ -35,14 +35,13 @@ from proxy.grounding.refine import tool_camera
 from proxy.grounding.register import Declared
 from proxy.grounding.track import Tracker, box_half
 
+from .grounding import entries, task_channel
+from .tasks import REGION_HEIGHT
 from .xarm6 import tool_frame
 
 HAND_BOX = (np.array([-0.04, -0.065, -0.01]), np.array([0.04, 0.065, 0.2]))
 """[m] The xArm gripper (fingers open or closed, its body to the flange) and the wrist camera's
 mount as a box in the tool frame: cut out of every view before segmentation."""
-REGION = "surface"
-REGION_HEIGHT = 0.01
-"""[m] Half the height of a fixture's destination area over its top."""
 
 
 def _matrix(value, what: str, path) -> np.ndarray:
@@ -171,10 +170,10 @@ class RobotPerception:
     def reply(self, info: dict | None) -> None:
         self._reply = info
 
-    def __call__(self, frames: dict, step: int) -> dict:
-        self.rig.use(frames, self.arm.joints())
-        required = tuple(n for c in self.scene.clauses for n in (c["object"], c["destination"]))
+    def __call__(self, frames: dict, step: int, q) -> dict:
+        self.rig.use(frames, q)
         if self.tracker is None:
+            required = tuple(n for c in self.scene.clauses for n in (c["object"], c["destination"]))
             pushed = frozenset(c["object"] for c in self.scene.clauses if c.get("relation") == "push_toward")
             self.tracker = Tracker(self.rig, list(self.scene.declared), required, self.scene.instruction, pushed,
                                    self.wrist)
@@ -183,9 +182,8 @@ class RobotPerception:
                 self.tracker.reply(self._reply)
                 self._reply = None
             self.tracker.track()
-        return {"reguide/entities": self.entities(),
-                "reguide/task": {"clauses": [{"object": c["object"], "destination": f"{c['destination']}/{REGION}",
-                                              "relation": c.get("relation", "on")} for c in self.scene.clauses]}}
+        clauses = [(c["object"], c["destination"], c.get("relation", "on")) for c in self.scene.clauses]
+        return {"reguide/entities": self.entities(), "reguide/task": task_channel(clauses)}
 
     def entities(self) -> list[dict]:
         out = []
@@ -194,16 +192,9 @@ class RobotPerception:
                 continue
             pos, yaw = self.tracker.poses[d.name]
             half = box_half(d, yaw)
-            quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-            entry = {"name": d.name, "kind": d.kind, "pos": pos, "quat": quat, "half_extents": half,
-                     "joint": "free" if d.kind == "object" else "none",
-                     "shape": {"height": d.height, "widths": list(d.footprint)}}
-            if d.kind == "fixture":
-                entry["class"] = d.cls or d.name
-                top = np.r_[pos[:2], pos[2] + half[2] + REGION_HEIGHT]
-                out.append({"name": f"{d.name}/{REGION}", "kind": "region", "pos": top, "quat": quat,
-                            "half_extents": np.r_[half[:2], REGION_HEIGHT], "joint": "none", "class": entry["class"]})
-            out.append(entry)
+            top = (np.r_[pos[:2], pos[2] + half[2] + REGION_HEIGHT], np.r_[half[:2], REGION_HEIGHT])
+            out += entries(d.name, d.kind, pos, yaw, half, {"height": d.height, "widths": list(d.footprint)}, d.cls,
+                           top)
         return out
 
 

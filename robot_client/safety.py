@@ -79,9 +79,6 @@ class SafetyLayer:
         """[rad] The largest step a tick allows: the step limit or the speed limit, the tighter."""
         return min(self.max_step, self.max_speed * self.tick)
 
-    def inside(self, q: np.ndarray) -> bool:
-        return bool(np.all(q >= self.lo - 1e-12) and np.all(q <= self.hi + 1e-12))
-
     @staticmethod
     def lowest(q: np.ndarray) -> float:
         """[m] The height of the lower of the flange and the tool centre point."""

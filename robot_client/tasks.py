@@ -16,6 +16,10 @@ import numpy as np
 from .twin import TwinObject
 
 LAYOUTS = 10
+REGION = "surface"
+"""The destination area of a fixture: its top, the side channel's ``NAME/surface``."""
+REGION_HEIGHT = 0.01
+"""[m] Half the height of a fixture's destination area over its top."""
 JITTER = 0.03          # [m]
 YAW_JITTER = 0.4       # [rad]
 

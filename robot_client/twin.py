@@ -32,11 +32,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import xarm6
+from .xarm6 import GRIPPER_STROKE
 
 TIMESTEP = 0.002
 """[s] Physics step."""
-GRIPPER_STROKE = 0.086
-"""[m] Opening of the xArm gripper at 850 pulses."""
 GRIPPER_SPEED = 0.15
 """[m/s] How fast the twin's fingers move."""
 D435I = {"width": 640, "height": 480, "fx": 615.0, "fy": 615.0}
@@ -147,7 +146,7 @@ def _add_gripper(spec: mujoco.MjSpec, flange: mujoco.MjsBody, fingers: bool = Tr
     if not fingers:
         return
     for name, side in (("finger_left", 1), ("finger_right", -1)):
-        finger = palm.add_body(name=name, pos=[0, side * 0.0, 0])
+        finger = palm.add_body(name=name)
         finger.gravcomp = 1.0
         j = finger.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, side, 0],
                              range=[0, GRIPPER_STROKE / 2], damping=60.0, armature=0.01)
@@ -239,7 +238,6 @@ class TwinArm:
         self.is_radian, self.realtime = is_radian, realtime
         self._ctl = _Controller()
         self._q_adr = np.array([self.model.jnt_qposadr[self._jid(f"joint{k}")] for k in range(1, 7)])
-        self._v_adr = np.array([self.model.jnt_dofadr[self._jid(f"joint{k}")] for k in range(1, 7)])
         self._fingers = np.array([self.model.jnt_qposadr[self._jid(n)] for n in ("finger_left", "finger_right")])
         self._tcp = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "tcp")
         self._setpoint = np.asarray(home, dtype=float).copy()
@@ -308,22 +306,28 @@ class TwinArm:
             if not (x_min <= x <= x_max and y_min <= y <= y_max and z_min <= z <= z_max):
                 self._fault(35)
 
-    def _fault(self, code: int) -> None:
-        """A controller error: the arm stops where it is and waits for the operator."""
-        self._ctl.error, self._ctl.state, self._ctl.target = code, 4, None
+    def _halt(self) -> None:
+        """Stop where the arm is (state 4): the motion's target dropped, the setpoint held."""
+        self._ctl.state, self._ctl.target = 4, None
         self._setpoint = self.data.qpos[self._q_adr].copy()
 
-    # -- the SDK's interface -------------------------------------------------------------------
+    def _fault(self, code: int) -> None:
+        """A controller error: the arm stops where it is and waits for the operator."""
+        self._ctl.error = code
+        self._halt()
 
-    def _angles_in(self, values) -> np.ndarray:
-        q = np.asarray(values, dtype=float).reshape(-1)[: self.axis]
-        return q if self.is_radian else np.radians(q)
+    def _radians(self, values, is_radian: bool | None) -> np.ndarray:
+        """Angles of a call in radians (the call's `is_radian`, else the API's default)."""
+        v = np.asarray(values, dtype=float)
+        return v if (self.is_radian if is_radian is None else is_radian) else np.radians(v)
+
+    # -- the SDK's interface -------------------------------------------------------------------
 
     def motion_enable(self, enable: bool = True, servo_id=None) -> int:
         with self.lock:
             self._ctl.enabled = bool(enable)
             if not enable:
-                self._ctl.state = 4
+                self._halt()
         return 0
 
     def set_mode(self, mode: int = 0, **_) -> int:
@@ -336,10 +340,9 @@ class TwinArm:
             c = self._ctl
             if state == 0 and (c.error or not c.enabled):
                 return 1 if c.error else 0   # the SDK's code 1: the controller has an error
-            c.state = int(state)
             if state in (3, 4):
-                c.target = None
-                self._setpoint = self.data.qpos[self._q_adr].copy()
+                self._halt()
+            c.state = int(state)
         return 0
 
     def get_state(self) -> tuple[int, int]:
@@ -368,7 +371,6 @@ class TwinArm:
     def set_servo_angle(self, servo_id=None, angle=None, speed=None, mvacc=None, mvtime=None, relative=False,
                         is_radian=None, wait=False, timeout=None, radius=None, **_) -> int:
         """Mode 6: replan towards `angle` at `speed` from wherever the arm is."""
-        radian = self.is_radian if is_radian is None else is_radian
         with self.lock:
             c = self._ctl
             if not self.connected:
@@ -377,8 +379,7 @@ class TwinArm:
                 return 1
             if c.state != 0 or c.mode not in (0, 6):
                 return 9   # the SDK's code 9: not ready to move
-            q = np.asarray(angle, dtype=float).reshape(-1)[: self.axis]
-            q = q if radian else np.radians(q)
+            q = self._radians(angle, is_radian).reshape(-1)[: self.axis]
             if not np.all(np.isfinite(q)):
                 self._ctl.warn = 12
                 return 12
@@ -386,8 +387,7 @@ class TwinArm:
             if any(v < lo - 1e-3 or v > hi + 1e-3 for v, (lo, hi) in zip(q, limits)):
                 self._fault(23)
                 return 1
-            v = float(speed if speed is not None else 1.0)
-            v = v if radian else math.radians(v)
+            v = float(self._radians(1.0 if speed is None else speed, is_radian))
             if c.reduced and c.reduced_speed is not None and v > c.reduced_speed + 1e-9:
                 self._fault(24)
                 return 1
@@ -425,13 +425,13 @@ class TwinArm:
         if not self._ctl.gripper_enabled:
             return 0
         with self.lock:
-            self._ctl.gripper_target = float(np.clip(pos, 0, 850)) / 850 * GRIPPER_STROKE
+            self._ctl.gripper_target = xarm6.gripper_opening(np.clip(pos, 0, xarm6.GRIPPER_OPEN_PULSE))
         return 0
 
     def get_gripper_position(self, **_) -> tuple[int, float]:
         with self.lock:
             opening = float(np.sum(self.data.qpos[self._fingers]))
-        return 0, opening / GRIPPER_STROKE * 850
+        return 0, opening / GRIPPER_STROKE * xarm6.GRIPPER_OPEN_PULSE
 
     def get_err_warn_code(self, show=False, lang="en") -> tuple[int, list[int]]:
         return 0, [self._ctl.error, self._ctl.warn]
@@ -447,20 +447,16 @@ class TwinArm:
 
     def emergency_stop(self) -> int:
         with self.lock:
-            self._ctl.state, self._ctl.target = 4, None
-            self._setpoint = self.data.qpos[self._q_adr].copy()
+            self._halt()
         return 0
 
     def set_reduced_joint_range(self, joint_range, is_radian=None) -> int:
-        radian = self.is_radian if is_radian is None else is_radian
-        r = np.asarray(joint_range, dtype=float)
-        r = r if radian else np.radians(r)
+        r = self._radians(joint_range, is_radian)
         self._ctl.reduced_range = [tuple(r[2 * k:2 * k + 2]) for k in range(self.axis)]
         return 0
 
     def set_reduced_max_joint_speed(self, speed, is_radian=None) -> int:
-        radian = self.is_radian if is_radian is None else is_radian
-        self._ctl.reduced_speed = float(speed if radian else math.radians(speed))
+        self._ctl.reduced_speed = float(self._radians(speed, is_radian))
         return 0
 
     def set_reduced_tcp_boundary(self, boundary) -> int:
@@ -496,7 +492,3 @@ class TwinArm:
             t[:3, :3] = self.data.xmat[bid].reshape(3, 3)
             t[:3, 3] = self.data.xpos[bid]
         return t
-
-    def body_pos(self, name: str) -> np.ndarray:
-        with self.lock:
-            return self.data.xpos[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)].copy()

@@ -75,6 +75,18 @@ TCP_OFFSET = 0.172
 
 GRIPPER_OPEN_PULSE, GRIPPER_CLOSED_PULSE = 850, 0
 """The gripper's command range in the SDK's pulses; its drive joint is (850 - pulse) / 1000 rad."""
+GRIPPER_STROKE = 0.086
+"""[m] The xArm gripper's opening at 850 pulses."""
+
+
+def gripper_opening(pulse: float) -> float:
+    """[m] The fingers' opening for the gripper's position in pulses (850 open, 0 closed)."""
+    return float(pulse) / GRIPPER_OPEN_PULSE * GRIPPER_STROKE
+
+
+def gripper_pulse(command: float) -> int:
+    """The pulses for the joint layout's gripper command (0 open, 1 closed; over 0.5 closes)."""
+    return GRIPPER_CLOSED_PULSE if command > 0.5 else GRIPPER_OPEN_PULSE
 
 HOME = (0.0, -0.45, -0.95, 0.0, 1.4, 0.0)
 """[rad] A home pose with the tool pointing straight down, 0.351 m in front of the base and

@@ -14,9 +14,7 @@ from proxy.grounding.detect import GEOMETRIC, Detection, make
 from proxy.grounding.refine import tool_camera
 from proxy.grounding.register import Declared, RegistrationError, register
 from proxy.grounding.scene import phrased, scene_segments
-from proxy.grounding.track import Hold, Tracker
-
-__all__ = ["Hold", "OracleSeg", "PerceivedScene", "SimRig", "declared", "picture", "render_rgbd"]
+from proxy.grounding.track import Tracker
 
 from .env import TabletopEnv
 from .scene import Layout

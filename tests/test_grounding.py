@@ -247,7 +247,8 @@ def test_a_grasp_that_missed_is_seen_once_the_hand_has_lifted():
     """Perception in the episode client: fingers closed beside the object looked like a grasp
     (the estimate would have flown with the hand); once the hand has risen, the agent view
     still registers the object where it was, so it is no longer held, and stays there."""
-    from sim_clients.perception import Hold, PerceivedScene
+    from proxy.grounding.track import Hold
+    from sim_clients.perception import PerceivedScene
 
     cell = get_cell("O2")
     env = TabletopEnv(cell.task.layout)

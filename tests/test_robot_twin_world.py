@@ -127,7 +127,7 @@ def test_perception_on_the_twin_registers_the_table_as_the_oracle_sees_it():
     arm.sdk.advance(0.3)
     cams = {"base": TwinCamera(arm.sdk, "base"), "wrist": TwinCamera(arm.sdk, "wrist")}
     frames = {n: c.read() for n, c in cams.items()}
-    got = RobotPerception(arm, twin_scene(objects, cell.task), Calibration.twin(arm.sdk))(frames, 0)
+    got = RobotPerception(arm, twin_scene(objects, cell.task), Calibration.twin(arm.sdk))(frames, 0, arm.joints())
     truth = {e["name"]: e["pos"] for e in TwinOracle(arm.sdk, objects, cell.task)({}, 0)["reguide/entities"]}
     seen = {e["name"]: e["pos"] for e in got["reguide/entities"]}
     assert set(seen) == set(truth)
