@@ -56,7 +56,7 @@ def episode(url: str, cell: T.RobotCell, layout: int, cfg: RobotBenchConfig, gui
     """One lockstep episode; its record in the simulated benchmark's fields."""
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-    from sim_clients.benchmark.run import summarise
+    from sim_clients.benchmark.report import summarise
 
     from .arm import Arm
     from .camera import TwinCamera
@@ -110,7 +110,7 @@ def run(cfg: RobotBenchConfig) -> dict:
     """Every (method, cell, layout) once; writes the run's files into `cfg.out`."""
     from proxy.procs import ManagedProcess, free_port, start_proxy
     from sim_clients.benchmark import report
-    from sim_clients.record import bar
+    from sim_clients.progress import bar
 
     from .twin import arm_spec
 

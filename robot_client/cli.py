@@ -237,7 +237,7 @@ def main(argv=None) -> int:
             from .demonstrator import record
 
             chosen = _task_names(args.tasks)
-            from sim_clients.record import bar
+            from sim_clients.progress import bar
 
             with bar(len(chosen) * args.demos, "twin demonstrations") as shown:
                 failed = []

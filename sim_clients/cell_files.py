@@ -32,9 +32,10 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
+from .axes import AXES
 from .catalog import FIXTURES, OBJECTS
-from .cells import AXES, TRIALS, Cell, generate_states, rounded_state, validate
-from .record import bar
+from .cells import TRIALS, Cell, generate_states, rounded_state, validate
+from .progress import bar
 from .scene import HOSTS, Entity
 from .tasks import TRAIN, Clause, Placement
 

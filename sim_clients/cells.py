@@ -25,7 +25,6 @@ from .predicates import goal_holds
 from .scene import Entity
 from .tasks import TRAIN, Clause, Placement, Task
 
-AXES = ("Orig", "Target Region", "Target Object", "Unseen Object", "Task Scene")
 TRIALS = 50
 DATA = Path(__file__).parent / "data" / "cells.json"
 

@@ -181,7 +181,8 @@ def _tasks(spec: str):
 
 
 def _record(args) -> None:
-    from .record import bar, demonstrations, write
+    from .progress import bar
+    from .record import demonstrations, write
 
     tasks = _tasks(args.tasks)
     if args.demos < 1:
@@ -315,7 +316,8 @@ def _train_backbone(args) -> None:
     """The same training demonstrations as `record` (same seeds), rendered, into a VINN index,
     a BC network or the visuomotor network."""
     from .backbones.vinn import VinnIndex, demo_frames
-    from .record import bar, demonstrations
+    from .progress import bar
+    from .record import demonstrations
 
     if args.backbone == "visuomotor":
         _train_visuomotor(args)
@@ -472,7 +474,7 @@ def _run(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .episode import EpisodeError
+    from .link import EpisodeError
 
     args = _parser().parse_args(argv)
     try:

@@ -32,7 +32,8 @@ def main() -> None:
     from .backbones.vinn import VinnIndex, demo_frames
     from .benchmark import report
     from .benchmark.run import BenchConfig, run
-    from .record import bar, demonstrations, write
+    from .progress import bar
+    from .record import demonstrations, write
     from .tasks import TRAIN
 
     OUT.mkdir(parents=True, exist_ok=True)

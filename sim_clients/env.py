@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import hand
+from . import geometry, hand
 from .scene import IMAGE_SIZE, Layout, compile_layout
 
 
@@ -103,13 +103,7 @@ class TabletopEnv:
 
     def box(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """Centre and half-extents of the entity's world axis-aligned bounding box [m]."""
-        geoms = self._geoms[name]
-        local = self.model.geom_aabb[geoms]  # (n, 6): centre, half-size in the geom frame
-        xmat = self.data.geom_xmat[geoms].reshape(-1, 3, 3)
-        centre = self.data.geom_xpos[geoms] + np.einsum("nij,nj->ni", xmat, local[:, :3])
-        half = np.einsum("nij,nj->ni", np.abs(xmat), local[:, 3:])
-        lo, hi = (centre - half).min(axis=0), (centre + half).max(axis=0)
-        return (lo + hi) / 2, (hi - lo) / 2
+        return geometry.aabb(self.model, self.data, self._geoms[name])
 
     def region_box(self, fixture: str, region: str) -> tuple[np.ndarray, np.ndarray]:
         """Centre and half-extents of a fixture's region, world axis-aligned [m]."""
@@ -135,25 +129,8 @@ class TabletopEnv:
         return False
 
     def shape(self, name: str, grid: int = 24) -> dict:
-        """Geometric identity descriptor (paper App. A.6): height, the two horizontal widths
-        (wider first) of the box at rest, and the top fill: the share of a grid x grid lattice
-        of downward rays over the footprint whose first hit on the entity lies in its top quarter."""
-        centre, half = self.box(name)
-        xs = np.linspace(centre[0] - half[0], centre[0] + half[0], grid + 2)[1:-1]
-        ys = np.linspace(centre[1] - half[1], centre[1] + half[1], grid + 2)[1:-1]
-        top, height = centre[2] + half[2], 2 * half[2]
-        start_z = top + 0.05
-        geomid = np.zeros(1, dtype=np.int32)
-        body = self.body[name]
-        hits = 0
-        for x in xs:
-            for y in ys:
-                dist = mujoco.mj_ray(self.model, self.data, np.array([x, y, start_z]), np.array([0.0, 0.0, -1.0]),
-                                     None, 1, -1, geomid)
-                if dist >= 0 and self.model.geom_bodyid[geomid[0]] == body and start_z - dist >= top - height / 4:
-                    hits += 1
-        widths = sorted((2 * half[0], 2 * half[1]), reverse=True)
-        return {"height": float(height), "widths": [float(w) for w in widths], "top_fill": hits / grid**2}
+        """Geometric identity descriptor of the entity at rest (`geometry.shape`)."""
+        return geometry.shape(self.model, self.data, {int(self.body[name])}, *self.box(name), grid=grid)
 
     # -- observations ----------------------------------------------------------------------
 

@@ -16,24 +16,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import websockets
-from websockets.sync.client import connect
-
-from proxy import wire
 
 from .backbones.habitual import STATE_KEY, world_state
 from .cells import Cell, initial_state
 from .env import TabletopEnv
+from .link import open_link, query
 from .predicates import goal_holds
 from .record import entity_metadata
 
 IDLE_STEPS = 10
 MAX_STEPS = 520
 IDLE_ACTION = np.r_[np.zeros(6), -1.0]
-
-
-class EpisodeError(RuntimeError):
-    """The server could not be reached, or answered something that is not a result."""
 
 
 @dataclass(frozen=True)
@@ -135,67 +128,47 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
     env = env if env is not None and env.layout == cell.task.layout else TabletopEnv(cell.task.layout)
     env.reset(initial_state(cell, trial))
     episode = f"{cell.name}-{trial}"
-    headers = {"Authorization": f"Api-Key {config.api_key}"} if config.api_key else None
     start = time.perf_counter()
-    try:
-        ws = connect(config.server, compression=None, max_size=None, additional_headers=headers, open_timeout=10)
-    except (OSError, websockets.InvalidHandshake, TimeoutError) as exc:
-        raise EpisodeError(f"cannot connect to {config.server}: {exc}") from None
+    ws, _ = open_link(config.server, config.api_key)
     infos, query_s, sim_s, errors = [], [], 0.0, []
     success, steps, lifted = False, 0, False
     rest = {c.object: env.box(c.object)[0][2] for c in cell.task.clauses}
     with ws:
-        try:
-            wire.unpackb(ws.recv(timeout=60))  # the server's metadata comes first
-            for _ in range(IDLE_STEPS):
-                env.step(IDLE_ACTION)
-            scene = None
-            source = grounding_source(config.grounding)
-            if source.startswith("perception:"):
-                from proxy.grounding import GroundingError
+        for _ in range(IDLE_STEPS):
+            env.step(IDLE_ACTION)
+        scene = None
+        source = grounding_source(config.grounding)
+        if source.startswith("perception:"):
+            from proxy.grounding import GroundingError
 
-                from .perception import PerceivedScene
+            from .perception import PerceivedScene
 
-                try:
-                    scene = PerceivedScene(env, cell, source.split(":", 1)[1], config.refine)
-                except GroundingError as exc:  # not registered, or unusable input: the episode fails; no fallback
-                    return _record(cell, trial, False, 0, "registration", start, query_s, 0.0, infos) | {
-                        "registration": str(exc), "grounding": source}
-            pending: list[np.ndarray] = []
-            while steps < config.max_steps:
-                if not pending:
-                    obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding, config.diagnostic,
-                                      scene)
-                    if scene is not None:   # for the report only: the estimates against the simulator
-                        errors.append(scene_error(env, cell, scene))
-                    t = time.perf_counter()
-                    ws.send(wire.packb(obs))
-                    reply = ws.recv(timeout=600)
-                    query_s.append(time.perf_counter() - t)
-                    if isinstance(reply, str):
-                        raise EpisodeError(f"server error:\n{reply}")
-                    result = wire.unpackb(reply)
-                    chunk = np.asarray(result["actions"])
-                    if chunk.ndim != 2 or len(chunk) < config.replan_steps:
-                        raise EpisodeError(
-                            f"action chunk of shape {chunk.shape} has fewer than {config.replan_steps} rows")
-                    pending = list(chunk[: config.replan_steps])
-                    infos.append(result.get("reguide"))
-                    if scene is not None:
-                        scene.reply(env, result.get("reguide"))
-                t = time.perf_counter()
-                env.step(pending.pop(0))
-                steps += 1
-                lifted = lifted or _lifted(env, cell, rest)
-                done = goal_holds(env, cell.task.clauses)
-                sim_s += time.perf_counter() - t
-                if done:
-                    success = True
-                    break
-        except websockets.ConnectionClosed as exc:
-            raise EpisodeError(f"server closed the connection: {exc}") from None
-        except (KeyError, wire.WireError) as exc:
-            raise EpisodeError(f"bad reply from the server: {exc}") from None
+            try:
+                scene = PerceivedScene(env, cell, source.split(":", 1)[1], config.refine)
+            except GroundingError as exc:  # not registered, or unusable input: the episode fails; no fallback
+                return _record(cell, trial, False, 0, "registration", start, query_s, 0.0, infos) | {
+                    "registration": str(exc), "grounding": source}
+        pending: list[np.ndarray] = []
+        while steps < config.max_steps:
+            if not pending:
+                obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding, config.diagnostic,
+                                  scene)
+                if scene is not None:   # for the report only: the estimates against the simulator
+                    errors.append(scene_error(env, cell, scene))
+                pending, info, seconds = query(ws, obs, config.replan_steps)
+                query_s.append(seconds)
+                infos.append(info)
+                if scene is not None:
+                    scene.reply(env, info)
+            t = time.perf_counter()
+            env.step(pending.pop(0))
+            steps += 1
+            lifted = lifted or _lifted(env, cell, rest)
+            done = goal_holds(env, cell.task.clauses)
+            sim_s += time.perf_counter() - t
+            if done:
+                success = True
+                break
     record = _record(cell, trial, success, steps, None if success else failure_stage(env, cell, lifted), start,
                      query_s, sim_s, infos)
     if scene is None:

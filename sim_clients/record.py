@@ -21,7 +21,6 @@ Frame t holds the observation before action t is applied.
 from __future__ import annotations
 
 import json
-import sys
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -216,13 +215,3 @@ def read(path: Path) -> list[Demo]:
                 actions=g["actions"][()], obs={k: v[()] for k, v in g["obs"].items()}, time=g["time"][()],
                 first_frame=g["first_frame"][()] if "first_frame" in g else None))
     return demos
-
-
-def bar(total: int, desc: str, initial: int = 0):
-    """A tqdm progress bar on stderr: redrawn in place on a terminal; written to a log file at
-    most every 30 s (with plain characters), so that long background runs show where they are."""
-    from tqdm import tqdm
-
-    tty = sys.stderr.isatty()
-    return tqdm(total=total, desc=desc, initial=initial, file=sys.stderr, ascii=not tty,
-                mininterval=0.2 if tty else 30.0, dynamic_ncols=tty)

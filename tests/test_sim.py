@@ -11,6 +11,7 @@ import pytest
 from proxy.procs import start_proxy, start_reference_upstream
 from sim_clients import cells as cells_mod
 from sim_clients import hand
+from sim_clients.axes import AXES
 from sim_clients.catalog import FIXTURES, OBJECTS
 from sim_clients.cells import CELLS, get_cell, initial_state, validate
 from sim_clients.cli import main as sim_main
@@ -28,7 +29,7 @@ def test_catalogue_has_the_breadth_the_benchmark_needs():
     assert len(TRAIN) >= 10 and any(len(t.clauses) == 2 for t in TRAIN.values())
     goal_scene = [t for t in TRAIN.values() if t.suite == "goal"]
     assert len(goal_scene) >= 3 and len({t.entities for t in goal_scene}) == 1  # one scene, several instructions
-    for axis in cells_mod.AXES[1:]:
+    for axis in AXES[1:]:
         assert sum(c.axis == axis for c in CELLS.values()) >= 4, axis
 
 

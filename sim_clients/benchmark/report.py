@@ -12,12 +12,27 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..cells import AXES  # noqa: E402
+from ..axes import AXES  # noqa: E402
 from .stats_tests import mcnemar, paired_bootstrap, wilson  # noqa: E402
 
 COMPOSITIONAL = AXES[1:]
 """The simulated benchmark's axes; a results file may name its own (``axes``, the first the
 training tasks'), as the robot protocol does."""
+
+
+def summarise(replies: list[dict | None]) -> dict:
+    """What the report reads of an episode's reply infos: transports started, replans under
+    transport by cause, guidance time per replan, the mode of each replan, the first hand-back's
+    stage and the replans the replacement study replaced."""
+    infos = [i for i in replies if i]
+    return {
+        "transports": sum("started" in i.get("event", "") for i in infos),
+        "causes": dict(Counter(i["cause"] for i in infos if i.get("mode") == "transport")),
+        "guidance_ms": [i.get("guidance_ms", 0.0) for i in infos],
+        "timeline": [i.get("mode", "") for i in infos],
+        "first_hand_back": next((i["first_hand_back"] for i in infos if "first_hand_back" in i), None),
+        "replaced_replans": sum("replaced" in i for i in infos),
+    }
 
 
 def _episodes(cells: dict, axis: str | None = None) -> list[dict]:

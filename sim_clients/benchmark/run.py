@@ -33,7 +33,8 @@ from ..backbones import serve
 from ..cell_files import load as load_cells
 from ..cells import Cell, get_cell, select
 from ..episode import EpisodeConfig, run_episode
-from ..record import bar
+from ..progress import bar
+from .report import summarise
 
 
 @dataclass(frozen=True)
@@ -136,21 +137,6 @@ def _episode(job: tuple) -> dict:
                          trial)
     replies = record.pop("reguide")
     return record | {"method": method} | summarise(replies)
-
-
-def summarise(replies: list[dict | None]) -> dict:
-    """What the report reads of an episode's reply infos: transports started, replans under
-    transport by cause, guidance time per replan, the mode of each replan, the first hand-back's
-    stage and the replans the replacement study replaced."""
-    infos = [i for i in replies if i]
-    return {
-        "transports": sum("started" in i.get("event", "") for i in infos),
-        "causes": dict(Counter(i["cause"] for i in infos if i.get("mode") == "transport")),
-        "guidance_ms": [i.get("guidance_ms", 0.0) for i in infos],
-        "timeline": [i.get("mode", "") for i in infos],
-        "first_hand_back": next((i["first_hand_back"] for i in infos if "first_hand_back" in i), None),
-        "replaced_replans": sum("replaced" in i for i in infos),
-    }
 
 
 def _episodes(cfg: BenchConfig, jobs: list[tuple]) -> Iterator[dict]:

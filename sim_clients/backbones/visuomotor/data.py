@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from ...demonstrator import VERSION as DEMONSTRATOR
-from ...record import Perturbation, bar, demonstrations
+from ...progress import bar
+from ...record import Perturbation, demonstrations
 from ...tasks import Task
 from .model import resize
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from ...record import bar
+from ...progress import bar
 from ..features import words
 from . import model as M
 from .data import FrameSet

@@ -1,0 +1,238 @@
+"""LIBERO's simulator as our episode loop sees it: openpi's LIBERO observation, LIBERO's own
+success check, and the oracle ``reguide/*`` side channel read from LIBERO's MuJoCo model.
+
+`LiberoWorld` wraps one BDDL problem in LIBERO's `OffScreenRenderEnv`. Its camera observables
+are switched off; `images()` renders the two cameras with the same call robosuite's observables
+make (so the arrays are identical), only when an observation is sent: with a replan every 5
+steps that is one render in 5 steps.
+
+The side channel (the project's docs/side-channel.md):
+
+* every object and fixture of the BDDL problem but the host surface (the table or counter),
+  named as in the BDDL, with the world box of its collision geoms, its orientation, its joint
+  (``free`` for movable objects, ``none`` for fixtures), its G2 shape descriptor measured at rest
+  and its category as ``class``;
+* every region of a fixture or object that the problem declares (a MuJoCo site of the same name),
+  as ``{parent}/{region}``, kind ``region``, its box the site's box, its class the parent's
+  category (``wooden_cabinet_1_top_region`` becomes ``wooden_cabinet_1/top_region``);
+* the task: the BDDL goal's ``On``/``In`` predicates as clauses.
+
+Runs in LIBERO's own virtual environment (``make env-libero``): it imports LIBERO, robosuite
+and LIBERO's MuJoCo, never the project's simulator.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .. import geometry  # noqa: E402
+
+CAMERAS = ("agentview", "robot0_eye_in_hand")
+"""The two cameras of openpi's LIBERO example: the scene and the wrist."""
+CAMERA_SIZE = 256
+"""openpi's LIBERO example renders 256 x 256 and the policy sees them resized (with padding) to 224."""
+HOST_SURFACES = ("table", "kitchen_table", "living_room_table", "study_table", "floor")
+"""Fixture categories that are the scene's support, not entities of the task."""
+
+
+@dataclass(frozen=True)
+class Render:
+    """Rendering settings (what a step costs; `reguide-libero speed` measures them). The
+    defaults are LIBERO's; `shadows` and `multisamples` change the images the policy sees."""
+
+    shadows: bool = True
+    multisamples: int | None = None   # None: the model's own (MuJoCo's default 4)
+
+
+def region_entity_name(parent: str, site: str) -> str | None:
+    """``wooden_cabinet_1_top_region`` of `parent` ``wooden_cabinet_1`` -> ``wooden_cabinet_1/top_region``."""
+    prefix = parent + "_"
+    return parent + "/" + site[len(prefix):] if site.startswith(prefix) and len(site) > len(prefix) else None
+
+
+def quat_to_axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
+    """A rotation vector from a robosuite quaternion (x, y, z, w), as openpi's LIBERO example
+    builds its state."""
+    q = np.asarray(quat_xyzw, dtype=float).copy()
+    q[3] = np.clip(q[3], -1.0, 1.0)
+    s = np.sqrt(1.0 - q[3] * q[3])
+    if np.isclose(s, 0.0):
+        return np.zeros(3)
+    return q[:3] * 2.0 * np.arccos(q[3]) / s
+
+
+class LiberoWorld:
+    """One LIBERO problem (a BDDL file): reset to a stored state, step 7-D OSC deltas, observe."""
+
+    def __init__(self, bddl: str | Path, camera_size: int = CAMERA_SIZE, render: Render = Render(),
+                 cameras: bool = True) -> None:
+        from libero.libero.envs import OffScreenRenderEnv
+
+        self.bddl = Path(bddl)
+        if not self.bddl.is_file():
+            raise FileNotFoundError(f"no BDDL file {self.bddl}")
+        self.camera_size = camera_size
+        self.cameras = cameras
+        self.env = OffScreenRenderEnv(bddl_file_name=str(self.bddl), camera_heights=camera_size,
+                                      camera_widths=camera_size, use_camera_obs=False,
+                                      has_offscreen_renderer=cameras)
+        self.inner = self.env.env
+        self.render = render
+        problem = self.inner.parsed_problem
+        self.instruction = " ".join(problem["language_instruction"])
+        self.category = {n: c for group in ("objects", "fixtures") for c, names in problem[group].items()
+                         for n in names}
+        self.fixtures = {n for names in problem["fixtures"].values() for n in names}
+        self.names = [n for n in self.category if self.category[n] not in HOST_SURFACES]
+        self.goal = [tuple(g) for g in problem["goal_state"]]
+        self._declared_regions = set(problem["regions"])
+        self._shapes: dict[str, dict] = {}
+        self._bind()
+        self.steps = 0
+
+    # -- the episode ----------------------------------------------------------------------
+
+    def reset(self, state: np.ndarray, seed: int = 0) -> dict:
+        """LIBERO's reset, then the stored MuJoCo state, as openpi's example does. LIBERO samples
+        the fixtures' placement (a few mm) from NumPy's global generator at each reset and the
+        state does not hold it, so `seed` is set first: a trial's scene is the same for every
+        method. The shapes (G2) are measured here, at rest."""
+        self.env.seed(seed)
+        self.env.reset()
+        self._bind()   # a hard reset builds a new model and simulator
+        obs = self.env.set_init_state(np.asarray(state))
+        self._shapes = {n: geometry.shape(self.model, self.data, self._bodies[n], *self.box(n)) for n in self.names}
+        self.steps = 0
+        self._obs = obs
+        return obs
+
+    def step(self, action: np.ndarray) -> dict:
+        obs, _, _, _ = self.env.step(np.asarray(action, dtype=float))
+        self.steps += 1
+        self._obs = obs
+        return obs
+
+    def success(self) -> bool:
+        return bool(self.env.check_success())
+
+    def state(self) -> np.ndarray:
+        """The flattened MuJoCo state, in the layout of LIBERO's ``states`` datasets."""
+        return np.asarray(self.env.get_sim_state())
+
+    def close(self) -> None:
+        self.env.close()
+
+    # -- what is sent ---------------------------------------------------------------------
+
+    def images(self) -> dict[str, np.ndarray]:
+        """The two cameras as robosuite's observables render them (OpenGL convention: upside down)."""
+        if not self.cameras:
+            raise RuntimeError("this world was made without cameras")
+        return {c: self.inner.sim.render(camera_name=c, width=self.camera_size, height=self.camera_size)
+                for c in CAMERAS}
+
+    def proprio(self) -> np.ndarray:
+        """openpi's LIBERO state: TCP position, its rotation vector, the two finger positions."""
+        o = self._obs
+        return np.concatenate([o["robot0_eef_pos"], quat_to_axis_angle(o["robot0_eef_quat"]),
+                               o["robot0_gripper_qpos"]]).astype(np.float32)
+
+    def box(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Centre and half-extents [m] of an entity's world box, or of a region's site."""
+        if name in self._regions:
+            site, _ = self._regions[name]
+            xmat = self.data.site_xmat[site].reshape(3, 3)
+            return self.data.site_xpos[site].copy(), np.abs(xmat) @ self.model.site_size[site]
+        return geometry.aabb(self.model, self.data, self._geoms[name])
+
+    def entities(self) -> list[dict]:
+        out = []
+        for n in self.names:
+            centre, half = self.box(n)
+            body = self.inner.obj_body_id[n]
+            out.append({"name": n, "kind": "fixture" if n in self.fixtures else "object", "pos": centre,
+                        "quat": self.data.xquat[body].copy(), "half_extents": half,
+                        "joint": "none" if n in self.fixtures else "free", "shape": self._shapes.get(n),
+                        "class": self.category[n]})
+        for name, (_, parent) in self._regions.items():
+            centre, half = self.box(name)
+            out.append({"name": name, "kind": "region", "pos": centre,
+                        "quat": self.data.xquat[self.inner.obj_body_id[parent]].copy(), "half_extents": half,
+                        "joint": "none", "class": self.category[parent]})
+        return out
+
+    def clauses(self) -> list[dict]:
+        """The goal's placements as side-channel clauses (a target that is a region is named
+        as its region entity)."""
+        out = []
+        for pred, *args in self.goal:
+            if pred not in ("on", "in") or len(args) != 2:
+                continue
+            obj, target = args
+            dest = next((r for r, (_, parent) in self._regions.items()
+                         if target == parent + "_" + r.split("/", 1)[1]), target)
+            out.append({"object": obj, "destination": dest, "relation": pred})
+        return out
+
+    def side_channel(self, episode: str, step: int) -> dict:
+        o = self._obs
+        q = o["robot0_eef_quat"]
+        fingers = o["robot0_gripper_qpos"]
+        return {
+            "reguide/episode": episode,
+            "reguide/step": step,
+            "reguide/ee_pos": np.asarray(o["robot0_eef_pos"], dtype=float),
+            "reguide/ee_quat": np.array([q[3], q[0], q[1], q[2]], dtype=float),
+            "reguide/gripper": np.array([float(fingers[0] - fingers[1])]),
+            "reguide/entities": self.entities(),
+            "reguide/task": {"clauses": self.clauses()},
+        }
+
+    # -- helpers --------------------------------------------------------------------------
+
+    def _bind(self) -> None:
+        """Read the current model (ids, geoms, region sites) and apply the render settings."""
+        sim = self.inner.sim
+        self.model: mujoco.MjModel = sim.model._model
+        self.data: mujoco.MjData = sim.data._data
+        self._bodies = {n: self._subtree(self.inner.obj_body_id[n]) for n in self.names}
+        self._geoms = {n: self._collision_geoms(b) for n, b in self._bodies.items()}
+        self._regions = {}
+        for i in range(self.model.nsite):
+            site = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_SITE, i)
+            if site not in self._declared_regions:
+                continue
+            for parent in self.names:
+                name = region_entity_name(parent, site)
+                if name:
+                    self._regions[name] = (i, parent)
+        if not self.render.shadows:
+            self.model.light_castshadow[:] = 0
+        context = sim._render_context_offscreen
+        if self.render.multisamples is not None and context is not None:
+            self.model.vis.quality.offsamples = self.render.multisamples
+            context._set_mujoco_context_and_buffers()   # the sample count is read when a context is made
+
+    def _subtree(self, root: int) -> set[int]:
+        parent = self.model.body_parentid
+        out = set()
+        for b in range(self.model.nbody):
+            a = b
+            while a not in (0, root):
+                a = int(parent[a])
+            if a == root:
+                out.add(b)
+        return out
+
+    def _collision_geoms(self, bodies: set[int]) -> np.ndarray:
+        inside = np.isin(self.model.geom_bodyid, list(bodies))
+        collides = (self.model.geom_contype != 0) | (self.model.geom_conaffinity != 0)
+        geoms = np.flatnonzero(inside & collides)
+        return geoms if len(geoms) else np.flatnonzero(inside)
