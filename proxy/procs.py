@@ -98,11 +98,13 @@ def start_reference_upstream(
     dim: int = 7,
     extra: Sequence[str] = (),
     wait: bool = True,
+    python: str = sys.executable,
 ) -> ManagedProcess:
-    """The reference policy behind the real `openpi_server`, in its own process."""
+    """The reference policy behind the real `openpi_server`, in its own process (`python`: as
+    for `start_proxy`)."""
     port = port or free_port(host)
     argv = [
-        sys.executable,
+        python,
         "-m",
         "proxy.reference_upstream",
         "--host",
@@ -126,11 +128,13 @@ def start_proxy(
     extra: Sequence[str] = (),
     wait: bool = True,
     tls: tuple[str, str] | None = None,
+    python: str = sys.executable,
 ) -> ManagedProcess:
     """``reguide-proxy serve`` in its own process; `tls`: (certificate, key) PEM files, a
-    self-signed certificate being its own CA."""
+    self-signed certificate being its own CA; `python`: the interpreter of the project's
+    environment (another one's client, LIBERO's, starts the proxy from ours)."""
     port = port or free_port(host)
-    argv = [sys.executable, "-m", "proxy.cli", "serve", "--host", host, "--port", str(port)]
+    argv = [python, "-m", "proxy.cli", "serve", "--host", host, "--port", str(port)]
     for url in upstreams:
         argv += ["--upstream", url]
     if tls is not None:

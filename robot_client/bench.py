@@ -149,13 +149,8 @@ def run(cfg: RobotBenchConfig) -> dict:
                 records.append(r)
                 shown.update()
     results = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in cfg.__dict__.items()},
-               "wall_s": round(time.time() - started, 1), "axes": list(AXES.values()), "methods": {}}
-    for m in cfg.methods:
-        results["methods"][m] = {}
-        for c in cells:
-            eps = sorted((r for r in records if r["method"] == m and r["cell"] == c.name), key=lambda r: r["trial"])
-            results["methods"][m][c.name] = {"axis": AXES[c.axis], "successes": sum(e["success"] for e in eps),
-                                             "trials": len(eps), "episodes": eps}
+               "wall_s": round(time.time() - started, 1), "axes": list(AXES.values()),
+               "methods": report.collect(records, list(cfg.methods), [(c.name, AXES[c.axis]) for c in cells])}
     (cfg.out / "results.json").write_text(json.dumps(results))
     report.write(results, cfg.out)
     return results

@@ -129,11 +129,10 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
     env.reset(initial_state(cell, trial))
     episode = f"{cell.name}-{trial}"
     start = time.perf_counter()
-    ws, _ = open_link(config.server, config.api_key)
     infos, query_s, sim_s, errors = [], [], 0.0, []
     success, steps, lifted = False, 0, False
     rest = {c.object: env.box(c.object)[0][2] for c in cell.task.clauses}
-    with ws:
+    with open_link(config.server, config.api_key) as (ws, _):
         for _ in range(IDLE_STEPS):
             env.step(IDLE_ACTION)
         scene = None

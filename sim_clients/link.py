@@ -4,6 +4,8 @@ server's metadata, then one query per replan, with the project's codec (`proxy.w
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -17,18 +19,21 @@ class EpisodeError(RuntimeError):
     """The server could not be reached, or answered something that is not a result."""
 
 
-def open_link(server: str, api_key: str | None = None) -> tuple[ClientConnection, dict]:
-    """A connection to an openpi-protocol server (or the proxy) and the metadata it sends first."""
+@contextmanager
+def open_link(server: str, api_key: str | None = None) -> Iterator[tuple[ClientConnection, dict]]:
+    """A connection to an openpi-protocol server (or the proxy) and the metadata it sends first,
+    open for the ``with`` block."""
     headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
     try:
         ws = connect(server, compression=None, max_size=None, additional_headers=headers, open_timeout=10)
     except (OSError, websockets.InvalidHandshake, TimeoutError) as exc:
         raise EpisodeError(f"cannot connect to {server}: {exc}") from None
-    try:
-        return ws, wire.unpackb(ws.recv(timeout=60))
-    except (websockets.ConnectionClosed, TimeoutError, wire.WireError) as exc:
-        ws.close()
-        raise EpisodeError(f"{server} sent no metadata: {exc}") from None
+    with ws:
+        try:
+            metadata = wire.unpackb(ws.recv(timeout=60))
+        except (websockets.ConnectionClosed, TimeoutError, wire.WireError) as exc:
+            raise EpisodeError(f"{server} sent no metadata: {exc}") from None
+        yield ws, metadata
 
 
 def query(ws: ClientConnection, obs: dict[str, Any], replan_steps: int) -> tuple[list[np.ndarray], dict | None, float]:

@@ -3,7 +3,11 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
+
+# tests/libero run in LIBERO's own environment (make test-libero), which this one is not.
+collect_ignore = [] if importlib.util.find_spec("libero") else ["libero"]
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco: headless rendering
 

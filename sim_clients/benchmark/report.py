@@ -35,6 +35,19 @@ def summarise(replies: list[dict | None]) -> dict:
     }
 
 
+def collect(records: list[dict], methods: list[str], cells: list[tuple[str, str]]) -> dict:
+    """The results' ``methods`` table from episode records: per method, per cell (name, axis),
+    its successes, trials and episodes in trial order."""
+    table = {}
+    for m in methods:
+        table[m] = {}
+        for name, axis in cells:
+            eps = sorted((r for r in records if r["method"] == m and r["cell"] == name), key=lambda r: r["trial"])
+            table[m][name] = {"axis": axis, "successes": sum(r["success"] for r in eps), "trials": len(eps),
+                              "episodes": eps}
+    return table
+
+
 def _episodes(cells: dict, axis: str | None = None) -> list[dict]:
     return [e for c in cells.values() if axis is None or c["axis"] == axis for e in c["episodes"]]
 

@@ -34,7 +34,7 @@ from ..cell_files import load as load_cells
 from ..cells import Cell, get_cell, select
 from ..episode import EpisodeConfig, run_episode
 from ..progress import bar
-from .report import summarise
+from .report import collect, summarise
 
 
 @dataclass(frozen=True)
@@ -215,13 +215,7 @@ def run(cfg: BenchConfig) -> dict:
                 done = Counter(x["method"] for x in records)
                 shown.set_postfix_str(", ".join(f"{m} {wins[m]}/{done[m]}" for m in cfg.methods), refresh=False)
                 shown.update()
-    results = {"config": _config(cfg), "wall_s": round(time.time() - start, 1), "resumed": len(kept), "methods": {}}
-    for m in cfg.methods:
-        per_cell = {}
-        for c in cells:
-            trials = sorted((r for r in records if r["method"] == m and r["cell"] == c.name), key=lambda r: r["trial"])
-            per_cell[c.name] = {"axis": c.axis, "successes": sum(r["success"] for r in trials), "trials": len(trials),
-                                "episodes": trials}
-        results["methods"][m] = per_cell
+    results = {"config": _config(cfg), "wall_s": round(time.time() - start, 1), "resumed": len(kept),
+               "methods": collect(records, list(cfg.methods), [(c.name, c.axis) for c in cells])}
     (cfg.out / "results.json").write_text(json.dumps(results))
     return results

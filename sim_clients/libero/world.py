@@ -82,7 +82,7 @@ class LiberoWorld:
         self.cameras = cameras
         self.env = OffScreenRenderEnv(bddl_file_name=str(self.bddl), camera_heights=camera_size,
                                       camera_widths=camera_size, use_camera_obs=False,
-                                      has_offscreen_renderer=cameras)
+                                      has_offscreen_renderer=cameras, hard_reset=False)
         self.inner = self.env.env
         self.render = render
         problem = self.inner.parsed_problem
@@ -92,7 +92,7 @@ class LiberoWorld:
         self.fixtures = {n for names in problem["fixtures"].values() for n in names}
         self.names = [n for n in self.category if self.category[n] not in HOST_SURFACES]
         self.goal = [tuple(g) for g in problem["goal_state"]]
-        self._declared_regions = set(problem["regions"])
+        self._declared_regions = problem["regions"]
         self._shapes: dict[str, dict] = {}
         self._bind()
         self.steps = 0
@@ -121,6 +121,25 @@ class LiberoWorld:
 
     def success(self) -> bool:
         return bool(self.env.check_success())
+
+    def unmet(self) -> list[str]:
+        """The goal's predicates that do not hold now, as BDDL text."""
+        return [" ".join(p) for p in self.goal if not self.inner._eval_predicate(list(p))]
+
+    def surface_top(self) -> float:
+        """Height [m] of the host surface's top (the table's or the floor's)."""
+        bodies = set()
+        for name, cat in self.category.items():
+            if cat in HOST_SURFACES:   # the arena's body: named as the fixture, its category, or "table"
+                ids = (mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, n) for n in (name, cat, "table"))
+                bodies |= self._subtree(next(i for i in ids if i >= 0))
+        centre, half = geometry.aabb(self.model, self.data, self._collision_geoms(bodies))
+        return float(centre[2] + half[2])
+
+    def lift_to(self, obj: str, bottom: float) -> None:
+        """Raise a movable object (still) so that its box's bottom is at `bottom` [m]."""
+        centre, half = self.box(obj)
+        self._set_free(obj, self.data.xpos[self.inner.obj_body_id[obj]] + [0.0, 0.0, bottom - (centre[2] - half[2])])
 
     def state(self) -> np.ndarray:
         """The flattened MuJoCo state, in the layout of LIBERO's ``states`` datasets."""
@@ -161,10 +180,11 @@ class LiberoWorld:
                         "quat": self.data.xquat[body].copy(), "half_extents": half,
                         "joint": "none" if n in self.fixtures else "free", "shape": self._shapes.get(n),
                         "class": self.category[n]})
-        for name, (_, parent) in self._regions.items():
+        for name, (site, parent) in self._regions.items():
             centre, half = self.box(name)
-            out.append({"name": name, "kind": "region", "pos": centre,
-                        "quat": self.data.xquat[self.inner.obj_body_id[parent]].copy(), "half_extents": half,
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, self.data.site_xmat[site])
+            out.append({"name": name, "kind": "region", "pos": centre, "quat": quat, "half_extents": half,
                         "joint": "none", "class": self.category[parent]})
         return out
 
@@ -180,6 +200,27 @@ class LiberoWorld:
                          if target == parent + "_" + r.split("/", 1)[1]), target)
             out.append({"object": obj, "destination": dest, "relation": pred})
         return out
+
+    def put(self, obj: str, destination: str) -> None:
+        """Move a movable object (still) to just above its destination entity's box, centred on
+        it: on a support its bottom 1 cm above the top (a region of the host surface: above the
+        surface), in a container region at the region's centre."""
+        centre, half = self.box(obj)
+        d_centre, d_half = self.box(destination)
+        target = d_centre.copy()
+        parent = self._regions[destination][1] if destination in self._regions else None
+        if parent is not None and parent not in self.names:
+            target[2] = self.surface_top() + half[2] + 0.01
+        elif parent is None or d_half[2] < half[2]:
+            target[2] = d_centre[2] + d_half[2] + half[2] + 0.01
+        self._set_free(obj, self.data.xpos[self.inner.obj_body_id[obj]] + (target - centre))
+
+    def _set_free(self, obj: str, pos: np.ndarray) -> None:
+        joint = self.inner.get_object(obj).joints[-1]
+        quat = self.data.xquat[self.inner.obj_body_id[obj]].copy()
+        self.inner.sim.data.set_joint_qpos(joint, np.concatenate([pos, quat]))
+        self.inner.sim.data.set_joint_qvel(joint, np.zeros(6))
+        self.inner.sim.forward()
 
     def side_channel(self, episode: str, step: int) -> dict:
         o = self._obs
@@ -204,15 +245,16 @@ class LiberoWorld:
         self.data: mujoco.MjData = sim.data._data
         self._bodies = {n: self._subtree(self.inner.obj_body_id[n]) for n in self.names}
         self._geoms = {n: self._collision_geoms(b) for n, b in self._bodies.items()}
+        goal_targets = {a for _, *args in self.goal for a in args[1:]}
         self._regions = {}
         for i in range(self.model.nsite):
             site = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_SITE, i)
-            if site not in self._declared_regions:
-                continue
-            for parent in self.names:
-                name = region_entity_name(parent, site)
-                if name:
-                    self._regions[name] = (i, parent)
+            region = self._declared_regions.get(site)
+            if region is None or (region["target"] not in self.names and site not in goal_targets):
+                continue   # the host surface's regions only where a goal names them
+            name = region_entity_name(region["target"], site)
+            if name:
+                self._regions[name] = (i, region["target"])
         if not self.render.shadows:
             self.model.light_castshadow[:] = 0
         context = sim._render_context_offscreen

@@ -1,0 +1,82 @@
+"""``reguide-libero``: the paper's LIBERO cells through ReGuide (run in ``make env-libero``'s environment).
+
+    reguide-libero cells                        # the cells, their anchors and instructions
+    reguide-libero make-cells                   # write and validate the cells' BDDL files and states
+    reguide-libero run --server ws://HOST:PORT --cell A1 --trials 3
+    reguide-libero bench --server ws://PROXY --bare-server ws://SERVER --out docs/results/libero-...
+    reguide-libero speed                        # what a step costs under each render setting
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="reguide-libero", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("cells", help="list the cells")
+    m = sub.add_parser("make-cells", help="write each composition cell's BDDL file and initial states, validated")
+    m.add_argument("--cells", default="comp", help="comp (default), A, B, C, D or a comma list")
+    m.add_argument("--trials", type=int, default=50)
+    m.add_argument("--out", type=Path, default=None, help="folder (default: the package's cells/)")
+    for name, what in (("run", "episodes of some cells against one server"),
+                       ("bench", "bare and ReGuide on the same stored states, with the benchmark's report")):
+        r = sub.add_parser(name, help=what)
+        r.add_argument("--cells", default="all", help="all, orig, comp, A, B, C, D or a comma list")
+        r.add_argument("--trials", type=int, default=50)
+        r.add_argument("--replan-steps", type=int, default=5)
+        r.add_argument("--max-steps", type=int, default=520)
+        r.add_argument("--api-key", default=None)
+        r.add_argument("--out", type=Path, required=name == "bench", default=None)
+        if name == "run":
+            r.add_argument("--server", required=True, help="ws://HOST:PORT of the proxy or a policy server")
+            r.add_argument("--no-grounding", action="store_true", help="send no reguide/* keys (a bare run)")
+        else:
+            r.add_argument("--server", required=True, help="the proxy (ReGuide in front of the policy server)")
+            r.add_argument("--bare-server", required=True, help="the policy server itself")
+    s = sub.add_parser("speed", help="steps per second of an episode's loop under each render setting")
+    s.add_argument("--cell", default="O3")
+    s.add_argument("--steps", type=int, default=50)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from . import cells as C
+
+    try:
+        if args.command == "cells":
+            for c in C.CELLS.values():
+                print(f"{c.name:4} {c.axis:14} {c.anchor}\n     {c.instruction}")
+            return 0
+        if args.command == "make-cells":
+            report = C.make_cells(C.select(args.cells), args.trials, args.out or C.CELL_DIR)
+            bad = {k: v for k, v in report.items() if v}
+            print(json.dumps({k: (v[:5] + [f"... {len(v) - 5} more"] if len(v) > 5 else v) or "valid"
+                              for k, v in report.items()}, indent=1))
+            return 1 if bad else 0
+        if args.command == "speed":
+            from .client import speed
+
+            speed(C.CELLS[args.cell], args.steps)
+            return 0
+        from .client import BenchConfig, bench, run
+
+        cfg = BenchConfig(cells=C.select(args.cells), trials=args.trials, replan_steps=args.replan_steps,
+                          max_steps=args.max_steps, api_key=args.api_key, out=args.out)
+        if args.command == "run":
+            run(cfg, args.server, grounding=not args.no_grounding)
+        else:
+            bench(cfg, {"bare": args.bare_server, "reguide": args.server})
+        return 0
+    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as exc:
+        print(f"reguide-libero: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,223 @@
+"""The LIBERO client: openpi's LIBERO example loop, plus the oracle side channel.
+
+As openpi's ``examples/libero/main.py`` does: reset, set the stored initial state, 10 idle
+steps (``[0, 0, 0, 0, 0, 0, -1]``), then an observation every `replan_steps` actions with the
+two 256 px images rotated 180 degrees and resized with padding to 224, the 8-D state (TCP
+position, its rotation vector, the two finger positions) and the prompt, up to 520 steps;
+success is LIBERO's own goal check. With grounding on, the observation also carries the
+``reguide/*`` keys read from the simulator (`world.LiberoWorld.side_channel`).
+
+`bench` runs every method on the same (cell, trial) pairs, each trial replayed from its stored
+state under the same seed, and writes ``episodes.jsonl`` (resumed from where it stopped),
+``results.json`` and ``report.md`` with the report code of ``reguide-sim bench``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..benchmark import report
+from ..link import open_link, query
+from ..progress import bar
+from .cells import LiberoCell, bddl_path, states
+from .world import LiberoWorld, Render
+
+IDLE_STEPS = 10
+MAX_STEPS = 520
+IDLE_ACTION = [0.0] * 6 + [-1.0]
+IMAGE_SIZE = 224
+
+
+@dataclass
+class BenchConfig:
+    cells: list[LiberoCell]
+    trials: int = 50
+    replan_steps: int = 5
+    max_steps: int = MAX_STEPS
+    api_key: str | None = None
+    out: Path | None = None
+    render: Render = field(default_factory=Render)
+
+
+def policy_image(image: np.ndarray) -> np.ndarray:
+    """A camera image as openpi's LIBERO example sends it: rotated 180 degrees, resized with
+    padding to 224 x 224, uint8."""
+    from openpi_client import image_tools
+
+    upright = np.ascontiguousarray(image[::-1, ::-1])
+    return image_tools.convert_to_uint8(image_tools.resize_with_pad(upright, IMAGE_SIZE, IMAGE_SIZE))
+
+
+def observation(world: LiberoWorld, cell: LiberoCell, episode: str, step: int, grounding: bool) -> dict:
+    images = world.images()
+    obs = {"observation/image": policy_image(images["agentview"]),
+           "observation/wrist_image": policy_image(images["robot0_eye_in_hand"]),
+           "observation/state": world.proprio(), "prompt": cell.instruction}
+    if grounding:
+        obs |= world.side_channel(episode, step)
+    return obs
+
+
+def run_episode(world: LiberoWorld, cell: LiberoCell, trial: int, server: str, cfg: BenchConfig,
+                grounding: bool) -> dict:
+    """One episode of `cell` from its stored state `trial` (seeded with `trial`); its record."""
+    world.reset(states(cell)[trial], seed=trial)
+    episode = f"{cell.name}-{trial}"
+    start = time.perf_counter()
+    objects = [c["object"] for c in world.clauses()]
+    rest = {o: world.box(o)[0][2] for o in objects}
+    infos, query_s, sim_s = [], [], 0.0
+    success, steps, lifted = False, 0, False
+    with open_link(server, cfg.api_key) as (ws, _):
+        for _ in range(IDLE_STEPS):
+            world.step(IDLE_ACTION)
+        pending: list[np.ndarray] = []
+        while steps < cfg.max_steps:
+            if not pending:
+                obs = observation(world, cell, episode, IDLE_STEPS + steps, grounding)
+                pending, info, seconds = query(ws, obs, cfg.replan_steps)
+                query_s.append(seconds)
+                infos.append(info)
+            t = time.perf_counter()
+            world.step(pending.pop(0))
+            steps += 1
+            lifted = lifted or any(world.box(o)[0][2] > z + 0.03 for o, z in rest.items())
+            done = world.success()
+            sim_s += time.perf_counter() - t
+            if done:
+                success = True
+                break
+    stage = None if success else failure_stage(world, lifted)
+    return {"cell": cell.name, "axis": cell.axis, "trial": trial, "success": success, "steps": steps,
+            "failure_stage": stage, "wall_s": round(time.perf_counter() - start, 3), "queries": len(query_s),
+            "query_ms_median": round(float(np.median(query_s)) * 1e3, 3) if query_s else None,
+            "sim_ms_per_step": round(sim_s / max(steps, 1) * 1e3, 3),
+            "grounding": "oracle" if grounding else "none"} | report.summarise(infos)
+
+
+def failure_stage(world: LiberoWorld, lifted: bool) -> str:
+    """Where a failed episode stopped (for the report): ``grasp`` (never lifted), ``carry``
+    (lifted, not over its destination), ``after arrival``."""
+    if not lifted:
+        return "grasp"
+    for c in world.clauses():
+        centre, _ = world.box(c["object"])
+        d_centre, d_half = world.box(c["destination"])
+        if not np.all(np.abs(centre[:2] - d_centre[:2]) <= d_half[:2]):
+            return "carry"
+    return "after arrival"
+
+
+def _episodes(cfg: BenchConfig, servers: dict[str, tuple[str, bool]], done: set) -> Iterator[dict]:
+    """Every (cell, trial, method) not in `done`, one world per cell; yields the records."""
+    for cell in cfg.cells:
+        todo = [(t, m) for t in range(cfg.trials) for m in servers if (m, cell.name, t) not in done]
+        if not todo:
+            continue
+        world = LiberoWorld(bddl_path(cell), render=cfg.render)
+        try:
+            for trial, method in todo:
+                url, grounding = servers[method]
+                yield run_episode(world, cell, trial, url, cfg, grounding) | {"method": method}
+        finally:
+            world.close()
+
+
+def _check_trials(cfg: BenchConfig) -> None:
+    for cell in cfg.cells:
+        n = len(states(cell))
+        if cfg.trials > n:
+            raise ValueError(f"--trials {cfg.trials}: cell {cell.name} stores {n} initial states")
+
+
+def run(cfg: BenchConfig, server: str, grounding: bool = True) -> list[dict]:
+    """Episodes against one server; prints one line per episode, and writes them to
+    ``cfg.out/episodes.jsonl`` when an output folder is given."""
+    _check_trials(cfg)
+    log = None
+    if cfg.out is not None:
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        log = (cfg.out / "episodes.jsonl").open("w")
+    records = []
+    try:
+        for r in _episodes(cfg, {"run": (server, grounding)}, set()):
+            records.append(r)
+            print(f"{r['cell']} trial {r['trial']}: {'success' if r['success'] else 'failure'} in {r['steps']} steps"
+                  f" ({r['transports']} transports, {r['failure_stage'] or 'done'})", flush=True)
+            if log:
+                log.write(json.dumps(r) + "\n")
+                log.flush()
+    finally:
+        if log:
+            log.close()
+    return records
+
+
+def bench(cfg: BenchConfig, servers: dict[str, str]) -> dict:
+    """Bare (no side channel) and ReGuide on the same stored states; the report in `cfg.out`."""
+    _check_trials(cfg)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    methods = list(servers)
+    routes = {m: (url, m != "bare") for m, url in servers.items()}
+    log = cfg.out / "episodes.jsonl"
+    wanted = {(m, c.name, t) for c in cfg.cells for t in range(cfg.trials) for m in methods}
+    records = []
+    if log.exists():
+        records = [r for r in map(json.loads, log.read_text().splitlines())
+                   if (r["method"], r["cell"], r["trial"]) in wanted]
+        print(f"resuming: {len(records)} of {len(wanted)} episodes kept from {log}", file=sys.stderr)
+    done = {(r["method"], r["cell"], r["trial"]) for r in records}
+    start = time.time()
+    with log.open("a") as out, bar(len(wanted), "LIBERO episodes", initial=len(records)) as shown:
+        for r in _episodes(cfg, routes, done):
+            out.write(json.dumps(r) + "\n")
+            out.flush()
+            records.append(r)
+            shown.update()
+    results = {"config": {"cells": [c.name for c in cfg.cells], "trials": cfg.trials, "replan_steps": cfg.replan_steps,
+                          "max_steps": cfg.max_steps, "servers": servers, "world": "LIBERO"},
+               "wall_s": round(time.time() - start, 1), "resumed": len(done),
+               "methods": report.collect(records, methods, [(c.name, c.axis) for c in cfg.cells])}
+    (cfg.out / "results.json").write_text(json.dumps(results))
+    report.write(results, cfg.out)
+    return results
+
+
+def speed(cell: LiberoCell, steps: int = 50) -> list[dict]:
+    """What an episode's loop costs per control step under each render setting, with an
+    observation rendered every 5 steps (the replan cadence) and, for reference, at every step
+    as robosuite's camera observables do; and how far each setting's images are from LIBERO's
+    default ones (mean absolute difference, 0-255)."""
+    settings = {"default": Render(), "no shadows": Render(shadows=False), "no multisampling": Render(multisamples=0),
+                "neither": Render(shadows=False, multisamples=0)}
+    rows, reference = [], None
+    state = states(cell)[0]
+    for label, render in settings.items():
+        world = LiberoWorld(bddl_path(cell), render=render)
+        try:
+            world.reset(state, seed=0)
+            images = world.images()
+            if reference is None:
+                reference = images
+            diff = max(float(np.abs(images[k].astype(int) - reference[k].astype(int)).mean()) for k in images)
+            for every in (1, 5):
+                world.reset(state, seed=0)
+                t = time.perf_counter()
+                for k in range(steps):
+                    if k % every == 0:
+                        world.images()
+                    world.step(IDLE_ACTION)
+                per_step = (time.perf_counter() - t) / steps
+                rows.append({"setting": label, "render_every": every, "ms_per_step": round(per_step * 1e3, 1),
+                             "steps_per_s": round(1 / per_step, 2), "image_diff": round(diff, 3)})
+                print(json.dumps(rows[-1]), flush=True)
+        finally:
+            world.close()
+    return rows
