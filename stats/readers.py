@@ -1,5 +1,6 @@
-"""Readers into the demonstration model: the project's HDF5 layout (robomimic/LIBERO style)
-and a plain per-frame CSV table with a JSON sidecar, for real-robot exports.
+"""Readers into the demonstration model: the project's HDF5 layout (robomimic/LIBERO style),
+LIBERO's own datasets (`libero`, replayed in LIBERO's simulator for the object poses) and a
+plain per-frame CSV table with a JSON sidecar, for real-robot exports.
 
 CSV layout (one row per frame, rows of a demonstration in order):
     demo, t, ee_x, ee_y, ee_z, ee_qw, ee_qx, ee_qy, ee_qz, gripper, a0..a6,
@@ -62,6 +63,13 @@ def read_hdf5(path: Path) -> list[Demo]:
         f = h5py.File(path, "r")
     except OSError as exc:
         raise StatsInputError(path, f"not an HDF5 file ({exc})") from None
+    from .libero import is_libero, read_libero
+
+    with f:
+        libero = is_libero(f)
+    if libero:
+        return read_libero(path)
+    f = h5py.File(path, "r")
     demos = []
     with f:
         if "data" not in f:

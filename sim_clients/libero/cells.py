@@ -291,7 +291,6 @@ def cell_problem(cell: LiberoCell) -> dict:
 
 SETTLE_STEPS = 40      # idle control steps (2 s) over which a state must stay at rest
 REST_TOLERANCE = 0.005  # [m] the most any object may move over them
-IDLE = [0.0] * 6 + [-1.0]
 
 
 def draw_states(world, n: int = TRIALS) -> list:
@@ -320,6 +319,8 @@ def validate(world, state, seed: int) -> list[str]:
     The paper's checks: the scene is at rest, the goal is false at the start, and it holds once
     each goal object is put at its destination (moved there and let fall, the arm still)."""
     import numpy as np
+
+    from .world import IDLE
 
     problems = []
     world.reset(state, seed)

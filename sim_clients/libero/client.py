@@ -27,11 +27,10 @@ from ..benchmark import report
 from ..link import open_link, query
 from ..progress import bar
 from .cells import LiberoCell, bddl_path, states
-from .world import LiberoWorld, Render
+from .world import IDLE, LiberoWorld, Render
 
 IDLE_STEPS = 10
 MAX_STEPS = 520
-IDLE_ACTION = [0.0] * 6 + [-1.0]
 IMAGE_SIZE = 224
 
 
@@ -77,7 +76,7 @@ def run_episode(world: LiberoWorld, cell: LiberoCell, trial: int, server: str, c
     success, steps, lifted = False, 0, False
     with open_link(server, cfg.api_key) as (ws, _):
         for _ in range(IDLE_STEPS):
-            world.step(IDLE_ACTION)
+            world.step(IDLE)
         pending: list[np.ndarray] = []
         while steps < cfg.max_steps:
             if not pending:
@@ -213,7 +212,7 @@ def speed(cell: LiberoCell, steps: int = 50) -> list[dict]:
                 for k in range(steps):
                     if k % every == 0:
                         world.images()
-                    world.step(IDLE_ACTION)
+                    world.step(IDLE)
                 per_step = (time.perf_counter() - t) / steps
                 rows.append({"setting": label, "render_every": every, "ms_per_step": round(per_step * 1e3, 1),
                              "steps_per_s": round(1 / per_step, 2), "image_diff": round(diff, 3)})

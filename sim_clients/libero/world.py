@@ -38,6 +38,8 @@ CAMERAS = ("agentview", "robot0_eye_in_hand")
 """The two cameras of openpi's LIBERO example: the scene and the wrist."""
 CAMERA_SIZE = 256
 """openpi's LIBERO example renders 256 x 256 and the policy sees them resized (with padding) to 224."""
+IDLE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
+"""openpi's LIBERO idle action: hold still, fingers open."""
 HOST_SURFACES = ("table", "kitchen_table", "living_room_table", "study_table", "floor")
 """Fixture categories that are the scene's support, not entities of the task."""
 
@@ -99,25 +101,34 @@ class LiberoWorld:
 
     # -- the episode ----------------------------------------------------------------------
 
-    def reset(self, state: np.ndarray, seed: int = 0) -> dict:
+    def reset(self, state: np.ndarray, seed: int = 0) -> None:
         """LIBERO's reset, then the stored MuJoCo state, as openpi's example does. LIBERO samples
         the fixtures' placement (a few mm) from NumPy's global generator at each reset and the
         state does not hold it, so `seed` is set first: a trial's scene is the same for every
         method. The shapes (G2) are measured here, at rest."""
         self.env.seed(seed)
         self.env.reset()
-        self._bind()   # a hard reset builds a new model and simulator
-        obs = self.env.set_init_state(np.asarray(state))
+        self._start(state)
+
+    def reset_from_xml(self, xml: str, state: np.ndarray) -> None:
+        """A reset to a saved model (a LIBERO dataset's ``model_file``: it holds the fixtures'
+        placement), then `state`."""
+        self.env.reset_from_xml_string(xml)
+        self._start(state)
+
+    def model_xml(self) -> str:
+        """The current model as MJCF (fixture placement included), as LIBERO's datasets save it."""
+        return self.inner.sim.model.get_xml()
+
+    def _start(self, state: np.ndarray) -> None:
+        self._bind()   # a reset may have built a new model and simulator
+        self._obs = self.env.set_init_state(np.asarray(state))
         self._shapes = {n: geometry.shape(self.model, self.data, self._bodies[n], *self.box(n)) for n in self.names}
         self.steps = 0
-        self._obs = obs
-        return obs
 
-    def step(self, action: np.ndarray) -> dict:
-        obs, _, _, _ = self.env.step(np.asarray(action, dtype=float))
+    def step(self, action: np.ndarray) -> None:
+        self._obs, _, _, _ = self.env.step(np.asarray(action, dtype=float))
         self.steps += 1
-        self._obs = obs
-        return obs
 
     def success(self) -> bool:
         return bool(self.env.check_success())
@@ -157,11 +168,27 @@ class LiberoWorld:
         return {c: self.inner.sim.render(camera_name=c, width=self.camera_size, height=self.camera_size)
                 for c in CAMERAS}
 
+    def tcp(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """TCP position, orientation (w, x, y, z) and the two finger positions, read from the
+        simulator as robosuite's ``robot0_eef_pos``, ``robot0_eef_quat`` and
+        ``robot0_gripper_qpos`` observables read them."""
+        robot = self.inner.robots[0]
+        pos = self.data.site_xpos[robot.eef_site_id].copy()
+        quat = self.data.xquat[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.eef_name)]
+        return pos, quat.copy(), self.data.qpos[robot._ref_gripper_joint_pos_indexes].copy()
+
     def proprio(self) -> np.ndarray:
-        """openpi's LIBERO state: TCP position, its rotation vector, the two finger positions."""
+        """openpi's LIBERO state from the observation LIBERO's step returned: TCP position, its
+        rotation vector, the two finger positions. (robosuite samples its observables within
+        the step, so they differ from `tcp` by up to 0.2 mm; the policy was trained on these.)"""
         o = self._obs
         return np.concatenate([o["robot0_eef_pos"], quat_to_axis_angle(o["robot0_eef_quat"]),
-                               o["robot0_gripper_qpos"]]).astype(np.float32)
+                               o["robot0_gripper_qpos"]])
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Put the simulator in a flattened MuJoCo state (a frame of a ``states`` dataset)."""
+        self.env.set_state(np.asarray(state))
+        self.inner.sim.forward()
 
     def box(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """Centre and half-extents [m] of an entity's world box, or of a region's site."""
@@ -223,14 +250,13 @@ class LiberoWorld:
         self.inner.sim.forward()
 
     def side_channel(self, episode: str, step: int) -> dict:
-        o = self._obs
-        q = o["robot0_eef_quat"]
-        fingers = o["robot0_gripper_qpos"]
+        self.inner.sim.forward()   # the kinematics of the state reached (a step leaves its last substep's start)
+        pos, quat, fingers = self.tcp()
         return {
             "reguide/episode": episode,
             "reguide/step": step,
-            "reguide/ee_pos": np.asarray(o["robot0_eef_pos"], dtype=float),
-            "reguide/ee_quat": np.array([q[3], q[0], q[1], q[2]], dtype=float),
+            "reguide/ee_pos": pos,
+            "reguide/ee_quat": quat,
             "reguide/gripper": np.array([float(fingers[0] - fingers[1])]),
             "reguide/entities": self.entities(),
             "reguide/task": {"clauses": self.clauses()},
