@@ -3,9 +3,10 @@
 `Expert` is a small state machine over waypoints (`PHASES`): over the object, down to its grasp
 height, close, up, over the destination, down, open, up. Each step commands the OSC delta that
 covers the way to the current waypoint in `STEPS_TO_GO` steps (clipped to LIBERO's unit
-command, 5 cm and 0.5 rad a step), with the orientation held. It reads only numbers (the TCP,
-the fingers, the two boxes), so the same machine drives the recorder here (`record.py`) and the
-scripted policy server (`scripted.py`), where the boxes come with the observation.
+command, 5 cm and 0.5 rad a step), with the orientation held but for a small turn of the wrist
+while it carries. Objects wider than the open fingers (bowls, plates) are beyond it: it grasps
+over their centre and fails. It reads only numbers (the TCP, the two boxes), so the same
+machine can drive the recorder (`record.py`) or a scripted policy fed the boxes.
 
 It is what LIBERO's demonstrations cannot be here (none is reachable): demonstrations for the
 statistics, made in LIBERO's scenes and written in LIBERO's layout. It is not a benchmark
@@ -27,6 +28,9 @@ CLEARANCE = 0.06      # the held object's bottom over the destination's top whil
 GRIP_STEPS = 12       # steps the fingers are given to close or open
 PATIENCE = 60         # steps a waypoint is given before the next phase starts anyway (a contact stops the TCP)
 OPEN, CLOSE = -1.0, 1.0
+ROT_SCALE = 0.5       # LIBERO's OSC: a unit command is 0.5 rad of rotation a step
+UNWIND, TURN = 0.3, 0.4  # the wrist turns (yaw, unit command; up to TURN rad commanded) while it carries: the
+#   only rotation the expert makes, so that its demonstrations observe the rotation tracking gain (P1)
 
 
 @dataclass
@@ -41,6 +45,7 @@ class Expert:
     grasp_z: float | None = None
     held_drop: float = 0.0  # the TCP's height over the held object's bottom
     in_phase: int = 0
+    turned: float = 0.0
 
     def step(self, tcp: np.ndarray, obj: tuple[np.ndarray, np.ndarray],
              dest: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -76,4 +81,8 @@ class Expert:
         if (np.linalg.norm(delta) < AT or self.in_phase > PATIENCE) and self.phase != "done":
             self.phase, self.in_phase = PHASES[PHASES.index(self.phase) + 1], 0
         move = np.clip(delta / (POS_SCALE * STEPS_TO_GO), -1.0, 1.0)
-        return np.r_[move, np.zeros(3), grip]
+        turn = np.zeros(3)
+        if self.phase == "carry" and self.turned < TURN:
+            turn[2] = UNWIND
+            self.turned += UNWIND * ROT_SCALE
+        return np.r_[move, turn, grip]

@@ -1,0 +1,136 @@
+"""The LIBERO cells, client and dataset reader, in LIBERO's own simulator (make test-libero).
+
+They run in LIBERO's environment; the proxy and the policy server run from the project's own
+(REGUIDE_MAIN_PYTHON), as a user runs them."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from proxy.procs import start_proxy, start_reference_upstream
+from sim_clients.libero import cells as C
+from sim_clients.libero.world import IDLE, LiberoWorld
+
+MAIN_PYTHON = os.environ.get("REGUIDE_MAIN_PYTHON", sys.executable)
+
+
+@pytest.mark.parametrize("name", list(C.CELLS))
+def test_every_cell_parses_and_validates_on_its_first_two_states(name):
+    cell = C.CELLS[name]
+    if not cell.original:   # the stored file is what the cell's edit writes
+        assert C.bddl_path(cell).read_text() == C.write_bddl(C.cell_problem(cell), cell.instruction)
+    problem = C.parse(C.bddl_path(cell))
+    assert " ".join(problem["language_instruction"]).lower() == cell.instruction.lower() or cell.original
+    stored = C.states(cell)
+    assert len(stored) >= C.TRIALS
+    world = LiberoWorld(C.bddl_path(cell), cameras=False)
+    try:
+        for k in range(2):
+            assert C.validate(world, stored[k], k) == [], (name, k)
+    finally:
+        world.close()
+
+
+def test_a_bad_state_fails_validation():
+    """The validation can fail: the anchor's own state is rejected where its goal already holds."""
+    cell = C.CELLS["B3"]   # cream cheese on the plate
+    world = LiberoWorld(C.bddl_path(cell), cameras=False)
+    try:
+        world.reset(C.states(cell)[0], 0)
+        world.put("cream_cheese_1", "plate_1")
+        for _ in range(40):
+            world.step(IDLE)
+        assert world.success()
+        problems = C.validate(world, world.state(), 0)
+        assert any("already holds" in p for p in problems)
+    finally:
+        world.close()
+
+
+@pytest.mark.parametrize("name", ["O3", "A2", "C1", "D3"])
+def test_side_channel_entities_match_the_simulator(name):
+    cell = C.CELLS[name]
+    world = LiberoWorld(C.bddl_path(cell), cameras=False)
+    try:
+        world.reset(C.states(cell)[0], 0)
+        side = world.side_channel(f"{name}-0", 0)
+        entities = {e["name"]: e for e in side["reguide/entities"]}
+        problem = C.parse(C.bddl_path(cell))
+        declared = {n for group in ("objects", "fixtures") for names in problem[group].values() for n in names}
+        bodies = {n for n in declared if n in world.inner.obj_body_id}
+        assert {n for n, e in entities.items() if e["kind"] != "region"} == bodies
+        for n in bodies:
+            e = entities[n]
+            body = world.data.xpos[world.inner.obj_body_id[n]]
+            # the body's origin lies in (or at the skin of) its box, and the box is its geoms'
+            assert np.all(np.abs(body[:2] - e["pos"][:2]) <= e["half_extents"][:2] + 1e-3), n
+            assert e["joint"] == ("none" if n in world.fixtures else "free")
+        for r, e in entities.items():
+            if e["kind"] == "region":
+                parent, local = r.split("/", 1)
+                site = world.model.site(f"{parent}_{local}")
+                assert np.allclose(e["pos"], world.data.site_xpos[site.id])
+        for clause in side["reguide/task"]["clauses"]:
+            assert clause["object"] in entities and clause["destination"] in entities
+    finally:
+        world.close()
+
+
+def test_libero_layout_file_round_trips_through_the_replay_reader(tmp_path):
+    import h5py
+
+    from sim_clients.libero.record import record
+    from stats.readers import read
+
+    path = tmp_path / "put_the_wine_bottle_on_the_rack_demo.hdf5"
+    truth = record(C.CELLS["O4"], 1, path)
+    assert truth, "the expert did not complete the task from the first stored states"
+    with h5py.File(path) as f:   # LIBERO's layout: no object poses in the file
+        g = f["data/demo_0"]
+        assert {"actions", "states", "robot_states", "obs"} <= set(g) and "entity_pos" not in g["obs"]
+    demos = read(path)
+    assert [d.id for d in demos] == sorted(truth)
+    for d in demos:
+        for name, centres in truth[d.id].items():
+            err = np.abs(d.entity_pos[:, d.index(name)] - centres).max()
+            assert err < 1e-3, (name, err)
+        moved = np.linalg.norm(d.entity_pos[-1, d.index("wine_bottle_1")] - d.entity_pos[0, d.index("wine_bottle_1")])
+        assert moved > 0.1   # the demonstration carried the bottle
+        assert d.clauses[0].object == "wine_bottle_1" and d.clauses[0].destination == "wine_rack_1"
+
+
+def test_a_file_of_another_problem_is_refused(tmp_path):
+    import h5py
+
+    from stats.errors import StatsInputError
+    from stats.readers import read
+
+    path = tmp_path / "bad.hdf5"
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["bddl_file_name"] = str(C.bddl_path(C.CELLS["O4"]))
+        data.attrs["problem_info"] = '{"language_instruction": "put the wine bottle on the rack"}'
+        g = data.create_group("demo_0")
+        g.create_dataset("states", data=np.zeros((5, 12)))
+        g.create_dataset("actions", data=np.zeros((5, 7)))
+    with pytest.raises(StatsInputError, match="not of this BDDL problem"):
+        read(path)
+
+
+def test_client_runs_an_episode_through_the_proxy_to_a_real_openpi_server(tmp_path):
+    """The reference policy (openpi's own server) refuses any observation that carries
+    reguide/* keys, so a completed episode also shows that the proxy stripped them."""
+    from sim_clients.libero.client import BenchConfig, bench
+
+    cfg = BenchConfig(cells=[C.CELLS["A4"]], trials=1, max_steps=15, out=tmp_path)
+    with start_reference_upstream(python=MAIN_PYTHON) as up, start_proxy([up.url], python=MAIN_PYTHON) as px:
+        results = bench(cfg, {"bare": up.url, "reguide": px.url})
+    for method in ("bare", "reguide"):
+        (episode,) = results["methods"][method]["A4"]["episodes"]
+        assert episode["steps"] == 15 and episode["queries"] == 3
+    assert results["methods"]["reguide"]["A4"]["episodes"][0]["timeline"] == ["passthrough"] * 3  # no statistics
+    assert (tmp_path / "report.md").read_text().startswith("# Paired compositional benchmark")
