@@ -13,8 +13,9 @@ written as a BDDL problem of its own from the anchor's, by the edits of `Edit`:
 
 The regions keep LIBERO's official names. The ten original tasks are LIBERO's own problems and
 initial states. `reguide-libero make-cells` writes each cell's BDDL file and its 50 initial
-states (``cells/NAME.bddl``, ``cells/NAME.npz``) and validates them (`validate`); the files are
-stored in the repository, so every run replays the same states.
+states (``cells/NAME.bddl``, ``cells/NAME.npz``: the states and the seed each is replayed
+under), each validated (`validate`; a drawn state that fails is left out, as LIBERO prunes its
+own); the files are stored in the repository, so every run replays the same states.
 """
 
 from __future__ import annotations
@@ -178,16 +179,19 @@ def bddl_path(cell: LiberoCell) -> Path:
     return libero_bddl(cell.anchor) if cell.original else CELL_DIR / f"{cell.name}.bddl"
 
 
-def states(cell: LiberoCell):
-    """The cell's stored initial states (flattened MuJoCo states, one row a trial)."""
+def initial_states(cell: LiberoCell):
+    """The cell's stored initial states (flattened MuJoCo states, one row a trial) and the seed
+    each is replayed under (`world.LiberoWorld.reset`)."""
     import numpy as np
 
     if cell.original:
-        return libero_states(cell.anchor)
+        states = libero_states(cell.anchor)
+        return states, np.arange(len(states))
     path = CELL_DIR / f"{cell.name}.npz"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: the cell's states are not made; run reguide-libero make-cells")
-    return np.load(path)["states"]
+    stored = np.load(path)
+    return stored["states"], stored["seeds"]
 
 
 # -- BDDL problems ---------------------------------------------------------------------------
@@ -293,25 +297,22 @@ SETTLE_STEPS = 40      # idle control steps (2 s) over which a state must stay a
 REST_TOLERANCE = 0.005  # [m] the most any object may move over them
 
 
-def draw_states(world, n: int = TRIALS) -> list:
-    """`n` initial states of the world's problem from LIBERO's own samplers: state k is the
-    MuJoCo state after a reset under seed k (the seed a trial's replay sets again). LIBERO's
-    table samplers place some objects below the table top (a moka pot on the living-room table
-    sinks 5 cm and is thrown out at the first step); an object whose bottom lies below the host
-    surface's top is raised onto it (1 mm above), the only change made to a drawn state."""
-    out = []
-    for k in range(n):
-        world.env.seed(k)
-        world.env.reset()
-        world.reset(world.state(), k)   # binds the world to this reset's model
-        top = world.surface_top()
-        for name in world.names:
-            if name not in world.fixtures:
-                centre, half = world.box(name)
-                if centre[2] - half[2] < top:
-                    world.lift_to(name, top + 0.001)
-        out.append(world.state())
-    return out
+def draw_state(world, seed: int):
+    """An initial state of the world's problem from LIBERO's own samplers: the MuJoCo state after
+    a reset under `seed` (the seed its replay sets again). LIBERO's table samplers place some
+    objects below the table top (a moka pot on the living-room table sinks 5 cm and is thrown
+    out at the first step); an object whose bottom lies below the host surface's top is raised
+    onto it (1 mm above), the only change made to a drawn state."""
+    world.env.seed(seed)
+    world.env.reset()
+    world.reset(world.state(), seed)   # binds the world to this reset's model
+    top = world.surface_top()
+    for name in world.names:
+        if name not in world.fixtures:
+            centre, half = world.box(name)
+            if centre[2] - half[2] < top:
+                world.lift_to(name, top + 0.001)
+    return world.state()
 
 
 def validate(world, state, seed: int) -> list[str]:
@@ -345,9 +346,12 @@ def validate(world, state, seed: int) -> list[str]:
     return problems
 
 
-def make_cells(cells: list[LiberoCell], trials: int = TRIALS, out: Path = CELL_DIR) -> dict[str, list[str]]:
-    """Write each composition cell's BDDL file and `trials` initial states into `out`, validated;
-    returns the problems found per cell (a cell with any is not written)."""
+def make_cells(cells: list[LiberoCell], trials: int = TRIALS, out: Path = CELL_DIR,
+               tries: int = 3) -> dict[str, list[str]]:
+    """Write each composition cell's BDDL file and `trials` validated initial states into `out`.
+    As LIBERO prunes its own initial states, a drawn state that fails validation is left out
+    and the next seed drawn, up to `tries` x `trials` seeds; returns, per cell, what was wrong
+    with the states left out (a cell that ends short of `trials` is not written, and says so)."""
     import numpy as np
 
     from ..progress import bar
@@ -355,26 +359,30 @@ def make_cells(cells: list[LiberoCell], trials: int = TRIALS, out: Path = CELL_D
 
     out.mkdir(parents=True, exist_ok=True)
     report = {}
-    with bar(len(cells) * trials, "LIBERO cells (states drawn and validated)") as shown:
-        for cell in cells:
-            if cell.original:
-                shown.update(trials)
-                continue
-            text = write_bddl(cell_problem(cell), cell.instruction)
+    made = [c for c in cells if not c.original]
+    with bar(len(made) * trials, "LIBERO cells (valid states)") as shown:
+        for cell in made:
             bddl = out / f"{cell.name}.bddl"
-            bddl.write_text(text)
+            bddl.write_text(write_bddl(cell_problem(cell), cell.instruction))
             world = LiberoWorld(bddl, cameras=False)
+            kept, seeds, problems = [], [], []
             try:
-                drawn = draw_states(world, trials)
-                problems = []
-                for k, state in enumerate(drawn):
-                    problems += [f"state {k}: {p}" for p in validate(world, state, k)]
-                    shown.update()
+                for seed in range(tries * trials):
+                    if len(kept) == trials:
+                        break
+                    state = draw_state(world, seed)
+                    wrong = validate(world, state, seed)
+                    problems += [f"seed {seed}: {p}" for p in wrong]
+                    if not wrong:
+                        kept.append(state)
+                        seeds.append(seed)
+                        shown.update()
             finally:
                 world.close()
-            report[cell.name] = problems
-            if problems:
+            if len(kept) < trials:
+                problems.append(f"only {len(kept)} of {trials} states valid in {tries * trials} draws: not written")
                 bddl.unlink()
             else:
-                np.savez_compressed(out / f"{cell.name}.npz", states=np.stack(drawn))
+                np.savez_compressed(out / f"{cell.name}.npz", states=np.stack(kept), seeds=np.asarray(seeds))
+            report[cell.name] = problems
     return report

@@ -41,6 +41,12 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("speed", help="steps per second of an episode's loop under each render setting")
     s.add_argument("--cell", default="O3")
     s.add_argument("--steps", type=int, default=50)
+    s.add_argument("--out", type=Path, default=None, help="also write speed.json and report.md here")
+    for r in (sub.choices["run"], sub.choices["bench"]):
+        r.add_argument("--no-multisampling", action="store_true",
+                       help="render without multisampling: faster, but the images differ from LIBERO's")
+        r.add_argument("--no-reflections", action="store_true",
+                       help="render without reflections: faster, but the images differ from LIBERO's")
     return p
 
 
@@ -55,19 +61,20 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.command == "make-cells":
             report = C.make_cells(C.select(args.cells), args.trials, args.out or C.CELL_DIR)
-            bad = {k: v for k, v in report.items() if v}
-            print(json.dumps({k: (v[:5] + [f"... {len(v) - 5} more"] if len(v) > 5 else v) or "valid"
+            print(json.dumps({k: (v[:5] + [f"... {len(v) - 5} more"] if len(v) > 5 else v) or "every state valid"
                               for k, v in report.items()}, indent=1))
-            return 1 if bad else 0
+            return 1 if any(v and v[-1].endswith("not written") for v in report.values()) else 0
         if args.command == "speed":
             from .client import speed
 
-            speed(C.CELLS[args.cell], args.steps)
+            speed(C.CELLS[args.cell], args.steps, args.out)
             return 0
         from .client import BenchConfig, bench, run
+        from .world import Render
 
+        render = Render(multisamples=0 if args.no_multisampling else None, reflection=not args.no_reflections)
         cfg = BenchConfig(cells=C.select(args.cells), trials=args.trials, replan_steps=args.replan_steps,
-                          max_steps=args.max_steps, api_key=args.api_key, out=args.out)
+                          max_steps=args.max_steps, api_key=args.api_key, out=args.out, render=render)
         if args.command == "run":
             run(cfg, args.server, grounding=not args.no_grounding)
         else:

@@ -26,7 +26,7 @@ import numpy as np
 from ..benchmark import report
 from ..link import open_link, query
 from ..progress import bar
-from .cells import LiberoCell, bddl_path, states
+from .cells import LiberoCell, bddl_path, initial_states
 from .world import IDLE, LiberoWorld, Render
 
 IDLE_STEPS = 10
@@ -66,8 +66,9 @@ def observation(world: LiberoWorld, cell: LiberoCell, episode: str, step: int, g
 
 def run_episode(world: LiberoWorld, cell: LiberoCell, trial: int, server: str, cfg: BenchConfig,
                 grounding: bool) -> dict:
-    """One episode of `cell` from its stored state `trial` (seeded with `trial`); its record."""
-    world.reset(states(cell)[trial], seed=trial)
+    """One episode of `cell` from its stored state `trial` (under its seed); its record."""
+    stored, seeds = initial_states(cell)
+    world.reset(stored[trial], seed=int(seeds[trial]))
     episode = f"{cell.name}-{trial}"
     start = time.perf_counter()
     objects = [c["object"] for c in world.clauses()]
@@ -131,7 +132,7 @@ def _episodes(cfg: BenchConfig, servers: dict[str, tuple[str, bool]], done: set)
 
 def _check_trials(cfg: BenchConfig) -> None:
     for cell in cfg.cells:
-        n = len(states(cell))
+        n = len(initial_states(cell)[0])
         if cfg.trials > n:
             raise ValueError(f"--trials {cfg.trials}: cell {cell.name} stores {n} initial states")
 
@@ -189,15 +190,15 @@ def bench(cfg: BenchConfig, servers: dict[str, str]) -> dict:
     return results
 
 
-def speed(cell: LiberoCell, steps: int = 50) -> list[dict]:
+def speed(cell: LiberoCell, steps: int = 50, out: Path | None = None) -> list[dict]:
     """What an episode's loop costs per control step under each render setting, with an
     observation rendered every 5 steps (the replan cadence) and, for reference, at every step
     as robosuite's camera observables do; and how far each setting's images are from LIBERO's
     default ones (mean absolute difference, 0-255)."""
-    settings = {"default": Render(), "no shadows": Render(shadows=False), "no multisampling": Render(multisamples=0),
-                "neither": Render(shadows=False, multisamples=0)}
+    settings = {"default": Render(), "no reflections": Render(reflection=False),
+                "no multisampling": Render(multisamples=0), "neither": Render(multisamples=0, reflection=False)}
     rows, reference = [], None
-    state = states(cell)[0]
+    state = initial_states(cell)[0][0]
     for label, render in settings.items():
         world = LiberoWorld(bddl_path(cell), render=render)
         try:
@@ -219,4 +220,15 @@ def speed(cell: LiberoCell, steps: int = 50) -> list[dict]:
                 print(json.dumps(rows[-1]), flush=True)
         finally:
             world.close()
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "speed.json").write_text(json.dumps({"cell": cell.name, "steps": steps, "rows": rows}, indent=1))
+        lines = [f"# What a LIBERO step costs ({cell.name}, {steps} steps, 256 px, two cameras)\n",
+                 "`reguide-libero speed`. Rendered every step: as robosuite's camera observables do (openpi's "
+                 "example loop); every 5: only where an observation is sent (this client). Image difference: mean "
+                 "absolute difference from LIBERO's default images, 0-255.\n",
+                 "| setting | rendered every | ms a step | steps/s | image difference |", "|---|---|---|---|---|"]
+        lines += [f"| {r['setting']} | {r['render_every']} | {r['ms_per_step']} | {r['steps_per_s']} | "
+                  f"{r['image_diff']} |" for r in rows]
+        (out / "report.md").write_text("\n".join(lines) + "\n")
     return rows

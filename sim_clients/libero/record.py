@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cells import LiberoCell, bddl_path, states
+from .cells import LiberoCell, bddl_path, initial_states
 from .expert import Expert
 from .world import IDLE, LiberoWorld, quat_to_axis_angle
 
@@ -40,7 +40,7 @@ def record(cell: LiberoCell, n: int, out: Path, max_steps: int = 400, images: bo
     import h5py
 
     world = LiberoWorld(bddl_path(cell), camera_size=IMAGE, cameras=images)
-    stored = states(cell)
+    stored, seeds = initial_states(cell)
     truth: dict[str, dict[str, np.ndarray]] = {}
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -48,7 +48,7 @@ def record(cell: LiberoCell, n: int, out: Path, max_steps: int = 400, images: bo
             data = f.create_group("data")
             total, trial = 0, first_trial
             while len(truth) < n and trial < len(stored):
-                demo = _episode(world, stored[trial], trial, max_steps, images)
+                demo = _episode(world, stored[trial], int(seeds[trial]), max_steps, images)
                 trial += 1
                 if demo is None:
                     continue

@@ -47,10 +47,11 @@ HOST_SURFACES = ("table", "kitchen_table", "living_room_table", "study_table", "
 @dataclass(frozen=True)
 class Render:
     """Rendering settings (what a step costs; `reguide-libero speed` measures them). The
-    defaults are LIBERO's; `shadows` and `multisamples` change the images the policy sees."""
+    defaults are LIBERO's. LIBERO's lights cast no shadows, so there is no shadow pass to save;
+    multisampling and reflections change the images the policy sees."""
 
-    shadows: bool = True
-    multisamples: int | None = None   # None: the model's own (MuJoCo's default 4)
+    multisamples: int | None = None   # None: the model's own (4)
+    reflection: bool = True
 
 
 def region_entity_name(parent: str, site: str) -> str | None:
@@ -281,12 +282,12 @@ class LiberoWorld:
             name = region_entity_name(region["target"], site)
             if name:
                 self._regions[name] = (i, region["target"])
-        if not self.render.shadows:
-            self.model.light_castshadow[:] = 0
         context = sim._render_context_offscreen
-        if self.render.multisamples is not None and context is not None:
-            self.model.vis.quality.offsamples = self.render.multisamples
-            context._set_mujoco_context_and_buffers()   # the sample count is read when a context is made
+        if context is not None:
+            if self.render.multisamples is not None and self.model.vis.quality.offsamples != self.render.multisamples:
+                self.model.vis.quality.offsamples = self.render.multisamples
+                context._set_mujoco_context_and_buffers()   # the sample count is read when a context is made
+            context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = self.render.reflection
 
     def _subtree(self, root: int) -> set[int]:
         parent = self.model.body_parentid

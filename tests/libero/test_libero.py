@@ -25,12 +25,12 @@ def test_every_cell_parses_and_validates_on_its_first_two_states(name):
         assert C.bddl_path(cell).read_text() == C.write_bddl(C.cell_problem(cell), cell.instruction)
     problem = C.parse(C.bddl_path(cell))
     assert " ".join(problem["language_instruction"]).lower() == cell.instruction.lower() or cell.original
-    stored = C.states(cell)
+    stored, seeds = C.initial_states(cell)
     assert len(stored) >= C.TRIALS
     world = LiberoWorld(C.bddl_path(cell), cameras=False)
     try:
         for k in range(2):
-            assert C.validate(world, stored[k], k) == [], (name, k)
+            assert C.validate(world, stored[k], int(seeds[k])) == [], (name, k)
     finally:
         world.close()
 
@@ -40,7 +40,7 @@ def test_a_bad_state_fails_validation():
     cell = C.CELLS["B3"]   # cream cheese on the plate
     world = LiberoWorld(C.bddl_path(cell), cameras=False)
     try:
-        world.reset(C.states(cell)[0], 0)
+        world.reset(C.initial_states(cell)[0][0], 0)
         world.put("cream_cheese_1", "plate_1")
         for _ in range(40):
             world.step(IDLE)
@@ -56,7 +56,7 @@ def test_side_channel_entities_match_the_simulator(name):
     cell = C.CELLS[name]
     world = LiberoWorld(C.bddl_path(cell), cameras=False)
     try:
-        world.reset(C.states(cell)[0], 0)
+        world.reset(C.initial_states(cell)[0][0], 0)
         side = world.side_channel(f"{name}-0", 0)
         entities = {e["name"]: e for e in side["reguide/entities"]}
         problem = C.parse(C.bddl_path(cell))
