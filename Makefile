@@ -60,7 +60,7 @@ test: env
 
 # The LIBERO tests run in LIBERO's environment and start the proxy and policy servers from $(VENV).
 test-libero: env env-libero
-	REGUIDE_MAIN_PYTHON=$(abspath $(PY)) $(LIBERO_PY) -m pytest -q -p no:cacheprovider tests/libero
+	REGUIDE_MAIN_PYTHON=$(abspath $(PY)) $(LIBERO_PY) -m pytest -q -p no:cacheprovider tests/libero_world
 
 test-heavy: env
 	$(PY) -m pytest -q -m heavy

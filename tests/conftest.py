@@ -6,8 +6,8 @@ from __future__ import annotations
 import importlib.util
 import os
 
-# tests/libero run in LIBERO's own environment (make test-libero), which this one is not.
-collect_ignore = [] if importlib.util.find_spec("libero") else ["libero"]
+# tests/libero_world run in LIBERO's own environment (make test-libero), which this one is not.
+collect_ignore = [] if importlib.util.find_spec("libero") else ["libero_world"]
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco: headless rendering
 
