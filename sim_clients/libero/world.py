@@ -4,9 +4,10 @@ success check, and the oracle ``reguide/*`` side channel read from LIBERO's MuJo
 `LiberoWorld` wraps one BDDL problem in LIBERO's `OffScreenRenderEnv`. It resets softly
 (robosuite's ``hard_reset=False``: the model is compiled once, a reset costs 0.04 s against
 1.5-2.3 s; the same samplers place the scene, then the stored state sets every joint), where
-openpi's example rebuilds the model at every reset. Its camera observables are switched off; `images()` renders the two cameras with the same call robosuite's observables
-make (so the arrays are identical), only when an observation is sent: with a replan every 5
-steps that is one render in 5 steps.
+openpi's example rebuilds the model at every reset. Its camera observables are switched off;
+`images()` renders the two cameras with the same call robosuite's observables make (so the
+arrays are identical), only when an observation is sent: with a replan every 5 steps that is
+one render in 5 steps.
 
 The side channel (the project's docs/side-channel.md):
 
