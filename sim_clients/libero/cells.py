@@ -386,3 +386,14 @@ def make_cells(cells: list[LiberoCell], trials: int = TRIALS, out: Path = CELL_D
                 np.savez_compressed(out / f"{cell.name}.npz", states=np.stack(kept), seeds=np.asarray(seeds))
             report[cell.name] = problems
     return report
+
+
+def habitual_goal(cell: LiberoCell) -> list[tuple]:
+    """The anchor task's goal as it reads in the cell's scene, for the scripted check of the
+    paper's hypothesis (`scripted.py`): the anchor's placements, an object put in place of the
+    anchor's standing for it. In a Task Scene cell it is the instructed goal (the task moved)."""
+    anchor = [tuple(p) for p in parse(libero_bddl(cell.anchor))["goal_state"]]
+    if cell.original or cell.edit.host is not None:
+        return anchor if cell.original else [tuple(cell.edit.goal)]
+    swap = {old: new for old, (new, _) in cell.edit.replace.items()}
+    return [(p[0], *(swap.get(a, a) for a in p[1:])) for p in anchor]

@@ -4,6 +4,7 @@
     reguide-libero make-cells                   # write and validate the cells' BDDL files and states
     reguide-libero run --server ws://HOST:PORT --cell A1 --trials 3
     reguide-libero bench --server ws://PROXY --bare-server ws://SERVER --out docs/results/libero-...
+    reguide-libero record --cell O6 --demos 10 --out demos/O6.hdf5   # scripted demonstrations, LIBERO's layout
     reguide-libero speed                        # what a step costs under each render setting
 """
 
@@ -38,11 +39,19 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             r.add_argument("--server", required=True, help="the proxy (ReGuide in front of the policy server)")
             r.add_argument("--bare-server", required=True, help="the policy server itself")
+    d = sub.add_parser("record", help="scripted expert demonstrations of a task, in LIBERO's HDF5 layout")
+    d.add_argument("--cell", required=True, help="the task (an original task or a cell)")
+    d.add_argument("--demos", type=int, default=10)
+    d.add_argument("--images", action="store_true", help="also store the two cameras (128 px), as LIBERO does")
+    d.add_argument("--out", type=Path, required=True, help="the .hdf5 file")
     s = sub.add_parser("speed", help="steps per second of an episode's loop under each render setting")
     s.add_argument("--cell", default="O3")
     s.add_argument("--steps", type=int, default=50)
     s.add_argument("--out", type=Path, default=None, help="also write speed.json and report.md here")
     for r in (sub.choices["run"], sub.choices["bench"]):
+        r.add_argument("--diagnostic", choices=("habitual", "instructed"), default=None,
+                       help="send the scripted check policy (sim_clients.libero.scripted) the boxes of the anchor "
+                            "task's referents (habitual) or of the cell's (instructed)")
         r.add_argument("--no-multisampling", action="store_true",
                        help="render without multisampling: faster, but the images differ from LIBERO's")
         r.add_argument("--no-reflections", action="store_true",
@@ -64,6 +73,12 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({k: (v[:5] + [f"... {len(v) - 5} more"] if len(v) > 5 else v) or "every state valid"
                               for k, v in report.items()}, indent=1))
             return 1 if any(v and v[-1].endswith("not written") for v in report.values()) else 0
+        if args.command == "record":
+            from .record import record
+
+            kept = record(C.CELLS[args.cell], args.demos, args.out, images=args.images)
+            print(f"{len(kept)} demonstrations -> {args.out}")
+            return 0 if kept else 1
         if args.command == "speed":
             from .client import speed
 
@@ -74,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
 
         render = Render(multisamples=0 if args.no_multisampling else None, reflection=not args.no_reflections)
         cfg = BenchConfig(cells=C.select(args.cells), trials=args.trials, replan_steps=args.replan_steps,
-                          max_steps=args.max_steps, api_key=args.api_key, out=args.out, render=render)
+                          max_steps=args.max_steps, api_key=args.api_key, out=args.out, render=render,
+                          diagnostic=args.diagnostic)
         if args.command == "run":
             run(cfg, args.server, grounding=not args.no_grounding)
         else:

@@ -26,7 +26,8 @@ import numpy as np
 from ..benchmark import report
 from ..link import open_link, query
 from ..progress import bar
-from .cells import LiberoCell, bddl_path, initial_states
+from . import scripted
+from .cells import LiberoCell, bddl_path, habitual_goal, initial_states
 from .world import IDLE, LiberoWorld, Render
 
 IDLE_STEPS = 10
@@ -43,6 +44,7 @@ class BenchConfig:
     api_key: str | None = None
     out: Path | None = None
     render: Render = field(default_factory=Render)
+    diagnostic: str | None = None   # "habitual" or "instructed": send the scripted policy its boxes (scripted.py)
 
 
 def policy_image(image: np.ndarray) -> np.ndarray:
@@ -54,14 +56,29 @@ def policy_image(image: np.ndarray) -> np.ndarray:
     return image_tools.convert_to_uint8(image_tools.resize_with_pad(upright, IMAGE_SIZE, IMAGE_SIZE))
 
 
-def observation(world: LiberoWorld, cell: LiberoCell, episode: str, step: int, grounding: bool) -> dict:
+def observation(world: LiberoWorld, cell: LiberoCell, episode: str, step: int, grounding: bool,
+                diagnostic: str | None = None) -> dict:
     images = world.images()
     obs = {"observation/image": policy_image(images["agentview"]),
            "observation/wrist_image": policy_image(images["robot0_eye_in_hand"]),
            "observation/state": world.proprio(), "prompt": cell.instruction}
     if grounding:
         obs |= world.side_channel(episode, step)
+    if diagnostic is not None:
+        obs[scripted.KEY] = scripted_view(world, cell, episode, diagnostic)
     return obs
+
+
+def scripted_view(world: LiberoWorld, cell: LiberoCell, episode: str, which: str) -> dict:
+    """What the scripted policy reads (``diagnostic/libero``): the TCP and the boxes of the
+    habitual or the instructed referents."""
+    if which not in ("habitual", "instructed"):
+        raise ValueError(f"--diagnostic {which!r}: choose habitual or instructed")
+    clause = world.clauses(habitual_goal(cell) if which == "habitual" else None)[0]
+    world.inner.sim.forward()
+    return {"episode": episode, "tcp": world.tcp()[0].tolist(), "relation": clause["relation"],
+            "object": [v.tolist() for v in world.box(clause["object"])],
+            "destination": [v.tolist() for v in world.box(clause["destination"])]}
 
 
 def run_episode(world: LiberoWorld, cell: LiberoCell, trial: int, server: str, cfg: BenchConfig,
@@ -81,7 +98,7 @@ def run_episode(world: LiberoWorld, cell: LiberoCell, trial: int, server: str, c
         pending: list[np.ndarray] = []
         while steps < cfg.max_steps:
             if not pending:
-                obs = observation(world, cell, episode, IDLE_STEPS + steps, grounding)
+                obs = observation(world, cell, episode, IDLE_STEPS + steps, grounding, cfg.diagnostic)
                 pending, info, seconds = query(ws, obs, cfg.replan_steps)
                 query_s.append(seconds)
                 infos.append(info)

@@ -219,18 +219,15 @@ class LiberoWorld:
                         "joint": "none", "class": self.category[parent]})
         return out
 
-    def clauses(self) -> list[dict]:
-        """The goal's placements as side-channel clauses (a target that is a region is named
-        as its region entity)."""
-        out = []
-        for pred, *args in self.goal:
-            if pred not in ("on", "in") or len(args) != 2:
-                continue
-            obj, target = args
-            dest = next((r for r, (_, parent) in self._regions.items()
-                         if target == parent + "_" + r.split("/", 1)[1]), target)
-            out.append({"object": obj, "destination": dest, "relation": pred})
-        return out
+    def clauses(self, goal: list[tuple] | None = None) -> list[dict]:
+        """The placements of the goal (by default the problem's) as side-channel clauses."""
+        return [{"object": args[0], "destination": self.entity_name(args[1]), "relation": pred}
+                for pred, *args in (self.goal if goal is None else goal) if pred in ("on", "in") and len(args) == 2]
+
+    def entity_name(self, target: str) -> str:
+        """The side channel's name of a BDDL goal target: a region's entity, else the target."""
+        return next((r for r, (_, parent) in self._regions.items() if target == parent + "_" + r.split("/", 1)[1]),
+                    target)
 
     def put(self, obj: str, destination: str) -> None:
         """Move a movable object (still) to just above its destination entity's box, centred on
