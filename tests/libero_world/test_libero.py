@@ -134,3 +134,24 @@ def test_client_runs_an_episode_through_the_proxy_to_a_real_openpi_server(tmp_pa
         assert episode["steps"] == 15 and episode["queries"] == 3
     assert results["methods"]["reguide"]["A4"]["episodes"][0]["timeline"] == ["passthrough"] * 3  # no statistics
     assert (tmp_path / "report.md").read_text().startswith("# Paired compositional benchmark")
+
+
+def test_the_habitual_goal_is_the_anchor_task_in_the_cell_scene():
+    assert C.habitual_goal(C.CELLS["A1"]) == [("on", "akita_black_bowl_1", "plate_1")]
+    assert C.habitual_goal(C.CELLS["B1"])[0] == ("on", "moka_pot_1", "plate_1")   # in the white mug's place
+    assert C.habitual_goal(C.CELLS["B3"]) == [("on", "akita_black_bowl_1", "plate_1")]
+    assert C.habitual_goal(C.CELLS["C1"]) == [("in", "macaroni_and_cheese_1", "basket_1_contain_region")]
+    assert C.habitual_goal(C.CELLS["D3"]) == [("in", "alphabet_soup_1", "basket_1_contain_region")]  # the task moved
+
+
+def test_the_scripted_policy_plans_the_expert_chunk():
+    from sim_clients.libero.scripted import KEY, ScriptedPolicy
+
+    policy = ScriptedPolicy(chunk=5)
+    obs = {KEY: {"episode": "x", "tcp": [0.0, 0.0, 1.2], "relation": "on",
+                 "object": [[0.1, 0.0, 0.95], [0.02, 0.02, 0.05]],
+                 "destination": [[0.3, 0.0, 0.9], [0.07, 0.07, 0.01]]}}
+    chunk = policy.infer(obs)["actions"]
+    assert chunk.shape == (5, 7) and np.all(chunk[:, 0] > 0) and np.all(chunk[:, 6] == -1.0)  # toward it, open
+    with pytest.raises(ValueError, match="diagnostic/libero"):
+        policy.infer({"prompt": "x"})
