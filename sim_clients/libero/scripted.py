@@ -9,9 +9,11 @@ the proxy relays upstream untouched as it relays every key outside ``reguide/*``
   (the paper's hypothesis, not evidence about learned policies);
 * ``instructed``: the cell's own referents, a policy that does what it is told.
 
-Its chunk is the expert's next `chunk` actions, rolled out on the TCP moved by each command
-(LIBERO's 5 cm a unit); it keeps one expert per episode, so the chunk must be executed whole
-(serve it with ``--chunk`` equal to the client's ``--replan-steps``).
+Its chunk is the expert's next `chunk` actions, rolled out on the TCP moved by each command as
+LIBERO's controller moves it: a unit command is 5 cm, of which a step realises the tracking gain
+`KAPPA` (0.25, the kappa_p mined from the expert's own demonstrations). It keeps one expert per
+episode, so the chunk must be executed whole (serve it with ``--chunk`` equal to the client's
+``--replan-steps``).
 
     .venv/bin/python -m sim_clients.libero.scripted --port 8000 --chunk 5   # needs openpi-server
 """
@@ -26,6 +28,7 @@ import numpy as np
 from .expert import POS_SCALE, Expert
 
 KEY = "diagnostic/libero"
+KAPPA = 0.25
 
 
 class ScriptedPolicy:
@@ -49,7 +52,7 @@ class ScriptedPolicy:
         for _ in range(self.chunk):
             action = expert.step(tcp, obj, dest)
             rows.append(action)
-            tcp = tcp + action[:3] * POS_SCALE
+            tcp = tcp + action[:3] * POS_SCALE * KAPPA
         return {"actions": np.asarray(rows)}
 
     def reset(self) -> None:
