@@ -1,7 +1,7 @@
 #!/bin/bash
 # openpi's LIBERO example client, unmodified (examples/libero/main.py of openpi), against the
 # reference policy (openpi's server) directly and through our proxy; the replay videos compared.
-cd "$(dirname "$0")/../../.."   # the repository
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"   # the repository
 # OPENPI: a checkout of openpi (its examples/libero/main.py, unmodified); .venv-libero also needs
 # openpi's example dependencies: .venv-libero/bin/pip install tyro "imageio[ffmpeg]"
 OPENPI=${OPENPI:?set OPENPI to a checkout of openpi}
