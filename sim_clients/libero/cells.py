@@ -315,10 +315,12 @@ def draw_state(world, seed: int):
     return world.state()
 
 
-def validate(world, state, seed: int) -> list[str]:
+def validate(world, state, seed: int, placed: bool = True) -> list[str]:
     """What is wrong with one stored state of the world's problem (nothing: an empty list).
-    The paper's checks: the scene is at rest, the goal is false at the start, and it holds once
-    each goal object is put at its destination (moved there and let fall, the arm still)."""
+    The paper's checks: the scene is at rest, the goal is false at the start, and (`placed`) it
+    holds once each goal object is put at its destination (moved there upright and let fall,
+    the arm still). The last does not fit every LIBERO task: the wine rack takes a bottle lying
+    in its slot."""
     import numpy as np
 
     from .world import IDLE
@@ -336,6 +338,8 @@ def validate(world, state, seed: int) -> list[str]:
     restless = {n: round(d, 4) for n, d in moved.items() if d > REST_TOLERANCE}
     if restless:
         problems.append(f"not at rest: {restless} m over {SETTLE_STEPS} steps")
+    if not placed:
+        return problems
     for clause in world.clauses():
         world.put(clause["object"], clause["destination"])
     for _ in range(SETTLE_STEPS):

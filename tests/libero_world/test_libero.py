@@ -20,6 +20,8 @@ MAIN_PYTHON = os.environ.get("REGUIDE_MAIN_PYTHON", sys.executable)
 
 @pytest.mark.parametrize("name", list(C.CELLS))
 def test_every_cell_parses_and_validates_on_its_first_two_states(name):
+    """LIBERO's own tasks (O1-O10) are checked at rest and with the goal false at the start; the
+    placement check is the cells' (O4's rack takes a bottle lying in its slot, not put upright)."""
     cell = C.CELLS[name]
     if not cell.original:   # the stored file is what the cell's edit writes
         assert C.bddl_path(cell).read_text() == C.write_bddl(C.cell_problem(cell), cell.instruction)
@@ -30,7 +32,7 @@ def test_every_cell_parses_and_validates_on_its_first_two_states(name):
     world = LiberoWorld(C.bddl_path(cell), cameras=False)
     try:
         for k in range(2):
-            assert C.validate(world, stored[k], int(seeds[k])) == [], (name, k)
+            assert C.validate(world, stored[k], int(seeds[k]), placed=not cell.original) == [], (name, k)
     finally:
         world.close()
 
