@@ -1,8 +1,12 @@
 """Demonstrations in LIBERO's scenes, written in LIBERO's own HDF5 layout.
 
 No LIBERO dataset is reachable here, so the statistics' LIBERO reader is tested on files made
-by `record`: the scripted `expert.Expert` runs a task from its stored initial states, and each
-successful episode is written as LIBERO's datasets are::
+by `record`: the scripted policy (`scripted.ScriptedPolicy`, the expert in chunks of 5, exactly
+as it is served) runs a task from its stored initial states, and each successful episode is
+written as LIBERO's datasets are. Each demonstration first turns the hand by a random small
+rotation (`POSTURE_SPREAD`, which the expert then keeps): scripted demonstrations from the same
+posture would all be alike, and the statistics' tolerances, quantiles of their spread, would be
+near zero where people's are not::
 
     data                      attrs: problem_info (JSON), env_args (JSON), bddl_file_name,
                                      macros_image_convention, num_demos, total
@@ -26,10 +30,12 @@ from pathlib import Path
 import numpy as np
 
 from .cells import LiberoCell, bddl_path, initial_states
-from .expert import Expert
+from .client import scripted_view
+from .scripted import KEY, ScriptedPolicy
 from .world import IDLE, LiberoWorld, quat_to_axis_angle
 
 IMAGE = 128
+POSTURE_SPREAD = 0.4   # std of each rotation command (LIBERO's unit, 0.5 rad) over the first 4 steps
 
 
 def record(cell: LiberoCell, n: int, out: Path, max_steps: int = 400, images: bool = False,
@@ -47,8 +53,9 @@ def record(cell: LiberoCell, n: int, out: Path, max_steps: int = 400, images: bo
         with h5py.File(out, "w") as f:
             data = f.create_group("data")
             total, trial = 0, first_trial
+            rng = np.random.default_rng(first_trial)
             while len(truth) < n and trial < len(stored):
-                demo = _episode(world, stored[trial], int(seeds[trial]), max_steps, images)
+                demo = _episode(world, cell, stored[trial], int(seeds[trial]), max_steps, images, rng)
                 trial += 1
                 if demo is None:
                     continue
@@ -77,13 +84,15 @@ def record(cell: LiberoCell, n: int, out: Path, max_steps: int = 400, images: bo
     return truth
 
 
-def _episode(world: LiberoWorld, state: np.ndarray, seed: int, max_steps: int, images: bool) -> dict | None:
+def _episode(world: LiberoWorld, cell: LiberoCell, state: np.ndarray, seed: int, max_steps: int, images: bool,
+             rng: np.random.Generator) -> dict | None:
     world.reset(state, seed)
     model = world.model_xml()
     for _ in range(10):
         world.step(IDLE)
-    clause = world.clauses()[0]
-    expert = Expert(dest_inside=clause["relation"] == "in")
+    policy = ScriptedPolicy(chunk=5)
+    turn = [np.r_[np.zeros(3), np.clip(rng.normal(0.0, POSTURE_SPREAD, 3), -1, 1), -1.0] for _ in range(4)]
+    pending = list(turn)
     rows: dict[str, list] = {k: [] for k in ("actions", "states", "robot_states", "obs/ee_pos", "obs/ee_ori",
                                              "obs/ee_states", "obs/gripper_states", "obs/joint_states")}
     if images:
@@ -94,7 +103,9 @@ def _episode(world: LiberoWorld, state: np.ndarray, seed: int, max_steps: int, i
         world.inner.sim.forward()   # a step leaves the kinematics of its last substep's start
         pos, quat, fingers = world.tcp()
         xyzw = np.r_[quat[1:], quat[0]]
-        action = expert.step(pos, world.box(clause["object"]), world.box(clause["destination"]))
+        if not pending:
+            pending = list(policy.infer({KEY: scripted_view(world, cell, "record", "instructed")})["actions"])
+        action = pending.pop(0)
         rows["states"].append(world.state())
         rows["actions"].append(action)
         rows["robot_states"].append(np.r_[fingers, pos, xyzw])
