@@ -26,6 +26,8 @@ AT = 0.01             # a waypoint is reached within this [m]
 HOVER = 0.10          # approach height over the object's top [m]
 CLEARANCE = 0.06      # the held object's bottom over the destination's top while carried [m]
 GRIP_STEPS = 12       # steps the fingers are given to close or open
+OPENING = 0.075       # the open fingers' span [m]: a wider object is taken by its rim
+RIM = 0.012           # the rim grasp: this far in from the side and down from the top [m]
 PATIENCE = 60         # steps a waypoint is given before the next phase starts anyway (a contact stops the TCP)
 OPEN, CLOSE = -1.0, 1.0
 ROT_SCALE = 0.5       # LIBERO's OSC: a unit command is 0.5 rad of rotation a step
@@ -46,17 +48,22 @@ class Expert:
     held_drop: float = 0.0  # the TCP's height over the held object's bottom
     in_phase: int = 0
     turned: float = 0.0
+    offset: np.ndarray | None = None  # the grasp point's horizontal offset from the object's centre
 
     def step(self, tcp: np.ndarray, obj: tuple[np.ndarray, np.ndarray],
              dest: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         (oc, oh), (dc, dh) = obj, dest
         top = oc[2] + oh[2]
         if self.grasp_z is None:
-            self.grasp_z = top - min(0.025, oh[2])
+            if 2 * min(oh[0], oh[1]) > OPENING:   # wider than the fingers open: take its rim (+y side)
+                self.offset, self.grasp_z = np.r_[0.0, oh[1] - RIM], top - RIM
+            else:
+                self.offset, self.grasp_z = np.zeros(2), top - min(0.025, oh[2])
+        at = oc[:2] + self.offset
         if self.phase == "approach":
-            goal, grip = np.r_[oc[:2], top + HOVER], OPEN
+            goal, grip = np.r_[at, top + HOVER], OPEN
         elif self.phase == "descend":
-            goal, grip = np.r_[oc[:2], self.grasp_z], OPEN
+            goal, grip = np.r_[at, self.grasp_z], OPEN
         elif self.phase in ("close", "open"):
             self.waited += 1
             if self.waited >= GRIP_STEPS:
@@ -70,10 +77,10 @@ class Expert:
             if self.phase == "lift":
                 goal, grip = np.r_[tcp[:2], carry_z], CLOSE
             elif self.phase == "carry":
-                goal, grip = np.r_[dc[:2], carry_z], CLOSE
+                goal, grip = np.r_[dc[:2] + self.offset, carry_z], CLOSE
             elif self.phase == "lower":
                 floor = (dc[2] - dh[2] + 0.01) if self.dest_inside else (dc[2] + dh[2] + 0.01)
-                goal, grip = np.r_[dc[:2], floor + self.held_drop], CLOSE
+                goal, grip = np.r_[dc[:2] + self.offset, floor + self.held_drop], CLOSE
             else:  # retreat, done
                 goal, grip = np.r_[tcp[:2], carry_z + 0.05], OPEN
         delta = goal - tcp

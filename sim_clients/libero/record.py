@@ -39,7 +39,7 @@ POSTURE_SPREAD = 0.4   # std of each rotation command (LIBERO's unit, 0.5 rad) o
 
 
 def record(cell: LiberoCell, n: int, out: Path, max_steps: int = 400, images: bool = False,
-           first_trial: int = 0) -> dict[str, dict[str, np.ndarray]]:
+           first_trial: int = 0, max_tries: int = 50) -> dict[str, dict[str, np.ndarray]]:
     """Up to `n` successful expert demonstrations of `cell` (one clause, its first) from its
     stored states `first_trial`.., written to `out`; returns each kept demonstration's true
     entity box centres, ``{demo: {entity: (T, 3)}}``."""
@@ -54,7 +54,7 @@ def record(cell: LiberoCell, n: int, out: Path, max_steps: int = 400, images: bo
             data = f.create_group("data")
             total, trial = 0, first_trial
             rng = np.random.default_rng(first_trial)
-            while len(truth) < n and trial < len(stored):
+            while len(truth) < n and trial < min(len(stored), first_trial + max_tries):
                 demo = _episode(world, cell, stored[trial], int(seeds[trial]), max_steps, images, rng)
                 trial += 1
                 if demo is None:
