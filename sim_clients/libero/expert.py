@@ -4,8 +4,8 @@
 height, close, up, over the destination, down, open, up. Each step commands the OSC delta that
 covers the way to the current waypoint in `STEPS_TO_GO` steps (clipped to LIBERO's unit
 command, 5 cm and 0.5 rad a step), with the orientation held but for a small turn of the wrist
-while it carries. Objects wider than the open fingers (bowls, plates) are beyond it: it grasps
-over their centre and fails. It reads only numbers (the TCP, the two boxes), so the same
+while it carries. An object wider than the open fingers (a bowl) is taken by its rim, on its +y
+side, and carried with that offset. It reads only numbers (the TCP, the two boxes), so the same
 machine can drive the recorder (`record.py`) or a scripted policy fed the boxes.
 
 It is what LIBERO's demonstrations cannot be here (none is reachable): demonstrations for the

@@ -4,7 +4,7 @@
 # (the anchor task's), through the proxy.
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"   # the repository
 O=out/libero/scripted-check
-for c in O2 O4 O6 O7 O8 O9; do
+for c in O1 O2 O3 O4 O6 O7 O8 O9; do
   .venv-libero/bin/reguide-libero record --cell $c --demos 8 --out $O/demos/$c.hdf5 >> $O/record.log 2>&1
 done
 .venv-libero/bin/reguide-stats mine $O/demos/*.hdf5 -o $O/stats.json >> $O/record.log 2>&1
