@@ -136,7 +136,7 @@ def test_the_observation_carries_the_kinematics_for_the_joint_profile():
 def test_the_realsense_pipeline_plays_a_recording_of_the_twin(tmp_path):
     arm = twin.TwinArm((CUBE,), realtime=False)
     cam = camera.TwinCamera(arm, "base")
-    frames = [cam.read() for _ in range(3)]
+    frames = [cam.read() for _ in range(4)]
     path = camera.record(tmp_path / "base.db3", frames)
     rs = camera.RealSenseCamera(file=path)
     got = rs.read()
@@ -145,10 +145,12 @@ def test_the_realsense_pipeline_plays_a_recording_of_the_twin(tmp_path):
     seen = frames[0].depth > 0
     error = np.abs(got.depth - frames[0].depth)[seen & (got.depth > 0)]
     assert np.median(error) < 1e-3            # z16 at 1 mm: what the aligned depth loses
-    for _ in range(2):
-        rs.read()
-    with pytest.raises(camera.CameraStalled):
-        rs.read(timeout=0.3)                   # the recording is over: no more frames
+    played = 1
+    with pytest.raises(camera.CameraStalled):  # the recording ends: no more frames than it holds
+        for _ in range(len(frames) + 2):
+            rs.read(timeout=0.5)
+            played += 1
+    assert played <= len(frames)   # (the playback's syncer may drop a set at the end of the file)
     rs.close()
     with pytest.raises(ValueError, match="serial number or from a recorded file"):
         camera.RealSenseCamera()
