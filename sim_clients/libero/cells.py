@@ -244,11 +244,16 @@ def _predicate(p) -> str:
     return " ".join([_PREDICATES.get(p[0], p[0]), *p[1:]])
 
 
-def _drop(problem: dict, name: str) -> None:
+def _uncategorise(problem: dict, name: str) -> None:
+    """Take an object out of the problem's object list (its category too, once empty)."""
     for cat in list(problem["objects"]):
         problem["objects"][cat] = [n for n in problem["objects"][cat] if n != name]
         if not problem["objects"][cat]:
             del problem["objects"][cat]
+
+
+def _drop(problem: dict, name: str) -> None:
+    _uncategorise(problem, name)
     problem["initial_state"] = [p for p in problem["initial_state"] if name not in p[1:]]
     problem["obj_of_interest"] = [o for o in problem["obj_of_interest"] if o != name]
     problem["regions"] = {k: r for k, r in problem["regions"].items() if r["target"] != name}
@@ -275,10 +280,7 @@ def cell_problem(cell: LiberoCell) -> dict:
             problem["initial_state"].append(["on", name, region])
             problem["regions"] |= {k: r for k, r in anchor["regions"].items() if r["target"] == name}
     for old, (new, cat) in e.replace.items():
-        old_cat = _category(problem, old)
-        problem["objects"][old_cat].remove(old)
-        if not problem["objects"][old_cat]:
-            del problem["objects"][old_cat]
+        _uncategorise(problem, old)
         problem["objects"].setdefault(cat, []).append(new)
         problem["initial_state"] = [[p[0], *(new if a == old else a for a in p[1:])] for p in problem["initial_state"]]
         problem["regions"] = {k: r for k, r in problem["regions"].items() if r["target"] != old}

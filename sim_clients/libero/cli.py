@@ -33,6 +33,13 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--max-steps", type=int, default=520)
         r.add_argument("--api-key", default=None)
         r.add_argument("--out", type=Path, required=name == "bench", default=None)
+        r.add_argument("--diagnostic", choices=("habitual", "instructed"), default=None,
+                       help="send the scripted check policy (sim_clients.libero.scripted) the boxes of the anchor "
+                            "task's referents (habitual) or of the cell's (instructed)")
+        r.add_argument("--no-multisampling", action="store_true",
+                       help="render without multisampling: faster, but the images differ from LIBERO's")
+        r.add_argument("--no-reflections", action="store_true",
+                       help="render without reflections: faster, but the images differ from LIBERO's")
         if name == "run":
             r.add_argument("--server", required=True, help="ws://HOST:PORT of the proxy or a policy server")
             r.add_argument("--no-grounding", action="store_true", help="send no reguide/* keys (a bare run)")
@@ -48,14 +55,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--cell", default="O3")
     s.add_argument("--steps", type=int, default=50)
     s.add_argument("--out", type=Path, default=None, help="also write speed.json and report.md here")
-    for r in (sub.choices["run"], sub.choices["bench"]):
-        r.add_argument("--diagnostic", choices=("habitual", "instructed"), default=None,
-                       help="send the scripted check policy (sim_clients.libero.scripted) the boxes of the anchor "
-                            "task's referents (habitual) or of the cell's (instructed)")
-        r.add_argument("--no-multisampling", action="store_true",
-                       help="render without multisampling: faster, but the images differ from LIBERO's")
-        r.add_argument("--no-reflections", action="store_true",
-                       help="render without reflections: faster, but the images differ from LIBERO's")
     return p
 
 

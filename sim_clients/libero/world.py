@@ -226,8 +226,7 @@ class LiberoWorld:
 
     def entity_name(self, target: str) -> str:
         """The side channel's name of a BDDL goal target: a region's entity, else the target."""
-        return next((r for r, (_, parent) in self._regions.items() if target == parent + "_" + r.split("/", 1)[1]),
-                    target)
+        return self._site_entity.get(target, target)
 
     def put(self, obj: str, destination: str) -> None:
         """Move a movable object (still) to just above its destination entity's box, centred on
@@ -273,7 +272,7 @@ class LiberoWorld:
         self._bodies = {n: self._subtree(self.inner.obj_body_id[n]) for n in self.names}
         self._geoms = {n: self._collision_geoms(b) for n, b in self._bodies.items()}
         goal_targets = {a for _, *args in self.goal for a in args[1:]}
-        self._regions = {}
+        self._regions, self._site_entity = {}, {}
         for i in range(self.model.nsite):
             site = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_SITE, i)
             region = self._declared_regions.get(site)
@@ -282,6 +281,7 @@ class LiberoWorld:
             name = region_entity_name(region["target"], site)
             if name:
                 self._regions[name] = (i, region["target"])
+                self._site_entity[site] = name
         context = sim._render_context_offscreen
         if context is not None:
             if self.render.multisamples is not None and self.model.vis.quality.offsamples != self.render.multisamples:
