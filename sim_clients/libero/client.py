@@ -70,15 +70,17 @@ def observation(world: LiberoWorld, cell: LiberoCell, episode: str, step: int, g
 
 
 def scripted_view(world: LiberoWorld, cell: LiberoCell, episode: str, which: str) -> dict:
-    """What the scripted policy reads (``diagnostic/libero``): the TCP and the boxes of the
-    habitual or the instructed referents."""
+    """What the scripted policy reads (``diagnostic/libero``): the TCP and, for each placement
+    of the habitual or the instructed goal in its order, the two boxes and whether it holds."""
     if which not in ("habitual", "instructed"):
         raise ValueError(f"--diagnostic {which!r}: choose habitual or instructed")
-    clause = world.clauses(habitual_goal(cell) if which == "habitual" else None)[0]
     world.inner.sim.forward()
-    return {"episode": episode, "tcp": world.tcp()[0].tolist(), "relation": clause["relation"],
-            "object": [v.tolist() for v in world.box(clause["object"])],
-            "destination": [v.tolist() for v in world.box(clause["destination"])]}
+    placements = world.placements(habitual_goal(cell) if which == "habitual" else None)
+    return {"episode": episode, "tcp": world.tcp()[0].tolist(),
+            "clauses": [{"relation": relation, "holds": world.holds((relation, obj, target)),
+                         "object": [v.tolist() for v in world.box(obj)],
+                         "destination": [v.tolist() for v in world.box(world.entity_name(target))]}
+                        for relation, obj, target in placements]}
 
 
 def run_episode(world: LiberoWorld, cell: LiberoCell, trial: int, server: str, cfg: BenchConfig,

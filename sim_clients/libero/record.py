@@ -40,8 +40,8 @@ POSTURE_SPREAD = 0.4   # std of each rotation command (LIBERO's unit, 0.5 rad) o
 
 def record(cell: LiberoCell, n: int, out: Path, max_steps: int = 400, images: bool = False,
            first_trial: int = 0, max_tries: int = 50) -> dict[str, dict[str, np.ndarray]]:
-    """Up to `n` successful expert demonstrations of `cell` (one clause, its first) from its
-    stored states `first_trial`.., written to `out`; returns each kept demonstration's true
+    """Up to `n` successful expert demonstrations of `cell` (its placements in their order)
+    from its stored states `first_trial`.., written to `out`; returns each kept demonstration's true
     entity box centres, ``{demo: {entity: (T, 3)}}``."""
     import h5py
 

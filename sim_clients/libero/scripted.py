@@ -11,9 +11,11 @@ the proxy relays upstream untouched as it relays every key outside ``reguide/*``
 
 Its chunk is the expert's next `chunk` actions, rolled out on the TCP moved by each command as
 LIBERO's controller moves it: a unit command is 5 cm, of which a step realises the tracking gain
-`KAPPA` (0.25, the kappa_p mined from the expert's own demonstrations). It keeps one expert per
-episode, so the chunk must be executed whole (serve it with ``--chunk`` equal to the client's
-``--replan-steps``).
+`KAPPA` (0.25, the kappa_p mined from the expert's own demonstrations). A goal of several
+placements (LIBERO-10's two-clause tasks) is made in its order: the next starts once the
+current one holds and the hand has let go (or it held before the hand set out). It keeps one
+expert per episode, so the chunk must be executed whole (serve it with ``--chunk`` equal to the
+client's ``--replan-steps``).
 
     .venv/bin/python -m sim_clients.libero.scripted --port 8000 --chunk 5   # needs openpi-server
 """
@@ -29,12 +31,13 @@ from .expert import POS_SCALE, Expert
 
 KEY = "diagnostic/libero"
 KAPPA = 0.25
+NEXT_AFTER = ("approach", "retreat", "done")   # phases in which a placement that holds hands over to the next
 
 
 class ScriptedPolicy:
     def __init__(self, chunk: int = 5) -> None:
         self.chunk = chunk
-        self.experts: dict[str, Expert] = {}
+        self.experts: dict[str, tuple[int, Expert]] = {}   # episode -> (placement under way, its expert)
 
     @property
     def metadata(self) -> dict:
@@ -44,10 +47,17 @@ class ScriptedPolicy:
         d = obs.get(KEY)
         if not isinstance(d, dict):
             raise ValueError(f"the scripted LIBERO policy needs {KEY} in the observation (the client's --diagnostic)")
-        expert = self.experts.setdefault(str(d["episode"]), Expert(dest_inside=d["relation"] == "in"))
+        clauses = d["clauses"]
+        if not clauses:
+            raise ValueError(f"{KEY} has no placement to make")
+        k, expert = self.experts.get(str(d["episode"]), (-1, None))
+        while k < 0 or (k + 1 < len(clauses) and clauses[k]["holds"] and expert.phase in NEXT_AFTER):
+            k += 1   # the first placement, or the next once this one holds and the hand has let go
+            expert = Expert(dest_inside=clauses[k]["relation"] == "in")
+        self.experts[str(d["episode"])] = (k, expert)
         tcp = np.asarray(d["tcp"], dtype=float)
-        obj = tuple(np.asarray(v, dtype=float) for v in d["object"])
-        dest = tuple(np.asarray(v, dtype=float) for v in d["destination"])
+        obj = tuple(np.asarray(v, dtype=float) for v in clauses[k]["object"])
+        dest = tuple(np.asarray(v, dtype=float) for v in clauses[k]["destination"])
         rows = []
         for _ in range(self.chunk):
             action = expert.step(tcp, obj, dest)

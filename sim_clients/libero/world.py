@@ -139,7 +139,7 @@ class LiberoWorld:
 
     def unmet(self) -> list[str]:
         """The goal's predicates that do not hold now, as BDDL text."""
-        return [" ".join(p) for p in self.goal if not self.inner._eval_predicate(list(p))]
+        return [" ".join(p) for p in self.goal if not self.holds(p)]
 
     def surface_top(self) -> float:
         """Height [m] of the host surface's top (the table's or the floor's)."""
@@ -222,7 +222,16 @@ class LiberoWorld:
     def clauses(self, goal: list[tuple] | None = None) -> list[dict]:
         """The placements of the goal (by default the problem's) as side-channel clauses."""
         return [{"object": args[0], "destination": self.entity_name(args[1]), "relation": pred}
-                for pred, *args in (self.goal if goal is None else goal) if pred in ("on", "in") and len(args) == 2]
+                for pred, *args in self.placements(goal)]
+
+    def placements(self, goal: list[tuple] | None = None) -> list[tuple]:
+        """The goal's (by default the problem's) placement predicates, ``(relation, object,
+        BDDL target)``, in its order."""
+        return [p for p in (self.goal if goal is None else goal) if p[0] in ("on", "in") and len(p) == 3]
+
+    def holds(self, predicate: tuple) -> bool:
+        """Whether a BDDL predicate (``("on", object, target)`` and the like) holds now."""
+        return bool(self.inner._eval_predicate(list(predicate)))
 
     def entity_name(self, target: str) -> str:
         """The side channel's name of a BDDL goal target: a region's entity, else the target."""

@@ -146,14 +146,22 @@ def test_the_habitual_goal_is_the_anchor_task_in_the_cell_scene():
     assert C.habitual_goal(C.CELLS["D3"]) == [("in", "alphabet_soup_1", "basket_1_contain_region")]  # the task moved
 
 
-def test_the_scripted_policy_plans_the_expert_chunk():
+def test_the_scripted_policy_plans_the_expert_chunk_and_makes_placements_in_order():
     from sim_clients.libero.scripted import KEY, ScriptedPolicy
 
     policy = ScriptedPolicy(chunk=5)
-    obs = {KEY: {"episode": "x", "tcp": [0.0, 0.0, 1.2], "relation": "on",
-                 "object": [[0.1, 0.0, 0.95], [0.02, 0.02, 0.05]],
-                 "destination": [[0.3, 0.0, 0.9], [0.07, 0.07, 0.01]]}}
-    chunk = policy.infer(obs)["actions"]
-    assert chunk.shape == (5, 7) and np.all(chunk[:, 0] > 0) and np.all(chunk[:, 6] == -1.0)  # toward it, open
+    first = {"relation": "on", "holds": False, "object": [[0.1, 0.0, 0.95], [0.02, 0.02, 0.05]],
+             "destination": [[0.3, 0.0, 0.9], [0.07, 0.07, 0.01]]}
+    second = {"relation": "on", "holds": False, "object": [[-0.2, 0.0, 0.95], [0.02, 0.02, 0.05]],
+              "destination": [[0.3, 0.2, 0.9], [0.07, 0.07, 0.01]]}
+    view = {"episode": "x", "tcp": [0.0, 0.0, 1.2], "clauses": [first, second]}
+    chunk = policy.infer({KEY: view})["actions"]
+    assert chunk.shape == (5, 7) and np.all(chunk[:, 0] > 0) and np.all(chunk[:, 6] == -1.0)  # toward the first, open
+    first["holds"] = True             # the first placement holds, but its hand has not let go: it goes on
+    policy.experts["x"][1].phase = "lower"
+    assert policy.infer({KEY: view})["actions"][0, 0] > 0 and policy.experts["x"][0] == 0
+    policy.experts["x"][1].phase = "retreat"
+    assert np.all(policy.infer({KEY: view})["actions"][:, 0] < 0)   # then it sets out for the second object
+    assert policy.experts["x"][0] == 1
     with pytest.raises(ValueError, match="diagnostic/libero"):
         policy.infer({"prompt": "x"})
