@@ -85,6 +85,8 @@ def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path, assets):
     assert "Success per axis" in text and "McNemar" in text and "| reguide:A2 |" in text
     assert "Outcomes by first hand-back" in text and "| reguide:replace=hold |" in text
     assert "Grounding: oracle against perception" in text and "| perception |" in text
+    d1 = results["methods"]["reguide"]["D1"]["episodes"]     # the per-cell interventions, in trial order
+    assert f"| D1 | reguide | {d1[0]['transports']}, {d1[1]['transports']} |" in text
     assert all(e["grounding"] == "perception:geometric" and e["estimate_errors_m"]
                for c in results["methods"]["reguide:perception"].values() for e in c["episodes"])
     for e in (e for c in results["methods"]["reguide:replace=hold"].values() for e in c["episodes"]):

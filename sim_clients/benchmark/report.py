@@ -52,6 +52,16 @@ def _episodes(cells: dict, axis: str | None = None) -> list[dict]:
     return [e for c in cells.values() if axis is None or c["axis"] == axis for e in c["episodes"]]
 
 
+def _triggers(eps: list[dict]) -> Counter:
+    """Replans under transport by the mechanism id (the last ``(S4)``-like tag) of their cause."""
+    by = Counter()
+    for e in eps:
+        for cause, k in e["causes"].items():
+            ids = re.findall(r"\(([SGA]\d+)\)", cause)
+            by[ids[-1] if ids else "other"] += k
+    return by
+
+
 def _rate(eps: list[dict]) -> str:
     p, h = wilson(sum(e["success"] for e in eps), len(eps))
     return f"{100 * p:.1f}<sub>±{100 * h:.1f}</sub>" if eps else "-"
@@ -147,17 +157,25 @@ def write(results: dict, out: Path) -> Path:
                 eps = _episodes(methods[m], a)
                 if not eps:
                     continue
-                by = Counter()
-                for e in eps:
-                    for cause, k in e["causes"].items():
-                        ids = re.findall(r"\(([SGA]\d+)\)", cause)
-                        by[ids[-1] if ids else "other"] += k
+                by = _triggers(eps)
                 total = max(sum(by.values()), 1)
                 mix = ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in by.most_common()) or "-"
                 lines.append(
                     f"| {m} | {a or 'all'} | {100 * np.mean([e['transports'] > 0 for e in eps]):.0f}% | "
                     f"{np.mean([e['transports'] for e in eps]):.2f} | {mix} |"
                 )
+        lines += [
+            "\n## Interventions per cell (guided methods)\n",
+            "Transports started in each trial, in trial order, and the replans under transport by trigger.\n",
+            "| cell | method | transports by trial | replans under transport by trigger | successes |",
+            "|---|---|---|---|---|",
+        ]
+        for c in names:
+            for m in guided:
+                eps = methods[m][c]["episodes"]
+                mix = ", ".join(f"{k} {v}" for k, v in _triggers(eps).most_common()) or "-"
+                lines.append(f"| {c} | {m} | {', '.join(str(e['transports']) for e in eps)} | {mix} | "
+                             f"{methods[m][c]['successes']}/{methods[m][c]['trials']} |")
     lines += _hand_back_table(methods, compositional)
     lines += _grounding_table(methods, names, out, compositional)
     lines += [
