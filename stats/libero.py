@@ -104,30 +104,34 @@ def _replay(world, path: Path, key: str, states: np.ndarray, actions: np.ndarray
         world.reset(states[0], 0)
     first = policy_image(world.images()["agentview"])
     entities = world.entities()
-    objects = [e for e in entities if e["kind"] != "region"]
+    names = {e["name"] for e in entities if e["kind"] != "region"}
+    # A region of the host surface (the goal's `living_room_table/plate_right_region`) has no
+    # entity to hang on: it is a flat fixture of its own, as the side channel's region entity is.
+    objects = [e for e in entities if e["kind"] != "region" or e["name"].split("/", 1)[0] not in names]
     regions: dict[str, dict] = {}
     for e in entities:
-        if e["kind"] == "region":
-            parent, region = e["name"].split("/", 1)
+        parent, _, region = e["name"].partition("/")
+        if e["kind"] == "region" and parent in names:
             regions.setdefault(parent, {})[region] = (np.asarray(e["pos"]), np.asarray(e["half_extents"]))
     meta = tuple(EntityMeta(e["name"], "fixture" if e["joint"] == "none" else "object", e["class"], e["joint"],
-                            np.asarray(e["half_extents"]), np.asarray(e["half_extents"]), e["shape"], e["class"],
+                            np.asarray(e["half_extents"]), np.asarray(e["half_extents"]), e.get("shape"), e["class"],
                             regions.get(e["name"], {})) for e in objects)
     clauses = []
     for c in world.clauses():
         dest, _, region = c["destination"].partition("/")
+        if dest not in names:          # a host-surface region: the entity itself
+            dest, region = c["destination"], ""
         clauses.append(Clause(c["object"], dest, region or None, c["relation"]))
     n = len(states)
     ee_pos, ee_quat, gripper = np.zeros((n, 3)), np.zeros((n, 4)), np.zeros(n)
     pos, quat = np.zeros((n, len(meta), 3)), np.zeros((n, len(meta), 4))
-    bodies = [world.inner.obj_body_id[e.name] for e in meta]
     for t, state in enumerate(states):
         world.set_state(state)
         p, q, fingers = world.tcp()
         ee_pos[t], ee_quat[t], gripper[t] = p, q, fingers[0] - fingers[1]
         for i, e in enumerate(meta):
             pos[t, i] = world.box(e.name)[0]
-            quat[t, i] = world.data.xquat[bodies[i]]
+            quat[t, i] = world.orientation(e.name)
     return Demo(id=key, source=str(path), task=task, instruction=instruction, clauses=tuple(clauses), entities=meta,
                 time=np.arange(n) * DT, ee_pos=ee_pos, ee_quat=ee_quat, gripper=gripper,
                 actions=np.asarray(actions, float), entity_pos=pos, entity_quat=quat, scene=scene, first_frame=first)

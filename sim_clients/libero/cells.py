@@ -142,21 +142,20 @@ CELLS = _cells()
 
 
 def select(spec: str) -> list[LiberoCell]:
-    """``all``, ``orig``, ``comp``, an axis letter (A-D) or a comma list of cells."""
-    if spec == "all":
-        return list(CELLS.values())
-    if spec == "orig":
-        return [c for c in CELLS.values() if c.original]
-    if spec == "comp":
-        return [c for c in CELLS.values() if not c.original]
-    if spec in ("A", "B", "C", "D"):
-        return [c for c in CELLS.values() if c.name.startswith(spec)]
-    names = spec.split(",")
-    unknown = [n for n in names if n not in CELLS]
-    if unknown:
-        raise ValueError(f"--cells: unknown {', '.join(unknown)}; the cells are {', '.join(CELLS)} "
-                         "(or all, orig, comp, A, B, C, D)")
-    return [CELLS[n] for n in names]
+    """A comma list of cells and groups (``all``, ``orig``, ``comp``, an axis letter A-D), in
+    its order, each cell once: ``O2,O4,A,B``."""
+    groups = {"all": lambda c: True, "orig": lambda c: c.original, "comp": lambda c: not c.original}
+    groups |= {a: (lambda c, a=a: c.name.startswith(a)) for a in "ABCD"}
+    out: dict[str, LiberoCell] = {}
+    for part in (p.strip() for p in spec.split(",") if p.strip()):
+        if part in groups:
+            out |= {c.name: c for c in CELLS.values() if groups[part](c) and c.name not in out}
+        elif part in CELLS:
+            out.setdefault(part, CELLS[part])
+        else:
+            raise ValueError(f"--cells: unknown {part!r}; the cells are {', '.join(CELLS)} "
+                             "(or all, orig, comp, A, B, C, D)")
+    return list(out.values())
 
 
 # -- LIBERO's files --------------------------------------------------------------------------

@@ -202,21 +202,26 @@ class LiberoWorld:
             return self.data.site_xpos[site].copy(), np.abs(xmat) @ self.model.site_size[site]
         return geometry.aabb(self.model, self.data, self._geoms[name])
 
+    def orientation(self, name: str) -> np.ndarray:
+        """World orientation (w, x, y, z) of an entity's body, or of a region's site."""
+        if name in self._regions:
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, self.data.site_xmat[self._regions[name][0]])
+            return quat
+        return self.data.xquat[self.inner.obj_body_id[name]].copy()
+
     def entities(self) -> list[dict]:
         out = []
         for n in self.names:
             centre, half = self.box(n)
-            body = self.inner.obj_body_id[n]
             out.append({"name": n, "kind": "fixture" if n in self.fixtures else "object", "pos": centre,
-                        "quat": self.data.xquat[body].copy(), "half_extents": half,
+                        "quat": self.orientation(n), "half_extents": half,
                         "joint": "none" if n in self.fixtures else "free", "shape": self._shapes.get(n),
                         "class": self.category[n]})
-        for name, (site, parent) in self._regions.items():
+        for name, (_, parent) in self._regions.items():
             centre, half = self.box(name)
-            quat = np.zeros(4)
-            mujoco.mju_mat2Quat(quat, self.data.site_xmat[site])
-            out.append({"name": name, "kind": "region", "pos": centre, "quat": quat, "half_extents": half,
-                        "joint": "none", "class": self.category[parent]})
+            out.append({"name": name, "kind": "region", "pos": centre, "quat": self.orientation(name),
+                        "half_extents": half, "joint": "none", "class": self.category[parent]})
         return out
 
     def clauses(self, goal: list[tuple] | None = None) -> list[dict]:

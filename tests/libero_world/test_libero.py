@@ -105,6 +105,35 @@ def test_libero_layout_file_round_trips_through_the_replay_reader(tmp_path):
         assert d.clauses[0].object == "wine_bottle_1" and d.clauses[0].destination == "wine_rack_1"
 
 
+def test_a_two_clause_task_is_recorded_in_order_and_its_table_region_read_as_a_destination(tmp_path):
+    """O5 (LIBERO-10): the white mug onto the plate, then the pudding into a region of the host
+    table, which has no entity of its own: the reader makes the region one."""
+    from sim_clients.libero.record import record
+    from stats.mine import mine
+    from stats.readers import read
+
+    path = tmp_path / "o5_demo.hdf5"
+    assert record(C.CELLS["O5"], 1, path), "the expert did not complete both placements"
+    (demo,) = read(path)
+    mug, pudding = demo.clauses
+    assert (mug.object, mug.destination) == ("porcelain_mug_1", "plate_1")
+    assert (pudding.object, pudding.destination) == ("chocolate_pudding_1", "living_room_table/plate_right_region")
+    assert pudding.region is None and demo.entity(pudding.destination).kind == "fixture"
+    for clause in demo.clauses:   # each object ended within its destination's area
+        end = demo.entity_pos[-1, demo.index(clause.object)][:2]
+        area = demo.entity_pos[0, demo.index(clause.destination)][:2]
+        assert np.all(np.abs(end - area) <= demo.entity(clause.destination).half_extents[:2] + 0.01)
+    assert {"plate", "living_room_table"} <= set(mine([demo])["classes"])   # both destinations have statistics
+
+
+def test_cells_are_selected_by_names_and_groups_in_order():
+    assert [c.name for c in C.select("O2, A, B1")] == ["O2", "A1", "A2", "A3", "A4", "B1"]
+    assert [c.name for c in C.select("A1,A")] == ["A1", "A2", "A3", "A4"]   # each once
+    assert len(C.select("all")) == 26 and all(c.original for c in C.select("orig"))
+    with pytest.raises(ValueError, match="'E'"):
+        C.select("A1,E")
+
+
 def test_a_file_of_another_problem_is_refused(tmp_path):
     import h5py
 

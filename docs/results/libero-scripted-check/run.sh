@@ -2,6 +2,7 @@
 # The scripted check: statistics from the scripted policy's own LIBERO-layout demonstrations (8 of each
 # of LIBERO's 9 anchor tasks that it completes, O1-O9), then the policy sent to the instructed referents
 # and to the habitual ones (the anchor task's), through the proxy. About 80 minutes here.
+set -e
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"   # the repository
 O=${1:-out/libero/scripted-check}
 mkdir -p $O/demos
