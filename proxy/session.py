@@ -4,13 +4,19 @@ The server feeds it frames and times; it never touches a socket. Without a stati
 every session is a transparent relay (mode ``passthrough``): the upstream's result goes back
 byte for byte with the ``reguide`` entry appended. With one, each observation goes through the
 guidance engine first (which may answer with a transport chunk of its own, without asking the
-policy), and each policy chunk after it.
+policy), and each policy chunk after it. Should the engine itself fail (a bug, never the
+client's input), the session logs its traceback (``guidance_error``), answers that request
+with the policy's own chunk and relays the rest of the session unguided, each reply saying so:
+a client is never left waiting, and the upstream connection, shared with other sessions, is
+untouched.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +26,7 @@ import numpy as np
 from . import wire
 from .errors import WireError
 from .guidance import Decision, GuidanceEngine
+from .logs import log_event
 from .recording import Recorder
 
 INFO_KEY = "reguide"
@@ -48,6 +55,7 @@ class Session:
         self.requests = 0
         self.side_keys_seen: set[str] = set()
         self.engine = engine
+        self.unguided = "guidance not configured"   # why a reply is relayed without guidance
         self.pending: Decision | None = None  # the engine's verdict on the observation in flight
         self.guidance_ms = 0.0
         self._layout: wire.FrameLayout | None = None  # of the last frame decoded, when relaying
@@ -85,18 +93,29 @@ class Session:
         if self.engine is None:
             return None
         start = time.perf_counter()
-        self.pending = self.engine.observe(split.side)
-        if self.engine.wants_first_frame:  # S1: once an episode, the first settled frame
-            image = split.observation.get(self.engine.config.image_key)
-            if isinstance(image, np.ndarray):
-                self.engine.set_first_frame(image)
+        try:
+            self.pending = self.engine.observe(split.side)
+            if self.engine.wants_first_frame:  # S1: once an episode, the first settled frame
+                image = split.observation.get(self.engine.config.image_key)
+                if isinstance(image, np.ndarray):
+                    self.engine.set_first_frame(image)
+        except Exception as exc:  # noqa: BLE001 - an engine bug must not take the connection down
+            self._engine_failed(exc, "observe")
         self.guidance_ms = (time.perf_counter() - start) * 1e3
         return self.pending
+
+    def _engine_failed(self, exc: Exception, where: str) -> None:
+        """Guidance stops for the rest of this session after an error of the engine's own."""
+        log_event("guidance_error", logging.ERROR, session=self.id, request=self.requests, where=where,
+                  error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
+        self.engine, self.pending = None, None
+        self.unguided = (f"guidance stopped for this session: the engine failed in {where} at request "
+                         f"{self.requests} ({type(exc).__name__}; its traceback is in the proxy's log)")
 
     def info(self, split: wire.SplitFrame, timing: Timing, decision: Decision | None = None) -> dict[str, Any]:
         """The ``reguide`` map added to a result: scalars and strings only (openpi's
         ActionChunkBroker slices every array leaf of a result)."""
-        base = {"mode": "passthrough", "cause": "guidance not configured", "stage": "none", "transports_left": 0}
+        base = {"mode": "passthrough", "cause": self.unguided, "stage": "none", "transports_left": 0}
         if decision is not None:
             base |= {k: v for k, v in decision.info.items() if isinstance(v, (str, int, float, bool))}
         return base | {
@@ -154,7 +173,12 @@ class Session:
             raise WireError("upstream result has no 'actions' array")
         self._own_timing(result)
         start = time.perf_counter()
-        decision = self.engine.on_chunk(result["actions"])
+        try:
+            decision = self.engine.on_chunk(result["actions"])
+        except Exception as exc:  # noqa: BLE001 - the request is answered with the policy's own chunk
+            self._engine_failed(exc, "on_chunk")
+            result[INFO_KEY] = self.info(split, timing)
+            return self._recorded(reply, wire.packb(result), result[INFO_KEY])
         self.guidance_ms += (time.perf_counter() - start) * 1e3
         result["actions"] = decision.chunk
         seen = self.pending.info

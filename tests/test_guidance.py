@@ -756,6 +756,34 @@ def test_P4_committing_to_another_clauses_object_switches_the_instance(stats):
     assert d.info["transports_left"] == stats.config.transports_per_stage
 
 
+def test_P4_no_transport_starts_while_the_next_clause_arms(stats):
+    """After a placement the next clause arms once the hand has left the placed object; until
+    then the policy's chunk is not judged (it still points at the completed placement)."""
+    from proxy.guidance.phases import Phase
+
+    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+
+    def scene(ee, box1, grip):
+        side = _side(ee=ee, box1=box1, episode="two", grip=grip)
+        side["reguide/entities"].append(
+            _entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish"))
+        side["reguide/task"] = {"clauses": [{"object": "box_1", "destination": "dish_1", "relation": "on"},
+                                            {"object": "box_2", "destination": "dish_2", "relation": "on"}]}
+        return side
+
+    engine.observe(scene((0.1, 0.0, 0.05), (0.1, 0.0, 0.02), 0.04))
+    engine.on_chunk(_toward(engine, (0.1, 0.0, 0.05), (0.1, 0.0, 0.05)))
+    for ee in ((0.1, 0.0, 0.1), (0.1, 0.0, 0.15), (0.15, 0.2, 0.15)):  # lifted, carried over dish_1
+        assert engine.observe(scene(ee, np.asarray(ee) - [0, 0, 0.03], 0.04)).query
+        engine.on_chunk(_toward(engine, ee, ee))
+    assert engine.carrying
+    placed, hand = (0.15, 0.2, 0.032), (0.2, 0.2, 0.062)   # set down on dish_1; the hand, open, still beside it
+    d = engine.observe(scene(hand, placed, 0.08))
+    assert engine.phase is Phase.ARMING and engine.stage == 1 and d.query, d.info
+    d = engine.on_chunk(_toward(engine, hand, (0.15, 0.2, 0.05)))   # back down to dish_1, not to box_2
+    assert d.info["mode"] == "policy" and engine.transport is None and engine.phase is Phase.ARMING
+
+
 def test_G11_a_release_outside_the_destination_certifies_a_second_transport(stats):
     engine = _lifted_engine(stats)
     _head_for_dish_2(engine, np.array([0.1, 0.0, 0.15]), 3)  # one transport spent in this stage

@@ -12,8 +12,9 @@ from openpi_client import msgpack_numpy as openpi
 
 from proxy import wire
 from proxy.errors import WireError
+from proxy.guidance import Decision
 from proxy.payloads import make_observation
-from proxy.session import Session
+from proxy.session import Session, Timing
 
 ACCEPTED_DTYPES = [
     "|u1",
@@ -263,3 +264,32 @@ def test_session_decodes_the_first_frame_and_lets_its_successors_through_by_layo
     bad = openpi.packb(make_observation("libero", seed=1)).replace(b"<f8", b"<c8")  # same size, complex dtype
     with pytest.raises(WireError, match="unsupported dtype"):
         session.prepare(bad)
+
+
+class _FailingEngine:
+    """An engine with a bug: it asks for the policy, then fails on the chunk."""
+
+    wants_first_frame = False
+
+    def observe(self, side):
+        return Decision(True, None, {"mode": "policy", "cause": "policy"})
+
+    def on_chunk(self, chunk):
+        raise RuntimeError("a bug in the engine")
+
+
+def test_an_engine_failure_answers_with_the_policy_chunk_and_relays_the_rest_unguided(caplog):
+    session = Session(1, "test", engine=_FailingEngine())
+    actions = np.arange(14, dtype=np.float64).reshape(2, 7)
+    reply = openpi.packb({"actions": actions})
+    split = session.prepare(openpi.packb(make_observation("libero", seed=0)))
+    assert session.observe(split).query
+    with caplog.at_level("ERROR", logger="reguide.proxy"):
+        out = openpi.unpackb(session.finish(reply, split, Timing(1.0, 0.1)))
+    assert np.array_equal(out["actions"], actions)   # the policy's own chunk, not lost
+    assert out["reguide"]["mode"] == "passthrough" and "engine failed in on_chunk" in out["reguide"]["cause"]
+    assert "guidance_error" in caplog.text and "a bug in the engine" in caplog.text
+    split = session.prepare(openpi.packb(make_observation("libero", seed=1)))
+    assert session.observe(split) is None                # the rest of the session is relayed
+    out = openpi.unpackb(session.finish(reply, split, Timing(1.0, 0.1)))
+    assert np.array_equal(out["actions"], actions) and "guidance stopped" in out["reguide"]["cause"]

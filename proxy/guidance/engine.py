@@ -428,6 +428,9 @@ class GuidanceEngine:
         if clause is None:
             return self._policy(policy, g, "policy", self._clamped(self._replaced(g, delta)))
         obj = g.entities[clause.object]
+        if self.phase is Phase.ARMING:  # P4: the next clause is judged once the hand has left the placed object
+            return self._policy(policy, g, "the next clause arms once the hand has left (P4)",
+                                self._clamped(self._replaced(g, delta)))
         if self.phase in (Phase.PUSHING, Phase.PUSH_TRANSPORT):
             return self._push_check(g, clause, obj, policy)
         if self.phase.carrying:
