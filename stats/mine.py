@@ -57,7 +57,7 @@ class _Grasp:
     yaw_free: bool
 
 
-def _destination(demo: Demo, clause, t: np.ndarray | int):
+def destination_area(demo: Demo, clause, t: np.ndarray | int):
     """Centre and half-extents of the clause's destination area at frame(s) t, and its surface z."""
     fixture = demo.entity(clause.destination)
     k = demo.index(clause.destination)
@@ -241,9 +241,11 @@ def _carry(demo: Demo, clause, ev: Events) -> dict:
     i = demo.index(clause.object)
     half = demo.entities[i].half_extents
     frames = np.arange(ev.onset, ev.termination + 1)
-    centre, dhalf = _destination(demo, clause, frames)
+    centre, dhalf = destination_area(demo, clause, frames)
     obj = demo.entity_pos[frames, i]
     dist = np.linalg.norm(obj[:, :2] - centre[:, :2], axis=1)
+    # the proxy's test of being near it (carry.dwelling_at): from the area's footprint, not its centre
+    beside = np.linalg.norm(np.maximum(np.abs(obj[:, :2] - centre[:, :2]) - dhalf[:2], 0.0), axis=1)
     surface = centre[:, 2] - dhalf[2]
     height = obj[:, 2] - half[2] - surface
     fixture = demo.entity(clause.destination)
@@ -258,6 +260,7 @@ def _carry(demo: Demo, clause, ev: Events) -> dict:
     up = rotations(demo.entity_quat[ev.termination, i]).apply([0.0, 0.0, 1.0])
     return {
         "distance": dist,
+        "beside": beside,
         "height": height,
         "fixture_top": fixture_top,
         "release": release_local,
@@ -276,7 +279,7 @@ def _push(demo: Demo, clause, rot: Rotation, cfg: MiningConfig) -> dict | None:
     half = demo.entities[i].half_extents
     obj = demo.entity_pos[:, i]
     rest = obj[0]
-    goal = _destination(demo, clause, 0)[0]
+    goal = destination_area(demo, clause, 0)[0]
     axes = push_frame(rest, goal)
     moved = np.flatnonzero(np.linalg.norm(obj[:, :2] - rest[:2], axis=1) > cfg.epsilon)
     if not len(moved) or moved[0] == 0:
@@ -512,7 +515,8 @@ def _class(rows: list[dict], cfg: MiningConfig) -> dict:
         "release_tolerance": _r(_q(np.linalg.norm(release[:, :2] - centre[:2], axis=1), cfg.upper)),
         "release_height": _r(_q(release[:, 2], cfg.target)),
         "release_tilt": _r(_q([r["tilt"] for r in rows], cfg.target)),
-        "dwell_steps": _r(_q([int((r["distance"] < carry_radius).sum()) for r in rows], cfg.upper)),
+        # G11's dwell: frames within the carry radius of the destination as the proxy counts them
+        "dwell_steps": _r(_q([int((r["beside"] <= carry_radius).sum()) for r in rows], cfg.upper)),
         "release_steps": _r(_q([r["release_steps"] for r in rows], cfg.upper)),
         "masked": masked,
         "profile": profile,

@@ -17,7 +17,7 @@ from stats.constants import Progress
 from stats.errors import StatsInputError
 from stats.events import demo_events
 from stats.geometry import gripper_angle, rotations
-from stats.mine import MiningConfig, mine
+from stats.mine import MiningConfig, destination_area, mine
 from stats.readers import read, read_table, write_table
 from stats.schema import load, validate
 from stats.synthetic import SyntheticTruth, make_demos
@@ -130,6 +130,33 @@ def test_S7_the_engines_progress_rule_never_stalls_for_N_steps_on_a_demonstratio
                                 float(gripper_angle(rot[ev.engagement], rot[t : t + 1])[0]), float(demo.gripper[t]))
             longest = max(longest, since)
     assert longest == g["N"] - 1
+
+
+def test_G11_the_demonstrated_dwell_counts_the_frames_the_proxys_dwelling_test_counts(sim_file):
+    """The proxy counts a held object's dwell with `carry.dwelling_at` (within the carry radius
+    of the destination's footprint); the mined Q.95 dwell must count the same frames, or a
+    demonstration-like carry over a wide destination outlasts it and is transported again."""
+    from proxy.guidance.carry import dwelling_at
+    from proxy.guidance.grounding import Entity
+
+    demos = read(sim_file)
+    s = mine(demos)
+    cfg, counts = MiningConfig(), {}
+    for demo in demos:
+        for clause, ev in zip(demo.clauses, demo_events(demo, cfg.engagement_window, cfg.onset_height)):
+            if not ev.complete or clause.relation == "push_toward":
+                continue
+            fixture = demo.entity(clause.destination)
+            radius, dwell = (s["classes"][fixture.cls or fixture.type][k] for k in ("carry_radius", "dwell_steps"))
+            frames = np.arange(ev.onset, ev.termination + 1)
+            centre, half = destination_area(demo, clause, frames)   # the side channel's box of the destination
+            near = sum(dwelling_at(Entity("d", "region", c, np.r_[1.0, 0, 0, 0], half, "none", None, None), radius,
+                                   demo.entity_pos[t, demo.index(clause.object), :2]) for t, c in zip(frames, centre))
+            counts.setdefault(clause.destination, []).append((near, dwell))
+    assert counts
+    for dest, pairs in counts.items():
+        over = sum(near > dwell for near, dwell in pairs)
+        assert over <= max(1, 0.1 * len(pairs)), (dest, pairs)
 
 
 def test_mining_the_simulators_demonstrations(sim_file):
