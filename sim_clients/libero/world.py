@@ -218,8 +218,9 @@ class LiberoWorld:
                         "quat": self.orientation(n), "half_extents": half,
                         "joint": "none" if n in self.fixtures else "free", "shape": self._shapes.get(n),
                         "class": self.category[n]})
-        for name, (_, parent) in self._regions.items():
+        for name in self._sent:
             centre, half = self.box(name)
+            parent = self._regions[name][1]
             out.append({"name": name, "kind": "region", "pos": centre, "quat": self.orientation(name),
                         "half_extents": half, "joint": "none", "class": self.category[parent]})
         return out
@@ -286,16 +287,16 @@ class LiberoWorld:
         self._bodies = {n: self._subtree(self.inner.obj_body_id[n]) for n in self.names}
         self._geoms = {n: self._collision_geoms(b) for n, b in self._bodies.items()}
         goal_targets = {a for _, *args in self.goal for a in args[1:]}
-        self._regions, self._site_entity = {}, {}
+        self._regions, self._site_entity, self._sent = {}, {}, []   # every declared region; those sent
         for i in range(self.model.nsite):
             site = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_SITE, i)
             region = self._declared_regions.get(site)
-            if region is None or (region["target"] not in self.names and site not in goal_targets):
-                continue   # the host surface's regions only where a goal names them
-            name = region_entity_name(region["target"], site)
+            name = region and region_entity_name(region["target"], site)
             if name:
                 self._regions[name] = (i, region["target"])
                 self._site_entity[site] = name
+                if region["target"] in self.names or site in goal_targets:
+                    self._sent.append(name)   # the host surface's regions only where the goal names them
         context = sim._render_context_offscreen
         if context is not None:
             if self.render.multisamples is not None and self.model.vis.quality.offsamples != self.render.multisamples:

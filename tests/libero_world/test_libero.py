@@ -167,6 +167,25 @@ def test_client_runs_an_episode_through_the_proxy_to_a_real_openpi_server(tmp_pa
     assert (tmp_path / "report.md").read_text().startswith("# Paired compositional benchmark")
 
 
+def test_the_habitual_view_reaches_a_table_region_the_cell_goal_does_not_send():
+    """B1's habitual goal is LR6's two placements; the second's table region is not in B1's
+    goal, so the side channel leaves it out, but the scripted policy is sent its box."""
+    from sim_clients.libero.client import scripted_view
+
+    cell = C.CELLS["B1"]
+    world = LiberoWorld(C.bddl_path(cell), cameras=False)
+    try:
+        world.reset(C.initial_states(cell)[0][0], int(C.initial_states(cell)[1][0]))
+        sent = {e["name"] for e in world.side_channel("B1-0", 0)["reguide/entities"]}
+        assert "living_room_table/plate_right_region" not in sent
+        view = scripted_view(world, cell, "B1-0", "habitual")
+        assert len(view["clauses"]) == 2 and not any(c["holds"] for c in view["clauses"])
+        region = world.data.site_xpos[world.model.site("living_room_table_plate_right_region").id]
+        assert np.allclose(view["clauses"][1]["destination"][0], region)
+    finally:
+        world.close()
+
+
 def test_the_habitual_goal_is_the_anchor_task_in_the_cell_scene():
     assert C.habitual_goal(C.CELLS["A1"]) == [("on", "akita_black_bowl_1", "plate_1")]
     assert C.habitual_goal(C.CELLS["B1"])[0] == ("on", "moka_pot_1", "plate_1")   # in the white mug's place
