@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             run(cfg, args.server, grounding=not args.no_grounding)
         else:
-            bench(cfg, {"bare": args.bare_server, "reguide": args.server})
+            bench(cfg, {"bare": (args.bare_server, False), "reguide": (args.server, True)})
         return 0
     except (ValueError, FileNotFoundError, KeyError, RuntimeError) as exc:
         print(f"reguide-libero: {exc}", file=sys.stderr)

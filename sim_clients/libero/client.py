@@ -84,11 +84,13 @@ def scripted_view(world: LiberoWorld, cell: LiberoCell, episode: str, which: str
 
 
 def run_episode(world: LiberoWorld, cell: LiberoCell, trial: int, server: str, cfg: BenchConfig,
-                grounding: bool) -> dict:
-    """One episode of `cell` from its stored state `trial` (under its seed); its record."""
+                grounding: bool, method: str = "run") -> dict:
+    """One episode of `cell` from its stored state `trial` (under its seed); its record. The
+    episode's id names the method too: a stateful policy serving several methods (the scripted
+    one) must not take one method's episode for another's."""
     stored, seeds = initial_states(cell)
     world.reset(stored[trial], seed=int(seeds[trial]))
-    episode = f"{cell.name}-{trial}"
+    episode = f"{cell.name}-{trial}-{method}"
     start = time.perf_counter()
     objects = [c["object"] for c in world.clauses()]
     rest = {o: world.box(o)[0][2] for o in objects}
@@ -144,7 +146,7 @@ def _episodes(cfg: BenchConfig, servers: dict[str, tuple[str, bool]], done: set)
         try:
             for trial, method in todo:
                 url, grounding = servers[method]
-                yield run_episode(world, cell, trial, url, cfg, grounding) | {"method": method}
+                yield run_episode(world, cell, trial, url, cfg, grounding, method) | {"method": method}
         finally:
             world.close()
 
@@ -157,34 +159,26 @@ def _check_trials(cfg: BenchConfig) -> None:
 
 
 def run(cfg: BenchConfig, server: str, grounding: bool = True) -> list[dict]:
-    """Episodes against one server; prints one line per episode, and writes them to
-    ``cfg.out/episodes.jsonl`` when an output folder is given."""
-    _check_trials(cfg)
-    log = None
+    """Episodes against one server, one line each; with an output folder, a one-method bench
+    (method ``run``: resumed from its ``episodes.jsonl``, with the report)."""
     if cfg.out is not None:
-        cfg.out.mkdir(parents=True, exist_ok=True)
-        log = (cfg.out / "episodes.jsonl").open("w")
+        results = bench(cfg, {"run": (server, grounding)})
+        return [e for c in results["methods"]["run"].values() for e in c["episodes"]]
+    _check_trials(cfg)
     records = []
-    try:
-        for r in _episodes(cfg, {"run": (server, grounding)}, set()):
-            records.append(r)
-            print(f"{r['cell']} trial {r['trial']}: {'success' if r['success'] else 'failure'} in {r['steps']} steps"
-                  f" ({r['transports']} transports, {r['failure_stage'] or 'done'})", flush=True)
-            if log:
-                log.write(json.dumps(r) + "\n")
-                log.flush()
-    finally:
-        if log:
-            log.close()
+    for r in _episodes(cfg, {"run": (server, grounding)}, set()):
+        records.append(r)
+        print(f"{r['cell']} trial {r['trial']}: {'success' if r['success'] else 'failure'} in {r['steps']} steps"
+              f" ({r['transports']} transports, {r['failure_stage'] or 'done'})", flush=True)
     return records
 
 
-def bench(cfg: BenchConfig, servers: dict[str, str]) -> dict:
-    """Bare (no side channel) and ReGuide on the same stored states; the report in `cfg.out`."""
+def bench(cfg: BenchConfig, routes: dict[str, tuple[str, bool]]) -> dict:
+    """Each method's route (``{method: (server URL, send the side channel)}``) on the same
+    stored states, resumed from ``cfg.out/episodes.jsonl``; the report in `cfg.out`."""
     _check_trials(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
-    methods = list(servers)
-    routes = {m: (url, m != "bare") for m, url in servers.items()}
+    methods = list(routes)
     log = cfg.out / "episodes.jsonl"
     wanted = {(m, c.name, t) for c in cfg.cells for t in range(cfg.trials) for m in methods}
     records = []
@@ -201,7 +195,8 @@ def bench(cfg: BenchConfig, servers: dict[str, str]) -> dict:
             records.append(r)
             shown.update()
     results = {"config": {"cells": [c.name for c in cfg.cells], "trials": cfg.trials, "replan_steps": cfg.replan_steps,
-                          "max_steps": cfg.max_steps, "servers": servers, "world": "LIBERO"},
+                          "max_steps": cfg.max_steps, "servers": {m: url for m, (url, _) in routes.items()},
+                          "diagnostic": cfg.diagnostic, "world": "LIBERO"},
                "wall_s": round(time.time() - start, 1), "resumed": len(done),
                "methods": report.collect(records, methods, [(c.name, c.axis) for c in cfg.cells])}
     (cfg.out / "results.json").write_text(json.dumps(results))

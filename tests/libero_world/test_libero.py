@@ -159,12 +159,14 @@ def test_client_runs_an_episode_through_the_proxy_to_a_real_openpi_server(tmp_pa
 
     cfg = BenchConfig(cells=[C.CELLS["A4"]], trials=1, max_steps=15, out=tmp_path)
     with start_reference_upstream(python=MAIN_PYTHON) as up, start_proxy([up.url], python=MAIN_PYTHON) as px:
-        results = bench(cfg, {"bare": up.url, "reguide": px.url})
+        results = bench(cfg, {"bare": (up.url, False), "reguide": (px.url, True)})
     for method in ("bare", "reguide"):
         (episode,) = results["methods"][method]["A4"]["episodes"]
         assert episode["steps"] == 15 and episode["queries"] == 3
     assert results["methods"]["reguide"]["A4"]["episodes"][0]["timeline"] == ["passthrough"] * 3  # no statistics
     assert (tmp_path / "report.md").read_text().startswith("# Paired compositional benchmark")
+    again = bench(cfg, {"bare": ("ws://127.0.0.1:9", False), "reguide": ("ws://127.0.0.1:9", True)})  # nothing left
+    assert again["resumed"] == 2 and again["methods"]["reguide"]["A4"]["episodes"][0]["steps"] == 15
 
 
 def test_the_habitual_view_reaches_a_table_region_the_cell_goal_does_not_send():

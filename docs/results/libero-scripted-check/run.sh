@@ -1,8 +1,8 @@
 #!/bin/bash
 # The scripted check: statistics from the scripted policy's own LIBERO-layout demonstrations (8 of each
 # of LIBERO's 9 anchor tasks that it completes, O1-O9), then the policy sent to the instructed referents
-# and to the habitual ones (the anchor task's), through the proxy; then the instructed one without it.
-# About 45 minutes here. Its argument: the output folder.
+# and to the habitual ones (the anchor task's), through the proxy (the instructed one also without it).
+# About 45 minutes here; it resumes where it stopped. Its argument: the output folder.
 set -e
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"   # the repository
 O=${1:-out/libero/scripted-check}
@@ -17,11 +17,9 @@ SP=$!
 PX=$!
 trap 'kill $SP $PX' EXIT
 sleep 10
-.venv-libero/bin/reguide-libero run --server ws://127.0.0.1:18301 --cells O2,O4,O5,A,B,C,D --trials 2 --max-steps 400 \
-  --diagnostic instructed --out $O/instructed > $O/instructed.log 2>&1
+# bare (straight to the policy) and ReGuide (through the proxy), on the same stored states
+.venv-libero/bin/reguide-libero bench --server ws://127.0.0.1:18301 --bare-server ws://127.0.0.1:18300 \
+  --cells O2,O4,O5,A,B,C,D --trials 2 --max-steps 400 --diagnostic instructed --out $O/instructed > $O/instructed.log 2>&1
 .venv-libero/bin/reguide-libero run --server ws://127.0.0.1:18301 --cells A,B,C --trials 2 --max-steps 300 \
   --diagnostic habitual --out $O/habitual > $O/habitual.log 2>&1
-# the instructed policy without the proxy: what it does on its own
-.venv-libero/bin/reguide-libero run --server ws://127.0.0.1:18300 --no-grounding --cells O2,O4,O5,A,B,C,D --trials 2 \
-  --max-steps 400 --diagnostic instructed --out $O/bare-instructed > $O/bare-instructed.log 2>&1
 touch $O/done
