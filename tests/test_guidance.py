@@ -442,6 +442,24 @@ def test_S5_carry_heading_to_another_destination_triggers_a_placement_transport(
     np.testing.assert_allclose(target[:2], np.array([0.15, 0.2]) + TRUTH.release_offset, atol=2e-3)  # G5
 
 
+def test_S5_a_movable_destination_competes_as_a_fixture_does(stats):
+    """In LIBERO a plate, a bowl or a basket is a movable object of a destination class: a carry
+    heading to one that is not instructed is a wrong destination too."""
+    def movable(side):
+        for e in side["reguide/entities"]:
+            if e["name"] == "dish_2":
+                e["kind"], e["joint"] = "object", "free"
+        return side
+
+    engine = _lifted_engine(stats)
+    ee = np.array([0.1, 0.0, 0.15])
+    for _ in range(stats.config.n_consecutive):
+        engine.observe(movable(_carry_side(ee)))
+        d = engine.on_chunk(_toward(engine, ee, (-0.2, 0.25, 0.15)))
+        ee = ee + engine.kappa_p * PROFILE.pos_scale * d.chunk[:5, :3].sum(axis=0)
+    assert d.info["mode"] == "transport" and "wrong destination" in d.info["cause"] and "dish_2" in d.info["cause"]
+
+
 def test_S5_carry_heading_to_the_instructed_destination_triggers_nothing(stats):
     # A class reached from the side, so that no completion certificate (G11) watches the carry
     # once it nears the destination: S5 alone is under test.

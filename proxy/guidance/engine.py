@@ -528,10 +528,13 @@ class GuidanceEngine:
 
     def _rivals(self, g: Grounding, clause) -> list[tuple[Entity, float]]:
         """S5's competing destinations: the habitual (S1) regions and fixtures other than the
-        instructed one (a fixture with regions stands through them), with their carry radii."""
+        instructed one (a fixture with regions stands through them), and the movable objects of
+        a demonstrated destination class (LIBERO's plates, bowls and baskets are objects), with
+        their carry radii."""
         out = []
         for e in g.entities.values():
-            if e.kind not in ("region", "fixture") or e.name in (clause.destination, clause.destination.split("/")[0]):
+            destination = e.kind in ("region", "fixture") or (e.cls in self.stats.classes and e.name != clause.object)
+            if not destination or e.name in (clause.destination, clause.destination.split("/")[0]):
                 continue
             if e.kind == "fixture" and any(x.name.startswith(e.name + "/") for x in g.entities.values()):
                 continue

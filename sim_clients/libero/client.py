@@ -65,18 +65,19 @@ def observation(world: LiberoWorld, cell: LiberoCell, episode: str, step: int, g
     if grounding:
         obs |= world.side_channel(episode, step)
     if diagnostic is not None:
-        obs[scripted.KEY] = scripted_view(world, cell, episode, diagnostic)
+        obs[scripted.KEY] = scripted_view(world, cell, episode, diagnostic, step)
     return obs
 
 
-def scripted_view(world: LiberoWorld, cell: LiberoCell, episode: str, which: str) -> dict:
-    """What the scripted policy reads (``diagnostic/libero``): the TCP and, for each placement
-    of the habitual or the instructed goal in its order, the two boxes and whether it holds."""
+def scripted_view(world: LiberoWorld, cell: LiberoCell, episode: str, which: str, step: int) -> dict:
+    """What the scripted policy reads (``diagnostic/libero``): the episode and its step, the
+    TCP and, for each placement of the habitual or the instructed goal in its order, the two
+    boxes and whether it holds."""
     if which not in ("habitual", "instructed"):
         raise ValueError(f"--diagnostic {which!r}: choose habitual or instructed")
     world.inner.sim.forward()
     placements = world.placements(habitual_goal(cell) if which == "habitual" else None)
-    return {"episode": episode, "tcp": world.tcp()[0].tolist(),
+    return {"episode": episode, "step": step, "tcp": world.tcp()[0].tolist(),
             "clauses": [{"relation": relation, "holds": world.holds((relation, obj, target)),
                          "object": [v.tolist() for v in world.box(obj)],
                          "destination": [v.tolist() for v in world.box(world.entity_name(target))]}

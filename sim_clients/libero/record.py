@@ -99,12 +99,12 @@ def _episode(world: LiberoWorld, cell: LiberoCell, state: np.ndarray, seed: int,
         rows["obs/agentview_rgb"], rows["obs/eye_in_hand_rgb"] = [], []
     truth: dict[str, list] = {n: [] for n in world.names}
     joints = world.inner.robots[0]._ref_joint_pos_indexes
-    for _ in range(max_steps):
+    for step in range(max_steps):
         world.inner.sim.forward()   # a step leaves the kinematics of its last substep's start
         pos, quat, fingers = world.tcp()
         xyzw = np.r_[quat[1:], quat[0]]
         if not pending:
-            pending = list(policy.infer({KEY: scripted_view(world, cell, "record", "instructed")})["actions"])
+            pending = list(policy.infer({KEY: scripted_view(world, cell, "record", "instructed", step)})["actions"])
         action = pending.pop(0)
         rows["states"].append(world.state())
         rows["actions"].append(action)

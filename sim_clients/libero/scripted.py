@@ -14,8 +14,8 @@ LIBERO's controller moves it: a unit command is 5 cm, of which a step realises t
 `KAPPA` (0.25, the kappa_p mined from the expert's own demonstrations). A goal of several
 placements (LIBERO-10's two-clause tasks) is made in its order: the next starts once the
 current one holds and the hand has let go (or it held before the hand set out). It keeps one
-expert per episode, so the chunk must be executed whole (serve it with ``--chunk`` equal to the
-client's ``--replan-steps``).
+expert per episode (an episode id seen again at an earlier step starts afresh), so the chunk must
+be executed whole (serve it with ``--chunk`` equal to the client's ``--replan-steps``).
 
     .venv/bin/python -m sim_clients.libero.scripted --port 8000 --chunk 5   # needs openpi-server
 """
@@ -37,7 +37,7 @@ NEXT_AFTER = ("approach", "retreat", "done")   # phases in which a placement tha
 class ScriptedPolicy:
     def __init__(self, chunk: int = 5) -> None:
         self.chunk = chunk
-        self.experts: dict[str, tuple[int, Expert]] = {}   # episode -> (placement under way, its expert)
+        self.experts: dict[str, tuple[int, Expert, int]] = {}   # episode -> (placement under way, its expert, step)
 
     @property
     def metadata(self) -> dict:
@@ -50,11 +50,14 @@ class ScriptedPolicy:
         clauses = d["clauses"]
         if not clauses:
             raise ValueError(f"{KEY} has no placement to make")
-        k, expert = self.experts.get(str(d["episode"]), (-1, None))
+        step = int(d.get("step", 0))
+        k, expert, last = self.experts.get(str(d["episode"]), (-1, None, -1))
+        if step <= last:   # the same id again from its start (another run): a new episode
+            k = -1
         while k < 0 or (k + 1 < len(clauses) and clauses[k]["holds"] and expert.phase in NEXT_AFTER):
             k += 1   # the first placement, or the next once this one holds and the hand has let go
             expert = Expert(dest_inside=clauses[k]["relation"] == "in")
-        self.experts[str(d["episode"])] = (k, expert)
+        self.experts[str(d["episode"])] = (k, expert, step)
         tcp = np.asarray(d["tcp"], dtype=float)
         obj = tuple(np.asarray(v, dtype=float) for v in clauses[k]["object"])
         dest = tuple(np.asarray(v, dtype=float) for v in clauses[k]["destination"])

@@ -180,7 +180,7 @@ def test_the_habitual_view_reaches_a_table_region_the_cell_goal_does_not_send():
         world.reset(C.initial_states(cell)[0][0], int(C.initial_states(cell)[1][0]))
         sent = {e["name"] for e in world.side_channel("B1-0", 0)["reguide/entities"]}
         assert "living_room_table/plate_right_region" not in sent
-        view = scripted_view(world, cell, "B1-0", "habitual")
+        view = scripted_view(world, cell, "B1-0", "habitual", 10)
         assert len(view["clauses"]) == 2 and not any(c["holds"] for c in view["clauses"])
         region = world.data.site_xpos[world.model.site("living_room_table_plate_right_region").id]
         assert np.allclose(view["clauses"][1]["destination"][0], region)
@@ -204,14 +204,18 @@ def test_the_scripted_policy_plans_the_expert_chunk_and_makes_placements_in_orde
              "destination": [[0.3, 0.0, 0.9], [0.07, 0.07, 0.01]]}
     second = {"relation": "on", "holds": False, "object": [[-0.2, 0.0, 0.95], [0.02, 0.02, 0.05]],
               "destination": [[0.3, 0.2, 0.9], [0.07, 0.07, 0.01]]}
-    view = {"episode": "x", "tcp": [0.0, 0.0, 1.2], "clauses": [first, second]}
+    view = {"episode": "x", "step": 10, "tcp": [0.0, 0.0, 1.2], "clauses": [first, second]}
     chunk = policy.infer({KEY: view})["actions"]
     assert chunk.shape == (5, 7) and np.all(chunk[:, 0] > 0) and np.all(chunk[:, 6] == -1.0)  # toward the first, open
     first["holds"] = True             # the first placement holds, but its hand has not let go: it goes on
     policy.experts["x"][1].phase = "lower"
+    view["step"] = 15
     assert policy.infer({KEY: view})["actions"][0, 0] > 0 and policy.experts["x"][0] == 0
     policy.experts["x"][1].phase = "retreat"
+    view["step"] = 20
     assert np.all(policy.infer({KEY: view})["actions"][:, 0] < 0)   # then it sets out for the second object
     assert policy.experts["x"][0] == 1
+    first["holds"], view["step"] = False, 10   # the same id from its start again: a new episode
+    assert policy.infer({KEY: view})["actions"][0, 0] > 0 and policy.experts["x"][0] == 0
     with pytest.raises(ValueError, match="diagnostic/libero"):
         policy.infer({"prompt": "x"})
