@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from . import embedding
 from .constants import MiningConfig, Progress
 from .events import Events, demo_events
-from .geometry import canonical_frame, gripper_angle, medoid, push_frame, rear, rotations, symmetric, yaw_of
+from .geometry import box_offset, canonical_frame, gripper_angle, medoid, push_frame, rear, rotations, symmetric, yaw_of
 from .model import Demo
 from .schema import POOLED_CLASS, SCHEMA, VERSION
 
@@ -245,7 +245,7 @@ def _carry(demo: Demo, clause, ev: Events) -> dict:
     obj = demo.entity_pos[frames, i]
     dist = np.linalg.norm(obj[:, :2] - centre[:, :2], axis=1)
     # the proxy's test of being near it (carry.dwelling_at): from the area's footprint, not its centre
-    beside = np.linalg.norm(np.maximum(np.abs(obj[:, :2] - centre[:, :2]) - dhalf[:2], 0.0), axis=1)
+    beside = np.linalg.norm(box_offset(obj[:, :2], centre[:, :2], dhalf[:2]), axis=1)
     surface = centre[:, 2] - dhalf[2]
     height = obj[:, 2] - half[2] - surface
     fixture = demo.entity(clause.destination)

@@ -15,6 +15,7 @@ from proxy.guidance import PROFILES, GuidanceConfig, GuidanceEngine
 from proxy.guidance import target as tgt
 from proxy.guidance.commit import Box, committed, policy_referent
 from proxy.guidance.identity import TypeTable
+from proxy.guidance.phases import Phase
 from proxy.guidance.predict import endpoint
 from proxy.guidance.transport import clamp_to_envelope
 from proxy.procs import start_proxy, start_reference_upstream
@@ -777,8 +778,6 @@ def test_P4_committing_to_another_clauses_object_switches_the_instance(stats):
 def test_P4_no_transport_starts_while_the_next_clause_arms(stats):
     """After a placement the next clause arms once the hand has left the placed object; until
     then the policy's chunk is not judged (it still points at the completed placement)."""
-    from proxy.guidance.phases import Phase
-
     engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
 
     def scene(ee, box1, grip):

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stats.geometry import box_offset
 from stats.schema import ClassStats, Profile
 
 from . import rot as R
@@ -63,17 +64,20 @@ def fixed_place(dest: Entity, height: float, step: float) -> Place:
 def heading_to(dest: Entity, radius: float, now_xy: np.ndarray, hat_xy: np.ndarray) -> bool:
     """S5 heading: the predicted horizontal position of the held object comes within the
     destination's footprint grown by the class carry radius, and closer than it is now."""
-    def gap(xy):
-        d = np.maximum(np.abs(xy - dest.pos[:2]) - dest.half[:2], 0.0)
-        return math.sqrt(float(d @ d))
-    g_hat = gap(hat_xy)
-    return g_hat <= radius and g_hat < gap(now_xy)
+    g_hat = _gap(dest, hat_xy)
+    return g_hat <= radius and g_hat < _gap(dest, now_xy)
 
 
 def dwelling_at(dest: Entity, radius: float, now_xy: np.ndarray) -> bool:
-    """S5 dwelling: the held object is over the destination, within the carry radius."""
-    d = np.maximum(np.abs(now_xy - dest.pos[:2]) - dest.half[:2], 0.0)
-    return math.sqrt(float(d @ d)) <= radius
+    """S5 dwelling: the held object is over the destination, within the carry radius (mining
+    counts G11's demonstrated dwell with the same footprint distance)."""
+    return _gap(dest, now_xy) <= radius
+
+
+def _gap(dest: Entity, xy: np.ndarray) -> float:
+    """Horizontal distance [m] from `xy` to the destination's footprint (0 over it, Eq. 3)."""
+    d = box_offset(xy, dest.pos[:2], dest.half[:2])
+    return math.sqrt(float(d @ d))
 
 
 def target_height(place_: Place, distance: float, here: float) -> float | None:
