@@ -71,6 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--perturbed-demos", type=int, default=None, metavar="N",
                    help="visuomotor: also N perturbed demonstrations a task (DART: disturbed executions labelled "
                         "with the demonstrator's corrections; default as many as --demos, 0 for none)")
+    t.add_argument("--perturbed-spread", type=float, default=1.0, metavar="S",
+                   help="visuomotor: the perturbed demonstrations start from placements that jitter S times the "
+                        "task's own (wider initial states make the object's position matter more than habit)")
     t.add_argument("--horizon", type=int, default=16, help="longest chunk it will be asked for")
     t.add_argument("--out", type=Path, required=True, help="checkpoint file (vinn, bc) or folder (visuomotor)")
     t.add_argument("--image-size", type=int, default=96, help="visuomotor: image resolution [px]")
@@ -280,20 +283,22 @@ def _train_visuomotor(args) -> None:
     rendered once into OUT/dataset.npz; a checkpoint after every epoch (``--resume``)."""
     from .backbones.visuomotor import data
     from .backbones.visuomotor.train import TrainConfig, Trainer, with_device
+    from .record import Perturbation
 
     tasks = _tasks(args.tasks)
     perturbed = args.demos if args.perturbed_demos is None else args.perturbed_demos
-    if args.demos < 1 or perturbed < 0 or args.image_size < 32 or args.horizon < 1:
-        raise ValueError("--demos must be at least 1, --perturbed-demos at least 0, --image-size at least 32 "
-                         "and --horizon at least 1")
+    if args.demos < 1 or perturbed < 0 or args.image_size < 32 or args.horizon < 1 or args.perturbed_spread <= 0:
+        raise ValueError("--demos must be at least 1, --perturbed-demos at least 0, --image-size at least 32, "
+                         "--horizon at least 1 and --perturbed-spread above 0")
+    perturb = Perturbation(spread=args.perturbed_spread)
     cfg = with_device(
         TrainConfig(epochs=15 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr),
         args.device,
     )
     frames = data.cached(
         args.out / data.CACHE,
-        data.manifest(tasks, args.demos, args.image_size, args.horizon, 0.1, perturbed),
-        lambda: data.build(tasks, args.demos, args.image_size, args.horizon, 0.1, args.workers, perturbed),
+        data.manifest(tasks, args.demos, args.image_size, args.horizon, 0.1, perturbed, perturb),
+        lambda: data.build(tasks, args.demos, args.image_size, args.horizon, 0.1, args.workers, perturbed, perturb),
     )
     print(
         f"training on {int((~frames.val).sum())} frames, validating on {int(frames.val.sum())} "

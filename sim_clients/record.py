@@ -49,6 +49,7 @@ class Perturbation:
     scale: float = 0.3    # std of a kick on x, y, z and yaw, action units (0.3 is 15 mm, 0.15 rad)
     rate: float = 0.15    # share of the moving steps that get a kick
     seed_offset: int = 5_000   # perturbed demonstrations start from initial states of their own
+    spread: float = 1.0        # ... whose positions jitter this many times the task's placements'
 
     def kick(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """The action executed for the demonstrator's `action`."""
@@ -106,7 +107,7 @@ def demonstrate(task: Task, seed: int, images: bool = False, env: TabletopEnv | 
     """Run the scripted demonstrator on `task` from its initial state `seed`; with `perturb`,
     the executed actions are disturbed and the recorded ones are the demonstrator's."""
     env = env if env is not None and env.layout == task.layout else TabletopEnv(task.layout)
-    env.reset(task.sample(seed))
+    env.reset(task.sample(seed, 1.0 if perturb is None else perturb.spread))
     rng = np.random.default_rng(seed + 7_919)
     kicks = np.random.default_rng(seed + 104_729)
     names = [e.name for e in task.entities]

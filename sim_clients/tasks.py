@@ -46,15 +46,16 @@ class Task:
     def placement(self, name: str) -> Placement:
         return dict(self.placements)[name]
 
-    def sample(self, seed: int) -> InitialState:
-        """A seeded initial state; entities whose footprints would touch are drawn again."""
+    def sample(self, seed: int, spread: float = 1.0) -> InitialState:
+        """A seeded initial state; entities whose footprints would touch are drawn again. With
+        `spread`, every position jitters that many times its placement's own (yaw as is)."""
         rng = np.random.default_rng(seed)
         for _ in range(200):
             poses, boxes = {}, []
             for name, p in self.placements:
                 e = self.layout.entity(name)
-                x = p.x + rng.uniform(-p.jitter, p.jitter)
-                y = p.y + rng.uniform(-p.jitter, p.jitter)
+                x = p.x + rng.uniform(-1, 1) * p.jitter * spread
+                y = p.y + rng.uniform(-1, 1) * p.jitter * spread
                 yaw = p.yaw + rng.uniform(-p.yaw_jitter, p.yaw_jitter)
                 r = float(max(e.spec.half_extents[:2]))
                 if any(math.hypot(x - bx, y - by) < r + br + 0.01 for bx, by, br in boxes):
