@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
@@ -77,6 +78,29 @@ def test_every_cell_validates(name):
     """Stable at rest, goal false at the start, goal true once the object is placed."""
     cell = get_cell(name)
     assert validate(cell, [initial_state(cell, 0), initial_state(cell, 25)]) is None
+
+
+def test_a_wider_spread_scatters_the_placements_and_keeps_them_apart():
+    """`Task.sample(seed, spread)`, where the visuomotor backbone's perturbed demonstrations start:
+    positions jitter `spread` times the placement's own, footprints still apart, yaw as before."""
+    task = TRAIN["object_soup_basket"]
+    spec = dict(task.placements)
+
+    def offsets(spread):
+        states = [task.sample(seed, spread) for seed in range(60)]
+        xy = np.array([[np.subtract(s.poses[n].pos[:2], (spec[n].x, spec[n].y)) for n in spec] for s in states])
+        return states, np.abs(xy).max(axis=(0, 2)) / [spec[n].jitter for n in spec]
+
+    narrow, reach1 = offsets(1.0)
+    wide, reach3 = offsets(3.0)
+    assert np.all(reach1 <= 1.0 + 1e-9) and np.all(reach3 <= 3.0 + 1e-9)
+    assert np.all(reach3 > 1.5), reach3   # they do reach past the task's own jitter
+    assert task.sample(7).poses == task.sample(7, 1.0).poses
+    for state in wide:
+        xy = {n: np.asarray(state.poses[n].pos[:2]) for n in spec}
+        for a, b in itertools.combinations(spec, 2):
+            ra, rb = (max(task.layout.entity(n).spec.half_extents[:2]) for n in (a, b))
+            assert np.linalg.norm(xy[a] - xy[b]) >= ra + rb + 0.01
 
 
 def test_demonstrator_succeeds_on_training_tasks():
