@@ -82,6 +82,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--device", default="cpu", help="visuomotor: torch device (cpu, cuda)")
     t.add_argument("--workers", type=int, default=2, help="visuomotor: processes rendering the training set")
     t.add_argument("--resume", action="store_true", help="visuomotor: continue the run saved in --out")
+    t.add_argument("--init", type=Path, default=None, metavar="DIR",
+                   help="visuomotor: start from the model saved in DIR (fine-tuning; a fresh optimiser and schedule)")
     v = sub.add_parser("serve-backbone", help="serve a backbone with openpi's WebsocketPolicyServer")
     v.add_argument("--backbone", choices=BACKBONES, default="vinn")
     v.add_argument("--checkpoint", type=Path, default=None, help="the trained backbone (not for habitual)")
@@ -307,7 +309,7 @@ def _train_visuomotor(args) -> None:
         flush=True,
     )
     start = time.perf_counter()
-    history = Trainer(frames, args.out, cfg, resume=args.resume).run()
+    history = Trainer(frames, args.out, cfg, resume=args.resume, init=args.init).run()
     last = history[-1] if history else {}
     print(
         f"visuomotor backbone -> {args.out} ({time.perf_counter() - start:.0f} s this run; "

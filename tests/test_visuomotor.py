@@ -88,6 +88,28 @@ def test_resume_refuses_another_training_set(frames, tmp_path):
         Trainer(other, tmp_path, TrainConfig(epochs=1), resume=True)
 
 
+def test_a_run_started_from_a_saved_model_fine_tunes_it(frames, tmp_path):
+    """--init: the run starts from the saved network (the same outputs before its first step,
+    the standardisation kept) and trains on; a model that cannot read the frames is refused."""
+    Trainer(frames, tmp_path / "a", TrainConfig(epochs=3, batch_size=32, lr=1e-3, seed=1, threads=1)).run()
+    start = M.load(tmp_path / "a")
+    tuned = Trainer(frames, tmp_path / "b", TrainConfig(epochs=2, batch_size=32, lr=1e-4, seed=2, threads=1),
+                    init=tmp_path / "a")
+    batch = (M.images_tensor(frames.images[:8]), torch.from_numpy(frames.states[:8]),
+             torch.from_numpy(np.stack([M.tokens(frames.prompts[0], start.config)] * 8)))
+    tuned.net.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(tuned.net(*batch), start(*batch))
+    history = tuned.run()
+    fresh = Trainer(frames, tmp_path / "c", TrainConfig(epochs=2, batch_size=32, lr=1e-4, seed=2, threads=1)).run()
+    assert history[0]["train_loss"] < fresh[0]["train_loss"]
+    saved = M.load(tmp_path / "b").config
+    assert saved.action_mean == start.config.action_mean and saved.extra["init"] == start.config.extra
+    short = data.FrameSet(**{**frames.__dict__, "chunks": frames.chunks[:, :8]})
+    with pytest.raises(ValueError, match="horizon 16, these frames need 8"):
+        Trainer(short, tmp_path / "d", TrainConfig(epochs=1), init=tmp_path / "a")
+
+
 def test_augmentation_shifts_whole_images():
     rng = np.random.default_rng(0)
     images = torch.from_numpy(rng.random((3, 2, 3, 20, 20)).astype(np.float32))

@@ -75,6 +75,21 @@ def model_config(frames: FrameSet, cfg: TrainConfig, **overrides) -> M.ModelConf
         extra={"train": cfg.__dict__, "data": frames.manifest}, **overrides)
 
 
+def warm_config(start: M.ModelConfig, fresh: M.ModelConfig) -> M.ModelConfig:
+    """The configuration of a run that starts from a model configured `start` on frames that
+    would configure a fresh one as `fresh`: the start's network, vocabulary and standardisation,
+    the fresh run's record of its training (and where it started from). Refused where the start
+    cannot read these frames (another resolution, horizon or layout, or words it never saw)."""
+    for name in ("image_size", "horizon", "action_dim", "state_dim", "state_layout", "relative_actions"):
+        if getattr(start, name) != getattr(fresh, name):
+            raise ValueError(f"--init: the model has {name} {getattr(start, name)!r}, these frames need "
+                             f"{getattr(fresh, name)!r}")
+    unseen = sorted(set(fresh.vocabulary) - set(start.vocabulary))
+    if unseen:
+        raise ValueError(f"--init: the model's vocabulary lacks {', '.join(unseen)}")
+    return replace(start, extra=fresh.extra | {"init": start.extra})
+
+
 def _comparable(config: dict) -> dict:
     """What must agree for --resume: the network and its training set (not the epoch count)."""
     return {k: v for k, v in config.items() if k != "extra"} | {"data": config["extra"].get("data")}
@@ -84,13 +99,19 @@ class Trainer:
     """One training run into `directory`; `run()` trains the remaining epochs."""
 
     def __init__(self, frames: FrameSet, directory: Path, cfg: TrainConfig, resume: bool = False,
-                 **model_overrides) -> None:
+                 init: Path | None = None, **model_overrides) -> None:
+        """`init`: a saved model to start from (fine-tuning: its network, vocabulary and
+        standardisation, a fresh optimiser and schedule); it must read these frames as they are."""
         self.frames, self.dir, self.cfg = frames, Path(directory), cfg
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         config = model_config(frames, cfg, **model_overrides)
+        start = None
+        if init is not None:
+            start = M.load(init)
+            config = warm_config(start.config, config)
         state_path = self.dir / STATE
         self.epoch, self.history = 0, []
         if resume and state_path.exists():
@@ -100,6 +121,8 @@ class Trainer:
                                  "use another --out, or leave out --resume to start afresh")
             config = M.ModelConfig.from_json(saved["config"])
         self.net = M.VisuomotorNet(config).to(cfg.device)
+        if start is not None:
+            self.net.load_state_dict(start.state_dict())
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         steps = cfg.epochs * math.ceil(int((~frames.val).sum()) / cfg.batch_size)
         self.sched = torch.optim.lr_scheduler.LambdaLR(
