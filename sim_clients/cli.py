@@ -74,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--perturbed-spread", type=float, default=1.0, metavar="S",
                    help="visuomotor: the perturbed demonstrations start from placements that jitter S times the "
                         "task's own (wider initial states make the object's position matter more than habit)")
+    t.add_argument("--perturbed-scale", type=float, default=0.3, metavar="K",
+                   help="visuomotor: std of the perturbed demonstrations' kicks, action units (0.3 is 15 mm; DART "
+                        "sizes them to the learner's own errors)")
     t.add_argument("--horizon", type=int, default=16, help="longest chunk it will be asked for")
     t.add_argument("--out", type=Path, required=True, help="checkpoint file (vinn, bc) or folder (visuomotor)")
     t.add_argument("--image-size", type=int, default=96, help="visuomotor: image resolution [px]")
@@ -289,10 +292,11 @@ def _train_visuomotor(args) -> None:
 
     tasks = _tasks(args.tasks)
     perturbed = args.demos if args.perturbed_demos is None else args.perturbed_demos
-    if args.demos < 1 or perturbed < 0 or args.image_size < 32 or args.horizon < 1 or args.perturbed_spread <= 0:
+    if (args.demos < 1 or perturbed < 0 or args.image_size < 32 or args.horizon < 1 or args.perturbed_spread <= 0
+            or args.perturbed_scale < 0):
         raise ValueError("--demos must be at least 1, --perturbed-demos at least 0, --image-size at least 32, "
-                         "--horizon at least 1 and --perturbed-spread above 0")
-    perturb = Perturbation(spread=args.perturbed_spread)
+                         "--horizon at least 1, --perturbed-spread above 0 and --perturbed-scale at least 0")
+    perturb = Perturbation(scale=args.perturbed_scale, spread=args.perturbed_spread)
     cfg = with_device(
         TrainConfig(epochs=15 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr),
         args.device,

@@ -193,6 +193,8 @@ def test_episode_client_against_a_real_openpi_server_and_through_the_proxy():
         (["run", "--server", "ws://127.0.0.1:9", "--cell", "A1"], "cannot connect to ws://127.0.0.1:9"),
         (["run", "--server", "ws://127.0.0.1:9", "--cell", "Z9"], "unknown cell 'Z9'"),
         (["record", "--tasks", "nope", "--demos", "1", "--out", "/tmp/x.hdf5"], "unknown task 'nope'"),
+        (["train-backbone", "--backbone", "visuomotor", "--perturbed-spread", "0", "--out", "/tmp/x"],
+         "--perturbed-spread above 0"),
     ],
 )
 def test_bad_input_is_a_one_line_error(argv, message, capsys):
