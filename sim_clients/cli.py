@@ -82,6 +82,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--image-size", type=int, default=96, help="visuomotor: image resolution [px]")
     t.add_argument("--batch-size", type=int, default=64, help="visuomotor: batch size")
     t.add_argument("--lr", type=float, default=3e-4, help="visuomotor: peak learning rate (AdamW, cosine)")
+    t.add_argument("--shift", type=int, default=4, metavar="PX",
+                   help="visuomotor: random shift of the training images, up to PX pixels (0: none; a shift as large as "
+                        "the objects' jitter teaches the network to ignore where in the agent view they are)")
     t.add_argument("--device", default="cpu", help="visuomotor: torch device (cpu, cuda)")
     t.add_argument("--workers", type=int, default=2, help="visuomotor: processes rendering the training set")
     t.add_argument("--resume", action="store_true", help="visuomotor: continue the run saved in --out")
@@ -293,12 +296,13 @@ def _train_visuomotor(args) -> None:
     tasks = _tasks(args.tasks)
     perturbed = args.demos if args.perturbed_demos is None else args.perturbed_demos
     if (args.demos < 1 or perturbed < 0 or args.image_size < 32 or args.horizon < 1 or args.perturbed_spread <= 0
-            or args.perturbed_scale < 0):
+            or args.perturbed_scale < 0 or args.shift < 0):
         raise ValueError("--demos must be at least 1, --perturbed-demos at least 0, --image-size at least 32, "
-                         "--horizon at least 1, --perturbed-spread above 0 and --perturbed-scale at least 0")
+                         "--horizon at least 1, --perturbed-spread above 0, --perturbed-scale and --shift at least 0")
     perturb = Perturbation(scale=args.perturbed_scale, spread=args.perturbed_spread)
     cfg = with_device(
-        TrainConfig(epochs=15 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr),
+        TrainConfig(epochs=15 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr,
+                    shift=args.shift),
         args.device,
     )
     frames = data.cached(
