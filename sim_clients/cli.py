@@ -83,8 +83,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int, default=64, help="visuomotor: batch size")
     t.add_argument("--lr", type=float, default=3e-4, help="visuomotor: peak learning rate (AdamW, cosine)")
     t.add_argument("--shift", type=int, default=4, metavar="PX",
-                   help="visuomotor: random shift of the training images, up to PX pixels (0: none; a shift as large as "
-                        "the objects' jitter teaches the network to ignore where in the agent view they are)")
+                   help="visuomotor: random shift of the training images, up to PX pixels (0: none; a shift as large "
+                        "as the objects' jitter teaches the network to ignore where in the agent view they are)")
     t.add_argument("--device", default="cpu", help="visuomotor: torch device (cpu, cuda)")
     t.add_argument("--workers", type=int, default=2, help="visuomotor: processes rendering the training set")
     t.add_argument("--resume", action="store_true", help="visuomotor: continue the run saved in --out")
