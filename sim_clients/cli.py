@@ -9,6 +9,7 @@
     reguide-sim serve-backbone --backbone vinn --checkpoint vinn.npz --chunk 10 --port 8000
     reguide-sim bench --backbone habitual --stats stats.json --trials 20   (the diagnostic: no checkpoint)
     reguide-sim backbone-speed --checkpoint visuomotor/ [--queries 200]
+    reguide-sim backbone-probe --checkpoint visuomotor/ [--cells O4,O7]   (does it go where the object is?)
     reguide-sim compare RUN_A RUN_B [-o comparison.md]   (two bench folders, episode by episode)
 """
 
@@ -138,6 +139,13 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--checkpoint", type=Path, required=True)
     q.add_argument("--queries", type=int, default=200)
     q.add_argument("--cell", default="O1", help="cell whose rendered observations are fed")
+    pr = sub.add_parser("backbone-probe", help="the visuomotor backbone's closed-loop localisation probes: does it "
+                                               "follow a displaced object, does it correct an offset approach")
+    pr.add_argument("--checkpoint", type=Path, required=True)
+    pr.add_argument("--cells", default="O1,O2,O3,O4,O5,O6,O7,O8")
+    pr.add_argument("--trials", type=int, default=3, help="stored initial states per cell")
+    pr.add_argument("--shift", type=float, default=0.02, help="displacement and offset [m]")
+    pr.add_argument("--steps", type=int, default=10, help="control steps the policy runs after each")
     k = sub.add_parser("compare", help="two bench runs compared episode by episode (same method, cell, trial)")
     k.add_argument("a", type=Path, help="a folder `bench --out` wrote")
     k.add_argument("b", type=Path)
@@ -437,6 +445,26 @@ def _backbone_speed(args) -> None:
         )
 
 
+def _backbone_probe(args) -> None:
+    """`backbones.probe` on each cell: a table of the follow and residual slopes."""
+    import torch
+
+    from .backbones.probe import HEADER, probe
+    from .backbones.visuomotor.model import load
+    from .backbones.visuomotor.policy import VisuomotorPolicy
+    from .cells import select
+
+    if args.trials < 1 or args.steps < 1 or args.shift <= 0:
+        raise ValueError("--trials and --steps must be at least 1 and --shift above 0")
+    torch.set_num_threads(1)
+    policy = VisuomotorPolicy(load(args.checkpoint), 10)
+    print("follow: 1 goes where the object is, 0 where it habitually was; residual: 0 corrects an offset "
+          f"approach, 1 ignores it ({args.trials} states, +-{args.shift * 100:.0f} cm, {args.steps} steps)")
+    print(HEADER)
+    for cell in select(args.cells):
+        print(probe(policy, cell, args.trials, args.shift, args.steps).row(), flush=True)
+
+
 def _cells(args) -> None:
     from .cells import CELLS, write_states
 
@@ -501,6 +529,7 @@ def main(argv: list[str] | None = None) -> int:
             "train-backbone": _train_backbone,
             "serve-backbone": _serve_backbone,
             "backbone-speed": _backbone_speed,
+            "backbone-probe": _backbone_probe,
             "bench": _bench,
             "compare": _compare,
             "grounding": _grounding,

@@ -110,6 +110,36 @@ def test_a_run_started_from_a_saved_model_fine_tunes_it(frames, tmp_path):
         Trainer(short, tmp_path / "d", TrainConfig(epochs=1), init=tmp_path / "a")
 
 
+def test_the_probes_tell_a_policy_that_looks_from_one_that_replays():
+    """`backbones.probe`: a privileged servo (it reads the simulator) follows the displaced object
+    and corrects the offset approach (slopes near 1 and 0); a policy that holds still does
+    neither (0 and 1)."""
+    from sim_clients import hand
+    from sim_clients.backbones.probe import probe
+    from sim_clients.env import TabletopEnv
+
+    cell = get_cell("O7")
+    env = TabletopEnv(cell.task.layout)
+    name = cell.task.clauses[0].object
+
+    class Servo:
+        def infer(self, obs):
+            centre, half = env.box(name)
+            a = np.r_[np.zeros(6), -1.0]
+            a[:3] = np.clip(1.3 * (np.r_[centre[:2], centre[2] + half[2] + 0.03] - env.hand.pos(env.data))
+                            / hand.POS_SCALE, -1, 1)
+            return {"actions": a[None]}
+
+    class Still:
+        def infer(self, obs):
+            return {"actions": np.tile(np.r_[np.zeros(6), -1.0], (5, 1))}
+
+    looks = probe(Servo(), cell, trials=1, env=env)
+    assert min(looks.follow) > 0.8 and max(np.abs(looks.residual)) < 0.2, looks
+    replays = probe(Still(), cell, trials=1, env=env)
+    assert max(np.abs(replays.follow)) < 0.05 and min(replays.residual) > 0.95, replays
+
+
 def test_augmentation_shifts_whole_images():
     rng = np.random.default_rng(0)
     images = torch.from_numpy(rng.random((3, 2, 3, 20, 20)).astype(np.float32))
