@@ -146,6 +146,8 @@ def _parser() -> argparse.ArgumentParser:
     pr.add_argument("--trials", type=int, default=3, help="stored initial states per cell")
     pr.add_argument("--shift", type=float, default=0.02, help="displacement and offset [m]")
     pr.add_argument("--steps", type=int, default=10, help="control steps the policy runs after each")
+    pr.add_argument("--reference", action="store_true",
+                    help="also a row per cell for the demonstrator itself (what imitation should read)")
     k = sub.add_parser("compare", help="two bench runs compared episode by episode (same method, cell, trial)")
     k.add_argument("a", type=Path, help="a folder `bench --out` wrote")
     k.add_argument("b", type=Path)
@@ -447,12 +449,15 @@ def _backbone_speed(args) -> None:
 
 def _backbone_probe(args) -> None:
     """`backbones.probe` on each cell: a table of the follow and residual slopes."""
+    from dataclasses import replace
+
     import torch
 
-    from .backbones.probe import HEADER, probe
+    from .backbones.probe import HEADER, Reference, probe
     from .backbones.visuomotor.model import load
     from .backbones.visuomotor.policy import VisuomotorPolicy
     from .cells import select
+    from .env import TabletopEnv
 
     if args.trials < 1 or args.steps < 1 or args.shift <= 0:
         raise ValueError("--trials and --steps must be at least 1 and --shift above 0")
@@ -463,6 +468,10 @@ def _backbone_probe(args) -> None:
     print(HEADER)
     for cell in select(args.cells):
         print(probe(policy, cell, args.trials, args.shift, args.steps).row(), flush=True)
+        if args.reference:
+            env = TabletopEnv(cell.task.layout)
+            row = probe(Reference(env, cell), cell, args.trials, args.shift, args.steps, env=env)
+            print(replace(row, cell=f"{cell.name} demonstrator").row(), flush=True)
 
 
 def _cells(args) -> None:

@@ -112,10 +112,10 @@ def test_a_run_started_from_a_saved_model_fine_tunes_it(frames, tmp_path):
 
 def test_the_probes_tell_a_policy_that_looks_from_one_that_replays():
     """`backbones.probe`: a privileged servo (it reads the simulator) follows the displaced object
-    and corrects the offset approach (slopes near 1 and 0); a policy that holds still does
-    neither (0 and 1)."""
+    and corrects the offset approach (slopes near 1 and 0), and so does the demonstrator the
+    backbones imitate; a policy that holds still does neither (0 and 1)."""
     from sim_clients import hand
-    from sim_clients.backbones.probe import probe
+    from sim_clients.backbones.probe import Reference, probe
     from sim_clients.env import TabletopEnv
 
     cell = get_cell("O7")
@@ -136,6 +136,8 @@ def test_the_probes_tell_a_policy_that_looks_from_one_that_replays():
 
     looks = probe(Servo(), cell, trials=1, env=env)
     assert min(looks.follow) > 0.8 and max(np.abs(looks.residual)) < 0.2, looks
+    demonstrated = probe(Reference(env, cell), cell, trials=1, env=env)
+    assert min(demonstrated.follow) > 0.9 and max(np.abs(demonstrated.residual)) < 0.1, demonstrated
     replays = probe(Still(), cell, trials=1, env=env)
     assert max(np.abs(replays.follow)) < 0.05 and min(replays.residual) > 0.95, replays
 

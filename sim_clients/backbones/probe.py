@@ -10,7 +10,9 @@
   steps. The slope of the remaining hand-object offset on the initial one is 0 for a policy that
   corrects its own approach error and 1 for one that ignores it.
 
-Each slope is fitted on the displaced runs of every trial, per axis. Nothing of this is sent to
+Each slope is fitted on the displaced runs of every trial, per axis; a policy with a ``reset()``
+is reset before each run. `Reference` probes the demonstrator itself (it reads 0.96-1.05 and
+0.00-0.04 on O2, O4 and O7), the behaviour a backbone imitates. Nothing of this is sent to
 or measured by the proxy: it is a diagnostic of stand-in backbones (a learned network's failures
 to localise show here before they show as failed grasps).
 """
@@ -23,6 +25,7 @@ import numpy as np
 
 from .. import hand
 from ..cells import Cell, initial_state
+from ..demonstrator import Demonstrator
 from ..env import Pose, TabletopEnv
 from ..episode import IDLE_ACTION, IDLE_STEPS, observation
 
@@ -45,12 +48,28 @@ HEADER = "| cell | follow x | follow y | residual x | residual y |\n|---|---|---
 
 
 def _run(env: TabletopEnv, cell: Cell, policy, steps: int, replan: int) -> None:
+    if hasattr(policy, "reset"):
+        policy.reset()
     pending: list = []
     for k in range(steps):
         if not pending:
             pending = list(np.asarray(policy.infer(observation(env, cell, "probe", k, grounding=False))["actions"])
                            [:replan])
         env.step(pending.pop(0))
+
+
+class Reference:
+    """The demonstrator itself as the probed policy, one action a query: what the probes read
+    for the behaviour the backbone was trained to imitate (near 1 and 0 where the probe is sound)."""
+
+    def __init__(self, env: TabletopEnv, cell: Cell, seed: int = 0) -> None:
+        self.env, self.task, self.seed, self.actions = env, cell.task, seed, None
+
+    def reset(self) -> None:
+        self.actions = Demonstrator(self.env, self.task, np.random.default_rng(self.seed)).actions()
+
+    def infer(self, obs: dict) -> dict:
+        return {"actions": np.asarray([next(self.actions)])}
 
 
 def _drive(env: TabletopEnv, goal: np.ndarray, steps: int = 40) -> None:
