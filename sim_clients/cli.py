@@ -86,6 +86,13 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--shift", type=int, default=4, metavar="PX",
                    help="visuomotor: random shift of the training images, up to PX pixels (0: none; a shift as large "
                         "as the objects' jitter teaches the network to ignore where in the agent view they are)")
+    t.add_argument("--executed", type=int, default=5, metavar="K",
+                   help="visuomotor: leading steps of a chunk the client executes before it asks again (the bench's "
+                        "replanning); they weigh 1 in the loss, the later ones --tail-weight")
+    t.add_argument("--tail-weight", type=float, default=0.25, help="visuomotor: loss weight of a chunk's later steps")
+    t.add_argument("--dim-weights", default="1,1,1,0.25,0.25,1,1", metavar="W,..",
+                   help="visuomotor: loss weight of each action column (default: roll and pitch, the demonstrator's "
+                        "wrist wobble, at 0.25)")
     t.add_argument("--device", default="cpu", help="visuomotor: torch device (cpu, cuda)")
     t.add_argument("--workers", type=int, default=2, help="visuomotor: processes rendering the training set")
     t.add_argument("--resume", action="store_true", help="visuomotor: continue the run saved in --out")
@@ -193,6 +200,13 @@ def _speed(args) -> None:
     )
     print(f"  wall clock: {steps / wall:.0f} steps/s;  client CPU: {steps / cpu:.0f} steps per CPU-second (one core)")
     print(f"  physics and predicate alone: {sim:.2f} ms/step")
+
+
+def _floats(spec: str, flag: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in spec.split(","))
+    except ValueError:
+        raise ValueError(f"{flag} {spec!r}: wanted numbers separated by commas") from None
 
 
 def _tasks(spec: str):
@@ -312,7 +326,8 @@ def _train_visuomotor(args) -> None:
     perturb = Perturbation(scale=args.perturbed_scale, spread=args.perturbed_spread)
     cfg = with_device(
         TrainConfig(epochs=15 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr,
-                    shift=args.shift),
+                    shift=args.shift, executed=args.executed, tail_weight=args.tail_weight,
+                    dim_weights=_floats(args.dim_weights, "--dim-weights")),
         args.device,
     )
     frames = data.cached(

@@ -1,5 +1,5 @@
-"""Training the visuomotor backbone: AdamW with a cosine schedule, L1 on standardised action
-chunks, random shifts and brightness/contrast jitter of the images, a validation loss per epoch,
+"""Training the visuomotor backbone: AdamW with a cosine schedule, a weighted L1 on standardised
+action chunks (`loss_weights`), random shifts and brightness/contrast jitter of the images, a validation loss per epoch,
 and a checkpoint after every epoch that `--resume` continues from.
 
 The checkpoint folder holds ``config.json`` and ``model.pt`` (what `serve-backbone` loads),
@@ -39,6 +39,26 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     threads: int = 0             # torch intra-op threads (0: torch's default)
+    executed: int = 5            # leading steps of a chunk that the client executes before it asks again
+    tail_weight: float = 1.0     # loss weight of the chunk's later steps (the leading ones weigh 1)
+    dim_weights: tuple[float, ...] | None = None   # loss weight of each action column (None: all 1)
+
+
+def loss_weights(cfg: TrainConfig, horizon: int, action_dim: int) -> torch.Tensor:
+    """Weights (horizon, action_dim) of the training L1, mean 1 (the learning rate keeps its
+    meaning). Only a chunk's first `cfg.executed` steps are ever executed, and the demonstrator's
+    roll and pitch are its wrist's wobble, noise to the network; an L1's gradient is as large on
+    what cannot be predicted as on what can, so these weigh less. On O7's task alone (12 epochs),
+    steps 6-16 and the roll and pitch at 0.25 took bare success from 0 of 10 to 10 of 10."""
+    if cfg.executed < 1 or cfg.tail_weight < 0:
+        raise ValueError(f"executed {cfg.executed} must be at least 1 and tail weight {cfg.tail_weight} at least 0")
+    steps = torch.full((horizon,), float(cfg.tail_weight))
+    steps[: cfg.executed] = 1.0
+    dims = torch.ones(action_dim) if cfg.dim_weights is None else torch.tensor(cfg.dim_weights, dtype=torch.float32)
+    if dims.shape != (action_dim,) or bool((dims < 0).any()) or not bool((dims > 0).any()):
+        raise ValueError(f"dim weights {cfg.dim_weights}: wanted {action_dim} values at least 0, one above")
+    w = steps[:, None] * dims[None]
+    return w / w.mean()
 
 
 def augment(images: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
@@ -143,6 +163,7 @@ class Trainer:
         self.ids = torch.from_numpy(ids[frames.prompt])
         self.train_idx = torch.from_numpy(np.flatnonzero(~frames.val))
         self.val_idx = torch.from_numpy(np.flatnonzero(frames.val))
+        self.weights = loss_weights(cfg, config.horizon, config.action_dim).to(cfg.device)
 
     def _errors(self, idx: torch.Tensor, train: bool) -> torch.Tensor:
         """|prediction - target| of a batch, standardised, shape (N, H, action_dim)."""
@@ -168,8 +189,8 @@ class Trainer:
 
     def run(self, stop_after: int | None = None) -> list[dict]:
         """Train from the saved epoch to `cfg.epochs` (or to epoch `stop_after`), checkpointing
-        after each; returns the history (one entry per epoch: train and validation loss,
-        samples/s, seconds)."""
+        after each; returns the history (one entry per epoch: the weighted train loss, the plain
+        validation L1, samples/s, seconds)."""
         bs = self.cfg.batch_size
         n_batches = math.ceil(len(self.train_idx) / bs)
         last = self.cfg.epochs if stop_after is None else min(stop_after, self.cfg.epochs)
@@ -179,7 +200,7 @@ class Trainer:
             order = self.train_idx[torch.randperm(len(self.train_idx), generator=self.gen)]
             with bar(n_batches, f"epoch {self.epoch + 1}/{self.cfg.epochs}") as shown:
                 for b in range(n_batches):
-                    loss = self._errors(order[b * bs:(b + 1) * bs], train=True).mean()
+                    loss = (self._errors(order[b * bs:(b + 1) * bs], train=True) * self.weights).mean()
                     self.opt.zero_grad(set_to_none=True)
                     loss.backward()
                     self.opt.step()
@@ -233,7 +254,7 @@ def plot_history(history: list[dict], path: Path) -> None:
 
     epochs = [h["epoch"] for h in history]
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
-    ax.plot(epochs, [h["train_loss"] for h in history], "o-", ms=3, label="train (augmented)")
+    ax.plot(epochs, [h["train_loss"] for h in history], "o-", ms=3, label="train (augmented, weighted)")
     val = [(h["epoch"], h["val_loss"]) for h in history if h["val_loss"] is not None]
     if val:
         ax.plot(*zip(*val), "s-", ms=3, label="validation (held-out demonstrations)")
