@@ -15,7 +15,7 @@ from sim_clients.backbones import serve
 from sim_clients.backbones.visuomotor import data
 from sim_clients.backbones.visuomotor import model as M
 from sim_clients.backbones.visuomotor.policy import VisuomotorPolicy
-from sim_clients.backbones.visuomotor.train import TrainConfig, Trainer, augment
+from sim_clients.backbones.visuomotor.train import TrainConfig, Trainer, augment, loss_weights
 from sim_clients.cells import get_cell
 from sim_clients.cli import main as sim_main
 from sim_clients.episode import EpisodeConfig, run_episode
@@ -154,6 +154,20 @@ def test_augmentation_shifts_whole_images():
                 for dy in range(-2, 3)
                 for dx in range(-2, 3)
             )
+
+
+def test_the_loss_weighs_the_executed_steps_and_the_informative_columns(capsys):
+    w = loss_weights(TrainConfig(executed=5, tail_weight=0.25, dim_weights=(1, 1, 1, 0.25, 0.25, 1, 1)), 16, 7)
+    assert w.shape == (16, 7) and math.isclose(float(w.mean()), 1.0, rel_tol=1e-6)
+    assert torch.allclose(w[:5, 0], w[0, 0]) and math.isclose(float(w[0, 0] / w[5, 0]), 4.0, rel_tol=1e-6)
+    assert math.isclose(float(w[0, 0] / w[0, 3]), 4.0, rel_tol=1e-6) and float(w[0, 6]) == float(w[0, 0])
+    assert torch.equal(loss_weights(TrainConfig(), 16, 7), torch.ones(16, 7))   # the neutral default
+    for bad, message in (({"dim_weights": (1.0,) * 6}, "wanted 7 values"), ({"dim_weights": (0.0,) * 7}, "one above"),
+                         ({"executed": 0}, "at least 1")):
+        with pytest.raises(ValueError, match=message):
+            loss_weights(TrainConfig(**bad), 16, 7)
+    assert sim_main(["train-backbone", "--backbone", "visuomotor", "--dim-weights", "1,x", "--out", "unused"]) == 1
+    assert "--dim-weights '1,x': wanted numbers" in capsys.readouterr().err
 
 
 def test_the_state_rotation_is_read_continuously_through_the_axis_angle_flip():
