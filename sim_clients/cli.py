@@ -84,8 +84,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int, default=64, help="visuomotor: batch size")
     t.add_argument("--lr", type=float, default=3e-4, help="visuomotor: peak learning rate (AdamW, cosine)")
     t.add_argument("--shift", type=int, default=4, metavar="PX",
-                   help="visuomotor: random shift of the training images, up to PX pixels (0: none; a shift as large "
-                        "as the objects' jitter teaches the network to ignore where in the agent view they are)")
+                   help="visuomotor: random shift of the training images, up to PX pixels (0: none; trained without "
+                        "it, the network fails more often)")
     t.add_argument("--executed", type=int, default=5, metavar="K",
                    help="visuomotor: leading steps of a chunk the client executes before it asks again (the bench's "
                         "replanning); they weigh 1 in the loss, the later ones --tail-weight")

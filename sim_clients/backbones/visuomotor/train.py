@@ -1,6 +1,6 @@
 """Training the visuomotor backbone: AdamW with a cosine schedule, a weighted L1 on standardised
-action chunks (`loss_weights`), random shifts and brightness/contrast jitter of the images, a validation loss per epoch,
-and a checkpoint after every epoch that `--resume` continues from.
+action chunks (`loss_weights`), random shifts and brightness/contrast jitter of the images, a
+validation loss per epoch, and a checkpoint after every epoch that `--resume` continues from.
 
 The checkpoint folder holds ``config.json`` and ``model.pt`` (what `serve-backbone` loads),
 ``train_state.pt`` (optimiser, schedule, random state, epoch), ``history.json`` and
