@@ -6,7 +6,7 @@ out by a spatial softmax, Levine et al. 2016) with language conditioning and act
 VLA action heads and ACT have them: every conv block is modulated by the prompt (FiLM, Perez et
 al. 2018), the 8-D state goes through a small MLP (its axis-angle read as a rotation
 matrix), and an MLP head predicts a chunk of H actions at once, trained with an L1 loss on
-standardised actions.
+standardised actions (weighted toward the executed steps: `train.loss_weights`).
 
 Inputs are what a VLA sees and nothing else: the agent-view and wrist images, openpi's LIBERO
 state and the prompt as word tokens over the training vocabulary (a word it never saw is one
