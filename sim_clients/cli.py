@@ -482,9 +482,9 @@ def _backbone_probe(args) -> None:
           f"approach, 1 ignores it ({args.trials} states, +-{args.shift * 100:.0f} cm, {args.steps} steps)")
     print(HEADER)
     for cell in select(args.cells):
-        print(probe(policy, cell, args.trials, args.shift, args.steps).row(), flush=True)
+        env = TabletopEnv(cell.task.layout)
+        print(probe(policy, cell, args.trials, args.shift, args.steps, env=env).row(), flush=True)
         if args.reference:
-            env = TabletopEnv(cell.task.layout)
             row = probe(Reference(env, cell), cell, args.trials, args.shift, args.steps, env=env)
             print(replace(row, cell=f"{cell.name} demonstrator").row(), flush=True)
 
