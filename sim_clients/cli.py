@@ -93,6 +93,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--dim-weights", default="1,1,1,0.25,0.25,1,1", metavar="W,..",
                    help="visuomotor: loss weight of each action column (default: roll and pitch, the demonstrator's "
                         "wrist wobble, at 0.25)")
+    t.add_argument("--referent-weight", type=float, default=1.0, metavar="W",
+                   help="visuomotor: weight of the auxiliary, training-only target: where the object being worked on "
+                        "is relative to the hand, predicted from the cameras' features (0: none)")
     t.add_argument("--device", default="cpu", help="visuomotor: torch device (cpu, cuda)")
     t.add_argument("--workers", type=int, default=2, help="visuomotor: processes rendering the training set")
     t.add_argument("--resume", action="store_true", help="visuomotor: continue the run saved in --out")
@@ -327,7 +330,7 @@ def _train_visuomotor(args) -> None:
     cfg = with_device(
         TrainConfig(epochs=15 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr,
                     shift=args.shift, executed=args.executed, tail_weight=args.tail_weight,
-                    dim_weights=_floats(args.dim_weights, "--dim-weights")),
+                    dim_weights=_floats(args.dim_weights, "--dim-weights"), referent_weight=args.referent_weight),
         args.device,
     )
     frames = data.cached(

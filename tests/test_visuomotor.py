@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -108,6 +109,57 @@ def test_a_run_started_from_a_saved_model_fine_tunes_it(frames, tmp_path):
     short = data.FrameSet(**{**frames.__dict__, "chunks": frames.chunks[:, :8]})
     with pytest.raises(ValueError, match="horizon 16, these frames need 8"):
         Trainer(short, tmp_path / "d", TrainConfig(epochs=1), init=tmp_path / "a")
+
+
+def test_the_referent_is_the_object_of_the_clause_in_progress():
+    """`data.referent_offsets`: each clause's object, minus the TCP, until the hand opens after
+    closing on it; then the next clause's; the last one stays past the end."""
+    from sim_clients.record import Demo
+
+    grip = np.array([-1, -1, 1, 1, -1, -1, 1, -1, -1], float)
+    actions = np.zeros((len(grip), 7))
+    actions[:, 6] = grip
+    entity_pos = np.zeros((len(grip), 3, 3))
+    entity_pos[:, 0], entity_pos[:, 2] = [1.0, 0, 0], [0, 2.0, 0]   # entity 1 is a destination
+    ee = np.tile([0.0, 0.0, 0.5], (len(grip), 1))
+    demo = Demo("t", "i", "s", "h", [{"object": "a"}, {"object": "c"}],
+                [{"name": n} for n in "abc"], 0, True, actions, {"entity_pos": entity_pos, "ee_pos": ee})
+    got = data.referent_offsets(demo)
+    np.testing.assert_array_equal(got[:4], np.tile([1.0, 0, -0.5], (4, 1)))   # released at step 4
+    np.testing.assert_array_equal(got[4:], np.tile([0, 2.0, -0.5], (5, 1)))   # and the last clause stays
+
+
+def test_the_recorded_referent_is_where_the_hand_closes(frames):
+    """In a real demonstration the offset is large at the start and small where the hand closes."""
+    first = np.flatnonzero(frames.demo == 0)
+    close = first[np.argmax(frames.chunks[first, 0, 6] > 0)]
+    assert frames.referents.shape == (len(frames), 3)
+    assert np.linalg.norm(frames.referents[first[0]]) > 0.1
+    assert np.linalg.norm(frames.referents[close]) < 0.04
+
+
+def test_the_referent_head_learns_and_is_left_out_of_the_served_model(frames, tmp_path):
+    """ReferentHead: it fits the offsets of the training frames, its validation error is
+    recorded; model.pt holds the network alone (it loads as one); a resume must keep the setting;
+    frames without offsets are refused."""
+    cfg = TrainConfig(epochs=12, batch_size=32, lr=1e-3, shift=0, jitter=0.0, seed=1, threads=1, referent_weight=1.0)
+    trainer = Trainer(frames, tmp_path, cfg)
+    with torch.no_grad():
+        before = trainer._errors(trainer.train_idx, train=False)[1].mean()
+    history = trainer.run()
+    with torch.no_grad():
+        after = trainer._errors(trainer.train_idx, train=False)[1].mean()
+    assert after < 0.6 * before, (before, after)
+    assert all(len(h["val_referent_cm"]) == 3 for h in history)
+    weights = torch.load(tmp_path / M.WEIGHTS, weights_only=True)
+    assert set(weights) == set(M.VisuomotorNet(M.load(tmp_path).config).state_dict())
+    with pytest.raises(ValueError, match="same --referent-weight"):
+        Trainer(frames, tmp_path, replace(cfg, epochs=13, referent_weight=0.0), resume=True)
+    bare = data.FrameSet(**{**frames.__dict__, "referents": None})
+    with pytest.raises(ValueError, match="no referent offsets"):
+        Trainer(bare, tmp_path / "b", cfg)
+    with pytest.raises(ValueError, match="at least 0"):
+        Trainer(frames, tmp_path / "c", replace(cfg, referent_weight=-1.0))
 
 
 def test_the_probes_tell_a_policy_that_looks_from_one_that_replays():

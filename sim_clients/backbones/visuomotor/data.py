@@ -5,9 +5,10 @@ rendered, resized once to the network's resolution and cached.
 
 Per frame it keeps exactly what the policy will be served: both camera images, openpi's LIBERO
 state and the prompt, with the next H demonstrated actions as the target (the last action
-repeated past a demonstration's end). A held-out share of each task's unperturbed
-demonstrations (the last ones) is the validation split, so that its loss is measured on the
-demonstrator's own paths.
+repeated past a demonstration's end), and one training-only target the policy is never served:
+where the object it is working on is, relative to the hand (`referent_offsets`). A held-out share
+of each task's unperturbed demonstrations (the last ones) is the validation split, so that its
+loss is measured on the demonstrator's own paths.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 
 from ...demonstrator import VERSION as DEMONSTRATOR
 from ...progress import bar
-from ...record import Perturbation, demonstrations
+from ...record import Demo, Perturbation, demonstrations
 from ...tasks import Task
 from .model import resize
 
@@ -41,6 +42,7 @@ class FrameSet:
     val: np.ndarray         # (N,) bool: frame of a held-out demonstration
     prompts: tuple[str, ...]
     manifest: dict
+    referents: np.ndarray | None = None   # (N, 3) float32: `referent_offsets` (None: not recorded)
 
     def __len__(self) -> int:
         return len(self.states)
@@ -49,14 +51,16 @@ class FrameSet:
         tmp = Path(path).with_suffix(".tmp.npz")
         np.savez(tmp, images=self.images, states=self.states, chunks=self.chunks, prompt=self.prompt,
                  demo=self.demo, val=self.val, prompts=np.asarray(self.prompts),
-                 manifest=np.asarray(json.dumps(self.manifest)))
+                 manifest=np.asarray(json.dumps(self.manifest)),
+                 **({} if self.referents is None else {"referents": self.referents}))
         tmp.replace(path)
 
     @staticmethod
     def load(path: Path) -> FrameSet:
         with np.load(path) as z:
             return FrameSet(z["images"], z["states"], z["chunks"], z["prompt"], z["demo"], z["val"],
-                            tuple(str(p) for p in z["prompts"]), json.loads(str(z["manifest"])))
+                            tuple(str(p) for p in z["prompts"]), json.loads(str(z["manifest"])),
+                            z["referents"] if "referents" in z else None)
 
 
 def manifest(tasks: list[Task], per_task: int, image_size: int, horizon: int, val_fraction: float,
@@ -64,10 +68,24 @@ def manifest(tasks: list[Task], per_task: int, image_size: int, horizon: int, va
     """What a cached frame set was built from, the demonstrator's version included (a cache is
     reused only for the same)."""
     out = {"tasks": [t.name for t in tasks], "per_task": per_task, "image_size": image_size,
-           "horizon": horizon, "val_fraction": val_fraction, "demonstrator": DEMONSTRATOR}
+           "horizon": horizon, "val_fraction": val_fraction, "demonstrator": DEMONSTRATOR, "referents": True}
     if perturbed:
         out |= {"perturbed_per_task": perturbed, "perturbation": asdict(perturb or Perturbation())}
     return out
+
+
+def referent_offsets(demo: Demo) -> np.ndarray:
+    """(T, 3) [m]: the centre of the object of the clause in progress minus the TCP, at each step
+    of a demonstration. Its clauses are done in order, and one is over when the hand opens after
+    closing (a push's closed hand opens only at the end). This is a training target only, an
+    auxiliary one (`train.TrainConfig.referent_weight`): recorded demonstrations carry their
+    objects' poses (LIBERO's and robomimic's files do), a served policy never sees them."""
+    names = [e["name"] for e in demo.entities]
+    grip = demo.actions[:, 6]
+    released = np.r_[0, np.cumsum((grip[1:] < 0) & (grip[:-1] > 0))]
+    objects = [names.index(c["object"]) for c in demo.clauses]
+    which = np.asarray(objects)[np.minimum(released, len(objects) - 1)]
+    return demo.obs["entity_pos"][np.arange(len(grip)), which] - demo.obs["ee_pos"]
 
 
 def _task_frames(job: tuple) -> dict:
@@ -76,7 +94,7 @@ def _task_frames(job: tuple) -> dict:
 
     torch.set_num_threads(1)
     task, index, per_task, image_size, horizon, perturbed, perturb = job
-    out = {k: [] for k in ("images", "states", "chunks", "k")}
+    out = {k: [] for k in ("images", "states", "chunks", "referents", "k")}
     clean = demonstrations([task], per_task, images=True, first_index=index)
     disturbed = demonstrations([task], perturbed, images=True, first_index=index, perturb=perturb) if perturbed else ()
     for k, d in enumerate(itertools.chain(clean, disturbed)):
@@ -86,6 +104,7 @@ def _task_frames(job: tuple) -> dict:
                                        resize(d.obs["eye_in_hand_rgb"], image_size)], axis=1))
         out["states"].append(d.obs["state"].astype(np.float32))
         out["chunks"].append(np.stack([padded[t:t + horizon] for t in range(T)]))
+        out["referents"].append(referent_offsets(d).astype(np.float32))
         out["k"].append(np.full(T, k))
     return {k: np.concatenate(v) for k, v in out.items()} | {"task": index}
 
@@ -114,14 +133,18 @@ def render(task_frames, jobs: list[tuple], workers: int, label: str) -> list[dic
 
 def assemble(parts: list[dict], per_task: int, extra: int, val_fraction: float, prompts: tuple[str, ...],
              made_from: dict) -> FrameSet:
-    """One frame set from the tasks' parts (``images``, ``states``, ``chunks``, and ``k``, the
+    """One frame set from the tasks' parts (``images``, ``states``, ``chunks``, optionally
+    ``referents``, and ``k``, the
     demonstration's number in its task: `per_task` of the demonstrator's own, then `extra` more);
     the last `val_fraction` of each task's own demonstrations are the validation split."""
     n_val = max(1, round(per_task * val_fraction)) if per_task >= 2 else 0
     fields = {k: [] for k in ("images", "states", "chunks", "prompt", "demo", "val")}
+    if all("referents" in p for p in parts):
+        fields["referents"] = []
     for j, p in enumerate(parts):
-        for key in ("images", "states", "chunks"):
-            fields[key].append(p[key])
+        for key in ("images", "states", "chunks", "referents"):
+            if key in fields:
+                fields[key].append(p[key])
         fields["prompt"].append(np.full(len(p["k"]), j))
         fields["demo"].append(j * (per_task + extra) + p["k"])
         fields["val"].append((p["k"] >= per_task - n_val) & (p["k"] < per_task))

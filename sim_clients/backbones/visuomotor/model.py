@@ -164,7 +164,7 @@ class VisuomotorNet(nn.Module):
             raise ValueError(f"state_layout {config.state_layout!r}: choose libero or plain")
         features = config.state_dim + 3 if config.state_layout == "libero" else config.state_dim
         self.state = nn.Sequential(nn.Linear(features, 64), nn.ReLU(), nn.Linear(64, 64))
-        width = sum(c.out_dim for c in self.cameras) + 64 + config.prompt_dim
+        width = self.camera_width + 64 + config.prompt_dim
         self.head = nn.Sequential(nn.Linear(width, config.hidden), nn.ReLU(), nn.Dropout(config.dropout),
                                   nn.Linear(config.hidden, config.hidden), nn.ReLU(),
                                   nn.Linear(config.hidden, config.horizon * config.action_dim))
@@ -174,11 +174,22 @@ class VisuomotorNet(nn.Module):
 
     def forward(self, images: torch.Tensor, state: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
         """`images`: (N, 2, 3, S, S) float in [0, 1]; `state`: (N, 8) raw; `ids`: (N, T)."""
+        return self.chunk(self.features(images, state, ids))
+
+    def features(self, images: torch.Tensor, state: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+        """The head's input (N, camera features + 64 + prompt_dim), the cameras' first."""
         p = self.prompt(ids)
         feats = [enc(images[:, k], p) for k, enc in enumerate(self.cameras)]
-        s = self.state(self.state_features(state))
-        out = self.head(torch.cat([*feats, s, p], dim=1))
-        return out.view(-1, self.config.horizon, self.config.action_dim)
+        return torch.cat([*feats, self.state(self.state_features(state)), p], dim=1)
+
+    @property
+    def camera_width(self) -> int:
+        """How many of `features`' leading columns come from the cameras."""
+        return sum(c.out_dim for c in self.cameras)
+
+    def chunk(self, features: torch.Tensor) -> torch.Tensor:
+        """`features` -> standardised chunk (N, H, action_dim)."""
+        return self.head(features).view(-1, self.config.horizon, self.config.action_dim)
 
     def state_features(self, state: torch.Tensor) -> torch.Tensor:
         """openpi's LIBERO state (TCP position, axis-angle, fingers) as the network reads it:

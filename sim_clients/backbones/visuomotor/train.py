@@ -1,6 +1,8 @@
 """Training the visuomotor backbone: AdamW with a cosine schedule, a weighted L1 on standardised
-action chunks (`loss_weights`), random shifts and brightness/contrast jitter of the images, a
-validation loss per epoch, and a checkpoint after every epoch that `--resume` continues from.
+action chunks (`loss_weights`), an auxiliary target that makes the cameras' features locate the
+object being worked on (`ReferentHead`), random shifts and brightness/contrast jitter of the
+images, a validation loss per epoch, and a checkpoint after every epoch that `--resume` continues
+from.
 
 The checkpoint folder holds ``config.json`` and ``model.pt`` (what `serve-backbone` loads),
 ``train_state.pt`` (optimiser, schedule, random state, epoch), ``history.json`` and
@@ -42,6 +44,7 @@ class TrainConfig:
     executed: int = 5            # leading steps of a chunk that the client executes before it asks again
     tail_weight: float = 1.0     # loss weight of the chunk's later steps (the leading ones weigh 1)
     dim_weights: tuple[float, ...] | None = None   # loss weight of each action column (None: all 1)
+    referent_weight: float = 0.0  # weight of the auxiliary referent target (0: none; `ReferentHead`)
 
 
 def loss_weights(cfg: TrainConfig, horizon: int, action_dim: int) -> torch.Tensor:
@@ -59,6 +62,29 @@ def loss_weights(cfg: TrainConfig, horizon: int, action_dim: int) -> torch.Tenso
         raise ValueError(f"dim weights {cfg.dim_weights}: wanted {action_dim} values at least 0, one above")
     w = steps[:, None] * dims[None]
     return w / w.mean()
+
+
+class ReferentHead(torch.nn.Module):
+    """The auxiliary, training-only head: from the two cameras' features alone, where the object
+    being worked on is relative to the hand (`data.referent_offsets`, standardised), with an L1
+    weighted `TrainConfig.referent_weight` beside the actions' loss. It is dropped after training
+    (the served model is the network alone), so the policy's inputs stay what a VLA sees; what it
+    changes is what the encoder learns. The action loss alone leaves the hand replaying the
+    habitual approach (the probes' follow near 0): in these demonstrations the object's position
+    explains little of the L1 next to each demonstration's style. On O4's task alone (12 epochs,
+    weighted loss) it took bare success from 0 to 5 of 10 and follow from 0.03 / 0.01 to
+    0.17 / 0.30."""
+
+    def __init__(self, width: int, offsets: np.ndarray) -> None:
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(width, 128), torch.nn.ReLU(), torch.nn.Linear(128, 3))
+        offsets = torch.as_tensor(offsets, dtype=torch.float32)
+        self.register_buffer("mean", offsets.mean(0))
+        self.register_buffer("std", offsets.std(0) + 1e-3)
+
+    def errors(self, camera_features: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """|prediction - offset| (N, 3), standardised."""
+        return (self.net(camera_features) - (offsets - self.mean) / self.std).abs()
 
 
 def augment(images: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
@@ -143,12 +169,27 @@ class Trainer:
         self.net = M.VisuomotorNet(config).to(cfg.device)
         if start is not None:
             self.net.load_state_dict(start.state_dict())
-        self.opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.referent = None
+        if cfg.referent_weight < 0:
+            raise ValueError(f"referent weight {cfg.referent_weight} must be at least 0")
+        if cfg.referent_weight:
+            if frames.referents is None:
+                raise ValueError("--referent-weight: this training set has no referent offsets (built before they "
+                                 "were recorded); build it afresh in another --out")
+            self.referent = ReferentHead(self.net.camera_width, frames.referents[~frames.val]).to(cfg.device)
+            self.offsets = torch.from_numpy(frames.referents)
+        params = [*self.net.parameters(), *([] if self.referent is None else self.referent.parameters())]
+        self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         steps = cfg.epochs * math.ceil(int((~frames.val).sum()) / cfg.batch_size)
         self.sched = torch.optim.lr_scheduler.LambdaLR(
             self.opt, lambda k: 0.5 * (1 + math.cos(math.pi * min(k / max(steps, 1), 1.0))))
         if resume and state_path.exists():
             self.net.load_state_dict(saved["model"])
+            if (self.referent is None) != (saved.get("referent") is None):
+                raise ValueError(f"--resume: {self.dir} was trained {'without' if self.referent else 'with'} the "
+                                 "referent head; resume with the same --referent-weight setting")
+            if self.referent is not None:
+                self.referent.load_state_dict(saved["referent"])
             self.opt.load_state_dict(saved["optimizer"])
             self.sched.load_state_dict(saved["schedule"])
             self.gen.set_state(saved["generator"])
@@ -165,27 +206,42 @@ class Trainer:
         self.val_idx = torch.from_numpy(np.flatnonzero(frames.val))
         self.weights = loss_weights(cfg, config.horizon, config.action_dim).to(cfg.device)
 
-    def _errors(self, idx: torch.Tensor, train: bool) -> torch.Tensor:
-        """|prediction - target| of a batch, standardised, shape (N, H, action_dim)."""
+    def _errors(self, idx: torch.Tensor, train: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """|prediction - target| of a batch, standardised: the actions' (N, H, action_dim) and the
+        referent head's (N, 3), or None without one."""
         d = self.cfg.device
         images = M.images_tensor(self.images[idx])
         if train:
             images = augment(images, self.cfg, self.gen)
-        pred = self.net(images.to(d), self.states[idx].to(d), self.ids[idx].to(d))
-        return (pred - self.targets[idx].to(d)).abs()
+        features = self.net.features(images.to(d), self.states[idx].to(d), self.ids[idx].to(d))
+        actions = (self.net.chunk(features) - self.targets[idx].to(d)).abs()
+        if self.referent is None:
+            return actions, None
+        return actions, self.referent.errors(features[:, : self.net.camera_width], self.offsets[idx].to(d))
 
-    def _validate(self) -> tuple[float | None, list[float] | None]:
-        """Validation L1, overall and per action dimension."""
+    def _loss(self, idx: torch.Tensor) -> torch.Tensor:
+        actions, referent = self._errors(idx, train=True)
+        loss = (actions * self.weights).mean()
+        return loss if referent is None else loss + self.cfg.referent_weight * referent.mean()
+
+    def _validate(self) -> dict:
+        """Validation L1, overall and per action dimension, and the referent head's mean error [cm]."""
         if not len(self.val_idx):
-            return None, None
+            return {"val_loss": None, "val_loss_per_dim": None}
         self.net.eval()
-        total = torch.zeros(self.net.config.action_dim)
+        total, referent = torch.zeros(self.net.config.action_dim), torch.zeros(3)
         with torch.no_grad():
             for chunk in self.val_idx.split(256):
-                total += self._errors(chunk, train=False).sum(dim=(0, 1)).cpu()
+                actions, errors = self._errors(chunk, train=False)
+                total += actions.sum(dim=(0, 1)).cpu()
+                if errors is not None:
+                    referent += (errors * self.referent.std).sum(0).cpu()
         self.net.train()
         per_dim = total / (len(self.val_idx) * self.net.config.horizon)
-        return float(per_dim.mean()), [round(float(v), 5) for v in per_dim]
+        out = {"val_loss": float(per_dim.mean()), "val_loss_per_dim": [round(float(v), 5) for v in per_dim]}
+        if self.referent is not None:
+            out["val_referent_cm"] = [round(100 * float(v) / len(self.val_idx), 3) for v in referent]
+        return out
 
     def run(self, stop_after: int | None = None) -> list[dict]:
         """Train from the saved epoch to `cfg.epochs` (or to epoch `stop_after`), checkpointing
@@ -200,7 +256,7 @@ class Trainer:
             order = self.train_idx[torch.randperm(len(self.train_idx), generator=self.gen)]
             with bar(n_batches, f"epoch {self.epoch + 1}/{self.cfg.epochs}") as shown:
                 for b in range(n_batches):
-                    loss = (self._errors(order[b * bs:(b + 1) * bs], train=True) * self.weights).mean()
+                    loss = self._loss(order[b * bs:(b + 1) * bs])
                     self.opt.zero_grad(set_to_none=True)
                     loss.backward()
                     self.opt.step()
@@ -209,15 +265,15 @@ class Trainer:
                     shown.update()
             seconds = time.perf_counter() - start
             self.epoch += 1
-            val, val_per_dim = self._validate()
-            entry = {"epoch": self.epoch, "train_loss": total / n_batches, "val_loss": val,
-                     "val_loss_per_dim": val_per_dim, "samples_per_s": len(self.train_idx) / seconds,
-                     "seconds": seconds}
+            entry = {"epoch": self.epoch, "train_loss": total / n_batches, **self._validate(),
+                     "samples_per_s": len(self.train_idx) / seconds, "seconds": seconds}
             self.history.append(entry)
             self._checkpoint()
             val = "-" if entry["val_loss"] is None else f"{entry['val_loss']:.4f}"
+            if "val_referent_cm" in entry:
+                val += f" (referent off by {', '.join(f'{v:.2f}' for v in entry['val_referent_cm'])} cm in x, y, z)"
             print(
-                f"epoch {self.epoch}: train L1 {entry['train_loss']:.4f}, validation L1 {val}, "
+                f"epoch {self.epoch}: train loss {entry['train_loss']:.4f}, validation L1 {val}, "
                 f"{entry['samples_per_s']:.0f} samples/s, {seconds:.0f} s",
                 file=sys.stderr,
                 flush=True,
@@ -230,6 +286,7 @@ class Trainer:
         self.net.train()
         state = {
             "model": self.net.state_dict(),
+            "referent": None if self.referent is None else self.referent.state_dict(),
             "optimizer": self.opt.state_dict(),
             "schedule": self.sched.state_dict(),
             "generator": self.gen.get_state(),
@@ -254,7 +311,7 @@ def plot_history(history: list[dict], path: Path) -> None:
 
     epochs = [h["epoch"] for h in history]
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
-    ax.plot(epochs, [h["train_loss"] for h in history], "o-", ms=3, label="train (augmented, weighted)")
+    ax.plot(epochs, [h["train_loss"] for h in history], "o-", ms=3, label="train (augmented, weighted, auxiliary)")
     val = [(h["epoch"], h["val_loss"]) for h in history if h["val_loss"] is not None]
     if val:
         ax.plot(*zip(*val), "s-", ms=3, label="validation (held-out demonstrations)")
