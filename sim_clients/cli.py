@@ -349,7 +349,7 @@ def _train_visuomotor(args) -> None:
     last = history[-1] if history else {}
     print(
         f"visuomotor backbone -> {args.out} ({time.perf_counter() - start:.0f} s this run; "
-        f"last train L1 {last.get('train_loss', float('nan')):.4f}, "
+        f"last train loss {last.get('train_loss', float('nan')):.4f}, "
         f"validation L1 {last.get('val_loss') or float('nan'):.4f}; "
         f"loss curve {args.out / 'loss.png'})"
     )
