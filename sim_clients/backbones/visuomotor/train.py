@@ -72,8 +72,9 @@ class ReferentHead(torch.nn.Module):
     changes is what the encoder learns. The action loss alone leaves the hand replaying the
     habitual approach (the probes' follow near 0): in these demonstrations the object's position
     explains little of the L1 next to each demonstration's style. On O4's task alone (12 epochs,
-    weighted loss) it took bare success from 0 to 5 of 10 and follow from 0.03 / 0.01 to
-    0.17 / 0.30."""
+    weighted loss; this head as a scratch patch, standardised over all frames) it took bare
+    success from 0 to 5 of 10 and follow from 0.03 / 0.01 to 0.17 / 0.30; on the full training
+    set (v10), bare Orig from 72.2% to 90.5%."""
 
     def __init__(self, width: int, offsets: np.ndarray) -> None:
         super().__init__()
