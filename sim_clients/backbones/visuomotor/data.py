@@ -133,10 +133,10 @@ def render(task_frames, jobs: list[tuple], workers: int, label: str) -> list[dic
 
 def assemble(parts: list[dict], per_task: int, extra: int, val_fraction: float, prompts: tuple[str, ...],
              made_from: dict) -> FrameSet:
-    """One frame set from the tasks' parts (``images``, ``states``, ``chunks``, optionally
-    ``referents``, and ``k``, the
-    demonstration's number in its task: `per_task` of the demonstrator's own, then `extra` more);
-    the last `val_fraction` of each task's own demonstrations are the validation split."""
+    """One frame set from the tasks' parts (``images``, ``states``, ``chunks``, ``referents`` where
+    every part has them, and ``k``, the demonstration's number in its task: `per_task` of the
+    demonstrator's own, then `extra` more); the last `val_fraction` of each task's own
+    demonstrations are the validation split."""
     n_val = max(1, round(per_task * val_fraction)) if per_task >= 2 else 0
     fields = {k: [] for k in ("images", "states", "chunks", "prompt", "demo", "val")}
     if all("referents" in p for p in parts):
