@@ -323,9 +323,10 @@ def _train_visuomotor(args) -> None:
     tasks = _tasks(args.tasks)
     perturbed = args.demos if args.perturbed_demos is None else args.perturbed_demos
     if (args.demos < 1 or perturbed < 0 or args.image_size < 32 or args.horizon < 1 or args.perturbed_spread <= 0
-            or args.perturbed_scale < 0 or args.shift < 0):
+            or args.perturbed_scale < 0 or args.shift < 0 or args.referent_weight < 0):
         raise ValueError("--demos must be at least 1, --perturbed-demos at least 0, --image-size at least 32, "
-                         "--horizon at least 1, --perturbed-spread above 0, --perturbed-scale and --shift at least 0")
+                         "--horizon at least 1, --perturbed-spread above 0, --perturbed-scale, --shift and "
+                         "--referent-weight at least 0")
     perturb = Perturbation(scale=args.perturbed_scale, spread=args.perturbed_spread)
     cfg = with_device(
         TrainConfig(epochs=15 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr,

@@ -195,6 +195,8 @@ def test_episode_client_against_a_real_openpi_server_and_through_the_proxy():
         (["record", "--tasks", "nope", "--demos", "1", "--out", "/tmp/x.hdf5"], "unknown task 'nope'"),
         (["train-backbone", "--backbone", "visuomotor", "--perturbed-spread", "0", "--out", "/tmp/x"],
          "--perturbed-spread above 0"),
+        (["train-backbone", "--backbone", "visuomotor", "--referent-weight", "-1", "--out", "/tmp/x"],
+         "--referent-weight at least 0"),
     ],
 )
 def test_bad_input_is_a_one_line_error(argv, message, capsys):
