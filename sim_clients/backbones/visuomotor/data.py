@@ -138,13 +138,11 @@ def assemble(parts: list[dict], per_task: int, extra: int, val_fraction: float, 
     demonstrator's own, then `extra` more); the last `val_fraction` of each task's own
     demonstrations are the validation split."""
     n_val = max(1, round(per_task * val_fraction)) if per_task >= 2 else 0
-    fields = {k: [] for k in ("images", "states", "chunks", "prompt", "demo", "val")}
-    if all("referents" in p for p in parts):
-        fields["referents"] = []
+    copied = ("images", "states", "chunks") + (("referents",) if all("referents" in p for p in parts) else ())
+    fields = {k: [] for k in (*copied, "prompt", "demo", "val")}
     for j, p in enumerate(parts):
-        for key in ("images", "states", "chunks", "referents"):
-            if key in fields:
-                fields[key].append(p[key])
+        for key in copied:
+            fields[key].append(p[key])
         fields["prompt"].append(np.full(len(p["k"]), j))
         fields["demo"].append(j * (per_task + extra) + p["k"])
         fields["val"].append((p["k"] >= per_task - n_val) & (p["k"] < per_task))

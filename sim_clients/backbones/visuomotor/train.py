@@ -312,7 +312,8 @@ def plot_history(history: list[dict], path: Path) -> None:
 
     epochs = [h["epoch"] for h in history]
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
-    ax.plot(epochs, [h["train_loss"] for h in history], "o-", ms=3, label="train (augmented, weighted, auxiliary)")
+    auxiliary = ", auxiliary" if any("val_referent_cm" in h for h in history) else ""
+    ax.plot(epochs, [h["train_loss"] for h in history], "o-", ms=3, label=f"train (augmented, weighted{auxiliary})")
     val = [(h["epoch"], h["val_loss"]) for h in history if h["val_loss"] is not None]
     if val:
         ax.plot(*zip(*val), "s-", ms=3, label="validation (held-out demonstrations)")
