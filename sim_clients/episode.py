@@ -104,6 +104,21 @@ def failure_stage(env: TabletopEnv, cell: Cell, lifted: bool) -> str:
     return "after arrival"
 
 
+def close_site(env: TabletopEnv, cell: Cell, step: int) -> list:
+    """Where the hand closed, read from the simulator for the report only: ``[step, height of
+    the TCP over the top of the instructed object nearest it, horizontal distance beyond its
+    footprint]`` [m]; 0 beyond the footprint is over it. A grasp that fails with the hand
+    closed well over the object (an empty close in the air) is the policy's, not the approach's."""
+    tcp = env.hand.pos(env.data)
+    sites = []
+    for c in cell.task.clauses:
+        centre, half = env.box(c.object)
+        beyond = float(np.linalg.norm(np.maximum(np.abs(tcp[:2] - centre[:2]) - half[:2], 0.0)))
+        sites.append((beyond, float(tcp[2] - centre[2] - half[2])))
+    beyond, over = min(sites)
+    return [step, round(over, 4), round(beyond, 4)]
+
+
 def observation(env: TabletopEnv, cell: Cell, episode: str, step: int, grounding: bool,
                 diagnostic: bool = False, scene=None) -> dict[str, Any]:
     """The observation sent; with `scene` (a `perception.PerceivedScene`) its side channel is
@@ -148,6 +163,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                 return _record(cell, trial, False, 0, "registration", start, query_s, 0.0, infos) | {
                     "registration": str(exc), "grounding": source}
         pending: list[np.ndarray] = []
+        closes, closed = [], False
         while steps < config.max_steps:
             if not pending:
                 obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding, config.diagnostic,
@@ -159,8 +175,12 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                 infos.append(info)
                 if scene is not None:
                     scene.reply(env, info)
+            action = pending.pop(0)
+            if action[6] > 0 and not closed:   # the gripper command turns to close (+1 closes, as LIBERO's)
+                closes.append(close_site(env, cell, steps))
+            closed = bool(action[6] > 0)
             t = time.perf_counter()
-            env.step(pending.pop(0))
+            env.step(action)
             steps += 1
             lifted = lifted or _lifted(env, cell, rest)
             done = goal_holds(env, cell.task.clauses)
@@ -170,6 +190,8 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                 break
     record = _record(cell, trial, success, steps, None if success else failure_stage(env, cell, lifted), start,
                      query_s, sim_s, infos)
+    if all(c.relation != "push_toward" for c in cell.task.clauses):   # a push has no grasp to place
+        record["closes"] = closes
     if scene is None:
         return record | {"grounding": source}
     return record | {"grounding": source, "registrations": scene.registrations,

@@ -146,3 +146,20 @@ def test_compare_pairs_episodes_by_method_cell_and_trial(tmp_path, capsys):
     assert (tmp_path / "c.md").read_text() == shown
     assert sim_main(["compare", str(a), str(tmp_path / "none")]) == 1
     assert "no such file" in capsys.readouterr().err
+
+
+def test_the_report_says_where_the_failed_grasps_closed():
+    """The close-site table counts, over the compositional episodes that failed at the grasp,
+    the last close of each: never, over the object in the air, beside it, at it."""
+    def ep(stage, closes):
+        return {"success": stage is None, "failure_stage": stage, "closes": closes}
+
+    episodes = [ep("grasp", []), ep("grasp", [[40, 0.01, 0.0], [90, 0.12, 0.0]]), ep("grasp", [[50, 0.0, 0.05]]),
+                ep("grasp", [[60, -0.01, 0.01]]), ep(None, [[30, 0.0, 0.0]]), ep("carry", [[30, 0.0, 0.0]])]
+    methods = {"reguide": {"B1": {"axis": "Target Object", "episodes": episodes},
+                           "O1": {"axis": "Orig", "episodes": [ep("grasp", [])] * 3}}}
+    text = "\n".join(report._close_table(methods))
+    assert "| never closed | over it, in the air | beside it | at it |" in text
+    assert "| reguide | 4 | 1 | 1 | 1 | 1 | 0.0 |" in text   # median of 12, 0, -1 cm over the top
+    push = {"reguide": {"A5": {"axis": "Target Region", "episodes": [{"success": False, "failure_stage": "grasp"}]}}}
+    assert report._close_table(push) == []   # push episodes record no closes

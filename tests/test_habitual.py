@@ -11,6 +11,7 @@ import pytest
 from proxy.procs import start_proxy
 from sim_clients.backbones import serve
 from sim_clients.backbones.habitual import STATE_KEY, HabitualPolicy, habit_for, world_state
+from sim_clients.benchmark.report import CLOSE_MARGIN
 from sim_clients.cells import get_cell, initial_state
 from sim_clients.env import TabletopEnv
 from sim_clients.episode import EpisodeConfig, run_episode
@@ -72,7 +73,10 @@ def test_local_skill_grasps_whatever_object_the_hand_is_over():
 
 def test_bare_it_succeeds_on_its_training_task_and_fails_on_each_axis(habitual):
     config = EpisodeConfig(habitual.url, replan_steps=5, grounding=False, diagnostic=True)
-    assert run_episode(config, get_cell("O2"), 0)["success"]
+    record = run_episode(config, get_cell("O2"), 0)
+    assert record["success"]
+    _, over, beyond = record["closes"][0]   # the report's close site: it closed at the bowl, over its footprint
+    assert beyond == 0.0 and -0.05 < over <= CLOSE_MARGIN
     failed = {c: not run_episode(config, get_cell(c), 0)["success"] for c in ONE_PER_AXIS}
     assert all(failed.values()), failed
 
@@ -89,7 +93,8 @@ def test_its_pushes_bare_and_guided_through_the_proxy(habitual, stats_path):
     the trained block toward the trained zone in the push cells A5 and B5; through the real
     proxy with guidance on, both succeed, and O9 still needs no transport."""
     bare = EpisodeConfig(habitual.url, replan_steps=5, grounding=False, diagnostic=True)
-    assert run_episode(bare, get_cell("O9"), 0)["success"]
+    push = run_episode(bare, get_cell("O9"), 0)
+    assert push["success"] and "closes" not in push   # a push has no grasp whose close site to record
     assert not any(run_episode(bare, get_cell(c), 0)["success"] for c in ("A5", "B5"))
     with start_proxy([habitual.url], extra=["--stats", str(stats_path), "--replan-steps", "5"]) as proxy:
         config = EpisodeConfig(proxy.url, replan_steps=5, grounding=True, diagnostic=True)

@@ -177,6 +177,7 @@ def write(results: dict, out: Path) -> Path:
                 lines.append(f"| {c} | {m} | {', '.join(str(e['transports']) for e in eps)} | {mix} | "
                              f"{methods[m][c]['successes']}/{methods[m][c]['trials']} |")
     lines += _hand_back_table(methods, compositional)
+    lines += _close_table(methods, compositional)
     lines += _grounding_table(methods, names, out, compositional)
     lines += [
         "\n## Runtime (median / p90)\n",
@@ -235,6 +236,49 @@ def _hand_back_table(methods: dict, comp: tuple[str, ...] = COMPOSITIONAL) -> li
             f"{100 * replaced / max(replans, 1):.1f}% |"
         )
     return lines
+
+
+CLOSE_MARGIN = 0.02
+"""[m] a close more than this over the object's top is in the air; more than this beyond its
+footprint, beside it."""
+CLOSE_SITES = ("never closed", "over it, in the air", "beside it", "at it")
+
+
+def _close_site(close: list | None) -> str:
+    if close is None:
+        return CLOSE_SITES[0]
+    _, over, beyond = close
+    if beyond > CLOSE_MARGIN:
+        return CLOSE_SITES[2]
+    return CLOSE_SITES[1] if over > CLOSE_MARGIN else CLOSE_SITES[3]
+
+
+def _close_table(methods: dict, comp: tuple[str, ...] = COMPOSITIONAL) -> list[str]:
+    """Where the hand last closed in the compositional episodes that failed at the grasp (the
+    episode records' ``closes``): never, over the object in the air, beside it, or at it (closed
+    there and did not lift it). Tells a grasp the policy closed in the wrong place from one the
+    approach left out of reach."""
+    rows = []
+    for m, cells in methods.items():
+        failed = [e for a in comp for e in _episodes(cells, a) if e["failure_stage"] == "grasp" and "closes" in e]
+        if not failed:
+            continue
+        last = [e["closes"][-1] if e["closes"] else None for e in failed]
+        sites = Counter(_close_site(c) for c in last)
+        over = [c[1] for c in last if c is not None]
+        height = f"{100 * np.median(over):.1f}" if over else "-"
+        rows.append(f"| {m} | {len(failed)} | " + " | ".join(str(sites[k]) for k in CLOSE_SITES) + f" | {height} |")
+    if not rows:
+        return []
+    return [
+        "\n## Where the hand last closed (compositional episodes that failed at the grasp)\n",
+        f"Read from the simulator at the step the gripper command turned to close: over the instructed object "
+        f"(more than {100 * CLOSE_MARGIN:.0f} cm above its top, within its footprint), beside it (more than "
+        f"{100 * CLOSE_MARGIN:.0f} cm outside its footprint) or at it.\n",
+        "| method | failed at the grasp | " + " | ".join(CLOSE_SITES) + " | median height over the top [cm] |",
+        "|---" * (len(CLOSE_SITES) + 3) + "|",
+        *rows,
+    ]
 
 
 def _perception(m: str) -> bool:
