@@ -107,8 +107,8 @@ def failure_stage(env: TabletopEnv, cell: Cell, lifted: bool) -> str:
 def close_site(env: TabletopEnv, cell: Cell, step: int) -> list:
     """Where the hand closed, read from the simulator for the report only: ``[step, height of
     the TCP over the top of the instructed object nearest it, horizontal distance beyond its
-    footprint]`` [m]; 0 beyond the footprint is over it. A grasp that fails with the hand
-    closed well over the object (an empty close in the air) is the policy's, not the approach's."""
+    footprint]`` [m]; 0 beyond the footprint is over it. A grasp that fails with the hand closed
+    over the object's top (an empty close in the air) is the policy's, not the approach's."""
     tcp = env.hand.pos(env.data)
     sites = []
     for c in cell.task.clauses:

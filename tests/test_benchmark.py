@@ -154,12 +154,12 @@ def test_the_report_says_where_the_failed_grasps_closed():
     def ep(stage, closes):
         return {"success": stage is None, "failure_stage": stage, "closes": closes}
 
-    episodes = [ep("grasp", []), ep("grasp", [[40, 0.01, 0.0], [90, 0.12, 0.0]]), ep("grasp", [[50, 0.0, 0.05]]),
+    episodes = [ep("grasp", []), ep("grasp", [[40, -0.01, 0.0], [90, 0.005, 0.0]]), ep("grasp", [[50, -0.02, 0.05]]),
                 ep("grasp", [[60, -0.01, 0.01]]), ep(None, [[30, 0.0, 0.0]]), ep("carry", [[30, 0.0, 0.0]])]
     methods = {"reguide": {"B1": {"axis": "Target Object", "episodes": episodes},
                            "O1": {"axis": "Orig", "episodes": [ep("grasp", [])] * 3}}}
     text = "\n".join(report._close_table(methods))
     assert "| never closed | over it, in the air | beside it | at it |" in text
-    assert "| reguide | 4 | 1 | 1 | 1 | 1 | 0.0 |" in text   # median of 12, 0, -1 cm over the top
+    assert "| reguide | 4 | 1 | 1 | 1 | 1 | -1.0 |" in text   # the last closes: 0.5, -2, -1 cm over the top
     push = {"reguide": {"A5": {"axis": "Target Region", "episodes": [{"success": False, "failure_stage": "grasp"}]}}}
     assert report._close_table(push) == []   # push episodes record no closes

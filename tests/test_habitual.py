@@ -11,7 +11,7 @@ import pytest
 from proxy.procs import start_proxy
 from sim_clients.backbones import serve
 from sim_clients.backbones.habitual import STATE_KEY, HabitualPolicy, habit_for, world_state
-from sim_clients.benchmark.report import CLOSE_MARGIN
+from sim_clients.benchmark import report
 from sim_clients.cells import get_cell, initial_state
 from sim_clients.env import TabletopEnv
 from sim_clients.episode import EpisodeConfig, run_episode
@@ -75,8 +75,8 @@ def test_bare_it_succeeds_on_its_training_task_and_fails_on_each_axis(habitual):
     config = EpisodeConfig(habitual.url, replan_steps=5, grounding=False, diagnostic=True)
     record = run_episode(config, get_cell("O2"), 0)
     assert record["success"]
-    _, over, beyond = record["closes"][0]   # the report's close site: it closed at the bowl, over its footprint
-    assert beyond == 0.0 and -0.05 < over <= CLOSE_MARGIN
+    _, over, beyond = record["closes"][0]   # the report's close site: at the bowl, below its rim
+    assert beyond == 0.0 and -0.05 < over < 0 and report._close_site(record["closes"][0]) == "at it"
     failed = {c: not run_episode(config, get_cell(c), 0)["success"] for c in ONE_PER_AXIS}
     assert all(failed.values()), failed
 

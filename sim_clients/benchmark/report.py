@@ -238,9 +238,10 @@ def _hand_back_table(methods: dict, comp: tuple[str, ...] = COMPOSITIONAL) -> li
     return lines
 
 
-CLOSE_MARGIN = 0.02
-"""[m] a close more than this over the object's top is in the air; more than this beyond its
-footprint, beside it."""
+CLOSE_BESIDE = 0.02
+"""[m] a close this far or farther outside the object's footprint is beside it. Within it, a
+close with the TCP over the object's top is in the air: the scripted demonstrator closes
+1.3-5.5 cm below the top of every training object."""
 CLOSE_SITES = ("never closed", "over it, in the air", "beside it", "at it")
 
 
@@ -248,9 +249,9 @@ def _close_site(close: list | None) -> str:
     if close is None:
         return CLOSE_SITES[0]
     _, over, beyond = close
-    if beyond > CLOSE_MARGIN:
+    if beyond > CLOSE_BESIDE:
         return CLOSE_SITES[2]
-    return CLOSE_SITES[1] if over > CLOSE_MARGIN else CLOSE_SITES[3]
+    return CLOSE_SITES[1] if over > 0 else CLOSE_SITES[3]
 
 
 def _close_table(methods: dict, comp: tuple[str, ...] = COMPOSITIONAL) -> list[str]:
@@ -273,8 +274,8 @@ def _close_table(methods: dict, comp: tuple[str, ...] = COMPOSITIONAL) -> list[s
     return [
         "\n## Where the hand last closed (compositional episodes that failed at the grasp)\n",
         f"Read from the simulator at the step the gripper command turned to close: over the instructed object "
-        f"(more than {100 * CLOSE_MARGIN:.0f} cm above its top, within its footprint), beside it (more than "
-        f"{100 * CLOSE_MARGIN:.0f} cm outside its footprint) or at it.\n",
+        f"(the TCP above its top, within {100 * CLOSE_BESIDE:.0f} cm of its footprint), beside it (farther out) "
+        f"or at it (closed there and did not lift it).\n",
         "| method | failed at the grasp | " + " | ".join(CLOSE_SITES) + " | median height over the top [cm] |",
         "|---" * (len(CLOSE_SITES) + 3) + "|",
         *rows,
