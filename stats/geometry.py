@@ -32,24 +32,49 @@ def yaw_of(rot: Rotation) -> np.ndarray:
     return np.arctan2(x[..., 1], x[..., 0])
 
 
-def symmetric(half_local: np.ndarray, eps: float) -> bool:
-    """Whether the footprint is rotationally symmetric within `eps` (its yaw is unobservable, G1)."""
-    return abs(2 * half_local[0] - 2 * half_local[1]) <= eps
+ROUND_FILL = 0.9
+"""A square footprint is round, and its yaw unobservable, when its top covers less than this
+share of it (the shape descriptor's top fill; a disc covers pi/4 of its square, a 24 x 24 ray
+grid reads a can at 0.84); a square box covers all of it, and its yaw counts modulo a quarter turn."""
+
+
+def square(half_local: np.ndarray, eps: float) -> bool:
+    """Whether the footprint's two widths agree within `eps`."""
+    return bool(abs(2 * half_local[0] - 2 * half_local[1]) <= eps)
+
+
+def symmetric(half_local: np.ndarray, eps: float, top_fill: float | None = None) -> bool:
+    """Whether the footprint is rotationally symmetric within `eps` (its yaw is unobservable,
+    G1): square and round. A square box (a milk carton) is not: the open jaws straddle its
+    faces, not its diagonal, so its yaw is observed modulo a quarter turn."""
+    return square(half_local, eps) and (top_fill is None or top_fill < ROUND_FILL)
+
+
+def quarter(yaw: float, toward: float) -> float:
+    """The yaw of `yaw` + k pi/2 nearest `toward` (a square box's axes, G1) [rad]."""
+    return yaw + math.pi / 2 * round((toward - yaw) / (math.pi / 2))
 
 
 def canonical_frame(
-    entity_rot: Rotation, half_local: np.ndarray, eps: float, toward: np.ndarray | None = None
+    entity_rot: Rotation, half_local: np.ndarray, eps: float, toward: np.ndarray | None, round_: bool
 ) -> Rotation:
     """The gravity-aligned canonical frame R_e C_e (G1): z up, x along the wider horizontal
-    extent at rest. For a symmetric footprint the yaw is not observable: x then points at
-    `toward` (a horizontal direction, e.g. to the hand), or along world x."""
-    if symmetric(half_local, eps):
-        yaw = 0.0 if toward is None or not np.any(toward[:2]) else float(np.arctan2(toward[1], toward[0]))
-    else:
-        wide = np.array([1.0, 0.0, 0.0]) if half_local[0] >= half_local[1] else np.array([0.0, 1.0, 0.0])
-        axis = entity_rot.apply(wide)
-        yaw = float(np.arctan2(axis[1], axis[0]))
+    extent at rest. For a rotationally symmetric footprint (`round_`, `symmetric`) the yaw is
+    not observable: x then points at `toward` (a horizontal direction, e.g. the hand's
+    heading), or along world x. For a square box x is the face normal nearest `toward`."""
+    if round_:
+        return Rotation.from_euler("z", heading(toward))
+    wide = np.array([1.0, 0.0, 0.0]) if half_local[0] >= half_local[1] else np.array([0.0, 1.0, 0.0])
+    axis = entity_rot.apply(wide)
+    yaw = float(np.arctan2(axis[1], axis[0]))
+    if square(half_local, eps) and toward is not None and np.any(toward[:2]):
+        yaw = quarter(yaw, heading(toward))
     return Rotation.from_euler("z", yaw)
+
+
+def heading(toward: np.ndarray | None) -> float:
+    """The yaw of a horizontal direction [rad]; 0 (world x) without one."""
+    return 0.0 if toward is None or not np.any(toward[:2]) else float(np.arctan2(toward[1], toward[0]))
 
 
 def gripper_angle(a: Rotation, b: Rotation) -> np.ndarray:

@@ -17,7 +17,18 @@ from scipy.spatial.transform import Rotation
 from . import embedding
 from .constants import MiningConfig, Progress
 from .events import Events, demo_events
-from .geometry import box_offset, canonical_frame, gripper_angle, medoid, push_frame, rear, rotations, symmetric, yaw_of
+from .geometry import (
+    box_offset,
+    canonical_frame,
+    gripper_angle,
+    medoid,
+    push_frame,
+    rear,
+    rotations,
+    square,
+    symmetric,
+    yaw_of,
+)
 from .model import Demo
 from .schema import POOLED_CLASS, SCHEMA, VERSION
 
@@ -188,6 +199,10 @@ def _gains(demo: Demo, cfg: MiningConfig) -> tuple[float | None, float | None]:
     return kp, kr
 
 
+def _top_fill(shape: dict | None) -> float | None:
+    return None if not shape else shape.get("top_fill")
+
+
 def _grasp(demo: Demo, clause, ev: Events, rot: Rotation, cfg: MiningConfig) -> _Grasp:
     i = demo.index(clause.object)
     meta = demo.entities[i]
@@ -197,11 +212,13 @@ def _grasp(demo: Demo, clause, ev: Events, rot: Rotation, cfg: MiningConfig) -> 
     toward = demo.ee_pos[ev.engagement] - centre
     # A rotationally symmetric footprint: its yaw is not observable, so the hand's own yaw is
     # the reference (an off-axis grasp, a bowl's rim, keeps its place relative to the hand)
-    # and only the approach axis is compared (G1).
-    yaw_free = symmetric(meta.half_extents_local, cfg.epsilon)
-    if yaw_free:
+    # and only the approach axis is compared (G1). A square box's yaw counts modulo a quarter
+    # turn: its frame is the face normal nearest the hand's heading.
+    fill = _top_fill(meta.shape)
+    yaw_free = symmetric(meta.half_extents_local, cfg.epsilon, fill)
+    if square(meta.half_extents_local, cfg.epsilon):
         toward = rot[ev.engagement].apply([1.0, 0.0, 0.0])
-    frame = canonical_frame(obj_rot, meta.half_extents_local, cfg.epsilon, toward)
+    frame = canonical_frame(obj_rot, meta.half_extents_local, cfg.epsilon, toward, yaw_free)
     offset = frame.inv().apply(demo.ee_pos[ev.engagement] - top)
     if yaw_free and offset[1] < 0:  # the hand's yaw is defined up to a half turn: pick one side
         frame = frame * Rotation.from_euler("z", math.pi)
@@ -392,7 +409,7 @@ def _types(grasps: list[_Grasp], pushes: list[dict], seen: dict, cfg: MiningConf
             "demos": len(rows),
             "shape": meta["shape"],
             "half_extents_local": _r(half),
-            "symmetric": bool(abs(2 * half[0] - 2 * half[1]) <= cfg.epsilon),
+            "symmetric": symmetric(half, cfg.epsilon, _top_fill(meta["shape"])),
             "wide_axis": "x" if half[0] >= half[1] else "y",
             "commitment_radius": _r(_q([g.entry_distance for g in rows], cfg.trigger)),
             "entry_altitude": _r(_q([g.entry_altitude for g in rows], cfg.target)),

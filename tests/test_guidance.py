@@ -590,6 +590,30 @@ def test_G3_the_posture_target_is_the_nearer_half_turn_of_the_demonstrated_one(y
         assert R.angle(t.rot.T @ hand) == pytest.approx(0.0, abs=1e-7)
 
 
+@pytest.mark.parametrize("hand_yaw", [0.3, 0.7, 1.0, -2.0])
+def test_G1_the_target_squares_the_hand_to_a_face_of_a_square_box(hand_yaw):
+    """A square box is seen modulo a quarter turn: R* is square to the face nearest the hand's
+    heading, however the hand is turned, so the open jaws straddle two faces and never its
+    diagonal (the D4 carton). A round object's target keeps the hand's own heading."""
+    from proxy.guidance import rot as R
+    from proxy.guidance.grounding import Entity
+
+    yaw = 0.2
+    carton = Entity("milk_1", "object", np.array([0.1, 0.0, 0.09]), np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]),
+                    np.array([0.04, 0.04, 0.09]), "free", None, None)
+    box = TypeStats(0, (0.035, 0.035, 0.09), False, None, 0.05, Shape(0.18, (0.07, 0.07), 1.0))
+    slice_ = SliceStats("type", "carton", 0, (0.0, 0.0, -0.03), (1.0, 0.0, 0.0, 0.0), None, False, None)
+    hand = R.rz(hand_yaw)
+    t = tgt.approach_target(carton, box, slice_, np.array([0.1, 0.0, 0.3]), hand, 0.05, 0.004)
+    off_face = (R.yaw(t.rot) - yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
+    assert off_face == pytest.approx(0.0, abs=1e-7)
+    assert abs((R.yaw(t.rot) - hand_yaw + np.pi / 2) % np.pi - np.pi / 2) <= np.pi / 4 + 1e-9  # the nearest face
+    can = TypeStats(0, (0.033, 0.033, 0.05), True, None, 0.05, Shape(0.1, (0.066, 0.066), 0.84))
+    free = SliceStats("type", "can", 0, (0.0, 0.0, -0.03), (1.0, 0.0, 0.0, 0.0), None, True, None)
+    round_ = tgt.approach_target(carton, can, free, np.array([0.1, 0.0, 0.3]), hand, 0.05, 0.004)
+    assert tgt.yaw_residual(round_, hand) == 0.0 and R.angle(round_.rot.T @ hand) == pytest.approx(0.0, abs=1e-7)
+
+
 def test_G6_a_carry_transport_leaves_the_fixture_it_starts_in_the_shortest_way(stats):
     """Found by the habitual diagnostic (A3): a bowl held in the open front of a wine rack and
     sent to a drawer beside it was carried sideways through the rack's wall and knocked out of

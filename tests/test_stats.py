@@ -180,6 +180,26 @@ def test_mining_the_simulators_demonstrations(sim_file):
     assert {"plate", "basket", "stove"} <= {n for n, c in s["classes"].items() if c["profile"]}
 
 
+def test_G1_a_square_box_is_not_yaw_free_a_round_object_is(sim_file):
+    """Found by the learned backbone (D4): the milk carton's footprint is square, so it was
+    taken as rotationally symmetric and its grasp yaw-free. A transport then kept a hand turned
+    45 degrees to its faces, and the open jaws (8 cm) came down on its 9.9 cm diagonal. A square
+    box (its top fills its footprint) is now seen modulo a quarter turn: its grasp constrains the
+    yaw. A can, a bottle and a bowl stay yaw-free."""
+    s = mine(read(sim_file))
+    assert s["types"]["carton"]["symmetric"] is False and s["types"]["cheese_box"]["symmetric"] is False
+    assert all(s["types"][t]["symmetric"] for t in ("can", "bottle", "bowl", "jar"))
+    by_type = {}
+    for x in s["slices"]:
+        by_type.setdefault(x["type"], set()).add(x["yaw_free"])
+    assert by_type["carton"] == {False} and by_type["can"] == {True}
+    carton = next(x for x in s["slices"] if x["type"] == "carton" and x["level"] == "type")
+    w, x, y, z = carton["grasp_rotation"]   # the demonstrator's grasp, square to a face of the frame
+    yaw = Rotation.from_quat([x, y, z, w]).as_euler("ZYX")[0]
+    assert abs((yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4) < 0.1
+    assert carton["yaw_tolerance"] is not None
+
+
 def test_S1_first_frames_retrieve_their_own_training_scene(sim_file):
     s = mine(read(sim_file))
     library = {k: np.asarray(v["embedding"]) for k, v in s["scenes"].items()}

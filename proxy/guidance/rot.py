@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 
+from stats import geometry as G
+
 I3 = np.eye(3)
 
 
@@ -74,12 +76,13 @@ def rz(angle_: float) -> np.ndarray:
 
 
 def canonical_frame(
-    entity_rot: np.ndarray, half_local: np.ndarray, eps: float, toward: np.ndarray | None
+    entity_rot: np.ndarray, half_local: np.ndarray, eps: float, toward: np.ndarray | None, round_: bool
 ) -> np.ndarray:
     """G1 canonical frame R_e C_e (see stats.geometry.canonical_frame, whose twin this is)."""
-    if abs(2 * half_local[0] - 2 * half_local[1]) <= eps:
-        y = 0.0 if toward is None or not np.any(toward[:2]) else math.atan2(toward[1], toward[0])
-    else:
-        axis = entity_rot[:, 0] if half_local[0] >= half_local[1] else entity_rot[:, 1]
-        y = math.atan2(axis[1], axis[0])
+    if round_:
+        return rz(G.heading(toward))
+    axis = entity_rot[:, 0] if half_local[0] >= half_local[1] else entity_rot[:, 1]
+    y = math.atan2(axis[1], axis[0])
+    if G.square(half_local, eps) and toward is not None and np.any(toward[:2]):
+        y = G.quarter(y, G.heading(toward))  # a square box: the face normal nearest `toward`
     return rz(y)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stats.geometry import square
 from stats.schema import SliceStats, TypeStats
 
 from . import rot as R
@@ -45,11 +46,10 @@ class Target:
 def approach_target(entity: Entity, type_stats: TypeStats, slice_: SliceStats, ee_pos: np.ndarray,
                     ee_rot: np.ndarray, step: float, eps: float) -> Target:
     half_local = np.asarray(type_stats.half_extents_local)
-    toward = ee_pos - entity.pos
     yaw_free = slice_.yaw_free
-    if yaw_free:
-        toward = ee_rot[:, 0]
-    frame = R.canonical_frame(entity.rot, half_local, eps, toward)
+    # the hand's heading picks the frame of a round footprint and the face of a square box (G1)
+    toward = ee_rot[:, 0] if yaw_free or square(half_local, eps) else ee_pos - entity.pos
+    frame = R.canonical_frame(entity.rot, half_local, eps, toward, type_stats.symmetric or yaw_free)
     top = float(entity.pos[2] + entity.half[2])
     offset = np.asarray(slice_.grasp_offset, dtype=float)
     shift = frame @ offset
