@@ -78,7 +78,7 @@ class TypeStats:
 
     demos: int                         # grasps of this type that were mined
     half_extents_local: Vec3           # of its box in its own frame [m]
-    symmetric: bool                    # its footprint is square (its yaw is not observable)
+    symmetric: bool                    # its footprint is round (square, not a box): its yaw is not observable (G1)
     commitment_radius: float | None    # rho_e [m]: Q.25 of the distance to its box at entry (S3)
     entry_altitude: float | None       # z_bar [m]: Q.5 of the TCP over its top at entry (G3)
     shape: Shape | None = None
