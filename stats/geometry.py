@@ -34,8 +34,9 @@ def yaw_of(rot: Rotation) -> np.ndarray:
 
 ROUND_FILL = 0.9
 """A square footprint is round, and its yaw unobservable, when its top covers less than this
-share of it (the shape descriptor's top fill; a disc covers pi/4 of its square, a 24 x 24 ray
-grid reads a can at 0.84); a square box covers all of it, and its yaw counts modulo a quarter turn."""
+share of it (the shape descriptor's top fill: a disc covers pi/4 of its square, and the
+simulator's descriptor reads a can at 0.84); a square box covers all of it, and its yaw counts
+modulo a quarter turn."""
 
 
 def square(half_local: np.ndarray, eps: float) -> bool:
