@@ -164,6 +164,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                     "registration": str(exc), "grounding": source}
         pending: list[np.ndarray] = []
         closes, closed = [], False
+        picks = all(c.relation != "push_toward" for c in cell.task.clauses)   # a push has no grasp to place
         while steps < config.max_steps:
             if not pending:
                 obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding, config.diagnostic,
@@ -176,7 +177,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                 if scene is not None:
                     scene.reply(env, info)
             action = pending.pop(0)
-            if action[6] > 0 and not closed:   # the gripper command turns to close (+1 closes, as LIBERO's)
+            if picks and action[6] > 0 and not closed:   # the gripper command turns to close (+1, as LIBERO's)
                 closes.append(close_site(env, cell, steps))
             closed = bool(action[6] > 0)
             t = time.perf_counter()
@@ -190,7 +191,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                 break
     record = _record(cell, trial, success, steps, None if success else failure_stage(env, cell, lifted), start,
                      query_s, sim_s, infos)
-    if all(c.relation != "push_toward" for c in cell.task.clauses):   # a push has no grasp to place
+    if picks:
         record["closes"] = closes
     if scene is None:
         return record | {"grounding": source}
