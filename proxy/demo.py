@@ -10,6 +10,7 @@ import numpy as np
 
 from .payloads import make_observation
 from .procs import start_proxy, start_reference_upstream
+from .side_channel import PREFIX, SideChannel
 
 
 def _say(text: str) -> None:
@@ -32,13 +33,13 @@ def main() -> None:
             for step in range(3):
                 obs = make_observation("libero", seed=step)
                 if step == 2:  # a client that also sends grounding: stripped before the server
-                    obs |= {"reguide/episode": "demo", "reguide/step": step, "reguide/ee_pos": np.zeros(3)}
+                    obs |= SideChannel.of(np.zeros(3), (1.0, 0.0, 0.0, 0.0), 0.08, (), (), "demo", step).to_wire()
                 t = time.perf_counter()
                 result = client.infer(obs)
                 ms = (time.perf_counter() - t) * 1e3
                 same = np.array_equal(
                     result["actions"],
-                    direct.infer({k: v for k, v in obs.items() if not k.startswith("reguide/")})["actions"],
+                    direct.infer({k: v for k, v in obs.items() if not k.startswith(PREFIX)})["actions"],
                 )
                 _say(
                     f"      request {step + 1}: actions {result['actions'].shape} {result['actions'].dtype}, "

@@ -28,12 +28,13 @@ from .errors import WireError
 from .guidance import Decision, GuidanceEngine
 from .logs import log_event
 from .recording import Recorder
+from .side_channel import PREFIX
 
 INFO_KEY = "reguide"
 """The result entry in which the proxy says what it did (a map of scalars and strings)."""
 INFO_KEY_PACKED = wire.packb(INFO_KEY)
 
-SIDE_CHANNEL_PREFIX = "reguide/"
+SIDE_CHANNEL_PREFIX = PREFIX
 """Observation keys with this prefix are for the proxy and never reach the policy server."""
 
 

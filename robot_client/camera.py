@@ -22,6 +22,8 @@ from typing import Protocol
 
 import numpy as np
 
+from perception.camera import Intrinsics
+
 WIDTH, HEIGHT, FPS = 640, 480, 30
 MAX_DEPTH = 10.0
 """[m] The D435i's useful range: the twin reports 0 (no return) past it, as the camera does."""
@@ -29,19 +31,6 @@ MAX_DEPTH = 10.0
 
 class CameraStalled(RuntimeError):
     """A camera delivered no frame in time."""
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int = WIDTH
-    height: int = HEIGHT
-
-    def matrix(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -192,7 +181,7 @@ class TwinCamera:
         from . import twin
 
         self.arm, self.name = arm, name
-        self.intrinsics = Intrinsics(twin.D435I["fx"], twin.D435I["fy"], WIDTH / 2, HEIGHT / 2)
+        self.intrinsics = Intrinsics(twin.D435I["fx"], twin.D435I["fy"], WIDTH / 2, HEIGHT / 2, WIDTH, HEIGHT)
         self._make = lambda: mujoco.Renderer(arm.model, HEIGHT, WIDTH)
         self._renderer = None   # made by the thread that reads: a GL context is that thread's
         self.stalled = False    # a test's way to make it stop delivering

@@ -1,7 +1,7 @@
 """The side channel's grounding on the twin: what a perfect detector would report of the table
 (every entity's box, its shape descriptor, the destinations' areas) and the instructed task,
 read from the twin's state. On the real arm the same keys come from the perception library
-(`proxy.grounding`) on the RealSense frames; the twin's oracle is the reference it is measured
+(`perception`) on the RealSense frames; the twin's oracle is the reference it is measured
 against.
 """
 
@@ -9,31 +9,33 @@ from __future__ import annotations
 
 import numpy as np
 
+from proxy.side_channel import Entity, scene_keys, shape_of
+from stats.model import Clause
+
 from .demonstrator import box, entity_metadata
 from .tasks import REGION, TwinTask
 
 
 def entries(name: str, kind: str, pos, yaw: float, half, shape: dict, cls: str | None = None,
-            region: tuple | None = None) -> list[dict]:
+            region: tuple | None = None) -> list[Entity]:
     """An entity of the side channel as the robot client sends it (an object free, a fixture
     fixed), and for a fixture its destination area ``NAME/surface`` (`region`: its centre and
     half extents), both turned by `yaw` about the vertical."""
     quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-    entry = {"name": name, "kind": kind, "pos": np.asarray(pos), "quat": quat, "half_extents": np.asarray(half),
-             "joint": "free" if kind == "object" else "none", "shape": shape}
+    fixture = kind == "fixture"
+    entry = Entity(name, kind, np.asarray(pos), quat, np.asarray(half), "free" if kind == "object" else "none",
+                   shape_of(shape), (cls or name) if fixture else None)
     out = [entry]
-    if kind == "fixture":
-        entry["class"] = cls or name
-        if region is not None:
-            out.append({"name": f"{name}/{REGION}", "kind": "region", "pos": np.asarray(region[0]), "quat": quat,
-                        "half_extents": np.asarray(region[1]), "joint": "none", "class": entry["class"]})
+    if fixture and region is not None:
+        out.append(Entity(f"{name}/{REGION}", "region", np.asarray(region[0]), quat, np.asarray(region[1]), "none",
+                          None, entry.cls))
     return out
 
 
-def task_channel(clauses) -> dict:
-    """``reguide/task`` for clauses of (object, destination fixture, relation): each destination
-    is the fixture's area."""
-    return {"clauses": [{"object": o, "destination": f"{d}/{REGION}", "relation": r} for o, d, r in clauses]}
+def task_clauses(clauses) -> list[Clause]:
+    """The task's clauses for (object, destination fixture, relation): each destination is the
+    fixture's area."""
+    return [Clause(o, f"{d}/{REGION}", relation=r) for o, d, r in clauses]
 
 
 def make(source: str, arm, objects=(), task: TwinTask | None = None, scene_file=None, calibration_file=None):
@@ -74,4 +76,4 @@ class TwinOracle:
             entities += entries(meta["name"], meta["kind"], centre, yaw, half, meta["shape"], meta.get("class"),
                                 meta.get("regions", {}).get(REGION))
         t = self.task
-        return {"reguide/entities": entities, "reguide/task": task_channel([(t.object, t.destination, t.relation)])}
+        return scene_keys(entities, task_clauses([(t.object, t.destination, t.relation)]))

@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from proxy.side_channel import SideChannel
+
 from . import xarm6
 from .arm import Arm, ArmError
 from .camera import Camera, CameraStalled, policy_image
@@ -121,13 +123,7 @@ class Observer:
             self.keys["wrist_image"]: policy_image(frames["wrist"].rgb, self.size),
             self.keys["state"]: np.r_[q, opening / xarm6.GRIPPER_STROKE].astype(np.float32),
             "prompt": self.prompt,
-            "reguide/episode": self.episode,
-            "reguide/step": step,
-            "reguide/joints": q,
-            "reguide/ee_pos": pos,
-            "reguide/ee_quat": quat,
-            "reguide/gripper": np.array([opening]),
-        }
+        } | SideChannel.of(pos, quat, opening, (), (), self.episode, step, q).to_wire()
         if self.grounding is not None:
             obs |= self.grounding(frames, step, q)   # the frames and the joints read with them
         return obs

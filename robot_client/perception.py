@@ -1,5 +1,5 @@
 """The side channel from perception on the robot: the grounding library's tracker
-(`proxy.grounding.track.Tracker`) on the robot's own rig, the base and wrist RealSense frames
+(`perception.track.Tracker`) on the robot's own rig, the base and wrist RealSense frames
 of each observation, the arm's forward kinematics, and a calibration.
 
 What a lab declares (the scene file, JSON):
@@ -29,13 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-from proxy.grounding import Camera, GroundingError
-from proxy.grounding.detect import GEOMETRIC, make
-from proxy.grounding.refine import tool_camera
-from proxy.grounding.register import Declared
-from proxy.grounding.track import Tracker, box_half
+from perception import Camera, GroundingError
+from perception.detect import GEOMETRIC, make
+from perception.refine import carried
+from perception.register import Declared
+from perception.track import Tracker, box_half
+from proxy.side_channel import Entity, scene_keys
 
-from .grounding import entries, task_channel
+from .grounding import entries, task_clauses
 from .tasks import REGION_HEIGHT
 from .xarm6 import tool_frame
 
@@ -119,7 +120,7 @@ class SceneFile:
 
 
 class RobotRig:
-    """The robot as perception reads it (`proxy.grounding.track.Rig`): the frames of the
+    """The robot as perception reads it (`perception.track.Rig`): the frames of the
     current observation (`use`), posed by the calibration and the tool pose at capture."""
 
     hand_box = HAND_BOX
@@ -137,11 +138,10 @@ class RobotRig:
         if self._frames is None:
             raise GroundingError("no frames yet: the rig is given each observation's frames first")
         f = self._frames[camera]
-        k = f.intrinsics
         if camera == "base":
-            cam = Camera(k.fx, k.fy, k.cx, k.cy, k.width, k.height, self.calibration.base_camera)
+            cam = Camera.posed(f.intrinsics, self.calibration.base_camera)
         else:
-            cam = tool_camera(k.fx, k.fy, k.cx, k.cy, k.width, k.height, self._tool, self.calibration.hand_eye)
+            cam = carried(f.intrinsics, self._tool, self.calibration.hand_eye)
         return f.rgb, f.depth, cam, self._tool
 
     def tool(self) -> np.ndarray:
@@ -183,9 +183,9 @@ class RobotPerception:
                 self._reply = None
             self.tracker.track()
         clauses = [(c["object"], c["destination"], c.get("relation", "on")) for c in self.scene.clauses]
-        return {"reguide/entities": self.entities(), "reguide/task": task_channel(clauses)}
+        return scene_keys(self.entities(), task_clauses(clauses))
 
-    def entities(self) -> list[dict]:
+    def entities(self) -> list[Entity]:
         out = []
         for d in self.scene.declared:
             if d.name not in self.tracker.poses:

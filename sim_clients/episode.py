@@ -17,6 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from proxy.side_channel import Entity, SideChannel, shape_of
+from stats.model import Clause
+
 from .backbones.habitual import STATE_KEY, world_state
 from .cells import Cell, initial_state
 from .env import TabletopEnv
@@ -32,7 +35,7 @@ IDLE_ACTION = np.r_[np.zeros(6), -1.0]
 @dataclass(frozen=True)
 class EpisodeConfig:
     """`grounding`: the ``reguide/*`` side channel from the simulator (True, oracle), from
-    perception (``"perception:SPEC"``, SPEC a detector of `proxy.grounding.detect`, plain
+    perception (``"perception:SPEC"``, SPEC a detector of `perception.detect`, plain
     ``"perception"`` its default ``geometric``: `perception.PerceivedScene`), or none (False).
     `refine`: perception refines its estimates from the wrist camera and on arrival."""
 
@@ -57,33 +60,25 @@ def grounding_source(grounding: bool | str) -> str:
     return f"perception:{spec or 'geometric'}"
 
 
-def side_channel(env: TabletopEnv, cell: Cell, episode: str, step: int) -> dict[str, Any]:
+def side_channel(env: TabletopEnv, cell: Cell, episode: str, step: int) -> SideChannel:
     """The oracle grounding of the current state: what a perfect detector would report."""
     rot = env.hand.rotation(env.data).as_quat()
     entities = []
     for meta in entity_metadata(env):
         centre, half = env.box(meta["name"])
-        pose = env.pose(meta["name"])
-        entry = {"name": meta["name"], "kind": meta["kind"], "pos": centre, "quat": np.asarray(pose.quat),
-                 "half_extents": half, "joint": meta["joint"], "shape": meta["shape"]}
-        if "class" in meta:
-            entry["class"] = meta["class"]
-        entities.append(entry)
+        quat = np.asarray(env.pose(meta["name"]).quat)
+        entities.append(Entity(meta["name"], meta["kind"], centre, quat, half, meta["joint"], shape_of(meta["shape"]),
+                               meta.get("class")))
         for region, (r_centre, r_half) in meta.get("regions", {}).items():
-            entities.append({"name": f"{meta['name']}/{region}", "kind": "region", "pos": np.asarray(r_centre),
-                             "quat": np.asarray(pose.quat), "half_extents": np.asarray(r_half), "joint": "none",
-                             "class": meta["class"]})
-    clauses = [{"object": c.object, "destination": f"{c.destination}/{c.region}", "relation": c.relation}
-               for c in cell.task.clauses]
-    return {
-        "reguide/episode": episode,
-        "reguide/step": step,
-        "reguide/ee_pos": env.hand.pos(env.data),
-        "reguide/ee_quat": np.r_[rot[3], rot[:3]],
-        "reguide/gripper": np.array([env.hand.gripper(env.data)]),
-        "reguide/entities": entities,
-        "reguide/task": {"clauses": clauses},
-    }
+            entities.append(Entity(f"{meta['name']}/{region}", "region", np.asarray(r_centre), quat,
+                                   np.asarray(r_half), "none", None, meta["class"]))
+    return SideChannel.of(env.hand.pos(env.data), np.r_[rot[3], rot[:3]], env.hand.gripper(env.data), entities,
+                          task_clauses(cell), episode, step)
+
+
+def task_clauses(cell: Cell) -> list[Clause]:
+    """``reguide/task`` of a cell: each destination is the region entity of its area."""
+    return [Clause(c.object, f"{c.destination}/{c.region}", relation=c.relation) for c in cell.task.clauses]
 
 
 def _lifted(env: TabletopEnv, cell: Cell, rest: dict[str, float]) -> bool:
@@ -130,9 +125,9 @@ def observation(env: TabletopEnv, cell: Cell, episode: str, step: int, grounding
         "prompt": cell.instruction,
     }
     if scene is not None:
-        obs |= scene.side_channel(env, episode, step)
+        obs |= scene.side_channel(env, episode, step).to_wire()
     elif grounding:
-        obs |= side_channel(env, cell, episode, step)
+        obs |= side_channel(env, cell, episode, step).to_wire()
     if diagnostic:
         obs[STATE_KEY] = world_state(env)
     return obs
@@ -153,7 +148,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
         scene = None
         source = grounding_source(config.grounding)
         if source.startswith("perception:"):
-            from proxy.grounding import GroundingError
+            from perception import GroundingError
 
             from .perception import PerceivedScene
 

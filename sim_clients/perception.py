@@ -1,4 +1,4 @@
-"""What the simulated world hands the perception grounding (`proxy.grounding`): a calibrated
+"""What the simulated world hands the perception grounding (`perception`): a calibrated
 RGB-D view rendered by MuJoCo, and the declared geometry of the scene's instances (from the
 catalog's categories, as a user declares them: height, footprint and colour, never a pose)."""
 
@@ -9,12 +9,13 @@ import time
 import mujoco
 import numpy as np
 
-from proxy.grounding import Camera
-from proxy.grounding.detect import GEOMETRIC, Detection, make
-from proxy.grounding.refine import tool_camera
-from proxy.grounding.register import Declared, RegistrationError, register
-from proxy.grounding.scene import phrased, scene_segments
-from proxy.grounding.track import Tracker
+from perception import Camera
+from perception.detect import GEOMETRIC, Detection, make
+from perception.refine import carried
+from perception.register import Declared, RegistrationError, register
+from perception.scene import phrased, scene_segments
+from perception.track import Tracker
+from proxy.side_channel import Entity, SideChannel, shape_of
 
 from .env import TabletopEnv
 from .scene import Layout
@@ -108,7 +109,7 @@ class OracleSeg:
 
 
 class SimRig:
-    """The simulated robot as perception reads it (`proxy.grounding.track.Rig`): the agent view
+    """The simulated robot as perception reads it (`perception.track.Rig`): the agent view
     at `RGBD_SIZE` as the base camera, the wrist camera at `WRIST_SIZE` posed by the tool pose
     and the hand-eye transform, proprioception, and the detector `spec` (``oracle-seg`` renders
     per camera; an image model serves both views)."""
@@ -127,8 +128,7 @@ class SimRig:
             rgb, depth, cam = render_rgbd(self.env)
             return rgb, depth, cam, tool
         rgb, depth, cam = render_rgbd(self.env, "wrist", WRIST_SIZE)
-        return rgb, depth, tool_camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, tool,
-                                       self._hand_eye), tool
+        return rgb, depth, carried(cam.intrinsics, tool, self._hand_eye), tool
 
     def tool(self) -> np.ndarray:
         return _tool_pose(self.env)
@@ -143,7 +143,7 @@ class SimRig:
 class PerceivedScene:
     """The side channel of one episode from perception (`EpisodeConfig(grounding="perception:SPEC")`,
     the benchmark method ``reguide:perception``), reading no simulator state but the images and
-    the hand's proprioception: `proxy.grounding.track.Tracker` on the simulated rig (`SimRig`),
+    the hand's proprioception: `perception.track.Tracker` on the simulated rig (`SimRig`),
     the scene's instances as the catalog declares them; `RegistrationError` at the start if the
     instructed object or destination does not register. With `wrist`, the robot's protocol:
     refinement from the wrist camera and at arrival."""
@@ -171,9 +171,10 @@ class PerceivedScene:
     def reply(self, env: TabletopEnv, info: dict | None) -> None:
         self.tracker.reply(info)
 
-    def side_channel(self, env: TabletopEnv, episode: str, step: int) -> dict:
-        """The ``reguide/*`` keys of this observation (as `episode.side_channel`, from perception)."""
+    def side_channel(self, env: TabletopEnv, episode: str, step: int) -> SideChannel:
+        """The side channel of this observation (as `episode.side_channel`, from perception)."""
         from .catalog import FIXTURES
+        from .episode import task_clauses
         from .record import type_shape
 
         self.tracker.track()
@@ -184,24 +185,18 @@ class PerceivedScene:
             pos, yaw = self.poses[e.name]
             c, s = np.cos(yaw), np.sin(yaw)
             turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            local = e.spec.half_extents
             quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-            entry = {"name": e.name, "kind": e.kind, "pos": pos, "quat": quat, "half_extents": np.abs(turn) @ local,
-                     "joint": "free" if e.movable else "none", "shape": type_shape(e.kind, e.type)}
             if e.kind == "fixture":
-                entry["class"] = e.type
                 origin = pos - turn @ e.spec.centre
                 for region, (centre, half) in FIXTURES[e.type].regions.items():
-                    entities.append({"name": f"{e.name}/{region}", "kind": "region", "pos": origin + turn @ centre,
-                                     "quat": quat, "half_extents": np.abs(turn) @ np.asarray(half), "joint": "none",
-                                     "class": e.type})
-            entities.append(entry)
+                    entities.append(Entity(f"{e.name}/{region}", "region", origin + turn @ centre, quat,
+                                           np.abs(turn) @ np.asarray(half), "none", None, e.type))
+            entities.append(Entity(e.name, e.kind, pos, quat, np.abs(turn) @ e.spec.half_extents,
+                                   "free" if e.movable else "none", shape_of(type_shape(e.kind, e.type)),
+                                   e.type if e.kind == "fixture" else None))
         rot = env.hand.rotation(env.data).as_quat()
-        clauses = [{"object": c.object, "destination": f"{c.destination}/{c.region}", "relation": c.relation}
-                   for c in self.cell.task.clauses]
-        return {"reguide/episode": episode, "reguide/step": step, "reguide/ee_pos": env.hand.pos(env.data),
-                "reguide/ee_quat": np.r_[rot[3], rot[:3]], "reguide/gripper": np.array([env.hand.gripper(env.data)]),
-                "reguide/entities": entities, "reguide/task": {"clauses": clauses}}
+        return SideChannel.of(env.hand.pos(env.data), np.r_[rot[3], rot[:3]], env.hand.gripper(env.data), entities,
+                              task_clauses(self.cell), episode, step)
 
 
 def picture(cell_name: str, trial: int, out, detector: str = GEOMETRIC) -> dict:

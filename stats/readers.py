@@ -1,6 +1,9 @@
 """Readers into the demonstration model: the project's HDF5 layout (robomimic/LIBERO style),
-LIBERO's own datasets (`libero`, replayed in LIBERO's simulator for the object poses) and a
-plain per-frame CSV table with a JSON sidecar, for real-robot exports.
+a plain per-frame CSV table with a JSON sidecar, for real-robot exports, and the readers other
+packages plug in (`Reader`), such as LIBERO's own datasets, which are replayed in LIBERO's
+simulator for the object poses and so are read where LIBERO lives
+(``sim_clients.libero.dataset``). `stats` imports none of them: a reader is found through the
+entry-point group ``reguide.stats.readers`` of the installed packages.
 
 CSV layout (one row per frame, rows of a demonstration in order):
     demo, t, ee_x, ee_y, ee_z, ee_qw, ee_qx, ee_qy, ee_qz, gripper, a0..a6,
@@ -16,11 +19,34 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from .errors import StatsInputError
 from .model import Clause, Demo, EntityMeta
+
+READER_GROUP = "reguide.stats.readers"
+"""The entry-point group under which a package registers a `Reader` object."""
+
+
+class Reader(Protocol):
+    """A reader of another world's HDF5 demonstration files, plugged in by entry point."""
+
+    name: str   # what the error messages call it ("LIBERO")
+
+    def claims(self, f) -> bool:
+        """Whether the open HDF5 file `f` (an ``h5py.File``) is in this reader's layout."""
+
+    def read(self, path: Path) -> list[Demo]:
+        """Its demonstrations; `StatsInputError` names what is wrong with the file."""
+
+
+def plugins() -> list[Reader]:
+    """The readers the installed packages register (``READER_GROUP``)."""
+    from importlib.metadata import entry_points
+
+    return [ep.load() for ep in entry_points(group=READER_GROUP)]
 
 
 def read(path: str | Path) -> list[Demo]:
@@ -63,12 +89,10 @@ def read_hdf5(path: Path) -> list[Demo]:
         f = h5py.File(path, "r")
     except OSError as exc:
         raise StatsInputError(path, f"not an HDF5 file ({exc})") from None
-    from .libero import is_libero, read_libero
-
     with f:
-        libero = is_libero(f)
-    if libero:
-        return read_libero(path)
+        reader = next((r for r in plugins() if r.claims(f)), None)
+    if reader is not None:
+        return reader.read(path)
     f = h5py.File(path, "r")
     demos = []
     with f:

@@ -1,4 +1,4 @@
-"""The open-vocabulary detector adapters (the grounding issue, `proxy.grounding.hf`): the
+"""The open-vocabulary detector adapters (the grounding issue, `perception.hf`): the
 caption and the post-processing as pure functions, and both adapters end to end on tiny
 randomly initialised GroundingDINO and OWLv2 checkpoints that the test builds and saves (no
 weights can be downloaded here). Thresholds at their floor keep every box of the random
@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from proxy.grounding import GroundingError
-from proxy.grounding.detect import make
-from proxy.grounding.hf import caption, detections, label_of
+from perception import GroundingError
+from perception.detect import make
+from perception.hf import caption, detections, label_of
 
 transformers = pytest.importorskip("transformers")
 torch = pytest.importorskip("torch")

@@ -10,11 +10,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from proxy.grounding import Camera, GroundingError, phrases
-from proxy.grounding.detect import Detection, make, vocabulary
-from proxy.grounding.refine import ARRIVAL_STEP, Estimates, in_view, tool_camera
-from proxy.grounding.register import Declared, RegistrationError
-from proxy.grounding.scene import register_scene
+from perception import Camera, GroundingError, phrases
+from perception.detect import Detection, make, vocabulary
+from perception.refine import ARRIVAL_STEP, Estimates, in_view, tool_camera
+from perception.register import Declared, RegistrationError
+from perception.scene import register_scene
 from sim_clients.cells import CELLS, get_cell, initial_state
 from sim_clients.env import TabletopEnv
 from sim_clients.perception import OracleSeg, declared, render_rgbd
@@ -247,7 +247,7 @@ def test_a_grasp_that_missed_is_seen_once_the_hand_has_lifted():
     """Perception in the episode client: fingers closed beside the object looked like a grasp
     (the estimate would have flown with the hand); once the hand has risen, the agent view
     still registers the object where it was, so it is no longer held, and stays there."""
-    from proxy.grounding.track import Hold
+    from perception.track import Hold
     from sim_clients.perception import PerceivedScene
 
     cell = get_cell("O2")

@@ -569,7 +569,7 @@ def test_G3_the_posture_target_is_the_nearer_half_turn_of_the_demonstrated_one(y
     transport turned the hand half round toward it and handed back mid-turn, the closing axis
     no longer across the rim it had been aimed at. R* is now the nearer of the two."""
     from proxy.guidance import rot as R
-    from proxy.guidance.grounding import Entity
+    from proxy.side_channel import Entity
 
     bowl = Entity(
         "bowl_1",
@@ -596,7 +596,7 @@ def test_G1_the_target_squares_the_hand_to_a_face_of_a_square_box(hand_yaw):
     heading, however the hand is turned, so the open jaws straddle two faces and never its
     diagonal (the D4 carton). A round object's target keeps the hand's own heading."""
     from proxy.guidance import rot as R
-    from proxy.guidance.grounding import Entity
+    from proxy.side_channel import Entity
 
     yaw = 0.2
     carton = Entity("milk_1", "object", np.array([0.1, 0.0, 0.09]), np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]),

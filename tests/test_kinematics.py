@@ -1,7 +1,7 @@
 """Kinematics for a joint-space profile (the guidance-core issue, item 4): forward kinematics of
 an MJCF arm against an independent product of its joint transforms, inverse kinematics that
 round-trips reachable poses and never leaves the joint limits. The arm is the small six-joint
-one of the guidance benchmark (`proxy.guidance.bench.ARM`), after a free-floating object so
+one of the guidance benchmark (`proxy.guidance_bench.ARM`), after a free-floating object so
 that its joints do not start the model's coordinates."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from proxy.guidance.bench import ARM, ARM_BASE, ARM_TOOL, arm_xml
 from proxy.guidance.kinematics import Chain
+from proxy.guidance_bench import ARM, ARM_BASE, ARM_TOOL, arm_xml
 
 BOX = '<body name="box" pos="0.5 0 0.1"><freejoint/><geom type="box" size="0.02 0.02 0.02"/></body>'
 

@@ -1,6 +1,6 @@
 """Action profiles (P1, the guidance-core issue, item 4): the engine reads and writes a
 backbone's own action layout through its profile. The joint profile runs on the benchmark's
-small six-joint arm (`proxy.guidance.bench.ARM`), the abs-eef profile on absolute TCP poses;
+small six-joint arm (`proxy.guidance_bench.ARM`), the abs-eef profile on absolute TCP poses;
 both are driven through the engine's public API as a robot would execute them."""
 
 from __future__ import annotations
@@ -16,11 +16,13 @@ from proxy.config import ProxyConfig
 from proxy.errors import ConfigError
 from proxy.guidance import GuidanceConfig, GuidanceEngine, make
 from proxy.guidance import target as tgt
-from proxy.guidance.bench import START, arm_xml
-from proxy.guidance.grounding import parse
 from proxy.guidance.kinematics import Chain
 from proxy.guidance.profiles import AbsEef, Joint
+from proxy.guidance_bench import START, arm_xml
+from proxy.side_channel import SideChannel
 from tests.test_guidance import TRUTH, _side, stats  # noqa: F401  (the statistics fixture)
+
+parse = SideChannel.from_wire
 
 
 @pytest.fixture(scope="module")

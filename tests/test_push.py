@@ -13,13 +13,15 @@ import pytest
 from proxy.guidance import PROFILES, GuidanceConfig, GuidanceEngine
 from proxy.guidance import push as P
 from proxy.guidance import target as tgt
-from proxy.guidance.grounding import parse
+from proxy.side_channel import SideChannel
 from sim_clients.record import demonstrations, write
 from sim_clients.tasks import TRAIN
 from stats.geometry import rear
 from stats.mine import mine
 from stats.readers import read
 from stats.schema import Stats
+
+parse = SideChannel.from_wire
 
 PROFILE = PROFILES["delta-eef"]
 BLOCK_HALF = (0.02, 0.02, 0.02)   # the catalog's block: a 4 cm cube

@@ -177,7 +177,7 @@ def test_an_arm_with_a_controller_error_is_not_started_and_says_what_it_is():
 
 
 def test_a_scene_that_does_not_register_stops_before_any_motion():
-    from proxy.grounding.register import Declared, RegistrationError
+    from perception.register import Declared, RegistrationError
     from robot_client.perception import Calibration, RobotPerception, SceneFile
 
     arm = Arm(twin.TwinArm((CUBE,)))

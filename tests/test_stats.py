@@ -137,7 +137,7 @@ def test_G11_the_demonstrated_dwell_counts_the_frames_the_proxys_dwelling_test_c
     of the destination's footprint); the mined Q.95 dwell must count the same frames, or a
     demonstration-like carry over a wide destination outlasts it and is transported again."""
     from proxy.guidance.carry import dwelling_at
-    from proxy.guidance.grounding import Entity
+    from proxy.side_channel import Entity
 
     demos = read(sim_file)
     s = mine(demos)

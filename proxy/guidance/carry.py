@@ -17,8 +17,8 @@ import numpy as np
 from stats.geometry import box_offset
 from stats.schema import ClassStats, Profile
 
+from ..side_channel import Entity
 from . import rot as R
-from .grounding import Entity
 from .margins import ACCEPT_MIN
 
 

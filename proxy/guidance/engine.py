@@ -59,12 +59,12 @@ import numpy as np
 from stats.geometry import box_offset
 from stats.schema import Stats
 
+from ..side_channel import Entity, GroundingError, SideChannel
 from . import approach, carry, push
 from . import target as tgt
 from .ablations import Ablations
 from .commit import policy_referent
 from .decision import Decision, Mode, Transport
-from .grounding import Entity, Grounding, GroundingError, parse
 from .margins import CONTACT, LEFT
 from .monitors import (
     ApproachMonitor,
@@ -146,7 +146,7 @@ class GuidanceEngine:
         self._rest: dict[str, np.ndarray] = {}      # U1: where each object rested when its stage began
         self._at_object = False
         self._decisions = self._decisions_in_carry = 0
-        self._grounding: Grounding | None = None
+        self._grounding: SideChannel | None = None
         self._rows: int | None = None
         self._dtype: np.dtype | None = None
         self._events: list[str] = []
@@ -173,10 +173,10 @@ class GuidanceEngine:
 
     # -- per observation -----------------------------------------------------------------------
 
-    def observe(self, side: Mapping[str, Any]) -> Decision:
+    def observe(self, side: Mapping[str, Any] | SideChannel) -> Decision:
         fresh, self._first_call = self._first_call, False
         try:
-            g = parse(side)
+            g = side if isinstance(side, SideChannel) else SideChannel.from_wire(side)
         except GroundingError as exc:
             self._grounding = None
             decision = Decision(True, info={"mode": Mode.PASSTHROUGH.value, "cause": f"no guidance: {exc}"})
@@ -197,7 +197,7 @@ class GuidanceEngine:
         self._contract.frame()
         return self.habits.retrieve(image)
 
-    def _observe(self, g: Grounding) -> Decision:
+    def _observe(self, g: SideChannel) -> Decision:
         clause = self._clause(g)
         if clause is None:
             return self._decision(True, Mode.POLICY, "all clauses done")
@@ -258,7 +258,7 @@ class GuidanceEngine:
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
         return self._send(g, t.cause, self._approach_rows(g, t))
 
-    def _begin_push(self, g: Grounding, clause, rest: np.ndarray, why: str) -> None:
+    def _begin_push(self, g: SideChannel, clause, rest: np.ndarray, why: str) -> None:
         """U2: the push stage begins (the object moved from rest with the hand at it, or a
         transport landed at its pre-contact configuration), on the line from where it rested to
         the instructed destination (U1), with its own budget."""
@@ -270,7 +270,7 @@ class GuidanceEngine:
             self._end("dissolved: the push began (premise changed)", None)
         self._machine.go(Phase.PUSHING, why)
 
-    def _observe_push(self, g: Grounding, obj: Entity) -> Decision:
+    def _observe_push(self, g: SideChannel, obj: Entity) -> Decision:
         """U2 per observation: completion (the object stopped where the demonstrations stopped
         it, for n observations) ends the clause; a running push transport goes on along the
         line, or dissolves when it stops making progress (G10)."""
@@ -291,7 +291,7 @@ class GuidanceEngine:
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
         return self._send(g, t.cause, rows)
 
-    def _push_rows(self, g: Grounding, obj: Entity) -> tuple[np.ndarray, float]:
+    def _push_rows(self, g: SideChannel, obj: Entity) -> tuple[np.ndarray, float]:
         """U2's transport: along the line with the object ahead of the hand; where the hand is
         not behind it (it slid past, or the object turned away), back over the hover altitude
         to the pre-contact configuration of where the object is now, and how far that is [m]."""
@@ -303,7 +303,7 @@ class GuidanceEngine:
         out = push.plan_approach(g.ee_pos, g.ee_rot, t, rows, grip, k.s, k.s_r, k.kappa_p, k.kappa_r, self.layout)
         return out, float(np.linalg.norm(g.ee_pos - t.pos))
 
-    def _approach_rows(self, g: Grounding, t: Transport) -> np.ndarray:
+    def _approach_rows(self, g: SideChannel, t: Transport) -> np.ndarray:
         """G6 toward the pre-contact target; a push's over its hover altitude (U2)."""
         if t.push and self.ab.bounded:
             k, lay = self.gains, self.layout
@@ -321,7 +321,7 @@ class GuidanceEngine:
             self._end("dissolved: object grasped (premise changed)", Phase.CARRY)
         self._machine.go(Phase.CARRY, "the object is held")
 
-    def _released(self, g: Grounding, clause, obj: Entity) -> bool:
+    def _released(self, g: SideChannel, clause, obj: Entity) -> bool:
         """P3: the object stopped being held. Placed: the clause is done and the next arms once
         the hand has left (P4; returns True); elsewhere: a certificate (G11), the approach again."""
         self._budget.move((self._stage, True), (self._stage, False))
@@ -337,7 +337,7 @@ class GuidanceEngine:
         self._machine.go(Phase.APPROACH, "released outside the destination")
         return False
 
-    def _observe_carry(self, g: Grounding, clause, obj: Entity) -> Decision:
+    def _observe_carry(self, g: SideChannel, clause, obj: Entity) -> Decision:
         t = self._transport
         if t is None:
             escort = self._certify_placement(g, clause, obj)
@@ -365,7 +365,7 @@ class GuidanceEngine:
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
         return self._send(g, t.cause, self._carry_chunk(g, obj, t))
 
-    def _certify_placement(self, g: Grounding, clause, obj: Entity) -> Decision | None:
+    def _certify_placement(self, g: SideChannel, clause, obj: Entity) -> Decision | None:
         """G11 (`monitors.PlacementWatch`) after a carry hand-back, or once the policy has carried
         the object over its instructed destination (an unmasked class) itself."""
         if not self.ab.assist or self.ab.naive:
@@ -478,7 +478,7 @@ class GuidanceEngine:
             act = approach.corridor(act, g.ee_pos, self._corridor, self.kappa_p, self.layout)
         return self._policy(policy, g, why, self._clamped(act), extra)
 
-    def _push_check(self, g: Grounding, clause, obj: Entity, policy: _PolicyChunk) -> Decision:
+    def _push_check(self, g: SideChannel, clause, obj: Entity, policy: _PolicyChunk) -> Decision:
         """U2 while the policy pushes: a chunk that leaves the instructed line for n consecutive
         replans starts a transport along it; otherwise the policy's rows, kept on the line's
         demonstrated band and height."""
@@ -502,7 +502,7 @@ class GuidanceEngine:
                                     self.kappa_p, self.layout)
         return self._policy(policy, g, "policy", self._clamped(act), extra)
 
-    def _carry_check(self, g: Grounding, clause, obj: Entity, policy: _PolicyChunk,
+    def _carry_check(self, g: SideChannel, clause, obj: Entity, policy: _PolicyChunk,
                      extra: dict) -> Decision | None:
         """S5 and the carry's failure to progress (`monitors.CarryMonitor`): a transport to the
         instructed placement (G5)."""
@@ -526,7 +526,7 @@ class GuidanceEngine:
         self._machine.go(Phase.PLACEMENT, verdict.cause)
         return self._send(g, verdict.cause, self._carry_chunk(g, obj, self._transport), extra, policy.chunk)
 
-    def _rivals(self, g: Grounding, clause) -> list[tuple[Entity, float]]:
+    def _rivals(self, g: SideChannel, clause) -> list[tuple[Entity, float]]:
         """S5's competing destinations: the habitual (S1) regions and fixtures other than the
         instructed one (a fixture with regions stands through them), and the movable objects of
         a demonstrated destination class (LIBERO's plates, bowls and baskets are objects), with
@@ -543,7 +543,7 @@ class GuidanceEngine:
                 out.append((e, (cls.carry_radius if cls else None) or 0.0))
         return out
 
-    def _floored(self, g: Grounding, clause, obj: Entity, chunk: np.ndarray) -> np.ndarray:
+    def _floored(self, g: SideChannel, clause, obj: Entity, chunk: np.ndarray) -> np.ndarray:
         """G9: while carrying, the policy's rows keep the held object over the height floor of
         the destination class (not under A6, nor for masked classes)."""
         if not self.ab.assist or self.ab.naive:
@@ -556,7 +556,7 @@ class GuidanceEngine:
         return carry.raise_to_floor(chunk, obj, carry.place(dest, cls), self.kappa_p, self.layout.pos_scale, z,
                                     self.layout.limit)
 
-    def _reference(self, g: Grounding, obj: Entity, type_: str) -> tgt.Target | None:
+    def _reference(self, g: SideChannel, obj: Entity, type_: str) -> tgt.Target | None:
         """The demonstrated pre-contact configuration of the instructed object (G3); for a push,
         on the instructed line (U1)."""
         clause = self._clause(g)
@@ -573,7 +573,7 @@ class GuidanceEngine:
 
     # -- transitions and their bookkeeping ----------------------------------------------------
 
-    def _start(self, g: Grounding, obj: Entity, reference: tgt.Target | None, cause: str,
+    def _start(self, g: SideChannel, obj: Entity, reference: tgt.Target | None, cause: str,
                pushing: bool = False) -> Transport | None:
         """A transport to `reference` (this replan's pre-contact target), or under A4 to the fixed one."""
         if self.ab.precontact:
@@ -596,7 +596,7 @@ class GuidanceEngine:
         if to is not None:
             self._machine.go(to, f"transport {why}")
 
-    def _complete(self, g: Grounding, obj: Entity) -> None:
+    def _complete(self, g: SideChannel, obj: Entity) -> None:
         """P4: the active clause is done; the next unsatisfied one arms once the hand has left
         `obj` (or every clause is done)."""
         self._done.add(self._stage)
@@ -608,7 +608,7 @@ class GuidanceEngine:
     def _after_carry_transport(self) -> Phase:
         return Phase.PLACING if self._watch.place is not None else Phase.CARRY
 
-    def _switch(self, g: Grounding, index: int, to: Phase) -> None:
+    def _switch(self, g: SideChannel, index: int, to: Phase) -> None:
         """P4: make clause `index` the active instance, with a fresh approach stage (a switch
         happens while approaching, or as a carry ends)."""
         self._budget.move((self._stage, False), (index, False))
@@ -626,7 +626,7 @@ class GuidanceEngine:
         n = self.n
         return self.ab.commitment and len(t.errors) > n and t.errors[-n - 1] - min(t.errors[-n:]) <= self.eps
 
-    def _hand_back(self, g: Grounding, goal_z: float | None, after_grasp: bool) -> None:
+    def _hand_back(self, g: SideChannel, goal_z: float | None, after_grasp: bool) -> None:
         """G8: a transport handed control back (or, onto a supporting surface, began its
         escorted release); the replacement study re-anchors here. `goal_z`: the demonstrated
         TCP height the default replacement descends to (None: none demonstrated)."""
@@ -637,10 +637,10 @@ class GuidanceEngine:
 
     # -- helpers --------------------------------------------------------------------------------
 
-    def _clause(self, g: Grounding):
+    def _clause(self, g: SideChannel):
         return g.clauses[self._stage] if self._stage < len(g.clauses) else None
 
-    def _touched_other(self, g: Grounding) -> int | None:
+    def _touched_other(self, g: SideChannel) -> int | None:
         """The index of another unsatisfied clause whose object the hand is at, if any."""
         for i, c in enumerate(g.clauses):
             if i != self._stage and i not in self._done:
@@ -649,19 +649,19 @@ class GuidanceEngine:
                     return i
         return None
 
-    def _clause_of(self, g: Grounding, name: str) -> int | None:
+    def _clause_of(self, g: SideChannel, name: str) -> int | None:
         return next((i for i, c in enumerate(g.clauses) if c.object == name and i not in self._done), None)
 
     def _chunk_rows(self) -> int:
         return self._rows or self.config.replan
 
-    def _carry_chunk(self, g: Grounding, obj: Entity, t: Transport) -> np.ndarray:
+    def _carry_chunk(self, g: SideChannel, obj: Entity, t: Transport) -> np.ndarray:
         chunk, note = self.planner.carry(g, obj, t, self.phase is Phase.ESCORT, self._chunk_rows())
         if note:
             self._note(note)
         return chunk
 
-    def _replaced(self, g: Grounding, chunk: np.ndarray) -> np.ndarray:
+    def _replaced(self, g: SideChannel, chunk: np.ndarray) -> np.ndarray:
         """The policy's chunk, or after a hand-back under the replacement study the scripted
         one (before the wrapper's constraints; detection has already read the policy's)."""
         return self._replacement.apply(chunk, g.ee_pos, g.ee_rot, self.layout, self.s, self.s_r, self.kappa_p,
@@ -670,7 +670,7 @@ class GuidanceEngine:
     def _clamped(self, chunk: np.ndarray) -> np.ndarray:
         return self.planner.clamped(chunk, self.phase.carrying, self.config.clamp_policy)
 
-    def _send(self, g: Grounding, cause: str, rows: np.ndarray, extra: dict | None = None,
+    def _send(self, g: SideChannel, cause: str, rows: np.ndarray, extra: dict | None = None,
               fallback: np.ndarray | None = None) -> Decision:
         """A transport's `rows` (the core's layout) as the backbone's actions (P1). Where the
         profile cannot express them (no joint state, no inverse kinematics within the limits)
@@ -687,7 +687,7 @@ class GuidanceEngine:
             return self._decision(False, Mode.PASSTHROUGH, why, fallback, extra)
         return self._decision(False, Mode.TRANSPORT, cause, chunk, extra)
 
-    def _policy(self, policy: _PolicyChunk, g: Grounding, cause: str, rows: np.ndarray,
+    def _policy(self, policy: _PolicyChunk, g: SideChannel, cause: str, rows: np.ndarray,
                 extra: dict | None = None) -> Decision:
         """The policy's chunk after the corridor, the floor and the envelope (`rows`, the core's
         layout): as the policy sent it where they changed nothing, else converted back (P1)."""

@@ -23,11 +23,11 @@ from stats.constants import GRIPPER_REST, Progress
 from stats.geometry import box_offset
 from stats.schema import ClassStats, Stats
 
+from ..side_channel import Entity, SideChannel
 from . import approach, carry
 from . import target as tgt
 from .ablations import Ablations
 from .commit import Box
-from .grounding import Entity, Grounding
 from .identity import Identity, TypeTable
 from .margins import CONTACT, HELD_DRIFT, HELD_SWING, REACH, SAME_BOX
 from .phases import Interaction
@@ -75,7 +75,7 @@ class Contact:
     def new_stage(self) -> None:
         self.lifted = False
 
-    def read(self, g: Grounding, obj: Entity, carrying: bool) -> Reading:
+    def read(self, g: SideChannel, obj: Entity, carrying: bool) -> Reading:
         at = not box_offset(g.ee_pos, obj.pos, obj.half + CONTACT).any()
         self.rest_z.setdefault(obj.name, float(obj.pos[2]))
         rel = obj.pos - g.ee_pos
@@ -159,7 +159,7 @@ class Habits:
                 self.classes.add(c.cls)
         return scene
 
-    def habitual(self, e: Entity, g: Grounding) -> bool:
+    def habitual(self, e: Entity, g: SideChannel) -> bool:
         """Whether a destination entity is habitual: by name if the scene has it, else by class
         (without a retrieval every other destination competes)."""
         if self.destinations is None:
@@ -201,7 +201,7 @@ class Referents:
     def rho(self, type_: str) -> float:
         return self.rhos.get(type_, 0.0)
 
-    def candidates(self, g: Grounding, instructed: str, competitors: bool) -> list[Box]:
+    def candidates(self, g: SideChannel, instructed: str, competitors: bool) -> list[Box]:
         """S1: the instructed object and the watch set (every other movable object); without
         `competitors` (A2) the instructed object alone."""
         objects = [e for e in g.entities.values() if e.kind == "object"
@@ -251,7 +251,7 @@ class ApproachMonitor:
         """The hand is at the instructed object: S7 does not count meanwhile."""
         self.progress.touch(step)
 
-    def verdict(self, g: Grounding, obj: Entity, ident: Identity, referent: str | None, other_clause: int | None,
+    def verdict(self, g: SideChannel, obj: Entity, ident: Identity, referent: str | None, other_clause: int | None,
                 reference: tgt.Target | None, r_hat: np.ndarray, first: bool, at_object: bool,
                 after_clause: bool, rho: float) -> ApproachVerdict:
         """`first`: the episode's first decision; `other_clause`: the unsatisfied clause whose
@@ -276,7 +276,7 @@ class ApproachMonitor:
                 cause = "posture mismatch: the chunk does not turn the hand to the demonstrated posture (S6)"
         return ApproachVerdict(cause)
 
-    def _stalled(self, g: Grounding, reference: tgt.Target, after_clause: bool) -> int | None:
+    def _stalled(self, g: SideChannel, reference: tgt.Target, after_clause: bool) -> int | None:
         """S7: steps without progress once they reach N, else None."""
         if g.step is None:
             return None
@@ -316,7 +316,7 @@ class CarryMonitor:
     def new_clause(self) -> None:
         self.progress = Progress(self.gains.s_carry, self.gains.s_r)
 
-    def verdict(self, g: Grounding, obj: Entity, dest: Entity, dest_cls: ClassStats | None, q_hat: np.ndarray,
+    def verdict(self, g: SideChannel, obj: Entity, dest: Entity, dest_cls: ClassStats | None, q_hat: np.ndarray,
                 rivals: list[tuple[Entity, float]], first: bool) -> CarryVerdict:
         """`rivals`: the habitual destinations other than the instructed one, with their carry
         radii; `first`: the stage's first chunk."""

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..side_channel import Entity, SideChannel
 from . import carry
 from .ablations import Ablations
 from .decision import Transport
-from .grounding import Entity, Grounding
 from .margins import EXIT
 from .monitors import Gains
 from .profiles import DeltaEef
@@ -22,14 +22,14 @@ class Planner:
         self.profile, self.gains, self.ab = profile, gains, ablations
         self.envelopes = envelopes   # G12: translation approaching, translation carrying, rotation
 
-    def approach(self, g: Grounding, t: Transport, rows: int) -> np.ndarray:
+    def approach(self, g: SideChannel, t: Transport, rows: int) -> np.ndarray:
         """G6 toward the pre-contact target (A5: the clipped residual)."""
         p, k = self.profile, self.gains
         if self.ab.bounded:
             return plan(g.ee_pos, g.ee_rot, t.target, rows, p.grip_open, k.s, k.s_r, k.kappa_p, k.kappa_r, p)
         return plan_unbounded(g.ee_pos, g.ee_rot, t.target.pos, t.target.rot, rows, p.grip_open, p)
 
-    def carry(self, g: Grounding, obj: Entity, t: Transport, escort: bool, rows: int) -> tuple[np.ndarray, str]:
+    def carry(self, g: SideChannel, obj: Entity, t: Transport, escort: bool, rows: int) -> tuple[np.ndarray, str]:
         """G6/G7 with the held object toward `t.place`, and what it did worth a trace line: out
         of the fixture it is in first (the shortest way, not through its walls), then along the
         class height profile and over the fixtures in the way (A5: the clipped residual)."""

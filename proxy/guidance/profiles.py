@@ -48,7 +48,7 @@ from .predict import endpoint
 if TYPE_CHECKING:
     from stats.schema import Stats
 
-    from .grounding import Grounding
+    from ..side_channel import SideChannel
 
 
 class ProfileError(ProxyError):
@@ -81,13 +81,13 @@ class DeltaEef:
         bound = replace(self, kappa_p=g.kappa_p, kappa_r=g.kappa_R)
         return Core(bound, bound, (g.envelope_approach, g.envelope_carry, g.envelope_rot))
 
-    def to_delta(self, chunk: np.ndarray, g: Grounding) -> np.ndarray:
+    def to_delta(self, chunk: np.ndarray, g: SideChannel) -> np.ndarray:
         return chunk
 
-    def from_delta(self, rows: np.ndarray, g: Grounding) -> np.ndarray:
+    def from_delta(self, rows: np.ndarray, g: SideChannel) -> np.ndarray:
         return rows
 
-    def endpoint(self, chunk: np.ndarray, g: Grounding, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def endpoint(self, chunk: np.ndarray, g: SideChannel, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return endpoint(origin, g.ee_rot, chunk, self, self.kappa_p, self.kappa_r)
 
     def safe(self, chunk: np.ndarray) -> np.ndarray:
@@ -110,9 +110,9 @@ class Profile(Protocol):
     dim: int
 
     def core(self, stats: Stats) -> Core: ...
-    def to_delta(self, chunk: np.ndarray, g: Grounding) -> np.ndarray: ...
-    def from_delta(self, rows: np.ndarray, g: Grounding) -> np.ndarray: ...
-    def endpoint(self, chunk: np.ndarray, g: Grounding,
+    def to_delta(self, chunk: np.ndarray, g: SideChannel) -> np.ndarray: ...
+    def from_delta(self, rows: np.ndarray, g: SideChannel) -> np.ndarray: ...
+    def endpoint(self, chunk: np.ndarray, g: SideChannel,
                  origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
     def safe(self, chunk: np.ndarray) -> np.ndarray: ...
 
@@ -147,13 +147,13 @@ class _PoseTargets:
         return Core(self, unit(self.grip_open, self.grip_close),
                     (g.envelope_approach * p, g.envelope_carry * p, g.envelope_rot * r))
 
-    def _start(self, g: Grounding) -> tuple[np.ndarray, np.ndarray]:
+    def _start(self, g: SideChannel) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
-    def _pose(self, row: np.ndarray, g: Grounding) -> tuple[np.ndarray, np.ndarray]:
+    def _pose(self, row: np.ndarray, g: SideChannel) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
-    def to_delta(self, chunk: np.ndarray, g: Grounding) -> np.ndarray:
+    def to_delta(self, chunk: np.ndarray, g: SideChannel) -> np.ndarray:
         """Row k: the step from row k-1's pose (row 0: from the start pose), its rotation as the
         world-frame rotation vector log(R_k R_{k-1}^T) (MuJoCo's quaternion difference)."""
         pos, rot = self._start(g)
@@ -169,7 +169,7 @@ class _PoseTargets:
         out[:, GRIP] = chunk[:, self.grip]
         return out
 
-    def endpoint(self, chunk: np.ndarray, g: Grounding, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def endpoint(self, chunk: np.ndarray, g: SideChannel, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """S2 with unit gains: the last row's pose, the moving point displaced with the TCP."""
         if len(chunk) == 0:
             return origin.copy(), g.ee_rot
@@ -180,7 +180,7 @@ class _PoseTargets:
     def safe(self, chunk: np.ndarray) -> np.ndarray:
         return chunk
 
-    def _poses(self, rows: np.ndarray, g: Grounding):
+    def _poses(self, rows: np.ndarray, g: SideChannel):
         """The TCP poses the planned `rows` (unit layout) step through, from the start pose."""
         pos, rot = self._start(g)
         for row in rows:
@@ -198,13 +198,13 @@ class AbsEef(_PoseTargets):
     grip_open: float = 0.0
     grip_close: float = 1.0
 
-    def _start(self, g: Grounding) -> tuple[np.ndarray, np.ndarray]:
+    def _start(self, g: SideChannel) -> tuple[np.ndarray, np.ndarray]:
         return g.ee_pos, g.ee_rot
 
-    def _pose(self, row: np.ndarray, g: Grounding) -> tuple[np.ndarray, np.ndarray]:
+    def _pose(self, row: np.ndarray, g: SideChannel) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(row[POS], dtype=float), R.exp(row[ROT])
 
-    def from_delta(self, rows: np.ndarray, g: Grounding) -> np.ndarray:
+    def from_delta(self, rows: np.ndarray, g: SideChannel) -> np.ndarray:
         out = np.zeros((len(rows), self.dim))
         for k, (pos, rot) in enumerate(self._poses(rows, g)):
             out[k, POS], out[k, ROT] = pos, R.log(rot)
@@ -231,7 +231,7 @@ class Joint(_PoseTargets):
 
         return Joint(Chain(path, site, joints), **grips)
 
-    def joints(self, g: Grounding) -> np.ndarray:
+    def joints(self, g: SideChannel) -> np.ndarray:
         q = g.joints
         if q is None:
             raise ProfileError("the joint profile needs reguide/joints in the side channel")
@@ -240,13 +240,13 @@ class Joint(_PoseTargets):
                                f"joints ({', '.join(self.chain.joints)})")
         return q
 
-    def _start(self, g: Grounding) -> tuple[np.ndarray, np.ndarray]:
+    def _start(self, g: SideChannel) -> tuple[np.ndarray, np.ndarray]:
         return self.chain.fk(self.joints(g))
 
-    def _pose(self, row: np.ndarray, g: Grounding) -> tuple[np.ndarray, np.ndarray]:
+    def _pose(self, row: np.ndarray, g: SideChannel) -> tuple[np.ndarray, np.ndarray]:
         return self.chain.fk(row[:self.chain.dof])
 
-    def from_delta(self, rows: np.ndarray, g: Grounding) -> np.ndarray:
+    def from_delta(self, rows: np.ndarray, g: SideChannel) -> np.ndarray:
         """Joint targets by inverse kinematics, each row from the previous row's solution
         (the first from the current joint state), inside the limits; raises `ProfileError`
         naming the row that no solution reaches."""

@@ -29,9 +29,9 @@ import numpy as np
 from stats.geometry import box_offset, push_frame, rear
 from stats.schema import PushStats
 
+from ..side_channel import Entity
 from . import rot as R
 from . import target as tgt
-from .grounding import Entity
 from .profiles import DeltaEef
 from .transport import plan, step_line
 

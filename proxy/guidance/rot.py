@@ -9,18 +9,9 @@ import numpy as np
 
 from stats import geometry as G
 
+from ..side_channel import quat_matrix as from_quat  # noqa: F401 - the core's name for it
+
 I3 = np.eye(3)
-
-
-def from_quat(q) -> np.ndarray:
-    w, x, y, z = (float(v) for v in q)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 def exp(v) -> np.ndarray:

@@ -20,8 +20,8 @@ import numpy as np
 from stats.geometry import square
 from stats.schema import SliceStats, TypeStats
 
+from ..side_channel import Entity
 from . import rot as R
-from .grounding import Entity
 from .margins import ANY_POSTURE
 
 

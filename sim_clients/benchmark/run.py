@@ -88,8 +88,8 @@ def proxy_flags(method: str) -> list[str]:
 def perception(method: str) -> str | None:
     """The episode grounding ``perception:SPEC`` of a perception method, else None; an unknown
     detector is refused before anything starts."""
-    from proxy.grounding import GroundingError
-    from proxy.grounding.detect import GEOMETRIC, SPECS, kind
+    from perception import GroundingError
+    from perception.detect import GEOMETRIC, SPECS, kind
 
     variant = method.partition(":")[2]
     if variant != "perception" and not variant.startswith("perception="):
@@ -169,7 +169,7 @@ def run(cfg: BenchConfig) -> dict:
     """Run every (method, cell, trial) once; write and return ``results.json``'s content."""
     cells: list[Cell] = select(cfg.cells, load_cells(cfg.cells_file) if cfg.cells_file else None)
     flags = {m: proxy_flags(m) for m in cfg.methods if m != "bare"}
-    from proxy.grounding.detect import CHECKPOINTS, kind, make
+    from perception.detect import CHECKPOINTS, kind, make
 
     for m in flags:
         spec = (perception(m) or "").partition(":")[2]

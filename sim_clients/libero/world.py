@@ -35,6 +35,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from proxy.side_channel import Entity, SideChannel, shape_of  # noqa: E402
+from stats.model import Clause  # noqa: E402
+
 from .. import geometry  # noqa: E402
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
@@ -210,19 +213,18 @@ class LiberoWorld:
             return quat
         return self.data.xquat[self.inner.obj_body_id[name]].copy()
 
-    def entities(self) -> list[dict]:
+    def entities(self) -> list[Entity]:
+        """Every entity the side channel reports (module docstring), as the simulator has it now."""
         out = []
         for n in self.names:
             centre, half = self.box(n)
-            out.append({"name": n, "kind": "fixture" if n in self.fixtures else "object", "pos": centre,
-                        "quat": self.orientation(n), "half_extents": half,
-                        "joint": "none" if n in self.fixtures else "free", "shape": self._shapes.get(n),
-                        "class": self.category[n]})
+            fixed = n in self.fixtures
+            out.append(Entity(n, "fixture" if fixed else "object", centre, self.orientation(n), half,
+                              "none" if fixed else "free", shape_of(self._shapes.get(n)), self.category[n]))
         for name in self._sent:
             centre, half = self.box(name)
-            parent = self._regions[name][1]
-            out.append({"name": name, "kind": "region", "pos": centre, "quat": self.orientation(name),
-                        "half_extents": half, "joint": "none", "class": self.category[parent]})
+            out.append(Entity(name, "region", centre, self.orientation(name), half, "none", None,
+                              self.category[self._regions[name][1]]))
         return out
 
     def clauses(self, goal: list[tuple] | None = None) -> list[dict]:
@@ -264,18 +266,16 @@ class LiberoWorld:
         self.inner.sim.data.set_joint_qvel(joint, np.zeros(6))
         self.inner.sim.forward()
 
-    def side_channel(self, episode: str, step: int) -> dict:
+    def grounding(self, episode: str, step: int) -> SideChannel:
+        """The oracle side channel of the current state."""
         self.inner.sim.forward()   # the kinematics of the state reached (a step leaves its last substep's start)
         pos, quat, fingers = self.tcp()
-        return {
-            "reguide/episode": episode,
-            "reguide/step": step,
-            "reguide/ee_pos": pos,
-            "reguide/ee_quat": quat,
-            "reguide/gripper": np.array([float(fingers[0] - fingers[1])]),
-            "reguide/entities": self.entities(),
-            "reguide/task": {"clauses": self.clauses()},
-        }
+        clauses = [Clause(c["object"], c["destination"], relation=c["relation"]) for c in self.clauses()]
+        return SideChannel.of(pos, quat, float(fingers[0] - fingers[1]), self.entities(), clauses, episode, step)
+
+    def side_channel(self, episode: str, step: int) -> dict:
+        """`grounding`'s ``reguide/*`` keys."""
+        return self.grounding(episode, step).to_wire()
 
     # -- helpers --------------------------------------------------------------------------
 

@@ -27,8 +27,9 @@ from typing import Protocol
 
 import numpy as np
 
-from .camera import Camera, GroundingError
+from .camera import Camera
 from .detect import Detector
+from .errors import GroundingError
 from .refine import GATES, Estimates, in_view, without_tool
 from .register import HEIGHT_GATE, Declared, Registered, half_extents, register
 from .scene import phrased, scene_segments

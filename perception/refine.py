@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Camera
+from .camera import Camera, Intrinsics
 
 GATES = {"object": 0.10, "fixture": 0.25}
 """[m] How far (horizontally) a wrist fix may lie from the base estimate and be accepted: an
@@ -27,7 +27,12 @@ def tool_camera(fx: float, fy: float, cx: float, cy: float, width: int, height: 
                 world_from_tool: np.ndarray, tool_from_camera: np.ndarray) -> Camera:
     """A camera carried by the tool (the wrist camera): its pose is the tool pose at the image's
     capture time composed with the hand-eye calibration."""
-    return Camera(fx, fy, cx, cy, width, height, np.asarray(world_from_tool) @ np.asarray(tool_from_camera))
+    return carried(Intrinsics(fx, fy, cx, cy, width, height), world_from_tool, tool_from_camera)
+
+
+def carried(k: Intrinsics, world_from_tool: np.ndarray, tool_from_camera: np.ndarray) -> Camera:
+    """`tool_camera` of intrinsics `k`."""
+    return Camera.posed(k, np.asarray(world_from_tool) @ np.asarray(tool_from_camera))
 
 
 def in_view(camera: Camera, centre: np.ndarray, half: np.ndarray, near: float = 0.03) -> bool:

@@ -13,20 +13,33 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ProxyError
+from .errors import GroundingError
 
 ROTATION_TOLERANCE = 1e-6
 """How far R^T R may be from the identity (and det R from 1) for a pose to count as a rotation."""
 
 
-class GroundingError(ProxyError, ValueError):
-    """Input the grounding cannot use (a camera pose that is not a rigid transform, an image of
-    the wrong shape), named in the message."""
+@dataclass(frozen=True)
+class Intrinsics:
+    """A pinhole's intrinsics: focal lengths fx, fy and principal point cx, cy [px] of an image
+    of `width` x `height` [px] (what a RealSense stream profile or a calibration reports)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def matrix(self) -> np.ndarray:
+        """K, (3, 3)."""
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
 
 @dataclass(frozen=True)
 class Camera:
-    """Intrinsics fx, fy, cx, cy [px], the image size [px], and the camera's pose."""
+    """Intrinsics fx, fy, cx, cy [px], the image size [px], and the camera's pose: the one
+    camera model of the project (a RealSense frame's, a rendered view's, a client profile's)."""
 
     fx: float
     fy: float
@@ -48,6 +61,15 @@ class Camera:
                 and math.isfinite(self.cx + self.cy)):
             raise GroundingError("camera intrinsics need positive focal lengths and image size")
         object.__setattr__(self, "world_from_camera", t)
+
+    @staticmethod
+    def posed(k: Intrinsics, world_from_camera: np.ndarray) -> Camera:
+        """The camera of intrinsics `k` at the pose `world_from_camera` (4, 4)."""
+        return Camera(k.fx, k.fy, k.cx, k.cy, k.width, k.height, world_from_camera)
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
 
     @property
     def rotation(self) -> np.ndarray:

@@ -1,8 +1,11 @@
-"""LIBERO's demonstration datasets (``*_demo.hdf5``) read into the demonstration model.
+"""LIBERO's demonstration datasets (``*_demo.hdf5``) read into the demonstration model: the
+statistics' reader for them (`READER`, registered under the entry-point group
+``reguide.stats.readers``, so that ``reguide-stats mine FILE`` reads them where it runs in
+LIBERO's environment).
 
 LIBERO stores per frame the flattened MuJoCo state (``states``), the actions and the robot's
 state, but no object poses, which the statistics need (the paper's Sec. 3). The reader replays
-every frame's state in LIBERO's simulator (`sim_clients.libero.world.LiberoWorld`, so it runs in
+every frame's state in LIBERO's simulator (`world.LiberoWorld`, so it runs in
 LIBERO's environment: ``make env-libero``) and reads there what the side channel reports at run
 time: each entity's box centre and orientation, the TCP and the fingers, the boxes of the regions
 at the first frame, the shape descriptors at rest, and the first frame as the policy sees it
@@ -22,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import StatsInputError
-from .model import Clause, Demo, EntityMeta
+from stats.errors import StatsInputError
+from stats.model import Clause, Demo, EntityMeta
 
 DT = 0.05  # LIBERO's control period: 20 Hz
 
@@ -59,7 +62,7 @@ def scene_of(bddl: Path) -> str:
 def read_libero(path: Path) -> list[Demo]:
     import h5py
 
-    from sim_clients.libero.world import LiberoWorld
+    from .world import LiberoWorld
 
     with h5py.File(path, "r") as f:
         data = f["data"]
@@ -89,7 +92,7 @@ def read_libero(path: Path) -> list[Demo]:
 
 def _replay(world, path: Path, key: str, states: np.ndarray, actions: np.ndarray, model: str | None,
             instruction: str, scene: str, task: str) -> Demo:
-    from sim_clients.libero.client import policy_image
+    from .client import policy_image
 
     if states.ndim != 2 or actions.ndim != 2 or actions.shape[1] != 7 or len(states) != len(actions):
         raise StatsInputError(path, f"states {states.shape} and actions {actions.shape} do not pair as (T, S) "
@@ -104,18 +107,18 @@ def _replay(world, path: Path, key: str, states: np.ndarray, actions: np.ndarray
         world.reset(states[0], 0)
     first = policy_image(world.images()["agentview"])
     entities = world.entities()
-    names = {e["name"] for e in entities if e["kind"] != "region"}
+    names = {e.name for e in entities if e.kind != "region"}
     # A region of the host surface (the goal's `living_room_table/plate_right_region`) has no
     # entity to hang on: it is a flat fixture of its own, as the side channel's region entity is.
-    objects = [e for e in entities if e["kind"] != "region" or e["name"].split("/", 1)[0] not in names]
+    objects = [e for e in entities if e.kind != "region" or e.name.split("/", 1)[0] not in names]
     regions: dict[str, dict] = {}
     for e in entities:
-        parent, _, region = e["name"].partition("/")
-        if e["kind"] == "region" and parent in names:
-            regions.setdefault(parent, {})[region] = (np.asarray(e["pos"]), np.asarray(e["half_extents"]))
-    meta = tuple(EntityMeta(e["name"], "fixture" if e["joint"] == "none" else "object", e["class"], e["joint"],
-                            np.asarray(e["half_extents"]), np.asarray(e["half_extents"]), e.get("shape"), e["class"],
-                            regions.get(e["name"], {})) for e in objects)
+        parent, _, region = e.name.partition("/")
+        if e.kind == "region" and parent in names:
+            regions.setdefault(parent, {})[region] = (np.asarray(e.pos), np.asarray(e.half))
+    meta = tuple(EntityMeta(e.name, "fixture" if e.joint == "none" else "object", e.cls, e.joint, np.asarray(e.half),
+                            np.asarray(e.half), e.to_wire().get("shape"), e.cls, regions.get(e.name, {}))
+                 for e in objects)
     clauses = []
     for c in world.clauses():
         dest, _, region = c["destination"].partition("/")
@@ -135,3 +138,17 @@ def _replay(world, path: Path, key: str, states: np.ndarray, actions: np.ndarray
     return Demo(id=key, source=str(path), task=task, instruction=instruction, clauses=tuple(clauses), entities=meta,
                 time=np.arange(n) * DT, ee_pos=ee_pos, ee_quat=ee_quat, gripper=gripper,
                 actions=np.asarray(actions, float), entity_pos=pos, entity_quat=quat, scene=scene, first_frame=first)
+
+
+class _LiberoReader:
+    name = "LIBERO"
+
+    def claims(self, f) -> bool:
+        return is_libero(f)
+
+    def read(self, path: Path) -> list[Demo]:
+        return read_libero(path)
+
+
+READER = _LiberoReader()
+"""The `stats.readers.Reader` of LIBERO's datasets."""

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import GroundingError
 from .detect import Detection, vocabulary
+from .errors import GroundingError
 
 BOX_THRESHOLD = 0.25
 """A box's score must reach this (the grounding appendix's GroundingDINO setting)."""

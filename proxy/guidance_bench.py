@@ -10,28 +10,34 @@ identities, the first transport) is also reported on its own.
 model: the xArm6's comes with the robot client): the policy's chunks are joint targets, the
 side channel carries the joint state, and every transport row is solved by inverse kinematics.
 
-    python -m proxy.guidance.bench [--profile delta-eef|joint] [--replans N]
+    python -m proxy.guidance_bench [--profile delta-eef|joint] [--replans N]
+
+It lives beside the core, not in it: it brings MuJoCo (the joint profile's arm), argparse and
+the synthetic demonstrations, none of which the core imports.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from stats.mine import MiningConfig, mine
-from stats.schema import Stats
+from stats.model import Clause
+from stats.schema import Shape, Stats
 from stats.synthetic import SyntheticTruth, make_demos
 
-from .engine import GuidanceConfig, GuidanceEngine
-from .grounding import parse
-from .kinematics import Chain
-from .profiles import DELTA_EEF, Joint, ProfileError
+from .guidance.engine import GuidanceConfig, GuidanceEngine
+from .guidance.kinematics import Chain
+from .guidance.profiles import DELTA_EEF, Joint, ProfileError
+from .side_channel import Entity, SideChannel
 
-BOX = {"height": 0.04, "widths": [0.08, 0.04], "top_fill": 1.0}
+BOX = Shape(0.04, (0.08, 0.04), 1.0)
+IDENTITY = np.array([1.0, 0, 0, 0])
 
 ARM = [((0, 0, 0.267), (0, 0, 1), (-3.1, 3.1)), ((0, 0, 0), (0, 1, 0), (-2.0, 2.0)),
        ((0.0535, 0, 0.2845), (0, 1, 0), (-3.9, 0.19)), ((0.0775, 0, -0.3425), (1, 0, 0), (-3.1, 3.1)),
@@ -56,16 +62,12 @@ def arm_xml(before: str = "") -> str:
             f'{bodies}{tool}{close}</body></worldbody></mujoco>')
 
 
-def _scene(rng: np.random.Generator, entities: int) -> dict:
-    objs = [{"name": f"box_{i}", "kind": "object", "pos": np.r_[rng.uniform(-0.3, 0.3, 2), 0.02],
-             "quat": np.array([1.0, 0, 0, 0]), "half_extents": np.array([0.04, 0.02, 0.02]), "joint": "free",
-             "shape": BOX} for i in range(entities - 1)]
-    dish = {"name": "dish_1", "kind": "fixture", "pos": np.array([0.2, 0.25, 0.006]), "quat": np.array([1.0, 0, 0, 0]),
-            "half_extents": np.array([0.08, 0.08, 0.006]), "joint": "free", "class": "dish"}
-    return {"reguide/episode": "bench", "reguide/step": 0, "reguide/ee_pos": np.array([0.0, -0.2, 0.25]),
-            "reguide/ee_quat": np.array([1.0, 0, 0, 0]), "reguide/gripper": np.array([0.08]),
-            "reguide/entities": objs + [dish],
-            "reguide/task": {"clauses": [{"object": "box_0", "destination": "dish_1", "relation": "on"}]}}
+def _scene(rng: np.random.Generator, entities: int, episode: str) -> SideChannel:
+    objs = [Entity(f"box_{i}", "object", np.r_[rng.uniform(-0.3, 0.3, 2), 0.02], IDENTITY,
+                   np.array([0.04, 0.02, 0.02]), "free", BOX) for i in range(entities - 1)]
+    dish = Entity("dish_1", "fixture", np.array([0.2, 0.25, 0.006]), IDENTITY, np.array([0.08, 0.08, 0.006]),
+                  "free", cls="dish")
+    return SideChannel.of([0.0, -0.2, 0.25], IDENTITY, 0.08, objs + [dish], [Clause("box_0", "dish_1")], episode, 0)
 
 
 EPISODE = 104
@@ -78,16 +80,16 @@ START = np.array([0.0, -0.27, -0.97, 0.0, 1.24, 0.0])
 class _Arm:
     """The joint bench's arm state: joints, and the side channel they give."""
 
-    def __init__(self, profile: Joint, side: dict) -> None:
+    def __init__(self, profile: Joint, side: SideChannel) -> None:
         self.profile = profile
-        res = profile.chain.ik(side["reguide/ee_pos"], np.eye(3), START)
+        res = profile.chain.ik(side.ee_pos, np.eye(3), START)
         assert res.ok, "the bench's start pose is out of the arm's reach"
         self.q = res.q
 
-    def show(self, side: dict) -> None:
+    def show(self, side: SideChannel) -> SideChannel:
         pos, rot = self.profile.chain.fk(self.q)
         w = Rotation.from_matrix(rot).as_quat()  # x, y, z, w
-        side.update({"reguide/ee_pos": pos, "reguide/ee_quat": np.r_[w[3], w[:3]], "reguide/joints": self.q})
+        return replace(side, ee_pos=pos, ee_quat=np.r_[w[3], w[:3]], joints=self.q)
 
 
 def run(replans: int = 4160, entities: int = 10, profile: str = "delta-eef") -> dict:
@@ -97,28 +99,28 @@ def run(replans: int = 4160, entities: int = 10, profile: str = "delta-eef") -> 
     rng = np.random.default_rng(0)
     times, first, passthrough = [], [], 0
     for episode in range(max(replans // EPISODE, 1)):
-        side = _scene(rng, entities)
-        side["reguide/episode"] = f"bench-{episode}"
+        side = _scene(rng, entities, f"bench-{episode}")
         engine = GuidanceEngine(stats, GuidanceConfig(joint or DELTA_EEF))
         arm = _Arm(joint, side) if joint else None
-        ee = side["reguide/ee_pos"].copy()
-        habitual = side["reguide/entities"][1]["pos"]
+        ee = side.ee_pos.copy()
+        habitual = side.entities["box_1"].pos
         for k in range(EPISODE):
             if arm:
-                arm.show(side)
-                ee = side["reguide/ee_pos"]
+                side = arm.show(side)
+                ee = side.ee_pos
             else:
-                side["reguide/ee_pos"] = ee
+                side = replace(side, ee_pos=ee)
             chunk = np.zeros((10, 7))
             chunk[:, :3] = np.clip((habitual + [0, 0, 0.05] - ee) / 10 / (engine.kappa_p * 0.05), -1, 1)
             if arm:  # the same motion as joint targets (out of reach: the arm holds)
                 chunk[:, :3] *= engine.kappa_p * 0.05
                 try:
-                    chunk = joint.from_delta(chunk, parse(side))
+                    chunk = joint.from_delta(chunk, side)
                 except ProfileError:
                     chunk = np.tile(np.r_[arm.q, 0.0], (10, 1))
+            keys = side.to_wire()   # what the proxy hands the engine: the observation's keys, parsed inside
             start = time.perf_counter()
-            d = engine.observe(side)
+            d = engine.observe(keys)
             if d.query:
                 d = engine.on_chunk(chunk)
             times.append((time.perf_counter() - start) * 1e3)

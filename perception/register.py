@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .camera import GroundingError
+from .errors import GroundingError
 from .segment import Plane, Segment
 
 HEIGHT_GATE = (0.015, 0.3)

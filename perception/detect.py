@@ -23,7 +23,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .camera import GroundingError
+from .errors import GroundingError
 
 GEOMETRIC = "geometric"
 SPECS = ("geometric", "oracle-seg", "grounding-dino:DIR", "owlv2:DIR")

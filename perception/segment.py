@@ -18,7 +18,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
-from .camera import GroundingError
+from .errors import GroundingError
 
 BAND = 0.004
 """[m] The height band around the table's mode height that the plane is fitted to."""
