@@ -19,6 +19,31 @@ ROTATION_TOLERANCE = 1e-6
 """How far R^T R may be from the identity (and det R from 1) for a pose to count as a rotation."""
 
 
+def not_rigid(t: np.ndarray) -> str:
+    """Why a matrix is not a rigid transform (4x4, a rotation of det 1, last row 0 0 0 1), or ""."""
+    t = np.asarray(t, dtype=float)
+    if t.shape != (4, 4) or not np.all(np.isfinite(t)):
+        return f"must be a finite 4x4 matrix, got shape {t.shape}"
+    r = t[:3, :3]
+    if (np.abs(r.T @ r - np.eye(3)).max() > ROTATION_TOLERANCE or abs(np.linalg.det(r) - 1) > ROTATION_TOLERANCE
+            or np.abs(t[3] - [0, 0, 0, 1]).max() > ROTATION_TOLERANCE):
+        return "is not a rigid transform (its rotation is not orthonormal with det 1)"
+    return ""
+
+
+def quat_matrix(q) -> np.ndarray:
+    """The 3x3 rotation of a quaternion (w, x, y, z), normalised first (about a microsecond:
+    scipy's `Rotation` costs tens of them, and the guidance reads this on every request)."""
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """A pinhole's intrinsics: focal lengths fx, fy and principal point cx, cy [px] of an image
@@ -51,12 +76,9 @@ class Camera:
 
     def __post_init__(self) -> None:
         t = np.asarray(self.world_from_camera, dtype=float)
-        if t.shape != (4, 4) or not np.all(np.isfinite(t)):
-            raise GroundingError(f"camera pose must be a finite 4x4 matrix, got shape {t.shape}")
-        r = t[:3, :3]
-        if (np.abs(r.T @ r - np.eye(3)).max() > ROTATION_TOLERANCE or abs(np.linalg.det(r) - 1) > ROTATION_TOLERANCE
-                or np.abs(t[3] - [0, 0, 0, 1]).max() > ROTATION_TOLERANCE):
-            raise GroundingError("camera pose is not a rigid transform (its rotation is not orthonormal with det 1)")
+        why = not_rigid(t)
+        if why:
+            raise GroundingError(f"camera pose {why}")
         if not (self.fx > 0 and self.fy > 0 and self.width > 0 and self.height > 0
                 and math.isfinite(self.cx + self.cy)):
             raise GroundingError("camera intrinsics need positive focal lengths and image size")

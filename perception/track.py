@@ -53,6 +53,20 @@ than the registration's height gate allows for it), the base view checks that th
 the table with it (a grasp that missed leaves it there)."""
 
 
+def takes_hold(tcp: np.ndarray, opening: float, widest: float, centre: np.ndarray, half: np.ndarray,
+               short_side: float) -> bool:
+    """Whether the hand holds the object of box `centre`, `half` (world [m]) now: its TCP in
+    the box grown by `GRASP_MARGIN`, its fingers closed by that from the `widest` they opened
+    and no wider than the object's `short_side` and that margin."""
+    inside = np.all(np.abs(tcp - centre) <= float(np.max(half)) + GRASP_MARGIN)
+    return bool(inside and opening <= widest - GRASP_MARGIN and opening <= short_side + GRASP_MARGIN)
+
+
+def lets_go(opening: float, narrowest: float) -> bool:
+    """Whether the fingers opened past the narrowest they were since the grasp by `GRASP_MARGIN`."""
+    return opening > narrowest + GRASP_MARGIN
+
+
 class Rig(Protocol):
     """What perception reads of a robot: a view of a camera, ``base`` or ``wrist``, as (RGB,
     z-depth [m], the camera posed in the world, the tool pose at its capture); the tool pose now
@@ -226,10 +240,9 @@ class Tracker:
         hand_yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
         opening = self.rig.opening()
         self._widest = max(self._widest, opening)
-        closed = opening <= self._widest - GRASP_MARGIN
         hold = self.held
         if hold is not None:
-            if opening > hold.narrowest + GRASP_MARGIN:   # the fingers opened: let go
+            if lets_go(opening, hold.narrowest):   # the fingers opened: let go
                 self.held = None
                 self._register()
             elif self._missed(hold, tcp):   # lifted, yet seen where it was grasped: the grasp missed
@@ -244,8 +257,7 @@ class Tracker:
             if d.kind != "object":
                 continue
             half = np.array([*d.footprint, d.height]) / 2
-            inside = np.all(np.abs(tcp - pos) <= half.max() + GRASP_MARGIN)
-            if inside and closed and opening <= d.footprint[1] + GRASP_MARGIN and name not in self.pushed:
+            if name not in self.pushed and takes_hold(tcp, opening, self._widest, pos, half, d.footprint[1]):
                 self.held = Hold(name, rot.T @ (pos - tcp), yaw - hand_yaw, opening, pos, float(tcp[2]))
                 return
             near |= bool(np.hypot(*(tcp[:2] - pos[:2])) <= half[:2].max() + NEAR and tcp[2] <= pos[2] + half[2] + NEAR)

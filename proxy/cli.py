@@ -74,6 +74,16 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--shadow", default=None, metavar="URL",
                    help="mirror each observation to this policy server too and record its chunk beside the "
                         "primary's (needs --record; never delays a reply)")
+    s.add_argument("--client", default=None, metavar="FILE|PRESET",
+                   help="client profile (libero-openpi, reguide-sim, or a file): derive the side channel of a client "
+                        "that sends only openpi's keys (needs --stats; docs/client-profiles.md)")
+    s.add_argument("--detector", default=None, metavar="fitted:DIR",
+                   help="the fitted segmenter the derivation registers scenes with (default: the profile's own)")
+    s.add_argument("--aliases", default=None, metavar="FILE",
+                   help="extra phrases for the instruction parser: {\"objects\": {PHRASE: TYPE}, "
+                        "\"destinations\": {PHRASE: CLASS}}")
+    s.add_argument("--grounding-workers", type=int, default=1, metavar="N",
+                   help="worker processes that register scenes for --client (default 1)")
     s.add_argument("--log-level", default="INFO")
 
     b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
@@ -177,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
                 record_dir=args.record,
                 record_max_bytes=file_size_cap(args.record_max_bytes),
                 shadow=args.shadow,
+                client=args.client,
+                detector=args.detector,
+                aliases=args.aliases,
+                grounding_workers=args.grounding_workers,
             )
             _keep_freed_memory()
             asyncio.run(_serve(config))

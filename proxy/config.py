@@ -49,6 +49,13 @@ class ProxyConfig:
         (the oldest recordings are dropped, and logged).
     shadow: a second policy server each observation is mirrored to, its answers recorded
         beside the primary's (`shadow`; needs record_dir).
+    client: a client profile (a preset name or a file, `derive.profile`): for a client that
+        sends no ``reguide/*`` key, the proxy derives the side channel from its images, state
+        and prompt (needs stats).
+    detector: the fitted segmenter the derivation registers the scene with (``fitted:DIR``);
+        by default the client profile's own.
+    aliases: an alias file of phrases for the instruction parser (`derive.vocabulary`).
+    grounding_workers: worker processes that register scenes for the derivation.
     """
 
     upstreams: tuple[str, ...]
@@ -78,6 +85,10 @@ class ProxyConfig:
     record_dir: str | None = None
     record_max_bytes: int = 2**30
     shadow: str | None = None
+    client: str | None = None
+    detector: str | None = None
+    aliases: str | None = None
+    grounding_workers: int = 1
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -136,6 +147,15 @@ class ProxyConfig:
                 raise ConfigError("--shadow records the shadow's answers: give --record DIR too")
         if self.record_max_bytes < 2**20:
             raise ConfigError(f"--record-max-bytes {self.record_max_bytes} is below 1M")
+        if self.client is not None and self.stats is None:
+            raise ConfigError("--client derives the side channel for guidance: give --stats too")
+        if (self.detector is not None or self.aliases is not None) and self.client is None:
+            raise ConfigError("--detector and --aliases go with --client")
+        if self.detector is not None and not self.detector.startswith("fitted:"):
+            raise ConfigError(f"--detector {self.detector!r}: the derivation's detector is fitted:DIR (a folder "
+                              "written by reguide-sim fit-detector)")
+        if self.grounding_workers < 1:
+            raise ConfigError(f"--grounding-workers {self.grounding_workers} must be at least 1")
         first, largest = self.reconnect_backoff
         if not 0 < first <= largest:
             raise ConfigError(f"reconnect backoff {self.reconnect_backoff} must satisfy 0 < first <= largest")

@@ -15,6 +15,7 @@ import asyncio
 import collections
 import hmac
 import itertools
+import logging
 import time
 from http import HTTPStatus
 
@@ -31,6 +32,7 @@ from picows import (
 
 from . import wire
 from .config import ProxyConfig
+from .derive.stage import Blocked, Waiting
 from .errors import ConfigError, UpstreamFailed, UpstreamUnavailable, WireError
 from .guidance import GuidanceConfig, GuidanceEngine, make
 from .guidance.ablations import Ablations
@@ -114,6 +116,19 @@ class ProxyServer:
                                     list(config.robot_joints) if config.robot_joints else None)
             except ValueError as exc:
                 raise ConfigError(f"--profile {config.profile}: {exc}") from None
+        self.client_profile = self.vocabulary = self.workers = None
+        if config.client is not None:
+            from .derive.profile import load_profile, segmenter_folder
+            from .derive.vocabulary import load_aliases, vocabulary
+
+            self.client_profile = load_profile(config.client)   # a malformed profile fails here, naming the field
+            self.vocabulary = vocabulary(self.stats)
+            if config.aliases is not None:
+                self.vocabulary = load_aliases(config.aliases, self.vocabulary)
+            folder = segmenter_folder(config.detector, config.client)
+            from .derive.grounding import Workers
+
+            self.workers = Workers(folder, config.grounding_workers)   # a segmenter that cannot load fails here
 
     @property
     def port(self) -> int:
@@ -136,6 +151,8 @@ class ProxyServer:
         self.pool.warm()
         if self.shadow is not None:
             self.shadow.warm()
+        if self.workers is not None:   # the worker processes load the segmenter before the first client
+            await asyncio.get_running_loop().run_in_executor(None, self.workers.warm)
         log_event("proxy_listening", host=self.config.host, port=self.port, upstreams=list(self.config.upstreams))
         return self.port
 
@@ -156,6 +173,8 @@ class ProxyServer:
         await self.pool.close()
         if self.shadow is not None:
             await self.shadow.close()
+        if self.workers is not None:
+            self.workers.close()
         if self._server is not None:
             await self._server.wait_closed()
 
@@ -202,7 +221,14 @@ class ProxyServer:
     def _open(self, client: _Client) -> None:
         session_id, peer = next(self._ids), _peer(client.transport)
         recorder = self.recordings.session(session_id, peer) if self.recordings is not None else None
-        client.session = Session(session_id, peer, self._engine(), self.config.trace_dir, recorder)
+        engine = self._engine()
+        derivation = None
+        if engine is not None and self.workers is not None:
+            from .derive.stage import Derivation
+
+            derivation = Derivation(self.client_profile, self.stats, self.vocabulary, self.workers, session_id,
+                                    self.config.replan_steps)
+        client.session = Session(session_id, peer, engine, self.config.trace_dir, recorder, derivation)
         self._clients.add(client)
         self.metrics.sessions.inc()
         self.metrics.active_sessions.inc()
@@ -261,6 +287,26 @@ class ProxyServer:
             return self._refuse(client, "bad_request", f"reguide proxy: bad observation frame: {exc}")
         client.busy = True
         decision = client.session.observe(split)
+        if isinstance(decision, Waiting):   # the scene is being registered, off the loop: this client waits
+            decision.future.add_done_callback(lambda done: self._registered(client, split, t_in, decision, done))
+            return
+        self._decided(client, split, t_in, decision)
+
+    def _registered(self, client: _Client, split: wire.SplitFrame, t_in: float, waiting: Waiting, done) -> None:
+        """A derivation's registration came back: decide on the observation it was made for."""
+        if client.closed:
+            return
+        if done.cancelled() or done.exception() is not None:
+            why = "cancelled" if done.cancelled() else f"{type(done.exception()).__name__}: {done.exception()}"
+            log_event("grounding_failed", logging.WARNING, session=client.session.id, error=why)
+            step = Blocked(f"no derived guidance: the registration failed ({why})")
+        else:
+            step = waiting.then(done.result())
+        self._decided(client, split, t_in, client.session.observe_derived(split, step))
+
+    def _decided(self, client: _Client, split: wire.SplitFrame, t_in: float, decision) -> None:
+        """Answer an observation the session has decided on: with the proxy's own chunk, or
+        through the upstream."""
         if decision is not None and not decision.query:  # a transport chunk of the proxy's own
             client.transport.send(WSMsgType.BINARY, client.session.own_reply(split, decision, t_in))
             client.session.sent(time.perf_counter())

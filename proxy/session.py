@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from . import wire
+from .derive.stage import Blocked, Derivation, Ready, Waiting
 from .errors import WireError
 from .guidance import Decision, GuidanceEngine
 from .logs import log_event
@@ -50,7 +51,8 @@ class Session:
     """State of one client connection."""
 
     def __init__(self, session_id: int, peer: str, engine: GuidanceEngine | None = None,
-                 trace_dir: str | None = None, recorder: Recorder | None = None) -> None:
+                 trace_dir: str | None = None, recorder: Recorder | None = None,
+                 derivation: Derivation | None = None) -> None:
         self.id = session_id
         self.peer = peer
         self.requests = 0
@@ -65,6 +67,8 @@ class Session:
         self.recorder = recorder
         self._frame: bytes | None = None  # the frame in flight, kept for the recording
         self.shadow_pending: int | None = None  # the step whose observation the shadow has
+        self.derivation = derivation  # derives the side channel of a client that sends none (--client)
+        self._derived: dict[str, Any] = {}  # what the derivation says of this request, for its reply
         self._trace = None
         if trace_dir is not None:
             path = Path(trace_dir)
@@ -89,13 +93,41 @@ class Session:
             self._frame = bytes(frame)  # it may be a view into the socket's read buffer
         return split
 
-    def observe(self, split: wire.SplitFrame) -> Decision | None:
-        """The engine's decision on an observation (None without guidance)."""
+    def observe(self, split: wire.SplitFrame) -> Decision | Waiting | None:
+        """The engine's decision on an observation (None without guidance). With a derivation
+        and no ``reguide/*`` key in the frame, the side channel is derived first; while the
+        scene is being registered the answer is a `derive.stage.Waiting`, whose result goes
+        to `observe_derived`."""
         if self.engine is None:
             return None
+        self._derived = {}
+        if self.derivation is not None and not split.side:
+            step = self.derivation.observe(split.observation)
+            if isinstance(step, Waiting):
+                return step
+            return self.observe_derived(split, step)
+        return self._observe(split, split.side)
+
+    def observe_derived(self, split: wire.SplitFrame, step: Ready | Blocked) -> Decision | None:
+        """The engine's decision on a derived side channel, or a pass-through that says why
+        there is none."""
+        if self.engine is None:
+            return None
+        d = self.derivation
+        self._derived = {"derived_episode": d.episode}
+        if d.requests == 1 and d.episodes.count:
+            self._derived["boundary"] = d.episodes.last_why
+        if isinstance(step, Blocked):
+            self.pending = None
+            self._derived["cause"] = step.cause
+            return None
+        self._derived["derived"] = d.describe()
+        return self._observe(split, step.side)
+
+    def _observe(self, split: wire.SplitFrame, side) -> Decision | None:
         start = time.perf_counter()
         try:
-            self.pending = self.engine.observe(split.side)
+            self.pending = self.engine.observe(side)
             if self.engine.wants_first_frame:  # S1: once an episode, the first settled frame
                 image = split.observation.get(self.engine.config.image_key)
                 if isinstance(image, np.ndarray):
@@ -117,6 +149,7 @@ class Session:
         """The ``reguide`` map added to a result: scalars and strings only (openpi's
         ActionChunkBroker slices every array leaf of a result)."""
         base = {"mode": "passthrough", "cause": self.unguided, "stage": "none", "transports_left": 0}
+        base |= self._derived
         if decision is not None:
             base |= {k: v for k, v in decision.info.items() if isinstance(v, (str, int, float, bool))}
         return base | {
@@ -160,6 +193,8 @@ class Session:
         if self.engine is None or self.pending is None:
             if INFO_KEY_PACKED not in reply and b"server_timing" not in reply:
                 info = self.info(split, timing)
+                if self._derived:   # a derived side channel that could not be had: the trace says why
+                    self._write_trace(info)
                 return self._recorded(reply, wire.append_entry(reply, INFO_KEY, info), info)
             result = wire.unpackb(reply)
             if not isinstance(result, dict):
@@ -168,6 +203,8 @@ class Session:
                 raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
             self._own_timing(result)
             result[INFO_KEY] = self.info(split, timing)
+            if self._derived:
+                self._write_trace(result[INFO_KEY])
             return self._recorded(reply, wire.packb(result), result[INFO_KEY])
         result = wire.unpackb(reply)
         if not isinstance(result, dict) or not isinstance(result.get("actions"), np.ndarray):

@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from perception.camera import quat_matrix
 from perception.errors import GroundingError
 from stats.model import Clause
 from stats.schema import Shape
@@ -33,18 +34,6 @@ QUAT_NORM = (0.5, 2.0)
 """A quaternion whose norm lies outside this is refused, not normalised: it is not a rotation
 that lost precision on the way, it is something else."""
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
-
-
-def quat_matrix(q) -> np.ndarray:
-    """The 3x3 rotation of a quaternion (w, x, y, z), normalised first."""
-    w, x, y, z = (float(v) for v in q)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 class Entity(NamedTuple):

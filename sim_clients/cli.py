@@ -11,6 +11,8 @@
     reguide-sim backbone-speed --checkpoint visuomotor/ [--queries 200]
     reguide-sim backbone-probe --checkpoint visuomotor/ [--cells O4,O7]   (does it go where the object is?)
     reguide-sim compare RUN_A RUN_B [-o comparison.md]   (two bench folders, episode by episode)
+    reguide-sim fit-detector DEMOS --out DIR   (the segmenter the proxy's --client derivation registers with)
+    reguide-sim registration --stats STATS --out DIR   (that derivation's grounding of every cell's first states)
 """
 
 from __future__ import annotations
@@ -128,6 +130,8 @@ def _parser() -> argparse.ArgumentParser:
                         "horizontal error)")
     m.add_argument("--no-refine", action="store_true",
                    help="perception methods: register once, no wrist refinement or arrival correction")
+    m.add_argument("--detector", type=Path, default=None, metavar="DIR",
+                   help="reguide:zero: the proxy's fitted segmenter (default: the reguide-sim preset's own)")
     m.add_argument("--workers", type=int, default=2)
     m.add_argument("--max-steps", type=int, default=520)
     m.add_argument("--out", type=Path, default=Path("out/bench"))
@@ -162,6 +166,21 @@ def _parser() -> argparse.ArgumentParser:
     k.add_argument("a", type=Path, help="a folder `bench --out` wrote")
     k.add_argument("b", type=Path)
     k.add_argument("-o", "--out", type=Path, default=None, help="also write the comparison (markdown) here")
+    fd = sub.add_parser("fit-detector", help="fit the proxy's segmenter on the demonstrations (for --client)")
+    fd.add_argument("demos", type=Path, help="the demonstrations the statistics are mined from (reguide-sim record)")
+    fd.add_argument("--out", type=Path, required=True, help="the segmenter's folder")
+    fd.add_argument("--client", default="reguide-sim", help="the client profile whose base camera sees the frames")
+    fd.add_argument("--per-task", type=int, default=25, help="demonstrations of each task to fit on")
+    fd.add_argument("--frames", type=int, default=4, help="frames of each demonstration, the first included")
+    fd.add_argument("--epochs", type=int, default=20)
+    rg = sub.add_parser("registration", help="the proxy's derived grounding (--client reguide-sim) of every cell's "
+                                             "first states, against the simulator")
+    rg.add_argument("--stats", type=Path, required=True, help="the statistics the proxy runs with (its vocabulary)")
+    rg.add_argument("--detector", type=Path, default=None, metavar="DIR", help="a fitted segmenter (default: the "
+                                                                                 "preset's own)")
+    rg.add_argument("--cells", default="all")
+    rg.add_argument("--trials", type=int, default=10)
+    rg.add_argument("--out", type=Path, required=True)
     gr = sub.add_parser("grounding", help="the perception grounding of one episode's first scene, drawn")
     gr.add_argument("--cell", required=True, help="cell name, axis letter or 'all'")
     gr.add_argument("--trial", type=int, default=0)
@@ -286,29 +305,39 @@ def _compare(args) -> None:
         args.out.write_text(text)
 
 
+def _registration(args) -> None:
+    from .benchmark.registration import measure
+
+    if args.trials < 1:
+        raise ValueError("--trials must be at least 1")
+    result = measure(args.stats, args.detector, args.cells, args.trials, args.out)
+    print(f"report: {args.out / 'report.md'}; all: {result['summary']['all']}")
+
+
+def _fit_detector(args) -> None:
+    import json
+
+    from proxy.derive.profile import load_profile
+
+    from .appearance import fit_detector
+
+    if args.per_task < 1 or args.frames < 1 or args.epochs < 1:
+        raise ValueError("--per-task, --frames and --epochs must be at least 1")
+    summary = fit_detector(args.demos, args.out, load_profile(args.client), args.per_task, args.frames, args.epochs)
+    print(json.dumps(summary, indent=1))
+
+
 def _bench(args) -> None:
     from .benchmark import report
     from .benchmark.run import BenchConfig, run
 
     _checkpoint(args)
     cfg = BenchConfig(
-        args.checkpoint,
-        args.stats,
-        args.cells,
-        args.trials,
-        tuple(args.methods.split(",")),
-        args.chunk,
-        args.replan_steps,
-        args.workers,
-        args.out,
-        args.max_steps,
-        args.backbone,
-        args.ray,
-        args.serve_host,
-        args.resume,
-        args.cells_file,
-        args.tolerance_floor,
-        not args.no_refine,
+        checkpoint=args.checkpoint, stats=args.stats, cells=args.cells, trials=args.trials,
+        methods=tuple(args.methods.split(",")), chunk=args.chunk, replan_steps=args.replan_steps,
+        workers=args.workers, out=args.out, max_steps=args.max_steps, backbone=args.backbone, ray=args.ray,
+        serve_host=args.serve_host, resume=args.resume, cells_file=args.cells_file,
+        tolerance_floor=args.tolerance_floor, refine=not args.no_refine, detector=args.detector,
     )
     print(f"report: {report.write(run(cfg), args.out)}")
 
@@ -561,6 +590,8 @@ def main(argv: list[str] | None = None) -> int:
             "bench": _bench,
             "compare": _compare,
             "grounding": _grounding,
+            "fit-detector": _fit_detector,
+            "registration": _registration,
         }[args.command](args)
     except (KeyError, ValueError, IndexError, FileNotFoundError, EpisodeError, RuntimeError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc

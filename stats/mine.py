@@ -104,6 +104,7 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
     carries: dict[str, list[dict]] = defaultdict(list)
     no_progress, no_progress_after = [], []
     types_seen: dict[str, dict] = {}
+    fixtures_seen: dict[str, dict] = {}
     scenes: dict[str, dict] = {}
     pushes: list[dict] = []
     complete = 0
@@ -121,9 +122,13 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
         kappa_r += [kr] if kr is not None else []
         events = demo_events(demo, cfg.engagement_window, cfg.onset_height)
         _scene(scenes, demo, embed)
-        for e in demo.entities:
+        for i, e in enumerate(demo.entities):
             if e.kind == "object":
-                types_seen.setdefault(e.type, {"shape": e.shape, "half_extents_local": e.half_extents_local.tolist()})
+                seen = types_seen.setdefault(e.type, {"shape": e.shape, "names": set(),
+                                                      "half_extents_local": e.half_extents_local.tolist()})
+                seen["names"].add(e.name)
+            elif e.kind == "fixture":
+                _fixture(fixtures_seen, demo, i, e)
         for k, (clause, ev) in enumerate(zip(demo.clauses, events)):
             if clause.relation == "push_toward":
                 pushes += [p for p in [_push(demo, clause, rot, cfg)] if p is not None]
@@ -169,6 +174,7 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
         "types": _types(grasps, pushes, types_seen, cfg),
         "slices": _slices(grasps, types_seen, cfg),
         "classes": _classes(carries, cfg),
+        "fixtures": {k: {**v, "names": sorted(v["names"])} for k, v in sorted(fixtures_seen.items())},
         "scenes": {k: _finish_scene(v) for k, v in sorted(scenes.items())},
         "push": _pushes(pushes, cfg),
     }
@@ -417,8 +423,25 @@ def _types(grasps: list[_Grasp], pushes: list[dict], seen: dict, cfg: MiningConf
             "gripper_band": _r(_q([g.gripper_at_onset for g in rows], cfg.upper)),
             "gripper_change_band": _r(_q([g.gripper_change for g in rows], cfg.upper)),
             "pushed": sum(p["type"] == t for p in pushes),
+            "names": sorted(meta["names"]),
         }
     return out
+
+
+def _fixture(seen: dict, demo: Demo, index: int, e) -> None:
+    """A fixture type's geometry as the demonstrations show it (the grounding's declared sizes
+    and destination areas): its descriptor, its box in its own frame, each region's centre and
+    half-extents in that frame, relative to the box's centre, at the first frame; and the names
+    it had."""
+    entry = seen.get(e.type)
+    if entry is None:
+        rot = rotations(demo.entity_quat[0, index:index + 1])[0].as_matrix()
+        centre = demo.entity_pos[0, index]
+        regions = {r: {"centre": _r(rot.T @ (np.asarray(c) - centre)),
+                       "half_extents": _r(np.abs(rot.T) @ np.asarray(h))} for r, (c, h) in sorted(e.regions.items())}
+        entry = seen[e.type] = {"shape": e.shape, "half_extents_local": _r(e.half_extents_local), "regions": regions,
+                                "names": set()}
+    entry["names"].add(e.name)
 
 
 _LEVELS = (

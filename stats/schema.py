@@ -87,6 +87,7 @@ class TypeStats:
     gripper_band: float | None = None         # [m] Q.95 of the finger opening at carry start
     gripper_change_band: float | None = None  # [m] Q.95 of its change over the three frames before
     pushed: int = 0                           # pushes of this type that were mined (its push identity, U2)
+    names: tuple[str, ...] = ()               # the names its entities had in the demonstrations (the vocabulary)
 
 
 @dataclass(frozen=True)
@@ -142,6 +143,25 @@ class ClassStats:
     release_tilt: float | None = None     # [rad] Q.5 tilt of the object at release
     dwell_steps: float | None = None      # [steps] Q.95 of the steps spent within the carry radius (G11)
     release_steps: float | None = None    # [steps] Q.95 of the steps the object takes to settle
+
+
+@dataclass(frozen=True)
+class RegionGeometry:
+    """A destination area of a fixture, in the fixture's own frame, from its box's centre [m]."""
+
+    centre: Vec3
+    half_extents: Vec3
+
+
+@dataclass(frozen=True)
+class FixtureStats:
+    """A fixture type as the demonstrations show it: what the grounding declares of it (its
+    descriptor and box, its destination areas) and the names it had (the vocabulary)."""
+
+    shape: Shape | None
+    half_extents_local: Vec3
+    regions: dict[str, RegionGeometry]
+    names: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -206,6 +226,7 @@ class Stats:
     classes: dict[str, ClassStats]
     scenes: dict[str, SceneStats]
     push: PushStats | None = None   # None: the demonstrations held no push
+    fixtures: dict[str, FixtureStats] = field(default_factory=dict)   # absent in files mined before it
     demos: int = 0
     sources: tuple[str, ...] = ()
     path: str = ""
@@ -234,6 +255,8 @@ class Stats:
         if "push" not in data:
             raise StatsInputError(path, "missing (null where the demonstrations held no push)", field="push")
         parts["push"] = None if data["push"] is None else _convert(PushStats, data["push"], "push", path)
+        if "fixtures" in data:
+            parts["fixtures"] = _convert(_HINTS["fixtures"], data["fixtures"], "fixtures", path)
         return Stats(**parts, demos=int(data.get("demos") or 0), sources=tuple(data.get("sources") or ()),
                      path=str(path), raw=data)
 

@@ -4,8 +4,6 @@ process; bare it replays the habit, through the real proxy ReGuide rebinds it.""
 
 from __future__ import annotations
 
-import json
-
 import pytest
 
 from proxy.procs import start_proxy
@@ -15,10 +13,6 @@ from sim_clients.benchmark import report
 from sim_clients.cells import get_cell, initial_state
 from sim_clients.env import TabletopEnv
 from sim_clients.episode import EpisodeConfig, run_episode
-from sim_clients.record import demonstrations, write
-from sim_clients.tasks import TRAIN
-from stats.mine import mine
-from stats.readers import read
 
 ONE_PER_AXIS = ("A1", "B2", "C1", "D2")
 
@@ -30,12 +24,9 @@ def habitual():
 
 
 @pytest.fixture(scope="module")
-def stats_path(tmp_path_factory):
+def stats_path(sim_recording):
     """Statistics mined from 5 demonstrations of every training task (enough for every class)."""
-    path = tmp_path_factory.mktemp("stats")
-    write(path / "demos.hdf5", list(demonstrations(list(TRAIN.values()), 5)))
-    (path / "stats.json").write_text(json.dumps(mine(read(path / "demos.hdf5"))))
-    return path / "stats.json"
+    return sim_recording / "stats.json"
 
 
 def test_the_habit_is_the_training_task_of_the_scene_nearest_the_prompt():

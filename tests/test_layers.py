@@ -38,7 +38,7 @@ def offenders(package: str, forbidden: tuple[str, ...]) -> list[str]:
 
 @pytest.mark.parametrize("package,forbidden", [
     ("stats", ("sim_clients", "robot_client", "proxy", "perception")),   # readers of other worlds plug in
-    ("perception", ("proxy", "sim_clients", "robot_client", "stats")),   # a pure library under the clients and the proxy
+    ("perception", ("proxy", "sim_clients", "robot_client", "stats")),   # a library under the clients and the proxy
     ("proxy", ("sim_clients", "robot_client")),                          # the product stands alone
 ])
 def test_no_package_imports_one_above_it(package, forbidden):

@@ -283,7 +283,9 @@ def _close_table(methods: dict, comp: tuple[str, ...] = COMPOSITIONAL) -> list[s
 
 
 def _perception(m: str) -> bool:
-    return m == "reguide:perception" or m.startswith("reguide:perception=")
+    """A method grounded otherwise than by the simulator: the client's perception, or the
+    proxy's own derivation for a client that sends no side channel (``reguide:zero``)."""
+    return m in ("reguide:perception", "reguide:zero") or m.startswith("reguide:perception=")
 
 
 def _grounding_table(methods: dict, names: list[str], out: Path,

@@ -8,7 +8,10 @@ for the hand-back replacement study (`proxy.guidance.replacement`), or ``reguide
 (``reguide:perception=SPEC`` for a detector other than ``geometric``: ``oracle-seg``,
 ``grounding-dino:DIR``, ``owlv2:DIR``): the full method with the side channel from the
 perception grounding (`perception.PerceivedScene`) instead of the simulator, its proxy's
-horizontal tolerances floored by `BenchConfig.tolerance_floor`.
+horizontal tolerances floored by `BenchConfig.tolerance_floor`; or ``reguide:zero``: the full
+method for a client that sends only openpi's keys (no side channel at all), the proxy deriving
+it from the images, the state and the prompt (``--client reguide-sim``, its fitted segmenter
+or `BenchConfig.detector`).
 
 Episodes run in a pool of local worker processes, or, with ``ray`` set, as tasks on a Ray
 cluster (``"local"`` starts a Ray instance on this machine; an address joins a running
@@ -56,10 +59,11 @@ class BenchConfig:
     cells_file: Path | None = None   # cells defined in a file (`cell_files`) instead of the built-in ones
     tolerance_floor: float | None = None   # [m] the perception methods' proxies: --tolerance-floor
     refine: bool = True              # perception methods: wrist refinement and arrival correction
+    detector: Path | None = None     # reguide:zero: the proxy's fitted segmenter (default: the preset's own)
 
 
 SAME_RUN = ("checkpoint", "stats", "chunk", "replan_steps", "max_steps", "backbone", "cells_file", "tolerance_floor",
-            "refine")
+            "refine", "detector")
 """What must agree for the episodes of an interrupted run to be kept by --resume."""
 
 
@@ -71,10 +75,12 @@ def proxy_flags(method: str) -> list[str]:
 
     name, _, variant = method.partition(":")
     if name != "reguide" or (":" in method and not variant):
-        raise ValueError(f"method {method!r}: choose bare, reguide, reguide:A1..A6, reguide:replace=default|hold "
-                         "or reguide:perception[=SPEC]")
+        raise ValueError(f"method {method!r}: choose bare, reguide, reguide:A1..A6, reguide:replace=default|hold, "
+                         "reguide:perception[=SPEC] or reguide:zero")
     if variant == "" or perception(method):   # perception: the full method, grounded by perception (the client's)
         return []
+    if variant == ZERO:   # the proxy derives the side channel of a client that sends none
+        return ["--client", "reguide-sim"]
     if variant.startswith("replace="):
         mode = variant.split("=", 1)[1]
         if mode not in MODES[1:]:
@@ -83,6 +89,10 @@ def proxy_flags(method: str) -> list[str]:
     ablation = variant.replace("+", ",")
     Ablations.parse(ablation)
     return ["--ablation", ablation]
+
+
+ZERO = "zero"
+"""The method variant of a client that sends no side channel (``reguide:zero``)."""
 
 
 def perception(method: str) -> str | None:
@@ -100,6 +110,37 @@ def perception(method: str) -> str | None:
     except GroundingError:
         raise ValueError(f"method {method!r}: the detector is one of {', '.join(SPECS)}") from None
     return f"perception:{spec}"
+
+
+def _sha256(path: Path) -> str:
+    """The sha256 of a file, or of a folder's files (their relative paths and contents, sorted)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for f in files:
+        if path.is_dir():
+            h.update(str(f.relative_to(path)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def provenance(**inputs: Path | None) -> dict:
+    """Where a result came from: the commit of this checkout (with ``+dirty`` where it has
+    changes) and the sha256 of each input file or folder given."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                                check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        commit += "+dirty" if dirty else ""
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    return {"commit": commit, **{f"{k}_sha256": _sha256(Path(v)) for k, v in inputs.items()
+                                 if v is not None and Path(v).exists()}}
 
 
 def _config(cfg: BenchConfig) -> dict:
@@ -185,11 +226,15 @@ def run(cfg: BenchConfig) -> dict:
                 continue
             extra = ["--stats", str(cfg.stats), "--replan-steps", str(cfg.replan_steps)] + flags[method]
             grounding = perception(method)
-            if grounding and cfg.tolerance_floor is not None:
+            zero = method.partition(":")[2] == ZERO
+            if (grounding or zero) and cfg.tolerance_floor is not None:
                 extra += ["--tolerance-floor", str(cfg.tolerance_floor)]
+            if zero:
+                extra += ["--grounding-workers", str(max(cfg.workers, 1))]
+                extra += ["--detector", f"fitted:{cfg.detector}"] if cfg.detector is not None else []
             proxy = stack.enter_context(start_proxy([backbone.url] * max(cfg.workers, 1), host=cfg.serve_host,
                                                     extra=extra))
-            urls[method] = (proxy.url, grounding or True)
+            urls[method] = (proxy.url, False if zero else grounding or True)
         cells_file = str(cfg.cells_file) if cfg.cells_file else None
         diagnostic = cfg.backbone == "habitual"  # it reads the simulator's state (diagnostic/state)
         jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps, cells_file, diagnostic,
@@ -216,6 +261,8 @@ def run(cfg: BenchConfig) -> dict:
                 shown.set_postfix_str(", ".join(f"{m} {wins[m]}/{done[m]}" for m in cfg.methods), refresh=False)
                 shown.update()
     results = {"config": _config(cfg), "wall_s": round(time.time() - start, 1), "resumed": len(kept),
+               "provenance": provenance(stats=cfg.stats, checkpoint=cfg.checkpoint, detector=cfg.detector,
+                                        cells_file=cfg.cells_file),
                "methods": collect(records, list(cfg.methods), [(c.name, c.axis) for c in cells])}
     (cfg.out / "results.json").write_text(json.dumps(results))
     return results

@@ -219,3 +219,40 @@ def test_the_scripted_policy_plans_the_expert_chunk_and_makes_placements_in_orde
     assert policy.infer({KEY: view})["actions"][0, 0] > 0 and policy.experts["x"][0] == 0
     with pytest.raises(ValueError, match="diagnostic/libero"):
         policy.infer({"prompt": "x"})
+
+
+def test_the_libero_openpi_preset_projects_each_body_onto_its_pixel_of_the_image_openpi_sends():
+    """The ``libero-openpi`` client profile (proxy/derive/presets): a body's box centre,
+    projected through the preset's camera, lands on a pixel of that body in the image as openpi's
+    LIBERO example sends it (robosuite's render turned a half turn, resized with padding to 224),
+    once the preset has undone its flip; the state decodes to the TCP LIBERO reports."""
+    from proxy.derive.profile import load_profile
+
+    profile = load_profile("libero-openpi")
+    cell = C.CELLS["A1"]
+    world = LiberoWorld(C.bddl_path(cell))
+    try:
+        world.reset(C.initial_states(cell)[0][0], int(C.initial_states(cell)[1][0]))
+        for _ in range(5):
+            world.step(IDLE)
+        seg = world.inner.sim.render(camera_name="agentview", width=256, height=256, segmentation=True)
+        geoms = seg[..., 1] if seg.shape[-1] == 2 else seg[..., 0]
+        sent = geoms[::-1, ::-1]    # openpi's img[::-1, ::-1] of robosuite's render
+        idx = ((np.arange(224) + 0.5) * 256 / 224).astype(int)   # its resize to 224 (no padding for a square)
+        seen = profile.image("base", sent[np.ix_(idx, idx)])
+        camera = profile.camera("base")
+        model = world.model
+        hits = 0
+        for e in world.entities():
+            if e.kind == "region":
+                continue
+            (u, v), = camera.project(np.asarray([e.pos]))[0]
+            geom = int(seen[int(v), int(u)])
+            body = int(model.geom_bodyid[geom]) if 0 <= geom < model.ngeom else -1
+            hits += body in world._bodies[e.name]
+        assert hits >= len([e for e in world.entities() if e.kind != "region"]) - 1   # one may hide behind another
+        pos, rot, opening = profile.tool_pose(world.proprio())
+        tcp, quat, fingers = world.tcp()
+        assert np.abs(pos - tcp).max() < 1e-3 and opening == pytest.approx(fingers[0] - fingers[1], abs=1e-3)
+    finally:
+        world.close()

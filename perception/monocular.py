@@ -1,0 +1,227 @@
+"""Registration of a scene from one calibrated RGB image (no depth), and the instruction's
+referents among what it found.
+
+`register_image`: the fitted segmenter's segments (`segmenter`), each placed on the support
+plane by the silhouette of its label's declared solid (`silhouette.fit`), corrected by the
+residual the demonstrations show for that label. A segment its label's solid does not explain
+(the silhouette overlaps it by less than `FIT_IOU`), or of a colour no label explains, is an
+object of a size of its own, measured from the image (`silhouette.measure`): the candidates for
+an unseen object.
+
+`resolve`: the parsed clauses (`language`) to the registered instances: an object phrase of a
+known type takes an instance of that type that its solid explains, else the unexplained
+instance that best matches its colour words (and size words), else any unexplained one; a
+destination phrase takes an instance of its class; among several, the spatial phrase decides
+(`phrases.pick`), else the one the silhouette explains best.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from .camera import Camera
+from .errors import GroundingError
+from .language import COLOURS, ParsedClause, Phrase
+from .phrases import pick
+from .segment import Plane
+from .segmenter import UNKNOWN, Segment, Segmenter
+from .silhouette import Placed, Solid, fit, measure
+
+FIT_IOU = 0.55
+"""A label's solid explains a segment when their silhouettes overlap by at least this."""
+MIN_UNKNOWN = 40
+"""[px] An unexplained segment smaller than this is not an object candidate (an edge, a shadow)."""
+OBJECT_HEIGHT = (0.004, 0.35)
+"""[m] The heights an unseen object may have."""
+HAND_MARGIN = 3
+"""[px] A segment of no label this near the hand's box is taken for the hand."""
+
+
+class ReferentError(GroundingError):
+    """An instructed object or destination that nothing registered matches."""
+
+
+@dataclass(frozen=True)
+class Found:
+    """A registered instance: a name unique in the scene, its label (an appearance label, or
+    ``unknown``), kind, pose and solid, how well the solid explains its segment, and the
+    segment's colour and size."""
+
+    name: str
+    label: str
+    kind: str
+    pos: np.ndarray       # centre of its box, world [m]
+    yaw: float            # [rad]
+    solid: Solid
+    iou: float
+    explained: bool       # its label's declared solid explains its segment
+    colour: np.ndarray    # (3,) RGB in [0, 1]
+    pixels: int
+
+
+def register_image(rgb: np.ndarray, camera: Camera, plane: Plane, model: Segmenter,
+                   exclude: np.ndarray | None = None) -> Registration:
+    """Every instance the image shows on the plane (see the module's docstring)."""
+    segments = model.segments(rgb, exclude)
+    if exclude is not None:   # what no label explains next to the hand is the rest of the hand
+        near = ndimage.binary_dilation(exclude, iterations=HAND_MARGIN)
+        segments = [s for s in segments if s.label != UNKNOWN or not (s.mask & near).any()]
+    union = np.zeros(rgb.shape[:2], bool) if exclude is None else exclude.copy()
+    for seg in segments:
+        union |= seg.mask
+    out = Registration(camera, plane, model)
+    count: dict[str, int] = {}
+    for seg in segments:
+        hidden = union & ~seg.mask   # the hand and the other instances may hide part of it
+        placed = _place(seg, camera, plane, model, hidden)
+        if placed is None:
+            continue
+        k = count[placed[0]] = count.get(placed[0], 0) + 1
+        f = Found(f"{placed[0]}_{k}", *placed)
+        out.found.append(f)
+        out.segments[f.name] = (seg, hidden)
+    return out
+
+
+class Registration:
+    """What `register_image` found, with each instance's segment kept (in the process that
+    registered it) so that an instance can be fitted again as another label (`refit`)."""
+
+    def __init__(self, camera: Camera, plane: Plane, model: Segmenter) -> None:
+        self.camera, self.plane, self.model = camera, plane, model
+        self.found: list[Found] = []
+        self.segments: dict[str, tuple[Segment, np.ndarray]] = {}
+
+    def take(self, f: Found) -> None:
+        """`f` (a refitted instance) stands for the instance of its name."""
+        self.found = [f if g.name == f.name else g for g in self.found]
+
+    def measured(self, f: Found) -> Found | None:
+        """`f`'s segment as an object of no known type: its size measured from the segment."""
+        if not f.explained and f.label == UNKNOWN:
+            return f
+        seg, hidden = self.segments[f.name]
+        placed = _place(replace_label(seg, UNKNOWN), self.camera, self.plane, self.model, hidden)
+        return None if placed is None else Found(f.name, *placed)
+
+    def refit(self, f: Found, label: str) -> Found | None:
+        """`f`'s segment fitted with `label`'s solid: the instance as that label, if its solid
+        explains the segment."""
+        x = self.model.labels.get(label)
+        seg, hidden = self.segments[f.name]
+        if x is None:
+            return None
+        placed = fit(self.camera, seg.mask, x.solid, self.plane, hidden=hidden)
+        if placed is None or placed.iou < FIT_IOU:
+            return None
+        return Found(f.name, label, x.kind, placed.pos + np.r_[x.residual, 0.0], placed.yaw, x.solid, placed.iou,
+                     True, f.colour, f.pixels)
+
+
+def replace_label(seg: Segment, label: str) -> Segment:
+    return Segment(label, seg.mask, seg.pixels, seg.colour, seg.confidence)
+
+
+def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden: np.ndarray):
+    label = model.labels.get(seg.label)
+    if label is not None:
+        placed = fit(camera, seg.mask, label.solid, plane, hidden=hidden)
+        if placed is not None and placed.iou >= FIT_IOU:
+            pos = placed.pos + np.r_[label.residual, 0.0]
+            return label.name, label.kind, pos, placed.yaw, label.solid, placed.iou, True, seg.colour, seg.pixels
+    if seg.pixels < MIN_UNKNOWN:
+        return None
+    solid = measure(camera, seg.mask, plane)
+    if solid is None or not OBJECT_HEIGHT[0] <= solid.height <= OBJECT_HEIGHT[1]:
+        return None
+    placed: Placed | None = fit(camera, seg.mask, solid, plane, hidden=hidden)
+    if placed is None:
+        return None
+    return UNKNOWN, "object", placed.pos, placed.yaw, solid, placed.iou, False, seg.colour, seg.pixels
+
+
+def _colour_distance(phrase: Phrase, colour: np.ndarray) -> float:
+    if not phrase.colours:
+        return 0.0
+    return min(float(np.linalg.norm(np.asarray(COLOURS[c]) - colour)) for c in phrase.colours)
+
+
+def _size_score(phrase: Phrase, f: Found) -> float:
+    """Lower for an instance that fits the phrase's size words (small: smaller volume)."""
+    volume = 8 * f.solid.half[0] * f.solid.half[1] * f.solid.half[2]
+    if any(s in ("small", "little", "short") for s in phrase.sizes):
+        return volume
+    if any(s in ("big", "large", "tall", "long", "wide") for s in phrase.sizes):
+        return -volume
+    return 0.0
+
+
+def _choose(phrase: Phrase, candidates: list[Found], found: list[Found], instruction: str) -> Found | None:
+    if not candidates:
+        return None
+    if len(candidates) > 1:
+        landmarks = {f.label.split("_")[0]: f.pos for f in found if f not in candidates}
+        name = pick(instruction, phrase.noun.split()[-1], {f.name: f.pos for f in candidates}, landmarks)
+        if name is not None:
+            return next(f for f in candidates if f.name == name)
+    return min(candidates, key=lambda f: (_colour_distance(phrase, f.colour), _size_score(phrase, f), -f.iou))
+
+
+def resolve(clauses: tuple[ParsedClause, ...], registration: Registration, instruction: str
+            ) -> list[tuple[Found, Found]]:
+    """For each clause, the (object, destination) instances it names; `ReferentError` names
+    the phrase nothing matches. Destinations first (a fixture of the phrase's class; where the
+    segmenter labelled none, an instance its solid explains once fitted again as that class),
+    then objects: an instance of the phrase's type; where there is none, one fitted again as
+    that type (`Registration.refit`); and for a phrase of no known type (or a familiar noun no
+    instance of its type answers), what no type explains: the unexplained instances, and the
+    instances of types the instruction does not name, that match its colour words, fitted again
+    as an object of their own measured size (`Registration.measured`)."""
+    taken: set[str] = set()
+    dests = []
+    for c in clauses:
+        found = registration.found
+        candidates = [f for f in found if f.kind == "fixture" and f.label == c.destination.target]
+        if not candidates:   # a destination the segmenter did not label (a fixture on a host it never saw it on)
+            candidates = [g for g in (registration.refit(f, c.destination.target) for f in found
+                                      if not f.explained and f.name not in taken) if g is not None]
+        dest = _choose(c.destination, candidates, found, instruction)
+        if dest is None:
+            raise ReferentError(f"no registered instance matches the destination {c.destination.text!r}")
+        registration.take(dest)
+        taken.add(dest.name)
+        dests.append(dest)
+    named = {c.object.target for c in clauses} | {c.destination.target for c in clauses}
+    out = []
+    for c, dest in zip(clauses, dests):
+        found = registration.found
+        free = [f for f in found if f.name not in taken]
+        candidates = [f for f in free if f.kind == "object" and f.explained and f.label == c.object.target]
+        if not candidates and c.object.target is not None:   # a familiar object the segmenter did not label
+            candidates = [g for g in (registration.refit(f, c.object.target) for f in free if not f.explained)
+                          if g is not None]
+        if not candidates:   # an unseen object, or a familiar name over a new geometry: what no type explains
+            others = [f for f in free if not f.explained or f.label not in named or f.kind == "fixture"]
+            coloured = [f for f in others if c.object.colours and _colour_distance(c.object, f.colour) < COLOUR_MATCH]
+            pool = coloured or [f for f in free if not f.explained]
+            candidates = [g for g in (registration.measured(f) for f in pool) if g is not None]
+        obj = _choose(c.object, candidates, found, instruction)
+        if obj is None:
+            raise ReferentError(f"no registered instance matches the object {c.object.text!r}")
+        registration.take(obj)
+        taken.add(obj.name)
+        out.append((obj, dest))
+    return out
+
+
+COLOUR_MATCH = 0.45
+"""A segment's colour is the phrase's colour word within this distance in RGB [0, 1]."""
+
+
+def footprint_yaw(yaw: float) -> float:
+    """A yaw in (-pi/2, pi/2] (a box is the same turned by a half turn)."""
+    return (yaw + math.pi / 2) % math.pi - math.pi / 2

@@ -1,0 +1,254 @@
+"""Registration from one calibrated RGB image (no depth): an instance standing on a known
+support plane is placed where a box (or an upright cylinder) of its declared size, standing on
+the plane, projects onto its image segment.
+
+A segment's footprint is first placed from its lowest pixels (where it meets the plane: their
+rays cut the plane) pushed back by half its declared depth; then the pose (x, y and, for a
+footprint that is not round, the yaw) is refined by maximising the overlap of the projected
+silhouette with the segment (`fit`). The height and footprint of an instance no known type
+explains are measured from the segment itself (`measure`): its width from the plane points of
+its lowest pixels, its height from where its top pixels' rays pass over the footprint.
+
+Units: metres, radians; the camera is `camera.Camera` (OpenCV axes); the plane is
+`segment.Plane`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera
+from .segment import Plane
+
+ROUND_SIDES = 16
+"""Points on each circle of an upright cylinder's silhouette."""
+STEPS = (0.012, 0.004, 0.0015)
+"""[m] The search steps of `fit`, coarse to fine: at each, the 5 x 5 grid around the best."""
+YAW_STEPS = (math.radians(15), math.radians(5), math.radians(1.5))
+MIN_PIXELS = 12
+"""A segment of fewer pixels is too small to place."""
+GRID_PIXELS = 2500
+"""A search window of more pixels than this is scored on every other row and column."""
+
+
+@dataclass(frozen=True)
+class Solid:
+    """What is declared of an instance's size: half-extents in its own frame [m] (x the wider
+    horizontal side unless `round_`), and whether its footprint is round (its yaw is free)."""
+
+    half: tuple[float, float, float]
+    round_: bool = False
+
+    @property
+    def height(self) -> float:
+        return 2 * self.half[2]
+
+
+@dataclass(frozen=True)
+class Placed:
+    """A registered pose: the centre of the instance's box, world [m] (its bottom on the
+    plane), its yaw about the vertical [rad] (0 for a round footprint), and the overlap of its
+    silhouette with the segment (intersection over union)."""
+
+    pos: np.ndarray
+    yaw: float
+    iou: float
+
+
+def plane_points(camera: Camera, uv: np.ndarray, plane: Plane, height: float = 0.0) -> np.ndarray:
+    """World points (N, 3) where the rays of pixel centres `uv` (N, 2) cut the plane raised by
+    `height` [m]; NaN for a ray that does not come down to it."""
+    local = np.c_[(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(uv))]
+    d = local @ camera.rotation.T
+    o = camera.position
+    # n . (o + t d) = c + height, with n = (-a, -b, 1)
+    n = np.array([-plane.a, -plane.b, 1.0])
+    denom = d @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (plane.c + height - o @ n) / denom
+    t = np.where(t > 0, t, np.nan)
+    return o + t[:, None] * d
+
+
+def _outline(pos: np.ndarray, yaw: float, solid: Solid) -> np.ndarray:
+    """World points whose projection's convex hull is the silhouette of the solid whose box is
+    centred at `pos`, turned by `yaw` about the vertical."""
+    hx, hy, hz = solid.half
+    if solid.round_:
+        a = np.linspace(0, 2 * math.pi, ROUND_SIDES, endpoint=False)
+        ring = np.c_[max(hx, hy) * np.cos(a), max(hx, hy) * np.sin(a)]
+    else:
+        c, s = math.cos(yaw), math.sin(yaw)
+        corners = np.array([[hx, hy], [hx, -hy], [-hx, -hy], [-hx, hy]])
+        ring = corners @ np.array([[c, s], [-s, c]])
+    xy = pos[:2] + ring
+    base = np.full(len(xy), pos[2] - hz)
+    return np.r_[np.c_[xy, base], np.c_[xy, base + 2 * hz]]
+
+
+def _hull(points: np.ndarray) -> np.ndarray:
+    """The convex hull (counter-clockwise, image axes) of 2-D points: Andrew's monotone chain."""
+    pts = sorted(map(tuple, points))
+    if len(pts) < 3:
+        return np.asarray(pts)
+
+    def half(seq):
+        out: list = []
+        for p in seq:
+            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
+                                     - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])) <= 0:
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = half(pts), half(reversed(pts))
+    return np.asarray(lower[:-1] + upper[:-1])
+
+
+def silhouette(camera: Camera, pos: np.ndarray, yaw: float, solid: Solid,
+               grid: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Which pixels of `grid` (their centres' u and v, flat) the projection of the solid whose
+    box is centred at `pos` [m] and turned by `yaw` [rad] covers."""
+    uv, z = camera.project(_outline(pos, yaw, solid))
+    if np.any(z <= 0):
+        return np.zeros(len(grid[0]), bool)
+    hull = _hull(uv)
+    if len(hull) < 3:
+        return np.zeros(len(grid[0]), bool)
+    u, v = grid
+    inside = np.ones(len(u), bool)
+    for (x0, y0), (x1, y1) in zip(hull, np.roll(hull, -1, axis=0)):
+        inside &= (x1 - x0) * (v - y0) - (y1 - y0) * (u - x0) >= 0
+    return inside
+
+
+def hull_mask(camera: Camera, points: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The pixels (H, W bool) inside the convex hull of the projections of world `points`
+    (N, 3) (none if a point is behind the camera)."""
+    h, w = shape
+    vv, uu = np.mgrid[0:h, 0:w]
+    uv, z = camera.project(np.asarray(points, float))
+    out = np.zeros(h * w, bool)
+    hull = _hull(uv) if np.all(z > 0) else np.zeros((0, 2))
+    if len(hull) >= 3:
+        u, v = uu.ravel() + 0.5, vv.ravel() + 0.5
+        out[:] = True
+        for (x0, y0), (x1, y1) in zip(hull, np.roll(hull, -1, axis=0)):
+            out &= (x1 - x0) * (v - y0) - (y1 - y0) * (u - x0) >= 0
+    return out.reshape(h, w)
+
+
+def tool_box_mask(camera: Camera, world_from_tool: np.ndarray, box: tuple[np.ndarray, np.ndarray],
+                  shape: tuple[int, int]) -> np.ndarray:
+    """The pixels the hand's box (its min and max corners in the tool frame [m]) covers."""
+    lo, hi = (np.asarray(b, float) for b in box)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    world = corners @ np.asarray(world_from_tool)[:3, :3].T + np.asarray(world_from_tool)[:3, 3]
+    return hull_mask(camera, world, shape)
+
+
+def _window(mask: np.ndarray, pad: int) -> tuple[slice, slice]:
+    v, u = np.nonzero(mask)
+    h, w = mask.shape
+    return (slice(max(v.min() - pad, 0), min(v.max() + pad + 1, h)),
+            slice(max(u.min() - pad, 0), min(u.max() + pad + 1, w)))
+
+
+def first_guess(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane) -> np.ndarray | None:
+    """The footprint centre (x, y) from the segment's lowest pixels: where they meet the plane,
+    pushed away from the camera by half the declared depth."""
+    v, u = np.nonzero(mask)
+    if len(v) < MIN_PIXELS:
+        return None
+    low = v >= np.quantile(v, 0.9)
+    ground = plane_points(camera, np.c_[u[low] + 0.5, v[low] + 0.5], plane)
+    ground = ground[np.isfinite(ground).all(axis=1)]
+    if not len(ground):
+        return None
+    contact = np.median(ground, axis=0)
+    away = contact[:2] - camera.position[:2]
+    away /= np.linalg.norm(away) or 1.0
+    depth = max(solid.half[0], solid.half[1]) if solid.round_ else min(solid.half[0], solid.half[1])
+    return contact[:2] + away * depth
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.count_nonzero(a | b)
+    return np.count_nonzero(a & b) / union if union else 0.0
+
+
+def fit(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane, yaw0: float = 0.0,
+        start: np.ndarray | None = None, hidden: np.ndarray | None = None) -> Placed | None:
+    """The pose of `solid` on `plane` whose silhouette best overlaps `mask` (H, W bool): a
+    coarse-to-fine search over x, y (and the yaw, for a footprint that is not round) from
+    `start` (x, y) or `first_guess`. `hidden` (H, W bool): pixels where something else (the
+    hand, a nearer instance) may hide the solid, which count neither way. None for a segment
+    too small to place."""
+    xy = first_guess(camera, mask, solid, plane) if start is None else np.asarray(start, float)[:2]
+    if xy is None:
+        return None
+    rows, cols = _window(mask, 6)
+    stride = 2 if (rows.stop - rows.start) * (cols.stop - cols.start) > GRID_PIXELS else 1
+    vv, uu = np.mgrid[rows, cols][:, ::stride, ::stride]
+    grid = (uu.ravel() + 0.5, vv.ravel() + 0.5)
+    target = mask[rows, cols][::stride, ::stride].ravel()
+    seen = ~hidden[rows, cols][::stride, ::stride].ravel() | target if hidden is not None else None
+    z = float(plane.a * xy[0] + plane.b * xy[1] + plane.c + solid.half[2])   # standing on the plane
+
+    def score(x: float, y: float, yaw: float) -> float:
+        drawn = silhouette(camera, np.array([x, y, z]), yaw, solid, grid)
+        return iou(drawn if seen is None else drawn & seen, target)
+
+    best = (score(xy[0], xy[1], yaw0), xy, yaw0)
+    for step, ystep in zip(STEPS, YAW_STEPS):   # the position on a grid, then the yaw at the best position
+        _, centre, yaw_c = best
+        for dx in (-2, -1, 0, 1, 2):
+            for dy in (-2, -1, 0, 1, 2):
+                s = score(centre[0] + dx * step, centre[1] + dy * step, yaw_c)
+                if s > best[0]:
+                    best = (s, centre + [dx * step, dy * step], yaw_c)
+        if not solid.round_:
+            _, centre, yaw_c = best
+            for k in (-2, -1, 1, 2):
+                s = score(centre[0], centre[1], yaw_c + k * ystep)
+                if s > best[0]:
+                    best = (s, centre, yaw_c + k * ystep)
+    score, centre, yaw = best
+    yaw = 0.0 if solid.round_ else (yaw + math.pi / 2) % math.pi - math.pi / 2
+    return Placed(np.array([centre[0], centre[1], plane.a * centre[0] + plane.b * centre[1] + plane.c
+                            + solid.half[2]]), float(yaw), float(score))
+
+
+def measure(camera: Camera, mask: np.ndarray, plane: Plane) -> Solid | None:
+    """The size of a segment no declared size explains: its width across the view from the
+    plane points of its lowest pixels, its depth taken equal to it, its height from where its
+    highest pixels' rays pass over the footprint's far side."""
+    v, u = np.nonzero(mask)
+    if len(v) < MIN_PIXELS:
+        return None
+    low = v >= np.quantile(v, 0.85)
+    ground = plane_points(camera, np.c_[u[low] + 0.5, v[low] + 0.5], plane)
+    ground = ground[np.isfinite(ground).all(axis=1)]
+    if len(ground) < 2:
+        return None
+    side = camera.rotation[:, 0][:2]
+    side /= np.linalg.norm(side) or 1.0
+    across = ground[:, :2] @ side
+    width = float(np.ptp(across)) + 0.004
+    centre = np.median(ground, axis=0)
+    away = centre[:2] - camera.position[:2]
+    away /= np.linalg.norm(away) or 1.0
+    far = centre[:2] + away * width
+    top = np.c_[u[v <= np.quantile(v, 0.05)] + 0.5, v[v <= np.quantile(v, 0.05)] + 0.5]
+    local = np.c_[(top[:, 0] - camera.cx) / camera.fx, (top[:, 1] - camera.cy) / camera.fy, np.ones(len(top))]
+    d = local @ camera.rotation.T
+    o = camera.position
+    # the height of each top ray where it passes over the far edge (its horizontal distance)
+    reach = np.linalg.norm(far - o[:2])
+    flat = np.linalg.norm(d[:, :2], axis=1)
+    heights = o[2] + d[:, 2] * reach / np.maximum(flat, 1e-9) - (plane.a * far[0] + plane.b * far[1] + plane.c)
+    height = float(np.clip(np.median(heights), 0.005, 1.0))
+    return Solid((width / 2, width / 2, height / 2))

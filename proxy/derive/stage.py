@@ -1,0 +1,292 @@
+"""The side channel of one session derived from what the client sends (images, state, prompt)
+and the client profile: the derivation stage of a session whose client sends no ``reguide/*``
+key.
+
+Per observation (`Derivation.observe`), on the event loop and in well under a millisecond once
+the scene is registered:
+
+1. the tool pose and finger opening from the state vector (`profile.Profile.tool_pose`);
+2. the episode from the session itself (`episodes`): a new one resets the scene;
+3. the prompt's clauses (`perception.language`, cached per prompt): a prompt that cannot be
+   parsed gives a pass-through whose cause says why;
+4. the scene: at an episode's first observation the base image is registered in a worker
+   process (`grounding.Workers`, the observation waits for it, other sessions do not), and the
+   clauses' phrases resolved to what it found (`perception.monocular.resolve`; where nothing
+   matches, the observations pass through saying why, and the registration is tried again
+   every `RETRY_EVERY` observations); afterwards the
+   held object moves with the tool (`perception.track.takes_hold`, `lets_go`), and after the
+   hand lets go, or while it is near an object it does not hold, the base image is registered
+   again in the background, its result taken at a later observation (each instance moves to the
+   nearest instance of its label found within the gate `perception.refine.GATES`, unless the
+   hand is over it);
+5. the `SideChannel`: every instance an entity (its box from its solid and yaw, its shape
+   descriptor; a fixture's destination areas from the statistics' fixture geometry), the
+   clauses naming them, ``step`` counted in control steps.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from perception.errors import GroundingError
+from perception.language import ParsedClause, Vocabulary, parse
+from perception.monocular import Found
+from perception.refine import GATES
+from perception.segment import Plane
+from perception.silhouette import tool_box_mask
+from perception.track import NEAR, OVER, lets_go, takes_hold
+from stats.model import Clause
+from stats.schema import Shape, Stats
+
+from ..side_channel import Entity, SideChannel
+from .episodes import Episodes
+from .grounding import Workers
+from .profile import Profile
+
+REREGISTER_EVERY = 3
+"""While the hand is near an object it does not hold, the base image is registered again at
+most every this many observations (in the background)."""
+RETRY_EVERY = 10
+"""An episode whose registration found no referent tries again after this many observations
+(the hand may have hidden it); in between its observations pass through, saying why."""
+
+
+@dataclass(frozen=True)
+class Ready:
+    side: SideChannel
+
+
+@dataclass(frozen=True)
+class Blocked:
+    cause: str       # why this observation has no side channel (a pass-through's reason)
+
+
+@dataclass(frozen=True)
+class Waiting:
+    """The scene is being registered: await `future`, then call `then(result)`."""
+
+    future: asyncio.Future
+    then: Callable[[object], Ready | Blocked]
+
+
+@dataclass
+class _Hold:
+    name: str
+    offset: np.ndarray     # the object's centre in the tool frame [m]
+    dyaw: float            # its yaw less the hand's [rad]
+    narrowest: float       # [m] the narrowest finger opening since the grasp
+
+
+class Scene:
+    """The instances of one episode and the clauses' referents among them."""
+
+    def __init__(self, found: list[Found], clauses: tuple[ParsedClause, ...], referents: list[tuple[str, str]]
+                 ) -> None:
+        self.found = {f.name: f for f in found}
+        self.clauses, self.referents = clauses, referents
+        self.pushed = {o for (o, _), c in zip(referents, clauses) if c.relation == "push_toward"}
+        self.hold: _Hold | None = None
+        self.widest = 0.0
+        self.since_view = 0
+        self.look = False   # the hand has just let go: register again at once
+
+    def carry(self, tool: np.ndarray, opening: float) -> None:
+        """The held object moves with the hand; a grasp begins and ends as `perception.track`'s."""
+        tcp, rot = tool[:3, 3], tool[:3, :3]
+        hand_yaw = math.atan2(rot[1, 0], rot[0, 0])
+        self.widest = max(self.widest, opening)
+        if self.hold is not None:
+            if lets_go(opening, self.hold.narrowest):
+                self.hold, self.look = None, True
+                return
+            h = self.hold
+            h.narrowest = min(h.narrowest, opening)
+            f = self.found[h.name]
+            self.found[h.name] = replace(f, pos=tcp + rot @ h.offset, yaw=hand_yaw + h.dyaw)
+            return
+        for f in self.found.values():
+            if f.kind != "object" or f.name in self.pushed:
+                continue
+            half = np.asarray(f.solid.half)
+            if takes_hold(tcp, opening, self.widest, f.pos, half, 2 * min(half[0], half[1])):
+                self.hold = _Hold(f.name, rot.T @ (f.pos - tcp), f.yaw - hand_yaw, opening)
+                return
+
+    def wants_view(self, tcp: np.ndarray) -> bool:
+        """A fresh registration is due: the hand has just let go, or it is near an object it
+        does not hold and the last one is `REREGISTER_EVERY` observations old."""
+        return self.look or (self.hold is None and self.since_view >= REREGISTER_EVERY and self.near(tcp))
+
+    def near(self, tcp: np.ndarray) -> bool:
+        """The hand is near an object it does not hold (it may be moving it)."""
+        for f in self.found.values():
+            if f.kind != "object" or (self.hold is not None and f.name == self.hold.name):
+                continue
+            half = np.asarray(f.solid.half)
+            if (np.hypot(*(tcp[:2] - f.pos[:2])) <= max(half[:2]) + NEAR and tcp[2] <= f.pos[2] + half[2] + NEAR):
+                return True
+        return False
+
+    def update(self, found: list[Found], tcp: np.ndarray) -> None:
+        """A fresh registration: each instance (not held, not under the hand) moves to the
+        nearest of its label within its gate."""
+        held = self.hold.name if self.hold is not None else None
+        for name, f in list(self.found.items()):
+            half = np.asarray(f.solid.half)
+            if name == held or bool(np.all(np.abs(tcp[:2] - f.pos[:2]) <= half[:2] + OVER)):
+                continue
+            same = [g for g in found if g.label == f.label]
+            if not same:
+                continue
+            g = min(same, key=lambda g: float(np.linalg.norm(g.pos[:2] - f.pos[:2])))
+            if float(np.linalg.norm(g.pos[:2] - f.pos[:2])) <= GATES[f.kind]:
+                self.found[name] = replace(f, pos=g.pos, yaw=g.yaw)
+
+
+class Derivation:
+    """The derivation stage of one session (see the module's docstring)."""
+
+    def __init__(self, profile: Profile, stats: Stats, vocabulary: Vocabulary, workers: Workers, session: int,
+                 replan: int) -> None:
+        self.profile, self.stats, self.vocabulary, self.workers = profile, stats, vocabulary, workers
+        self.replan = replan
+        g = stats.globals
+        self.episodes = Episodes(session, max(g.step_approach, g.step_carry), replan)
+        self.plane = Plane(0.0, 0.0, profile.support_height)
+        self.scene: Scene | None = None
+        self.episode = ""
+        self.requests = 0          # observations of this episode
+        self._parsed: dict[str, tuple[ParsedClause, ...] | GroundingError] = {}
+        self._view: asyncio.Future | None = None   # a registration in the background
+        self._failed: str | None = None             # why this episode's registration gave no scene
+        self._failed_at = 0                         # at which observation of the episode
+        self._last: SideChannel | None = None       # the side channel derived last
+
+    def observe(self, obs: dict) -> Ready | Blocked | Waiting:
+        p = self.profile
+        prompt = obs.get(p.prompt)
+        if not isinstance(prompt, str):
+            return Blocked(f"no derived guidance: the observation has no {p.prompt!r} string")
+        try:
+            if p.state.joints is not None:
+                return Blocked("no derived guidance: a joint-state profile needs the tool pose from --robot-model, "
+                               "which this proxy does not derive yet")
+            pos, rot, opening = p.tool_pose(obs.get(p.state.key, np.zeros(0)))
+        except ValueError as exc:
+            return Blocked(f"no derived guidance: {exc}")
+        boundary = self.episodes.observe(prompt, pos)
+        if boundary.new:
+            self.scene, self.episode, self.requests, self._failed = None, boundary.episode, 0, None
+            self._view = None
+        self.requests += 1
+        clauses = self._clauses(prompt)
+        if isinstance(clauses, GroundingError):
+            return Blocked(f"no derived guidance: {clauses}")
+        tool = np.eye(4)
+        tool[:3, :3], tool[:3, 3] = rot, pos
+        if self.scene is None:
+            if self._failed is not None and self.requests - self._failed_at < RETRY_EVERY:
+                return Blocked(self._failed)
+            image = obs.get(p.cameras["base"].key)
+            if not isinstance(image, np.ndarray) or image.ndim != 3:
+                return Blocked(f"no derived guidance: no {p.cameras['base'].key!r} image")
+            image = p.image("base", image)
+            camera = p.camera("base")
+            if image.shape[:2] != (camera.height, camera.width):
+                return Blocked(f"no derived guidance: {p.cameras['base'].key!r} is {image.shape[1]} x "
+                               f"{image.shape[0]} px; the profile {p.name!r} calibrates {camera.width} x "
+                               f"{camera.height}")
+            hand = tool_box_mask(camera, tool, p.hand_box, image.shape[:2])
+            future = self.workers.ground(image, camera, self.plane, hand, clauses, prompt)
+            return Waiting(future, lambda result: self._registered(result, clauses, pos, rot, opening))
+        return self._tracked(obs, pos, rot, opening, tool)
+
+    def describe(self) -> str:
+        """The instructed referents as registered now: ``OBJECT@x,y->DESTINATION@x,y`` per clause
+        [m], for the reply and the trace."""
+        if self.scene is None:
+            return ""
+        side = self._last
+        parts = []
+        for c in side.clauses:
+            o, d = side.entities[c.object].pos, side.entities[c.destination].pos
+            parts.append(f"{c.object}@{o[0]:.3f},{o[1]:.3f}->{c.destination}@{d[0]:.3f},{d[1]:.3f}")
+        return "; ".join(parts)
+
+    def _clauses(self, prompt: str) -> tuple[ParsedClause, ...] | GroundingError:
+        if prompt not in self._parsed:
+            try:
+                self._parsed[prompt] = parse(prompt, self.vocabulary)
+            except GroundingError as exc:
+                self._parsed[prompt] = exc
+        return self._parsed[prompt]
+
+    def _registered(self, result, clauses, pos, rot, opening) -> Ready | Blocked:
+        if isinstance(result, str):   # the referents were not found: pass through, try again later
+            self._failed, self._failed_at = f"no derived guidance: {result}", self.requests
+            return Blocked(self._failed)
+        found, pairs = result
+        kinds = {f.name: f for f in found}
+        referents = []
+        for c, (obj, dest) in zip(clauses, pairs):
+            region = c.destination.region
+            geometry = self.stats.fixtures.get(kinds[dest].label)
+            referents.append((obj, f"{dest}/{region}" if geometry is not None and region in geometry.regions else dest))
+        self.scene = Scene(found, clauses, referents)
+        return Ready(self._side(pos, rot, opening))
+
+    def _tracked(self, obs: dict, pos, rot, opening, tool) -> Ready | Blocked:
+        scene = self.scene
+        if self._view is not None and self._view.done():
+            view, self._view = self._view, None
+            if not view.cancelled() and view.exception() is None:
+                scene.update(view.result(), pos)
+        scene.carry(tool, opening)
+        scene.since_view += 1
+        image = obs.get(self.profile.cameras["base"].key)
+        if self._view is None and isinstance(image, np.ndarray) and image.ndim == 3 and scene.wants_view(pos):
+            image = self.profile.image("base", image)
+            camera = self.profile.camera("base")
+            hand = tool_box_mask(camera, tool, self.profile.hand_box, image.shape[:2])
+            self._view = self.workers.register(image, camera, self.plane, hand)
+            scene.since_view, scene.look = 0, False
+        return Ready(self._side(pos, rot, opening))
+
+    def _side(self, pos, rot, opening) -> SideChannel:
+        scene = self.scene
+        entities: list[Entity] = []
+        for f in scene.found.values():
+            c, s = math.cos(f.yaw), math.sin(f.yaw)
+            turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            quat = np.array([math.cos(f.yaw / 2), 0.0, 0.0, math.sin(f.yaw / 2)])
+            half = np.abs(turn) @ np.asarray(f.solid.half)
+            if f.kind == "fixture":
+                geometry = self.stats.fixtures.get(f.label)
+                for region, g in (geometry.regions.items() if geometry is not None else ()):
+                    entities.append(Entity(f"{f.name}/{region}", "region", f.pos + turn @ np.asarray(g.centre), quat,
+                                           np.abs(turn) @ np.asarray(g.half_extents), "none", None, f.label))
+            entities.append(Entity(f.name, f.kind, f.pos, quat, half, "free" if f.kind == "object" else "none",
+                                   self._shape(f), f.label if f.kind == "fixture" else None))
+        out = [Clause(o, d, relation=c.relation) for (o, d), c in zip(scene.referents, scene.clauses)]
+        self._last = SideChannel.of(pos, _quat(rot), opening, entities, out, self.episode,
+                                    (self.requests - 1) * self.replan)
+        return self._last
+
+    def _shape(self, f: Found) -> Shape:
+        known = self.stats.types.get(f.label) if f.explained else None
+        widths = sorted((2 * f.solid.half[0], 2 * f.solid.half[1]), reverse=True)
+        fill = known.shape.top_fill if known is not None and known.shape is not None else 1.0
+        return Shape(2 * f.solid.half[2], (widths[0], widths[1]), fill)
+
+
+def _quat(r: np.ndarray) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(r).as_quat()
+    return float(w), float(x), float(y), float(z)

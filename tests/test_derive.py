@@ -1,0 +1,316 @@
+"""Guidance for a client that sends only openpi's keys (the proxy derives the side channel):
+client profiles against the simulator's own cameras and state, the instruction parser on every
+cell's instruction and on bad prompts, episode boundaries from each of their three signals, and
+the monocular registration's geometry."""
+
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from perception.camera import Camera
+from perception.language import ParseError, parse
+from perception.segment import Plane
+from perception.silhouette import Solid, fit, hull_mask, silhouette
+from proxy.derive.episodes import JUMP_FLOOR, Episodes
+from proxy.derive.profile import PRESETS, load_profile, parse_profile
+from proxy.derive.vocabulary import load_aliases, vocabulary
+from proxy.errors import ConfigError
+from sim_clients.cells import CELLS, get_cell, initial_state
+from sim_clients.env import TabletopEnv
+
+
+@pytest.fixture(scope="module")
+def sim_profile():
+    return load_profile("reguide-sim")
+
+
+def test_every_preset_loads():
+    for name in PRESETS:
+        assert load_profile(name).cameras["base"].key == "observation/image"
+
+
+def test_the_reguide_sim_preset_projects_a_known_point_onto_its_pixel(sim_profile):
+    """The preset's base camera, through the client's transform, against the simulator's own
+    camera model and its render: a world point lands on the same pixel, and the pixel of a box's
+    centre shows that box in MuJoCo's segmentation render."""
+    cell = get_cell("O2")
+    env = TabletopEnv(cell.task.layout)
+    env.reset(initial_state(cell, 0))
+    mujoco.mj_forward(env.model, env.data)
+    truth = Camera.from_mujoco(env.model, env.data, "agentview", 224, 224)
+    cam = sim_profile.camera("base")
+    points = np.array([env.box(e.name)[0] for e in cell.task.layout.entities])
+    uv, _ = cam.project(points)
+    np.testing.assert_allclose(uv, truth.project(points)[0], atol=1e-6)
+    renderer = env.renderer(224)
+    renderer.enable_segmentation_rendering()
+    renderer.update_scene(env.data, camera="agentview")
+    seg = renderer.render()
+    renderer.disable_segmentation_rendering()
+    for e, (u, v) in zip(cell.task.layout.entities, uv):
+        geom = seg[int(v), int(u), 0]
+        assert env.model.geom_bodyid[geom] == env.body[e.name], e.name
+
+
+def test_a_state_vector_decodes_to_the_tool_pose_the_simulator_reports(sim_profile):
+    cell = get_cell("A1")
+    env = TabletopEnv(cell.task.layout)
+    env.reset(initial_state(cell, 3))
+    rng = np.random.default_rng(0)
+    for _ in range(25):
+        env.step(np.r_[rng.uniform(-1, 1, 6), rng.choice([-1.0, 1.0])])
+        pos, rot, opening = sim_profile.tool_pose(env.proprio())
+        np.testing.assert_allclose(pos, env.hand.pos(env.data), atol=1e-9)
+        np.testing.assert_allclose(rot, env.hand.rotation(env.data).as_matrix(), atol=1e-9)
+        assert opening == pytest.approx(env.hand.gripper(env.data), abs=1e-9)
+    mujoco.mj_forward(env.model, env.data)   # the wrist camera: the tool pose and the hand-eye transform
+    tool = np.eye(4)
+    tool[:3, :3], tool[:3, 3] = rot, pos
+    np.testing.assert_allclose(sim_profile.camera("wrist", tool).world_from_camera,
+                               Camera.from_mujoco(env.model, env.data, "wrist", 224, 224).world_from_camera, atol=1e-6)
+
+
+def test_a_flip_and_resize_fold_into_the_camera_that_sees_the_image_sent():
+    """openpi's LIBERO example mirrors and resizes with padding: a point projected through the
+    profile's camera, on the image with the flip undone, is where the pinhole put it, scaled."""
+    base = json.loads(json.dumps(_profile_dict()))
+    base["cameras"]["base"]["transform"] = {"flip": "both", "resize_with_pad": 100}
+    base["cameras"]["base"]["intrinsics"] = {"fx": 200.0, "fy": 200.0, "cx": 128.0, "cy": 96.0, "width": 256,
+                                             "height": 192}
+    p = parse_profile(base)
+    pinhole = Camera(200.0, 200.0, 128.0, 96.0, 256, 192, np.eye(4))
+    point = np.array([[0.1, -0.05, 1.0]])
+    u, v = pinhole.project(point)[0][0]
+    image = np.zeros((192, 256, 3), np.uint8)
+    image[int(v), int(u)] = 255
+    sent = image[::-1, ::-1]   # the client's flip; its resize_with_pad: scale 100/256, pad 12.5 rows
+    cam = p.camera("base")
+    uu, vv = cam.project(point)[0][0]
+    assert (uu, vv) == pytest.approx((u * 100 / 256, v * 100 / 256 + (100 - int(192 * 100 / 256)) // 2))
+    assert np.argwhere(p.image("base", sent)[..., 0])[0].tolist() == [int(v), int(u)]
+
+
+def _profile_dict() -> dict:
+    return json.loads(json.dumps({
+        "format": "reguide-client", "version": 1, "prompt": "prompt",
+        "state": {"key": "observation/state", "position": [0, 1, 2],
+                  "rotation": {"columns": [3, 4, 5], "convention": "axis_angle"},
+                  "gripper": {"columns": [6, 7], "weights": [1, -1]}},
+        "cameras": {"base": {"key": "observation/image",
+                             "intrinsics": {"fx": 100, "fy": 100, "cx": 64, "cy": 64, "width": 128, "height": 128},
+                             "world_from_camera": np.eye(4).tolist()}},
+        "support": {"height": 0.0}}))
+
+
+@pytest.mark.parametrize("change,field", [
+    (lambda d: d.pop("prompt"), "missing prompt"),
+    (lambda d: d["state"]["rotation"].update(convention="rodrigues"), "state.rotation.convention"),
+    (lambda d: d["state"].update(position=[0, 1]), "state.position"),
+    (lambda d: d["cameras"]["base"].update(world_from_camera=np.diag([1.0, 2, 1, 1]).tolist()),
+     "cameras.base.world_from_camera is not a rigid"),
+    (lambda d: d["cameras"]["base"]["intrinsics"].update(fx=-1), "cameras.base.intrinsics"),
+    (lambda d: d["cameras"]["base"].update(tool_from_camera=np.eye(4).tolist()), "one of world_from_camera"),
+    (lambda d: d["cameras"]["base"].update(transform={"flip": "sideways"}), "transform.flip"),
+    (lambda d: d["support"].pop("height"), "support.height"),
+    (lambda d: d.update(version=7), "version 7"),
+])
+def test_a_malformed_profile_is_refused_naming_the_field(change, field):
+    data = _profile_dict()
+    parse_profile(data)
+    change(data)
+    with pytest.raises(ConfigError, match=field):
+        parse_profile(data, "my.json")
+
+
+def test_a_missing_profile_or_detector_is_refused_with_what_to_do(tmp_path):
+    from proxy.derive.profile import segmenter_folder
+
+    with pytest.raises(ConfigError, match="neither a preset"):
+        load_profile(tmp_path / "nope.json")
+    with pytest.raises(ConfigError, match="needs --detector fitted:DIR"):
+        segmenter_folder(None, str(tmp_path / "mine.json"))
+
+
+# -- the instruction parser ----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sim_stats(sim_recording):
+    from stats.schema import load
+
+    return load(sim_recording / "stats.json")
+
+
+@pytest.fixture(scope="module")
+def vocab(sim_stats):
+    return vocabulary(sim_stats)
+
+
+def test_every_cell_instruction_parses_to_the_clauses_the_cell_declares(vocab, sim_stats):
+    """Object phrase, destination class and region, relation, clause count, for all cells. An
+    object the demonstrations never grasped and whose noun no demonstration names is unseen
+    (no target); a familiar noun over a new geometry (C4's white bowl) resolves to its noun's
+    type, and the grounding tells the geometry apart."""
+    for name, cell in CELLS.items():
+        types = {e.name: e.type for e in cell.task.layout.entities}
+        parsed = parse(cell.instruction, vocab)
+        assert len(parsed) == len(cell.task.clauses), name
+        for p, c in zip(parsed, cell.task.clauses):
+            assert (p.destination.target, p.destination.region, p.relation) == (types[c.destination], c.region,
+                                                                                 c.relation), name
+            want = types[c.object]
+            if p.object.target is None:
+                assert want not in sim_stats.types or sim_stats.types[want].demos == 0, name
+            else:
+                assert p.object.target == want or want.endswith(p.object.target), name
+    c = parse(get_cell("O8").instruction, vocab)[0]
+    assert (c.object.colours, c.object.spatial) == (("black",), "from table center")
+    assert parse(get_cell("A5").instruction, vocab)[0].destination.spatial == "on the right"
+    assert parse(get_cell("C2").instruction, vocab)[0].object.colours == ("yellow",)
+
+
+def test_two_clause_and_pick_up_instructions(vocab):
+    two = parse("put the white mug on the plate and put the alphabet soup in the basket", vocab)
+    assert [(c.object.target, c.destination.target, c.relation) for c in two] == [
+        ("mug", "plate", "on"), ("can", "basket", "in")]
+    one = parse("Pick up the ketchup, and place it into the basket.", vocab)
+    assert [(c.object.target, c.destination.target, c.relation) for c in one] == [("jar", "basket", "in")]
+
+
+@pytest.mark.parametrize("prompt,why", [("", "empty"), ("dance a little", "does not start with a verb"),
+                                        ("put the bowl", "no relation word"),
+                                        ("put the bowl on the moon", "none the demonstrations know")])
+def test_a_prompt_it_cannot_read_raises_the_reason(vocab, prompt, why):
+    with pytest.raises(ParseError, match=why):
+        parse(prompt, vocab)
+
+
+def test_an_alias_file_extends_the_vocabulary(vocab, tmp_path):
+    with pytest.raises(ParseError):
+        parse("put the cup on the dish", vocab)
+    path = tmp_path / "aliases.json"
+    path.write_text(json.dumps({"objects": {"cup": "mug"}, "destinations": {"dish": "plate"}}))
+    c = parse("put the cup on the dish", load_aliases(path, vocab))[0]
+    assert (c.object.target, c.destination.target) == ("mug", "plate")
+    path.write_text(json.dumps({"things": {}}))
+    with pytest.raises(ConfigError, match="unknown section"):
+        load_aliases(path, vocab)
+
+
+# -- episodes --------------------------------------------------------------------------------
+
+
+def test_an_episode_starts_with_the_connection_a_new_prompt_and_a_jump():
+    e = Episodes(7, step=0.0124, replan=5)
+    at = np.zeros(3)
+    first = e.observe("put the bowl on the plate", at)
+    assert (first.new, first.why, first.episode) == (True, "connection", "s7-e1")
+    assert not e.observe("put the bowl on the plate", at + [0.06, 0, 0]).new   # one replan's motion
+    assert e.observe("put the bowl on the stove", at + [0.06, 0, 0]).why == "prompt"
+    jump = e.observe("put the bowl on the stove", at + [0.06, 0.3, 0])
+    assert jump.new and jump.why.startswith("jump") and jump.episode == "s7-e3"
+    assert e.jump == pytest.approx(max(JUMP_FLOOR, 2.0 * 0.0124 * 5))
+
+
+# -- monocular geometry ------------------------------------------------------------------------
+
+
+def test_the_silhouette_fit_recovers_a_box_pose_from_its_own_projection():
+    cam = load_profile("reguide-sim").camera("base")
+    plane = Plane(0.0, 0.0, 0.0)
+    vv, uu = np.mgrid[0:224, 0:224]
+    grid = (uu.ravel() + 0.5, vv.ravel() + 0.5)
+    for solid, pos, yaw in ((Solid((0.05, 0.02, 0.03)), (0.1, -0.05), 0.4), (Solid((0.04, 0.04, 0.1), True),
+                                                                               (-0.2, 0.1), 0.0)):
+        centre = np.array([*pos, solid.half[2]])
+        mask = silhouette(cam, centre, yaw, solid, grid).reshape(224, 224)
+        placed = fit(cam, mask, solid, plane)
+        assert np.linalg.norm(placed.pos[:2] - centre[:2]) < 0.004 and placed.iou > 0.9
+        hidden = hull_mask(cam, [[pos[0] - 0.2, pos[1] - 0.2, 0.0], [pos[0] + 0.2, pos[1] - 0.2, 0.0],
+                                 [pos[0] + 0.2, pos[1] - 0.2, 2 * solid.half[2] * 0.6],
+                                 [pos[0] - 0.2, pos[1] - 0.2, 2 * solid.half[2] * 0.6]], (224, 224))
+        occluded = fit(cam, mask & ~hidden, solid, plane, hidden=hidden)   # its lower part hidden in front of it
+        assert np.linalg.norm(occluded.pos[:2] - centre[:2]) < 0.006
+
+
+# -- the proxy with --client, end to end -------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def derived_proxy(sim_recording):
+    """The habitual diagnostic behind openpi's server, and a proxy that derives the side channel
+    of clients that send none (``--client reguide-sim``, its shipped segmenter)."""
+    from proxy.procs import start_proxy
+    from sim_clients.backbones import serve
+
+    with serve("habitual", 10).wait_healthy(60) as backbone, \
+            start_proxy([backbone.url, backbone.url], extra=["--stats", str(sim_recording / "stats.json"),
+                                                            "--client", "reguide-sim", "--grounding-workers",
+                                                            "1"]) as proxy:
+        yield proxy
+
+
+def test_a_client_that_sends_no_side_channel_is_guided_end_to_end(derived_proxy):
+    """`reguide-sim run --no-grounding` (openpi's keys, and the diagnostic's own state, which the
+    proxy relays and never reads) on a Target Region cell: the proxy registers the scene from the
+    agent view, parses the prompt (its spatial phrase picks one of two black bowls), guides the
+    diagnostic to the instructed destination."""
+    from sim_clients.episode import EpisodeConfig, run_episode
+
+    record = run_episode(EpisodeConfig(derived_proxy.url, replan_steps=5, grounding=False, diagnostic=True),
+                         get_cell("A1"), 0)
+    infos = record["reguide"]
+    assert record["grounding"] == "none" and all(i["side_keys"] == 0 for i in infos)
+    assert infos[0]["boundary"] == "connection" and len({i["derived_episode"] for i in infos}) == 1
+    assert "->stove_1/burner@" in infos[0]["derived"]
+    assert any(i["mode"] == "transport" for i in infos), [i["cause"] for i in infos[:5]]
+    assert record["success"], record["failure_stage"]
+
+
+def test_a_bad_frame_or_prompt_passes_through_with_the_cause_and_no_other_session_notices(derived_proxy):
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    from sim_clients.episode import observation
+
+    cell = get_cell("O2")
+    env = TabletopEnv(cell.task.layout)
+    env.reset(initial_state(cell, 1))
+    good = observation(env, cell, "x", 10, grounding=False, diagnostic=True)
+    a = WebsocketClientPolicy(derived_proxy.host, derived_proxy.port)
+    b = WebsocketClientPolicy(derived_proxy.host, derived_proxy.port)
+    first = a.infer(good)["reguide"]
+    assert first["mode"] != "passthrough" and first["derived_episode"].endswith("-e1")
+    broken = a.infer(good | {"observation/state": np.zeros(3)})["reguide"]   # a wrong frame mid-episode
+    assert broken["mode"] == "passthrough" and "observation/state holds 3" in broken["cause"]
+    assert b.infer(good | {"prompt": "sing a song"})["reguide"]["cause"].startswith("no derived guidance: ")
+    again = a.infer(good)["reguide"]
+    assert again["mode"] != "passthrough" and again["derived_episode"] == first["derived_episode"]
+
+
+def test_a_detector_that_cannot_load_refuses_the_proxy_at_start(sim_recording, tmp_path):
+    from proxy.cli import main
+
+    (tmp_path / "segmenter.json").write_text("{}")
+    argv = ["serve", "--upstream", "ws://127.0.0.1:9", "--stats", str(sim_recording / "stats.json"), "--client",
+            "reguide-sim", "--detector", f"fitted:{tmp_path}"]
+    assert main(argv) == 2
+    assert main(argv[:-2] + ["--client", str(tmp_path / "no-such-profile.json")]) == 2
+
+
+def test_the_segmenter_is_fitted_from_the_recorded_demonstrations_and_loads_back(sim_recording, tmp_path):
+    """`reguide-sim fit-detector` on the demonstrations file alone (a tiny fit: the pipeline, not
+    its accuracy, which docs/results/derived-grounding reports): every object and fixture type is a
+    label with its declared solid, and the folder loads as the proxy loads it."""
+    from perception.segmenter import Segmenter
+    from sim_clients.appearance import fit_detector
+
+    summary = fit_detector(sim_recording / "demos.hdf5", tmp_path / "seg", load_profile("reguide-sim"), per_task=1,
+                           per_demo=2, epochs=1)
+    model = Segmenter.load(tmp_path / "seg")
+    assert summary["frames"] == 2 * 13 and set(model.labels) == set(summary["labels"]) >= {"bowl", "plate", "basket"}
+    assert model.labels["plate"].kind == "fixture" and model.labels["bowl"].solid.round_
+    assert model.probabilities(np.zeros((224, 224, 3), np.uint8)).shape == (len(model.names), 224, 224)
