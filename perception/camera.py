@@ -44,6 +44,25 @@ def quat_matrix(q) -> np.ndarray:
     ])
 
 
+def matrix_quat(r: np.ndarray) -> tuple[float, float, float, float]:
+    """The unit quaternion (w, x, y, z), w >= 0, of a 3x3 rotation (Shepperd's method: from the
+    largest of its four squared components, for precision)."""
+    m = np.asarray(r, dtype=float)
+    t = m[0, 0] + m[1, 1] + m[2, 2]
+    squares = (1 + t, 1 + 2 * m[0, 0] - t, 1 + 2 * m[1, 1] - t, 1 + 2 * m[2, 2] - t)
+    k = max(range(4), key=squares.__getitem__)
+    s = 2 * math.sqrt(max(squares[k], 1e-300))
+    if k == 0:
+        q = (s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s)
+    elif k == 1:
+        q = ((m[2, 1] - m[1, 2]) / s, s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s)
+    elif k == 2:
+        q = ((m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s)
+    else:
+        q = ((m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4)
+    return q if q[0] >= 0 else tuple(-v for v in q)
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """A pinhole's intrinsics: focal lengths fx, fy and principal point cx, cy [px] of an image

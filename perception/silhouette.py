@@ -157,16 +157,22 @@ def _window(mask: np.ndarray, pad: int) -> tuple[slice, slice]:
             slice(max(u.min() - pad, 0), min(u.max() + pad + 1, w)))
 
 
-def first_guess(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane) -> np.ndarray | None:
-    """The footprint centre (x, y) from the segment's lowest pixels: where they meet the plane,
-    pushed away from the camera by half the declared depth."""
+def _contact(camera: Camera, mask: np.ndarray, plane: Plane, level: float) -> np.ndarray | None:
+    """The plane points of the segment's pixels below the `level` quantile of its rows (where it
+    meets the plane), or None for a segment too small."""
     v, u = np.nonzero(mask)
     if len(v) < MIN_PIXELS:
         return None
-    low = v >= np.quantile(v, 0.9)
+    low = v >= np.quantile(v, level)
     ground = plane_points(camera, np.c_[u[low] + 0.5, v[low] + 0.5], plane)
-    ground = ground[np.isfinite(ground).all(axis=1)]
-    if not len(ground):
+    return ground[np.isfinite(ground).all(axis=1)]
+
+
+def first_guess(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane) -> np.ndarray | None:
+    """The footprint centre (x, y) from the segment's lowest pixels: where they meet the plane,
+    pushed away from the camera by half the declared depth."""
+    ground = _contact(camera, mask, plane, 0.9)
+    if ground is None or not len(ground):
         return None
     contact = np.median(ground, axis=0)
     away = contact[:2] - camera.position[:2]
@@ -226,14 +232,10 @@ def measure(camera: Camera, mask: np.ndarray, plane: Plane) -> Solid | None:
     """The size of a segment no declared size explains: its width across the view from the
     plane points of its lowest pixels, its depth taken equal to it, its height from where its
     highest pixels' rays pass over the footprint's far side."""
+    ground = _contact(camera, mask, plane, 0.85)
+    if ground is None or len(ground) < 2:
+        return None
     v, u = np.nonzero(mask)
-    if len(v) < MIN_PIXELS:
-        return None
-    low = v >= np.quantile(v, 0.85)
-    ground = plane_points(camera, np.c_[u[low] + 0.5, v[low] + 0.5], plane)
-    ground = ground[np.isfinite(ground).all(axis=1)]
-    if len(ground) < 2:
-        return None
     side = camera.rotation[:, 0][:2]
     side /= np.linalg.norm(side) or 1.0
     across = ground[:, :2] @ side

@@ -108,3 +108,14 @@ def test_the_simulated_oracle_side_channel_is_built_as_the_type():
     assert sc.clauses == (Clause("akita_black_bowl_1", "flat_stove_1/burner"),)
     assert "flat_stove_1/burner" in sc.entities and sc.entities["flat_stove_1/burner"].kind == "region"
     assert_same(sc, SideChannel.from_wire(wire.unpackb(wire.packb(sc.to_wire()))))
+
+
+@settings(max_examples=300, deadline=None)
+@given(unit_quat)
+def test_a_rotation_matrix_and_its_quaternion_round_trip(q):
+    from perception.camera import matrix_quat, quat_matrix
+
+    r = quat_matrix(q)
+    back = np.asarray(matrix_quat(r))
+    np.testing.assert_allclose(quat_matrix(back), r, atol=1e-9)
+    assert back[0] >= 0 and abs(np.linalg.norm(back) - 1) < 1e-9

@@ -22,10 +22,13 @@ from perception.language import ParsedClause
 from perception.monocular import Found, register_image, resolve
 from perception.segment import Plane
 from perception.segmenter import Segmenter
+from perception.silhouette import tool_box_mask
 
 from ..errors import ConfigError
 
 _SEGMENTER: Segmenter | None = None
+Hand = tuple[np.ndarray, tuple[np.ndarray, np.ndarray]] | None
+"""The tool pose (4x4) and the hand's box (min and max corners in the tool frame [m])."""
 
 
 def _init(folder: str) -> None:
@@ -36,14 +39,18 @@ def _init(folder: str) -> None:
     _SEGMENTER = Segmenter.load(folder)
 
 
-def _register(rgb: np.ndarray, camera: Camera, plane: Plane, exclude: np.ndarray | None) -> list[Found]:
-    return register_image(rgb, camera, plane, _SEGMENTER, exclude).found
+def _register(rgb: np.ndarray, camera: Camera, plane: Plane, hand: Hand) -> list[Found]:
+    return register_image(rgb, camera, plane, _SEGMENTER, _hand_mask(camera, hand, rgb.shape[:2])).found
 
 
-def _ground(rgb: np.ndarray, camera: Camera, plane: Plane, exclude: np.ndarray | None,
-            clauses: tuple[ParsedClause, ...], instruction: str) -> tuple[list[Found], list[tuple[str, str]]] | str:
+def _hand_mask(camera: Camera, hand: Hand, shape: tuple[int, int]) -> np.ndarray | None:
+    return None if hand is None else tool_box_mask(camera, hand[0], hand[1], shape)
+
+
+def _ground(rgb: np.ndarray, camera: Camera, plane: Plane, hand: Hand, clauses: tuple[ParsedClause, ...],
+            instruction: str) -> tuple[list[Found], list[tuple[str, str]]] | str:
     """The registration and each clause's (object, destination) names, or why there are none."""
-    registration = register_image(rgb, camera, plane, _SEGMENTER, exclude)
+    registration = register_image(rgb, camera, plane, _SEGMENTER, _hand_mask(camera, hand, rgb.shape[:2]))
     try:
         pairs = resolve(clauses, registration, instruction)
     except GroundingError as exc:
@@ -71,16 +78,16 @@ class Workers:
         """Start the workers and load the segmenter in them (a few seconds, once)."""
         self.pool.submit(_ready).result()
 
-    def register(self, rgb: np.ndarray, camera: Camera, plane: Plane, exclude: np.ndarray | None
-                 ) -> asyncio.Future:
-        """The registration of `rgb` (a future of `Found`s, on the running event loop)."""
-        future: Future = self.pool.submit(_register, rgb, camera, plane, exclude)
+    def register(self, rgb: np.ndarray, camera: Camera, plane: Plane, hand: Hand) -> asyncio.Future:
+        """The registration of `rgb` (a future of `Found`s, on the running event loop); `hand`:
+        the tool pose (4x4) and the hand's box in the tool frame, whose pixels are cut out."""
+        future: Future = self.pool.submit(_register, rgb, camera, plane, hand)
         return asyncio.wrap_future(future)
 
-    def ground(self, rgb: np.ndarray, camera: Camera, plane: Plane, exclude: np.ndarray | None,
-               clauses: tuple[ParsedClause, ...], instruction: str) -> asyncio.Future:
+    def ground(self, rgb: np.ndarray, camera: Camera, plane: Plane, hand: Hand, clauses: tuple[ParsedClause, ...],
+               instruction: str) -> asyncio.Future:
         """The registration of `rgb` and the clauses' referents in it (a future of `_ground`'s)."""
-        future: Future = self.pool.submit(_ground, rgb, camera, plane, exclude, clauses, instruction)
+        future: Future = self.pool.submit(_ground, rgb, camera, plane, hand, clauses, instruction)
         return asyncio.wrap_future(future)
 
     def close(self) -> None:

@@ -33,12 +33,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from perception.camera import matrix_quat
 from perception.errors import GroundingError
 from perception.language import ParsedClause, Vocabulary, parse
 from perception.monocular import Found
 from perception.refine import GATES
 from perception.segment import Plane
-from perception.silhouette import tool_box_mask
 from perception.track import NEAR, OVER, lets_go, takes_hold
 from stats.model import Clause
 from stats.schema import Shape, Stats
@@ -158,6 +158,8 @@ class Derivation:
         g = stats.globals
         self.episodes = Episodes(session, max(g.step_approach, g.step_carry), replan)
         self.plane = Plane(0.0, 0.0, profile.support_height)
+        self.camera = profile.camera("base")   # a fixed camera: the same for every observation
+        self._entities: dict[str, tuple[Found, list[Entity]]] = {}   # per instance, its entities while it rests
         self.scene: Scene | None = None
         self.episode = ""
         self.requests = 0          # observations of this episode
@@ -182,7 +184,7 @@ class Derivation:
         boundary = self.episodes.observe(prompt, pos)
         if boundary.new:
             self.scene, self.episode, self.requests, self._failed = None, boundary.episode, 0, None
-            self._view = None
+            self._view, self._entities = None, {}
         self.requests += 1
         clauses = self._clauses(prompt)
         if isinstance(clauses, GroundingError):
@@ -196,13 +198,12 @@ class Derivation:
             if not isinstance(image, np.ndarray) or image.ndim != 3:
                 return Blocked(f"no derived guidance: no {p.cameras['base'].key!r} image")
             image = p.image("base", image)
-            camera = p.camera("base")
+            camera = self.camera
             if image.shape[:2] != (camera.height, camera.width):
                 return Blocked(f"no derived guidance: {p.cameras['base'].key!r} is {image.shape[1]} x "
                                f"{image.shape[0]} px; the profile {p.name!r} calibrates {camera.width} x "
                                f"{camera.height}")
-            hand = tool_box_mask(camera, tool, p.hand_box, image.shape[:2])
-            future = self.workers.ground(image, camera, self.plane, hand, clauses, prompt)
+            future = self.workers.ground(image, camera, self.plane, (tool, p.hand_box), clauses, prompt)
             return Waiting(future, lambda result: self._registered(result, clauses, pos, rot, opening))
         return self._tracked(obs, pos, rot, opening, tool)
 
@@ -251,9 +252,7 @@ class Derivation:
         image = obs.get(self.profile.cameras["base"].key)
         if self._view is None and isinstance(image, np.ndarray) and image.ndim == 3 and scene.wants_view(pos):
             image = self.profile.image("base", image)
-            camera = self.profile.camera("base")
-            hand = tool_box_mask(camera, tool, self.profile.hand_box, image.shape[:2])
-            self._view = self.workers.register(image, camera, self.plane, hand)
+            self._view = self.workers.register(image, self.camera, self.plane, (tool, self.profile.hand_box))
             scene.since_view, scene.look = 0, False
         return Ready(self._side(pos, rot, opening))
 
@@ -261,21 +260,30 @@ class Derivation:
         scene = self.scene
         entities: list[Entity] = []
         for f in scene.found.values():
-            c, s = math.cos(f.yaw), math.sin(f.yaw)
-            turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            quat = np.array([math.cos(f.yaw / 2), 0.0, 0.0, math.sin(f.yaw / 2)])
-            half = np.abs(turn) @ np.asarray(f.solid.half)
-            if f.kind == "fixture":
-                geometry = self.stats.fixtures.get(f.label)
-                for region, g in (geometry.regions.items() if geometry is not None else ()):
-                    entities.append(Entity(f"{f.name}/{region}", "region", f.pos + turn @ np.asarray(g.centre), quat,
-                                           np.abs(turn) @ np.asarray(g.half_extents), "none", None, f.label))
-            entities.append(Entity(f.name, f.kind, f.pos, quat, half, "free" if f.kind == "object" else "none",
-                                   self._shape(f), f.label if f.kind == "fixture" else None))
+            cached = self._entities.get(f.name)
+            if cached is None or cached[0] is not f:   # built again only where the instance moved
+                cached = self._entities[f.name] = (f, self._entities_of(f))
+            entities += cached[1]
         out = [Clause(o, d, relation=c.relation) for (o, d), c in zip(scene.referents, scene.clauses)]
-        self._last = SideChannel.of(pos, _quat(rot), opening, entities, out, self.episode,
+        self._last = SideChannel.of(pos, matrix_quat(rot), opening, entities, out, self.episode,
                                     (self.requests - 1) * self.replan)
         return self._last
+
+    def _entities_of(self, f: Found) -> list[Entity]:
+        """An instance's entities: itself and, for a fixture, its destination areas."""
+        c, s = math.cos(f.yaw), math.sin(f.yaw)
+        turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        quat = np.array([math.cos(f.yaw / 2), 0.0, 0.0, math.sin(f.yaw / 2)])
+        out = []
+        if f.kind == "fixture":
+            geometry = self.stats.fixtures.get(f.label)
+            for region, g in (geometry.regions.items() if geometry is not None else ()):
+                out.append(Entity(f"{f.name}/{region}", "region", f.pos + turn @ np.asarray(g.centre), quat,
+                                  np.abs(turn) @ np.asarray(g.half_extents), "none", None, f.label))
+        out.append(Entity(f.name, f.kind, f.pos, quat, np.abs(turn) @ np.asarray(f.solid.half),
+                          "free" if f.kind == "object" else "none", self._shape(f),
+                          f.label if f.kind == "fixture" else None))
+        return out
 
     def _shape(self, f: Found) -> Shape:
         known = self.stats.types.get(f.label) if f.explained else None
@@ -284,9 +292,3 @@ class Derivation:
         return Shape(2 * f.solid.half[2], (widths[0], widths[1]), fill)
 
 
-def _quat(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(w, x, y, z) of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(r).as_quat()
-    return float(w), float(x), float(y), float(z)
