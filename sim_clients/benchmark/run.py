@@ -217,6 +217,7 @@ def run(cfg: BenchConfig) -> dict:
         if spec and kind(spec) in CHECKPOINTS:
             make(spec)   # a checkpoint folder that does not load fails before anything starts
     cfg.out.mkdir(parents=True, exist_ok=True)
+    origin = provenance(stats=cfg.stats, checkpoint=cfg.checkpoint, detector=cfg.detector, cells_file=cfg.cells_file)
     with ExitStack() as stack:
         backbone = stack.enter_context(serve(cfg.backbone, cfg.chunk, cfg.checkpoint, cfg.serve_host)).wait_healthy(120)
         urls = {}
@@ -261,8 +262,7 @@ def run(cfg: BenchConfig) -> dict:
                 shown.set_postfix_str(", ".join(f"{m} {wins[m]}/{done[m]}" for m in cfg.methods), refresh=False)
                 shown.update()
     results = {"config": _config(cfg), "wall_s": round(time.time() - start, 1), "resumed": len(kept),
-               "provenance": provenance(stats=cfg.stats, checkpoint=cfg.checkpoint, detector=cfg.detector,
-                                        cells_file=cfg.cells_file),
+               "provenance": origin,   # as the run began: the code its servers started with
                "methods": collect(records, list(cfg.methods), [(c.name, c.axis) for c in cells])}
     (cfg.out / "results.json").write_text(json.dumps(results))
     return results
