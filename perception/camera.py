@@ -81,16 +81,10 @@ class Intrinsics:
 
 
 @dataclass(frozen=True)
-class Camera:
+class Camera(Intrinsics):
     """Intrinsics fx, fy, cx, cy [px], the image size [px], and the camera's pose: the one
     camera model of the project (a RealSense frame's, a rendered view's, a client profile's)."""
 
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
     world_from_camera: np.ndarray   # (4, 4)
 
     def __post_init__(self) -> None:

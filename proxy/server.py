@@ -32,7 +32,7 @@ from picows import (
 
 from . import wire
 from .config import ProxyConfig
-from .derive.stage import Blocked, Waiting
+from .derive.steps import Blocked, Waiting
 from .errors import ConfigError, UpstreamFailed, UpstreamUnavailable, WireError
 from .guidance import GuidanceConfig, GuidanceEngine, make
 from .guidance.ablations import Ablations

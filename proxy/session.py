@@ -19,17 +19,20 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from . import wire
-from .derive.stage import Blocked, Derivation, Ready, Waiting
+from .derive.steps import Blocked, Ready, Waiting
 from .errors import WireError
 from .guidance import Decision, GuidanceEngine
 from .logs import log_event
 from .recording import Recorder
 from .side_channel import PREFIX
+
+if TYPE_CHECKING:
+    from .derive.stage import Derivation
 
 INFO_KEY = "reguide"
 """The result entry in which the proxy says what it did (a map of scalars and strings)."""

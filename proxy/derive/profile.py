@@ -290,11 +290,16 @@ def load_profile(spec: str | Path) -> Profile:
     if str(spec) in PRESETS:
         text = resources.files("proxy.derive").joinpath("presets", f"{spec}.json").read_text()
         return parse_profile(json.loads(text), str(spec))
-    path = Path(spec)
-    if not path.is_file():
+    if not Path(spec).is_file():
         raise ConfigError(f"--client {spec}: neither a preset ({', '.join(PRESETS)}) nor a file")
+    return parse_profile(read_json(spec, "--client"), str(spec))
+
+
+def read_json(path: str | Path, flag: str) -> Any:
+    """A JSON file's content; `ConfigError` names the option and what is wrong."""
     try:
-        data = json.loads(path.read_text())
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{flag} {path}: no such file") from None
     except json.JSONDecodeError as exc:
-        raise ConfigError(f"--client {spec}: not JSON ({exc})") from None
-    return parse_profile(data, str(path))
+        raise ConfigError(f"{flag} {path}: not JSON ({exc})") from None

@@ -13,12 +13,11 @@ the scene is registered:
    process (`grounding.Workers`, the observation waits for it, other sessions do not), and the
    clauses' phrases resolved to what it found (`perception.monocular.resolve`; where nothing
    matches, the observations pass through saying why, and the registration is tried again
-   every `RETRY_EVERY` observations); afterwards the
-   held object moves with the tool (`perception.track.takes_hold`, `lets_go`), and after the
-   hand lets go, or while it is near an object it does not hold, the base image is registered
-   again in the background, its result taken at a later observation (each instance moves to the
-   nearest instance of its label found within the gate `perception.refine.GATES`, unless the
-   hand is over it);
+   every `RETRY_EVERY` observations); afterwards the held object moves with the tool
+   (`perception.track.takes_hold`, `lets_go`), and after the hand lets go, or while it is
+   near an object it does not hold, the base image is registered again in the background, its
+   result taken at a later observation (each instance moves to the nearest instance of its
+   label found within the gate `perception.refine.GATES`, unless the hand is over it);
 5. the `SideChannel`: every instance an entity (its box from its solid and yaw, its shape
    descriptor; a fixture's destination areas from the statistics' fixture geometry), the
    clauses naming them, ``step`` counted in control steps.
@@ -28,8 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -39,7 +37,7 @@ from perception.language import ParsedClause, Vocabulary, parse
 from perception.monocular import Found
 from perception.refine import GATES
 from perception.segment import Plane
-from perception.track import NEAR, OVER, lets_go, takes_hold
+from perception.track import NEAR, OVER, Hold, lets_go, takes_hold
 from stats.model import Clause
 from stats.schema import Shape, Stats
 
@@ -47,6 +45,7 @@ from ..side_channel import Entity, SideChannel
 from .episodes import Episodes
 from .grounding import Workers
 from .profile import Profile
+from .steps import Blocked, Ready, Waiting
 
 REREGISTER_EVERY = 3
 """While the hand is near an object it does not hold, the base image is registered again at
@@ -54,32 +53,6 @@ most every this many observations (in the background)."""
 RETRY_EVERY = 10
 """An episode whose registration found no referent tries again after this many observations
 (the hand may have hidden it); in between its observations pass through, saying why."""
-
-
-@dataclass(frozen=True)
-class Ready:
-    side: SideChannel
-
-
-@dataclass(frozen=True)
-class Blocked:
-    cause: str       # why this observation has no side channel (a pass-through's reason)
-
-
-@dataclass(frozen=True)
-class Waiting:
-    """The scene is being registered: await `future`, then call `then(result)`."""
-
-    future: asyncio.Future
-    then: Callable[[object], Ready | Blocked]
-
-
-@dataclass
-class _Hold:
-    name: str
-    offset: np.ndarray     # the object's centre in the tool frame [m]
-    dyaw: float            # its yaw less the hand's [rad]
-    narrowest: float       # [m] the narrowest finger opening since the grasp
 
 
 class Scene:
@@ -90,7 +63,7 @@ class Scene:
         self.found = {f.name: f for f in found}
         self.clauses, self.referents = clauses, referents
         self.pushed = {o for (o, _), c in zip(referents, clauses) if c.relation == "push_toward"}
-        self.hold: _Hold | None = None
+        self.hold: Hold | None = None
         self.widest = 0.0
         self.since_view = 0
         self.look = False   # the hand has just let go: register again at once
@@ -114,7 +87,7 @@ class Scene:
                 continue
             half = np.asarray(f.solid.half)
             if takes_hold(tcp, opening, self.widest, f.pos, half, 2 * min(half[0], half[1])):
-                self.hold = _Hold(f.name, rot.T @ (f.pos - tcp), f.yaw - hand_yaw, opening)
+                self.hold = Hold(f.name, rot.T @ (f.pos - tcp), f.yaw - hand_yaw, opening, None, float(tcp[2]))
                 return
 
     def wants_view(self, tcp: np.ndarray) -> bool:

@@ -6,13 +6,13 @@ class was placed onto; and a user's alias file on top (``--aliases FILE``:
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from perception.language import ParseError, Vocabulary, mined
 from stats.schema import Stats
 
 from ..errors import ConfigError
+from .profile import read_json
 
 
 def vocabulary(stats: Stats) -> Vocabulary:
@@ -27,12 +27,7 @@ def vocabulary(stats: Stats) -> Vocabulary:
 
 def load_aliases(path: str | Path, base: Vocabulary) -> Vocabulary:
     """`base` with the alias file at `path`; `ConfigError` names what is wrong with it."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"--aliases {path}: no such file") from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"--aliases {path}: not JSON ({exc})") from None
+    data = read_json(path, "--aliases")
     if not isinstance(data, dict) or not all(isinstance(v, dict) and all(isinstance(a, str) and isinstance(b, str)
                                                                            for a, b in v.items())
                                              for v in data.values()):
