@@ -163,3 +163,17 @@ def test_the_report_says_where_the_failed_grasps_closed():
     assert "| reguide | 4 | 1 | 1 | 1 | 1 | -1.0 |" in text   # the last closes: 0.5, -2, -1 cm over the top
     push = {"reguide": {"A5": {"axis": "Target Region", "episodes": [{"success": False, "failure_stage": "grasp"}]}}}
     assert report._close_table(push) == []   # push episodes record no closes
+
+
+def test_compare_reads_a_run_kept_compressed(tmp_path):
+    """docs/results keeps a large run's results.json gzipped: compare reads it the same."""
+    import gzip
+
+    from sim_clients.benchmark.compare import compare
+
+    _results(tmp_path / "a", [(True, 100), (False, 520)])
+    _results(tmp_path / "b", [(True, 100), (True, 300)])
+    packed = tmp_path / "b" / "results.json.gz"
+    packed.write_bytes(gzip.compress((tmp_path / "b" / "results.json").read_bytes()))
+    (tmp_path / "b" / "results.json").unlink()
+    assert compare(tmp_path / "a", tmp_path / "b")["methods"]["reguide"]["wins"] == 1

@@ -7,6 +7,7 @@ step), and the measure of one that does (the paired wins and losses, with McNema
 
 from __future__ import annotations
 
+import gzip
 import json
 from pathlib import Path
 
@@ -17,11 +18,15 @@ SAME = ("success", "steps", "transports", "causes")
 
 
 def _episodes(folder: Path) -> dict[tuple[str, str, int], dict]:
+    """A run's episodes by (method, cell, trial), from its ``results.json`` (or the
+    ``results.json.gz`` that docs/results keeps of a large one)."""
     path = Path(folder) / "results.json"
-    if not path.is_file():
+    packed = path.with_name("results.json.gz")
+    if not path.is_file() and not packed.is_file():
         raise FileNotFoundError(f"{path}: no such file (a folder `reguide-sim bench --out` wrote)")
     try:
-        methods = json.loads(path.read_text())["methods"]
+        text = path.read_text() if path.is_file() else gzip.decompress(packed.read_bytes()).decode()
+        methods = json.loads(text)["methods"]
         return {(m, cell, e["trial"]): e for m, cells in methods.items() for cell, c in cells.items()
                 for e in c["episodes"]}
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
