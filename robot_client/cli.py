@@ -53,9 +53,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="where reguide/entities and reguide/task come from: the twin's state (oracle, the twin's "
                         "default), perception with detector SPEC (geometric, grounding-dino:DIR, owlv2:DIR; the "
                         "real arm's default), or nothing (bare runs)")
-    r.add_argument("--scene", type=Path, default=None, help="xarm6 with perception: the scene file (README)")
+    r.add_argument("--scene", type=Path, default=None, help="xarm6 with perception: the scene file (docs/robot.md)")
     r.add_argument("--calibration", type=Path, default=None,
-                   help="xarm6 with perception: base camera pose and hand-eye transform (README)")
+                   help="xarm6 with perception: base camera pose and hand-eye transform (docs/robot.md)")
     r.add_argument("--episode", default=None, help="episode id sent as reguide/episode (default: a timestamp)")
     r.add_argument("--ticks", type=int, default=300, help="longest episode [ticks of 0.1 s]")
     r.add_argument("--replan-steps", type=int, default=5, help="rows executed per chunk")
@@ -232,7 +232,7 @@ def main(argv=None) -> int:
         elif args.command == "record":
             if args.robot != "twin":
                 raise ValueError("record drives the twin's scripted demonstrator; on the real arm record by "
-                                 "teleoperation and export the same table (README, real robot)")
+                                 "teleoperation and export the same table (docs/robot.md)")
             from . import tasks
             from .demonstrator import record
 

@@ -56,7 +56,7 @@ def make(source: str, arm, objects=(), task: TwinTask | None = None, scene_file=
     if task is not None:
         scene, calibration = twin_scene(objects, task), Calibration.twin(arm.sdk)
     elif scene_file is None or calibration_file is None:
-        raise ValueError("perception on the real arm needs --scene FILE and --calibration FILE (README)")
+        raise ValueError("perception on the real arm needs --scene FILE and --calibration FILE (docs/robot.md)")
     else:
         scene, calibration = SceneFile.load(scene_file), Calibration.load(calibration_file)
     return RobotPerception(arm, scene, calibration, spec or "geometric")

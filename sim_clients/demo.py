@@ -69,7 +69,7 @@ def main() -> None:
     _say(f"[4/4] report: {path} (figures beside it); done in {time.time() - start:.0f} s\n")
     text = path.read_text()
     print("Success per axis " + text.split("## Successes per cell")[0].split("## Success per axis")[1].strip())
-    print("\nThis is a small demo run; see README for the full benchmark.", file=sys.stderr)
+    print("\nThis is a small demo run; see docs/benchmark.md for the full benchmark.", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ def test_an_episode_on_the_twin_through_the_proxy_to_an_openpi_server(scripted_s
     assert len(log.start) == 60 and log.first_action_s is not None
     assert np.max(np.abs(q - scripted.REACH)) < 0.05, q          # it went where the policy sent it
     assert arm.sdk.get_gripper_position()[1] < 100                 # and closed the gripper there
-    assert len(log.jitter_ms()) == 60 and len(log.busy_ms) == 60   # timing is logged per tick (figures: README)
+    assert len(log.jitter_ms()) == 60 and len(log.busy_ms) == 60   # timing is logged per tick (figures: docs/robot.md)
     assert sum(arm.safety.counts.values()) == 0
 
 
