@@ -30,7 +30,7 @@ CHUNKS = {"libero": (10, 7), "droid": (10, 8), "aloha": (50, 14)}
 PERCENTILES = (50, 90, 99)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class BenchConfig:
     payload: str = "libero"
     requests: int = 1000

@@ -16,75 +16,19 @@ from pathlib import Path
 
 from stats.errors import StatsError
 
-from .config import DEFAULT_MAX_MESSAGE_BYTES, ProxyConfig
+from .config import ProxyConfig
 from .errors import ConfigError
 from .logs import configure
-from .recording import RecordingError, file_size_cap
+from .options import add_arguments, from_args
+from .recording import RecordingError
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="reguide-proxy", description="ReGuide's openpi-compatible websocket proxy")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("serve", help="relay openpi clients to policy servers")
-    s.add_argument("--upstream", action="append", default=[], metavar="URL",
-                   help="policy server ws://HOST:PORT; repeat for more connections (one request in flight each)")
-    s.add_argument("--host", default="127.0.0.1")
-    s.add_argument("--port", type=int, default=8001)
-    s.add_argument("--max-message-bytes", type=int, default=DEFAULT_MAX_MESSAGE_BYTES)
-    s.add_argument("--upstream-timeout", type=float, default=30.0, metavar="S",
-                   help="longest wait for an upstream, reconnects included (0: forever)")
-    s.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key <key>' from clients")
-    s.add_argument("--upstream-api-key", default=None, help="send this key to the upstreams")
-    s.add_argument("--stats", default=None, help="statistics file from reguide-stats mine: turns guidance on")
-    s.add_argument("--tolerance-floor", type=float, default=None, metavar="M",
-                   help="raise every horizontal tolerance of the statistics below M [m] to it: the grounding's "
-                        "measured horizontal error (p90), e.g. 0.026 for a detector with depth on a robot")
-    s.add_argument("--profile", default="delta-eef", choices=("delta-eef", "abs-eef", "joint"),
-                   help="action layout of the backbone (P1): LIBERO deltas, absolute TCP poses, or joint targets")
-    s.add_argument("--robot-model", default=None, metavar="MJCF",
-                   help="the arm's MJCF, for --profile joint (forward and inverse kinematics)")
-    s.add_argument("--robot-site", default="tcp", help="the tool site of --robot-model (default: tcp)")
-    s.add_argument("--robot-joints", default=None, metavar="J1,J2,..",
-                   help="the arm's joints in action order (default: every hinge and slide joint of the model)")
-    s.add_argument("--replan-steps", type=int, default=5, help="actions the client executes per chunk")
-    s.add_argument("--trace-dir", default=None, help="write one JSON-lines trace per session here")
-    s.add_argument("--ablation", default=None, help="comma list of ablations A1..A6 (see proxy/guidance/ablations.py)")
-    s.add_argument("--acceptance", default="range_and_scatter", choices=("range_and_scatter", "scatter"),
-                   help="acceptance region of a placement (V1 variant)")
-    s.add_argument(
-        "--replace",
-        default="none",
-        choices=("none", "default", "hold"),
-        help="hand-back replacement study: scripted actions instead of the policy's after the first hand-back",
-    )
-    s.add_argument("--max-sessions", type=int, default=None, metavar="N",
-                   help="most client sessions open at once; beyond it HTTP 503 with the reason")
-    s.add_argument("--relay-tracebacks", action="store_true",
-                   help="send an upstream's traceback on to the client (default: a one-line reason; the traceback "
-                        "goes to the log)")
-    s.add_argument("--tls-cert", default=None, metavar="PEM", help="serve wss:// with this certificate (chain)")
-    s.add_argument("--tls-key", default=None, metavar="PEM", help="the private key of --tls-cert")
-    s.add_argument("--upstream-ca", default=None, metavar="PEM",
-                   help="CA certificates that wss:// upstreams are checked against (default: the system's)")
-    s.add_argument("--record", default=None, metavar="DIR",
-                   help="record every session (observations, replies, timings, decisions) in DIR")
-    s.add_argument("--record-max-bytes", default="1G", metavar="SIZE",
-                   help="cap on the --record folder (e.g. 500M, 2G); the oldest recordings are dropped")
-    s.add_argument("--shadow", default=None, metavar="URL",
-                   help="mirror each observation to this policy server too and record its chunk beside the "
-                        "primary's (needs --record; never delays a reply)")
-    s.add_argument("--client", default=None, metavar="FILE|PRESET",
-                   help="client profile (libero-openpi, reguide-sim, or a file): derive the side channel of a client "
-                        "that sends only openpi's keys (needs --stats; docs/client-profiles.md)")
-    s.add_argument("--detector", default=None, metavar="fitted:DIR",
-                   help="the fitted segmenter the derivation registers scenes with (default: the profile's own)")
-    s.add_argument("--aliases", default=None, metavar="FILE",
-                   help="extra phrases for the instruction parser: {\"objects\": {PHRASE: TYPE}, "
-                        "\"destinations\": {PHRASE: CLASS}}")
-    s.add_argument("--grounding-workers", type=int, default=1, metavar="N",
-                   help="worker processes that register scenes for --client (default 1)")
-    s.add_argument("--log-level", default="INFO")
+    s = sub.add_parser("serve", help="relay openpi clients to policy servers (options: docs/proxy-options.md)")
+    add_arguments(s, ProxyConfig)
 
     b = sub.add_parser("bench", help="added latency over a direct connection, real openpi client and server")
     b.add_argument("--payload", choices=("libero", "aloha", "droid"), default="libero")
@@ -159,39 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "serve":
-            configure(args.log_level)
-            config = ProxyConfig(
-                upstreams=tuple(args.upstream),
-                host=args.host,
-                port=args.port,
-                max_message_bytes=args.max_message_bytes,
-                upstream_timeout=args.upstream_timeout,
-                api_key=args.api_key,
-                upstream_api_key=args.upstream_api_key,
-                stats=args.stats,
-                tolerance_floor=args.tolerance_floor,
-                profile=args.profile,
-                robot_model=args.robot_model,
-                robot_site=args.robot_site,
-                robot_joints=tuple(args.robot_joints.split(",")) if args.robot_joints else None,
-                replan_steps=args.replan_steps,
-                trace_dir=args.trace_dir,
-                ablation=args.ablation,
-                acceptance=args.acceptance,
-                replace=args.replace,
-                max_sessions=args.max_sessions,
-                relay_tracebacks=args.relay_tracebacks,
-                tls_cert=args.tls_cert,
-                tls_key=args.tls_key,
-                upstream_ca=args.upstream_ca,
-                record_dir=args.record,
-                record_max_bytes=file_size_cap(args.record_max_bytes),
-                shadow=args.shadow,
-                client=args.client,
-                detector=args.detector,
-                aliases=args.aliases,
-                grounding_workers=args.grounding_workers,
-            )
+            config = from_args(ProxyConfig, args)
+            configure(config.log_level)
             _keep_freed_memory()
             asyncio.run(_serve(config))
         elif args.command == "replay":

@@ -1,94 +1,118 @@
-"""The proxy's configuration: one frozen dataclass, checked on construction (principle 10)."""
+"""The proxy's configuration: one frozen dataclass whose fields declare the command line's
+options, checked on construction (principle 10)."""
 
 from __future__ import annotations
 
 import ssl
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
 from .errors import ConfigError
+from .options import declared, flag_of, option
+from .recording import file_size_cap
 
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 2**20
 
 
-@dataclass(frozen=True)
-class ProxyConfig:
-    """What `reguide-proxy serve` runs with.
+def _names(text: str) -> tuple[str, ...]:
+    """``J1,J2,..`` as a tuple of names."""
+    return tuple(name for name in text.split(",") if name)
 
-    upstreams: policy server URLs (``ws://HOST:PORT``); a URL given twice opens two
-        connections to it, each carrying one request at a time (openpi servers serialise).
-    host, port: where clients connect (port 0 picks a free one).
-    max_message_bytes: the largest client frame accepted [bytes]; over it, error frame and 1009.
-    upstream_timeout: the longest a request (or a new session's metadata) waits for an upstream,
-        reconnects included [s]; 0 waits forever.
-    api_key: when set, clients must send ``Authorization: Api-Key <key>`` (else HTTP 401).
-    upstream_api_key: sent to the upstreams the same way.
-    reconnect_backoff: first and largest wait between upstream connection attempts [s].
-    stats: the statistics file (``reguide-stats mine``); without it the proxy only relays.
-    tolerance_floor: [m] every horizontal tolerance of the statistics below it is raised to it
-        (the grounding's measured horizontal error, `stats.schema.Stats.floored`).
-    profile: the action layout of the backbone (P1, `guidance.profiles`): ``delta-eef``,
-        ``abs-eef`` or ``joint``.
-    robot_model, robot_site, robot_joints: for ``joint``, the arm's MJCF, its tool site and its
-        joints in action order (default: every hinge and slide joint).
-    replan_steps: actions the client executes per chunk (h).
-    trace_dir: where each session writes its JSON-lines trace of decisions.
-    ablation: comma list of ablations (A1..A6 or their names, `guidance.ablations`).
-    acceptance: the acceptance region Omega_d, ``range_and_scatter`` (paper) or ``scatter`` (V1).
-    replace: the hand-back replacement study, ``none``, ``default`` or ``hold`` (`guidance.replacement`).
-    max_sessions: the most client sessions open at once (None: no limit); beyond it a client
-        gets HTTP 503 with the reason.
-    relay_tracebacks: pass an upstream's traceback on to the client (openpi's server sends it);
-        by default the client gets a one-line reason and the traceback goes to the proxy's log.
-    tls_cert, tls_key: a PEM certificate (chain) and its key: clients then connect with wss://
-        (and ``/healthz`` is https).
-    upstream_ca: a PEM file of CA certificates that ``wss://`` upstreams are checked against
-        (default: the system's).
-    record_dir: record every session there (`recording`); record_max_bytes caps the folder
-        (the oldest recordings are dropped, and logged).
-    shadow: a second policy server each observation is mirrored to, its answers recorded
-        beside the primary's (`shadow`; needs record_dir).
-    client: a client profile (a preset name or a file, `derive.profile`): for a client that
-        sends no ``reguide/*`` key, the proxy derives the side channel from its images, state
-        and prompt (needs stats).
-    detector: the fitted segmenter the derivation registers the scene with (``fitted:DIR``);
-        by default the client profile's own.
-    aliases: an alias file of phrases for the instruction parser (`derive.vocabulary`).
-    grounding_workers: worker processes that register scenes for the derivation.
+
+@dataclass(frozen=True, kw_only=True)
+class ProxyConfig:
+    """What `reguide-proxy serve` runs with: each field declared once, with its flag, help and
+    unit (`options`); ``docs/proxy-options.md`` is generated from these declarations.
+
+    reconnect_backoff: first and largest wait between upstream connection attempts [s] (no flag).
     """
 
-    upstreams: tuple[str, ...]
-    host: str = "127.0.0.1"
-    port: int = 8001
-    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
-    upstream_timeout: float = 30.0
-    api_key: str | None = None
-    upstream_api_key: str | None = None
-    reconnect_backoff: tuple[float, float] = field(default=(0.05, 2.0))
-    stats: str | None = None
-    tolerance_floor: float | None = None
-    profile: str = "delta-eef"
-    robot_model: str | None = None
-    robot_site: str = "tcp"
-    robot_joints: tuple[str, ...] | None = None
-    replan_steps: int = 5
-    trace_dir: str | None = None
-    ablation: str | None = None
-    acceptance: str = "range_and_scatter"
-    replace: str = "none"
-    max_sessions: int | None = None
-    relay_tracebacks: bool = False
-    tls_cert: str | None = None
-    tls_key: str | None = None
-    upstream_ca: str | None = None
-    record_dir: str | None = None
-    record_max_bytes: int = 2**30
-    shadow: str | None = None
-    client: str | None = None
-    detector: str | None = None
-    aliases: str | None = None
-    grounding_workers: int = 1
+    upstreams: tuple[str, ...] = option(
+        flag="--upstream", metavar="URL", repeat=True, shown_default="(required)",
+        help="policy server ws://HOST:PORT or wss://; a URL given twice opens two connections to it, each "
+             "carrying one request at a time (openpi servers serialise)")
+    host: str = option("127.0.0.1", help="the address clients connect to")
+    port: int = option(8001, help="the port clients connect to (0 picks a free one)")
+    max_message_bytes: int = option(
+        DEFAULT_MAX_MESSAGE_BYTES, metavar="N", unit="bytes", shown_default="64 MiB",
+        help="largest client message; over it the client gets an explaining text frame and close 1009")
+    upstream_timeout: float = option(
+        30.0, metavar="S", unit="s",
+        help="longest wait for an upstream's answer (or a new session's metadata), reconnects included; "
+             "0 waits forever")
+    api_key: str | None = option(None, metavar="KEY",
+                                 help="clients must send openpi's 'Authorization: Api-Key KEY' (else HTTP 401)")
+    upstream_api_key: str | None = option(None, metavar="KEY", help="sent to the upstreams the same way")
+    stats: str | None = option(None, metavar="FILE",
+                               help="statistics file from reguide-stats mine: turns guidance on; without it the "
+                                    "proxy only relays")
+    tolerance_floor: float | None = option(
+        None, metavar="M", unit="m", parse=float,
+        help="every horizontal tolerance of the statistics below M is raised to M: the grounding's measured "
+             "horizontal error (p90), e.g. 0.026 for a detector with depth on a robot (needs --stats)")
+    profile: str = option(
+        "delta-eef", metavar="NAME", choices=("delta-eef", "abs-eef", "joint"),
+        help="action layout of the backbone (P1): delta-eef (7-D deltas, LIBERO scales), abs-eef (absolute TCP "
+             "pose [x y z rx ry rz gripper], rotation vector, world frame) or joint (absolute joint targets plus "
+             "gripper); docs/proxy.md, Action profiles")
+    robot_model: str | None = option(
+        None, metavar="MJCF", help="for --profile joint: the arm's MJCF, whose forward and inverse kinematics the "
+                                   "profile uses")
+    robot_site: str = option("tcp", metavar="NAME", help="the tool site of --robot-model")
+    robot_joints: tuple[str, ...] | None = option(
+        None, metavar="J1,J2,..", parse=_names, shown_default="every hinge and slide joint",
+        help="the joints of --robot-model in action order")
+    replan_steps: int = option(5, metavar="H", help="actions the client executes per chunk")
+    trace_dir: str | None = option(None, metavar="DIR", help="write one JSON-lines trace of decisions per session "
+                                                             "here")
+    ablation: str | None = option(None, metavar="IDS",
+                                  help="comma list of the paper's ablations, e.g. A3 or A1,A6 "
+                                       "(proxy/guidance/ablations.py)")
+    acceptance: str = option("range_and_scatter", metavar="NAME", choices=("range_and_scatter", "scatter"),
+                             help="acceptance region Omega_d of a placement: the paper's, or the V1 variant")
+    replace: str = option("none", metavar="MODE", choices=("none", "default", "hold"),
+                          help="the hand-back replacement study: scripted actions instead of the policy's after the "
+                               "first hand-back (proxy/guidance/replacement.py)")
+    max_sessions: int | None = option(None, metavar="N", parse=int,
+                                      help="most client sessions open at once; beyond it a client gets HTTP 503 "
+                                           "with the reason")
+    relay_tracebacks: bool = option(
+        False, switch=True,
+        help="pass an upstream's traceback on to the client, as openpi's server sends it; by default the client "
+             "gets a one-line reason and the traceback goes to the proxy's log")
+    tls_cert: str | None = option(None, metavar="PEM",
+                                  help="serve wss:// (and an https /healthz) with this certificate (chain)")
+    tls_key: str | None = option(None, metavar="PEM", help="the private key of --tls-cert")
+    upstream_ca: str | None = option(None, metavar="PEM", shown_default="the system's",
+                                     help="CA certificates that wss:// upstreams are checked against")
+    record_dir: str | None = option(
+        None, flag="--record", metavar="DIR",
+        help="record every session (observations, upstream results, replies, timings, decisions) in DIR; "
+             "docs/proxy.md, Recording and replay")
+    record_max_bytes: int = option(
+        2**30, metavar="SIZE", parse=file_size_cap, shown_default="`1G`",
+        help="cap on the --record folder, e.g. 500M or 2G; the oldest recordings are dropped, and each drop is "
+             "logged")
+    shadow: str | None = option(
+        None, metavar="URL",
+        help="mirror each observation to this second policy server when it is free and record its chunk beside "
+             "the primary's (needs --record); it never delays or changes a reply")
+    client: str | None = option(
+        None, metavar="FILE|PRESET",
+        help="a client profile (libero-openpi, reguide-sim, or a file): derive the side channel of a client that "
+             "sends only openpi's keys (needs --stats; docs/client-profiles.md)")
+    detector: str | None = option(
+        None, metavar="fitted:DIR", shown_default="the profile's own",
+        help="the segmenter fitted on the demonstrations that --client registers scenes with "
+             "(reguide-sim fit-detector)")
+    aliases: str | None = option(
+        None, metavar="FILE",
+        help='phrases the instruction parser does not know, {"objects": {"cup": "mug"}, "destinations": {...}}')
+    grounding_workers: int = option(1, metavar="N", help="worker processes that register scenes for --client")
+    log_level: str = option("INFO", metavar="LEVEL", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                            help="the least severe log line written to stderr (one JSON object a line)")
+    reconnect_backoff: tuple[float, float] = (0.05, 2.0)
 
     def __post_init__(self) -> None:
         if not self.upstreams:
@@ -103,10 +127,10 @@ class ProxyConfig:
             raise ConfigError(f"--max-message-bytes {self.max_message_bytes} is below 1024")
         if self.upstream_timeout < 0:
             raise ConfigError(f"--upstream-timeout {self.upstream_timeout} is negative (0 waits forever)")
-        from .guidance.profiles import NAMES
-
-        if self.profile not in NAMES:
-            raise ConfigError(f"--profile {self.profile!r} is unknown; profiles: {', '.join(NAMES)}")
+        for f, opt in declared(ProxyConfig):
+            if opt.choices and getattr(self, f.name) not in opt.choices:
+                raise ConfigError(f"{flag_of(f, opt)} {getattr(self, f.name)!r} is unknown; choose one of "
+                                  f"{', '.join(opt.choices)}")
         if (self.profile == "joint") != (self.robot_model is not None):
             raise ConfigError("--robot-model goes with --profile joint, and --profile joint needs it")
         if self.tolerance_floor is not None and not (self.tolerance_floor >= 0 and self.stats is not None):
@@ -120,12 +144,6 @@ class ProxyConfig:
             Ablations.parse(self.ablation)
         except ValueError as exc:
             raise ConfigError(f"--ablation: {exc}") from None
-        if self.acceptance not in ("range_and_scatter", "scatter"):
-            raise ConfigError(f"--acceptance {self.acceptance!r}: choose range_and_scatter or scatter")
-        from .guidance.replacement import MODES
-
-        if self.replace not in MODES:
-            raise ConfigError(f"--replace {self.replace!r}: choose one of {', '.join(MODES)}")
         if self.max_sessions is not None and self.max_sessions < 1:
             raise ConfigError(f"--max-sessions {self.max_sessions} must be at least 1")
         if (self.tls_cert is None) != (self.tls_key is None):
@@ -178,3 +196,19 @@ class ProxyConfig:
     def deadline_s(self) -> float | None:
         """`upstream_timeout` as asyncio wants it: None for no limit."""
         return self.upstream_timeout or None
+
+
+def options_page() -> str:
+    """``docs/proxy-options.md``, generated from the declarations above:
+    ``python -m proxy.config > docs/proxy-options.md`` (a test fails when the page drifts)."""
+    from .options import markdown
+
+    return ("# The proxy's options\n\n"
+            "`reguide-proxy serve` takes these options. This page is generated from their declarations in "
+            "`proxy/config.py` (`python -m proxy.config > docs/proxy-options.md`); `reguide-proxy serve --help` "
+            "prints the same. What the proxy does with them is in [proxy.md](proxy.md); the options of a client "
+            "profile are in [client-profiles.md](client-profiles.md).\n\n" + markdown(ProxyConfig))
+
+
+if __name__ == "__main__":
+    print(options_page(), end="")

@@ -100,7 +100,7 @@ def run(replans: int = 4160, entities: int = 10, profile: str = "delta-eef") -> 
     times, first, passthrough = [], [], 0
     for episode in range(max(replans // EPISODE, 1)):
         side = _scene(rng, entities, f"bench-{episode}")
-        engine = GuidanceEngine(stats, GuidanceConfig(joint or DELTA_EEF))
+        engine = GuidanceEngine(stats, GuidanceConfig(profile=joint or DELTA_EEF))
         arm = _Arm(joint, side) if joint else None
         ee = side.ee_pos.copy()
         habitual = side.entities["box_1"].pos

@@ -213,7 +213,7 @@ class ProxyServer:
     def _engine(self) -> GuidanceEngine | None:
         if self.stats is None:
             return None
-        return GuidanceEngine(self.stats, GuidanceConfig(self.profile, self.config.replan_steps,
+        return GuidanceEngine(self.stats, GuidanceConfig(profile=self.profile, replan=self.config.replan_steps,
                                                          ablations=Ablations.parse(self.config.ablation),
                                                          acceptance=self.config.acceptance,
                                                          replace=self.config.replace))

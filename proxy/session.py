@@ -176,43 +176,40 @@ class Session:
             self._prev_total_ms = (t - self._last_sent) * 1e3
         self._last_sent = t
 
-    def _own_timing(self, result: dict) -> None:
-        """Session isolation: ``prev_total_ms`` is this session's own, and absent from its first
-        reply, as on a direct connection."""
-        timing = result.get("server_timing")
+    def _own_timing(self, timing: Any) -> Any:
+        """Session isolation: an upstream's ``server_timing`` with ``prev_total_ms`` this
+        session's own, and absent from its first reply, as on a direct connection."""
         if isinstance(timing, dict):
             timing.pop("prev_total_ms", None)
             if self._prev_total_ms is not None and self.requests > 1:
                 timing["prev_total_ms"] = self._prev_total_ms
+        return timing
 
     def finish(self, reply: bytes, split: wire.SplitFrame, timing: Timing) -> bytes:
         """The frame to send the client for the upstream's `reply`.
 
-        Relayed: the upstream's result with the ``reguide`` entry appended; re-packed (the
-        same bytes for the same content) only where its ``server_timing`` is made this
-        session's own. Guided: the result decoded, its ``actions`` replaced by the engine's
-        chunk, packed again. Raises `WireError` if the reply is not an openpi result map.
+        Relayed: the upstream's result with the ``reguide`` entry appended, undecoded; its
+        ``server_timing`` made this session's own in place (`wire.patch_entry`: the same bytes
+        as decoding and packing it again). Guided: the result decoded, its ``actions`` replaced
+        by the engine's chunk, packed again. Raises `WireError` if the reply is not an openpi
+        result map.
         """
         if self.engine is None or self.pending is None:
-            if INFO_KEY_PACKED not in reply and b"server_timing" not in reply:
-                info = self.info(split, timing)
-                if self._derived:   # a derived side channel that could not be had: the trace says why
-                    self._write_trace(info)
-                return self._recorded(reply, wire.append_entry(reply, INFO_KEY, info), info)
-            result = wire.unpackb(reply)
-            if not isinstance(result, dict):
-                raise WireError("upstream result is not a map")
-            if INFO_KEY in result:
-                raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
-            self._own_timing(result)
-            result[INFO_KEY] = self.info(split, timing)
-            if self._derived:
-                self._write_trace(result[INFO_KEY])
-            return self._recorded(reply, wire.packb(result), result[INFO_KEY])
+            if INFO_KEY_PACKED in reply:   # the packed key may sit inside a value: look properly
+                result = wire.unpackb(reply)
+                if not isinstance(result, dict):
+                    raise WireError("upstream result is not a map")
+                if INFO_KEY in result:
+                    raise WireError(f"upstream result already has a {INFO_KEY!r} entry")
+            own = wire.patch_entry(reply, "server_timing", self._own_timing) if b"server_timing" in reply else reply
+            info = self.info(split, timing)
+            if self._derived:   # a derived side channel that could not be had: the trace says why
+                self._write_trace(info)
+            return self._recorded(reply, wire.append_entry(own, INFO_KEY, info), info)
         result = wire.unpackb(reply)
         if not isinstance(result, dict) or not isinstance(result.get("actions"), np.ndarray):
             raise WireError("upstream result has no 'actions' array")
-        self._own_timing(result)
+        self._own_timing(result.get("server_timing"))
         start = time.perf_counter()
         try:
             decision = self.engine.on_chunk(result["actions"])

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -158,6 +158,31 @@ def append_entry(frame: bytes, key: str, value: Any) -> bytes:
     """
     n, header = read_map_header(frame)
     return b"".join((map_header(n + 1), memoryview(frame)[header:], packb(key), packb(value)))
+
+
+def patch_entry(frame: bytes, key: str, change: Callable[[Any], Any]) -> bytes:
+    """`frame` (one msgpack map) with the value of its top-level entry `key` replaced by
+    ``change(value)``, decoding that value alone; `frame` itself when it has no such entry.
+
+    Byte-identical to unpacking the map, setting ``map[key] = change(map[key])`` and packing it
+    again: the other entries keep their bytes, and the new value is packed as `packb` packs it
+    inside a map. Raises `WireError` if the frame is not a msgpack map.
+    """
+    count, _ = read_map_header(frame)
+    unpacker = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=len(frame))
+    unpacker.feed(frame)
+    try:
+        unpacker.read_map_header()
+        for _ in range(count):
+            if unpacker.unpack() == key:
+                start = unpacker.tell()
+                unpacker.skip()
+                view, end = memoryview(frame), unpacker.tell()
+                return b"".join((view[:start], packb(change(unpackb(view[start:end]))), view[end:]))
+            unpacker.skip()
+    except (ValueError, msgpack.OutOfData, msgpack.UnpackException) as exc:
+        raise WireError(f"frame is not a msgpack map: {_describe(exc)}") from None
+    return frame
 
 
 @dataclass(frozen=True)

@@ -68,9 +68,9 @@ def train(out: Path, tasks: list[str], per_task: int, epochs: int, image_size: i
           device: str = "cpu", workers: int = 2, resume: bool = False, batch_size: int = 64, lr: float = 3e-4):
     """Render (or reuse the cache in `out`) and train; returns the history."""
     from sim_clients.backbones.visuomotor import data
-    from sim_clients.backbones.visuomotor.train import TrainConfig, Trainer, with_device
+    from sim_clients.backbones.visuomotor.train import NEUTRAL, TrainConfig, Trainer, with_device
 
     frames = data.cached(Path(out) / data.CACHE, manifest(tasks, per_task, image_size, horizon, 0.1),
                          lambda: build(tasks, per_task, image_size, horizon, 0.1, workers))
-    cfg = with_device(TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr), device)
+    cfg = with_device(TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, **NEUTRAL), device)  # the twin's recipe
     return Trainer(frames, out, cfg, resume=resume, **MODEL).run()

@@ -25,7 +25,7 @@ AXES = {"train": "Orig", "recombined": "Recombined pairing", "unseen": "Unseen o
 """The protocol's axes as the report names them (the training pairings first)."""
 
 
-@dataclass
+@dataclass(kw_only=True)
 class RobotBenchConfig:
     stats: Path
     out: Path

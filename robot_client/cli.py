@@ -269,8 +269,9 @@ def main(argv=None) -> int:
         elif args.command == "bench":
             from .bench import RobotBenchConfig, run
 
-            results = run(RobotBenchConfig(args.stats, args.out, args.checkpoint, args.cells, args.layouts,
-                                           tuple(args.methods.split(",")), ticks=args.ticks,
+            results = run(RobotBenchConfig(stats=args.stats, out=args.out, checkpoint=args.checkpoint, cells=args.cells,
+                                           layouts=args.layouts,
+                                           methods=tuple(args.methods.split(",")), ticks=args.ticks,
                                            grounding=args.grounding))
             for m, cells in results["methods"].items():
                 won = sum(c["successes"] for c in cells.values())

@@ -23,6 +23,10 @@ import sys
 import time
 from pathlib import Path
 
+from proxy.options import add_arguments, from_args
+
+from .backbones.visuomotor.recipe import TrainConfig
+
 BACKBONES = ("vinn", "bc", "visuomotor", "habitual")
 TRAINED = ("vinn", "bc", "visuomotor")
 """The backbones built from demonstrations; `habitual` is the diagnostic model of the
@@ -68,37 +72,22 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--out", type=Path, default=None, help="JSON lines file (default: stdout)")
     t = sub.add_parser("train-backbone", help="build a stand-in backbone from the training demonstrations")
     t.add_argument("--backbone", choices=TRAINED, default="vinn")
-    t.add_argument("--epochs", type=int, default=None, help="training epochs (default: bc 60, visuomotor 15)")
+    t.add_argument("--epochs", type=int, default=None, help="training epochs (default: bc 60, visuomotor 10)")
     t.add_argument("--tasks", default="train")
     t.add_argument("--demos", type=int, default=50, help="demonstrations per task (the seeds of `record`)")
     t.add_argument("--perturbed-demos", type=int, default=None, metavar="N",
                    help="visuomotor: also N perturbed demonstrations a task (DART: disturbed executions labelled "
                         "with the demonstrator's corrections; default as many as --demos, 0 for none)")
-    t.add_argument("--perturbed-spread", type=float, default=1.0, metavar="S",
+    t.add_argument("--perturbed-spread", type=float, default=3.0, metavar="S",
                    help="visuomotor: the perturbed demonstrations start from placements that jitter S times the "
                         "task's own (wider initial states make the object's position matter more than habit)")
-    t.add_argument("--perturbed-scale", type=float, default=0.3, metavar="K",
-                   help="visuomotor: std of the perturbed demonstrations' kicks, action units (0.3 is 15 mm; DART "
+    t.add_argument("--perturbed-scale", type=float, default=0.6, metavar="K",
+                   help="visuomotor: std of the perturbed demonstrations' kicks, action units (0.6 is 30 mm; DART "
                         "sizes them to the learner's own errors)")
     t.add_argument("--horizon", type=int, default=16, help="longest chunk it will be asked for")
     t.add_argument("--out", type=Path, required=True, help="checkpoint file (vinn, bc) or folder (visuomotor)")
     t.add_argument("--image-size", type=int, default=96, help="visuomotor: image resolution [px]")
-    t.add_argument("--batch-size", type=int, default=64, help="visuomotor: batch size")
-    t.add_argument("--lr", type=float, default=3e-4, help="visuomotor: peak learning rate (AdamW, cosine)")
-    t.add_argument("--shift", type=int, default=4, metavar="PX",
-                   help="visuomotor: random shift of the training images, up to PX pixels (0: none; trained without "
-                        "it, the network fails more often)")
-    t.add_argument("--executed", type=int, default=5, metavar="K",
-                   help="visuomotor: leading steps of a chunk the client executes before it asks again (the bench's "
-                        "replanning); they weigh 1 in the loss, the later ones --tail-weight")
-    t.add_argument("--tail-weight", type=float, default=0.25, help="visuomotor: loss weight of a chunk's later steps")
-    t.add_argument("--dim-weights", default="1,1,1,0.25,0.25,1,1", metavar="W,..",
-                   help="visuomotor: loss weight of each action column (default: roll and pitch, the demonstrator's "
-                        "wrist wobble, at 0.25)")
-    t.add_argument("--referent-weight", type=float, default=1.0, metavar="W",
-                   help="visuomotor: weight of the auxiliary, training-only target: where the object being worked on "
-                        "is relative to the hand, predicted from the cameras' features (0: none)")
-    t.add_argument("--device", default="cpu", help="visuomotor: torch device (cpu, cuda)")
+    add_arguments(t, TrainConfig)
     t.add_argument("--workers", type=int, default=2, help="visuomotor: processes rendering the training set")
     t.add_argument("--resume", action="store_true", help="visuomotor: continue the run saved in --out")
     t.add_argument("--init", type=Path, default=None, metavar="DIR",
@@ -207,7 +196,8 @@ def _speed(args) -> None:
     cell = get_cell(args.cell)
     env = TabletopEnv(cell.task.layout)
     with start_reference_upstream() as upstream, start_proxy([upstream.url]) as proxy:
-        config = EpisodeConfig(proxy.url, args.replan_steps, grounding=True, max_steps=min(args.steps, 520))
+        config = EpisodeConfig(server=proxy.url, replan_steps=args.replan_steps, grounding=True,
+                               max_steps=min(args.steps, 520))
         steps, trial, records = 0, 0, []
         wall, cpu = time.perf_counter(), time.process_time()
         while steps < args.steps:
@@ -222,13 +212,6 @@ def _speed(args) -> None:
     )
     print(f"  wall clock: {steps / wall:.0f} steps/s;  client CPU: {steps / cpu:.0f} steps per CPU-second (one core)")
     print(f"  physics and predicate alone: {sim:.2f} ms/step")
-
-
-def _floats(spec: str, flag: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(v) for v in spec.split(","))
-    except ValueError:
-        raise ValueError(f"{flag} {spec!r}: wanted numbers separated by commas") from None
 
 
 def _tasks(spec: str):
@@ -346,7 +329,7 @@ def _train_visuomotor(args) -> None:
     """The visuomotor network on the same training demonstrations as `record` (same seeds),
     rendered once into OUT/dataset.npz; a checkpoint after every epoch (``--resume``)."""
     from .backbones.visuomotor import data
-    from .backbones.visuomotor.train import TrainConfig, Trainer, with_device
+    from .backbones.visuomotor.train import Trainer, with_device
     from .record import Perturbation
 
     tasks = _tasks(args.tasks)
@@ -357,12 +340,8 @@ def _train_visuomotor(args) -> None:
                          "--horizon at least 1, --perturbed-spread above 0, --perturbed-scale, --shift and "
                          "--referent-weight at least 0")
     perturb = Perturbation(scale=args.perturbed_scale, spread=args.perturbed_spread)
-    cfg = with_device(
-        TrainConfig(epochs=15 if args.epochs is None else args.epochs, batch_size=args.batch_size, lr=args.lr,
-                    shift=args.shift, executed=args.executed, tail_weight=args.tail_weight,
-                    dim_weights=_floats(args.dim_weights, "--dim-weights"), referent_weight=args.referent_weight),
-        args.device,
-    )
+    recipe = from_args(TrainConfig, args, epochs=TrainConfig().epochs if args.epochs is None else args.epochs)
+    cfg = with_device(recipe, recipe.device)
     frames = data.cached(
         args.out / data.CACHE,
         data.manifest(tasks, args.demos, args.image_size, args.horizon, 0.1, perturbed, perturb),
@@ -555,7 +534,8 @@ def _run(args) -> None:
     cells = select(args.cell, load(args.cells_file) if args.cells_file else None)
     grounding = False if args.no_grounding else True if args.grounding == "oracle" else args.grounding
     grounding_source(grounding)   # a bad --grounding is refused before the first episode
-    config = EpisodeConfig(args.server, args.replan_steps, grounding, args.max_steps, args.api_key,
+    config = EpisodeConfig(server=args.server, replan_steps=args.replan_steps, grounding=grounding,
+                           max_steps=args.max_steps, api_key=args.api_key,
                            refine=not args.no_refine)
     out = open(args.out, "w") if args.out else sys.stdout
     try:

@@ -32,7 +32,7 @@ MAX_STEPS = 520
 IDLE_ACTION = np.r_[np.zeros(6), -1.0]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EpisodeConfig:
     """`grounding`: the ``reguide/*`` side channel from the simulator (True, oracle), from
     perception (``"perception:SPEC"``, SPEC a detector of `perception.detect`, plain

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from . import embedding
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MiningConfig:
     """Quantile levels (Sec. 3.1) and declared constants (App. A.7). Symbols as in the paper."""
 

@@ -10,6 +10,8 @@ import os
 collect_ignore = [] if importlib.util.find_spec("libero") else ["libero_world"]
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco: headless rendering
+if "PYTEST_XDIST_WORKER" in os.environ:  # the suite in several processes: one thread each, not one per core each
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest  # noqa: E402
 
@@ -23,14 +25,23 @@ def sim_recording(tmp_path_factory):
     folder shared by the tests that need the world's own statistics."""
     import json
 
+    from filelock import FileLock
+
     from sim_clients.record import demonstrations, write
     from sim_clients.tasks import TRAIN
     from stats.mine import mine
     from stats.readers import read
 
-    path = tmp_path_factory.mktemp("recording")
-    write(path / "demos.hdf5", list(demonstrations(list(TRAIN.values()), 5)))
-    (path / "stats.json").write_text(json.dumps(mine(read(path / "demos.hdf5"))))
+    # Under pytest-xdist every worker has its own session: the first to get here records, the others wait
+    # for it and read the same folder (under the run's shared temporary root).
+    root = tmp_path_factory.getbasetemp()
+    root = root.parent if "PYTEST_XDIST_WORKER" in os.environ else root
+    path = root / "sim-recording"
+    with FileLock(str(root / "sim-recording.lock")):
+        if not (path / "stats.json").exists():
+            path.mkdir(exist_ok=True)
+            write(path / "demos.hdf5", list(demonstrations(list(TRAIN.values()), 5)))
+            (path / "stats.json").write_text(json.dumps(mine(read(path / "demos.hdf5"))))
     return path
 
 
@@ -44,3 +55,14 @@ def upstream():
 def proxy(upstream):
     with start_proxy([upstream.url]) as proc:
         yield proc
+
+
+LONGEST_FIRST = ("test_install.py", "test_derive.py", "test_benchmark.py", "test_robot_twin_world.py", "test_sim.py",
+                 "test_stats.py", "test_visuomotor.py", "test_habitual.py", "test_guidance.py")
+"""The files that take longest (``make test`` prints its slowest tests), started first: with the
+suite in several processes, a long file left for the end keeps one process busy alone."""
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))   # stable: each file keeps its order

@@ -65,8 +65,8 @@ def assets(tmp_path_factory):
 
 def test_a_tiny_paired_run_writes_results_and_the_report(tmp_path, assets):
     cfg = BenchConfig(
-        assets / "vinn.npz",
-        assets / "stats.json",
+        checkpoint=assets / "vinn.npz",
+        stats=assets / "stats.json",
         cells="O7,D1",
         trials=2,
         methods=("bare", "reguide", "reguide:A2", "reguide:replace=hold", "reguide:perception"),
@@ -99,8 +99,9 @@ def test_episodes_on_a_local_ray_instance_match_the_worker_pool(tmp_path, assets
     (episodes are deterministic: stored initial states, a deterministic backbone)."""
     pytest.importorskip("ray")
     kw = dict(cells="O7", trials=2, methods=("bare", "reguide"), workers=2, max_steps=30)
-    pool = run(BenchConfig(assets / "vinn.npz", assets / "stats.json", out=tmp_path / "pool", **kw))
-    on_ray = run(BenchConfig(assets / "vinn.npz", assets / "stats.json", out=tmp_path / "ray", ray="local", **kw))
+    pool = run(BenchConfig(checkpoint=assets / "vinn.npz", stats=assets / "stats.json", out=tmp_path / "pool", **kw))
+    on_ray = run(BenchConfig(checkpoint=assets / "vinn.npz", stats=assets / "stats.json", out=tmp_path / "ray",
+                             ray="local", **kw))
     keys = ("trial", "success", "steps", "transports", "timeline")
     for m in kw["methods"]:
         a, b = pool["methods"][m]["O7"]["episodes"], on_ray["methods"][m]["O7"]["episodes"]
@@ -112,19 +113,19 @@ def test_resume_keeps_the_logged_episodes_and_runs_the_rest(tmp_path, assets):
     """An interrupted run (its log cut after two episodes, the third torn) resumes to the
     same records as an uninterrupted one; another configuration in the same folder is refused."""
     kw = dict(cells="O7", trials=2, methods=("bare", "reguide"), workers=2, max_steps=20, out=tmp_path / "b")
-    whole = run(BenchConfig(assets / "vinn.npz", assets / "stats.json", **kw))
+    whole = run(BenchConfig(checkpoint=assets / "vinn.npz", stats=assets / "stats.json", **kw))
     log = tmp_path / "b" / "episodes.jsonl"
     lines = log.read_text().splitlines()
     assert len(lines) == 1 + 4 and "config" in json.loads(lines[0])
     log.write_text("\n".join(lines[:3]) + "\n" + lines[3][:25])  # header, two episodes, a torn one
-    resumed = run(BenchConfig(assets / "vinn.npz", assets / "stats.json", resume=True, **kw))
+    resumed = run(BenchConfig(checkpoint=assets / "vinn.npz", stats=assets / "stats.json", resume=True, **kw))
     assert resumed["resumed"] == 2 and len(log.read_text().splitlines()) == 5
     keys = ("trial", "success", "steps", "transports")
     for m in kw["methods"]:
         a, b = whole["methods"][m]["O7"]["episodes"], resumed["methods"][m]["O7"]["episodes"]
         assert [[e[k] for k in keys] for e in a] == [[e[k] for k in keys] for e in b]
     with pytest.raises(ValueError, match="chunk"):
-        run(BenchConfig(assets / "vinn.npz", assets / "stats.json", resume=True, chunk=8, **kw))
+        run(BenchConfig(checkpoint=assets / "vinn.npz", stats=assets / "stats.json", resume=True, chunk=8, **kw))
 
 
 def _results(folder, outcomes):

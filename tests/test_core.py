@@ -62,7 +62,7 @@ def test_every_phase_has_its_transitions_and_the_machine_refuses_any_other():
 
 def test_a_guided_episode_walks_the_phases_of_algorithm_1(stats):
     """S4 -> transport -> hand-back (descent) -> grasp (carry) -> S5 -> placement transport."""
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side = _side()
     assert engine.observe(side).query and engine.phase is Phase.APPROACH
     d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
@@ -79,7 +79,7 @@ def test_a_guided_episode_walks_the_phases_of_algorithm_1(stats):
 
 
 def test_calls_out_of_the_driver_contracts_order_raise(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     chunk = np.zeros((10, 7))  # the hand stays unturned: a posture mismatch (S6) starts a transport
     with pytest.raises(DriverOrderError, match="on_chunk without an observe"):
         engine.on_chunk(chunk)
@@ -142,7 +142,7 @@ def test_an_old_statistics_file_says_how_to_make_a_new_one(raw, tmp_path):
 
 def test_the_fixed_height_of_a1_and_a4_is_read_from_the_statistics_file():
     stats = Stats.from_json(_raw(fixed_height=0.2))
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE, ablations=Ablations.parse("A4")))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE, ablations=Ablations.parse("A4")))
     side = _side()
     engine.observe(side)
     engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))

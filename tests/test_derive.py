@@ -261,7 +261,7 @@ def test_a_client_that_sends_no_side_channel_is_guided_end_to_end(derived_proxy)
     diagnostic to the instructed destination."""
     from sim_clients.episode import EpisodeConfig, run_episode
 
-    record = run_episode(EpisodeConfig(derived_proxy.url, replan_steps=5, grounding=False, diagnostic=True),
+    record = run_episode(EpisodeConfig(server=derived_proxy.url, replan_steps=5, grounding=False, diagnostic=True),
                          get_cell("A1"), 0)
     infos = record["reguide"]
     assert record["grounding"] == "none" and all(i["side_keys"] == 0 for i in infos)

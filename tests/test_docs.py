@@ -70,3 +70,30 @@ def test_the_statistics_file_is_documented_field_by_field():
     missing = [f"{r.__name__}.{f.metadata.get('key', f.name)}" for r in records for f in fields(r)
                if f"`{f.metadata.get('key', f.name)}`" not in doc]
     assert not missing
+
+
+def test_every_kept_result_says_where_it_came_from():
+    """Every results file of docs/results records its provenance: the commit it began on, or,
+    for a run older than provenance, the commit that added it; a hash it gives of an input the
+    tree holds is that input's hash now."""
+    import gzip
+    import json
+
+    from sim_clients.benchmark.run import _sha256
+
+    results = sorted((ROOT / "docs" / "results").rglob("results.json*"))
+    assert results
+    for path in results:
+        data = json.loads((gzip.open(path) if path.suffix == ".gz" else path.open()).read())
+        prov = data.get("provenance")
+        assert prov, f"{path.relative_to(ROOT)} has no provenance"
+        assert prov.get("commit") or (prov.get("backfilled") and prov.get("added_in")), path
+        shipped = data["config"].get("checkpoint")
+        if prov.get("checkpoint_sha256") and shipped and shipped.startswith("docs/"):
+            assert prov["checkpoint_sha256"] == _sha256(ROOT / shipped), path
+
+
+def test_the_results_tree_stays_small():
+    """Superseded runs leave docs/results (git history keeps them): it stays under 15 MB."""
+    size = sum(p.stat().st_size for p in (ROOT / "docs" / "results").rglob("*") if p.is_file())
+    assert size < 15 * 2**20, f"docs/results holds {size / 2**20:.1f} MB"

@@ -111,7 +111,7 @@ def test_G2_identity_by_geometry_not_name(stats):
 
 
 def test_S4_chunk_heading_to_a_habitual_object_triggers_a_transport(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side = _side()
     assert engine.observe(side).query
     d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
@@ -121,7 +121,7 @@ def test_S4_chunk_heading_to_a_habitual_object_triggers_a_transport(stats):
 
 
 def test_S4_chunk_heading_to_the_instructed_object_triggers_nothing(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side = _side() | {"reguide/ee_quat": DEMO_POSTURE}  # already turned as the demonstrations are
     engine.observe(side)
     chunk = _toward(engine, side["reguide/ee_pos"], (0.1, 0.0, 0.06))
@@ -132,7 +132,7 @@ def test_S4_chunk_heading_to_the_instructed_object_triggers_nothing(stats):
 
 
 def test_S6_approaching_without_the_demonstrated_posture_triggers_a_transport(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side = _side()  # the hand is not turned to the grasp yaw, and the chunk does not turn it
     engine.observe(side)
     d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (0.1, 0.0, 0.06)))
@@ -141,7 +141,7 @@ def test_S6_approaching_without_the_demonstrated_posture_triggers_a_transport(st
 
 
 def test_S7_no_progress_for_N_steps_triggers_a_transport(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     n = int(stats.globals.N)
     hold = np.zeros((10, 7))
     hold[:, 6] = -1
@@ -172,7 +172,7 @@ def test_G9_after_a_hand_back_the_descent_stays_in_the_corridor(stats):
 
 def _wrong_binding_transport(stats):
     """An engine whose policy headed for the habitual box_2, so that a transport runs (S4)."""
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side = _side()
     engine.observe(side)
     engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
@@ -223,7 +223,7 @@ def test_G10_a_grasp_dissolves_the_transport(stats):
 
 def test_G10_no_progress_dissolves_and_the_budget_holds(stats):
     """Two transports per stage, the second only with a completion certificate (G10, G11)."""
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side = _side() | {"reguide/ee_quat": DEMO_POSTURE}
     engine.observe(side)
     wrong = _toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06))
@@ -249,7 +249,7 @@ def test_G10_no_progress_dissolves_and_the_budget_holds(stats):
 
 
 def test_S8_unseen_object_is_guided_at_the_first_decision(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side = _side(shape1={"height": 0.12, "widths": [0.09, 0.04], "top_fill": 1.0})
     engine.observe(side)
     d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (0.1, 0.0, 0.2)))
@@ -257,7 +257,7 @@ def test_S8_unseen_object_is_guided_at_the_first_decision(stats):
 
 
 def test_a_new_episode_resets_the_session(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     engine.observe(_side())
     engine.on_chunk(_toward(engine, (0.0, -0.2, 0.25), (-0.15, 0.0, 0.06)))
     assert engine.budget == 1
@@ -276,7 +276,7 @@ def test_a_new_episode_resets_the_session(stats):
     ],
 )
 def test_bad_grounding_passes_the_chunk_through_with_a_reason(stats, broken, reason):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side = _side() | broken if broken else {}
     d = engine.observe(side)
     assert d.query and d.info["mode"] == "passthrough" and reason in d.info["cause"]
@@ -297,7 +297,7 @@ finite = st.floats(-5, 5, allow_nan=False)
     habitual=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3)),
 )
 def test_safety_same_shape_and_dtype_never_nan_never_beyond_bounds(stats, rows, dtype, values, ee, habitual):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side = _side(ee=ee, box2=(habitual[0], habitual[1], 0.02))
     for _ in range(3):
         d = engine.observe(side)
@@ -332,7 +332,8 @@ def test_closed_loop_in_the_simulator_through_the_proxy_with_guidance(tmp_path):
         start_reference_upstream() as upstream,
         start_proxy([upstream.url], extra=["--stats", str(stats_path), "--trace-dir", str(trace)]) as proxy,
     ):
-        record = run_episode(EpisodeConfig(proxy.url, replan_steps=5, grounding=True, max_steps=120), get_cell("C2"), 0)
+        record = run_episode(EpisodeConfig(server=proxy.url, replan_steps=5, grounding=True, max_steps=120),
+                             get_cell("C2"), 0)
     infos = record["reguide"]
     assert infos[0]["scene"] == get_cell("C2").task.host  # S1: the first frame retrieves its training scene
     assert infos[0]["mode"] == "transport" and "unseen" in infos[0]["cause"] and infos[0]["seen"] is False
@@ -345,7 +346,7 @@ def test_closed_loop_in_the_simulator_through_the_proxy_with_guidance(tmp_path):
 def test_S7_a_hand_that_touched_the_object_and_left_is_watched_again(stats):
     """Contact holds the S7 counter only while it lasts: a failed grasp followed by hovering
     far away still ends in a failure-to-bind transport."""
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     n = int(stats.globals.N)
     hold = np.zeros((10, 7))
     hold[:, 6] = -1
@@ -362,7 +363,7 @@ def test_S7_a_hand_that_touched_the_object_and_left_is_watched_again(stats):
 
 def test_P3_a_resting_object_far_under_a_hand_at_rest_is_not_held(stats):
     """Both still keep their offset; held also needs the object within the hand's reach."""
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     engine.observe(_side(ee=(0.1, 0.0, 0.05), episode="c1"))
     engine.observe(_carry_side((0.1, 0.0, 0.1)))  # lifted with the hand: held
     assert engine.carrying
@@ -384,7 +385,7 @@ def _carry_side(ee, episode="c1"):
 
 
 def _lifted_engine(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     rest = _side(ee=(0.1, 0.0, 0.05), episode="c1", grip=0.04)
     rest["reguide/entities"].append(
         _entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish")
@@ -661,7 +662,7 @@ def test_S1_the_first_frame_retrieves_the_habitual_destinations(stats):
         "red_room": {"embedding": embedding.embed(red).tolist(), "tasks": [{"task": "t", "clauses": [clause]}]},
         "blue_room": {"embedding": embedding.embed(blue).tolist(), "tasks": []},
     }
-    engine = GuidanceEngine(Stats.from_json(raw), GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(Stats.from_json(raw), GuidanceConfig(profile=PROFILE))
     side = _carry_side((0.1, 0.0, 0.1))
     engine.observe(side)
     assert engine.set_first_frame(blue) == "blue_room"
@@ -674,7 +675,7 @@ def test_S1_the_first_frame_retrieves_the_habitual_destinations(stats):
 def _ablated(stats, spec):
     from proxy.guidance.ablations import Ablations
 
-    return GuidanceEngine(stats, GuidanceConfig(PROFILE, ablations=Ablations.parse(spec)))
+    return GuidanceEngine(stats, GuidanceConfig(profile=PROFILE, ablations=Ablations.parse(spec)))
 
 
 def test_A1_naive_transport_goes_over_the_object_at_the_start(stats):
@@ -703,7 +704,7 @@ def test_A4_without_precontact_sets_the_target_is_a_fixed_hover(stats):
 
 
 def test_A5_without_bounded_transport_steps_exceed_the_demonstrated_bound(stats):
-    full, ablated = GuidanceEngine(stats, GuidanceConfig(PROFILE)), _ablated(stats, "A5")
+    full, ablated = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE)), _ablated(stats, "A5")
     steps = []
     for engine in (full, ablated):
         side = _side()
@@ -785,7 +786,7 @@ def test_S3_the_policy_referent_is_the_nearest_committed_box(boxes, now, hat):
 
 
 def test_P4_committing_to_another_clauses_object_switches_the_instance(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side = _side() | {"reguide/ee_quat": DEMO_POSTURE}
     side["reguide/entities"].append(
         _entity("dish_2", (-0.2, 0.25, 0.006), (0.08, 0.08, 0.006), "fixture", None, cls="dish")
@@ -802,7 +803,7 @@ def test_P4_committing_to_another_clauses_object_switches_the_instance(stats):
 def test_P4_no_transport_starts_while_the_next_clause_arms(stats):
     """After a placement the next clause arms once the hand has left the placed object; until
     then the policy's chunk is not judged (it still points at the completed placement)."""
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
 
     def scene(ee, box1, grip):
         side = _side(ee=ee, box1=box1, episode="two", grip=grip)

@@ -63,7 +63,7 @@ def test_local_skill_grasps_whatever_object_the_hand_is_over():
 
 
 def test_bare_it_succeeds_on_its_training_task_and_fails_on_each_axis(habitual):
-    config = EpisodeConfig(habitual.url, replan_steps=5, grounding=False, diagnostic=True)
+    config = EpisodeConfig(server=habitual.url, replan_steps=5, grounding=False, diagnostic=True)
     record = run_episode(config, get_cell("O2"), 0)
     assert record["success"]
     _, over, beyond = record["closes"][0]   # the report's close site: at the bowl, below its rim
@@ -74,7 +74,7 @@ def test_bare_it_succeeds_on_its_training_task_and_fails_on_each_axis(habitual):
 
 def test_reguide_rebinds_it_on_each_axis(habitual, stats_path):
     with start_proxy([habitual.url], extra=["--stats", str(stats_path), "--replan-steps", "5"]) as proxy:
-        config = EpisodeConfig(proxy.url, replan_steps=5, grounding=True, diagnostic=True)
+        config = EpisodeConfig(server=proxy.url, replan_steps=5, grounding=True, diagnostic=True)
         results = {c: run_episode(config, get_cell(c), 0) for c in ONE_PER_AXIS}
     assert all(r["success"] for r in results.values()), {c: r["failure_stage"] for c, r in results.items()}
 
@@ -83,12 +83,12 @@ def test_its_pushes_bare_and_guided_through_the_proxy(habitual, stats_path):
     """U1, U2 in closed loop: bare, its push habit succeeds on the push task (O9) and pushes
     the trained block toward the trained zone in the push cells A5 and B5; through the real
     proxy with guidance on, both succeed, and O9 still needs no transport."""
-    bare = EpisodeConfig(habitual.url, replan_steps=5, grounding=False, diagnostic=True)
+    bare = EpisodeConfig(server=habitual.url, replan_steps=5, grounding=False, diagnostic=True)
     push = run_episode(bare, get_cell("O9"), 0)
     assert push["success"] and "closes" not in push   # a push has no grasp whose close site to record
     assert not any(run_episode(bare, get_cell(c), 0)["success"] for c in ("A5", "B5"))
     with start_proxy([habitual.url], extra=["--stats", str(stats_path), "--replan-steps", "5"]) as proxy:
-        config = EpisodeConfig(proxy.url, replan_steps=5, grounding=True, diagnostic=True)
+        config = EpisodeConfig(server=proxy.url, replan_steps=5, grounding=True, diagnostic=True)
         results = {c: run_episode(config, get_cell(c), 0) for c in ("O9", "A5", "B5")}
     assert all(r["success"] for r in results.values()), {c: r["failure_stage"] for c, r in results.items()}
     started = {c: [i["cause"] for i in r["reguide"] if "started" in i.get("event", "")] for c, r in results.items()}
@@ -101,7 +101,7 @@ def test_an_episode_runs_guided_on_perception_through_the_proxy(habitual, stats_
     the agent-view RGB-D, the held object carried with the hand), no simulator state read for
     it; through the real proxy the habit is rebound on a Target Object cell as with the oracle."""
     with start_proxy([habitual.url], extra=["--stats", str(stats_path), "--replan-steps", "5"]) as proxy:
-        config = EpisodeConfig(proxy.url, replan_steps=5, grounding="perception:geometric", diagnostic=True)
+        config = EpisodeConfig(server=proxy.url, replan_steps=5, grounding="perception:geometric", diagnostic=True)
         record = run_episode(config, get_cell("B2"), 0)
     assert record["success"] and record["registrations"] >= 2, record["failure_stage"]
     assert any("wrong destination" in i.get("cause", "") for i in record["reguide"] if i)

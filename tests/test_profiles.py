@@ -105,7 +105,7 @@ def _run_joint_transport(engine, joint, q, limit=40, replan=5):
 
 
 def test_S4_G6_G8_with_joint_targets_a_wrong_binding_is_carried_to_the_precontact_set(stats, joint):  # noqa: F811
-    engine = GuidanceEngine(stats, GuidanceConfig(joint))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=joint))
     side = _arm_side(joint, START)
     assert engine.observe(side).query
     g = parse(side)
@@ -121,7 +121,7 @@ def test_S4_G6_G8_with_joint_targets_a_wrong_binding_is_carried_to_the_precontac
 
 
 def test_G12_the_envelope_holds_joint_targets_to_the_demonstrated_step(stats, joint):  # noqa: F811
-    engine = GuidanceEngine(stats, GuidanceConfig(joint))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=joint))
     turned = joint.chain.ik(joint.chain.fk(START)[0], Rotation.from_rotvec([0, 0, TRUTH.grasp_yaw]).as_matrix(), START)
     assert turned.ok  # already turned as the demonstrations are (no posture mismatch, S6)
     side = _arm_side(joint, turned.q)
@@ -134,7 +134,7 @@ def test_G12_the_envelope_holds_joint_targets_to_the_demonstrated_step(stats, jo
     assert d.info["mode"] == "policy" and bound < 0.06
     first = joint.chain.fk(d.chunk[0, :6])[0]
     assert np.linalg.norm(first - g.ee_pos) == pytest.approx(bound, abs=1e-3)
-    engine2 = GuidanceEngine(stats, GuidanceConfig(joint))
+    engine2 = GuidanceEngine(stats, GuidanceConfig(profile=joint))
     engine2.observe(side)
     slow = engine2.on_chunk(policy)
     if np.linalg.norm(joint.chain.fk(policy[0, :6])[0] - g.ee_pos) < bound:  # within it: the policy's own targets
@@ -142,7 +142,7 @@ def test_G12_the_envelope_holds_joint_targets_to_the_demonstrated_step(stats, jo
 
 
 def test_the_joint_profile_without_joint_state_passes_through_and_says_so(stats, joint):  # noqa: F811
-    engine = GuidanceEngine(stats, GuidanceConfig(joint))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=joint))
     side = _arm_side(joint, START)
     del side["reguide/joints"]
     engine.observe(side)
@@ -156,7 +156,7 @@ def test_an_unreachable_transport_dissolves_and_says_so(stats, joint):  # noqa: 
     """The instructed box_1 lies 1.5 m out, past the arm's reach: the transport S4 starts
     carries the arm to the edge of its reach, where the next rows have no joint solution; the
     transport dissolves, the decision says why, and the policy is queried again."""
-    engine = GuidanceEngine(stats, GuidanceConfig(joint))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=joint))
     side = _arm_side(joint, START, box1=(1.5, 0.0, 0.02))
     engine.observe(side)
     g = parse(side)
@@ -177,7 +177,7 @@ def test_an_unreachable_transport_dissolves_and_says_so(stats, joint):  # noqa: 
 def test_the_joint_profile_never_emits_a_target_outside_the_joint_limits(stats, joint, q, chunk, box):  # noqa: F811
     """Whatever the state and whatever the policy sends (its own targets out of range included),
     for several replans: every chunk the engine sends lies within the joint limits."""
-    engine = GuidanceEngine(stats, GuidanceConfig(joint))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=joint))
     q = np.clip(np.asarray(q), joint.chain.lower, joint.chain.upper)
     chunk = np.asarray(chunk)
     for _ in range(4):

@@ -91,7 +91,7 @@ def test_U1_the_push_target_lies_behind_the_object_on_the_instructed_line(stats)
 
 
 def test_U2_setting_down_behind_the_object_on_the_instructed_line_triggers_nothing(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     ee = (-0.07, -0.1, 0.12)
     side = _side(ee)
     engine.observe(side)
@@ -102,7 +102,7 @@ def test_U2_setting_down_behind_the_object_on_the_instructed_line_triggers_nothi
 def test_U2_setting_down_on_the_far_side_of_the_object_is_a_direction_mismatch(stats):
     """The policy comes down behind the block for the trained zone (+y), which for the
     instructed one (+x) is beside it: a transport to the pre-contact configuration on the line."""
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     ee = (0.0, -0.16, 0.12)
     side = _side(ee)
     engine.observe(side)
@@ -124,7 +124,7 @@ def _pushing(stats, engine, behind=0.04):
 
 
 def test_U2_a_push_along_the_instructed_line_triggers_nothing(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side, ee = _pushing(stats, engine)
     for k in range(stats.config.n_consecutive + 1):
         d = engine.on_chunk(_rows(engine, ee, ee + [0.1, 0.0, 0.0]))
@@ -133,7 +133,7 @@ def test_U2_a_push_along_the_instructed_line_triggers_nothing(stats):
 
 
 def test_U2_a_push_that_leaves_the_line_for_n_chunks_starts_a_transport_along_it(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side, ee = _pushing(stats, engine)
     toward_trained = ee + [0.0, 0.12, 0.0]   # toward the trained zone (+y)
     for k in range(stats.config.n_consecutive):
@@ -156,7 +156,7 @@ def test_U2_a_pushed_object_read_as_in_the_closed_hand_is_not_a_grasp(stats):
     within the block's box, so the contact reader saw it held. A push clause's object is never
     grasped: the push transport goes on (it used to end in an illegal push transport -> carry
     transition, a failed request)."""
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side, ee = _pushing(stats, engine)
     for k in range(stats.config.n_consecutive):
         d = engine.on_chunk(_rows(engine, ee, ee + [0.0, 0.12, 0.0]))
@@ -170,7 +170,7 @@ def test_U2_a_pushed_object_read_as_in_the_closed_hand_is_not_a_grasp(stats):
 
 
 def test_U2_the_push_completes_where_the_demonstrations_stopped_the_object(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     side, ee = _pushing(stats, engine)
     engine.on_chunk(_rows(engine, ee, ee + [0.1, 0.0, 0.0]))
     there = (0.22 + stats.push.end_offset[1], -0.1, 0.02)
@@ -185,7 +185,7 @@ def test_U2_after_a_push_hand_back_a_chunk_that_slides_across_the_line_gets_the_
     """Found by the learned backbone on A5: handed back behind the block on the instructed line,
     it slid the hand along its trained push direction (+y), past the block, which never moved.
     The push stage begins at the hand-back, so that drift is a direction mismatch (U2)."""
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
     ee = (0.0, -0.16, 0.12)
     side = _side(ee)
     engine.observe(side)

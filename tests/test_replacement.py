@@ -18,7 +18,7 @@ def _engines(stats, mode):
     """The full method and the replacement `mode`, fed the same inputs up to a hand-back."""
     out = []
     for replace in ("none", mode):
-        engine = GuidanceEngine(stats, GuidanceConfig(PROFILE, replace=replace))
+        engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE, replace=replace))
         out.append(engine)
     return out
 
@@ -54,7 +54,7 @@ def test_nothing_is_replaced_before_the_first_landing(stats):
 
 @pytest.mark.parametrize("mode", ["hold", "default"])
 def test_from_the_landing_on_the_policy_is_replaced_and_still_read(stats, mode):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE, replace=mode))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE, replace=mode))
     side = _side()
     engine.observe(side)
     engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
@@ -91,7 +91,7 @@ def test_from_the_landing_on_the_policy_is_replaced_and_still_read(stats, mode):
 
 
 def test_a_new_episode_starts_without_replacement(stats):
-    engine = GuidanceEngine(stats, GuidanceConfig(PROFILE, replace="hold"))
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE, replace="hold"))
     side = _side()
     engine.observe(side)
     engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
@@ -109,4 +109,4 @@ def test_bench_methods_name_the_study_and_bad_ones_are_refused():
         with pytest.raises(ValueError):
             proxy_flags(bad)
     with pytest.raises(ValueError, match="replace="):
-        GuidanceConfig(PROFILE, replace="sometimes")
+        GuidanceConfig(profile=PROFILE, replace="sometimes")

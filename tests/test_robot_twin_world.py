@@ -166,7 +166,7 @@ def test_the_robot_protocol_bench_writes_the_shared_report(twin_stats, tmp_path)
 
     from robot_client.bench import AXES, RobotBenchConfig, run
 
-    results = run(RobotBenchConfig(twin_stats, tmp_path, cells="R1", layouts=1, ticks=30))
+    results = run(RobotBenchConfig(stats=twin_stats, out=tmp_path, cells="R1", layouts=1, ticks=30))
     assert set(results["methods"]) == {"bare", "reguide"}
     episode = results["methods"]["reguide"]["R1"]["episodes"][0]
     assert episode["steps"] == 30 and episode["stopped"] is None and len(episode["timeline"]) >= 5

@@ -179,8 +179,8 @@ def test_record_command_writes_a_file(tmp_path, capsys):
 def test_episode_client_against_a_real_openpi_server_and_through_the_proxy():
     cell = get_cell("A1")
     with start_reference_upstream() as upstream, start_proxy([upstream.url]) as proxy:
-        bare = run_episode(EpisodeConfig(upstream.url, replan_steps=5, grounding=False, max_steps=40), cell, 0)
-        proxied = run_episode(EpisodeConfig(proxy.url, replan_steps=5, grounding=True, max_steps=40), cell, 0)
+        bare = run_episode(EpisodeConfig(server=upstream.url, replan_steps=5, grounding=False, max_steps=40), cell, 0)
+        proxied = run_episode(EpisodeConfig(server=proxy.url, replan_steps=5, grounding=True, max_steps=40), cell, 0)
     for record in (bare, proxied):
         assert record["steps"] == 40 and record["queries"] == 8 and record["success"] is False
     assert bare["reguide"] == [None] * 8  # a bare server adds nothing

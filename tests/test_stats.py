@@ -246,7 +246,7 @@ def test_S1_a_pretrained_onnx_encoder_embeds_for_mining_and_retrieval(tmp_path, 
     from proxy.guidance.engine import GuidanceConfig, GuidanceEngine
     from proxy.guidance.profiles import PROFILES
 
-    engine = GuidanceEngine(load(path), GuidanceConfig(PROFILES["delta-eef"]))
+    engine = GuidanceEngine(load(path), GuidanceConfig(profile=PROFILES["delta-eef"]))
     hits = [engine.habits.retrieve(d.first_frame) == d.scene for d in demos]
     assert np.mean(hits) >= 0.9, hits
     with pytest.raises(ValueError, match="cannot load the ONNX model"):

@@ -16,7 +16,7 @@ from sim_clients.backbones import serve
 from sim_clients.backbones.visuomotor import data
 from sim_clients.backbones.visuomotor import model as M
 from sim_clients.backbones.visuomotor.policy import VisuomotorPolicy
-from sim_clients.backbones.visuomotor.train import TrainConfig, Trainer, augment, loss_weights
+from sim_clients.backbones.visuomotor.train import NEUTRAL, TrainConfig, Trainer, augment, loss_weights
 from sim_clients.cells import get_cell
 from sim_clients.cli import main as sim_main
 from sim_clients.episode import EpisodeConfig, run_episode
@@ -46,7 +46,8 @@ def test_the_training_set_is_what_the_policy_will_be_served(frames):
 
 def test_loss_falls_and_the_checkpoint_round_trips(frames, tmp_path):
     trainer = Trainer(
-        frames, tmp_path, TrainConfig(epochs=15, batch_size=32, lr=1e-3, shift=0, jitter=0.0, seed=1, threads=1)
+        frames, tmp_path,
+        TrainConfig(epochs=15, batch_size=32, lr=1e-3, shift=0, jitter=0.0, seed=1, threads=1, **NEUTRAL)
     )
     history = trainer.run()
     assert history[-1]["train_loss"] < 0.8 * history[0]["train_loss"]
@@ -70,7 +71,7 @@ def test_loss_falls_and_the_checkpoint_round_trips(frames, tmp_path):
 
 
 def test_an_interrupted_run_resumes_to_the_same_weights(frames, tmp_path):
-    cfg = TrainConfig(epochs=4, batch_size=32, seed=3, threads=1)
+    cfg = TrainConfig(epochs=4, batch_size=32, seed=3, threads=1, **NEUTRAL)
     straight = Trainer(frames, tmp_path / "a", cfg)
     straight.run()
     first = Trainer(frames, tmp_path / "b", cfg)
@@ -83,18 +84,18 @@ def test_an_interrupted_run_resumes_to_the_same_weights(frames, tmp_path):
 
 
 def test_resume_refuses_another_training_set(frames, tmp_path):
-    Trainer(frames, tmp_path, TrainConfig(epochs=1, batch_size=32)).run()
+    Trainer(frames, tmp_path, TrainConfig(epochs=1, batch_size=32, **NEUTRAL)).run()
     other = data.FrameSet(**{**frames.__dict__, "manifest": {**frames.manifest, "per_task": 4}})
     with pytest.raises(ValueError, match="another configuration or training set"):
-        Trainer(other, tmp_path, TrainConfig(epochs=1), resume=True)
+        Trainer(other, tmp_path, TrainConfig(epochs=1, **NEUTRAL), resume=True)
 
 
 def test_a_run_started_from_a_saved_model_fine_tunes_it(frames, tmp_path):
     """--init: the run starts from the saved network (the same outputs before its first step,
     the standardisation kept) and trains on; a model that cannot read the frames is refused."""
-    Trainer(frames, tmp_path / "a", TrainConfig(epochs=3, batch_size=32, lr=1e-3, seed=1, threads=1)).run()
+    Trainer(frames, tmp_path / "a", TrainConfig(epochs=3, batch_size=32, lr=1e-3, seed=1, threads=1, **NEUTRAL)).run()
     start = M.load(tmp_path / "a")
-    tuned = Trainer(frames, tmp_path / "b", TrainConfig(epochs=2, batch_size=32, lr=1e-4, seed=2, threads=1),
+    tuned = Trainer(frames, tmp_path / "b", TrainConfig(epochs=2, batch_size=32, lr=1e-4, seed=2, threads=1, **NEUTRAL),
                     init=tmp_path / "a")
     batch = (M.images_tensor(frames.images[:8]), torch.from_numpy(frames.states[:8]),
              torch.from_numpy(np.stack([M.tokens(frames.prompts[0], start.config)] * 8)))
@@ -102,13 +103,14 @@ def test_a_run_started_from_a_saved_model_fine_tunes_it(frames, tmp_path):
     with torch.no_grad():
         torch.testing.assert_close(tuned.net(*batch), start(*batch))
     history = tuned.run()
-    fresh = Trainer(frames, tmp_path / "c", TrainConfig(epochs=2, batch_size=32, lr=1e-4, seed=2, threads=1)).run()
+    fresh = Trainer(frames, tmp_path / "c",
+                    TrainConfig(epochs=2, batch_size=32, lr=1e-4, seed=2, threads=1, **NEUTRAL)).run()
     assert history[0]["train_loss"] < fresh[0]["train_loss"]
     saved = M.load(tmp_path / "b").config
     assert saved.action_mean == start.config.action_mean and saved.extra["init"] == start.config.extra
     short = data.FrameSet(**{**frames.__dict__, "chunks": frames.chunks[:, :8]})
     with pytest.raises(ValueError, match="horizon 16, these frames need 8"):
-        Trainer(short, tmp_path / "d", TrainConfig(epochs=1), init=tmp_path / "a")
+        Trainer(short, tmp_path / "d", TrainConfig(epochs=1, **NEUTRAL), init=tmp_path / "a")
 
 
 def test_the_referent_is_the_object_of_the_clause_in_progress():
@@ -142,7 +144,8 @@ def test_the_referent_head_learns_and_is_left_out_of_the_served_model(frames, tm
     """ReferentHead: it fits the offsets of the training frames, its validation error is
     recorded; model.pt holds the network alone (it loads as one); a resume must keep the setting;
     frames without offsets are refused."""
-    cfg = TrainConfig(epochs=12, batch_size=32, lr=1e-3, shift=0, jitter=0.0, seed=1, threads=1, referent_weight=1.0)
+    cfg = TrainConfig(epochs=12, batch_size=32, lr=1e-3, shift=0, jitter=0.0, seed=1, threads=1, referent_weight=1.0,
+                      tail_weight=1.0, dim_weights=None)
     trainer = Trainer(frames, tmp_path, cfg)
     with torch.no_grad():
         before = trainer._errors(trainer.train_idx, train=False)[1].mean()
@@ -213,13 +216,15 @@ def test_the_loss_weighs_the_executed_steps_and_the_informative_columns(capsys):
     assert w.shape == (16, 7) and math.isclose(float(w.mean()), 1.0, rel_tol=1e-6)
     assert torch.allclose(w[:5, 0], w[0, 0]) and math.isclose(float(w[0, 0] / w[5, 0]), 4.0, rel_tol=1e-6)
     assert math.isclose(float(w[0, 0] / w[0, 3]), 4.0, rel_tol=1e-6) and float(w[0, 6]) == float(w[0, 0])
-    assert torch.equal(loss_weights(TrainConfig(), 16, 7), torch.ones(16, 7))   # the neutral default
+    assert torch.equal(loss_weights(TrainConfig(**NEUTRAL), 16, 7), torch.ones(16, 7))   # the neutral recipe
     for bad, message in (({"dim_weights": (1.0,) * 6}, "wanted 7 values"), ({"dim_weights": (0.0,) * 7}, "one above"),
                          ({"executed": 0}, "at least 1")):
         with pytest.raises(ValueError, match=message):
             loss_weights(TrainConfig(**bad), 16, 7)
-    assert sim_main(["train-backbone", "--backbone", "visuomotor", "--dim-weights", "1,x", "--out", "unused"]) == 1
-    assert "--dim-weights '1,x': wanted numbers" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as usage:   # a malformed flag is a usage error: exit 2, argparse's usage line
+        sim_main(["train-backbone", "--backbone", "visuomotor", "--dim-weights", "1,x", "--out", "unused"])
+    assert usage.value.code == 2
+    assert "--dim-weights: '1,x': wanted numbers" in capsys.readouterr().err
 
 
 def test_the_state_rotation_is_read_continuously_through_the_axis_angle_flip():
@@ -268,7 +273,7 @@ def test_cli_trains_and_serves_it_through_the_real_openpi_server_to_the_episode_
     assert {"model.pt", "config.json", "train_state.pt", "loss.png", "dataset.npz"} <= {p.name for p in ckpt.iterdir()}
     with serve("visuomotor", 8, ckpt).wait_healthy(60) as server:
         record = run_episode(
-            EpisodeConfig(server.url, replan_steps=8, grounding=False, max_steps=24), get_cell("O1"), trial=0
+            EpisodeConfig(server=server.url, replan_steps=8, grounding=False, max_steps=24), get_cell("O1"), trial=0
         )
     assert record["steps"] == 24 and record["queries"] == 3
 
@@ -285,3 +290,16 @@ def test_bad_checkpoints_and_chunks_are_refused(tmp_path, capsys):
         VisuomotorPolicy(net, chunk=17)
     with pytest.raises(ValueError, match="observation lacks 'observation/wrist_image'"):
         VisuomotorPolicy(net, chunk=8).infer({"observation/image": np.zeros((48, 48, 3), np.uint8)})
+
+
+def test_the_default_recipe_is_the_one_the_shipped_network_was_trained_with():
+    """`TrainConfig()` is the documented recipe: v10's checkpoint records the configuration it was
+    trained with, and every field of it but where it ran is the default's."""
+    from dataclasses import asdict
+    from pathlib import Path
+
+    recorded = json.loads((Path(__file__).resolve().parent.parent / "docs/results/visuomotor-v10/checkpoint"
+                           / "config.json").read_text())["extra"]["train"]
+    default = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(TrainConfig()).items()}
+    assert {k: v for k, v in default.items() if k not in ("device", "threads")} == \
+        {k: v for k, v in recorded.items() if k not in ("device", "threads")}

@@ -183,6 +183,28 @@ def test_split_is_byte_identical_to_packing_the_stripped_dict(entries):
     assert all(_same(obs[k], split.side[k]) for k in split.side)
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.text(max_size=6), values), max_size=12, unique_by=lambda t: t[0]), values,
+       st.integers(0, 12))
+def test_patching_an_entry_is_byte_identical_to_packing_the_changed_dict(entries, new, where):
+    """`wire.patch_entry`, which makes a relayed reply's server_timing the session's own without
+    decoding the reply: the bytes of decoding it, setting the entry and packing it again."""
+    result = {"k" + k: v for k, v in entries}
+    items = list(result.items())
+    items.insert(min(where, len(items)), ("server_timing", {"infer_ms": 1.5, "prev_total_ms": 9.0}))
+    frame = openpi.packb(dict(items))
+    changed = dict(items) | {"server_timing": new}
+    assert wire.patch_entry(frame, "server_timing", lambda old: new) == openpi.packb(changed)
+    assert wire.patch_entry(openpi.packb(result), "server_timing", lambda old: new) == openpi.packb(result)
+
+
+def test_patching_an_entry_of_a_frame_that_is_not_a_map_fails_with_a_reason():
+    with pytest.raises(WireError):
+        wire.patch_entry(openpi.packb([1, 2]), "server_timing", lambda old: old)
+    with pytest.raises(WireError):
+        wire.patch_entry(openpi.packb({"server_timing": {"a": 1}})[:-3], "server_timing", lambda old: old)
+
+
 @pytest.mark.parametrize("n", [0, 15, 16, 65535, 65536])
 def test_map_header_matches_msgpack(n):
     assert wire.map_header(n) == msgpack.packb({i: 0 for i in range(n)}, strict_types=False)[: len(wire.map_header(n))]

@@ -85,7 +85,7 @@ from .replacement import MODES as REPLACE_MODES
 from .replacement import Replacement
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class GuidanceConfig:
     profile: Profile
     replan: int = 5

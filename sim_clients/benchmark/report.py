@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..axes import AXES  # noqa: E402
-from .stats_tests import mcnemar, paired_bootstrap, wilson  # noqa: E402
+from .stats_tests import mcnemar, paired_bootstrap, wilson, wilson_bounds  # noqa: E402
 
 COMPOSITIONAL = AXES[1:]
 """The simulated benchmark's axes; a results file may name its own (``axes``, the first the
@@ -30,6 +30,7 @@ def summarise(replies: list[dict | None]) -> dict:
         "causes": dict(Counter(i["cause"] for i in infos if i.get("mode") == "transport")),
         "guidance_ms": [i.get("guidance_ms", 0.0) for i in infos],
         "timeline": [i.get("mode", "") for i in infos],
+        "triggers": [trigger(i["cause"]) if i.get("mode") == "transport" else "" for i in infos],
         "first_hand_back": next((i["first_hand_back"] for i in infos if "first_hand_back" in i), None),
         "replaced_replans": sum("replaced" in i for i in infos),
     }
@@ -52,13 +53,18 @@ def _episodes(cells: dict, axis: str | None = None) -> list[dict]:
     return [e for c in cells.values() if axis is None or c["axis"] == axis for e in c["episodes"]]
 
 
+def trigger(cause: str) -> str:
+    """The mechanism id of a cause: its last ``(S4)``-like tag, or ``other``."""
+    ids = re.findall(r"\(([SGA]\d+)\)", cause)
+    return ids[-1] if ids else "other"
+
+
 def _triggers(eps: list[dict]) -> Counter:
-    """Replans under transport by the mechanism id (the last ``(S4)``-like tag) of their cause."""
+    """Replans under transport by the mechanism id of their cause."""
     by = Counter()
     for e in eps:
         for cause, k in e["causes"].items():
-            ids = re.findall(r"\(([SGA]\d+)\)", cause)
-            by[ids[-1] if ids else "other"] += k
+            by[trigger(cause)] += k
     return by
 
 
@@ -348,33 +354,75 @@ def _grounding_table(methods: dict, names: list[str], out: Path,
     return lines
 
 
+def _by_axis(methods: dict, names: list[str]) -> list[tuple[str, list[str]]]:
+    """The cells in report order, grouped by their axis: [(axis, [cell, ...]), ...]."""
+    first = next(iter(methods.values()))
+    groups: list[tuple[str, list[str]]] = []
+    for c in names:
+        if groups and groups[-1][0] == first[c]["axis"]:
+            groups[-1][1].append(c)
+        else:
+            groups.append((first[c]["axis"], [c]))
+    return groups
+
+
 def _figures(methods: dict, names: list[str], out: Path) -> None:
-    fig, ax = plt.subplots(figsize=(max(8, 0.45 * len(names)), 3.5))
+    """cells.png: success per cell and method with its 95% Wilson interval, cells grouped by axis;
+    raster.png: each guided episode's replans under transport, coloured by the mechanism that
+    triggered them, episodes grouped by cell; lengths.png: guided minus bare steps."""
+    groups = _by_axis(methods, names)
+    fig, ax = plt.subplots(figsize=(max(8, 0.45 * len(names)), 3.8))
     width = 0.8 / len(methods)
     for k, (m, cells) in enumerate(methods.items()):
-        ax.bar(
-            np.arange(len(names)) + k * width,
-            [cells[c]["successes"] / max(cells[c]["trials"], 1) for c in names],
-            width,
-            label=m,
-        )
+        rates = np.array([cells[c]["successes"] / max(cells[c]["trials"], 1) for c in names])
+        bounds = np.array([wilson_bounds(cells[c]["successes"], cells[c]["trials"]) for c in names]).reshape(-1, 2)
+        ax.bar(np.arange(len(names)) + k * width, rates, width, label=m,
+               yerr=np.clip([rates - bounds[:, 0], bounds[:, 1] - rates], 0, None), capsize=1.5,
+               error_kw={"elinewidth": 0.7, "alpha": 0.7})
     ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, fontsize=8)
-    ax.set_ylabel("success rate")
-    ax.legend(fontsize=8)
+    start = 0
+    for k, (axis, cells_of) in enumerate(groups):
+        if start:
+            ax.axvline(start - 0.5 + 0.4 - width / 2, color="0.6", lw=0.6)
+        narrow = len(cells_of) < 3   # a narrow group's name goes one line up from its neighbour's
+        ax.text(start + (len(cells_of) - 1) / 2 + 0.4 - width / 2, 1.03 + 0.06 * (narrow and k % 2), axis,
+                ha="center", fontsize=6 if narrow else 7, transform=ax.get_xaxis_transform())
+        start += len(cells_of)
+    ax.set_ylim(0, 1.02)
+    ax.set_ylabel("success rate (95% Wilson)")
+    ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     fig.savefig(out / "cells.png", dpi=120)
     plt.close(fig)
 
     guided = [m for m in methods if m != "bare"]
-    fig, axes = plt.subplots(1, max(len(guided), 1), figsize=(5 * max(len(guided), 1), 4), squeeze=False)
+    rows = sum(len(methods[guided[0]][c]["episodes"]) for c in names) if guided else 0
+    fig, axes = plt.subplots(1, max(len(guided), 1), figsize=(5.5 * max(len(guided), 1), min(12, 3 + 0.015 * rows)),
+                             squeeze=False)
+    found = sorted({t for m in guided for c in names for e in methods[m][c]["episodes"]
+                    for t in e.get("triggers") or ["transport"] * ("transport" in e["timeline"]) if t})
+    colour = {t: plt.cm.tab10(i % 10) for i, t in enumerate(found)}
     for ax, m in zip(axes[0], guided):
-        eps = _episodes(methods[m])
-        for row, e in enumerate(eps):
-            xs = [i for i, mode in enumerate(e["timeline"]) if mode == "transport"]
-            ax.scatter(xs, [row] * len(xs), s=2, c="#C44E52")
-        ax.set_title(f"{m}: transport replans", fontsize=9)
+        row, ticks = 0, []
+        for c in names:
+            eps = methods[m][c]["episodes"]
+            ticks.append((row + (len(eps) - 1) / 2, c))
+            for e in eps:
+                marks = e.get("triggers") or ["transport" if mode == "transport" else "" for mode in e["timeline"]]
+                for t in set(marks) - {""}:
+                    xs = [i for i, mark in enumerate(marks) if mark == t]
+                    ax.scatter(xs, [row] * len(xs), s=3, color=colour[t], label=t)
+                row += 1
+            ax.axhline(row - 0.5, color="0.85", lw=0.4)
+        ax.set_yticks([y for y, _ in ticks], [c for _, c in ticks], fontsize=6)
+        ax.invert_yaxis()
+        handles, labels = ax.get_legend_handles_labels()
+        unique = dict(zip(labels, handles))
+        if unique:
+            ax.legend(unique.values(), unique.keys(), fontsize=6, markerscale=3, loc="lower right", title="trigger",
+                      title_fontsize=6)
+        ax.set_title(f"{m}: replans under transport", fontsize=9)
         ax.set_xlabel("replan")
-        ax.set_ylabel("episode")
     fig.tight_layout()
     fig.savefig(out / "raster.png", dpi=120)
     plt.close(fig)

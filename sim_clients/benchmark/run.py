@@ -40,7 +40,7 @@ from ..progress import bar
 from .report import collect, summarise
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class BenchConfig:
     checkpoint: Path | None          # None only for the habitual diagnostic, which has none
     stats: Path
@@ -174,7 +174,8 @@ def _resumed(cfg: BenchConfig, log: Path) -> list[dict]:
 def _episode(job: tuple) -> dict:
     method, url, grounding, cell_name, trial, replan, max_steps, cells_file, diagnostic, refine = job
     cell = load_cells(Path(cells_file))[cell_name] if cells_file else get_cell(cell_name)
-    record = run_episode(EpisodeConfig(url, replan, grounding, max_steps, diagnostic=diagnostic, refine=refine), cell,
+    record = run_episode(EpisodeConfig(server=url, replan_steps=replan, grounding=grounding, max_steps=max_steps,
+                                       diagnostic=diagnostic, refine=refine), cell,
                          trial)
     replies = record.pop("reguide")
     return record | {"method": method} | summarise(replies)

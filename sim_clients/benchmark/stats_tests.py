@@ -5,12 +5,20 @@ from __future__ import annotations
 from scipy.stats import binomtest
 
 
+def wilson_bounds(successes: int, trials: int) -> tuple[float, float]:
+    """The 95% Wilson interval of a success rate, (low, high) in [0, 1]; (0, 1) with no trial."""
+    if trials == 0:
+        return 0.0, 1.0
+    ci = binomtest(successes, trials).proportion_ci(confidence_level=0.95, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
 def wilson(successes: int, trials: int) -> tuple[float, float]:
     """Success rate and the half-width of its 95% Wilson interval (both in [0, 1])."""
     if trials == 0:
         return 0.0, 0.0
-    ci = binomtest(successes, trials).proportion_ci(confidence_level=0.95, method="wilson")
-    return successes / trials, (ci.high - ci.low) / 2
+    low, high = wilson_bounds(successes, trials)
+    return successes / trials, (high - low) / 2
 
 
 def mcnemar(wins: int, losses: int) -> float:

@@ -35,7 +35,7 @@ MAX_STEPS = 520
 IMAGE_SIZE = 224
 
 
-@dataclass
+@dataclass(kw_only=True)
 class BenchConfig:
     cells: list[LiberoCell]
     trials: int = 50

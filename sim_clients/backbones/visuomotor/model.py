@@ -33,7 +33,7 @@ CAMERAS = ("observation/image", "observation/wrist_image")
 STATE_KEY = "observation/state"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ModelConfig:
     """Everything needed to rebuild the network and its input pipeline; saved as
     ``config.json`` beside the weights."""

@@ -15,7 +15,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,25 +26,9 @@ from ...progress import bar
 from ..features import words
 from . import model as M
 from .data import FrameSet
+from .recipe import NEUTRAL, TrainConfig  # noqa: F401  (the recipe is part of this module's interface)
 
 STATE, HISTORY, CURVE = "train_state.pt", "history.json", "loss.png"
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    epochs: int = 15
-    batch_size: int = 64
-    lr: float = 3e-4
-    weight_decay: float = 1e-4
-    shift: int = 4               # random shift of each image, up to this many pixels [px]
-    jitter: float = 0.1          # brightness and contrast scaled by 1 +- this
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = 0             # torch intra-op threads (0: torch's default)
-    executed: int = 5            # leading steps of a chunk that the client executes before it asks again
-    tail_weight: float = 1.0     # loss weight of the chunk's later steps (the leading ones weigh 1)
-    dim_weights: tuple[float, ...] | None = None   # loss weight of each action column (None: all 1)
-    referent_weight: float = 0.0  # weight of the auxiliary referent target (0: none; `ReferentHead`)
 
 
 def loss_weights(cfg: TrainConfig, horizon: int, action_dim: int) -> torch.Tensor:
