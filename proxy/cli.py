@@ -14,10 +14,11 @@ import signal
 import sys
 from pathlib import Path
 
+from perception.errors import GroundingError
 from stats.errors import StatsError
 
 from .config import ProxyConfig
-from .errors import ConfigError
+from .errors import ConfigError, ProxyError
 from .logs import configure
 from .options import add_arguments, from_args
 from .recording import RecordingError
@@ -121,10 +122,11 @@ def main(argv: list[str] | None = None) -> int:
                     json_out=args.json,
                 )
             )
-    except (ConfigError, ValueError, StatsError, RecordingError) as exc:
+    except (ConfigError, StatsError, RecordingError, GroundingError) as exc:
+        # what it was started with cannot be used (the options, the statistics, a profile, a detector): usage
         print(f"reguide-proxy: error: {exc}", file=sys.stderr)
         return 2
-    except OSError as exc:
+    except (ProxyError, OSError) as exc:
         print(f"reguide-proxy: error: {exc}", file=sys.stderr)
         return 1
     return 0

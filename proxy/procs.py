@@ -18,6 +18,13 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from .errors import ProxyError
+
+
+class ProcessFailed(ProxyError, RuntimeError):
+    """A process started here exited, or never answered its health check; the message holds the
+    tail of its log (where its own error is)."""
+
 
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free a moment ago (the OS picks it)."""
@@ -51,7 +58,7 @@ class ManagedProcess:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"{self.name} exited with code {self.proc.returncode}:\n{self.log_text()[-3000:]}")
+                raise ProcessFailed(f"{self.name} exited with code {self.proc.returncode}:\n{self.log_text()[-3000:]}")
             try:
                 if self.tls_ca:
                     conn = http.client.HTTPSConnection(self.host, self.port, timeout=1.0,
@@ -64,7 +71,7 @@ class ManagedProcess:
             except OSError:
                 pass
             time.sleep(0.05)
-        raise RuntimeError(
+        raise ProcessFailed(
             f"{self.name} not healthy on port {self.port} after {timeout:g} s:\n{self.log_text()[-3000:]}"
         )
 

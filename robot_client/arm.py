@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import xarm6
+from .errors import RobotError, RobotInputError
 from .safety import SafetyLayer
 
 log = logging.getLogger("reguide.robot.arm")
@@ -28,7 +29,7 @@ MODE_ONLINE_JOINT = 6
 STATE_READY, STATE_STOP = 0, 4
 
 
-class ArmError(RuntimeError):
+class ArmError(RobotError, RuntimeError):
     """The controller refused, reported an error, or cannot be reached; the text says which."""
 
 
@@ -58,9 +59,9 @@ def open_arm(robot: str, ip: str | None = None, objects=(), realtime: bool = Tru
 
         return TwinArm(objects, realtime=realtime)
     if robot != "xarm6":
-        raise ValueError(f"--robot {robot!r}: the robots are xarm6 and twin")
+        raise RobotInputError(f"--robot {robot!r}: the robots are xarm6 and twin")
     if not ip:
-        raise ValueError("--robot xarm6 needs --ip, the controller's address")
+        raise RobotInputError("--robot xarm6 needs --ip, the controller's address")
     from xarm.wrapper import XArmAPI
 
     try:

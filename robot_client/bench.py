@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from . import tasks as T
+from .errors import RobotInputError
 
 AXES = {"train": "Orig", "recombined": "Recombined pairing", "unseen": "Unseen object"}
 """The protocol's axes as the report names them (the training pairings first)."""
@@ -47,7 +48,7 @@ def select(spec: str) -> list[T.RobotCell]:
     names = spec.split(",")
     unknown = [n for n in names if n not in T.CELLS]
     if unknown:
-        raise ValueError(f"--cells: unknown {', '.join(unknown)}; the cells are {', '.join(T.CELLS)} "
+        raise RobotInputError(f"--cells: unknown {', '.join(unknown)}; the cells are {', '.join(T.CELLS)} "
                          f"(or all, {', '.join(AXES)})")
     return [T.CELLS[n] for n in names]
 
@@ -117,9 +118,9 @@ def run(cfg: RobotBenchConfig) -> dict:
     cells = select(cfg.cells)
     unknown = [m for m in cfg.methods if m not in ("bare", "reguide")]
     if unknown:
-        raise ValueError(f"--methods: unknown {', '.join(unknown)} (bare, reguide)")
+        raise RobotInputError(f"--methods: unknown {', '.join(unknown)} (bare, reguide)")
     if not 1 <= cfg.layouts <= T.LAYOUTS:
-        raise ValueError(f"--layouts must be 1..{T.LAYOUTS}")
+        raise RobotInputError(f"--layouts must be 1..{T.LAYOUTS}")
     cfg.out.mkdir(parents=True, exist_ok=True)
     model = cfg.out / "xarm6.xml"
     model.write_text(arm_spec(fingers=False).to_xml())

@@ -24,12 +24,14 @@ import numpy as np
 
 from perception.camera import Intrinsics
 
+from .errors import RobotError, RobotInputError
+
 WIDTH, HEIGHT, FPS = 640, 480, 30
 MAX_DEPTH = 10.0
 """[m] The D435i's useful range: the twin reports 0 (no return) past it, as the camera does."""
 
 
-class CameraStalled(RuntimeError):
+class CameraStalled(RobotError, RuntimeError):
     """A camera delivered no frame in time."""
 
 
@@ -68,7 +70,8 @@ class RealSenseCamera:
         import pyrealsense2 as rs
 
         if (serial is None) == (file is None):
-            raise ValueError("a RealSense camera is opened by its serial number or from a recorded file, one of them")
+            raise RobotInputError("a RealSense camera is opened by its serial number or from a recorded file, "
+                                  "one of them")
         self._rs = rs
         self.pipeline = rs.pipeline()
         config = rs.config()
@@ -120,7 +123,7 @@ def record(path: str | Path, frames: Iterable[Frame], serial: str = "00000000000
 
     path = Path(path)
     if path.suffix != ".db3":
-        raise ValueError(f"{path}: librealsense records .db3 files")
+        raise RobotInputError(f"{path}: librealsense records .db3 files")
     frames = iter(frames)
     first = next(frames)
     k = first.intrinsics

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import RobotError, UsageError
+
 ROBOTS = ("xarm6", "twin")
 
 
@@ -113,7 +115,7 @@ def _cameras(args, arm) -> dict:
     if args.robot == "twin":
         return {"base": TwinCamera(arm.sdk, "base"), "wrist": TwinCamera(arm.sdk, "wrist")}
     if not args.base_camera or not args.wrist_camera:
-        raise ValueError("--robot xarm6 needs --base-camera SERIAL and --wrist-camera SERIAL (rs-enumerate-devices "
+        raise UsageError("--robot xarm6 needs --base-camera SERIAL and --wrist-camera SERIAL (rs-enumerate-devices "
                          "lists them)")
     return {"base": RealSenseCamera(serial=args.base_camera), "wrist": RealSenseCamera(serial=args.wrist_camera)}
 
@@ -124,7 +126,7 @@ def _task_names(spec: str) -> list[str]:
     chosen = list(tasks.TRAIN) if spec == "all" else spec.split(",")
     unknown = [t for t in chosen if t not in tasks.TRAIN]
     if unknown:
-        raise ValueError(f"--tasks: unknown {', '.join(unknown)}; the tasks are {', '.join(tasks.TRAIN)}")
+        raise UsageError(f"--tasks: unknown {', '.join(unknown)}; the tasks are {', '.join(tasks.TRAIN)}")
     return chosen
 
 
@@ -164,9 +166,9 @@ def _run(args) -> dict:
         from .demonstrator import placed
 
         if args.robot != "twin":
-            raise ValueError("--cell lays out the twin's table; on the real arm lay the table out and give --prompt")
+            raise UsageError("--cell lays out the twin's table; on the real arm lay the table out and give --prompt")
         if args.cell not in tasks.CELLS:
-            raise ValueError(f"--cell {args.cell!r}: the cells are {', '.join(tasks.CELLS)}")
+            raise UsageError(f"--cell {args.cell!r}: the cells are {', '.join(tasks.CELLS)}")
         cell = tasks.CELLS[args.cell]
         objects = tasks.layout(cell, args.layout)
     else:
@@ -186,7 +188,7 @@ def _run(args) -> dict:
     prompt = args.prompt or (cell.task.instruction if cell else getattr(getattr(grounding, "scene", None),
                                                                         "instruction", None))
     if prompt is None:
-        raise ValueError("give --prompt (or a --scene file with its instruction, or on the twin a --cell)")
+        raise UsageError("give --prompt (or a --scene file with its instruction, or on the twin a --cell)")
     observe = Observer(arm, cameras, prompt, episode, client.get_server_metadata(), grounding)
     arm.start()
     loop = ControlLoop(arm, client, observe, args.replan_steps, done=done)
@@ -208,11 +210,15 @@ def _run(args) -> dict:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from .arm import ArmError
-    from .camera import CameraStalled
+    """Exit status 0; 2 for a usage error (argparse's, or flags that do not go together); 1 for
+    what the robot, a file or the server caused (a message). A bug is a traceback."""
+    from perception.errors import GroundingError
+    from proxy.errors import ProxyError
+    from stats.errors import StatsError
 
+    parser = _parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         if args.command == "check":
             print(json.dumps(_check(args), indent=1))
@@ -231,7 +237,7 @@ def main(argv=None) -> int:
             return 0 if result["stopped"] is None else 1
         elif args.command == "record":
             if args.robot != "twin":
-                raise ValueError("record drives the twin's scripted demonstrator; on the real arm record by "
+                raise UsageError("record drives the twin's scripted demonstrator; on the real arm record by "
                                  "teleoperation and export the same table (docs/robot.md)")
             from . import tasks
             from .demonstrator import record
@@ -294,9 +300,11 @@ def main(argv=None) -> int:
 
             print(f"serving the scripted reach on {args.host}:{args.port}", file=sys.stderr, flush=True)
             WebsocketPolicyServer(ReachPolicy(chunk=args.chunk), host=args.host, port=args.port).serve_forever()
-    except (ArmError, CameraStalled, ValueError, FileNotFoundError) as exc:
+    except UsageError as exc:
+        parser.error(f"{args.command}: {exc}")
+    except (RobotError, GroundingError, StatsError, ProxyError, OSError) as exc:
         print(f"reguide-robot {args.command}: {exc}", file=sys.stderr)
-        return 2
+        return 1
     return 0
 
 

@@ -13,6 +13,7 @@ from proxy.side_channel import Entity, scene_keys, shape_of
 from stats.model import Clause
 
 from .demonstrator import box, entity_metadata
+from .errors import RobotInputError
 from .tasks import REGION, TwinTask
 
 
@@ -47,16 +48,16 @@ def make(source: str, arm, objects=(), task: TwinTask | None = None, scene_file=
         return None
     if kind == "oracle":
         if task is None:
-            raise ValueError("--grounding oracle reads the twin's state: give --robot twin --cell C")
+            raise RobotInputError("--grounding oracle reads the twin's state: give --robot twin --cell C")
         return TwinOracle(arm.sdk, objects, task)
     if kind != "perception":
-        raise ValueError(f"--grounding {source!r}: choose oracle, perception[:SPEC] or none")
+        raise RobotInputError(f"--grounding {source!r}: choose oracle, perception[:SPEC] or none")
     from .perception import Calibration, RobotPerception, SceneFile, twin_scene
 
     if task is not None:
         scene, calibration = twin_scene(objects, task), Calibration.twin(arm.sdk)
     elif scene_file is None or calibration_file is None:
-        raise ValueError("perception on the real arm needs --scene FILE and --calibration FILE (docs/robot.md)")
+        raise RobotInputError("perception on the real arm needs --scene FILE and --calibration FILE (docs/robot.md)")
     else:
         scene, calibration = SceneFile.load(scene_file), Calibration.load(calibration_file)
     return RobotPerception(arm, scene, calibration, spec or "geometric")

@@ -38,6 +38,7 @@ from proxy.side_channel import SideChannel
 from . import xarm6
 from .arm import Arm, ArmError
 from .camera import Camera, CameraStalled, policy_image
+from .errors import RobotError, RobotInputError
 from .safety import SafetyStop
 
 log = logging.getLogger("reguide.robot.loop")
@@ -49,7 +50,7 @@ DEFAULT_KEYS = {"image": "observation/image", "wrist_image": "observation/wrist_
 """Observation keys when the server's metadata names none (``observation_keys`` there wins)."""
 
 
-class LoopStopped(RuntimeError):
+class LoopStopped(RobotError, RuntimeError):
     """The loop stopped the arm; the text says why."""
 
 
@@ -169,7 +170,7 @@ class ControlLoop:
         benchmark's mode, as fast as the machine allows and the same on any machine (its
         timing figures say nothing of real time)."""
         if replan_steps < 1:
-            raise ValueError("--replan-steps must be at least 1")
+            raise RobotInputError("--replan-steps must be at least 1")
         self.lockstep = lockstep
         self.arm, self.client, self.observe = arm, client, observe
         self.replan, self.tick_s, self.timeout = replan_steps, tick, server_timeout

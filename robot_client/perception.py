@@ -36,6 +36,7 @@ from perception.register import Declared
 from perception.track import Tracker, box_half
 from proxy.side_channel import Entity, scene_keys
 
+from .errors import RobotInputError
 from .grounding import entries, task_clauses
 from .tasks import REGION_HEIGHT
 from .xarm6 import tool_frame
@@ -48,7 +49,7 @@ mount as a box in the tool frame: cut out of every view before segmentation."""
 def _matrix(value, what: str, path) -> np.ndarray:
     m = np.asarray(value, dtype=float)
     if m.shape != (4, 4):
-        raise ValueError(f"{path}: {what} must be a 4x4 matrix, got shape {m.shape}")
+        raise RobotInputError(f"{path}: {what} must be a 4x4 matrix, got shape {m.shape}")
     Camera(1.0, 1.0, 0.0, 0.0, 1, 1, m)   # a rigid transform, or GroundingError names why not
     return m
 
@@ -66,9 +67,9 @@ class Calibration:
             return Calibration(_matrix(data["base_camera"], "base_camera", path),
                                _matrix(data["hand_eye"], "hand_eye", path))
         except FileNotFoundError:
-            raise ValueError(f"calibration {path}: no such file") from None
+            raise RobotInputError(f"calibration {path}: no such file") from None
         except (json.JSONDecodeError, KeyError, TypeError, GroundingError) as exc:
-            raise ValueError(f"calibration {path}: {type(exc).__name__}: {exc} (want base_camera and hand_eye, "
+            raise RobotInputError(f"calibration {path}: {type(exc).__name__}: {exc} (want base_camera and hand_eye, "
                              "4x4 each)") from None
 
     @staticmethod
@@ -95,9 +96,9 @@ class SceneFile:
         try:
             data = json.loads(path.read_text())
         except FileNotFoundError:
-            raise ValueError(f"scene file {path}: no such file") from None
+            raise RobotInputError(f"scene file {path}: no such file") from None
         except json.JSONDecodeError as exc:
-            raise ValueError(f"scene file {path}: not JSON ({exc})") from None
+            raise RobotInputError(f"scene file {path}: not JSON ({exc})") from None
         declared = []
         for k, e in enumerate(data.get("entities", [])):
             try:
@@ -105,17 +106,18 @@ class SceneFile:
                                          tuple(e["colour"]) if e.get("colour") else None, e.get("class"),
                                          e.get("long_axis", "x"), e.get("phrase")))
             except KeyError as exc:
-                raise ValueError(f"scene file {path}: entity {k} has no field {exc}") from None
+                raise RobotInputError(f"scene file {path}: entity {k} has no field {exc}") from None
             except GroundingError as exc:
-                raise ValueError(f"scene file {path}: {exc}") from None
+                raise RobotInputError(f"scene file {path}: {exc}") from None
         names = {d.name for d in declared}
         clauses = tuple(data.get("clauses", ()))
         for c in clauses:
             for field in ("object", "destination"):
                 if c.get(field) not in names:
-                    raise ValueError(f"scene file {path}: clause {field} {c.get(field)!r} is not a declared entity")
+                    raise RobotInputError(f"scene file {path}: clause {field} {c.get(field)!r} is not a declared "
+                                          "entity")
         if not clauses or "instruction" not in data:
-            raise ValueError(f"scene file {path}: needs an instruction and at least one clause")
+            raise RobotInputError(f"scene file {path}: needs an instruction and at least one clause")
         return SceneFile(str(data["instruction"]), tuple(declared), clauses)
 
 

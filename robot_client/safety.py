@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import xarm6
+from .errors import RobotError, RobotInputError
 
 log = logging.getLogger("reguide.robot.safety")
 
@@ -44,7 +45,7 @@ FENCE = (0.80, -0.20, 0.60, -0.60, 0.70, -0.01)
 """[m] The controller's TCP fence: x_max, x_min, y_max, y_min, z_max, z_min in the base frame."""
 
 
-class SafetyStop(RuntimeError):
+class SafetyStop(RobotError, RuntimeError):
     """A command the arm must not follow at all: the client stops the arm."""
 
 
@@ -72,7 +73,7 @@ class SafetyLayer:
         lo, hi = np.asarray(self.limits, dtype=float).T
         self.lo, self.hi = lo + self.margin, hi - self.margin
         if np.any(self.lo >= self.hi):
-            raise ValueError("a joint range is narrower than twice the safety margin")
+            raise RobotInputError("a joint range is narrower than twice the safety margin")
 
     @property
     def step_bound(self) -> float:

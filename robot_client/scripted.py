@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from . import xarm6
+from .errors import RobotInputError
 
 REACH = (0.3, 0.05, -1.05, 0.0, 1.0, 0.3)
 """[rad] Where the check goes: in front of the base, the tool pointing down and low."""
@@ -28,7 +29,7 @@ class ReachPolicy:
         try:
             q = np.asarray(obs[self.state_key], dtype=float).reshape(-1)[: xarm6.JOINTS]
         except KeyError:
-            raise ValueError(f"observation lacks {self.state_key!r}") from None
+            raise RobotInputError(f"observation lacks {self.state_key!r}") from None
         rows = []
         for _ in range(self.chunk):
             delta = self.goal - q

@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .errors import RobotInputError
 from .twin import TwinObject
 
 LAYOUTS = 10
@@ -143,7 +144,7 @@ def draw(task: TwinTask, seed: int) -> tuple[TwinObject, ...]:
 def layout(cell: RobotCell, k: int) -> tuple[TwinObject, ...]:
     """The `k`-th layout of `cell` (the same for every method)."""
     if not 0 <= k < LAYOUTS:
-        raise ValueError(f"layout {k}: the cells have layouts 0..{LAYOUTS - 1}")
+        raise RobotInputError(f"layout {k}: the cells have layouts 0..{LAYOUTS - 1}")
     return draw(cell.task, cell.seed(k))
 
 

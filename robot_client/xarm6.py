@@ -25,6 +25,8 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .errors import RobotInputError
+
 JOINTS = 6
 
 JOINT_ORIGINS: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = (
@@ -155,7 +157,7 @@ def tool_frame(q) -> np.ndarray:
 def _joints(q) -> np.ndarray:
     q = np.asarray(q, dtype=float).reshape(-1)
     if q.shape != (JOINTS,):
-        raise ValueError(f"the xArm6 has {JOINTS} joints; got {q.shape[0]} positions")
+        raise RobotInputError(f"the xArm6 has {JOINTS} joints; got {q.shape[0]} positions")
     return q
 
 
@@ -174,5 +176,5 @@ def joint_limits(device_type: int | None = None, serial: str | None = None) -> t
         device_type = XCONF.Robot.Type.XARM6_X4
     if device_type not in table:
         known = ", ".join(str(k) for k in sorted(table))
-        raise ValueError(f"xArm6 model number {device_type}: not in the SDK's joint limit table (known: {known})")
+        raise RobotInputError(f"xArm6 model number {device_type}: not in the SDK's joint limit table (known: {known})")
     return tuple((float(lo), float(hi)) for lo, hi in table[device_type])

@@ -35,12 +35,13 @@ from pathlib import Path
 from .axes import AXES
 from .catalog import FIXTURES, OBJECTS
 from .cells import TRIALS, Cell, generate_states, rounded_state, validate
+from .errors import SimInputError
 from .progress import bar
 from .scene import HOSTS, Entity
 from .tasks import TRAIN, Clause, Placement
 
 
-class CellFileError(ValueError):
+class CellFileError(SimInputError):
     """A cells file that cannot be used; the message names the file, the cell and the field."""
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from . import hand
 from .env import InitialState, TabletopEnv
+from .errors import SimInputError, UnknownName
 from .predicates import goal_holds
 from .scene import Entity
 from .tasks import TRAIN, Clause, Placement, Task
@@ -192,7 +193,7 @@ def get_cell(name: str) -> Cell:
     try:
         return CELLS[name]
     except KeyError:
-        raise KeyError(f"unknown cell {name!r}; cells: {', '.join(CELLS)}") from None
+        raise UnknownName(f"unknown cell {name!r}; cells: {', '.join(CELLS)}") from None
 
 
 def select(spec: str, cells: dict[str, Cell] | None = None) -> list[Cell]:
@@ -208,7 +209,7 @@ def select(spec: str, cells: dict[str, Cell] | None = None) -> list[Cell]:
         elif len(part) == 1 and part.isalpha() and any(c.name[0] == part.upper() for c in cells.values()):
             out += [c for c in cells.values() if c.name[0] == part.upper()]
         else:
-            raise KeyError(f"unknown cell {part!r}; cells: {', '.join(cells)}, or an axis letter, or all")
+            raise UnknownName(f"unknown cell {part!r}; cells: {', '.join(cells)}, or an axis letter, or all")
     return out
 
 
@@ -245,9 +246,9 @@ def initial_state(cell: Cell, trial: int) -> InitialState:
         raise FileNotFoundError(f"{path} is missing: run `reguide-sim cells --file FILE --write-states` first")
     states = _stored(path).get(cell.name)
     if states is None:
-        raise KeyError(f"no stored initial states for cell {cell.name} in {path}: write them again")
+        raise UnknownName(f"no stored initial states for cell {cell.name} in {path}: write them again")
     if not 0 <= trial < len(states):
-        raise IndexError(f"cell {cell.name} has {len(states)} stored initial states, not trial {trial}")
+        raise SimInputError(f"cell {cell.name} has {len(states)} stored initial states, not trial {trial}")
     return InitialState.from_json(states[trial])
 
 

@@ -23,7 +23,7 @@ OUT = Path("out/demo")
 SHIPPED = Path(__file__).resolve().parent.parent / "docs" / "results" / "visuomotor-v10"
 CELLS = {"visuomotor": "O4,O7,A1,A3,B3,B4,C1,C4,D1,D3", "vinn": "O2,O7,A1,A3,B2,B3,C1,C2,D1,D3"}
 """Two cells of every axis; for v10, cells where guidance wins and cells where it does not."""
-TRIALS = {"visuomotor": 5, "vinn": 3}
+TRIALS = {"visuomotor": 4, "vinn": 3}
 DEMOS_PER_TASK = 10
 DATA_VERSION = "5"
 """Bumped whenever the demonstrator, the scenes or the statistics file change, so that a stale
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_clients.demo", description=__doc__.split("\n\n")[0])
     parser.add_argument("--backbone", choices=tuple(CELLS), default="visuomotor",
                         help="the shipped learned network v10 (default), or VINN built from fresh demonstrations")
-    parser.add_argument("--trials", type=int, default=None, help="episodes a cell and method (default: 5, VINN 3)")
+    parser.add_argument("--trials", type=int, default=None, help="episodes a cell and method (default: 4, VINN 3)")
     args = parser.parse_args(argv)
     if args.trials is not None and args.trials < 1:
         parser.error(f"--trials {args.trials} must be at least 1")

@@ -23,6 +23,7 @@ from stats.model import Clause
 from .backbones.habitual import STATE_KEY, world_state
 from .cells import Cell, initial_state
 from .env import TabletopEnv
+from .errors import SimInputError
 from .link import open_link, query
 from .predicates import goal_holds
 from .record import entity_metadata
@@ -56,7 +57,7 @@ def grounding_source(grounding: bool | str) -> str:
         return "none"
     kind, _, spec = str(grounding).partition(":")
     if kind != "perception":
-        raise ValueError(f"grounding {grounding!r}: choose oracle, none or perception:SPEC")
+        raise SimInputError(f"grounding {grounding!r}: choose oracle, none or perception:SPEC")
     return f"perception:{spec or 'geometric'}"
 
 

@@ -14,8 +14,10 @@ from websockets.sync.client import ClientConnection, connect
 
 from proxy import wire
 
+from .errors import SimError
 
-class EpisodeError(RuntimeError):
+
+class EpisodeError(SimError, RuntimeError):
     """The server could not be reached, or answered something that is not a result."""
 
 

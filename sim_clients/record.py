@@ -31,6 +31,7 @@ import numpy as np
 from . import hand
 from .demonstrator import Demonstrator
 from .env import InitialState, Pose, TabletopEnv
+from .errors import SimInputError
 from .predicates import goal_holds
 from .scene import Entity, Layout
 from .tasks import Task
@@ -205,7 +206,7 @@ def read(path: Path) -> list[Demo]:
     demos = []
     with h5py.File(path, "r") as f:
         if "data" not in f:
-            raise ValueError(f"{path}: no 'data' group (not a robomimic/LIBERO-style demonstrations file)")
+            raise SimInputError(f"{path}: no 'data' group (not a robomimic/LIBERO-style demonstrations file)")
         keys = sorted(f["data"].keys(), key=lambda k: int(k.split("_")[-1]))
         for key in keys:
             g = f["data"][key]

@@ -16,6 +16,7 @@ import mujoco
 
 from . import hand
 from .catalog import FIXTURES, OBJECTS, FixtureClass, ObjectType, Part
+from .errors import UnknownName
 
 IMAGE_SIZE = 224
 
@@ -76,7 +77,7 @@ class Layout:
         for e in self.entities:
             if e.name == name:
                 return e
-        raise KeyError(f"no entity {name!r} in this scene; it has {', '.join(e.name for e in self.entities)}")
+        raise UnknownName(f"no entity {name!r} in this scene; it has {', '.join(e.name for e in self.entities)}")
 
 
 def _add_parts(body: mujoco.MjsBody, parts: tuple[Part, ...], rgba, prefix: str, density: float | None = None) -> None:

@@ -15,6 +15,7 @@ import numpy as np
 from stats.model import Clause
 
 from .env import InitialState, Pose
+from .errors import UnknownName
 from .scene import Entity, Layout
 
 
@@ -246,4 +247,4 @@ def get_task(name: str) -> Task:
     try:
         return TRAIN[name]
     except KeyError:
-        raise KeyError(f"unknown task {name!r}; training tasks: {', '.join(TRAIN)}") from None
+        raise UnknownName(f"unknown task {name!r}; training tasks: {', '.join(TRAIN)}") from None

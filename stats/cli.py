@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         {"mine": _mine, "show": _show, "plot": _plot, "bench": _bench}[args.command](args)
-    except (StatsError, ValueError, OSError) as exc:
+    except (StatsError, OSError) as exc:   # a bug (any other exception) is a traceback
         print(f"reguide-stats: error: {exc}", file=sys.stderr)
         return 1
     return 0

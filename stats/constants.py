@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass
 
 from . import embedding
+from .errors import StatsValueError
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,17 +50,17 @@ class MiningConfig:
     def __post_init__(self) -> None:
         for name in ("target", "upper", "lower", "trigger", "envelope"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"quantile level {name}={getattr(self, name)} is outside [0, 1]")
+                raise StatsValueError(f"quantile level {name}={getattr(self, name)} is outside [0, 1]")
         if self.epsilon <= 0 or self.bin_width <= 0:
-            raise ValueError("epsilon and bin_width must be positive")
+            raise StatsValueError("epsilon and bin_width must be positive")
         if self.actions not in ("delta", "pose"):
-            raise ValueError(f"actions={self.actions!r}: choose 'delta' or 'pose'")
+            raise StatsValueError(f"actions={self.actions!r}: choose 'delta' or 'pose'")
         if self.lateral not in ("min", "max"):
-            raise ValueError(f"lateral={self.lateral!r}: choose 'min' or 'max'")
+            raise StatsValueError(f"lateral={self.lateral!r}: choose 'min' or 'max'")
         try:
             embedding.encoder(self.scene_encoder)  # fails here, naming the problem, before any mining
         except ValueError as exc:
-            raise ValueError(f"scene_encoder: {exc}") from None
+            raise StatsValueError(f"scene_encoder: {exc}") from None
 
 
 GRIPPER_REST = 0.002

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import StatsValueError
+
 DEFAULT = "colour-layout"
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -36,7 +38,7 @@ def embed(image: np.ndarray) -> np.ndarray:
     """Embedding (DIM,) float64 of an RGB uint8 image (H, W, 3), H and W at least `GRID`."""
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3 or min(img.shape[:2]) < GRID:
-        raise ValueError(f"expected an RGB image of at least {GRID}x{GRID}, got shape {img.shape}")
+        raise StatsValueError(f"expected an RGB image of at least {GRID}x{GRID}, got shape {img.shape}")
     h, w = (img.shape[0] // GRID) * GRID, (img.shape[1] // GRID) * GRID
     x = img[:h, :w].astype(np.float64) / 255.0
     layout = x.reshape(GRID, h // GRID, GRID, w // GRID, 3).mean(axis=(1, 3)).ravel()
@@ -62,10 +64,10 @@ def encoder(spec: str = DEFAULT) -> Callable[[np.ndarray], np.ndarray]:
     if spec == DEFAULT:
         return embed
     if not spec.startswith("onnx:"):
-        raise ValueError(f"unknown scene encoder {spec!r}: use {DEFAULT!r} or 'onnx:PATH'")
+        raise StatsValueError(f"unknown scene encoder {spec!r}: use {DEFAULT!r} or 'onnx:PATH'")
     path = Path(spec[len("onnx:") :])
     if not path.is_file():
-        raise ValueError(f"scene encoder {path}: cannot load the ONNX model (no such file)")
+        raise StatsValueError(f"scene encoder {path}: cannot load the ONNX model (no such file)")
     return _onnx(str(path.resolve()), path.stat().st_mtime_ns)
 
 
@@ -75,14 +77,14 @@ def _onnx(path: str, _version: int) -> Callable[[np.ndarray], np.ndarray]:
     try:
         import onnxruntime
     except ImportError:
-        raise ValueError(f"scene encoder onnx:{path} needs onnxruntime: pip install 'reguide[encoder]'") from None
+        raise StatsValueError(f"scene encoder onnx:{path} needs onnxruntime: pip install 'reguide[encoder]'") from None
     try:
         session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own exception types for a bad file
-        raise ValueError(f"scene encoder {path}: cannot load the ONNX model ({exc})") from None
+        raise StatsValueError(f"scene encoder {path}: cannot load the ONNX model ({exc})") from None
     inp = session.get_inputs()[0]
     if len(inp.shape) != 4:
-        raise ValueError(f"scene encoder {path}: expected an image input (N, 3, H, W), got {inp.shape}")
+        raise StatsValueError(f"scene encoder {path}: expected an image input (N, 3, H, W), got {inp.shape}")
     size = [d if isinstance(d, int) else 224 for d in inp.shape[2:4]]
 
     def run(image: np.ndarray) -> np.ndarray:
@@ -90,7 +92,7 @@ def _onnx(path: str, _version: int) -> Callable[[np.ndarray], np.ndarray]:
 
         img = np.asarray(image)
         if img.ndim != 3 or img.shape[2] != 3:
-            raise ValueError(f"expected an RGB image, got shape {img.shape}")
+            raise StatsValueError(f"expected an RGB image, got shape {img.shape}")
         resized = np.asarray(Image.fromarray(img.astype(np.uint8)).resize((size[1], size[0]), Image.BILINEAR))
         x = ((resized.astype(np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD).transpose(2, 0, 1)[None]
         out = np.asarray(session.run(None, {inp.name: x})[0], dtype=np.float64)

@@ -15,3 +15,8 @@ class StatsInputError(StatsError, ValueError):
         where = str(path) + (f", demo {demo}" if demo is not None else "") + (f", field {field}" if field else "")
         super().__init__(f"{where}: {what}")
         self.path, self.demo, self.field = str(path), demo, field
+
+
+class StatsValueError(StatsError, ValueError):
+    """A value given to mining or loading (a quantile level, a scene encoder, a field's content)
+    that cannot be used; the message names it."""

@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from . import embedding
 from .constants import MiningConfig, Progress
+from .errors import StatsValueError
 from .events import Events, demo_events
 from .geometry import (
     box_offset,
@@ -92,7 +93,7 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
     """The statistics file's content (a JSON-ready dict) mined from `demos` (with the default
     `MiningConfig` unless one is given)."""
     if not demos:
-        raise ValueError("no demonstrations to mine")
+        raise StatsValueError("no demonstrations to mine")
     cfg = config or MiningConfig()
     if cfg.actions == "pose":   # absolute targets: the commanded motion is the realised one, in m and rad
         cfg = replace(cfg, pos_scale=1.0, rot_scale=1.0)
@@ -149,7 +150,7 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
             elif k > 0:
                 no_progress_after.append((demo, ev, rot))
     if not grasps:
-        raise ValueError("no demonstration had a complete grasp-and-carry (entry, engagement, lift, release)")
+        raise StatsValueError("no demonstration had a complete grasp-and-carry (entry, engagement, lift, release)")
     s_rot = _q(steps_rot, cfg.upper)
     s_approach = _q(steps_approach, cfg.upper)
     # S7: the runs are measured with the rule the engine applies, in its units (s, s_R)

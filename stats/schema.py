@@ -23,7 +23,7 @@ from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 
 from .constants import MiningConfig
-from .errors import StatsError, StatsInputError
+from .errors import StatsError, StatsInputError, StatsValueError
 from .model import Clause
 
 SCHEMA = "reguide-stats"
@@ -307,7 +307,7 @@ _HINTS = typing.get_type_hints(Stats)
 
 def _check(ok: bool, what: str) -> None:
     if not ok:
-        raise ValueError(what)
+        raise StatsValueError(what)
 
 
 def _convert(hint, value, where: str, path: str):

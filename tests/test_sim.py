@@ -193,16 +193,44 @@ def test_episode_client_against_a_real_openpi_server_and_through_the_proxy():
         (["run", "--server", "ws://127.0.0.1:9", "--cell", "A1"], "cannot connect to ws://127.0.0.1:9"),
         (["run", "--server", "ws://127.0.0.1:9", "--cell", "Z9"], "unknown cell 'Z9'"),
         (["record", "--tasks", "nope", "--demos", "1", "--out", "/tmp/x.hdf5"], "unknown task 'nope'"),
-        (["train-backbone", "--backbone", "visuomotor", "--perturbed-spread", "0", "--out", "/tmp/x"],
-         "--perturbed-spread above 0"),
-        (["train-backbone", "--backbone", "visuomotor", "--referent-weight", "-1", "--out", "/tmp/x"],
-         "--referent-weight at least 0"),
+        (["bench", "--backbone", "habitual", "--stats", "/nonexistent/s.json", "--trials", "1"], "no such file"),
     ],
 )
 def test_bad_input_is_a_one_line_error(argv, message, capsys):
     assert sim_main(argv) == 1
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["train-backbone", "--backbone", "visuomotor", "--perturbed-spread", "0", "--out", "/tmp/x"],
+         "--perturbed-spread above 0"),
+        (["train-backbone", "--backbone", "visuomotor", "--referent-weight", "-1", "--out", "/tmp/x"],
+         "--referent-weight at least 0"),
+        (["bench", "--backbone", "habitual", "--stats", "s.json", "--trials", "0"], "--trials and --workers must be"),
+    ],
+)
+def test_flags_out_of_range_are_a_usage_error(argv, message, capsys):
+    """Exit status 2 with the usage line, as argparse gives for a malformed flag."""
+    with pytest.raises(SystemExit) as usage:
+        sim_main(argv)
+    err = capsys.readouterr().err
+    assert usage.value.code == 2 and message in err and "usage:" in err and "Traceback" not in err
+
+
+def test_a_bug_is_a_traceback_not_a_user_error(monkeypatch):
+    """Only the project's own errors (and the system's) become one-line messages: a KeyError from
+    a bug propagates."""
+    import sim_clients.commands.cells as cells
+
+    def broken(args):
+        return {}["missing"]
+
+    monkeypatch.setattr(cells, "run", broken)
+    with pytest.raises(KeyError):
+        sim_main(["cells"])
 
 
 def test_reading_a_missing_or_foreign_file_says_what_is_wrong(tmp_path):

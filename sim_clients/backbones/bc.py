@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import SimInputError
 from .features import Featurizer
 
 
@@ -74,7 +75,7 @@ class BcPolicy:
 
     def __init__(self, model: BcModel, chunk: int) -> None:
         if chunk > model.horizon:
-            raise ValueError(f"chunk {chunk} is longer than the model's horizon {model.horizon}")
+            raise SimInputError(f"chunk {chunk} is longer than the model's horizon {model.horizon}")
         self.model, self.chunk = model, chunk
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:

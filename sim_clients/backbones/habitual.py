@@ -43,6 +43,7 @@ import numpy as np
 from .. import hand
 from ..catalog import FIXTURES, OBJECTS
 from ..demonstrator import near_segment
+from ..errors import SimInputError
 from ..tasks import TRAIN, Task
 
 STATE_KEY = "diagnostic/state"
@@ -174,7 +175,7 @@ class HabitualPolicy:
         start = time.monotonic()
         state = obs.get(STATE_KEY)
         if not isinstance(state, dict):
-            raise ValueError(
+            raise SimInputError(
                 f"the habitual diagnostic backbone reads {STATE_KEY!r} (the simulator's state), which this "
                 "observation lacks: run it with the benchmark's episode client (reguide-sim bench "
                 "--backbone habitual)"

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import SimInputError
 from .features import Featurizer
 
 
@@ -69,7 +70,7 @@ class VinnPolicy:
 
     def __init__(self, index: VinnIndex, chunk: int, k: int = 4) -> None:
         if chunk > index.chunks.shape[1]:
-            raise ValueError(f"chunk {chunk} is longer than the index's horizon {index.chunks.shape[1]}")
+            raise SimInputError(f"chunk {chunk} is longer than the index's horizon {index.chunks.shape[1]}")
         self.index, self.chunk, self.k = index, chunk, k
         self._sq = (index.features.astype(np.float64) ** 2).sum(axis=1)
 

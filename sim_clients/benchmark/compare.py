@@ -11,6 +11,7 @@ import gzip
 import json
 from pathlib import Path
 
+from ..errors import SimInputError
 from .stats_tests import mcnemar
 
 SAME = ("success", "steps", "transports", "causes")
@@ -30,7 +31,7 @@ def _episodes(folder: Path) -> dict[tuple[str, str, int], dict]:
         return {(m, cell, e["trial"]): e for m, cells in methods.items() for cell, c in cells.items()
                 for e in c["episodes"]}
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: not the results of a benchmark run ({exc})") from None
+        raise SimInputError(f"{path}: not the results of a benchmark run ({exc})") from None
 
 
 def compare(a: Path, b: Path) -> dict:
@@ -39,7 +40,7 @@ def compare(a: Path, b: Path) -> dict:
     ea, eb = _episodes(a), _episodes(b)
     keys = sorted(set(ea) & set(eb))
     if not keys:
-        raise ValueError(f"{a} and {b} share no episode (method, cell, trial)")
+        raise SimInputError(f"{a} and {b} share no episode (method, cell, trial)")
     out: dict = {"a": str(a), "b": str(b), "methods": {}, "differences": []}
     for m in sorted({k[0] for k in keys}):
         mine = [k for k in keys if k[0] == m]

@@ -36,6 +36,7 @@ from ..backbones import serve
 from ..cell_files import load as load_cells
 from ..cells import Cell, get_cell, select
 from ..episode import EpisodeConfig, run_episode
+from ..errors import SimInputError
 from ..progress import bar
 from .report import collect, summarise
 
@@ -75,7 +76,7 @@ def proxy_flags(method: str) -> list[str]:
 
     name, _, variant = method.partition(":")
     if name != "reguide" or (":" in method and not variant):
-        raise ValueError(f"method {method!r}: choose bare, reguide, reguide:A1..A6, reguide:replace=default|hold, "
+        raise SimInputError(f"method {method!r}: choose bare, reguide, reguide:A1..A6, reguide:replace=default|hold, "
                          "reguide:perception[=SPEC] or reguide:zero")
     if variant == "" or perception(method):   # perception: the full method, grounded by perception (the client's)
         return []
@@ -84,7 +85,7 @@ def proxy_flags(method: str) -> list[str]:
     if variant.startswith("replace="):
         mode = variant.split("=", 1)[1]
         if mode not in MODES[1:]:
-            raise ValueError(f"method {method!r}: replace= takes {' or '.join(MODES[1:])}")
+            raise SimInputError(f"method {method!r}: replace= takes {' or '.join(MODES[1:])}")
         return ["--replace", mode]
     ablation = variant.replace("+", ",")
     Ablations.parse(ablation)
@@ -108,7 +109,7 @@ def perception(method: str) -> str | None:
     try:
         kind(spec)
     except GroundingError:
-        raise ValueError(f"method {method!r}: the detector is one of {', '.join(SPECS)}") from None
+        raise SimInputError(f"method {method!r}: the detector is one of {', '.join(SPECS)}") from None
     return f"perception:{spec}"
 
 
@@ -158,7 +159,7 @@ def _resumed(cfg: BenchConfig, log: Path) -> list[dict]:
     now = _config(cfg)
     changed = [k for k in SAME_RUN if header.get(k) != now[k]]
     if changed:
-        raise ValueError(f"--resume: {log} was written with other {', '.join(changed)} "
+        raise SimInputError(f"--resume: {log} was written with other {', '.join(changed)} "
                          f"({', '.join(f'{k}={header.get(k)!r}' for k in changed)}); use another --out")
     records = []
     for line in lines[1:]:
@@ -209,6 +210,8 @@ def _episodes(cfg: BenchConfig, jobs: list[tuple]) -> Iterator[dict]:
 
 def run(cfg: BenchConfig) -> dict:
     """Run every (method, cell, trial) once; write and return ``results.json``'s content."""
+    if cfg.methods != ("bare",) and not Path(cfg.stats).is_file():
+        raise SimInputError(f"--stats {cfg.stats}: no such file (reguide-stats mine writes one)")
     cells: list[Cell] = select(cfg.cells, load_cells(cfg.cells_file) if cfg.cells_file else None)
     flags = {m: proxy_flags(m) for m in cfg.methods if m != "bare"}
     from perception.detect import CHECKPOINTS, kind, make

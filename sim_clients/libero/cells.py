@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..axes import AXES
+from ..errors import SimInputError
 
 CELL_DIR = Path(__file__).parent / "cells"
 TRIALS = 50
@@ -153,7 +154,7 @@ def select(spec: str) -> list[LiberoCell]:
         elif part in CELLS:
             out.setdefault(part, CELLS[part])
         else:
-            raise ValueError(f"--cells: unknown {part!r}; the cells are {', '.join(CELLS)} "
+            raise SimInputError(f"--cells: unknown {part!r}; the cells are {', '.join(CELLS)} "
                              "(or all, orig, comp, A, B, C, D)")
     return list(out.values())
 

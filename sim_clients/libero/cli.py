@@ -17,6 +17,9 @@ from pathlib import Path
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .cells import CELLS
+
+    CELL_NAMES = tuple(CELLS)  # noqa: N806
     p = argparse.ArgumentParser(prog="reguide-libero", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     sub.add_parser("cells", help="list the cells")
@@ -47,19 +50,27 @@ def build_parser() -> argparse.ArgumentParser:
             r.add_argument("--server", required=True, help="the proxy (ReGuide in front of the policy server)")
             r.add_argument("--bare-server", required=True, help="the policy server itself")
     d = sub.add_parser("record", help="scripted expert demonstrations of a task, in LIBERO's HDF5 layout")
-    d.add_argument("--cell", required=True, help="the task (an original task or a cell)")
+    d.add_argument("--cell", required=True, choices=CELL_NAMES, metavar="CELL",
+                   help="the task (an original task or a cell)")
     d.add_argument("--demos", type=int, default=10)
     d.add_argument("--images", action="store_true", help="also store the two cameras (128 px), as LIBERO does")
     d.add_argument("--out", type=Path, required=True, help="the .hdf5 file")
     s = sub.add_parser("speed", help="steps per second of an episode's loop under each render setting")
-    s.add_argument("--cell", default="O3")
+    s.add_argument("--cell", default="O3", choices=CELL_NAMES, metavar="CELL")
     s.add_argument("--steps", type=int, default=50)
     s.add_argument("--out", type=Path, default=None, help="also write speed.json and report.md here")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Exit status 0; 2 for a usage error; 1 for what the world, a file or a server caused (a
+    message). A bug is a traceback."""
+    from proxy.errors import ProxyError
+
+    from ..errors import SimError, UsageError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
     from . import cells as C
 
     try:
@@ -95,9 +106,11 @@ def main(argv: list[str] | None = None) -> int:
         else:
             bench(cfg, {"bare": (args.bare_server, False), "reguide": (args.server, True)})
         return 0
-    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as exc:
+    except UsageError as exc:
+        parser.error(f"{args.command}: {exc}")
+    except (SimError, ProxyError, OSError) as exc:
         print(f"reguide-libero: {exc}", file=sys.stderr)
-        return 2
+        return 1
 
 
 if __name__ == "__main__":

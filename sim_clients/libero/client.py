@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..benchmark import report
+from ..errors import SimInputError
 from ..link import open_link, query
 from ..progress import bar
 from . import scripted
@@ -74,7 +75,7 @@ def scripted_view(world: LiberoWorld, cell: LiberoCell, episode: str, which: str
     TCP and, for each placement of the habitual or the instructed goal in its order, the two
     boxes and whether it holds."""
     if which not in ("habitual", "instructed"):
-        raise ValueError(f"--diagnostic {which!r}: choose habitual or instructed")
+        raise SimInputError(f"--diagnostic {which!r}: choose habitual or instructed")
     world.inner.sim.forward()
     placements = world.placements(habitual_goal(cell) if which == "habitual" else None)
     return {"episode": episode, "step": step, "tcp": world.tcp()[0].tolist(),
@@ -156,7 +157,7 @@ def _check_trials(cfg: BenchConfig) -> None:
     for cell in cfg.cells:
         n = len(initial_states(cell)[0])
         if cfg.trials > n:
-            raise ValueError(f"--trials {cfg.trials}: cell {cell.name} stores {n} initial states")
+            raise SimInputError(f"--trials {cfg.trials}: cell {cell.name} stores {n} initial states")
 
 
 def run(cfg: BenchConfig, server: str, grounding: bool = True) -> list[dict]:

@@ -27,6 +27,7 @@ import logging
 
 import numpy as np
 
+from ..errors import SimInputError
 from .expert import POS_SCALE, Expert
 
 KEY = "diagnostic/libero"
@@ -46,10 +47,11 @@ class ScriptedPolicy:
     def infer(self, obs: dict) -> dict:
         d = obs.get(KEY)
         if not isinstance(d, dict):
-            raise ValueError(f"the scripted LIBERO policy needs {KEY} in the observation (the client's --diagnostic)")
+            raise SimInputError(f"the scripted LIBERO policy needs {KEY} in the observation (the client's "
+                                "--diagnostic)")
         clauses = d["clauses"]
         if not clauses:
-            raise ValueError(f"{KEY} has no placement to make")
+            raise SimInputError(f"{KEY} has no placement to make")
         step = int(d.get("step", 0))
         k, expert, last = self.experts.get(str(d["episode"]), (-1, None, -1))
         if step <= last:   # the same id again from its start (another run): a new episode

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ...errors import SimInputError
 from ..features import words
 
 PAD, UNKNOWN = 0, 1
@@ -67,7 +68,7 @@ class ModelConfig:
         known = set(ModelConfig.__dataclass_fields__)
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ValueError(f"unknown fields in the model configuration: {', '.join(unknown)}")
+            raise SimInputError(f"unknown fields in the model configuration: {', '.join(unknown)}")
         return ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
@@ -110,7 +111,7 @@ class CameraEncoder(nn.Module):
     def __init__(self, channels: tuple[int, ...], strides: tuple[int, ...], prompt_dim: int) -> None:
         super().__init__()
         if len(channels) != len(strides):
-            raise ValueError(f"{len(channels)} conv channels but {len(strides)} strides")
+            raise SimInputError(f"{len(channels)} conv channels but {len(strides)} strides")
         self.convs, self.norms, self.films = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()
         c_in = 3
         for k, (c, stride) in enumerate(zip(channels, strides)):
@@ -161,7 +162,7 @@ class VisuomotorNet(nn.Module):
         self.prompt = PromptEncoder(config)
         self.cameras = nn.ModuleList(CameraEncoder(config.channels, config.strides, config.prompt_dim) for _ in CAMERAS)
         if config.state_layout not in ("libero", "plain"):
-            raise ValueError(f"state_layout {config.state_layout!r}: choose libero or plain")
+            raise SimInputError(f"state_layout {config.state_layout!r}: choose libero or plain")
         features = config.state_dim + 3 if config.state_layout == "libero" else config.state_dim
         self.state = nn.Sequential(nn.Linear(features, 64), nn.ReLU(), nn.Linear(64, 64))
         width = self.camera_width + 64 + config.prompt_dim
@@ -209,7 +210,7 @@ class VisuomotorNet(nn.Module):
         r = self.config.relative_actions
         if r:
             if state is None:
-                raise ValueError("a model with relative actions needs the state to give absolute ones")
+                raise SimInputError("a model with relative actions needs the state to give absolute ones")
             out = torch.cat([out[..., :r] + state[:, None, :r], out[..., r:]], dim=-1)
         return out
 
@@ -263,7 +264,7 @@ def load(directory: Path, device: str = "cpu") -> VisuomotorNet:
     try:
         config = ModelConfig.from_json(json.loads((directory / CONFIG).read_text()))
     except (json.JSONDecodeError, TypeError, ValueError) as exc:
-        raise ValueError(f"{directory / CONFIG}: not a visuomotor model configuration ({exc})") from None
+        raise SimInputError(f"{directory / CONFIG}: not a visuomotor model configuration ({exc})") from None
     net = VisuomotorNet(config)
     net.load_state_dict(torch.load(directory / WEIGHTS, map_location=device, weights_only=True))
     return net.to(device).eval()

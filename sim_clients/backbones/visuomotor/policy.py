@@ -9,13 +9,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from ...errors import SimInputError
 from . import model as M
 
 
 class VisuomotorPolicy:
     def __init__(self, net: M.VisuomotorNet, chunk: int, device: str = "cpu") -> None:
         if chunk > net.config.horizon:
-            raise ValueError(f"chunk {chunk} is longer than the model's horizon {net.config.horizon}")
+            raise SimInputError(f"chunk {chunk} is longer than the model's horizon {net.config.horizon}")
         self.net, self.chunk, self.device = net.to(device).eval(), chunk, device
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
@@ -25,7 +26,7 @@ class VisuomotorPolicy:
             images = np.stack([M.resize(obs[k], cfg.image_size) for k in M.CAMERAS])[None]
             state = np.asarray(obs[M.STATE_KEY], dtype=np.float32).reshape(-1)[: cfg.state_dim]
         except KeyError as exc:
-            raise ValueError(
+            raise SimInputError(
                 f"observation lacks {exc.args[0]!r} (wanted {', '.join(M.CAMERAS)}, {M.STATE_KEY})"
             ) from None
         ids = M.tokens(str(obs.get("prompt", "")), cfg)[None]

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 from proxy.options import option
 
+from ...errors import SimInputError
+
 NEUTRAL = {"tail_weight": 1.0, "dim_weights": None, "referent_weight": 0.0}
 """The loss without the recipe's weighting or auxiliary target: every step and column weigh 1."""
 
@@ -18,7 +20,7 @@ def floats(text: str) -> tuple[float, ...]:
     try:
         return tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise ValueError(f"{text!r}: wanted numbers separated by commas") from None
+        raise SimInputError(f"{text!r}: wanted numbers separated by commas") from None
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from ...errors import SimInputError
 from ...progress import bar
 from ..features import words
 from . import model as M
@@ -38,12 +39,12 @@ def loss_weights(cfg: TrainConfig, horizon: int, action_dim: int) -> torch.Tenso
     what cannot be predicted as on what can, so these weigh less. On O7's task alone (12 epochs),
     steps 6-16 and the roll and pitch at 0.25 took bare success from 0 of 10 to 10 of 10."""
     if cfg.executed < 1 or cfg.tail_weight < 0:
-        raise ValueError(f"executed {cfg.executed} must be at least 1 and tail weight {cfg.tail_weight} at least 0")
+        raise SimInputError(f"executed {cfg.executed} must be at least 1 and tail weight {cfg.tail_weight} at least 0")
     steps = torch.full((horizon,), float(cfg.tail_weight))
     steps[: cfg.executed] = 1.0
     dims = torch.ones(action_dim) if cfg.dim_weights is None else torch.tensor(cfg.dim_weights, dtype=torch.float32)
     if dims.shape != (action_dim,) or bool((dims < 0).any()) or not bool((dims > 0).any()):
-        raise ValueError(f"dim weights {cfg.dim_weights}: wanted {action_dim} values at least 0, one above")
+        raise SimInputError(f"dim weights {cfg.dim_weights}: wanted {action_dim} values at least 0, one above")
     w = steps[:, None] * dims[None]
     return w / w.mean()
 
@@ -113,11 +114,11 @@ def warm_config(start: M.ModelConfig, fresh: M.ModelConfig) -> M.ModelConfig:
     cannot read these frames (another resolution, horizon or layout, or words it never saw)."""
     for name in ("image_size", "horizon", "action_dim", "state_dim", "state_layout", "relative_actions"):
         if getattr(start, name) != getattr(fresh, name):
-            raise ValueError(f"--init: the model has {name} {getattr(start, name)!r}, these frames need "
+            raise SimInputError(f"--init: the model has {name} {getattr(start, name)!r}, these frames need "
                              f"{getattr(fresh, name)!r}")
     unseen = sorted(set(fresh.vocabulary) - set(start.vocabulary))
     if unseen:
-        raise ValueError(f"--init: the model's vocabulary lacks {', '.join(unseen)}")
+        raise SimInputError(f"--init: the model's vocabulary lacks {', '.join(unseen)}")
     return replace(start, extra=fresh.extra | {"init": start.extra})
 
 
@@ -148,7 +149,7 @@ class Trainer:
         if resume and state_path.exists():
             saved = torch.load(state_path, map_location="cpu", weights_only=False)
             if _comparable(saved["config"]) != _comparable(config.to_json()):
-                raise ValueError(f"--resume: {self.dir} was trained with another configuration or training set; "
+                raise SimInputError(f"--resume: {self.dir} was trained with another configuration or training set; "
                                  "use another --out, or leave out --resume to start afresh")
             config = M.ModelConfig.from_json(saved["config"])
         self.net = M.VisuomotorNet(config).to(cfg.device)
@@ -156,10 +157,10 @@ class Trainer:
             self.net.load_state_dict(start.state_dict())
         self.referent = None
         if cfg.referent_weight < 0:
-            raise ValueError(f"referent weight {cfg.referent_weight} must be at least 0")
+            raise SimInputError(f"referent weight {cfg.referent_weight} must be at least 0")
         if cfg.referent_weight:
             if frames.referents is None:
-                raise ValueError("--referent-weight: this training set has no referent offsets (built before they "
+                raise SimInputError("--referent-weight: this training set has no referent offsets (built before they "
                                  "were recorded); build it afresh in another --out")
             self.referent = ReferentHead(self.net.camera_width, frames.referents[~frames.val]).to(cfg.device)
             self.offsets = torch.from_numpy(frames.referents)
@@ -171,7 +172,7 @@ class Trainer:
         if resume and state_path.exists():
             self.net.load_state_dict(saved["model"])
             if (self.referent is None) != (saved.get("referent") is None):
-                raise ValueError(f"--resume: {self.dir} was trained {'without' if self.referent else 'with'} the "
+                raise SimInputError(f"--resume: {self.dir} was trained {'without' if self.referent else 'with'} the "
                                  "referent head; resume with the same --referent-weight setting")
             if self.referent is not None:
                 self.referent.load_state_dict(saved["referent"])
@@ -313,5 +314,5 @@ def plot_history(history: list[dict], path: Path) -> None:
 def with_device(cfg: TrainConfig, device: str) -> TrainConfig:
     """`cfg` on `device`, refused with a clear message where it does not exist."""
     if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"--device {device}: no CUDA device here (torch {torch.__version__})")
+        raise SimInputError(f"--device {device}: no CUDA device here (torch {torch.__version__})")
     return replace(cfg, device=device)
