@@ -54,10 +54,11 @@ demo: env
 demo-relay: env
 	$(PY) -m proxy.demo
 
-# The suite in 3 processes, a test file each at a time (module fixtures are made once); --durations shows what costs.
+# The suite in 2 processes (this machine has 2 cores; more oversubscribe them), a test file each at a time so
+# that module fixtures are made once; --durations shows what costs.
 test: env
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q -n 3 --dist loadfile --durations=15
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15
 
 # The LIBERO tests run in LIBERO's environment and start the proxy and policy servers from $(VENV).
 test-libero: env env-libero

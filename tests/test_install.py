@@ -25,8 +25,9 @@ def test_a_fresh_pip_install_runs_the_proxy_and_serves_backbones(tmp_path):
     source, venv = tmp_path / "reguide", tmp_path / "venv"
     shutil.copytree(ROOT, source, ignore=LEFT_OUT)  # pip builds in the tree: not in ours
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-    pip = subprocess.run([str(venv / "bin" / "pip"), "install", "-q", f"{source}[openpi]"], capture_output=True,
-                         text=True)
+    # --no-compile: byte-compiling every installed module is a third of the install's time, and not what is tested
+    pip = subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "--no-compile", f"{source}[openpi]"],
+                         capture_output=True, text=True)
     assert pip.returncode == 0, pip.stderr[-3000:]
     bin_ = venv / "bin"
     up, px, bb = free_port(), free_port(), free_port()
