@@ -33,7 +33,7 @@ $(STAMP): pyproject.toml Makefile
 	  apt-get update -qq && apt-get install -y -qq libusb-1.0-0; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev,ray,encoder,learned,detector,robot]'
+	$(PY) -m pip install -q -e '.[dev,ray,encoder,learned,detector,robot,video]'
 	$(PY) -m pip install -q $(OPENPI_NEEDS)
 	$(PY) -m pip install -q --no-deps $(OPENPI)
 	touch $(STAMP)

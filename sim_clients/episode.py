@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,6 +28,7 @@ from .errors import SimInputError
 from .link import open_link, query
 from .predicates import goal_holds
 from .record import entity_metadata
+from .video import Video, caption_of
 
 IDLE_STEPS = 10
 MAX_STEPS = 520
@@ -47,6 +49,7 @@ class EpisodeConfig:
     api_key: str | None = None
     diagnostic: bool = False  # also send the simulator's state, ``diagnostic/state`` (the habitual backbone reads it)
     refine: bool = True
+    video: str | None = None   # write the episode's rollout video here (mp4, `video.Video`)
 
 
 def grounding_source(grounding: bool | str) -> str:
@@ -160,6 +163,7 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                     "registration": str(exc), "grounding": source}
         pending: list[np.ndarray] = []
         closes, closed = [], False
+        video = Video(f"{cell.name} trial {trial}") if config.video else None
         picks = all(c.relation != "push_toward" for c in cell.task.clauses)   # a push has no grasp to place
         while steps < config.max_steps:
             if not pending:
@@ -182,6 +186,8 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
             lifted = lifted or _lifted(env, cell, rest)
             done = goal_holds(env, cell.task.clauses)
             sim_s += time.perf_counter() - t
+            if video is not None:
+                video.add(env.render("agentview"), env.render("wrist"), caption_of(infos[-1]))
             if done:
                 success = True
                 break
@@ -189,6 +195,8 @@ def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv 
                      query_s, sim_s, infos)
     if picks:
         record["closes"] = closes
+    if video is not None:
+        record["video"] = str(video.write(Path(config.video)))
     if scene is None:
         return record | {"grounding": source}
     return record | {"grounding": source, "registrations": scene.registrations,

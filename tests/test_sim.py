@@ -187,6 +187,23 @@ def test_episode_client_against_a_real_openpi_server_and_through_the_proxy():
     assert all(info["mode"] == "passthrough" and info["side_keys"] == 7 for info in proxied["reguide"])
 
 
+def test_an_episode_writes_its_rollout_video_with_both_cameras_and_the_proxys_word(tmp_path):
+    """`EpisodeConfig.video` (``bench --videos K``): one frame a control step, the two cameras side
+    by side over a caption strip, an mp4 that ffmpeg reads back."""
+    import imageio_ffmpeg
+
+    from sim_clients.video import CAPTION_PX, caption_of
+
+    with start_reference_upstream() as upstream, start_proxy([upstream.url]) as proxy:
+        record = run_episode(EpisodeConfig(server=proxy.url, replan_steps=5, grounding=True, max_steps=12,
+                                           video=str(tmp_path / "A1-0.mp4")), get_cell("A1"), 0)
+    reader = imageio_ffmpeg.read_frames(record["video"])
+    meta = reader.__next__()
+    frames = list(reader)
+    assert meta["size"] == (2 * 224, 224 + CAPTION_PX) and len(frames) == record["steps"] == 12
+    assert caption_of(record["reguide"][-1]).startswith("passthrough: ") and caption_of(None).startswith("bare")
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [

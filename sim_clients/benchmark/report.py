@@ -202,10 +202,25 @@ def write(results: dict, out: Path) -> Path:
         "![interventions](raster.png)\n",
         "![episode lengths](lengths.png)\n",
     ]
+    lines += _videos(methods, names, out)
     _figures(methods, names, out)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _videos(methods: dict, names: list[str], out: Path) -> list[str]:
+    """The rollout videos of the run (``bench --videos K``), by cell and method, with each outcome."""
+    rows = [(c, m, e) for c in names for m in methods for e in methods[m][c]["episodes"] if e.get("video")]
+    if not rows:
+        return []
+    lines = ["\n## Rollout videos\n", "| cell | method | trial | outcome | video |", "|---|---|---|---|---|"]
+    for c, m, e in rows:
+        video = Path(e["video"])
+        link = video.relative_to(out) if video.is_relative_to(out) else video
+        outcome = "success" if e["success"] else f"failure ({e.get('failure_stage') or '-'})"
+        lines.append(f"| {c} | {m} | {e['trial']} | {outcome} | [{video.name}]({link}) |")
+    return lines
 
 
 HAND_BACK = ("no hand-back", "before grasp", "after grasp")

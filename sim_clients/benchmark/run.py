@@ -61,6 +61,7 @@ class BenchConfig:
     tolerance_floor: float | None = None   # [m] the perception methods' proxies: --tolerance-floor
     refine: bool = True              # perception methods: wrist refinement and arrival correction
     detector: Path | None = None     # reguide:zero: the proxy's fitted segmenter (default: the preset's own)
+    videos: int = 0                  # rollout videos of the first K trials of each cell and method (OUT/videos/)
 
 
 SAME_RUN = ("checkpoint", "stats", "chunk", "replan_steps", "max_steps", "backbone", "cells_file", "tolerance_floor",
@@ -173,10 +174,10 @@ def _resumed(cfg: BenchConfig, log: Path) -> list[dict]:
 
 
 def _episode(job: tuple) -> dict:
-    method, url, grounding, cell_name, trial, replan, max_steps, cells_file, diagnostic, refine = job
+    method, url, grounding, cell_name, trial, replan, max_steps, cells_file, diagnostic, refine, video = job
     cell = load_cells(Path(cells_file))[cell_name] if cells_file else get_cell(cell_name)
     record = run_episode(EpisodeConfig(server=url, replan_steps=replan, grounding=grounding, max_steps=max_steps,
-                                       diagnostic=diagnostic, refine=refine), cell,
+                                       diagnostic=diagnostic, refine=refine, video=video), cell,
                          trial)
     replies = record.pop("reguide")
     return record | {"method": method} | summarise(replies)
@@ -243,7 +244,8 @@ def run(cfg: BenchConfig) -> dict:
         cells_file = str(cfg.cells_file) if cfg.cells_file else None
         diagnostic = cfg.backbone == "habitual"  # it reads the simulator's state (diagnostic/state)
         jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps, cells_file, diagnostic,
-                 cfg.refine)
+                 cfg.refine, str(cfg.out / "videos" / f"{m.replace(':', '-')}-{c.name}-{t}.mp4") if t < cfg.videos
+                 else None)
                 for c in cells for t in range(cfg.trials) for m in cfg.methods]
         log = cfg.out / "episodes.jsonl"
         wanted = {(j[0], j[3], j[4]) for j in jobs}

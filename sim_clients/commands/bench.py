@@ -29,6 +29,9 @@ def add(sub) -> None:
                    help="perception methods: register once, no wrist refinement or arrival correction")
     m.add_argument("--detector", type=Path, default=None, metavar="DIR",
                    help="reguide:zero: the proxy's fitted segmenter (default: the reguide-sim preset's own)")
+    m.add_argument("--videos", type=int, default=0, metavar="K",
+                   help="rollout videos of the first K trials of each cell and method, both cameras and the proxy's "
+                        "mode and cause as a caption (OUT/videos/*.mp4; needs imageio-ffmpeg, the video extra)")
     m.add_argument("--workers", type=int, default=2)
     m.add_argument("--max-steps", type=int, default=520)
     m.add_argument("--out", type=Path, default=Path("out/bench"))
@@ -50,13 +53,14 @@ def run(args) -> None:
     from ..benchmark.run import BenchConfig, run
 
     need_checkpoint(args)
-    if args.trials < 1 or args.workers < 1:
-        raise UsageError("--trials and --workers must be at least 1")
+    if args.trials < 1 or args.workers < 1 or args.videos < 0:
+        raise UsageError("--trials and --workers must be at least 1, --videos at least 0")
     cfg = BenchConfig(
         checkpoint=args.checkpoint, stats=args.stats, cells=args.cells, trials=args.trials,
         methods=tuple(args.methods.split(",")), chunk=args.chunk, replan_steps=args.replan_steps,
         workers=args.workers, out=args.out, max_steps=args.max_steps, backbone=args.backbone, ray=args.ray,
         serve_host=args.serve_host, resume=args.resume, cells_file=args.cells_file,
         tolerance_floor=args.tolerance_floor, refine=not args.no_refine, detector=args.detector,
+        videos=args.videos,
     )
     print(f"report: {report.write(run(cfg), args.out)}")
