@@ -39,6 +39,10 @@ OBJECT_HEIGHT = (0.004, 0.35)
 """[m] The heights an unseen object may have."""
 HAND_MARGIN = 3
 """[px] A segment of no label this near the hand's box is taken for the hand."""
+MAX_SEGMENTS = 32
+"""The largest segments an image is registered from; the rest, the smallest, are left out. The
+shipped segmenter finds at most 12 in any cell's first states; a segmenter that has not learned
+the scene finds hundreds of specks, and registering each of them would take seconds."""
 
 
 class ReferentError(GroundingError):
@@ -70,6 +74,7 @@ def register_image(rgb: np.ndarray, camera: Camera, plane: Plane, model: Segment
     if exclude is not None:   # what no label explains next to the hand is the rest of the hand
         near = ndimage.binary_dilation(exclude, iterations=HAND_MARGIN)
         segments = [s for s in segments if s.label != UNKNOWN or not (s.mask & near).any()]
+    segments = segments[:MAX_SEGMENTS]   # `Segmenter.segments` gives them largest first
     union = np.zeros(rgb.shape[:2], bool) if exclude is None else exclude.copy()
     for seg in segments:
         union |= seg.mask

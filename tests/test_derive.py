@@ -219,6 +219,28 @@ def test_an_episode_starts_with_the_connection_a_new_prompt_and_a_jump():
 # -- monocular geometry ------------------------------------------------------------------------
 
 
+def test_an_image_is_registered_from_its_largest_segments_only(monkeypatch):
+    """A segmenter that has not learned the scene finds hundreds of specks: registration places
+    the `MAX_SEGMENTS` largest, which `Segmenter.segments` lists first, and leaves the rest."""
+    import perception.monocular as mono
+    from perception.segmenter import UNKNOWN, Segment
+
+    class Specks:
+        labels: dict = {}
+
+        def segments(self, rgb, exclude=None):
+            masks = [np.zeros((224, 224), bool) for _ in range(3 * mono.MAX_SEGMENTS)]
+            for k, m in enumerate(masks):
+                m[k % 224, : 3 * mono.MAX_SEGMENTS - k] = True   # largest first
+            return [Segment(UNKNOWN, m, int(m.sum()), np.zeros(3), 0.5) for m in masks]
+
+    placed = []
+    monkeypatch.setattr(mono, "_place", lambda seg, *args: placed.append(seg.pixels))
+    mono.register_image(np.zeros((224, 224, 3), np.uint8), load_profile("reguide-sim").camera("base"),
+                        Plane(0.0, 0.0, 0.0), Specks())
+    assert placed == list(range(3 * mono.MAX_SEGMENTS, 2 * mono.MAX_SEGMENTS, -1))
+
+
 def test_the_silhouette_fit_recovers_a_box_pose_from_its_own_projection():
     cam = load_profile("reguide-sim").camera("base")
     plane = Plane(0.0, 0.0, 0.0)
