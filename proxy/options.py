@@ -101,10 +101,8 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
 
 def from_args(cls: type, args: argparse.Namespace, **others: Any) -> Any:
     """`cls` built by keyword from the parsed flags of its options, plus `others`."""
-    values = {f.name: getattr(args, f.name) for f, _ in declared(cls)}
-    for f, opt in declared(cls):
-        if opt.repeat:
-            values[f.name] = tuple(values[f.name])
+    values = {f.name: tuple(getattr(args, f.name)) if opt.repeat else getattr(args, f.name)
+              for f, opt in declared(cls)}
     return cls(**values, **others)
 
 

@@ -56,13 +56,3 @@ def proxy(upstream):
     with start_proxy([upstream.url]) as proc:
         yield proc
 
-
-LONGEST_FIRST = ("test_install.py", "test_derive.py", "test_benchmark.py", "test_robot_twin_world.py", "test_sim.py",
-                 "test_stats.py", "test_visuomotor.py", "test_habitual.py", "test_guidance.py")
-"""The files that take longest (``make test`` prints its slowest tests), started first: with the
-suite in several processes, a long file left for the end keeps one process busy alone."""
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))   # stable: each file keeps its order
