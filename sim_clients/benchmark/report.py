@@ -381,6 +381,12 @@ def _by_axis(methods: dict, names: list[str]) -> list[tuple[str, list[str]]]:
     return groups
 
 
+def _marks(e: dict) -> list[str]:
+    """Each replan of an episode: the trigger of its transport, or "" (runs recorded before
+    triggers were: "transport" for every transport replan)."""
+    return e.get("triggers") or ["transport" if mode == "transport" else "" for mode in e["timeline"]]
+
+
 def _figures(methods: dict, names: list[str], out: Path) -> None:
     """cells.png: success per cell and method with its 95% Wilson interval, cells grouped by axis;
     raster.png: each guided episode's replans under transport, coloured by the mechanism that
@@ -414,8 +420,7 @@ def _figures(methods: dict, names: list[str], out: Path) -> None:
     rows = sum(len(methods[guided[0]][c]["episodes"]) for c in names) if guided else 0
     fig, axes = plt.subplots(1, max(len(guided), 1), figsize=(5.5 * max(len(guided), 1), min(12, 3 + 0.015 * rows)),
                              squeeze=False)
-    found = sorted({t for m in guided for c in names for e in methods[m][c]["episodes"]
-                    for t in e.get("triggers") or ["transport"] * ("transport" in e["timeline"]) if t})
+    found = sorted({t for m in guided for c in names for e in methods[m][c]["episodes"] for t in _marks(e) if t})
     colour = {t: plt.cm.tab10(i % 10) for i, t in enumerate(found)}
     for ax, m in zip(axes[0], guided):
         row, ticks = 0, []
@@ -423,7 +428,7 @@ def _figures(methods: dict, names: list[str], out: Path) -> None:
             eps = methods[m][c]["episodes"]
             ticks.append((row + (len(eps) - 1) / 2, c))
             for e in eps:
-                marks = e.get("triggers") or ["transport" if mode == "transport" else "" for mode in e["timeline"]]
+                marks = _marks(e)
                 for t in set(marks) - {""}:
                     xs = [i for i, mark in enumerate(marks) if mark == t]
                     ax.scatter(xs, [row] * len(xs), s=3, color=colour[t], label=t)
