@@ -1,5 +1,6 @@
-"""Ablations of the paper (Sec. 4.3, App. C.3) as configuration: each id switches mechanisms
-off in one place, the engine asks `Ablations` rather than branching on ids.
+"""Ablations of the paper (Sec. 4.3, App. C.3) as configuration: `Ablations.strategies` is the
+one place that knows what each id replaces; the engine is built with the strategies it picks
+(`strategies`, `monitors`, `planner`) and never asks which ablation runs.
 
 A1 naive transport: once to the fixed height (``fixed_height`` of the statistics file's
    constants, 0.25 m) over the instructed object at the start, once to it over the destination
@@ -19,10 +20,31 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from stats.schema import Stats
+
+from . import strategies as st
+from .gains import Gains
+from .monitors import ApproachMonitor, CarryMonitor, NaiveApproach, NaiveCarry
+from .planner import Clipped, Planner
+
 NAMES = {
     "A1": "naive-transport", "A2": "no-competing-referents", "A3": "no-chunk-commitment",
     "A4": "no-precontact-sets", "A5": "no-bounded-transport", "A6": "no-hand-back-assistance",
 }
+
+
+@dataclass(frozen=True)
+class Strategies:
+    """What the engine is built with; `Strategies()` is the full method."""
+
+    approach: type[ApproachMonitor] = ApproachMonitor   # the approach triggers (A1: `NaiveApproach`)
+    carry: type[CarryMonitor] = CarryMonitor            # the carry triggers (A1: `NaiveCarry`)
+    binding: st.Commitment = st.Commitment()             # S3 (A3: `Proximity`)
+    rivals: st.Rivals = st.Rivals()                      # S1 (A1, A2: `NoRivals`)
+    targets: st.Demonstrated = st.Demonstrated()         # G3-G5 (A1, A4: `Fixed`)
+    planner: type[Planner] = Planner                     # G6, G7 (A5: `Clipped`)
+    assist: st.Assist = st.Assist()                      # G9, G11 (A1: `NaiveAssist`, A6: `Unassisted`)
+
 
 @dataclass(frozen=True)
 class Ablations:
@@ -44,9 +66,21 @@ class Ablations:
             ids.add(key)
         return Ablations(frozenset(ids))
 
-    naive = property(lambda self: "A1" in self.ids)
-    competitors = property(lambda self: "A2" not in self.ids and "A1" not in self.ids)
-    commitment = property(lambda self: "A3" not in self.ids)
-    precontact = property(lambda self: "A4" not in self.ids and "A1" not in self.ids)
-    bounded = property(lambda self: "A5" not in self.ids)
-    assist = property(lambda self: "A6" not in self.ids)
+    def strategies(self, stats: Stats, gains: Gains) -> Strategies:
+        """The strategies of these ablations (see the module's docstring for what each id does)."""
+        ids = self.ids
+        naive = "A1" in ids
+        if "A6" in ids:
+            assist = st.Unassisted()
+        else:
+            assist = st.NaiveAssist() if naive else st.Assist()
+        return Strategies(
+            approach=NaiveApproach if naive else ApproachMonitor,
+            carry=NaiveCarry if naive else CarryMonitor,
+            binding=st.Proximity() if "A3" in ids else st.Commitment(),
+            rivals=st.NoRivals() if naive or "A2" in ids else st.Rivals(),
+            targets=st.Fixed(stats.config.fixed_height, gains.s, gains.s_carry) if naive or "A4" in ids
+            else st.Demonstrated(),
+            planner=Clipped if "A5" in ids else Planner,
+            assist=assist,
+        )

@@ -9,7 +9,9 @@ from typing import Any
 import numpy as np
 
 from .carry import Place
+from .phases import Phase, State
 from .target import Target
+from .triggers import Cause
 
 
 class Mode(enum.Enum):
@@ -30,11 +32,13 @@ class Decision:
 
 @dataclass
 class Transport:
-    """A running transport: toward a pre-contact configuration (approach) or a placement
-    (carry; its escorted release is the phase ESCORT). `errors`: its error per replan (G10)."""
+    """A running transport: toward a pre-contact configuration (approach), along a push's line,
+    or to a placement (carry; its escorted release is the phase ESCORT). `errors`: its error per
+    replan (G10); `back`: the state the engine returns to when it ends."""
 
     target: Target | None      # approach: the pre-contact configuration
-    cause: str
+    cause: Cause
+    back: State = Phase.APPROACH
     errors: list[float] = field(default_factory=list)
     place: Place | None = None  # carry: the placement
     push: bool = False          # approach: to a push's pre-contact configuration (U2)

@@ -60,29 +60,18 @@ from stats.geometry import box_offset
 from stats.schema import Stats
 
 from ..side_channel import Entity, GroundingError, SideChannel
-from . import approach, carry, push
+from . import carry, push
 from . import target as tgt
 from .ablations import Ablations
-from .commit import policy_referent
 from .decision import Decision, Mode, Transport
+from .gains import Gains
 from .margins import CONTACT, LEFT
-from .monitors import (
-    ApproachMonitor,
-    Budget,
-    CarryMonitor,
-    Contact,
-    Gains,
-    Habits,
-    PlacementWatch,
-    Referents,
-    Watch,
-    nearest_within,
-)
-from .phases import Contract, Interaction, Machine, Phase
-from .planner import Planner
+from .monitors import Budget, Contact, Habits, PlacementWatch, Referents, Watch
+from .phases import Arming, Contract, Descent, Interaction, Machine, Moving, Phase, Placing, Pushing, State
 from .profiles import Profile, ProfileError
 from .replacement import MODES as REPLACE_MODES
 from .replacement import Replacement
+from .triggers import Cause, Trigger
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -115,12 +104,10 @@ class GuidanceEngine:
         core = config.profile.core(stats)
         self.profile, self.layout = core.profile, core.layout  # P1: the backbone's actions, the layout planned in
         self.gains = k = replace(Gains.of(stats), kappa_p=self.layout.kappa_p, kappa_r=self.layout.kappa_r)
-        self.kappa_p, self.kappa_r, self.s, self.s_r, self.s_carry, self.eps, self.n = (
-            k.kappa_p, k.kappa_r, k.s, k.s_r, k.s_carry, k.eps, k.n)
-        self.ab = config.ablations
-        self.planner = Planner(self.layout, k, self.ab, core.envelopes)
+        self.do = config.ablations.strategies(stats, k)   # what the ablations replace, chosen once
+        self.planner = self.do.planner(self.layout, k, core.envelopes, stats.push.grip if stats.push else None)
         self.habits = Habits(stats)
-        self._referents = Referents(stats, k.eps)
+        self._referents = Referents(stats, k.eps, self.do.rivals)
         self._contract = Contract()
         self._episode: str | None = None
         self._first_call = True
@@ -128,28 +115,24 @@ class GuidanceEngine:
 
     def _start_episode(self) -> None:
         c, g = self.stats.config, self.stats.globals
-        self._machine = Machine()
-        self._interaction = Interaction.FREE
+        self._machine = Machine()                  # the phase and what it holds (`phases`)
+        self._interaction = Interaction.FREE       # P3
         self._contact = Contact(c.onset_height)
         self._budget = Budget(c.transports_per_stage)
-        self._approach = ApproachMonitor(self.gains, self.ab, (g.N, g.N_after_clause))
-        self._carry = CarryMonitor(self.gains, self.ab, g.N)
+        self._approach = self.do.approach(self.gains, self.do.binding, (g.N, g.N_after_clause))
+        self._carry = self.do.carry(self.gains, self.do.binding, g.N)
         self._watch = PlacementWatch(self.gains, self.config.replan)
         self._replacement = Replacement(self.config.replace)
         self._referents.clear()
-        self._stage = 0
-        self._done: set[int] = set()
-        self._arming_from: str | None = None
-        self._transport: Transport | None = None
-        self._corridor: tgt.Target | None = None   # G9: the target of the last approach hand-back
-        self._push: push.Watch | None = None        # U2: the push under way
-        self._rest: dict[str, np.ndarray] = {}      # U1: where each object rested when its stage began
-        self._at_object = False
-        self._decisions = self._decisions_in_carry = 0
-        self._grounding: SideChannel | None = None
-        self._rows: int | None = None
+        self._stage = 0                            # the active clause (P4)
+        self._done: set[int] = set()               # the clauses done
+        self._rest: dict[str, np.ndarray] = {}     # U1: where each object rested when its stage began
+        self._at_object = False                    # P3: the hand is at the instructed object
+        self._decisions = 0                        # the policy's chunks judged this episode
+        self._grounding: SideChannel | None = None  # the last observation's side channel
+        self._rows: int | None = None              # the policy's chunk length and dtype
         self._dtype: np.dtype | None = None
-        self._events: list[str] = []
+        self._events: list[str] = []               # what happened since the last decision
         self.first_hand_back: str | None = None  # "before grasp" or "after grasp", for the report
 
     # -- what a driver or a test may read ------------------------------------------------------
@@ -158,18 +141,46 @@ class GuidanceEngine:
     interaction = property(lambda self: self._interaction)
     stage = property(lambda self: self._stage, doc="index of the active clause")
     carrying = property(lambda self: self._machine.phase.carrying)
-    transport = property(lambda self: self._transport)
     budget = property(lambda self: self._budget.left, doc="transports left in this stage (G10)")
     budgets = property(lambda self: dict(self._budget.saved), doc="transports left per (clause, carrying) left")
     certified = property(lambda self: self._budget.certified, doc="a completion certificate holds (G10, G11)")
     may_start = property(lambda self: self._budget.may_start(), doc="a transport may start now (G10)")
     touched = property(lambda self: self._at_object, doc="the hand is at the instructed object (P3)")
-    landed_place = property(lambda self: self._watch.place, doc="the placement the certificates watch (G11)")
     grounding = property(lambda self: self._grounding)
-    corridor = property(lambda self: self._corridor, doc="the target whose axis the descent keeps to (G9)")
     replacement = property(lambda self: self._replacement, doc="the hand-back replacement study's state")
     scene = property(lambda self: self.habits.scene)
     wants_first_frame = property(lambda self: self._contract.first_frame)
+    # views of `gains`, the one object the engine and its components step with
+    kappa_p = property(lambda self: self.gains.kappa_p)
+    kappa_r = property(lambda self: self.gains.kappa_r)
+    s = property(lambda self: self.gains.s)
+    s_r = property(lambda self: self.gains.s_r)
+    s_carry = property(lambda self: self.gains.s_carry)
+    eps = property(lambda self: self.gains.eps)
+    n = property(lambda self: self.gains.n)
+
+    @property
+    def transport(self) -> Transport | None:
+        """The transport under way, if any."""
+        s = self._machine.state
+        return s.transport if isinstance(s, Moving) else None
+
+    @property
+    def corridor(self) -> tgt.Target | None:
+        """The target whose axis the descent keeps to (G9)."""
+        s = self._resting()
+        return s.corridor if isinstance(s, Descent) else None
+
+    @property
+    def landed_place(self) -> carry.Place | None:
+        """The placement the certificates watch (G11)."""
+        s = self._resting()
+        return s.place if isinstance(s, Placing) else None
+
+    def _resting(self) -> State:
+        """The machine's state, or the one the transport under way returns to."""
+        s = self._machine.state
+        return s.transport.back if isinstance(s, Moving) else s
 
     # -- per observation -----------------------------------------------------------------------
 
@@ -206,9 +217,7 @@ class GuidanceEngine:
         reading = self._contact.read(g, obj, carrying)
         self._interaction, self._at_object = reading.state, reading.at_object
         if reading.at_object:  # contact ends the G9 corridor, and S7 does not count meanwhile
-            self._corridor = None
-            if self.phase is Phase.DESCENT:
-                self._machine.go(Phase.APPROACH, "contact with the object")
+            self._leave_corridor()
             if g.step is not None:
                 self._approach.touch(g.step)
         if reading.held and not carrying and not clause.push:   # a pushed object is never grasped (U2)
@@ -216,11 +225,11 @@ class GuidanceEngine:
         elif carrying and not reading.held:
             if self._released(g, clause, obj):
                 return self._decision(True, Mode.POLICY, "clause done")
-        if self.phase is Phase.ARMING:
-            prev = g.entities.get(self._arming_from)
+        state = self._machine.state
+        if isinstance(state, Arming):
+            prev = g.entities.get(state.left)
             if prev is not None and not box_offset(g.ee_pos, prev.pos, prev.half + LEFT).any():
                 return self._decision(True, Mode.POLICY, "next instance arms once the hand has left")
-            self._arming_from = None
             self._machine.go(Phase.APPROACH, "the hand left the completed clause's object")
         if self.phase in (Phase.APPROACH, Phase.DESCENT):
             other = self._touched_other(g)
@@ -233,61 +242,72 @@ class GuidanceEngine:
         if clause.push:
             rest = self._rest.setdefault(obj.name, obj.pos.copy())
             if self.phase in (Phase.APPROACH, Phase.TRANSPORT, Phase.DESCENT) and self.stats.push is not None \
-                    and push.pushing(obj, rest, g.ee_pos, self.stats.push, self.eps):
+                    and push.pushing(obj, rest, g.ee_pos, self.stats.push, self.gains.eps):
                 self._begin_push(g, clause, rest, "the object moves with the hand")
             if self.phase in (Phase.PUSHING, Phase.PUSH_TRANSPORT):
                 return self._observe_push(g, obj)
         if self.phase is not Phase.TRANSPORT:
             return self._decision(True, Mode.POLICY, "policy")
-        t = self._transport
+        t = self.transport
         if tgt.in_precontact(t.target, g.ee_pos, g.ee_rot):
             if t.push:  # the push stage begins here, on the instructed line (U2): no descent corridor
-                self._end("landed", None)
                 rest = self._rest.get(obj.name, obj.pos)
-                self._begin_push(g, clause, rest, "landed at the pre-contact configuration")
+                self._begin_push(g, clause, rest, "landed at the pre-contact configuration", ending="landed")
             else:
-                self._corridor = t.target
-                self._end("landed", Phase.DESCENT)
+                self._end("landed", Descent(t.target))
             self._hand_back(g, None if t.target.grasp is None else float(t.target.grasp[2]), after_grasp=False)
             return self._decision(True, Mode.POLICY, "hand-back: entered the pre-contact set")
+        k = self.gains
         err = float(np.linalg.norm(g.ee_pos - t.target.pos))
-        err += tgt.posture_error(t.target, g.ee_rot) * self.s / self.s_r
+        err += tgt.posture_error(t.target, g.ee_rot) * k.s / k.s_r
         t.errors.append(err)
         if self._stuck(t):
-            self._end("dissolved: no progress", Phase.DESCENT if self._corridor is not None else Phase.APPROACH)
+            self._end("dissolved: no progress", t.back)
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
-        return self._send(g, t.cause, self._approach_rows(g, t))
+        return self._send(g, t.cause, self.planner.approach(g, t, self._chunk_rows()))
 
-    def _begin_push(self, g: SideChannel, clause, rest: np.ndarray, why: str) -> None:
+    def _leave_corridor(self) -> None:
+        """Contact with the instructed object ends the descent corridor (G9), also as the state
+        a running transport returns to."""
+        s = self._machine.state
+        if isinstance(s, Descent):
+            self._machine.go(Phase.APPROACH, "contact with the object")
+        elif isinstance(s, Moving) and isinstance(s.transport.back, Descent):
+            s.transport.back = Phase.APPROACH
+
+    def _begin_push(self, g: SideChannel, clause, rest: np.ndarray, why: str,
+                    ending: str = "dissolved: the push began (premise changed)") -> None:
         """U2: the push stage begins (the object moved from rest with the hand at it, or a
         transport landed at its pre-contact configuration), on the line from where it rested to
-        the instructed destination (U1), with its own budget."""
+        the instructed destination (U1), with its own budget; a transport under way ends
+        (`ending`)."""
         self._budget.move((self._stage, False), (self._stage, True))
-        self._budget.certified = False
-        self._corridor = None
-        self._push = push.Watch(push.Line.of(rest, g.entities[clause.destination]), self.stats.push, self.n)
-        if self._transport is not None:
-            self._end("dissolved: the push began (premise changed)", None)
-        self._machine.go(Phase.PUSHING, why)
+        watch = push.Watch(push.Line.of(rest, g.entities[clause.destination]), self.stats.push, self.gains.n)
+        if self.transport is not None:
+            self._note(f"transport {ending}")
+        self._machine.go(Pushing(watch), why)
+
+    def _push_watch(self) -> push.Watch:
+        return self._resting().watch
 
     def _observe_push(self, g: SideChannel, obj: Entity) -> Decision:
         """U2 per observation: completion (the object stopped where the demonstrations stopped
         it, for n observations) ends the clause; a running push transport goes on along the
         line, or dissolves when it stops making progress (G10)."""
         self._interaction = Interaction.EFFECTING
-        w = self._push
+        w = self._push_watch()
         if w.reached(obj):
-            if self._transport is not None:
-                self._end("push complete", None)
+            if self.transport is not None:
+                self._note("transport push complete")
             self._complete(g, obj)
             return self._decision(True, Mode.POLICY, "clause done")
         if self.phase is Phase.PUSHING:
             return self._decision(True, Mode.POLICY, "policy")
-        t = self._transport
+        t = self.transport
         rows, back = self._push_rows(g, obj)
         t.errors.append(abs(w.remaining(obj)) + back)
         if self._stuck(t):
-            self._end("dissolved: no progress", Phase.PUSHING)
+            self._end("dissolved: no progress", t.back)
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
         return self._send(g, t.cause, rows)
 
@@ -295,29 +315,18 @@ class GuidanceEngine:
         """U2's transport: along the line with the object ahead of the hand; where the hand is
         not behind it (it slid past, or the object turned away), back over the hover altitude
         to the pre-contact configuration of where the object is now, and how far that is [m]."""
-        w, rows, grip = self._push, self._chunk_rows(), self.stats.push.grip
+        w, rows, grip = self._push_watch(), self._chunk_rows(), self.stats.push.grip
         if w.behind(obj, g.ee_pos):
-            return w.plan(g.ee_pos, obj, rows, grip, self.kappa_p, self.layout), 0.0
+            return w.plan(g.ee_pos, obj, rows, grip, self.gains.kappa_p, self.layout), 0.0
         t = push.target(push.Line.of(obj.pos, g.entities[self._clause(g).destination]), obj, self.stats.push, g.ee_rot)
-        k = self.gains
-        out = push.plan_approach(g.ee_pos, g.ee_rot, t, rows, grip, k.s, k.s_r, k.kappa_p, k.kappa_r, self.layout)
+        out = push.plan_approach(g.ee_pos, g.ee_rot, t, rows, grip, self.gains, self.layout)
         return out, float(np.linalg.norm(g.ee_pos - t.pos))
-
-    def _approach_rows(self, g: SideChannel, t: Transport) -> np.ndarray:
-        """G6 toward the pre-contact target; a push's over its hover altitude (U2)."""
-        if t.push and self.ab.bounded:
-            k, lay = self.gains, self.layout
-            return push.plan_approach(g.ee_pos, g.ee_rot, t.target, self._chunk_rows(), self.stats.push.grip,
-                                      k.s, k.s_r, k.kappa_p, k.kappa_r, lay)
-        return self.planner.approach(g, t, self._chunk_rows())
 
     def _grasped(self) -> None:
         """P3: the object became held; the carry stage begins with its own budget (G10)."""
         self._budget.move((self._stage, False), (self._stage, True))
-        self._budget.certified = False
-        self._corridor, self._arming_from, self._decisions_in_carry = None, None, 0
         self._carry.restart()
-        if self._transport is not None:
+        if self.transport is not None:
             self._end("dissolved: object grasped (premise changed)", Phase.CARRY)
         self._machine.go(Phase.CARRY, "the object is held")
 
@@ -325,78 +334,77 @@ class GuidanceEngine:
         """P3: the object stopped being held. Placed: the clause is done and the next arms once
         the hand has left (P4; returns True); elsewhere: a certificate (G11), the approach again."""
         self._budget.move((self._stage, True), (self._stage, False))
-        self._watch.stop()
-        if self._transport is not None:
-            self._end("dissolved: object released or dropped (premise changed)", None)
+        if self.transport is not None:
+            self._note("transport dissolved: object released or dropped (premise changed)")
         dest = g.entities[clause.destination]
         if not np.any(np.maximum(np.abs(obj.pos[:2] - dest.pos[:2]) - dest.half[:2], 0.0) > 0.0):
             self._complete(g, obj)
             return True
-        self._budget.certified = True
+        self._budget.certify()
         self._note("certificate: released outside the destination (G11)")
         self._machine.go(Phase.APPROACH, "released outside the destination")
         return False
 
     def _observe_carry(self, g: SideChannel, clause, obj: Entity) -> Decision:
-        t = self._transport
+        t = self.transport
         if t is None:
             escort = self._certify_placement(g, clause, obj)
             return escort if escort is not None else self._decision(True, Mode.POLICY, "policy")
-        if self.phase is Phase.PLACEMENT and carry.landed(t.place, obj, self.s_carry):
+        k = self.gains
+        if self.phase is Phase.PLACEMENT and carry.landed(t.place, obj, k.s_carry):
             release_z = t.place.surface + t.place.release_height + float(g.ee_pos[2] - (obj.pos[2] - obj.half[2]))
             self._hand_back(g, release_z, after_grasp=True)
-            if not (self.ab.assist and not t.place.masked):  # masked classes (side approach) and A6: the policy places
-                self._watch.watch(t.place, outside_too=False)
-                self._end("landed", Phase.PLACING)
+            if not self.do.assist.escorts(t.place):  # masked classes (side approach) and A6: the policy places
+                self._end("landed", Placing(t.place))
                 return self._decision(True, Mode.POLICY, "hand-back: one step above the release height")
             # G11: every transport onto a supporting surface ends with the escorted release
-            t.cause = "escort: a transport onto a supporting surface ends with the release (G11)"
+            t.cause = Cause(Trigger.ESCORT, "escort: a transport onto a supporting surface ends with the release (G11)")
             self._note("transport landed: escort to the release height")
-            self._machine.go(Phase.ESCORT, "landed onto a supporting surface")
+            self._machine.go(Moving(Phase.ESCORT, t), "landed onto a supporting surface")
         if self.phase is Phase.ESCORT:
-            if float(obj.pos[2] - obj.half[2]) - t.place.surface <= t.place.release_height + self.eps:
-                self._end("escort released", self._after_carry_transport())
-                return self._send(g, "escort: release at the demonstrated height (G11)",
+            if float(obj.pos[2] - obj.half[2]) - t.place.surface <= t.place.release_height + k.eps:
+                self._end("escort released", t.back)
+                return self._send(g, Cause(Trigger.ESCORT, "escort: release at the demonstrated height (G11)"),
                                   self.planner.release(self._chunk_rows()))
             return self._send(g, t.cause, self._carry_chunk(g, obj, t))
         t.errors.append(float(np.linalg.norm(obj.pos[:2] - t.place.object_target[:2])))
         if self._stuck(t):
-            self._end("dissolved: no progress", self._after_carry_transport())
+            self._end("dissolved: no progress", t.back)
             return self._decision(True, Mode.POLICY, "transport dissolved: no progress")
         return self._send(g, t.cause, self._carry_chunk(g, obj, t))
 
     def _certify_placement(self, g: SideChannel, clause, obj: Entity) -> Decision | None:
         """G11 (`monitors.PlacementWatch`) after a carry hand-back, or once the policy has carried
         the object over its instructed destination (an unmasked class) itself."""
-        if not self.ab.assist or self.ab.naive:
+        if not self.do.assist.watches:
             return None
         dest = g.entities[clause.destination]
         cls = self.stats.cls(dest.cls)
-        if self._watch.place is None:
+        state = self._machine.state
+        if not isinstance(state, Placing):
             if not cls or cls.masked or not carry.dwelling_at(dest, cls.carry_radius or 0.0, obj.pos[:2]):
                 return None
-            self._watch.watch(carry.place(dest, cls, scatter_only=self.config.acceptance == "scatter"), True)
-            self._machine.go(Phase.PLACING, "the policy carried it over its destination")
-        left, action = self._watch.update(obj, dest, cls)
+            state = Placing(carry.place(dest, cls, scatter_only=self.config.acceptance == "scatter"))
+            self._watch.restart()
+            self._machine.go(state, "the policy carried it over its destination")
+        left, action = self._watch.update(state, obj, dest, cls)
         if left:
-            self._budget.certified = True
+            self._budget.certify()
             self._note("certificate: the object left the acceptance region (G11)")
         if action is Watch.AGAIN and self._budget.may_start():  # dwelling beside it: transport again
-            self._budget.certified = True
-            cause = "certificate: the object dwells outside the acceptance region (G11)"
+            cause = Cause(Trigger.CERTIFICATE, "certificate: the object dwells outside the acceptance region (G11)")
             self._budget.spend()
-            self._transport = Transport(None, cause, place=self._watch.place)
-            self._watch.stop(outside_too=True)
+            self._watch.restart()
+            t = Transport(None, cause, back=Phase.CARRY, place=state.place)
             self._note("carry transport started again")
-            self._machine.go(Phase.PLACEMENT, cause)
-            return self._send(g, cause, self._carry_chunk(g, obj, self._transport))
+            self._machine.go(Moving(Phase.PLACEMENT, t), cause.text)
+            return self._send(g, cause, self._carry_chunk(g, obj, t))
         if action is Watch.ESCORT:
-            self._transport = Transport(None, "escort: the object dwells over its destination (G11)",
-                                        place=self._watch.place)
-            self._watch.stop()
+            t = Transport(None, Cause(Trigger.ESCORT, "escort: the object dwells over its destination (G11)"),
+                          back=Phase.CARRY, place=state.place)
             self._note("escort started")
-            self._machine.go(Phase.ESCORT, "the object dwells over its destination")
-            return self._send(g, self._transport.cause, self._carry_chunk(g, obj, self._transport))
+            self._machine.go(Moving(Phase.ESCORT, t), "the object dwells over its destination")
+            return self._send(g, t.cause, self._carry_chunk(g, obj, t))
         return None
 
     # -- per policy chunk ---------------------------------------------------------------------
@@ -434,7 +442,6 @@ class GuidanceEngine:
         if self.phase in (Phase.PUSHING, Phase.PUSH_TRANSPORT):
             return self._push_check(g, clause, obj, policy)
         if self.phase.carrying:
-            self._decisions_in_carry += 1
             extra: dict = {"instructed": clause.destination}
             started = self._carry_check(g, clause, obj, policy, extra)
             if started is not None:
@@ -444,11 +451,10 @@ class GuidanceEngine:
         ident = self._referents.identify(obj, push=clause.push)
         if ident is None:
             return self._decision(False, Mode.PASSTHROUGH, "no guidance: statistics hold no object type", finite)
+        k = self.gains
         q_hat, r_hat = self.profile.endpoint(finite, g, g.ee_pos)
-        boxes = self._referents.candidates(g, clause.object, self.ab.competitors)
-        # A3: proximity replaces the endpoint test
-        referent = policy_referent(boxes, g.ee_pos, q_hat, self.eps) if self.ab.commitment else nearest_within(
-            boxes, g.ee_pos)
+        boxes = self._referents.candidates(g, clause.object)
+        referent = self.do.binding.referent(boxes, g.ee_pos, q_hat, k.eps)
         extra = {"referent": referent or "", "instructed": obj.name, "type": ident.type, "seen": ident.seen}
         reference = self._reference(g, obj, ident.type)
         other = self._clause_of(g, referent) if referent is not None and referent != obj.name else None
@@ -460,46 +466,45 @@ class GuidanceEngine:
                                 f"instance switch: the policy commits to clause {verdict.switch_to}'s object (P4)",
                                 self._clamped(self._replaced(g, delta)), extra)
         cause = verdict.cause
-        if cause is None and clause.push and reference is not None and self.ab.commitment and not self._at_object:
+        if cause is None and clause.push and reference is not None and not self._at_object:
             line = push.Line.of(obj.pos, g.entities[clause.destination])
-            down = push.set_down(g.ee_pos, delta, reference.top, self.kappa_p, self.layout)
-            if push.off_line(line, obj, reference, g.ee_pos, down):
-                cause = "direction mismatch: the chunk sets the hand down off the instructed push line (U2)"
-        if cause is not None and cause.startswith("failure to bind"):
-            self._budget.certified = True  # no progress for N steps certifies a second transport (G10, G11)
+            if self.do.binding.sets_down_off_line(line, obj, reference, g.ee_pos, delta, k.kappa_p, self.layout):
+                cause = Cause(Trigger.DIRECTION,
+                              "direction mismatch: the chunk sets the hand down off the instructed push line (U2)")
+        if cause is not None and cause.trigger.certifies:
+            self._budget.certify()  # no progress for N steps certifies a second transport (G10, G11)
         if cause is not None and self._budget.may_start():
             t = self._start(g, obj, reference, cause, pushing=clause.push)
             if t is not None:
-                return self._send(g, cause, self._approach_rows(g, t), extra, finite)
+                return self._send(g, cause, self.planner.approach(g, t, self._chunk_rows()), extra, finite)
         why = "policy" if cause is None else f"{cause}; " + (
             "budget spent" if self._budget.left <= 0 else "a second transport needs a completion certificate")
         act = self._replaced(g, delta)
-        if self.phase is Phase.DESCENT and not self._at_object and self.ab.assist:  # G9: the descent after a hand-back
-            act = approach.corridor(act, g.ee_pos, self._corridor, self.kappa_p, self.layout)
+        if self.phase is Phase.DESCENT and not self._at_object:  # G9: the descent after a hand-back
+            act = self.do.assist.corridor(act, g.ee_pos, self.corridor, k.kappa_p, self.layout)
         return self._policy(policy, g, why, self._clamped(act), extra)
 
     def _push_check(self, g: SideChannel, clause, obj: Entity, policy: _PolicyChunk) -> Decision:
         """U2 while the policy pushes: a chunk that leaves the instructed line for n consecutive
         replans starts a transport along it; otherwise the policy's rows, kept on the line's
         demonstrated band and height."""
-        w, extra = self._push, {"instructed": clause.destination}
+        w, extra, k = self._push_watch(), {"instructed": clause.destination}, self.gains
         q_hat, _ = self.profile.endpoint(policy.chunk, g, g.ee_pos)
-        if self.phase is Phase.PUSHING and self.ab.commitment and w.heading_off(g.ee_pos, q_hat, self.eps) \
+        if self.phase is Phase.PUSHING and self.do.binding.pushes_off(w, g.ee_pos, q_hat, k.eps) \
                 and self._budget.may_start():
             rivals = [e for e, _ in self._rivals(g, clause)]
             rival = w.rival(q_hat, g.ee_pos, rivals)
-            cause = ("direction mismatch: the push " + (f"heads for {rival}" if rival else "leaves the instructed line")
-                     + " (U2)")
+            cause = Cause(Trigger.DIRECTION, "direction mismatch: the push "
+                          + (f"heads for {rival}" if rival else "leaves the instructed line") + " (U2)")
             extra["destination_referent"] = rival or ""
             self._budget.spend()
-            self._transport = Transport(None, cause)
+            t = Transport(None, cause, back=self._machine.state)
             self._note("push transport started")
-            self._machine.go(Phase.PUSH_TRANSPORT, cause)
+            self._machine.go(Moving(Phase.PUSH_TRANSPORT, t), cause.text)
             return self._send(g, cause, self._push_rows(g, obj)[0], extra, policy.chunk)
         act = self._replaced(g, policy.delta)
-        if self.ab.assist and not self.ab.naive:
-            act = push.keep_on_line(act, g.ee_pos, w.line, self.stats.push, float(w.line.origin[2] - obj.half[2]),
-                                    self.kappa_p, self.layout)
+        act = self.do.assist.on_line(act, g.ee_pos, w.line, self.stats.push, float(w.line.origin[2] - obj.half[2]),
+                                     k.kappa_p, self.layout)
         return self._policy(policy, g, "policy", self._clamped(act), extra)
 
     def _carry_check(self, g: SideChannel, clause, obj: Entity, policy: _PolicyChunk,
@@ -509,22 +514,22 @@ class GuidanceEngine:
         q_hat, _ = self.profile.endpoint(policy.chunk, g, obj.pos)
         dest = g.entities[clause.destination]
         dest_cls = self.stats.cls(dest.cls)
-        verdict = self._carry.verdict(g, obj, dest, dest_cls, q_hat, self._rivals(g, clause),
-                                      self._decisions_in_carry == 1)
+        rivals = self.do.rivals.destinations(self._rivals(g, clause))
+        verdict = self._carry.verdict(g, obj, dest, dest_cls, q_hat, rivals)
         extra["destination_referent"] = verdict.rival
-        if verdict.certifies:
-            self._budget.certified = True  # G11: no progress toward the destination for N steps
-        if verdict.cause is None or not self._budget.may_start() or not (dest_cls or not self.ab.precontact):
+        cause = verdict.cause
+        if cause is not None and cause.trigger.certifies:
+            self._budget.certify()  # G11: no progress toward the destination for N steps
+        if cause is None or not self._budget.may_start():
+            return None
+        place = self.do.targets.place(dest, dest_cls, self.config.acceptance == "scatter")
+        if place is None:
             return None
         self._budget.spend()
-        if self.ab.precontact:
-            place = carry.place(dest, dest_cls, scatter_only=self.config.acceptance == "scatter")
-        else:
-            place = carry.fixed_place(dest, self.stats.config.fixed_height, self.s_carry)
-        self._transport = Transport(None, verdict.cause, place=place)
+        t = Transport(None, cause, back=self._machine.state, place=place)
         self._note("carry transport started: object target " + ", ".join(f"{v:.3f}" for v in place.object_target))
-        self._machine.go(Phase.PLACEMENT, verdict.cause)
-        return self._send(g, verdict.cause, self._carry_chunk(g, obj, self._transport), extra, policy.chunk)
+        self._machine.go(Moving(Phase.PLACEMENT, t), cause.text)
+        return self._send(g, cause, self._carry_chunk(g, obj, t), extra, policy.chunk)
 
     def _rivals(self, g: SideChannel, clause) -> list[tuple[Entity, float]]:
         """S5's competing destinations: the habitual (S1) regions and fixtures other than the
@@ -545,16 +550,9 @@ class GuidanceEngine:
 
     def _floored(self, g: SideChannel, clause, obj: Entity, chunk: np.ndarray) -> np.ndarray:
         """G9: while carrying, the policy's rows keep the held object over the height floor of
-        the destination class (not under A6, nor for masked classes)."""
-        if not self.ab.assist or self.ab.naive:
-            return chunk
+        the destination class (not for masked classes, nor under A1 or A6)."""
         dest = g.entities[clause.destination]
-        cls = self.stats.cls(dest.cls)
-        if not cls:
-            return chunk
-        z = self.layout.pos.start + 2
-        return carry.raise_to_floor(chunk, obj, carry.place(dest, cls), self.kappa_p, self.layout.pos_scale, z,
-                                    self.layout.limit)
+        return self.do.assist.floor(chunk, obj, dest, self.stats.cls(dest.cls), self.gains.kappa_p, self.layout)
 
     def _reference(self, g: SideChannel, obj: Entity, type_: str) -> tgt.Target | None:
         """The demonstrated pre-contact configuration of the instructed object (G3); for a push,
@@ -569,53 +567,44 @@ class GuidanceEngine:
         slice_ = self.stats.slice(type_, destination=dest.name.split("/")[0], cls=dest.cls)
         if type_stats is None or slice_ is None:
             return None
-        return tgt.approach_target(obj, type_stats, slice_, g.ee_pos, g.ee_rot, self.s, self.eps)
+        return tgt.approach_target(obj, type_stats, slice_, g.ee_pos, g.ee_rot, self.gains.s, self.gains.eps)
 
     # -- transitions and their bookkeeping ----------------------------------------------------
 
-    def _start(self, g: SideChannel, obj: Entity, reference: tgt.Target | None, cause: str,
+    def _start(self, g: SideChannel, obj: Entity, reference: tgt.Target | None, cause: Cause,
                pushing: bool = False) -> Transport | None:
-        """A transport to `reference` (this replan's pre-contact target), or under A4 to the fixed one."""
-        if self.ab.precontact:
-            target = reference
-        else:
-            target = tgt.fixed_target(obj, g.ee_rot, self.stats.config.fixed_height, self.s)
+        """A transport to this replan's pre-contact target (`strategies.Demonstrated`; under A1
+        and A4 the fixed one), returning to the state it starts from."""
+        target, to_push = self.do.targets.approach(obj, reference, g.ee_rot, pushing)
         if target is None:
             return None
         self._budget.spend()
         self._approach.restart()
-        self._transport = Transport(target, cause, push=pushing and self.ab.precontact)
+        t = Transport(target, cause, back=self._machine.state, push=to_push)
         self._note("transport started: target " + ", ".join(f"{v:.3f}" for v in target.pos))
-        self._machine.go(Phase.TRANSPORT, cause)
-        return self._transport
+        self._machine.go(Moving(Phase.TRANSPORT, t), cause.text)
+        return t
 
-    def _end(self, why: str, to: Phase | None) -> None:
-        """The transport ends (landed, dissolved); `to`: the phase after it (None: the caller's)."""
-        self._transport = None
+    def _end(self, why: str, to: State) -> None:
+        """The transport under way ends (landed, dissolved); the machine goes to `to`."""
         self._note(f"transport {why}")
-        if to is not None:
-            self._machine.go(to, f"transport {why}")
+        self._machine.go(to, f"transport {why}")
 
     def _complete(self, g: SideChannel, obj: Entity) -> None:
         """P4: the active clause is done; the next unsatisfied one arms once the hand has left
         `obj` (or every clause is done)."""
         self._done.add(self._stage)
-        self._arming_from = obj.name
         self._note(f"clause {self._stage} done")
         index = min((i for i in range(len(g.clauses)) if i not in self._done), default=len(g.clauses))
-        self._switch(g, index, Phase.DONE if index >= len(g.clauses) else Phase.ARMING)
+        self._switch(g, index, Phase.DONE if index >= len(g.clauses) else Arming(obj.name))
 
-    def _after_carry_transport(self) -> Phase:
-        return Phase.PLACING if self._watch.place is not None else Phase.CARRY
-
-    def _switch(self, g: SideChannel, index: int, to: Phase) -> None:
+    def _switch(self, g: SideChannel, index: int, to: State) -> None:
         """P4: make clause `index` the active instance, with a fresh approach stage (a switch
         happens while approaching, or as a carry ends)."""
         self._budget.move((self._stage, False), (index, False))
         self._stage = index
-        self._budget.certified = self._at_object = False
+        self._at_object = False
         self._contact.new_stage()
-        self._corridor, self._push = None, None
         self._rest.clear()
         self._approach.restart()
         self._carry.new_clause()
@@ -623,8 +612,7 @@ class GuidanceEngine:
 
     def _stuck(self, t: Transport) -> bool:
         """G10: the error has not fallen by more than epsilon over n replans (never under A3)."""
-        n = self.n
-        return self.ab.commitment and len(t.errors) > n and t.errors[-n - 1] - min(t.errors[-n:]) <= self.eps
+        return self.do.binding.stuck(t.errors, self.gains.n, self.gains.eps)
 
     def _hand_back(self, g: SideChannel, goal_z: float | None, after_grasp: bool) -> None:
         """G8: a transport handed control back (or, onto a supporting surface, began its
@@ -664,28 +652,28 @@ class GuidanceEngine:
     def _replaced(self, g: SideChannel, chunk: np.ndarray) -> np.ndarray:
         """The policy's chunk, or after a hand-back under the replacement study the scripted
         one (before the wrapper's constraints; detection has already read the policy's)."""
-        return self._replacement.apply(chunk, g.ee_pos, g.ee_rot, self.layout, self.s, self.s_r, self.kappa_p,
-                                       self.kappa_r, self.eps)
+        return self._replacement.apply(chunk, g.ee_pos, g.ee_rot, self.layout, self.gains)
 
     def _clamped(self, chunk: np.ndarray) -> np.ndarray:
         return self.planner.clamped(chunk, self.phase.carrying, self.config.clamp_policy)
 
-    def _send(self, g: SideChannel, cause: str, rows: np.ndarray, extra: dict | None = None,
+    def _send(self, g: SideChannel, cause: Cause, rows: np.ndarray, extra: dict | None = None,
               fallback: np.ndarray | None = None) -> Decision:
-        """A transport's `rows` (the core's layout) as the backbone's actions (P1). Where the
-        profile cannot express them (no joint state, no inverse kinematics within the limits)
-        the transport dissolves and the policy acts: its chunk `fallback`, or without one the
-        policy is queried."""
+        """A transport's `rows` (the core's layout) as the backbone's actions (P1), with its
+        trigger. Where the profile cannot express them (no joint state, no inverse kinematics
+        within the limits) the transport dissolves and the policy acts: its chunk `fallback`,
+        or without one the policy is queried."""
         try:
             chunk = self.profile.from_delta(rows, g)
         except ProfileError as exc:
-            if self._transport is not None:
-                self._end(f"dissolved: {exc}", self._after_transport())
+            t = self.transport
+            if t is not None:
+                self._end(f"dissolved: {exc}", t.back)
             why = f"no guidance: {exc}"
             if fallback is None:
                 return self._decision(True, Mode.PASSTHROUGH, why, extra=extra)
             return self._decision(False, Mode.PASSTHROUGH, why, fallback, extra)
-        return self._decision(False, Mode.TRANSPORT, cause, chunk, extra)
+        return self._decision(False, Mode.TRANSPORT, cause.text, chunk, (extra or {}) | {"trigger": cause.trigger.id})
 
     def _policy(self, policy: _PolicyChunk, g: SideChannel, cause: str, rows: np.ndarray,
                 extra: dict | None = None) -> Decision:
@@ -698,13 +686,6 @@ class GuidanceEngine:
         except ProfileError as exc:
             return self._decision(False, Mode.PASSTHROUGH, f"no guidance: {exc}", policy.chunk, extra)
         return self._decision(False, Mode.POLICY, cause, chunk, extra)
-
-    def _after_transport(self) -> Phase:
-        if self.phase is Phase.PUSH_TRANSPORT:
-            return Phase.PUSHING
-        if self.phase.carrying:
-            return self._after_carry_transport()
-        return Phase.DESCENT if self._corridor is not None else Phase.APPROACH
 
     def _note(self, text: str) -> None:
         self._events.append(text)

@@ -26,30 +26,13 @@ from stats.schema import ClassStats, Stats
 from ..side_channel import Entity, SideChannel
 from . import approach, carry
 from . import target as tgt
-from .ablations import Ablations
 from .commit import Box
+from .gains import Gains
 from .identity import Identity, TypeTable
 from .margins import CONTACT, HELD_DRIFT, HELD_SWING, REACH, SAME_BOX
-from .phases import Interaction
-
-
-@dataclass(frozen=True)
-class Gains:
-    """The statistics every mechanism steps with (read once from the file)."""
-
-    kappa_p: float      # tracking gain of translation (P1)
-    kappa_r: float      # ... of rotation
-    s: float            # approach step bound [m] (Eq. 6)
-    s_r: float          # rotation step bound [rad]
-    s_carry: float      # carry step bound [m]
-    eps: float          # epsilon [m]
-    n: int              # consecutive replans of a verdict (n)
-
-    @staticmethod
-    def of(stats: Stats) -> Gains:
-        g, c = stats.globals, stats.config
-        return Gains(g.kappa_p, g.kappa_R, g.step_approach, g.step_rot, g.step_carry, c.epsilon, c.n_consecutive)
-
+from .phases import Interaction, Placing
+from .strategies import Commitment, Rivals
+from .triggers import Cause, Trigger
 
 # -- P3 --------------------------------------------------------------------------------------
 
@@ -111,9 +94,14 @@ class Budget:
         self.certified = False
 
     def move(self, old: tuple[int, bool], new: tuple[int, bool]) -> None:
-        """Leave stage `old` (clause index, carrying) for `new`."""
+        """Leave stage `old` (clause index, carrying) for `new`, which starts uncertified."""
         self.saved[old] = self.left
         self.left = self.saved.get(new, self.per_stage)
+        self.certified = False
+
+    def certify(self) -> None:
+        """A completion certificate (G11, or S7's failure to bind) holds: a second transport may start."""
+        self.certified = True
 
     def may_start(self) -> bool:
         return self.left > 0 and (self.left == self.per_stage or self.certified)
@@ -177,8 +165,8 @@ class Referents:
     """G2 identities, cached for the episode (geometry does not change), and the boxes of the
     commitment test with their radii rho_e."""
 
-    def __init__(self, stats: Stats, eps: float) -> None:
-        self.stats = stats
+    def __init__(self, stats: Stats, eps: float, rivals: Rivals) -> None:
+        self.stats, self.rivals = stats, rivals
         self.types = TypeTable(stats.types, eps)
         self.pushed = TypeTable(stats.types, eps, pushed=True)
         self.rhos = {k: t.commitment_radius or 0.0 for k, t in stats.types.items()}
@@ -201,11 +189,11 @@ class Referents:
     def rho(self, type_: str) -> float:
         return self.rhos.get(type_, 0.0)
 
-    def candidates(self, g: SideChannel, instructed: str, competitors: bool) -> list[Box]:
-        """S1: the instructed object and the watch set (every other movable object); without
-        `competitors` (A2) the instructed object alone."""
+    def candidates(self, g: SideChannel, instructed: str) -> list[Box]:
+        """S1: the instructed object and the watch set (every other movable object; under A2
+        none, `strategies.NoRivals`)."""
         objects = [e for e in g.entities.values() if e.kind == "object"
-                   and (e.movable or e.name == instructed) and (competitors or e.name == instructed)]
+                   and (e.movable or e.name == instructed) and self.rivals.admits(e, instructed)]
         fresh = [e for e in objects if e.name not in self.known or self.known[e.name][0] != e.shape]
         for e, ident in zip(fresh, self.types.identify_many([(e.shape, e.half) for e in fresh])):
             self.known[e.name] = (e.shape, e.half, ident)
@@ -216,30 +204,21 @@ class Referents:
         return boxes
 
 
-def nearest_within(boxes: list[Box], q: np.ndarray) -> str | None:
-    """A3: the referent by proximity: the nearest box whose distance is within its radius."""
-    best, best_d = None, np.inf
-    for b in boxes:
-        d = float(np.linalg.norm(box_offset(q, b.centre, b.half)))
-        if d <= b.rho and d < best_d:
-            best, best_d = b.name, d
-    return best
-
-
 # -- S4, S6, S7, S8 --------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
 class ApproachVerdict:
-    cause: str | None = None         # a trigger that wants a transport
+    cause: Cause | None = None       # a trigger that wants a transport
     switch_to: int | None = None     # P4: the policy commits to another unsatisfied clause's object
 
 
 class ApproachMonitor:
-    """The approach-stage triggers, in the order of Algorithm 1."""
+    """The approach-stage triggers, in the order of Algorithm 1; what the commitment test
+    decides is `binding`'s (`strategies.Commitment`, or under A3 `strategies.Proximity`)."""
 
-    def __init__(self, gains: Gains, ablations: Ablations, windows: tuple[int, int]) -> None:
-        self.gains, self.ab = gains, ablations
+    def __init__(self, gains: Gains, binding: Commitment, windows: tuple[int, int]) -> None:
+        self.gains, self.binding = gains, binding
         self.windows = windows   # N and N after a completed clause [steps]
         self.restart()
 
@@ -256,25 +235,26 @@ class ApproachMonitor:
                 after_clause: bool, rho: float) -> ApproachVerdict:
         """`first`: the episode's first decision; `other_clause`: the unsatisfied clause whose
         object `referent` is, if any."""
-        ab, cause = self.ab, None
-        if ab.naive:
-            if first:
-                cause = "naive transport: over the instructed object at the start (A1)"
-        elif not ident.seen and first and ab.commitment:
-            cause = "unseen object: first decision (S8)"
-        elif referent is not None and referent != obj.name and other_clause is not None:
-            return ApproachVerdict(switch_to=other_clause)
-        elif referent is not None and referent != obj.name:
+        b = self.binding
+        if b.unseen(ident, first):
+            return ApproachVerdict(Cause(Trigger.UNSEEN, "unseen object: first decision (S8)"))
+        if referent is not None and referent != obj.name:
+            if other_clause is not None:
+                return ApproachVerdict(switch_to=other_clause)
             far = float(np.linalg.norm(box_offset(g.ee_pos, obj.pos, obj.half))) >= rho
-            if (far and not at_object) or not ab.commitment:
-                cause = f"wrong binding: policy commits to {referent} (S4)"
-        if cause is None and reference is not None and not at_object and ab.commitment and not ab.naive:
-            stalled = self._stalled(g, reference, after_clause)
-            if stalled is not None:
-                cause = f"failure to bind: {stalled} steps without progress (S7)"
-            elif g.ee_pos[2] > reference.top and approach.posture_mismatch(reference, g.ee_rot, r_hat, self.gains.s_r):
-                cause = "posture mismatch: the chunk does not turn the hand to the demonstrated posture (S6)"
-        return ApproachVerdict(cause)
+            if b.binds_wrong(far, at_object):
+                text = f"wrong binding: policy commits to {referent} (S4)"
+                return ApproachVerdict(Cause(Trigger.WRONG_BINDING, text))
+        if reference is None or at_object or not b.local:
+            return ApproachVerdict()
+        stalled = self._stalled(g, reference, after_clause)
+        if stalled is not None:
+            text = f"failure to bind: {stalled} steps without progress (S7)"
+            return ApproachVerdict(Cause(Trigger.FAILURE_TO_BIND, text))
+        if g.ee_pos[2] > reference.top and approach.posture_mismatch(reference, g.ee_rot, r_hat, self.gains.s_r):
+            return ApproachVerdict(Cause(
+                Trigger.POSTURE, "posture mismatch: the chunk does not turn the hand to the demonstrated posture (S6)"))
+        return ApproachVerdict()
 
     def _stalled(self, g: SideChannel, reference: tgt.Target, after_clause: bool) -> int | None:
         """S7: steps without progress once they reach N, else None."""
@@ -287,40 +267,59 @@ class ApproachMonitor:
         return since if since >= limit else None
 
 
+class NaiveApproach(ApproachMonitor):
+    """A1: one transport over the instructed object at the episode's first decision, no other
+    approach trigger."""
+
+    def verdict(self, g: SideChannel, obj: Entity, ident: Identity, referent: str | None, other_clause: int | None,
+                reference: tgt.Target | None, r_hat: np.ndarray, first: bool, at_object: bool,
+                after_clause: bool, rho: float) -> ApproachVerdict:
+        if first:
+            text = "naive transport: over the instructed object at the start (A1)"
+            return ApproachVerdict(Cause(Trigger.NAIVE, text))
+        return ApproachVerdict()
+
+
 # -- S5, G11 (carrying) ----------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
 class CarryVerdict:
-    cause: str | None
+    cause: Cause | None
     rival: str          # the destination the carry commits to instead ("" if none)
-    certifies: bool     # G11: no progress toward the destination for N steps
 
 
 class CarryMonitor:
     """S5: a carry that commits to another (habitual) destination, by heading for n consecutive
     chunks or by dwelling over it, without committing to the instructed one, with a stable grasp
     (S5 gate) and the held object inside the demonstrated height envelope; and the carry's own
-    failure to progress toward its destination for N steps (G11)."""
+    failure to progress toward its destination for N steps (G11, a completion certificate).
+    Under A3 (`strategies.Proximity`) the first of these alone."""
 
-    def __init__(self, gains: Gains, ablations: Ablations, window: int) -> None:
-        self.gains, self.ab, self.window = gains, ablations, window
+    def __init__(self, gains: Gains, binding: Commitment, window: int) -> None:
+        self.gains, self.binding, self.window = gains, binding, window
         self.verdicts = 0
+        self.chunks = 0   # the carry stage's chunks so far
         self.prev_gripper: float | None = None   # the finger opening at the previous chunk
         self.new_clause()
 
     def restart(self) -> None:
-        """The object was grasped: heading verdicts count afresh."""
-        self.verdicts = 0
+        """The object was grasped: the stage's chunks and heading verdicts count afresh."""
+        self.verdicts = self.chunks = 0
 
     def new_clause(self) -> None:
         self.progress = Progress(self.gains.s_carry, self.gains.s_r)
 
     def verdict(self, g: SideChannel, obj: Entity, dest: Entity, dest_cls: ClassStats | None, q_hat: np.ndarray,
-                rivals: list[tuple[Entity, float]], first: bool) -> CarryVerdict:
-        """`rivals`: the habitual destinations other than the instructed one, with their carry
-        radii; `first`: the stage's first chunk."""
-        ab, eps = self.ab, self.gains.eps
+                rivals: list[tuple[Entity, float]]) -> CarryVerdict:
+        """The verdict on one of the carry's chunks; `rivals`: the habitual destinations other
+        than the instructed one, with their carry radii."""
+        self.chunks += 1
+        return self._verdict(g, obj, dest, dest_cls, q_hat, rivals)
+
+    def _verdict(self, g: SideChannel, obj: Entity, dest: Entity, dest_cls: ClassStats | None, q_hat: np.ndarray,
+                 rivals: list[tuple[Entity, float]]) -> CarryVerdict:
+        eps = self.gains.eps
         radius = (dest_cls.carry_radius or 0.0) if dest_cls else 0.0
         instructed = carry.heading_to(dest, radius, obj.pos[:2], q_hat[:2]) or carry.dwelling_at(
             dest, radius, obj.pos[:2])
@@ -331,32 +330,35 @@ class CarryMonitor:
                 break
             if carry.heading_to(e, r, obj.pos[:2], q_hat[:2]):
                 rival = e.name
-        if not ab.competitors:
-            rival = None
-        self.verdicts = self.verdicts + 1 if rival and not instructed else 0
+        committed = bool(rival) and not instructed
+        self.verdicts = self.verdicts + 1 if committed else 0
         stable = self.prev_gripper is not None and abs(g.gripper - self.prev_gripper) < GRIPPER_REST
         self.prev_gripper = g.gripper
-        if ab.commitment:
-            wrong = bool(rival) and not instructed and (dwelling or self.verdicts >= self.gains.n) and stable
-        else:  # A3: no consecutive verdicts, no grasp gate
-            wrong = bool(rival) and not instructed
         place_ = carry.place(dest, dest_cls) if dest_cls else None
-        bottom = float(obj.pos[2] - obj.half[2])
-        if place_ is not None and ab.commitment:  # S5 gate: inside the height envelope (else the floor lifts it)
+        inside = True   # S5 gate: inside the height envelope (else the floor lifts it)
+        if place_ is not None:
             floor = carry.floor_height(place_, float(np.linalg.norm(obj.pos[:2] - place_.object_target[:2])))
-            wrong = wrong and (floor is None or bottom - place_.surface >= floor - eps)
-        cause, certifies = None, False
-        if ab.naive and first:
-            cause = "naive transport: over the destination after the grasp (A1)"
-        elif wrong:
-            cause = f"wrong destination: carry {'dwells at' if dwelling else 'heads to'} {rival} (S5)"
-        elif place_ is not None and g.step is not None and ab.commitment and not ab.naive:
+            inside = floor is None or float(obj.pos[2] - obj.half[2]) - place_.surface >= floor - eps
+        if self.binding.carries_wrong(committed, dwelling, self.verdicts >= self.gains.n, stable, inside):
+            text = f"wrong destination: carry {'dwells at' if dwelling else 'heads to'} {rival} (S5)"
+            return CarryVerdict(Cause(Trigger.WRONG_DESTINATION, text), rival)
+        if place_ is not None and g.step is not None and self.binding.local:
             dist = float(np.linalg.norm(obj.pos[:2] - place_.object_target[:2]))
             since = self.progress.update(g.step, dist, 0.0, 0.0)
             if since >= self.window and not carry.dwelling_at(dest, radius, obj.pos[:2]):
-                certifies = True
-                cause = f"carry: no progress toward the destination for {since} steps (G11)"
-        return CarryVerdict(cause, rival or "", certifies)
+                text = f"carry: no progress toward the destination for {since} steps (G11)"
+                return CarryVerdict(Cause(Trigger.CERTIFICATE, text), rival or "")
+        return CarryVerdict(None, rival or "")
+
+
+class NaiveCarry(CarryMonitor):
+    """A1: one transport over the destination at the carry's first chunk, no other carry trigger."""
+
+    def _verdict(self, g: SideChannel, obj: Entity, dest: Entity, dest_cls: ClassStats | None, q_hat: np.ndarray,
+                 rivals: list[tuple[Entity, float]]) -> CarryVerdict:
+        if self.chunks == 1:
+            return CarryVerdict(Cause(Trigger.NAIVE, "naive transport: over the destination after the grasp (A1)"), "")
+        return CarryVerdict(None, "")
 
 
 # -- G11 (placing) ---------------------------------------------------------------------------
@@ -373,40 +375,32 @@ class PlacementWatch:
     instructed destination (an unmasked class) itself: leaving Omega_d for n observations
     certifies a second transport; dwelling outside it within the carry radius for longer than
     the Q.95 demonstrated dwell transports it again; staying inside it without descending for
-    that long starts the escort (descend to the release height over the target, then open)."""
+    that long starts the escort (descend to the release height over the target, then open).
+    The counts of one placing phase are its state's (`phases.Placing`); the time spent dwelling
+    beside the placement outlives it, until `restart`."""
 
     def __init__(self, gains: Gains, replan: int) -> None:
         self.gains, self.replan = gains, replan
-        self.place: carry.Place | None = None
-        self.dwell = self.outside = self.dwell_outside = 0
-        self.prev_bottom: float | None = None
+        self.dwell_outside = 0
 
-    def watch(self, place: carry.Place, outside_too: bool) -> None:
-        """Start watching `place` (`outside_too`: also restart the count of dwelling beside it)."""
-        self.place, self.dwell, self.outside, self.prev_bottom = place, 0, 0, None
-        if outside_too:
-            self.dwell_outside = 0
+    def restart(self) -> None:
+        self.dwell_outside = 0
 
-    def stop(self, outside_too: bool = False) -> None:
-        self.place = None
-        if outside_too:
-            self.dwell_outside = 0
-
-    def update(self, obj: Entity, dest: Entity, cls: ClassStats | None) -> tuple[bool, Watch]:
+    def update(self, p: Placing, obj: Entity, dest: Entity, cls: ClassStats | None) -> tuple[bool, Watch]:
         """(whether the object has been outside Omega_d for n observations: a certificate, what
         to do)."""
-        p, eps = self.place, self.gains.eps
+        eps = self.gains.eps
         bottom = float(obj.pos[2] - obj.half[2])
-        inside = float(np.linalg.norm(obj.pos[:2] - p.object_target[:2])) <= p.tolerance
-        descending = self.prev_bottom is not None and bottom < self.prev_bottom - eps
-        self.prev_bottom = bottom
+        inside = float(np.linalg.norm(obj.pos[:2] - p.place.object_target[:2])) <= p.place.tolerance
+        descending = p.prev_bottom is not None and bottom < p.prev_bottom - eps
+        p.prev_bottom = bottom
         limit = (cls.dwell_steps if cls else None) or math.inf
         if not inside:
-            self.dwell = 0
-            self.outside += 1
+            p.dwell = 0
+            p.outside += 1
             near = carry.dwelling_at(dest, (cls.carry_radius if cls else None) or 0.0, obj.pos[:2])
             self.dwell_outside = self.dwell_outside + self.replan if near else 0
-            return self.outside >= self.gains.n, Watch.AGAIN if self.dwell_outside > limit else Watch.QUIET
-        self.outside = self.dwell_outside = 0
-        self.dwell = 0 if descending else self.dwell + self.replan
-        return False, Watch.ESCORT if self.dwell > limit else Watch.QUIET
+            return p.outside >= self.gains.n, Watch.AGAIN if self.dwell_outside > limit else Watch.QUIET
+        p.outside = self.dwell_outside = 0
+        p.dwell = 0 if descending else p.dwell + self.replan
+        return False, Watch.ESCORT if p.dwell > limit else Watch.QUIET

@@ -11,6 +11,12 @@ Two state variables describe a session, and nothing else encodes them:
 * `Interaction`, the execution state of App. A.4 that the same detector tracks (P3): free,
   near, attached, effecting (held) and detaching.
 
+What exists only in a phase lives in that phase's state object, which `Machine.state` holds:
+`Descent` (the corridor of the hand-back), `Moving` (the transport under way, which carries the
+state it returns to), `Placing` (the placement watched and the watch's counts), `Pushing` (the
+push's line and counts) and `Arming` (the object the hand is to leave). The other phases hold
+nothing: their state is the `Phase` itself.
+
 `Machine.go` is the only place a phase changes, and it refuses a transition that `TRANSITIONS`
 does not list (a bug in the engine, raised as `TransitionError`). `Contract` enforces the order
 in which a driver calls the engine (see `engine.GuidanceEngine`).
@@ -20,8 +26,16 @@ from __future__ import annotations
 
 import enum
 from collections import deque
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
 
 from ..errors import ProxyError
+
+if TYPE_CHECKING:
+    from .carry import Place
+    from .decision import Transport
+    from .push import Watch
+    from .target import Target
 
 
 class Phase(enum.Enum):
@@ -75,6 +89,56 @@ TRANSITIONS: dict[Phase, frozenset[Phase]] = {
 """Phase -> the phases it may go to. A new episode starts with a new machine, in APPROACH."""
 
 
+@dataclass
+class Descent:
+    """DESCENT: the policy descends after an approach hand-back, kept to the approach axis of
+    `corridor`, the landed target (G9)."""
+
+    corridor: Target
+    phase: ClassVar[Phase] = Phase.DESCENT
+
+
+@dataclass
+class Moving:
+    """A transport under way: `phase` is TRANSPORT, PLACEMENT, ESCORT or PUSH_TRANSPORT; the
+    transport carries the state it returns to (`Transport.back`)."""
+
+    phase: Phase
+    transport: Transport
+
+
+@dataclass
+class Placing:
+    """PLACING: the policy places, watched over `place` by the completion certificates (G11);
+    the watch's counts of this phase [steps, observations] and the held object's last bottom."""
+
+    place: Place
+    dwell: int = 0
+    outside: int = 0
+    prev_bottom: float | None = None
+    phase: ClassVar[Phase] = Phase.PLACING
+
+
+@dataclass
+class Pushing:
+    """PUSHING: the policy pushes along the line of `watch` (U2)."""
+
+    watch: Watch
+    phase: ClassVar[Phase] = Phase.PUSHING
+
+
+@dataclass
+class Arming:
+    """ARMING: a clause is done; the next arms once the hand has left `left`, its object (P4)."""
+
+    left: str
+    phase: ClassVar[Phase] = Phase.ARMING
+
+
+State = Phase | Descent | Moving | Placing | Pushing | Arming
+"""What a phase holds: the phase itself where it holds nothing."""
+
+
 class TransitionError(ProxyError, RuntimeError):
     """The engine asked for a transition its machine does not have (a bug, never bad input)."""
 
@@ -88,21 +152,30 @@ RECENT = 64
 
 
 class Machine:
-    """The current phase and its latest transitions."""
+    """The current phase, its state, and its latest transitions."""
 
     def __init__(self) -> None:
-        self.phase = Phase.APPROACH
+        self.state: State = Phase.APPROACH
         self.changes: deque[str] = deque(maxlen=RECENT)
 
-    def go(self, to: Phase, why: str) -> None:
-        """Enter `to` (staying is allowed and logs nothing); raises `TransitionError` for a
-        transition the table does not list."""
-        if to is self.phase:
-            return
-        if to not in TRANSITIONS[self.phase]:
-            raise TransitionError(f"no transition {self.phase.value} -> {to.value} ({why})")
-        self.changes.append(f"{self.phase.value} -> {to.value}: {why}")
-        self.phase = to
+    @property
+    def phase(self) -> Phase:
+        return self.state if isinstance(self.state, Phase) else self.state.phase
+
+    @phase.setter
+    def phase(self, phase: Phase) -> None:
+        """Put the machine in `phase`, holding nothing, outside the table (a test's setup)."""
+        self.state = phase
+
+    def go(self, to: State, why: str) -> None:
+        """Enter `to`, a phase or a phase's state object (staying in a phase replaces its state
+        and logs nothing); raises `TransitionError` for a transition the table does not list."""
+        old, new = self.phase, to if isinstance(to, Phase) else to.phase
+        if new is not old:
+            if new not in TRANSITIONS[old]:
+                raise TransitionError(f"no transition {old.value} -> {new.value} ({why})")
+            self.changes.append(f"{old.value} -> {new.value}: {why}")
+        self.state = to
 
 
 class Contract:

@@ -32,6 +32,7 @@ from stats.schema import PushStats
 from ..side_channel import Entity
 from . import rot as R
 from . import target as tgt
+from .gains import Gains
 from .profiles import DeltaEef
 from .transport import plan, step_line
 
@@ -75,12 +76,13 @@ def target(line: Line, obj: Entity, push: PushStats, ee_rot: np.ndarray) -> tgt.
                       push.posture, None, push.hover, top)
 
 
-def plan_approach(pos: np.ndarray, rot: np.ndarray, t: tgt.Target, rows: int, grip: float, s: float, s_r: float,
-                  kappa_p: float, kappa_r: float, layout: DeltaEef) -> np.ndarray:
+def plan_approach(pos: np.ndarray, rot: np.ndarray, t: tgt.Target, rows: int, grip: float, gains: Gains,
+                  layout: DeltaEef) -> np.ndarray:
     """G6 to the pre-contact configuration of a push: turning by s_R a row throughout; a hand
     that is not yet over it goes up to the hover altitude first (where it is lower), then over
     it, then down, so that it never sweeps through the object on the way."""
-    out = plan(pos, rot, replace(t, yaw_tolerance=None), rows, grip, s, s_r, kappa_p, kappa_r, layout)
+    s, kappa_p = gains.s, gains.kappa_p
+    out = plan(pos, rot, replace(t, yaw_tolerance=None), rows, grip, s, gains.s_r, kappa_p, gains.kappa_r, layout)
     if math.hypot(*(pos[:2] - t.pos[:2])) <= t.lateral:
         return out
     hover = t.raised

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .gains import Gains
 from .profiles import DeltaEef
 from .target import Target
 from .transport import plan
@@ -64,8 +65,7 @@ class Replacement:
         self.anchor = Anchor(np.array(pos, dtype=float), np.array(rot, dtype=float), goal_z, after_grasp, grip)
         self.closed = after_grasp or goal_z is None
 
-    def apply(self, chunk: np.ndarray, pos: np.ndarray, rot: np.ndarray, profile: DeltaEef, step: float,
-              step_rot: float, kappa_p: float, kappa_r: float, eps: float) -> np.ndarray:
+    def apply(self, chunk: np.ndarray, pos: np.ndarray, rot: np.ndarray, profile: DeltaEef, gains: Gains) -> np.ndarray:
         """The replaced chunk (same shape as `chunk`), or `chunk` itself before any hand-back."""
         if not self.active:
             return chunk
@@ -76,9 +76,10 @@ class Replacement:
             return out
         if a.goal_z is not None:
             goal = np.array([a.pos[0], a.pos[1], a.goal_z])
-            target = Target(goal, a.rot, False, step, step, math.pi, None, 0.0, a.goal_z)
-            out = plan(pos, rot, target, len(chunk), profile.grip_open, step, step_rot, kappa_p, kappa_r, profile)
-            if a.after_grasp or abs(float(pos[2]) - a.goal_z) <= eps:
+            k = gains
+            target = Target(goal, a.rot, False, k.s, k.s, math.pi, None, 0.0, a.goal_z)
+            out = plan(pos, rot, target, len(chunk), profile.grip_open, k.s, k.s_r, k.kappa_p, k.kappa_r, profile)
+            if a.after_grasp or abs(float(pos[2]) - a.goal_z) <= k.eps:
                 self.closed = True
         out[:, profile.grip] = profile.grip_close if self.closed else profile.grip_open
         return out

@@ -30,7 +30,7 @@ def summarise(replies: list[dict | None]) -> dict:
         "causes": dict(Counter(i["cause"] for i in infos if i.get("mode") == "transport")),
         "guidance_ms": [i.get("guidance_ms", 0.0) for i in infos],
         "timeline": [i.get("mode", "") for i in infos],
-        "triggers": [trigger(i["cause"]) if i.get("mode") == "transport" else "" for i in infos],
+        "triggers": [i.get("trigger") or trigger(i["cause"]) if i.get("mode") == "transport" else "" for i in infos],
         "first_hand_back": next((i["first_hand_back"] for i in infos if "first_hand_back" in i), None),
         "replaced_replans": sum("replaced" in i for i in infos),
     }
@@ -54,8 +54,9 @@ def _episodes(cells: dict, axis: str | None = None) -> list[dict]:
 
 
 def trigger(cause: str) -> str:
-    """The mechanism id of a cause: its last ``(S4)``-like tag, or ``other``."""
-    ids = re.findall(r"\(([SGA]\d+)\)", cause)
+    """The mechanism id of a cause: its last ``(S4)``-like tag, or ``other`` (a reply's own
+    ``trigger`` says it since the engine's triggers became an enum; older runs have only this)."""
+    ids = re.findall(r"\(([SGAU]\d+)\)", cause)
     return ids[-1] if ids else "other"
 
 
