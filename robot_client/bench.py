@@ -57,7 +57,7 @@ def episode(url: str, cell: T.RobotCell, layout: int, cfg: RobotBenchConfig, gui
     """One lockstep episode; its record in the simulated benchmark's fields."""
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-    from sim_clients.benchmark.report import summarise
+    from sim_clients.loop import summarise
 
     from .arm import Arm
     from .camera import TwinCamera

@@ -1,17 +1,16 @@
 """The episode client: drives a cell's episodes against any openpi-protocol server.
 
-It speaks the openpi wire with the project's codec (`proxy.wire`), sends openpi's LIBERO keys
-(``observation/image``, ``observation/wrist_image``, ``observation/state``, ``prompt``) and,
-unless grounding is off, the oracle ``reguide/*`` side channel read from the simulator
-(docs/side-channel.md); for the diagnostic backbone, the simulator's state as
-``diagnostic/state`` (`backbones.habitual`). As openpi's LIBERO client does: 10 idle steps, then a replan
-every `replan_steps` actions, up to 520 steps; success is the cell's goal predicate.
-Images are rendered only when an observation is sent.
+`CellWorld` is this repository's world to the episode loop (`loop.run`: 10 idle steps, then a
+replan every `replan_steps` actions, up to 520 steps, as openpi's LIBERO client does). It
+sends openpi's LIBERO keys (``observation/image``, ``observation/wrist_image``,
+``observation/state``, ``prompt``) and, unless grounding is off, the oracle ``reguide/*`` side
+channel read from the simulator (docs/side-channel.md), or perception's; for the diagnostic
+backbone, the simulator's state as ``diagnostic/state`` (`backbones.habitual`). Success is the
+cell's goal predicate. Images are rendered only when an observation is sent.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,17 +20,15 @@ import numpy as np
 from proxy.side_channel import Entity, SideChannel, shape_of
 from stats.model import Clause
 
+from . import loop
 from .backbones.habitual import STATE_KEY, world_state
 from .cells import Cell, initial_state
 from .env import TabletopEnv
 from .errors import SimInputError
-from .link import open_link, query
 from .predicates import goal_holds
 from .record import entity_metadata
 from .video import Video, caption_of
 
-IDLE_STEPS = 10
-MAX_STEPS = 520
 IDLE_ACTION = np.r_[np.zeros(6), -1.0]
 
 
@@ -45,7 +42,7 @@ class EpisodeConfig:
     server: str
     replan_steps: int = 5
     grounding: bool | str = True
-    max_steps: int = MAX_STEPS
+    max_steps: int = loop.MAX_STEPS
     api_key: str | None = None
     diagnostic: bool = False  # also send the simulator's state, ``diagnostic/state`` (the habitual backbone reads it)
     refine: bool = True
@@ -83,10 +80,6 @@ def side_channel(env: TabletopEnv, cell: Cell, episode: str, step: int) -> SideC
 def task_clauses(cell: Cell) -> list[Clause]:
     """``reguide/task`` of a cell: each destination is the region entity of its area."""
     return [Clause(c.object, f"{c.destination}/{c.region}", relation=c.relation) for c in cell.task.clauses]
-
-
-def _lifted(env: TabletopEnv, cell: Cell, rest: dict[str, float]) -> bool:
-    return any(env.box(o)[0][2] > z + 0.03 for o, z in rest.items())
 
 
 def failure_stage(env: TabletopEnv, cell: Cell, lifted: bool) -> str:
@@ -137,71 +130,86 @@ def observation(env: TabletopEnv, cell: Cell, episode: str, step: int, grounding
     return obs
 
 
-def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv | None = None) -> dict[str, Any]:
-    """One episode of `cell` from its stored initial state `trial`; returns its JSON record."""
+class CellWorld(loop.World):
+    """One episode of a cell in `env`, reset to its stored initial state `trial`."""
+
+    def __init__(self, config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv) -> None:
+        self.config, self.cell, self.env = config, cell, env
+        env.reset(initial_state(cell, trial))
+        self.episode = f"{cell.name}-{trial}"
+        self.axis, self.grounding = cell.axis, grounding_source(config.grounding)
+        self.rest = {c.object: env.box(c.object)[0][2] for c in cell.task.clauses}
+        self.scene = None
+        self.errors: list[list[float]] = []
+        self.picks = all(c.relation != "push_toward" for c in cell.task.clauses)   # a push has no grasp to place
+        self.closes: list = []
+        self.closed = False
+        self.video = Video(f"{cell.name} trial {trial}") if config.video else None
+
+    def idle(self) -> None:
+        self.env.step(IDLE_ACTION)
+
+    def ready(self) -> None:
+        if not self.grounding.startswith("perception:"):
+            return
+        from perception import GroundingError
+
+        from .perception import PerceivedScene
+
+        try:
+            self.scene = PerceivedScene(self.env, self.cell, self.grounding.split(":", 1)[1], self.config.refine)
+        except GroundingError as exc:  # not registered, or unusable input: the episode fails; no fallback
+            raise loop.Aborted("registration", {"registration": str(exc)}) from None
+
+    def observation(self, step: int) -> dict[str, Any]:
+        obs = observation(self.env, self.cell, self.episode, step, self.config.grounding, self.config.diagnostic,
+                          self.scene)
+        if self.scene is not None:   # for the report only: the estimates against the simulator
+            self.errors.append(scene_error(self.env, self.cell, self.scene))
+        return obs
+
+    def replied(self, info: dict | None) -> None:
+        if self.scene is not None:
+            self.scene.reply(self.env, info)
+
+    def acting(self, action: np.ndarray, step: int) -> None:
+        if self.picks and action[6] > 0 and not self.closed:   # the gripper command turns to close (+1, as LIBERO's)
+            self.closes.append(close_site(self.env, self.cell, step))
+        self.closed = bool(action[6] > 0)
+
+    def step(self, action: np.ndarray) -> None:
+        self.env.step(action)
+
+    def stepped(self, info: dict | None) -> None:
+        if self.video is not None:
+            self.video.add(self.env.render("agentview"), self.env.render("wrist"), caption_of(info))
+
+    def success(self) -> bool:
+        return goal_holds(self.env, self.cell.task.clauses)
+
+    def lifted(self) -> bool:
+        return any(self.env.box(o)[0][2] > z + loop.LIFTED for o, z in self.rest.items())
+
+    def failure_stage(self, lifted: bool) -> str:
+        return failure_stage(self.env, self.cell, lifted)
+
+    def extras(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"closes": self.closes} if self.picks else {}
+        if self.video is not None:
+            out["video"] = str(self.video.write(Path(self.config.video)))
+        if self.scene is not None:
+            s = self.scene
+            out |= {"registrations": s.registrations,
+                    "estimate_errors_m": [round(e, 4) for row in self.errors for e in row],
+                    "updates": [[u.name, u.source, round(u.shift, 4), u.accepted] for u in s.estimates.updates]}
+        return out
+
+
+def run_episode(config: EpisodeConfig, cell: Cell, trial: int, env: TabletopEnv | None = None) -> loop.EpisodeRecord:
+    """One episode of `cell` from its stored initial state `trial`; its run record."""
     env = env if env is not None and env.layout == cell.task.layout else TabletopEnv(cell.task.layout)
-    env.reset(initial_state(cell, trial))
-    episode = f"{cell.name}-{trial}"
-    start = time.perf_counter()
-    infos, query_s, sim_s, errors = [], [], 0.0, []
-    success, steps, lifted = False, 0, False
-    rest = {c.object: env.box(c.object)[0][2] for c in cell.task.clauses}
-    with open_link(config.server, config.api_key) as (ws, _):
-        for _ in range(IDLE_STEPS):
-            env.step(IDLE_ACTION)
-        scene = None
-        source = grounding_source(config.grounding)
-        if source.startswith("perception:"):
-            from perception import GroundingError
-
-            from .perception import PerceivedScene
-
-            try:
-                scene = PerceivedScene(env, cell, source.split(":", 1)[1], config.refine)
-            except GroundingError as exc:  # not registered, or unusable input: the episode fails; no fallback
-                return _record(cell, trial, False, 0, "registration", start, query_s, 0.0, infos) | {
-                    "registration": str(exc), "grounding": source}
-        pending: list[np.ndarray] = []
-        closes, closed = [], False
-        video = Video(f"{cell.name} trial {trial}") if config.video else None
-        picks = all(c.relation != "push_toward" for c in cell.task.clauses)   # a push has no grasp to place
-        while steps < config.max_steps:
-            if not pending:
-                obs = observation(env, cell, episode, IDLE_STEPS + steps, config.grounding, config.diagnostic,
-                                  scene)
-                if scene is not None:   # for the report only: the estimates against the simulator
-                    errors.append(scene_error(env, cell, scene))
-                pending, info, seconds = query(ws, obs, config.replan_steps)
-                query_s.append(seconds)
-                infos.append(info)
-                if scene is not None:
-                    scene.reply(env, info)
-            action = pending.pop(0)
-            if picks and action[6] > 0 and not closed:   # the gripper command turns to close (+1, as LIBERO's)
-                closes.append(close_site(env, cell, steps))
-            closed = bool(action[6] > 0)
-            t = time.perf_counter()
-            env.step(action)
-            steps += 1
-            lifted = lifted or _lifted(env, cell, rest)
-            done = goal_holds(env, cell.task.clauses)
-            sim_s += time.perf_counter() - t
-            if video is not None:
-                video.add(env.render("agentview"), env.render("wrist"), caption_of(infos[-1]))
-            if done:
-                success = True
-                break
-    record = _record(cell, trial, success, steps, None if success else failure_stage(env, cell, lifted), start,
-                     query_s, sim_s, infos)
-    if picks:
-        record["closes"] = closes
-    if video is not None:
-        record["video"] = str(video.write(Path(config.video)))
-    if scene is None:
-        return record | {"grounding": source}
-    return record | {"grounding": source, "registrations": scene.registrations,
-                     "estimate_errors_m": [round(e, 4) for row in errors for e in row],
-                     "updates": [[u.name, u.source, round(u.shift, 4), u.accepted] for u in scene.estimates.updates]}
+    world = CellWorld(config, cell, trial, env)
+    return loop.run(world, cell.name, trial, config.server, config.replan_steps, config.max_steps, config.api_key)
 
 
 def scene_error(env: TabletopEnv, cell: Cell, scene) -> list[float]:
@@ -211,20 +219,3 @@ def scene_error(env: TabletopEnv, cell: Cell, scene) -> list[float]:
     names = {n for c in cell.task.clauses for n in (c.object, c.destination)} - {held}
     return [float(np.linalg.norm(scene.poses[n][0][:2] - env.box(n)[0][:2])) for n in sorted(names)
             if n in scene.poses]
-
-
-def _record(cell: Cell, trial: int, success: bool, steps: int, stage: str | None, start: float, query_s: list,
-            sim_s: float, infos: list) -> dict[str, Any]:
-    return {
-        "cell": cell.name,
-        "axis": cell.axis,
-        "trial": trial,
-        "success": success,
-        "steps": steps,
-        "failure_stage": stage,
-        "wall_s": round(time.perf_counter() - start, 3),
-        "queries": len(query_s),
-        "query_ms_median": round(float(np.median(query_s)) * 1e3, 3) if query_s else None,
-        "sim_ms_per_step": round(sim_s / max(steps, 1) * 1e3, 3),
-        "reguide": infos,
-    }

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -184,3 +185,56 @@ def test_after_a_release_outside_the_destination_the_carry_budget_is_kept(stats)
     away["reguide/entities"][0]["pos"] = np.array([0.0, -0.1, 0.02])
     engine.observe(away)
     assert engine.phase is Phase.APPROACH and engine.budgets[(0, True)] == 1
+
+
+# -- what each phase holds, the strategies, the triggers --------------------------------------
+
+
+def test_a_transport_carries_the_state_it_returns_to_and_each_reply_names_its_trigger(stats):
+    from proxy.guidance.triggers import Trigger
+    from sim_clients.loop import trigger
+
+    ids = {t.id for t in Trigger}
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE))
+    side = _side()
+    engine.observe(side)
+    d = engine.on_chunk(_toward(engine, side["reguide/ee_pos"], (-0.15, 0.0, 0.06)))
+    assert engine.transport.back is Phase.APPROACH and engine.corridor is None
+    assert d.info["trigger"] in ids and d.info["trigger"] == trigger(d.info["cause"])
+    carried = _lifted_engine(stats)
+    carried.observe(_carry_side((0.1, 0.0, 0.15)))
+    carried.on_chunk(_toward(carried, (0.1, 0.0, 0.15), (0.1, 0.0, 0.15)))
+    ee = _head_for_dish_2(carried, np.array([0.1, 0.0, 0.15]), 2)
+    carried.observe(_carry_side(ee))
+    d = carried.on_chunk(_toward(carried, ee, (-0.2, 0.25, 0.15)))   # the third chunk heading for dish_2
+    assert carried.phase is Phase.PLACEMENT and carried.transport.back is Phase.CARRY
+    assert d.info["trigger"] == "S5" == trigger(d.info["cause"])
+
+
+@pytest.mark.parametrize("spec, names", [
+    ("", {"approach": "ApproachMonitor", "carry": "CarryMonitor", "binding": "Commitment", "rivals": "Rivals",
+          "targets": "Demonstrated", "planner": "Planner", "assist": "Assist"}),
+    ("A1", {"approach": "NaiveApproach", "carry": "NaiveCarry", "rivals": "NoRivals", "targets": "Fixed",
+            "assist": "NaiveAssist"}),
+    ("A2", {"rivals": "NoRivals", "binding": "Commitment"}),
+    ("A3", {"binding": "Proximity", "approach": "ApproachMonitor"}),
+    ("A4", {"targets": "Fixed", "rivals": "Rivals"}),
+    ("A5", {"planner": "Clipped"}),
+    ("A6", {"assist": "Unassisted"}),
+    ("A1,A6", {"assist": "Unassisted", "approach": "NaiveApproach"}),
+])
+def test_ablations_pick_their_strategies_once(stats, spec, names):
+    engine = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE, ablations=Ablations.parse(spec)))
+    picked = {k: getattr(v, "__name__", type(v).__name__) for k, v in vars(engine.do).items()}
+    assert {k: picked[k] for k in names} == names
+
+
+def test_no_decision_code_asks_which_ablation_runs():
+    """Only `ablations.py` knows the ids; the engine reads `config.ablations` once, to build."""
+    for path in CORE.glob("*.py"):
+        if path.name == "ablations.py":
+            continue
+        text = path.read_text()
+        assert ".ids" not in text and not any(f'"A{i}" in' in text for i in range(1, 7)), path.name
+        assert not re.search(r"\bab\.|\.ab\b", text), path.name
+        assert text.count("config.ablations") == (path.name == "engine.py"), path.name

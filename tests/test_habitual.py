@@ -4,6 +4,8 @@ process; bare it replays the habit, through the real proxy ReGuide rebinds it.""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from proxy.procs import start_proxy
@@ -131,3 +133,22 @@ def test_the_tolerance_floor_raises_only_the_horizontal_tolerances_below_it(stat
     for bad in ({"tolerance_floor": 0.02}, {"tolerance_floor": -0.01, "stats": str(stats_path)}):
         with pytest.raises(ConfigError, match="--tolerance-floor"):
             ProxyConfig(upstreams=("ws://localhost:1",), **bad)
+
+
+def test_a_run_record_and_its_benchmark_record_are_episode_records_and_read_back(habitual, tmp_path):
+    """One episode loop (`sim_clients.loop`) for both worlds; its typed record is what a
+    benchmark logs and reads back (a torn last line dropped, another bad line named)."""
+    from sim_clients.errors import SimInputError
+    from sim_clients.loop import REQUIRED, read_log, summarised
+
+    config = EpisodeConfig(server=habitual.url, replan_steps=5, grounding=False, diagnostic=True)
+    record = run_episode(config, get_cell("O2"), 0)
+    assert REQUIRED <= set(record) and record["grounding"] == "none" and len(record["reguide"]) == record["queries"]
+    logged = summarised(record, "bare")
+    assert "reguide" not in logged and logged["method"] == "bare" and logged["timeline"] == []  # bare: no maps
+    log = tmp_path / "episodes.jsonl"
+    log.write_text(json.dumps(logged) + "\n" + json.dumps(logged)[:40])
+    assert read_log(log) == [logged]
+    log.write_text(json.dumps({"cell": "O2"}) + "\n")
+    with pytest.raises(SimInputError, match="line 1: not an episode record .*axis"):
+        read_log(log)

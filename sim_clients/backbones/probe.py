@@ -27,7 +27,8 @@ from .. import hand
 from ..cells import Cell, initial_state
 from ..demonstrator import Demonstrator
 from ..env import Pose, TabletopEnv
-from ..episode import IDLE_ACTION, IDLE_STEPS, observation
+from ..episode import IDLE_ACTION, observation
+from ..loop import IDLE_STEPS
 
 HOVER = 0.07
 """Height of the residual probe's start over the object's top [m] (the demonstrator hovers 6-11 cm)."""

@@ -34,7 +34,8 @@ from stats.schema import load
 
 from ..cells import Cell, initial_state, select
 from ..env import TabletopEnv
-from ..episode import IDLE_ACTION, IDLE_STEPS
+from ..episode import IDLE_ACTION
+from ..loop import IDLE_STEPS
 from ..progress import bar
 
 REPLANS = 20

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from collections import Counter
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..axes import AXES  # noqa: E402
+from ..loop import EpisodeRecord, trigger  # noqa: E402
 from .stats_tests import mcnemar, paired_bootstrap, wilson, wilson_bounds  # noqa: E402
 
 COMPOSITIONAL = AXES[1:]
@@ -20,23 +20,7 @@ COMPOSITIONAL = AXES[1:]
 training tasks'), as the robot protocol does."""
 
 
-def summarise(replies: list[dict | None]) -> dict:
-    """What the report reads of an episode's reply infos: transports started, replans under
-    transport by cause, guidance time per replan, the mode of each replan, the first hand-back's
-    stage and the replans the replacement study replaced."""
-    infos = [i for i in replies if i]
-    return {
-        "transports": sum("started" in i.get("event", "") for i in infos),
-        "causes": dict(Counter(i["cause"] for i in infos if i.get("mode") == "transport")),
-        "guidance_ms": [i.get("guidance_ms", 0.0) for i in infos],
-        "timeline": [i.get("mode", "") for i in infos],
-        "triggers": [i.get("trigger") or trigger(i["cause"]) if i.get("mode") == "transport" else "" for i in infos],
-        "first_hand_back": next((i["first_hand_back"] for i in infos if "first_hand_back" in i), None),
-        "replaced_replans": sum("replaced" in i for i in infos),
-    }
-
-
-def collect(records: list[dict], methods: list[str], cells: list[tuple[str, str]]) -> dict:
+def collect(records: list[EpisodeRecord], methods: list[str], cells: list[tuple[str, str]]) -> dict:
     """The results' ``methods`` table from episode records: per method, per cell (name, axis),
     its successes, trials and episodes in trial order."""
     table = {}
@@ -51,13 +35,6 @@ def collect(records: list[dict], methods: list[str], cells: list[tuple[str, str]
 
 def _episodes(cells: dict, axis: str | None = None) -> list[dict]:
     return [e for c in cells.values() if axis is None or c["axis"] == axis for e in c["episodes"]]
-
-
-def trigger(cause: str) -> str:
-    """The mechanism id of a cause: its last ``(S4)``-like tag, or ``other`` (a reply's own
-    ``trigger`` says it since the engine's triggers became an enum; older runs have only this)."""
-    ids = re.findall(r"\(([SGAU]\d+)\)", cause)
-    return ids[-1] if ids else "other"
 
 
 def _triggers(eps: list[dict]) -> Counter:

@@ -37,8 +37,9 @@ from ..cell_files import load as load_cells
 from ..cells import Cell, get_cell, select
 from ..episode import EpisodeConfig, run_episode
 from ..errors import SimInputError
+from ..loop import EpisodeRecord, read_log, summarised
 from ..progress import bar
-from .report import collect, summarise
+from .report import collect
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -149,7 +150,7 @@ def _config(cfg: BenchConfig) -> dict:
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.__dict__.items()}
 
 
-def _resumed(cfg: BenchConfig, log: Path) -> list[dict]:
+def _resumed(cfg: BenchConfig, log: Path) -> list[EpisodeRecord]:
     """The episodes an earlier run of the same configuration logged (a torn last line is
     dropped); without --resume, none, and the log starts afresh."""
     if not cfg.resume or not log.exists():
@@ -162,28 +163,22 @@ def _resumed(cfg: BenchConfig, log: Path) -> list[dict]:
     if changed:
         raise SimInputError(f"--resume: {log} was written with other {', '.join(changed)} "
                          f"({', '.join(f'{k}={header.get(k)!r}' for k in changed)}); use another --out")
-    records = []
-    for line in lines[1:]:
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            break  # the run was killed while writing it
+    records = read_log(log, skip=1)
     with log.open("w") as f:  # rewrite without a torn line
         f.write(lines[0] + "\n" + "".join(json.dumps(r) + "\n" for r in records))
     return records
 
 
-def _episode(job: tuple) -> dict:
+def _episode(job: tuple) -> EpisodeRecord:
     method, url, grounding, cell_name, trial, replan, max_steps, cells_file, diagnostic, refine, video = job
     cell = load_cells(Path(cells_file))[cell_name] if cells_file else get_cell(cell_name)
     record = run_episode(EpisodeConfig(server=url, replan_steps=replan, grounding=grounding, max_steps=max_steps,
                                        diagnostic=diagnostic, refine=refine, video=video), cell,
                          trial)
-    replies = record.pop("reguide")
-    return record | {"method": method} | summarise(replies)
+    return summarised(record, method)
 
 
-def _episodes(cfg: BenchConfig, jobs: list[tuple]) -> Iterator[dict]:
+def _episodes(cfg: BenchConfig, jobs: list[tuple]) -> Iterator[EpisodeRecord]:
     """Each job's record as it finishes: from local worker processes, or from Ray tasks."""
     if cfg.ray is None:
         with mp.get_context("spawn").Pool(cfg.workers) as pool:

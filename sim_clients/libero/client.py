@@ -1,8 +1,9 @@
 """The LIBERO client: openpi's LIBERO example loop, plus the oracle side channel.
 
-As openpi's ``examples/libero/main.py`` does: reset, set the stored initial state, 10 idle
-steps (``[0, 0, 0, 0, 0, 0, -1]``), then an observation every `replan_steps` actions with the
-two 256 px images rotated 180 degrees and resized with padding to 224, the 8-D state (TCP
+`CellEpisode` is a LIBERO cell to the episode loop (`loop.run`), as openpi's
+``examples/libero/main.py`` runs it: reset, set the stored initial state, 10 idle steps
+(``[0, 0, 0, 0, 0, 0, -1]``), then an observation every `replan_steps` actions with the two
+256 px images rotated 180 degrees and resized with padding to 224, the 8-D state (TCP
 position, its rotation vector, the two finger positions) and the prompt, up to 520 steps;
 success is LIBERO's own goal check. With grounding on, the observation also carries the
 ``reguide/*`` keys read from the simulator (`world.LiberoWorld.side_channel`).
@@ -23,16 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import loop
 from ..benchmark import report
 from ..errors import SimInputError
-from ..link import open_link, query
 from ..progress import bar
 from . import scripted
 from .cells import LiberoCell, bddl_path, habitual_goal, initial_states
 from .world import IDLE, LiberoWorld, Render
 
-IDLE_STEPS = 10
-MAX_STEPS = 520
 IMAGE_SIZE = 224
 
 
@@ -41,7 +40,7 @@ class BenchConfig:
     cells: list[LiberoCell]
     trials: int = 50
     replan_steps: int = 5
-    max_steps: int = MAX_STEPS
+    max_steps: int = loop.MAX_STEPS
     api_key: str | None = None
     out: Path | None = None
     render: Render = field(default_factory=Render)
@@ -85,60 +84,56 @@ def scripted_view(world: LiberoWorld, cell: LiberoCell, episode: str, which: str
                         for relation, obj, target in placements]}
 
 
-def run_episode(world: LiberoWorld, cell: LiberoCell, trial: int, server: str, cfg: BenchConfig,
-                grounding: bool, method: str = "run") -> dict:
-    """One episode of `cell` from its stored state `trial` (under its seed); its record. The
+class CellEpisode(loop.World):
+    """One episode of `cell` in `world`, from its stored state `trial` (under its seed). The
     episode's id names the method too: a stateful policy serving several methods (the scripted
     one) must not take one method's episode for another's."""
-    stored, seeds = initial_states(cell)
-    world.reset(stored[trial], seed=int(seeds[trial]))
-    episode = f"{cell.name}-{trial}-{method}"
-    start = time.perf_counter()
-    objects = [c["object"] for c in world.clauses()]
-    rest = {o: world.box(o)[0][2] for o in objects}
-    infos, query_s, sim_s = [], [], 0.0
-    success, steps, lifted = False, 0, False
-    with open_link(server, cfg.api_key) as (ws, _):
-        for _ in range(IDLE_STEPS):
-            world.step(IDLE)
-        pending: list[np.ndarray] = []
-        while steps < cfg.max_steps:
-            if not pending:
-                obs = observation(world, cell, episode, IDLE_STEPS + steps, grounding, cfg.diagnostic)
-                pending, info, seconds = query(ws, obs, cfg.replan_steps)
-                query_s.append(seconds)
-                infos.append(info)
-            t = time.perf_counter()
-            world.step(pending.pop(0))
-            steps += 1
-            lifted = lifted or any(world.box(o)[0][2] > z + 0.03 for o, z in rest.items())
-            done = world.success()
-            sim_s += time.perf_counter() - t
-            if done:
-                success = True
-                break
-    stage = None if success else failure_stage(world, lifted)
-    return {"cell": cell.name, "axis": cell.axis, "trial": trial, "success": success, "steps": steps,
-            "failure_stage": stage, "wall_s": round(time.perf_counter() - start, 3), "queries": len(query_s),
-            "query_ms_median": round(float(np.median(query_s)) * 1e3, 3) if query_s else None,
-            "sim_ms_per_step": round(sim_s / max(steps, 1) * 1e3, 3),
-            "grounding": "oracle" if grounding else "none"} | report.summarise(infos)
+
+    def __init__(self, world: LiberoWorld, cell: LiberoCell, trial: int, cfg: BenchConfig, grounding: bool,
+                 method: str) -> None:
+        self.world, self.cell, self.cfg, self.send_side = world, cell, cfg, grounding
+        stored, seeds = initial_states(cell)
+        world.reset(stored[trial], seed=int(seeds[trial]))
+        self.episode = f"{cell.name}-{trial}-{method}"
+        self.axis, self.grounding = cell.axis, "oracle" if grounding else "none"
+        self.rest = {o: world.box(o)[0][2] for o in (c["object"] for c in world.clauses())}
+
+    def idle(self) -> None:
+        self.world.step(IDLE)
+
+    def observation(self, step: int) -> dict:
+        return observation(self.world, self.cell, self.episode, step, self.send_side, self.cfg.diagnostic)
+
+    def step(self, action: np.ndarray) -> None:
+        self.world.step(action)
+
+    def success(self) -> bool:
+        return self.world.success()
+
+    def lifted(self) -> bool:
+        return any(self.world.box(o)[0][2] > z + loop.LIFTED for o, z in self.rest.items())
+
+    def failure_stage(self, lifted: bool) -> str:
+        """``grasp`` (never lifted), ``carry`` (lifted, not over its destination), ``after arrival``."""
+        if not lifted:
+            return "grasp"
+        for c in self.world.clauses():
+            centre, _ = self.world.box(c["object"])
+            d_centre, d_half = self.world.box(c["destination"])
+            if not np.all(np.abs(centre[:2] - d_centre[:2]) <= d_half[:2]):
+                return "carry"
+        return "after arrival"
 
 
-def failure_stage(world: LiberoWorld, lifted: bool) -> str:
-    """Where a failed episode stopped (for the report): ``grasp`` (never lifted), ``carry``
-    (lifted, not over its destination), ``after arrival``."""
-    if not lifted:
-        return "grasp"
-    for c in world.clauses():
-        centre, _ = world.box(c["object"])
-        d_centre, d_half = world.box(c["destination"])
-        if not np.all(np.abs(centre[:2] - d_centre[:2]) <= d_half[:2]):
-            return "carry"
-    return "after arrival"
+def run_episode(world: LiberoWorld, cell: LiberoCell, trial: int, server: str, cfg: BenchConfig,
+                grounding: bool, method: str = "run") -> loop.EpisodeRecord:
+    """One episode of `cell` from its stored state `trial`; its benchmark record."""
+    episode = CellEpisode(world, cell, trial, cfg, grounding, method)
+    return loop.summarised(loop.run(episode, cell.name, trial, server, cfg.replan_steps, cfg.max_steps,
+                                    cfg.api_key), method)
 
 
-def _episodes(cfg: BenchConfig, servers: dict[str, tuple[str, bool]], done: set) -> Iterator[dict]:
+def _episodes(cfg: BenchConfig, servers: dict[str, tuple[str, bool]], done: set) -> Iterator[loop.EpisodeRecord]:
     """Every (cell, trial, method) not in `done`, one world per cell; yields the records."""
     for cell in cfg.cells:
         todo = [(t, m) for t in range(cfg.trials) for m in servers if (m, cell.name, t) not in done]
@@ -148,7 +143,7 @@ def _episodes(cfg: BenchConfig, servers: dict[str, tuple[str, bool]], done: set)
         try:
             for trial, method in todo:
                 url, grounding = servers[method]
-                yield run_episode(world, cell, trial, url, cfg, grounding, method) | {"method": method}
+                yield run_episode(world, cell, trial, url, cfg, grounding, method)
         finally:
             world.close()
 
@@ -160,7 +155,7 @@ def _check_trials(cfg: BenchConfig) -> None:
             raise SimInputError(f"--trials {cfg.trials}: cell {cell.name} stores {n} initial states")
 
 
-def run(cfg: BenchConfig, server: str, grounding: bool = True) -> list[dict]:
+def run(cfg: BenchConfig, server: str, grounding: bool = True) -> list[loop.EpisodeRecord]:
     """Episodes against one server, one line each; with an output folder, a one-method bench
     (method ``run``: resumed from its ``episodes.jsonl``, with the report)."""
     if cfg.out is not None:
@@ -185,8 +180,7 @@ def bench(cfg: BenchConfig, routes: dict[str, tuple[str, bool]]) -> dict:
     wanted = {(m, c.name, t) for c in cfg.cells for t in range(cfg.trials) for m in methods}
     records = []
     if log.exists():
-        records = [r for r in map(json.loads, log.read_text().splitlines())
-                   if (r["method"], r["cell"], r["trial"]) in wanted]
+        records = [r for r in loop.read_log(log) if (r["method"], r["cell"], r["trial"]) in wanted]
         print(f"resuming: {len(records)} of {len(wanted)} episodes kept from {log}", file=sys.stderr)
     done = {(r["method"], r["cell"], r["trial"]) for r in records}
     start = time.time()
