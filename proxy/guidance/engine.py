@@ -1,9 +1,13 @@
 """The per-session guidance of Algorithm 1 (paper Sec. 3, App. A), as an explicit state machine.
 
-The engine's state is a `phases.Phase` (the flow of Algorithm 1 for the active clause) and a
-`phases.Interaction` (P3); `phases.TRANSITIONS` lists every change of phase, and `Machine.go`,
-called only from this module, refuses any other. The mechanisms are the components of
-`monitors` and `planner`; the engine feeds them, reads their verdicts and changes the phase.
+The engine's state is a `phases.Phase` (the flow of Algorithm 1 for the active clause), with
+what exists only in that phase in its state object (`phases.Descent`, `Moving`, `Placing`,
+`Pushing`, `Arming`; a transport carries the state it returns to), and a `phases.Interaction`
+(P3); `phases.TRANSITIONS` lists every change of phase, and `Machine.go`, called only from this
+module, refuses any other. The mechanisms are the components of `monitors` and `planner`; the
+engine feeds them, reads their verdicts (a `triggers.Cause` for a transport) and changes the
+phase. What an ablation replaces is picked once, at construction (`ablations.Strategies`, kept
+as `do`); the gains travel as one `gains.Gains`.
 
 Driver contract (the proxy's session is the driver; `phases.Contract` enforces it, raising
 `DriverOrderError`):

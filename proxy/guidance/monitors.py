@@ -8,6 +8,9 @@ changes the engine's phase (only `engine.GuidanceEngine` does, through `phases.M
 * `ApproachMonitor`: wrong binding, posture mismatch, failure to bind, unseen object (S4, S6-S8).
 * `CarryMonitor`: destination mismatch (S5) and the carry's own failure to progress (G11).
 * `PlacementWatch`: the completion certificates while the policy places (G11).
+
+Under A1 the engine is built with `NaiveApproach` and `NaiveCarry` instead; what the commitment
+test decides (A3) and the watch set (A2) are strategies the monitors are handed (`strategies`).
 """
 
 from __future__ import annotations
