@@ -1,9 +1,9 @@
 """Refinement during motion (the grounding appendix, the robot's protocol): the base camera's
 registration is the base estimate of every instance; a view from the wrist camera, paired with
-the tool pose at its capture time, refines an instance in view, and a fix is accepted only
-within `GATES` of the base estimate; when a transport arrives the target is measured once more
-and moved toward the measurement by at most `ARRIVAL_STEP`. Every update is logged, for the
-figures of how far the targets moved.
+the tool pose at its capture time, refines an instance in view that the hand does not reach
+into (`hand_overlaps`), and a fix is accepted only within `GATES` of the base estimate; when a
+transport arrives the target is measured once more and moved toward the measurement by at
+most `ARRIVAL_STEP`. Every update is logged, for the figures of how far the targets moved.
 """
 
 from __future__ import annotations
@@ -97,6 +97,19 @@ class Estimates:
         moved = float(np.linalg.norm(step[:2]))
         self.updates.append(Update(name, "arrival", moved, True))
         return moved
+
+
+def hand_overlaps(world_from_tool: np.ndarray, lo: np.ndarray, hi: np.ndarray, centre: np.ndarray,
+                  half: np.ndarray) -> bool:
+    """Whether the hand's box [lo, hi] (tool frame) overlaps a box (centre, half-extents; world
+    axes), both taken as boxes of the world axes (the hand's the hull of its turned corners): a
+    view cuts the hand's pixels out (`without_tool`), so what it then sees of an instance the
+    hand reaches into is only its rim, off its centre."""
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    t = np.asarray(world_from_tool, dtype=float)
+    world = corners @ t[:3, :3].T + t[:3, 3]
+    c, h = np.asarray(centre), np.asarray(half)
+    return bool(np.all(world.min(axis=0) <= c + h) and np.all(world.max(axis=0) >= c - h))
 
 
 def without_tool(depth: np.ndarray, camera: Camera, world_from_tool: np.ndarray, lo: np.ndarray,

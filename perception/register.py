@@ -84,6 +84,7 @@ class Registered:
     segment: int         # the index of its segment
     cost: float
     yaw: float = 0.0     # [rad] its turn about the vertical, in (-pi/2, pi/2] (0 for a square footprint)
+    bottom: float = 0.0  # [m] the Q.05 height of its segment's points over the table (`Segment.bottom`)
 
 
 def _cost(d: Declared, s: Segment) -> float:
@@ -122,7 +123,7 @@ def register(segments: list[Segment], plane: Plane, declared: list[Declared],
                 continue
             d, s = declared[i], segments[j]
             out[d.name] = Registered(d.name, _position(d, s, plane), half_extents(d), int(j), float(cost[i, j]),
-                                     _yaw(d, s, plane))
+                                     _yaw(d, s, plane), s.bottom)
     missing = [n for n in required if n not in out]
     if missing:
         raise RegistrationError(f"not registered: {', '.join(missing)} (no segment passes the gates of its "

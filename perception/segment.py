@@ -55,6 +55,7 @@ class Segment:
     points: np.ndarray       # (n, 3) [m]
     label: str | None = None   # the phrase of the image detection it came from (None: depth alone)
     score: float = 1.0         # that detection's confidence in [0, 1]
+    bottom: float = 0.0        # [m] Q.05 of its heights over the table (near 0 for what rests on it)
 
 
 def table_plane(points: np.ndarray) -> Plane:
@@ -116,8 +117,9 @@ def _segment(pix: np.ndarray, flat: np.ndarray, height: np.ndarray, colours: np.
     over the table (H, W) and colours (N, 3)."""
     pts = flat[pix]
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    return Segment(pix, float(np.quantile(height.ravel()[pix], 0.95)), _footprint(pts[:, :2]), (lo + hi) / 2,
-                   (hi - lo) / 2, colours[pix].mean(axis=0), pts)
+    bottom, top = np.quantile(height.ravel()[pix], [0.05, 0.95])
+    return Segment(pix, float(top), _footprint(pts[:, :2]), (lo + hi) / 2, (hi - lo) / 2, colours[pix].mean(axis=0),
+                   pts, bottom=float(bottom))
 
 
 CHROMA_MATCH, DARK = 0.05, 0.15

@@ -6,16 +6,21 @@ The same tracker serves the simulated episode client and the robot client; what 
 - **Registration** from the base RGB-D at the start (strict: the instructed object and
   destination must register; `RegistrationError` otherwise): the base estimates.
 - **A held object** moves with the hand: a grasp is taken once the fingers have closed from the
-  widest they opened near an object (`GRASP_MARGIN`), at the object's offset in the tool frame;
-  it is let go when they open again past the narrowest since. A pushed object is never held.
+  widest they opened since the TCP came into the object's box (`GRASP_MARGIN`, `Reach`), at the
+  object's offset in the tool frame; it is let go when they open again past the narrowest
+  since. A pushed object is never held.
 - **A grasp that missed**: once the hand has lifted past what the height gate could take for
-  resting (`LIFT_CHECK`), a fresh base view checks that the object left its place.
+  resting (`LIFT_CHECK`), or moved as far aside, a fresh base view checks that the object left
+  its place: a segment
+  still there whose bottom rose by half the hand's lift is the object in the hand (a tall one,
+  whose lower part stays in the same column), not a miss.
 - **Re-registration** while the hand is near an object it does not hold, or has just let go:
   each instance takes the segment nearest its estimate, gated (`refine.GATES`); an instance under
   the hand (occluded) keeps its last pose, and an object no segment registers (it rests on a
   fixture) has its height measured from the depth over it.
 - **The wrist** (the robot's protocol, `refine`): at every observation the wrist view, posed by
-  the tool pose at capture and the hand-eye transform, refines the instances wholly in it; when
+  the tool pose at capture and the hand-eye transform, refines the instances wholly in it that
+  the hand does not reach into (their rim alone is left once the hand is cut out); when
   the proxy reports a transport landed, the stage's target is measured once more and corrected
   by at most 60 mm.
 """
@@ -30,7 +35,7 @@ import numpy as np
 from .camera import Camera
 from .detect import Detector
 from .errors import GroundingError
-from .refine import GATES, Estimates, in_view, without_tool
+from .refine import GATES, Estimates, hand_overlaps, in_view, without_tool
 from .register import HEIGHT_GATE, Declared, Registered, half_extents, register
 from .scene import phrased, scene_segments
 from .segment import MIN_PIXELS
@@ -53,13 +58,34 @@ than the registration's height gate allows for it), the base view checks that th
 the table with it (a grasp that missed leaves it there)."""
 
 
-def takes_hold(tcp: np.ndarray, opening: float, widest: float, centre: np.ndarray, half: np.ndarray,
-               short_side: float) -> bool:
-    """Whether the hand holds the object of box `centre`, `half` (world [m]) now: its TCP in
-    the box grown by `GRASP_MARGIN`, its fingers closed by that from the `widest` they opened
-    and no wider than the object's `short_side` and that margin."""
-    inside = np.all(np.abs(tcp - centre) <= float(np.max(half)) + GRASP_MARGIN)
-    return bool(inside and opening <= widest - GRASP_MARGIN and opening <= short_side + GRASP_MARGIN)
+def in_grasp_box(tcp: np.ndarray, centre: np.ndarray, half: np.ndarray) -> bool:
+    """The TCP is in the object's box (`centre`, world half-extents `half` [m]) grown by
+    `GRASP_MARGIN`."""
+    return bool(np.all(np.abs(np.asarray(tcp) - centre) <= np.asarray(half) + GRASP_MARGIN))
+
+
+def closed_on(opening: float, widest: float, short_side: float) -> bool:
+    """The fingers have closed by `GRASP_MARGIN` from the `widest` they opened, to no wider than
+    the object's `short_side` and that margin."""
+    return opening <= widest - GRASP_MARGIN and opening <= short_side + GRASP_MARGIN
+
+
+class Reach:
+    """The widest the fingers opened since the TCP entered each object's grasp box
+    (`in_grasp_box`), from which `closed_on` counts: a hand that comes in with its fingers already
+    closed (a policy that closed them in the air beside the object) has not closed on it."""
+
+    def __init__(self) -> None:
+        self._widest: dict[str, float] = {}
+
+    def widest(self, name: str, tcp: np.ndarray, opening: float, centre: np.ndarray, half: np.ndarray
+               ) -> float | None:
+        """The widest opening since the TCP entered `name`'s grasp box, None while it is outside."""
+        if not in_grasp_box(tcp, centre, half):
+            self._widest.pop(name, None)
+            return None
+        self._widest[name] = max(self._widest.get(name, opening), opening)
+        return self._widest[name]
 
 
 def lets_go(opening: float, narrowest: float) -> bool:
@@ -96,6 +122,7 @@ class Hold:
     narrowest: float
     rest: np.ndarray | None
     grasp_z: float
+    grasp_xy: np.ndarray | None = None   # where the TCP was, seen from above, at the grasp
 
 
 def box_half(d: Declared, yaw: float) -> np.ndarray:
@@ -118,7 +145,7 @@ class Tracker:
         self.held: Hold | None = None
         self.registrations = 0
         self.plane = None
-        self._widest = 0.0   # the widest finger opening seen: a grasp is taken once they closed from it
+        self.reach = Reach()   # a grasp is taken once the fingers closed from the widest they opened at it
         self._register(strict=True)
 
     @property
@@ -142,13 +169,14 @@ class Tracker:
         return reg, cam.back_project(depth)
 
     def _wrist_view(self, names=None) -> dict[str, Registered]:
-        """The instances (of `names`, or all) wholly in the wrist camera's view and not held,
-        registered from its RGB-D on the base registration's table plane."""
+        """The instances (of `names`, or all) wholly in the wrist camera's view, not held and not
+        reached into by the hand, registered from its RGB-D on the base registration's table plane."""
         rgb, depth, cam, tool = self.rig.view("wrist")
         depth = without_tool(depth, cam, tool, *self.rig.hand_box)
         held = self.held.name if self.held is not None else None
         view = [d for n, d in self.declared.items() if n in self.poses and n != held and (names is None or n in names)
-                and in_view(cam, self.poses[n][0], box_half(d, self.poses[n][1]))]
+                and in_view(cam, self.poses[n][0], box_half(d, self.poses[n][1]))
+                and not hand_overlaps(tool, *self.rig.hand_box, self.poses[n][0], box_half(d, self.poses[n][1]))]
         if not view:
             return {}
         try:
@@ -221,7 +249,8 @@ class Tracker:
         it, or it slipped out). Then it keeps that registered pose."""
         share = HEIGHT_GATE[1]   # lifted beyond what the height gate could take for resting on the table
         lift = max(LIFT_CHECK, share * self.declared[hold.name].height) + LIFT_CHECK / 2
-        if hold.rest is None or tcp[2] < hold.grasp_z + lift:
+        aside = 0.0 if hold.grasp_xy is None else float(np.linalg.norm(tcp[:2] - hold.grasp_xy))
+        if hold.rest is None or (tcp[2] < hold.grasp_z + lift and aside < lift):
             return False
         rest, hold.rest = hold.rest, None   # checked once
         try:
@@ -229,6 +258,8 @@ class Tracker:
         except GroundingError:
             return False
         if r is None or float(np.linalg.norm(r.pos[:2] - rest[:2])) > GATES["object"] / 2:
+            return False
+        if r.bottom > max(tcp[2] - hold.grasp_z, 0.0) / 2:   # it rose with the hand: a tall object, lifted
             return False
         self.estimates.set_base(hold.name, r.pos, r.yaw)
         return True
@@ -239,7 +270,6 @@ class Tracker:
         tcp, rot = tool[:3, 3], tool[:3, :3]
         hand_yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
         opening = self.rig.opening()
-        self._widest = max(self._widest, opening)
         hold = self.held
         if hold is not None:
             if lets_go(opening, hold.narrowest):   # the fingers opened: let go
@@ -257,8 +287,9 @@ class Tracker:
             if d.kind != "object":
                 continue
             half = np.array([*d.footprint, d.height]) / 2
-            if name not in self.pushed and takes_hold(tcp, opening, self._widest, pos, half, d.footprint[1]):
-                self.held = Hold(name, rot.T @ (pos - tcp), yaw - hand_yaw, opening, pos, float(tcp[2]))
+            widest = None if name in self.pushed else self.reach.widest(name, tcp, opening, pos, box_half(d, yaw))
+            if widest is not None and closed_on(opening, widest, d.footprint[1]):
+                self.held = Hold(name, rot.T @ (pos - tcp), yaw - hand_yaw, opening, pos, float(tcp[2]), tcp[:2].copy())
                 return
             near |= bool(np.hypot(*(tcp[:2] - pos[:2])) <= half[:2].max() + NEAR and tcp[2] <= pos[2] + half[2] + NEAR)
         if near:

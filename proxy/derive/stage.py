@@ -14,7 +14,7 @@ the scene is registered:
    clauses' phrases resolved to what it found (`perception.monocular.resolve`; where nothing
    matches, the observations pass through saying why, and the registration is tried again
    every `RETRY_EVERY` observations); afterwards the held object moves with the tool
-   (`perception.track.takes_hold`, `lets_go`), and after the hand lets go, or while it is
+   (`perception.track.Reach`, `closed_on`, `lets_go`), and after the hand lets go, or while it is
    near an object it does not hold, the base image is registered again in the background, its
    result taken at a later observation (each instance moves to the nearest instance of its
    label found within the gate `perception.refine.GATES`, unless the hand is over it);
@@ -37,7 +37,7 @@ from perception.language import ParsedClause, Vocabulary, parse
 from perception.monocular import Found
 from perception.refine import GATES
 from perception.segment import Plane
-from perception.track import NEAR, OVER, Hold, lets_go, takes_hold
+from perception.track import NEAR, OVER, Hold, Reach, closed_on, lets_go
 from stats.model import Clause
 from stats.schema import Shape, Stats
 
@@ -64,7 +64,7 @@ class Scene:
         self.clauses, self.referents = clauses, referents
         self.pushed = {o for (o, _), c in zip(referents, clauses) if c.relation == "push_toward"}
         self.hold: Hold | None = None
-        self.widest = 0.0
+        self.reach = Reach()
         self.since_view = 0
         self.look = False   # the hand has just let go: register again at once
 
@@ -72,7 +72,6 @@ class Scene:
         """The held object moves with the hand; a grasp begins and ends as `perception.track`'s."""
         tcp, rot = tool[:3, 3], tool[:3, :3]
         hand_yaw = math.atan2(rot[1, 0], rot[0, 0])
-        self.widest = max(self.widest, opening)
         if self.hold is not None:
             if lets_go(opening, self.hold.narrowest):
                 self.hold, self.look = None, True
@@ -86,7 +85,10 @@ class Scene:
             if f.kind != "object" or f.name in self.pushed:
                 continue
             half = np.asarray(f.solid.half)
-            if takes_hold(tcp, opening, self.widest, f.pos, half, 2 * min(half[0], half[1])):
+            c, s = abs(math.cos(f.yaw)), abs(math.sin(f.yaw))
+            world = np.array([c * half[0] + s * half[1], s * half[0] + c * half[1], half[2]])
+            widest = self.reach.widest(f.name, tcp, opening, f.pos, world)
+            if widest is not None and closed_on(opening, widest, 2 * min(half[0], half[1])):
                 self.hold = Hold(f.name, rot.T @ (f.pos - tcp), f.yaw - hand_yaw, opening, None, float(tcp[2]))
                 return
 
