@@ -263,3 +263,55 @@ def test_a_grasp_that_missed_is_seen_once_the_hand_has_lifted():
     mujoco.mj_forward(env.model, env.data)
     scene.tracker.track()
     assert scene.tracker.held is None and np.linalg.norm(scene.poses[name][0][:2] - rest[:2]) <= 0.01
+
+
+def test_a_hand_that_arrives_with_closed_fingers_has_not_grasped_and_the_grasp_box_is_the_objects_own():
+    """The tracker's hold (issue 30, item 1): the widest opening counts from when the TCP came
+    into the object's box grown by `GRASP_MARGIN`, and that box is the object's per axis (not
+    its largest half in every direction: a TCP beside a tall bottle is not at it)."""
+    from perception.track import GRASP_MARGIN, Reach, closed_on, in_grasp_box
+
+    centre, half = np.array([0.0, 0.0, 0.1]), np.array([0.035, 0.035, 0.1])
+    beside = np.array([0.09, 0.0, 0.1])   # 5.5 cm beyond its side, within its half height
+    assert not in_grasp_box(beside, centre, half) and in_grasp_box(centre + [0.04, 0, 0], centre, half)
+    reach = Reach()
+    assert reach.widest("bottle", beside, 0.08, centre, half) is None
+    assert reach.widest("bottle", centre, 0.02, centre, half) == 0.02   # it comes in already closed
+    assert not closed_on(0.02, 0.02, 0.07)
+    again = Reach()
+    assert again.widest("bottle", centre, 0.08, centre, half) == 0.08    # open at the object ...
+    widest = again.widest("bottle", centre, 0.055, centre, half)   # ... then closing on it
+    assert widest == 0.08 and closed_on(0.08 - GRASP_MARGIN - 0.01, widest, 0.07)
+
+
+def test_a_lifted_tall_object_is_still_held_and_the_hand_reaching_into_an_object_is_no_wrist_fix():
+    """A tall object lifted by its neck stands in the same column, its lower part in view: the
+    check for a missed grasp sees its segment's bottom risen with the hand and keeps the hold.
+    And the hand's box against an instance's: a view of one the hand reaches into is no fix."""
+    from perception.refine import hand_overlaps
+    from perception.track import Hold
+    from sim_clients.perception import HAND_BOX, PerceivedScene
+
+    cell = get_cell("B3")
+    env = TabletopEnv(cell.task.layout)
+    env.reset(initial_state(cell, 0))
+    scene = PerceivedScene(env, cell, wrist=False)
+    name = cell.task.clauses[0].object
+    rest = scene.poses[name][0].copy()
+    top = rest[2] + scene.tracker.declared[name].height / 2
+    grasp = np.array([rest[0], rest[1], top - 0.03])
+    lift = 0.09
+    a = env._qadr[name]
+    env.data.qpos[a + 2] += lift   # the bottle rises with the hand
+    env.data.qpos[env.hand.qadr[:3]] = grasp + [0.0, 0.0, lift]
+    mujoco.mj_forward(env.model, env.data)
+    opening = float(env.hand.gripper(env.data))   # the fingers as they are: neither opening nor closing
+    scene.tracker.held = Hold(name, grasp - rest, 0.0, opening, rest, float(grasp[2]), grasp[:2].copy())
+    scene.tracker.track()
+    assert scene.tracker.held is not None and scene.poses[name][0][2] > rest[2] + lift / 2
+    tool = np.eye(4)
+    tool[:3, 3] = grasp
+    half = np.array([0.035, 0.035, (top - rest[2])])
+    assert hand_overlaps(tool, *HAND_BOX, rest, half)
+    tool[:3, 3] = grasp + [0.0, 0.0, 0.15]   # at a pre-contact configuration over it
+    assert not hand_overlaps(tool, *HAND_BOX, rest, half)
