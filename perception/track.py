@@ -16,7 +16,8 @@ The same tracker serves the simulated episode client and the robot client; what 
   whose lower part stays in the same column), not a miss.
 - **Re-registration** while the hand is near an object it does not hold, or has just let go:
   each instance takes the segment nearest its estimate, gated (`refine.GATES`); an instance under
-  the hand (occluded) keeps its last pose, and an object no segment registers (it rests on a
+  the hand (occluded) or that the hand reaches into (cut out with the hand, its rim alone is left:
+  `refine.hand_overlaps`) keeps its last pose, and an object no segment registers (it rests on a
   fixture) has its height measured from the depth over it.
 - **The wrist** (the robot's protocol, `refine`): at every observation the wrist view, posed by
   the tool pose at capture and the hand-eye transform, refines the instances wholly in it that
@@ -43,9 +44,15 @@ from .segment import MIN_PIXELS
 GRASP_MARGIN = 0.015
 """[m] The hand holds an object when its fingers have closed by this from the widest they opened
 (not merely open around it, which would take the offset in the hand too early), are this near
-its declared width, and its TCP is this near the object's box; it has let go once its fingers
-opened this far beyond the narrowest they were since the grasp (a rim grasp of a wide bowl never
-opens past its width)."""
+its declared width, and its TCP is this near the object's box in height (`GRASP_REACH` beside
+it); it has let go once its fingers opened this far beyond the narrowest they were since the
+grasp (a rim grasp of a wide bowl never opens past its width)."""
+GRASP_REACH = 0.03
+"""[m] How far beside an object's side the TCP may be with the object between the fingers: a
+rim grasp of a bowl closes with the TCP up to 2 cm outside its box (the fingers' pads straddle
+the wall), and an estimate may be 1 cm off; a policy that closes its fingers in the air beside a
+tall object does so 4 cm or more beyond its side (v10's closes beside the wine bottle and the
+salad dressing: 4-7 cm)."""
 NEAR = 0.06
 """[m] With the TCP this near an object it does not hold (and this low over its top), the hand
 may be moving it: the scene is registered again."""
@@ -60,8 +67,9 @@ the table with it (a grasp that missed leaves it there)."""
 
 def in_grasp_box(tcp: np.ndarray, centre: np.ndarray, half: np.ndarray) -> bool:
     """The TCP is in the object's box (`centre`, world half-extents `half` [m]) grown by
-    `GRASP_MARGIN`."""
-    return bool(np.all(np.abs(np.asarray(tcp) - centre) <= np.asarray(half) + GRASP_MARGIN))
+    `GRASP_REACH` sideways and `GRASP_MARGIN` up and down."""
+    grown = np.asarray(half) + [GRASP_REACH, GRASP_REACH, GRASP_MARGIN]
+    return bool(np.all(np.abs(np.asarray(tcp) - centre) <= grown))
 
 
 def closed_on(opening: float, widest: float, short_side: float) -> bool:
@@ -198,14 +206,16 @@ class Tracker:
                 raise
             return
         self.registrations += 1
-        tcp = self.rig.tool()[:3, 3]
+        tool = self.rig.tool()
+        tcp = tool[:3, 3]
         held = self.held.name if self.held is not None else None
         for name, d in self.declared.items():
             old, r = self.poses.get(name), reg.get(name)
             at = r.pos if r is not None else old[0] if old is not None else None   # where it is now
-            if name == held or (old is not None and bool(np.all(np.abs(tcp[:2] - at[:2])
-                                                                 <= np.asarray(d.footprint) / 2 + OVER))):
-                continue   # in the hand, or under it (occluded)
+            if name == held or (old is not None and (
+                    bool(np.all(np.abs(tcp[:2] - at[:2]) <= np.asarray(d.footprint) / 2 + OVER))
+                    or hand_overlaps(tool, *self.rig.hand_box, old[0], box_half(d, old[1])))):
+                continue   # in the hand, under it (occluded), or reached into (its rim alone seen)
             if r is not None and (old is None or float(np.linalg.norm(r.pos[:2] - old[0][:2])) <= GATES[d.kind]):
                 self.estimates.set_base(name, r.pos, r.yaw)
             elif old is not None and d.kind == "object":
