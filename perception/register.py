@@ -152,16 +152,44 @@ SQUARE = 1.15
 
 def _yaw(d: Declared, s: Segment, plane: Plane) -> float:
     """The turn of the declared long axis: the principal axis of the segment's top surface (an
-    object) or of all its points (a fixture), seen from above, modulo a half turn."""
-    if d.footprint[0] < SQUARE * d.footprint[1]:
-        return 0.0
+    object) or of all its points (a fixture), seen from above, modulo a half turn; for a square
+    footprint, the turn of the smallest box about the top surface, modulo a quarter turn
+    (`_square_yaw`)."""
     pts = s.points if d.kind == "fixture" else _top(s, plane)
     xy = pts[:, :2] - pts[:, :2].mean(axis=0)
     if len(xy) < 3:
         return 0.0
+    if d.footprint[0] < SQUARE * d.footprint[1]:
+        return _square_yaw(xy, d.footprint[1])
     _, vecs = np.linalg.eigh(xy.T @ xy)
     angle = math.atan2(vecs[1, 1], vecs[0, 1]) - (math.pi / 2 if d.long_axis == "y" else 0.0)
     return (angle + math.pi / 2) % math.pi - math.pi / 2
+
+
+CORNERED = 1.15
+"""A square top shows its turn where the area of the box about it, seen from above, changes by
+this ratio as the box turns (a square's doubles at 45 degrees; a disc's stays the same)..."""
+WHOLE_TOP = 0.6
+"""... and where that top spans at least this share of the declared side: a box's top is its
+footprint, a bottle's cap is a few points whose box turns at random."""
+TURNS = np.radians(np.arange(0.0, 90.0, 1.0))
+"""The turns tried for a square top, a degree apart."""
+
+
+def _square_yaw(xy: np.ndarray, side: float) -> float:
+    """The turn in (-pi/4, pi/4] of the smallest box about the points `xy` (centred, seen from
+    above; their 2-98 % extents, against stray points), or 0 where no turn stands out (a round
+    top) or the top is much narrower than the declared `side` [m] (a bottle's cap)."""
+    c, s = np.cos(TURNS), np.sin(TURNS)
+    u, v = xy @ np.stack([c, s]), xy @ np.stack([-s, c])
+    lo_u, hi_u = np.quantile(u, [0.02, 0.98], axis=0)
+    lo_v, hi_v = np.quantile(v, [0.02, 0.98], axis=0)
+    area = (hi_u - lo_u) * (hi_v - lo_v)
+    best = int(np.argmin(area))
+    if area.max() < CORNERED * area[best] or min(hi_u[best] - lo_u[best], hi_v[best] - lo_v[best]) < WHOLE_TOP * side:
+        return 0.0
+    turn = float(TURNS[best])
+    return (turn + math.pi / 4) % (math.pi / 2) - math.pi / 4
 
 
 def half_extents(d: Declared) -> np.ndarray:

@@ -315,3 +315,21 @@ def test_a_lifted_tall_object_is_still_held_and_the_hand_reaching_into_an_object
     assert hand_overlaps(tool, *HAND_BOX, rest, half)
     tool[:3, 3] = grasp + [0.0, 0.0, 0.15]   # at a pre-contact configuration over it
     assert not hand_overlaps(tool, *HAND_BOX, rest, half)
+
+
+def test_a_square_top_registers_its_turn_and_a_round_or_narrow_one_none():
+    """A square footprint (the milk carton) has a yaw modulo a quarter turn, read from the
+    smallest box about its top; a disc's top or a bottle's cap, narrower than the footprint,
+    shows none (issue 30, item 1: v10 grasped no carton handed back 11 degrees off)."""
+    from perception.register import _square_yaw
+
+    rng = np.random.default_rng(0)
+    square = rng.uniform(-0.035, 0.035, (800, 2))
+    for deg in (-11.0, 0.0, 30.0, 52.0):
+        a = np.radians(deg)
+        turned = square @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+        want = (a + np.pi / 4) % (np.pi / 2) - np.pi / 4
+        assert abs(_square_yaw(turned, 0.07) - want) <= np.radians(1.5), deg
+    r, t = 0.035 * np.sqrt(rng.uniform(0, 1, 800)), rng.uniform(0, 2 * np.pi, 800)
+    assert _square_yaw(np.c_[r * np.cos(t), r * np.sin(t)], 0.07) == 0.0
+    assert _square_yaw(square[:100] * 0.3, 0.07) == 0.0   # a cap a third of the declared side
