@@ -83,7 +83,7 @@ class Registered:
     half: np.ndarray     # its half-extents [m] (the declared size, in its own frame)
     segment: int         # the index of its segment
     cost: float
-    yaw: float = 0.0     # [rad] its turn about the vertical, in (-pi/2, pi/2] (0 for a square footprint)
+    yaw: float = 0.0     # [rad] its turn about the vertical, in (-pi/2, pi/2] (a square's modulo a quarter turn)
     bottom: float = 0.0  # [m] the Q.05 height of its segment's points over the table (`Segment.bottom`)
 
 

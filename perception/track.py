@@ -11,9 +11,8 @@ The same tracker serves the simulated episode client and the robot client; what 
   since. A pushed object is never held.
 - **A grasp that missed**: once the hand has lifted past what the height gate could take for
   resting (`LIFT_CHECK`), or moved as far aside, a fresh base view checks that the object left
-  its place: a segment
-  still there whose bottom rose by half the hand's lift is the object in the hand (a tall one,
-  whose lower part stays in the same column), not a miss.
+  its place: a segment still there whose bottom rose by half the hand's lift is the object in
+  the hand (a tall one, whose lower part stays in the same column), not a miss.
 - **Re-registration** while the hand is near an object it does not hold, or has just let go:
   each instance takes the segment nearest its estimate, gated (`refine.GATES`); an instance under
   the hand (occluded) or that the hand reaches into (cut out with the hand, its rim alone is left:
@@ -95,6 +94,13 @@ class Reach:
         self._widest[name] = max(self._widest.get(name, opening), opening)
         return self._widest[name]
 
+    def grasps(self, name: str, tcp: np.ndarray, opening: float, centre: np.ndarray, half: np.ndarray,
+               short_side: float) -> bool:
+        """Whether the hand now holds `name` (box `centre`, world half-extents `half`): its TCP
+        in the grasp box and its fingers closed on it from the widest they opened there."""
+        widest = self.widest(name, tcp, opening, centre, half)
+        return widest is not None and closed_on(opening, widest, short_side)
+
 
 def lets_go(opening: float, narrowest: float) -> bool:
     """Whether the fingers opened past the narrowest they were since the grasp by `GRASP_MARGIN`."""
@@ -133,10 +139,15 @@ class Hold:
     grasp_xy: np.ndarray | None = None   # where the TCP was, seen from above, at the grasp
 
 
+def turned_half(half: np.ndarray, yaw: float) -> np.ndarray:
+    """The world half-extents of a box of half-extents `half` (its own frame) turned by `yaw`."""
+    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
+    return np.array([[c, s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.asarray(half)
+
+
 def box_half(d: Declared, yaw: float) -> np.ndarray:
     """The world half-extents of a declared instance's box turned by `yaw`."""
-    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
-    return np.array([[c, s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ half_extents(d)
+    return turned_half(half_extents(d), yaw)
 
 
 class Tracker:
@@ -297,8 +308,8 @@ class Tracker:
             if d.kind != "object":
                 continue
             half = np.array([*d.footprint, d.height]) / 2
-            widest = None if name in self.pushed else self.reach.widest(name, tcp, opening, pos, box_half(d, yaw))
-            if widest is not None and closed_on(opening, widest, d.footprint[1]):
+            if name not in self.pushed and self.reach.grasps(name, tcp, opening, pos, box_half(d, yaw),
+                                                             d.footprint[1]):
                 self.held = Hold(name, rot.T @ (pos - tcp), yaw - hand_yaw, opening, pos, float(tcp[2]), tcp[:2].copy())
                 return
             near |= bool(np.hypot(*(tcp[:2] - pos[:2])) <= half[:2].max() + NEAR and tcp[2] <= pos[2] + half[2] + NEAR)

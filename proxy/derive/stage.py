@@ -14,7 +14,7 @@ the scene is registered:
    clauses' phrases resolved to what it found (`perception.monocular.resolve`; where nothing
    matches, the observations pass through saying why, and the registration is tried again
    every `RETRY_EVERY` observations); afterwards the held object moves with the tool
-   (`perception.track.Reach`, `closed_on`, `lets_go`), and after the hand lets go, or while it is
+   (`perception.track.Reach`, `lets_go`), and after the hand lets go, or while it is
    near an object it does not hold, the base image is registered again in the background, its
    result taken at a later observation (each instance moves to the nearest instance of its
    label found within the gate `perception.refine.GATES`, unless the hand is over it);
@@ -37,7 +37,7 @@ from perception.language import ParsedClause, Vocabulary, parse
 from perception.monocular import Found
 from perception.refine import GATES
 from perception.segment import Plane
-from perception.track import NEAR, OVER, Hold, Reach, closed_on, lets_go
+from perception.track import NEAR, OVER, Hold, Reach, lets_go, turned_half
 from stats.model import Clause
 from stats.schema import Shape, Stats
 
@@ -85,10 +85,7 @@ class Scene:
             if f.kind != "object" or f.name in self.pushed:
                 continue
             half = np.asarray(f.solid.half)
-            c, s = abs(math.cos(f.yaw)), abs(math.sin(f.yaw))
-            world = np.array([c * half[0] + s * half[1], s * half[0] + c * half[1], half[2]])
-            widest = self.reach.widest(f.name, tcp, opening, f.pos, world)
-            if widest is not None and closed_on(opening, widest, 2 * min(half[0], half[1])):
+            if self.reach.grasps(f.name, tcp, opening, f.pos, turned_half(half, f.yaw), 2 * min(half[0], half[1])):
                 self.hold = Hold(f.name, rot.T @ (f.pos - tcp), f.yaw - hand_yaw, opening, None, float(tcp[2]))
                 return
 
