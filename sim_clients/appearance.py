@@ -46,19 +46,21 @@ def labels(demos: list[Demo]) -> list[Label]:
 
 
 def _pose(env: TabletopEnv, demo: Demo, t: int) -> None:
-    """The simulator at frame `t` of `demo` as recorded."""
-    poses = {}
-    for i, e in enumerate(demo.entities):
-        spec = next(x for x in env.layout.entities if x.name == e.name).spec
-        quat = demo.entity_quat[t, i]
-        rot = Rotation.from_quat(np.r_[quat[1:], quat[0]])
-        origin = demo.entity_pos[t, i] - rot.apply(np.asarray(getattr(spec, "centre", np.zeros(3))))
-        poses[e.name] = Pose(tuple(origin), tuple(quat))
-    env.reset(InitialState(poses, tuple(demo.ee_pos[t])), settle=False)
-    q = demo.ee_quat[t]
-    env.hand.set_pose(env.data, demo.ee_pos[t], Rotation.from_quat(np.r_[q[1:], q[0]]), float(demo.gripper[t]))
+    """The simulator at frame `t` of `demo` as recorded: every entity turned as recorded and moved
+    so that the centre of its box is the recorded one (`entity_pos` is the box's centre, which
+    `record` reads as `TabletopEnv.box`; a body's origin is elsewhere, an object's at the bottom
+    of its footprint), the hand at its recorded pose and opening."""
     import mujoco
 
+    poses = {e.name: Pose(tuple(demo.entity_pos[t, i]), tuple(demo.entity_quat[t, i]))
+             for i, e in enumerate(demo.entities)}
+    env.reset(InitialState(poses, tuple(demo.ee_pos[t])), settle=False)
+    # the origins now stand at the recorded centres: move each by its box's offset from its origin
+    moved = {e.name: Pose(tuple(2 * demo.entity_pos[t, i] - env.box(e.name)[0]), tuple(demo.entity_quat[t, i]))
+             for i, e in enumerate(demo.entities)}
+    env.reset(InitialState(moved, tuple(demo.ee_pos[t])), settle=False)
+    q = demo.ee_quat[t]
+    env.hand.set_pose(env.data, demo.ee_pos[t], Rotation.from_quat(np.r_[q[1:], q[0]]), float(demo.gripper[t]))
     mujoco.mj_forward(env.model, env.data)
 
 

@@ -323,6 +323,24 @@ def test_a_detector_that_cannot_load_refuses_the_proxy_at_start(sim_recording, t
     assert main(argv[:-2] + ["--client", str(tmp_path / "no-such-profile.json")]) == 2
 
 
+def test_a_demonstration_frame_is_replayed_with_every_box_where_it_was_recorded(sim_recording):
+    """The segmenter's frames are labelled by the recorded boxes, so the replayed scene must
+    show every entity there: `entity_pos` is its box's centre, not its body's origin (an object
+    placed by its origin stood half its height above the table, and the segmenter learned to
+    paint objects below themselves)."""
+    from sim_clients.appearance import _pose
+    from sim_clients.env import TabletopEnv
+    from sim_clients.tasks import get_task
+    from stats.readers import read
+
+    demo = read(sim_recording / "demos.hdf5")[0]
+    env = TabletopEnv(get_task(demo.task).layout)
+    for t in (0, len(demo.time) // 2):
+        _pose(env, demo, t)
+        for i, e in enumerate(demo.entities):
+            assert np.allclose(env.box(e.name)[0], demo.entity_pos[t, i], atol=1e-6), (e.name, t)
+
+
 def test_the_segmenter_is_fitted_from_the_recorded_demonstrations_and_loads_back(sim_recording, tmp_path):
     """`reguide-sim fit-detector` on the demonstrations file alone (a tiny fit: the pipeline, not
     its accuracy, which docs/results/derived-grounding reports): every object and fixture type is a
