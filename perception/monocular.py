@@ -18,7 +18,7 @@ destination phrase takes an instance of its class; among several, the spatial ph
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
@@ -128,7 +128,7 @@ class Registration:
 
 
 def replace_label(seg: Segment, label: str) -> Segment:
-    return Segment(label, seg.mask, seg.pixels, seg.colour, seg.confidence)
+    return replace(seg, label=label)
 
 
 def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden: np.ndarray):
@@ -140,12 +140,18 @@ def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
             return label.name, label.kind, pos, placed.yaw, label.solid, placed.iou, True, seg.colour, seg.pixels
     if seg.pixels < MIN_UNKNOWN:
         return None
-    solid = measure(camera, seg.mask, plane)
-    if solid is None or not OBJECT_HEIGHT[0] <= solid.height <= OBJECT_HEIGHT[1]:
+    fits: list[tuple[Solid, Placed]] = []   # its own measured size; the solid of the label the network guessed
+    measured = measure(camera, seg.mask, plane)
+    if measured is not None and OBJECT_HEIGHT[0] <= measured.height <= OBJECT_HEIGHT[1]:
+        placed = fit(camera, seg.mask, measured, plane, hidden=hidden)
+        fits += [(measured, placed)] if placed is not None else []
+    guess = model.labels.get(seg.guess)
+    if guess is not None and guess.kind == "object":   # an object that looks like no type, shaped like one
+        placed = fit(camera, seg.mask, guess.solid, plane, hidden=hidden)
+        fits += [(guess.solid, placed)] if placed is not None and placed.iou >= FIT_IOU else []
+    if not fits:
         return None
-    placed: Placed | None = fit(camera, seg.mask, solid, plane, hidden=hidden)
-    if placed is None:
-        return None
+    solid, placed = max(fits, key=lambda sp: sp[1].iou)
     return UNKNOWN, "object", placed.pos, placed.yaw, solid, placed.iou, False, seg.colour, seg.pixels
 
 
@@ -187,20 +193,25 @@ def resolve(clauses: tuple[ParsedClause, ...], registration: Registration, instr
     instances of types the instruction does not name, that match its colour words, fitted again
     as an object of their own measured size (`Registration.measured`)."""
     taken: set[str] = set()
+    named = {c.object.target for c in clauses} | {c.destination.target for c in clauses}
     dests = []
     for c in clauses:
         found = registration.found
         candidates = [f for f in found if f.kind == "fixture" and f.label == c.destination.target]
-        if not candidates:   # a destination the segmenter did not label (a fixture on a host it never saw it on)
-            candidates = [g for g in (registration.refit(f, c.destination.target) for f in found
-                                      if not f.explained and f.name not in taken) if g is not None]
+        if not candidates or c.destination.spatial:
+            # a destination the segmenter did not label (a fixture on a host it never saw it on); where a
+            # spatial phrase says there are several, also one it took for a type the instruction does not name
+            # that the destination's class explains as well
+            candidates += [g for f in found if f.name not in taken and f.label != c.destination.target
+                           and (not f.explained or (c.destination.spatial and f.label not in named))
+                           for g in (registration.refit(f, c.destination.target),)
+                           if g is not None and (not f.explained or g.iou >= f.iou)]
         dest = _choose(c.destination, candidates, found, instruction)
         if dest is None:
             raise ReferentError(f"no registered instance matches the destination {c.destination.text!r}")
         registration.take(dest)
         taken.add(dest.name)
         dests.append(dest)
-    named = {c.object.target for c in clauses} | {c.destination.target for c in clauses}
     out = []
     for c, dest in zip(clauses, dests):
         found = registration.found

@@ -49,6 +49,8 @@ PASTE, DISTRACT = 0.5, 0.5
 """Per training image, the chance of a pasted instance and of a painted unknown solid."""
 UNSURE = 0.6
 """A segment whose mean probability of its label is under this is of no known label."""
+SAME_COLOUR = 0.12
+"""Two touching components whose median colours (RGB in [0, 1]) are this near are one object."""
 MIN_SEGMENT = 12
 """[px] A segment smaller than this (at the image's size) is dropped."""
 SIZE = 112
@@ -76,6 +78,7 @@ class Segment:
     pixels: int
     colour: np.ndarray    # (3,) median RGB in [0, 1]
     confidence: float     # mean probability of its label over its pixels
+    guess: str = UNKNOWN  # the most probable label, also where it is under `UNSURE`
 
 
 @dataclass(frozen=True)
@@ -230,21 +233,21 @@ class Segmenter:
         if exclude is not None:
             fg &= ~exclude
         best = np.argmax(p[1:], axis=0) + 1
-        out = []
+        parts: list[tuple[int, np.ndarray]] = []   # (label index, mask) of every connected component
         for k in range(1, len(self.names)):
             mask = fg & (best == k)
             if np.count_nonzero(mask) < MIN_SEGMENT:
                 continue
-            parts, _ = ndimage.label(mask, structure=np.ones((3, 3)))
-            sizes = np.bincount(parts.ravel())
-            for j in np.flatnonzero(sizes >= MIN_SEGMENT):
-                if j == 0:
-                    continue
-                m = parts == j
-                confidence = float(p[k][m].mean())
-                out.append(Segment(self.names[k] if confidence >= UNSURE and k > 1 else UNKNOWN, m, int(sizes[j]),
-                                   np.median(rgb[m], axis=0) / 255.0, confidence))
+            labelled, count = ndimage.label(mask, structure=np.ones((3, 3)))
+            parts += [(k, labelled == j) for j in range(1, count + 1)]
+        sure = [k > 1 and float(p[k][m].mean()) >= UNSURE for k, m in parts]
+        out = [s for s in (self._segment(rgb, p, k, m) for k, m in _merged(parts, sure, rgb)) if s.pixels >= MIN_SEGMENT]
         return sorted(out, key=lambda s: -s.pixels)
+
+    def _segment(self, rgb: np.ndarray, p: np.ndarray, k: int, mask: np.ndarray) -> Segment:
+        confidence = float(p[k][mask].mean())
+        return Segment(self.names[k] if confidence >= UNSURE and k > 1 else UNKNOWN, mask, int(np.count_nonzero(mask)),
+                       np.median(rgb[mask], axis=0) / 255.0, confidence, self.names[k])
 
     # -- fitting ---------------------------------------------------------------------------
 
@@ -343,3 +346,52 @@ class Segmenter:
             raise GroundingError(f"{folder}/segmenter.pt: its weights do not load ({exc})") from None
         net.eval()
         return Segmenter(labels, net, int(meta.get("size", SIZE)))
+
+
+def _merged(parts: list[tuple[int, np.ndarray]], sure: list[bool], rgb: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """Each component the network is not sure of (``unknown``, or its label under `UNSURE`)
+    joined to the largest larger component it touches that shares its colour (median RGB within
+    `SAME_COLOUR`); each group labelled as its largest part. Where the network's labels split
+    one object (an unseen box painted half as a known type, half as ``unknown``; a zone's
+    corner), the registration sees it whole. Two components it is sure of are never joined: each
+    unsure one joins one other, so a group holds at most one sure component."""
+    n = len(parts)
+    size = [int(np.count_nonzero(m)) for _, m in parts]
+    colour = [np.median(rgb[m], axis=0) / 255.0 for _, m in parts]
+    boxes = [_box(m) for _, m in parts]
+    into = list(range(n))
+    for i in range(n):
+        if sure[i]:
+            continue
+        r0, r1, c0, c1 = boxes[i]
+        window = (slice(max(r0 - 1, 0), r1 + 1), slice(max(c0 - 1, 0), c1 + 1))
+        grown = ndimage.binary_dilation(parts[i][1][window], structure=np.ones((3, 3)))
+        touching = [j for j in range(n) if (size[j], -j) > (size[i], -i)
+                    and np.linalg.norm(colour[i] - colour[j]) <= SAME_COLOUR
+                    and boxes[j][0] <= r1 and boxes[j][1] >= r0 and boxes[j][2] <= c1 and boxes[j][3] >= c0
+                    and (grown & parts[j][1][window]).any()]
+        if touching:
+            into[i] = max(touching, key=lambda j: size[j])
+
+    def root(i: int) -> int:   # each join is into a larger component: no cycles
+        while into[i] != i:
+            i = into[i]
+        return i
+
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(root(i), []).append(i)
+    out = []
+    for members in groups.values():
+        largest = max(members, key=lambda j: size[j])
+        mask = parts[members[0]][1].copy()
+        for j in members[1:]:
+            mask |= parts[j][1]
+        out.append((parts[largest][0], mask))
+    return out
+
+
+def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """The rows and columns a mask spans: first, one past the last."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1

@@ -145,6 +145,29 @@ def turned_half(half: np.ndarray, yaw: float) -> np.ndarray:
     return np.array([[c, s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.asarray(half)
 
 
+PUSH_CONTACT = 0.025
+"""[m] A TCP this near a pushed object's box (horizontally, and no higher than its top) is in
+contact with it: the fingers' pads are about 1 cm thick, and an estimate may be 1 cm off."""
+
+
+def pushed_along(pos: np.ndarray, half: np.ndarray, before: np.ndarray, tcp: np.ndarray) -> np.ndarray | None:
+    """Where a pushed object stands after the hand in contact with it moved from `before` to
+    `tcp` (world [m]): moved by the hand's horizontal advance toward it, along the line from the
+    hand to its centre (the pusher hides it from a base view in front of it; a fresh view corrects
+    the estimate where it sees it). None where the hand is not in contact or does not advance.
+    `half`: the object's half-extents, world axes."""
+    offset = np.abs(tcp[:2] - pos[:2]) - half[:2]
+    gap = float(np.linalg.norm(np.maximum(offset, 0.0)))
+    towards = pos[:2] - tcp[:2]
+    length = float(np.linalg.norm(towards))
+    if gap > PUSH_CONTACT or tcp[2] > pos[2] + half[2] or length < 1e-9:
+        return None
+    advance = float((tcp[:2] - before[:2]) @ towards) / length
+    if advance <= 0.0:
+        return None
+    return np.r_[pos[:2] + advance * towards / length, pos[2]]
+
+
 def box_half(d: Declared, yaw: float) -> np.ndarray:
     """The world half-extents of a declared instance's box turned by `yaw`."""
     return turned_half(half_extents(d), yaw)

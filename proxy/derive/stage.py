@@ -36,8 +36,9 @@ from perception.errors import GroundingError
 from perception.language import ParsedClause, Vocabulary, parse
 from perception.monocular import Found
 from perception.refine import GATES
+from perception.segmenter import UNKNOWN
 from perception.segment import Plane
-from perception.track import NEAR, OVER, Hold, Reach, lets_go, turned_half
+from perception.track import NEAR, OVER, Hold, Reach, lets_go, pushed_along, turned_half
 from stats.model import Clause
 from stats.schema import Shape, Stats
 
@@ -67,10 +68,19 @@ class Scene:
         self.reach = Reach()
         self.since_view = 0
         self.look = False   # the hand has just let go: register again at once
+        self.tcp: np.ndarray | None = None   # at the observation before
 
     def carry(self, tool: np.ndarray, opening: float) -> None:
-        """The held object moves with the hand; a grasp begins and ends as `perception.track`'s."""
+        """The held object moves with the hand; a grasp begins and ends as `perception.track`'s;
+        a pushed object the hand is in contact with moves by its advance (`pushed_along`)."""
         tcp, rot = tool[:3, 3], tool[:3, :3]
+        before, self.tcp = self.tcp, tcp.copy()
+        if before is not None:
+            for name in self.pushed:
+                f = self.found[name]
+                moved = pushed_along(f.pos, turned_half(np.asarray(f.solid.half), f.yaw), before, tcp)
+                if moved is not None:
+                    self.found[name] = replace(f, pos=moved)
         hand_yaw = math.atan2(rot[1, 0], rot[0, 0])
         if self.hold is not None:
             if lets_go(opening, self.hold.narrowest):
@@ -105,14 +115,18 @@ class Scene:
         return False
 
     def update(self, found: list[Found], tcp: np.ndarray) -> None:
-        """A fresh registration: each instance (not held, not under the hand) moves to the
-        nearest of its label within its gate."""
+        """A fresh registration: each instance (not held, not under the hand unless pushed) moves to the
+        nearest of its label within its gate (an object, where none has its label, to the nearest
+        instance of none)."""
         held = self.hold.name if self.hold is not None else None
         for name, f in list(self.found.items()):
             half = np.asarray(f.solid.half)
-            if name == held or bool(np.all(np.abs(tcp[:2] - f.pos[:2]) <= half[:2] + OVER)):
+            over = name not in self.pushed and bool(np.all(np.abs(tcp[:2] - f.pos[:2]) <= half[:2] + OVER))
+            if name == held or over:   # a pushed object stays in view beside the hand: its fit counts the hand as hidden
                 continue
-            same = [g for g in found if g.label == f.label]
+            # an object the resolution fitted again as its type may come out of a fresh registration unlabelled
+            same = ([g for g in found if g.label == f.label]
+                    or [g for g in found if g.label == UNKNOWN and f.kind == "object"])
             if not same:
                 continue
             g = min(same, key=lambda g: float(np.linalg.norm(g.pos[:2] - f.pos[:2])))

@@ -63,6 +63,7 @@ class BenchConfig:
     refine: bool = True              # perception methods: wrist refinement and arrival correction
     detector: Path | None = None     # reguide:zero: the proxy's fitted segmenter (default: the preset's own)
     videos: int = 0                  # rollout videos of the first K trials of each cell and method (OUT/videos/)
+    traces: bool = False             # the guided methods' proxies write a trace per session (OUT/traces/METHOD/)
 
 
 SAME_RUN = ("checkpoint", "stats", "chunk", "replan_steps", "max_steps", "backbone", "cells_file", "tolerance_floor",
@@ -233,6 +234,8 @@ def run(cfg: BenchConfig) -> dict:
             if zero:
                 extra += ["--grounding-workers", str(max(cfg.workers, 1))]
                 extra += ["--detector", f"fitted:{cfg.detector}"] if cfg.detector is not None else []
+            if cfg.traces:
+                extra += ["--trace-dir", str(cfg.out / "traces" / method.replace(":", "-"))]
             proxy = stack.enter_context(start_proxy([backbone.url] * max(cfg.workers, 1), host=cfg.serve_host,
                                                     extra=extra))
             urls[method] = (proxy.url, False if zero else grounding or True)

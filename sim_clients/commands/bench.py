@@ -29,6 +29,9 @@ def add(sub) -> None:
                    help="perception methods: register once, no wrist refinement or arrival correction")
     m.add_argument("--detector", type=Path, default=None, metavar="DIR",
                    help="reguide:zero: the proxy's fitted segmenter (default: the reguide-sim preset's own)")
+    m.add_argument("--traces", action="store_true",
+                   help="the guided methods' proxies write one JSON-lines trace of decisions per session (an episode) "
+                        "to OUT/traces/METHOD/ (reguide-proxy serve --trace-dir)")
     m.add_argument("--videos", type=int, default=0, metavar="K",
                    help="rollout videos of the first K trials of each cell and method, both cameras and the proxy's "
                         "mode and cause as a caption (OUT/videos/*.mp4; needs imageio-ffmpeg, the video extra)")
@@ -61,6 +64,6 @@ def run(args) -> None:
         workers=args.workers, out=args.out, max_steps=args.max_steps, backbone=args.backbone, ray=args.ray,
         serve_host=args.serve_host, resume=args.resume, cells_file=args.cells_file,
         tolerance_floor=args.tolerance_floor, refine=not args.no_refine, detector=args.detector,
-        videos=args.videos,
+        videos=args.videos, traces=args.traces,
     )
     print(f"report: {report.write(run(cfg), args.out)}")
