@@ -151,16 +151,15 @@ contact with it: the fingers' pads are about 1 cm thick, and an estimate may be 
 
 
 def pushed_along(pos: np.ndarray, half: np.ndarray, before: np.ndarray, tcp: np.ndarray) -> np.ndarray | None:
-    """Where a pushed object stands after the hand in contact with it moved from `before` to
+    """Where a pushed object stands after the hand, in contact with it at `before`, moved to
     `tcp` (world [m]): moved by the hand's horizontal advance toward it, along the line from the
     hand to its centre (the pusher hides it from a base view in front of it; a fresh view corrects
-    the estimate where it sees it). None where the hand is not in contact or does not advance.
+    the estimate where it sees it). None where the hand was not in contact or does not advance.
     `half`: the object's half-extents, world axes."""
-    offset = np.abs(tcp[:2] - pos[:2]) - half[:2]
-    gap = float(np.linalg.norm(np.maximum(offset, 0.0)))
-    towards = pos[:2] - tcp[:2]
+    gap = float(np.linalg.norm(np.maximum(np.abs(before[:2] - pos[:2]) - half[:2], 0.0)))
+    towards = pos[:2] - before[:2]
     length = float(np.linalg.norm(towards))
-    if gap > PUSH_CONTACT or tcp[2] > pos[2] + half[2] or length < 1e-9:
+    if gap > PUSH_CONTACT or before[2] > pos[2] + half[2] or length < 1e-9:
         return None
     advance = float((tcp[:2] - before[:2]) @ towards) / length
     if advance <= 0.0:

@@ -6,6 +6,7 @@ the monocular registration's geometry."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -257,6 +258,134 @@ def test_the_silhouette_fit_recovers_a_box_pose_from_its_own_projection():
                                  [pos[0] - 0.2, pos[1] - 0.2, 2 * solid.half[2] * 0.6]], (224, 224))
         occluded = fit(cam, mask & ~hidden, solid, plane, hidden=hidden)   # its lower part hidden in front of it
         assert np.linalg.norm(occluded.pos[:2] - centre[:2]) < 0.006
+
+
+def test_a_fragment_the_segmenter_is_unsure_of_joins_the_touching_component_of_its_colour():
+    """An unseen box painted half as a known type, half as ``unknown``, is one segment; two
+    components the network is sure of stay apart even where they touch in one colour, and an
+    unsure one of another colour stays apart too."""
+    from perception.segmenter import _merged
+
+    rgb = np.zeros((40, 40, 3), np.uint8)
+    rgb[:, :20] = (240, 140, 20)   # orange on the left half, blue on the right
+    rgb[:, 20:] = (20, 60, 240)
+    box = np.zeros((40, 40), bool)
+    box[10:30, 5:15] = True
+    top = np.zeros((40, 40), bool)
+    top[5:10, 5:15] = True          # touches the box, same colour
+    beside = np.zeros((40, 40), bool)
+    beside[10:30, 15:20] = True     # touches the box, same colour
+    blue = np.zeros((40, 40), bool)
+    blue[10:30, 20:30] = True       # touches `beside`, another colour
+    merged = _merged([(3, box), (1, top), (4, beside), (1, blue)], [True, False, True, False], rgb)
+    masks = {int(m.sum()): (k, m) for k, m in merged}
+    assert sorted(masks) == [100, 200, 250]
+    k, whole = masks[250]
+    assert k == 3 and np.array_equal(whole, box | top)   # the fragment joined the larger part, labelled as it
+    assert masks[100][0] == 4 and masks[200][0] == 1     # sure `beside` and blue `blue` stay apart
+
+
+def test_an_unknown_segment_shaped_like_the_guessed_type_is_placed_with_its_solid():
+    """The network guessed a type it was not sure of (an unseen object that looks like none):
+    the instance stays of no known type (a candidate for an unseen object), but its geometry is
+    the guessed type's solid where that explains the segment better than a measured size."""
+    import perception.monocular as mono
+    from perception.segmenter import UNKNOWN, Label, Segment
+
+    cam = load_profile("reguide-sim").camera("base")
+    solid = Solid((0.035, 0.035, 0.1), True)
+    centre = np.array([0.05, 0.02, 0.1])
+    vv, uu = np.mgrid[0:224, 0:224]
+    mask = silhouette(cam, centre, 0.0, solid, (uu.ravel() + 0.5, vv.ravel() + 0.5)).reshape(224, 224)
+
+    class Model:
+        labels = {"can": Label("can", "object", solid)}
+
+    seg = Segment(UNKNOWN, mask, int(mask.sum()), np.full(3, 0.5), 0.4, "can")
+    label, kind, pos, _, placed_solid, iou, explained, *_ = mono._place(seg, cam, Plane(0.0, 0.0, 0.0), Model(),
+                                                                        np.zeros_like(mask))
+    assert (label, kind, explained, placed_solid) == (UNKNOWN, "object", False, solid)
+    assert np.linalg.norm(pos[:2] - centre[:2]) < 0.005 and iou > 0.9
+    label, *_, solid_measured, _, _, _, _ = mono._place(replace(seg, guess=UNKNOWN), cam, Plane(0.0, 0.0, 0.0),
+                                                         Model(), np.zeros_like(mask))
+    assert label == UNKNOWN and solid_measured != solid   # no guess: its own measured size
+
+
+def test_a_spatial_phrase_takes_a_destination_the_segmenter_took_for_another_type(monkeypatch):
+    """"the zone on the right" with one zone labelled and the other taken for a cereal box that
+    the instruction does not name: the zone class explains the second as well, so both are
+    candidates and the phrase picks the right one; without the spatial phrase the labelled one
+    alone stands."""
+    import perception.monocular as mono
+    from perception.language import ParsedClause, Phrase
+
+    def found(name, label, kind, x, iou):
+        return mono.Found(name, label, kind, np.array([x, 0.0, 0.0]), 0.0, Solid((0.05, 0.05, 0.001)), iou, True,
+                          np.ones(3), 100)
+
+    left, right = found("zone_1", "zone", "fixture", -0.2, 0.9), found("cereal_box_1", "cereal_box", "object", 0.2,
+                                                                      0.6)
+    block = found("block_1", "block", "object", 0.0, 0.9)
+
+    class Registration(mono.Registration):
+        def __init__(self):
+            self.found = [left, right, block]
+
+        def refit(self, f, label):
+            return mono.replace(f, label=label, kind="fixture", iou=0.85) if f is right else None
+
+    def clause(spatial):
+        return ParsedClause(Phrase("the block", "block", "block"),
+                            Phrase("the zone" + spatial, "zone", "zone", spatial=spatial.strip()), "push_toward")
+
+    monkeypatch.setattr(mono, "pick", lambda text, noun, candidates, landmarks: max(candidates, key=lambda n: candidates[n][0]))
+    (obj, dest), = mono.resolve((clause(" on the right"),), Registration(), "push the block into the zone on the right")
+    assert (obj.name, dest.name, dest.label) == ("block_1", "cereal_box_1", "zone")
+    (_, dest), = mono.resolve((clause(""),), Registration(), "push the block into the zone")
+    assert dest.name == "zone_1"
+
+
+def test_a_pushed_object_moves_with_the_hand_in_contact_and_not_otherwise():
+    """The pusher hides the pushed object from a base view in front of it: while the TCP touches
+    its box and advances toward it, the estimate moves by the advance along the line to its
+    centre; a hand away from it, above it, or drawing back leaves it."""
+    from perception.track import PUSH_CONTACT, pushed_along
+
+    pos, half = np.array([0.0, 0.1, 0.02]), np.array([0.02, 0.02, 0.02])
+    behind = np.array([0.0, 0.07, 0.015])   # 1 cm from its front face, toward the camera
+    moved = pushed_along(pos, half, behind, behind + [0.0, 0.03, 0.0])
+    assert np.allclose(moved, [0.0, 0.13, 0.02])
+    sideways = pushed_along(pos, half, behind, behind + [0.03, 0.03, 0.0])
+    assert np.allclose(sideways[:2], [0.0, 0.13])          # the advance toward it, not the sideways motion
+    assert pushed_along(pos, half, behind + [0, 0.03, 0], behind) is None        # drawing back
+    far = behind - [0.0, PUSH_CONTACT + 0.01, 0.0]
+    assert pushed_along(pos, half, far - [0, 0.01, 0], far) is None              # not in contact
+    high = behind + [0.0, 0.0, 0.05]
+    assert pushed_along(pos, half, high, high + [0.0, 0.03, 0.0]) is None        # above its top
+
+
+def test_a_fresh_view_moves_an_object_fitted_again_as_its_type_to_an_unlabelled_instance():
+    """The resolution fitted an unlabelled segment again as the instruction's type (the pushed
+    block); a later view finds it unlabelled again: the estimate moves to it (within the gate),
+    also while the pushing hand is beside it, whereas an object the hand is over keeps its pose."""
+    from perception.language import ParsedClause, Phrase
+    from perception.monocular import Found
+    from perception.segmenter import UNKNOWN
+    from proxy.derive.stage import Scene
+
+    def found(name, label, x, y):
+        return Found(name, label, "object", np.array([x, y, 0.02]), 0.0, Solid((0.02, 0.02, 0.02)), 0.9,
+                     label != UNKNOWN, np.ones(3), 100)
+
+    push = ParsedClause(Phrase("the block", "block", "block"), Phrase("the zone", "zone", "zone"), "push_toward")
+    scene = Scene([found("unknown_1", "block", 0.0, 0.1), found("jar_1", "jar", 0.2, 0.1)], (push,),
+                  [("unknown_1", "zone_1/zone")])
+    tcp = np.array([0.0, 0.07, 0.015])   # pushing it: beside its front face
+    scene.update([found("unknown_1", UNKNOWN, 0.0, 0.13), found("jar_1", "jar", 0.2, 0.1)], tcp)
+    assert np.allclose(scene.found["unknown_1"].pos[:2], [0.0, 0.13])
+    over_jar = np.array([0.2, 0.1, 0.06])
+    scene.update([found("jar_1", "jar", 0.23, 0.1)], over_jar)
+    assert np.allclose(scene.found["jar_1"].pos[:2], [0.2, 0.1])
 
 
 # -- the proxy with --client, end to end -------------------------------------------------------
