@@ -5,14 +5,16 @@ referents among what it found.
 plane by the silhouette of its label's declared solid (`silhouette.fit`), corrected by the
 residual the demonstrations show for that label. A segment its label's solid does not explain
 (the silhouette overlaps it by less than `FIT_IOU`), or of a colour no label explains, is an
-object of a size of its own, measured from the image (`silhouette.measure`): the candidates for
-an unseen object.
+object of no known type: the candidates for an unseen object. It is placed at a size of its own,
+measured from the image (`silhouette.measure`), or with the solid of the type the network
+guessed for it where that explains its segment better.
 
 `resolve`: the parsed clauses (`language`) to the registered instances: an object phrase of a
 known type takes an instance of that type that its solid explains, else the unexplained
 instance that best matches its colour words (and size words), else any unexplained one; a
-destination phrase takes an instance of its class; among several, the spatial phrase decides
-(`phrases.pick`), else the one the silhouette explains best.
+destination phrase takes an instance of its class (with a spatial phrase, also one taken for a
+type the instruction does not name that its class explains as well); among several, the
+spatial phrase decides (`phrases.pick`), else the one the silhouette explains best.
 """
 
 from __future__ import annotations

@@ -378,17 +378,11 @@ def _merged(parts: list[tuple[int, np.ndarray]], sure: list[bool], rgb: np.ndarr
             i = into[i]
         return i
 
-    groups: dict[int, list[int]] = {}
+    groups: dict[int, np.ndarray] = {}   # by its root, the group's largest component
     for i in range(n):
-        groups.setdefault(root(i), []).append(i)
-    out = []
-    for members in groups.values():
-        largest = max(members, key=lambda j: size[j])
-        mask = parts[members[0]][1].copy()
-        for j in members[1:]:
-            mask |= parts[j][1]
-        out.append((parts[largest][0], mask))
-    return out
+        r = root(i)
+        groups[r] = groups[r] | parts[i][1] if r in groups else parts[i][1]
+    return [(parts[r][0], mask) for r, mask in groups.items()]
 
 
 def _box(mask: np.ndarray) -> tuple[int, int, int, int]:
