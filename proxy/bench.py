@@ -15,12 +15,14 @@ import gc
 import json
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from . import wire
+from .errors import ConfigError
 from .payloads import make_observation
 from .procs import start_byte_relay, start_proxy, start_reference_upstream
 
@@ -37,6 +39,18 @@ class BenchConfig:
     warmup: int = 50
     calibrate: bool = True
     json_out: Path | None = None
+    observation: Path | None = None      # an .npz of one observation sent instead of the payload's
+    proxy_args: tuple[str, ...] = ()     # options of the proxy measured (a plain proxy is measured beside it)
+
+
+def load_observation(path: Path) -> dict:
+    """An observation saved as an .npz (`reguide-sim observation`): every array as saved, a 0-d
+    string array as its string."""
+    try:
+        with np.load(path, allow_pickle=False) as saved:
+            return {k: str(v) if v.ndim == 0 and v.dtype.kind == "U" else v for k, v in saved.items()}
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"--observation {path}: not an .npz of an observation ({exc})") from None
 
 
 def _percentiles(ms: np.ndarray) -> dict[str, float]:
@@ -90,15 +104,19 @@ def run(config: BenchConfig) -> dict:
     if config.requests < 10:
         raise ValueError(f"--requests {config.requests}: at least 10 are needed for percentiles")
     chunk, dim = CHUNKS[config.payload]
-    obs = make_observation(config.payload, seed=0)
+    obs = make_observation(config.payload, seed=0) if config.observation is None else load_observation(
+        config.observation)
     with start_reference_upstream(chunk=chunk, dim=dim) as upstream:
         direct = WebsocketClientPolicy(upstream.host, upstream.port)
-        with start_proxy([upstream.url]) as proxy:
+        with start_proxy([upstream.url], extra=list(config.proxy_args)) as proxy:
             times, results, mismatches = _pairs(direct, WebsocketClientPolicy(proxy.host, proxy.port), obs, config,
                                                 "proxied")
         main = _comparison(times, mismatches)
         report = {
-            "payload": config.payload,
+            "payload": config.payload if config.observation is None else str(config.observation),
+            "proxy_args": list(config.proxy_args),
+            "modes": dict(Counter(r["reguide"]["mode"] for r in results)),
+            "derived": sum(bool(r["reguide"].get("derived")) for r in results),   # replies guided from a derivation
             "requests": config.requests,
             "request_bytes": len(wire.packb(obs)),
             "direct_ms": main["direct_ms"],
@@ -108,6 +126,11 @@ def run(config: BenchConfig) -> dict:
             "proxy_prepare_ms": _percentiles(np.array([r["reguide"]["proxy_ms"] for r in results])),
             "action_mismatches": main["action_mismatches"],
         }
+        if config.proxy_args:   # the same observation through a proxy without those options, in the same run
+            with start_proxy([upstream.url]) as plain:
+                times, _, mismatches = _pairs(direct, WebsocketClientPolicy(plain.host, plain.port), obs, config,
+                                              "plain proxy")
+            report["plain_proxy"] = _comparison(times, mismatches)
         if config.calibrate:
             report["calibration"] = {}
             times, _, mismatches = _pairs(direct, WebsocketClientPolicy(upstream.host, upstream.port), obs, config,
@@ -129,7 +152,7 @@ def _row(name: str, row: dict[str, float]) -> None:
 
 
 def _print(report: dict) -> None:
-    print(f"\npayload {report['payload']} ({report['request_bytes'] / 1e3:.0f} kB a request), "
+    print(f"\nobservation {report['payload']} ({report['request_bytes'] / 1e3:.0f} kB a request), "
           f"{report['requests']} request pairs, direct and proxied alternating")
     print(f"{'round trip [ms]':<34}" + "".join(f"{k:>10}" for k in ("p50", "p90", "p99", "mean")))
     for name, key in (("direct", "direct_ms"), ("through the proxy", "proxied_ms"),
@@ -139,6 +162,11 @@ def _print(report: dict) -> None:
     print("added (paired): percentiles of (proxied - direct) over neighbouring request pairs; "
           "gap of percentiles: proxied percentile minus direct percentile")
     print(f"actions differing between direct and proxied: {report['action_mismatches']}")
+    if report["proxy_args"]:
+        print(f"the proxy ran with {' '.join(report['proxy_args'])}; its replies' modes: {report['modes']}, "
+              f"{report['derived']} of them guided from a derived side channel")
+        _row("a plain proxy: added (paired)", report["plain_proxy"]["added_ms"])
+        _row("a plain proxy: gap of percentiles", report["plain_proxy"]["percentile_gap_ms"])
     if "calibration" in report:
         print(f"\ncalibration: passes of {report['requests']} pairs of their own, each against direct")
         for name, key in (("direct again", "direct_again"), ("byte relay", "byte_relay")):

@@ -2,6 +2,7 @@
 
     reguide-proxy serve --upstream ws://HOST:PORT [--upstream ...] [--host H] [--port P]
     reguide-proxy bench --payload libero|aloha|droid --requests N [--no-calibration] [--json OUT]
+                        [--observation FILE.npz] [--proxy-args 'OPTIONS']
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import argparse
 import asyncio
 import ctypes
 import ctypes.util
+import shlex
 import signal
 import sys
 from pathlib import Path
@@ -42,6 +44,11 @@ def _parser() -> argparse.ArgumentParser:
         help="skip the two calibration passes (direct against direct, and against a byte relay)",
     )
     b.add_argument("--json", type=Path, default=None, metavar="OUT")
+    b.add_argument("--observation", type=Path, default=None, metavar="FILE.npz",
+                   help="send this observation instead of the payload's (reguide-sim observation writes one)")
+    b.add_argument("--proxy-args", default="", metavar="'OPTIONS'",
+                   help="serve options of the proxy measured, as one string (--proxy-args='--stats S --client "
+                        "reguide-sim'); a plain proxy is measured beside it in the same run")
 
     r = sub.add_parser("replay", help="send recorded sessions to an upstream; report where the actions differ")
     r.add_argument("recording", type=Path, help="a --record folder or one of its .rgrec files")
@@ -120,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
                     warmup=args.warmup,
                     calibrate=args.calibrate,
                     json_out=args.json,
+                    observation=args.observation,
+                    proxy_args=tuple(shlex.split(args.proxy_args)),
                 )
             )
     except (ConfigError, StatsError, RecordingError, GroundingError) as exc:

@@ -483,3 +483,22 @@ def test_the_segmenter_is_fitted_from_the_recorded_demonstrations_and_loads_back
     assert summary["frames"] == 2 * 13 and set(model.labels) == set(summary["labels"]) >= {"bowl", "plate", "basket"}
     assert model.labels["plate"].kind == "fixture" and model.labels["bowl"].solid.round_
     assert model.probabilities(np.zeros((224, 224, 3), np.uint8)).shape == (len(model.names), 224, 224)
+
+
+def test_the_latency_bench_sends_a_cell_observation_through_a_deriving_proxy_beside_a_plain_one(sim_recording,
+                                                                                               tmp_path):
+    """`reguide-proxy bench --observation` (written by `reguide-sim observation`) with
+    `--proxy-args`: every reply of the deriving proxy is guided from the side channel it derived,
+    a plain proxy is measured in the same run, and a file that is no observation is refused."""
+    from proxy.bench import BenchConfig, run
+    from sim_clients.cli import main as sim_main
+
+    path = tmp_path / "a1.npz"
+    assert sim_main(["observation", "--cell", "A1", "--out", str(path)]) in (0, None)
+    report = run(BenchConfig(requests=12, warmup=2, calibrate=False, observation=path,
+                             proxy_args=("--stats", str(sim_recording / "stats.json"), "--client", "reguide-sim")))
+    assert report["derived"] == 12   # (its actions may differ from the direct ones: it guides)
+    assert report["plain_proxy"]["action_mismatches"] == 0 and report["plain_proxy"]["added_ms"]["p50"] > -10
+    (tmp_path / "bad.npz").write_text("no")
+    with pytest.raises(ConfigError, match="bad.npz"):
+        run(BenchConfig(requests=12, observation=tmp_path / "bad.npz"))

@@ -22,6 +22,7 @@ MODULES = (
     "compare",
     "fit_detector",
     "registration",
+    "observation",
     "grounding",
     "speed",
 )
