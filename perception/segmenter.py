@@ -241,7 +241,8 @@ class Segmenter:
             labelled, count = ndimage.label(mask, structure=np.ones((3, 3)))
             parts += [(k, labelled == j) for j in range(1, count + 1)]
         sure = [k > 1 and float(p[k][m].mean()) >= UNSURE for k, m in parts]
-        out = [s for s in (self._segment(rgb, p, k, m) for k, m in _merged(parts, sure, rgb)) if s.pixels >= MIN_SEGMENT]
+        out = [s for s in (self._segment(rgb, p, k, m) for k, m in _merged(parts, sure, rgb))
+               if s.pixels >= MIN_SEGMENT]
         return sorted(out, key=lambda s: -s.pixels)
 
     def _segment(self, rgb: np.ndarray, p: np.ndarray, k: int, mask: np.ndarray) -> Segment:

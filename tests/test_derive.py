@@ -338,7 +338,10 @@ def test_a_spatial_phrase_takes_a_destination_the_segmenter_took_for_another_typ
         return ParsedClause(Phrase("the block", "block", "block"),
                             Phrase("the zone" + spatial, "zone", "zone", spatial=spatial.strip()), "push_toward")
 
-    monkeypatch.setattr(mono, "pick", lambda text, noun, candidates, landmarks: max(candidates, key=lambda n: candidates[n][0]))
+    def rightmost(text, noun, candidates, landmarks):
+        return max(candidates, key=lambda n: candidates[n][0])
+
+    monkeypatch.setattr(mono, "pick", rightmost)
     (obj, dest), = mono.resolve((clause(" on the right"),), Registration(), "push the block into the zone on the right")
     assert (obj.name, dest.name, dest.label) == ("block_1", "cereal_box_1", "zone")
     (_, dest), = mono.resolve((clause(""),), Registration(), "push the block into the zone")

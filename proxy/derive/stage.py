@@ -36,8 +36,8 @@ from perception.errors import GroundingError
 from perception.language import ParsedClause, Vocabulary, parse
 from perception.monocular import Found
 from perception.refine import GATES
-from perception.segmenter import UNKNOWN
 from perception.segment import Plane
+from perception.segmenter import UNKNOWN
 from perception.track import NEAR, OVER, Hold, Reach, lets_go, pushed_along, turned_half
 from stats.model import Clause
 from stats.schema import Shape, Stats
@@ -122,7 +122,7 @@ class Scene:
         for name, f in list(self.found.items()):
             half = np.asarray(f.solid.half)
             over = name not in self.pushed and bool(np.all(np.abs(tcp[:2] - f.pos[:2]) <= half[:2] + OVER))
-            if name == held or over:   # a pushed object stays in view beside the hand: its fit counts the hand as hidden
+            if name == held or over:   # a pushed object stays in view beside the hand, the fit counting it hidden
                 continue
             # an object the resolution fitted again as its type may come out of a fresh registration unlabelled
             same = ([g for g in found if g.label == f.label]
