@@ -25,6 +25,7 @@ from . import wire
 from .errors import ConfigError
 from .payloads import make_observation
 from .procs import start_byte_relay, start_proxy, start_reference_upstream
+from .side_channel import PREFIX
 
 CHUNKS = {"libero": (10, 7), "droid": (10, 8), "aloha": (50, 14)}
 """Chunk shapes the reference upstream returns per payload (pi05_libero, pi0_droid-like, pi0_aloha)."""
@@ -39,18 +40,20 @@ class BenchConfig:
     warmup: int = 50
     calibrate: bool = True
     json_out: Path | None = None
-    observation: Path | None = None      # an .npz of one observation sent instead of the payload's
+    observation: Path | None = None      # one observation (msgpack) sent instead of the payload's
     proxy_args: tuple[str, ...] = ()     # options of the proxy measured (a plain proxy is measured beside it)
 
 
 def load_observation(path: Path) -> dict:
-    """An observation saved as an .npz (`reguide-sim observation`): every array as saved, a 0-d
-    string array as its string."""
+    """An observation as the wire carries it (openpi's msgpack; `reguide-sim observation` writes
+    one)."""
     try:
-        with np.load(path, allow_pickle=False) as saved:
-            return {k: str(v) if v.ndim == 0 and v.dtype.kind == "U" else v for k, v in saved.items()}
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"--observation {path}: not an .npz of an observation ({exc})") from None
+        obs = wire.unpackb(path.read_bytes())
+    except (OSError, wire.WireError) as exc:
+        raise ConfigError(f"--observation {path}: not an observation as the wire carries it ({exc})") from None
+    if not isinstance(obs, dict):
+        raise ConfigError(f"--observation {path}: an observation is a map, not {type(obs).__name__}")
+    return obs
 
 
 def _percentiles(ms: np.ndarray) -> dict[str, float]:
@@ -65,12 +68,14 @@ def _comparison(times: np.ndarray, mismatches: int) -> dict:
 
 
 def _pairs(direct, other, obs: dict, config: BenchConfig, label: str) -> tuple[np.ndarray, list[dict], int]:
-    """`config.requests` request pairs, direct and `other` alternating who goes first.
+    """`config.requests` request pairs, direct and `other` alternating who goes first; the direct
+    request without the side channel's keys (a policy server is never sent them).
 
     Returns their round trips [ms] (direct, other), `other`'s results, and the number of pairs
     whose actions differ."""
+    plain = {k: v for k, v in obs.items() if not k.startswith(PREFIX)}
     for _ in range(config.warmup):
-        direct.infer(obs), other.infer(obs)
+        direct.infer(plain), other.infer(obs)
     times = np.zeros((config.requests, 2))
     results: list[dict] = []
     mismatches = 0
@@ -80,7 +85,7 @@ def _pairs(direct, other, obs: dict, config: BenchConfig, label: str) -> tuple[n
             pair: list[dict] = [{}, {}]
             for which in ((0, 1) if i % 2 == 0 else (1, 0)):
                 t = time.perf_counter()
-                pair[which] = (other if which else direct).infer(obs)
+                pair[which] = other.infer(obs) if which else direct.infer(plain)
                 times[i, which] = (time.perf_counter() - t) * 1e3
             results.append(pair[1])
             mismatches += not np.array_equal(pair[0]["actions"], pair[1]["actions"])

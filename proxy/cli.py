@@ -2,7 +2,7 @@
 
     reguide-proxy serve --upstream ws://HOST:PORT [--upstream ...] [--host H] [--port P]
     reguide-proxy bench --payload libero|aloha|droid --requests N [--no-calibration] [--json OUT]
-                        [--observation FILE.npz] [--proxy-args 'OPTIONS']
+                        [--observation FILE.msgpack] [--proxy-args 'OPTIONS']
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def _parser() -> argparse.ArgumentParser:
         help="skip the two calibration passes (direct against direct, and against a byte relay)",
     )
     b.add_argument("--json", type=Path, default=None, metavar="OUT")
-    b.add_argument("--observation", type=Path, default=None, metavar="FILE.npz",
+    b.add_argument("--observation", type=Path, default=None, metavar="FILE.msgpack",
                    help="send this observation instead of the payload's (reguide-sim observation writes one)")
     b.add_argument("--proxy-args", default="", metavar="'OPTIONS'",
                    help="serve options of the proxy measured, as one string (--proxy-args='--stats S --client "

@@ -496,12 +496,12 @@ def test_the_latency_bench_sends_a_cell_observation_through_a_deriving_proxy_bes
     from proxy.bench import BenchConfig, run
     from sim_clients.cli import main as sim_main
 
-    path = tmp_path / "a1.npz"
+    path = tmp_path / "a1.msgpack"
     assert sim_main(["observation", "--cell", "A1", "--out", str(path)]) in (0, None)
     report = run(BenchConfig(requests=12, warmup=2, calibrate=False, observation=path,
                              proxy_args=("--stats", str(sim_recording / "stats.json"), "--client", "reguide-sim")))
     assert report["derived"] == 12   # (its actions may differ from the direct ones: it guides)
     assert report["plain_proxy"]["action_mismatches"] == 0 and report["plain_proxy"]["added_ms"]["p50"] > -10
-    (tmp_path / "bad.npz").write_text("no")
-    with pytest.raises(ConfigError, match="bad.npz"):
-        run(BenchConfig(requests=12, observation=tmp_path / "bad.npz"))
+    (tmp_path / "bad.msgpack").write_text("no")
+    with pytest.raises(ConfigError, match="bad.msgpack"):
+        run(BenchConfig(requests=12, observation=tmp_path / "bad.msgpack"))
