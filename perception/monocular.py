@@ -53,7 +53,9 @@ class ReferentError(GroundingError):
 
 @dataclass(frozen=True)
 class Found:
-    """A registered instance: a name unique in the scene, its label (an appearance label, or
+    """A registered instance: a name unique in the scene (``LABEL-K``: no simulator or recording
+    names an entity so, so a name of the training tasks' is never taken for it, and S1 takes the
+    habitual destinations among these instances by class), its label (an appearance label, or
     ``unknown``), kind, pose and solid, how well the solid explains its segment, and the
     segment's colour and size."""
 
@@ -88,7 +90,7 @@ def register_image(rgb: np.ndarray, camera: Camera, plane: Plane, model: Segment
         if placed is None:
             continue
         k = count[placed[0]] = count.get(placed[0], 0) + 1
-        f = Found(f"{placed[0]}_{k}", *placed)
+        f = Found(f"{placed[0]}-{k}", *placed)
         out.found.append(f)
         out.segments[f.name] = (seg, hidden)
     return out

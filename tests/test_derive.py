@@ -420,7 +420,7 @@ def test_a_client_that_sends_no_side_channel_is_guided_end_to_end(derived_proxy)
     infos = record["reguide"]
     assert record["grounding"] == "none" and all(i["side_keys"] == 0 for i in infos)
     assert infos[0]["boundary"] == "connection" and len({i["derived_episode"] for i in infos}) == 1
-    assert "->stove_1/burner@" in infos[0]["derived"]
+    assert "->stove-1/burner@" in infos[0]["derived"]
     assert any(i["mode"] == "transport" for i in infos), [i["cause"] for i in infos[:5]]
     assert record["success"], record["failure_stage"]
 

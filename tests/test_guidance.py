@@ -672,31 +672,6 @@ def test_S1_the_first_frame_retrieves_the_habitual_destinations(stats):
     assert engine.habits.habitual(engine.grounding.entities["dish_2"], engine.grounding)
 
 
-def test_S1_a_destination_of_a_habitual_class_stands_for_one_the_scene_does_not_name(stats):
-    """The training scene's destinations are dish_1 (which the scene has by that name) and
-    plate_9 of the same class (which it has not: a producer that names entities its own way, as
-    the proxy's derived grounding does): dish_2 is habitual as plate_9's class, although another
-    habitual destination is present by name."""
-    from stats import embedding
-
-    red = np.zeros((64, 64, 3), np.uint8)
-    red[..., 0] = 200
-    raw = json.loads(json.dumps(stats.raw))
-    clauses = [{"object": "box_2", "object_type": "box", "destination": d, "region": None, "class": "dish",
-                "relation": "on"} for d in ("dish_1", "plate_9")]
-    raw["scenes"] = {"red_room": {"embedding": embedding.embed(red).tolist(),
-                                  "tasks": [{"task": "t", "clauses": clauses}]}}
-    engine = GuidanceEngine(Stats.from_json(raw), GuidanceConfig(profile=PROFILE))
-    engine.observe(_carry_side((0.1, 0.0, 0.1)))
-    assert engine.set_first_frame(red) == "red_room"
-    assert engine.habits.habitual(engine.grounding.entities["dish_2"], engine.grounding)
-    raw["scenes"]["red_room"]["tasks"][0]["clauses"] = clauses[:1]   # dish_1 alone: dish_2 is not habitual
-    engine = GuidanceEngine(Stats.from_json(raw), GuidanceConfig(profile=PROFILE))
-    engine.observe(_carry_side((0.1, 0.0, 0.1)))
-    engine.set_first_frame(red)
-    assert not engine.habits.habitual(engine.grounding.entities["dish_2"], engine.grounding)
-
-
 def _ablated(stats, spec):
     from proxy.guidance.ablations import Ablations
 

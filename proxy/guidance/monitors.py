@@ -131,7 +131,8 @@ class Habits:
 
     def clear(self) -> None:
         self.scene: str | None = None
-        self.destinations: dict[str, str] | None = None   # habitual destination name -> its class
+        self.destinations: set[str] | None = None
+        self.classes: set[str] = set()
 
     def retrieve(self, image: np.ndarray) -> str | None:
         """The scene, or None when the statistics hold no scene embeddings."""
@@ -142,24 +143,22 @@ class Habits:
         except ValueError:
             return None
         self.scene = scene
-        self.destinations = {c.destination: c.cls for task in self.stats.scenes[scene].tasks for c in task.clauses}
+        self.destinations, self.classes = set(), set()
+        for task in self.stats.scenes[scene].tasks:
+            for c in task.clauses:
+                self.destinations.add(c.destination)
+                self.classes.add(c.cls)
         return scene
 
     def habitual(self, e: Entity, g: SideChannel) -> bool:
-        """Whether a destination entity is habitual: it bears the name of a habitual destination,
-        or it is of the class of one the scene has no entity of that name for (a producer that
-        names entities its own way, or a host scene that has the class under another name);
-        without a retrieval every other destination competes."""
+        """Whether a destination entity is habitual: by name if the scene has it, else by class
+        (without a retrieval every other destination competes)."""
         if self.destinations is None:
             return True
         if e.name.split("/")[0] in self.destinations or e.name in self.destinations:
             return True
-        return any(cls == e.cls and not _named(d, g) for d, cls in self.destinations.items())
-
-
-def _named(name: str, g: SideChannel) -> bool:
-    """The scene has an entity of this name (a fixture, or one of its regions)."""
-    return name in g.entities or any(x.startswith(name + "/") for x in g.entities)
+        named = any(d in g.entities or any(x.startswith(d + "/") for x in g.entities) for d in self.destinations)
+        return not named and e.cls in self.classes
 
 
 # -- G2, S3 ----------------------------------------------------------------------------------
