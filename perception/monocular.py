@@ -53,9 +53,9 @@ class ReferentError(GroundingError):
 
 @dataclass(frozen=True)
 class Found:
-    """A registered instance: a name unique in the scene (``LABEL-K``: no simulator or recording
-    names an entity so, so a name of the training tasks' is never taken for it, and S1 takes the
-    habitual destinations among these instances by class), its label (an appearance label, or
+    """A registered instance: a name unique in the scene (``LABEL-K``, a form no simulator or
+    recording gives an entity, so that S1 never takes it for a training task's destination and
+    finds the habitual destinations among these instances by class), its label (an appearance label, or
     ``unknown``), kind, pose and solid, how well the solid explains its segment, and the
     segment's colour and size."""
 
@@ -147,12 +147,12 @@ def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
     fits: list[tuple[Solid, Placed]] = []   # its own measured size; the solid of the label the network guessed
     measured = measure(camera, seg.mask, plane)
     if measured is not None and OBJECT_HEIGHT[0] <= measured.height <= OBJECT_HEIGHT[1]:
-        placed = fit(camera, seg.mask, measured, plane, hidden=hidden)
-        fits += [(measured, placed)] if placed is not None else []
+        fits.append((measured, fit(camera, seg.mask, measured, plane, hidden=hidden)))
     guess = model.labels.get(seg.guess)
     if guess is not None and guess.kind == "object":   # an object that looks like no type, shaped like one
         placed = fit(camera, seg.mask, guess.solid, plane, hidden=hidden)
-        fits += [(guess.solid, placed)] if placed is not None and placed.iou >= FIT_IOU else []
+        fits.append((guess.solid, placed if placed is not None and placed.iou >= FIT_IOU else None))
+    fits = [(sol, placed) for sol, placed in fits if placed is not None]
     if not fits:
         return None
     solid, placed = max(fits, key=lambda sp: sp[1].iou)
@@ -206,10 +206,14 @@ def resolve(clauses: tuple[ParsedClause, ...], registration: Registration, instr
             # a destination the segmenter did not label (a fixture on a host it never saw it on); where a
             # spatial phrase says there are several, also one it took for a type the instruction does not name
             # that the destination's class explains as well
-            candidates += [g for f in found if f.name not in taken and f.label != c.destination.target
-                           and (not f.explained or (c.destination.spatial and f.label not in named))
-                           for g in (registration.refit(f, c.destination.target),)
-                           if g is not None and (not f.explained or g.iou >= f.iou)]
+            for f in found:
+                if f.name in taken or f.label == c.destination.target:
+                    continue
+                if f.explained and not (c.destination.spatial and f.label not in named):
+                    continue
+                g = registration.refit(f, c.destination.target)
+                if g is not None and (not f.explained or g.iou >= f.iou):
+                    candidates.append(g)
         dest = _choose(c.destination, candidates, found, instruction)
         if dest is None:
             raise ReferentError(f"no registered instance matches the destination {c.destination.text!r}")

@@ -357,22 +357,24 @@ def _merged(parts: list[tuple[int, np.ndarray]], sure: list[bool], rgb: np.ndarr
     corner), the registration sees it whole. Two components it is sure of are never joined: each
     unsure one joins one other, so a group holds at most one sure component."""
     n = len(parts)
-    size = [int(np.count_nonzero(m)) for _, m in parts]
-    colour = [np.median(rgb[m], axis=0) / 255.0 for _, m in parts]
-    boxes = [_box(m) for _, m in parts]
+    size = np.array([np.count_nonzero(m) for _, m in parts])
+    colour = np.array([np.median(rgb[m], axis=0) / 255.0 for _, m in parts]).reshape(n, 3)
+    boxes = np.array([_box(m) for _, m in parts]).reshape(n, 4)   # first row, past the last; the same for columns
+    larger = (size[None, :] > size[:, None]) | ((size[None, :] == size[:, None])
+                                                 & (np.arange(n)[None, :] < np.arange(n)[:, None]))
+    alike = np.linalg.norm(colour[:, None] - colour[None, :], axis=2) <= SAME_COLOUR
     into = list(range(n))
-    for i in range(n):
-        if sure[i]:
-            continue
+    for i in np.flatnonzero(~np.asarray(sure, bool)):
         r0, r1, c0, c1 = boxes[i]
+        near = (boxes[:, 0] <= r1) & (boxes[:, 1] >= r0) & (boxes[:, 2] <= c1) & (boxes[:, 3] >= c0)
+        candidates = np.flatnonzero(larger[i] & alike[i] & near)
+        if not len(candidates):
+            continue
         window = (slice(max(r0 - 1, 0), r1 + 1), slice(max(c0 - 1, 0), c1 + 1))
         grown = ndimage.binary_dilation(parts[i][1][window], structure=np.ones((3, 3)))
-        touching = [j for j in range(n) if (size[j], -j) > (size[i], -i)
-                    and np.linalg.norm(colour[i] - colour[j]) <= SAME_COLOUR
-                    and boxes[j][0] <= r1 and boxes[j][1] >= r0 and boxes[j][2] <= c1 and boxes[j][3] >= c0
-                    and (grown & parts[j][1][window]).any()]
+        touching = [j for j in candidates if (grown & parts[j][1][window]).any()]
         if touching:
-            into[i] = max(touching, key=lambda j: size[j])
+            into[i] = int(max(touching, key=lambda j: size[j]))
 
     def root(i: int) -> int:   # each join is into a larger component: no cycles
         while into[i] != i:
