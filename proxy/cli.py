@@ -3,6 +3,7 @@
     reguide-proxy serve --upstream ws://HOST:PORT [--upstream ...] [--host H] [--port P]
     reguide-proxy bench --payload libero|aloha|droid --requests N [--no-calibration] [--json OUT]
                         [--observation FILE.msgpack] [--proxy-args 'OPTIONS']
+    reguide-proxy fit-detector FRAMES.npz... --out DIR   (the --client segmenter, from reguide-libero frames)
 """
 
 from __future__ import annotations
@@ -49,6 +50,12 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--proxy-args", default="", metavar="'OPTIONS'",
                    help="serve options of the proxy measured, as one string (--proxy-args='--stats S --client "
                         "reguide-sim'); a plain proxy is measured beside it in the same run")
+
+    f = sub.add_parser("fit-detector", help="fit the --client derivation's segmenter on a frames file "
+                       "(reguide-libero frames; reguide-sim fit-detector renders its own)")
+    f.add_argument("frames", type=Path, nargs="+", help="the labelled demonstration frames (.npz files)")
+    f.add_argument("--out", type=Path, required=True, help="the segmenter's folder (--detector fitted:DIR)")
+    f.add_argument("--epochs", type=int, default=20)
 
     r = sub.add_parser("replay", help="send recorded sessions to an upstream; report where the actions differ")
     r.add_argument("recording", type=Path, help="a --record folder or one of its .rgrec files")
@@ -117,6 +124,16 @@ def main(argv: list[str] | None = None) -> int:
             asyncio.run(_serve(config))
         elif args.command == "replay":
             return _replay(args)
+        elif args.command == "fit-detector":
+            import json
+
+            from .derive.fitting import fit, read_all
+
+            if args.epochs < 1:
+                raise ConfigError("--epochs must be at least 1")
+            frames, labels = read_all(args.frames)
+            print(json.dumps(fit(frames, labels, args.out, args.epochs, log=lambda line: print(line, flush=True)),
+                             indent=1))
         elif args.command == "bench":
             from .bench import BenchConfig, run
 

@@ -488,6 +488,51 @@ def test_the_segmenter_is_fitted_from_the_recorded_demonstrations_and_loads_back
     assert model.probabilities(np.zeros((224, 224, 3), np.uint8)).shape == (len(model.names), 224, 224)
 
 
+def test_frames_files_join_their_labels_and_fit_through_the_proxy_command(sim_recording, tmp_path, capsys):
+    """`reguide-proxy fit-detector` on frames files written elsewhere (LIBERO's environment writes
+    them, `reguide-libero frames`): two files of different label sets are joined, each pixel keeps
+    the label it was painted with, the fit loads back with every label; a file that lacks a field
+    is refused with the field named."""
+    from perception.segmenter import Segmenter
+    from proxy.cli import main as proxy_main
+    from proxy.derive.fitting import declared, read_all, read_frames, write_frames
+    from sim_clients.appearance import frames
+    from stats.readers import read
+
+    profile = load_profile("reguide-sim")
+    demos = read(sim_recording / "demos.hdf5")
+    by_task = {}
+    for d in demos:
+        by_task.setdefault(d.task, d)
+    parts = [list(by_task.values())[:2], list(by_task.values())[2:4]]
+    paths, written = [], []
+    for i, part in enumerate(parts):
+        labels = declared(part)
+        fs = list(frames(part, profile, labels, per_demo=2))
+        paths.append(tmp_path / f"f{i}.npz")
+        write_frames(paths[-1], fs, labels)
+        written.append((fs, labels))
+    back, _ = read_frames(paths[0])
+    assert np.array_equal(back[0].labels, written[0][0][0].labels) and back[0].truth is not None and back[1].truth is None
+    joined, labels = read_all(paths)
+    names = Segmenter.label_names(labels)
+    assert {x.name for x in labels} == {x.name for _, ls in written for x in ls}
+    k = 0
+    for fs, ls in written:
+        own = Segmenter.label_names(ls)
+        for f in fs:
+            painted = f.labels >= 0
+            assert painted.any() and (f.labels > 1).any()
+            assert [own[i] for i in f.labels[painted]] == [names[i] for i in joined[k].labels[painted]]
+            k += 1
+    assert proxy_main(["fit-detector", *map(str, paths), "--out", str(tmp_path / "seg"), "--epochs", "1"]) == 0
+    assert set(Segmenter.load(tmp_path / "seg").labels) == {x.name for x in labels}
+    with np.load(paths[0]) as data:
+        np.savez(tmp_path / "bad.npz", **{k: data[k] for k in data if k != "support"})
+    assert proxy_main(["fit-detector", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "seg2")]) == 2
+    assert "support" in capsys.readouterr().err
+
+
 def test_the_latency_bench_sends_a_cell_observation_through_a_deriving_proxy_beside_a_plain_one(sim_recording,
                                                                                                tmp_path):
     """`reguide-proxy bench --observation` (written by `reguide-sim observation`) with

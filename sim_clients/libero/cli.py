@@ -4,8 +4,10 @@
     reguide-libero make-cells                   # write and validate the cells' BDDL files and states
     reguide-libero run --server ws://HOST:PORT --cell A1 --trials 3
     reguide-libero bench --server ws://PROXY --bare-server ws://SERVER --out docs/results/libero-...
+                         [--zero-server ws://DERIVING-PROXY]   # also openpi's keys alone
     reguide-libero record --cell O6 --demos 10 --out demos/O6.hdf5   # scripted demonstrations, LIBERO's layout
     reguide-libero speed                        # what a step costs under each render setting
+    reguide-libero frames demos/*.hdf5 --out frames.npz   # frames to fit the proxy's segmenter on
 """
 
 from __future__ import annotations
@@ -48,13 +50,21 @@ def build_parser() -> argparse.ArgumentParser:
             r.add_argument("--no-grounding", action="store_true", help="send no reguide/* keys (a bare run)")
         else:
             r.add_argument("--server", required=True, help="the proxy (ReGuide in front of the policy server)")
-            r.add_argument("--bare-server", required=True, help="the policy server itself")
+            r.add_argument("--bare-server", default=None, help="the policy server itself (method bare)")
+            r.add_argument("--zero-server", default=None,
+                           help="a proxy with --client libero-openpi: the same episodes sending only openpi's keys "
+                                "(method reguide:zero, the side channel derived at the proxy)")
     d = sub.add_parser("record", help="scripted expert demonstrations of a task, in LIBERO's HDF5 layout")
     d.add_argument("--cell", required=True, choices=CELL_NAMES, metavar="CELL",
                    help="the task (an original task or a cell)")
     d.add_argument("--demos", type=int, default=10)
     d.add_argument("--images", action="store_true", help="also store the two cameras (128 px), as LIBERO does")
     d.add_argument("--out", type=Path, required=True, help="the .hdf5 file")
+    f = sub.add_parser("frames", help="demonstration frames, labelled, for reguide-proxy fit-detector (--client)")
+    f.add_argument("demos", type=Path, nargs="+", help="LIBERO-layout demonstration files (the statistics' own)")
+    f.add_argument("--out", type=Path, required=True, help="the frames file (.npz)")
+    f.add_argument("--client", default="libero-openpi", help="the client profile whose sent images to render")
+    f.add_argument("--frames", type=int, default=8, help="frames of each demonstration, the first included")
     s = sub.add_parser("speed", help="steps per second of an episode's loop under each render setting")
     s.add_argument("--cell", default="O3", choices=CELL_NAMES, metavar="CELL")
     s.add_argument("--steps", type=int, default=50)
@@ -65,7 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Exit status 0; 2 for a usage error; 1 for what the world, a file or a server caused (a
     message). A bug is a traceback."""
+    from perception.errors import GroundingError
     from proxy.errors import ProxyError
+    from stats.errors import StatsError
 
     from ..errors import SimError, UsageError
 
@@ -89,6 +101,15 @@ def main(argv: list[str] | None = None) -> int:
             kept = record(C.CELLS[args.cell], args.demos, args.out, images=args.images)
             print(f"{len(kept)} demonstrations -> {args.out}")
             return 0 if kept else 1
+        if args.command == "frames":
+            from proxy.derive.profile import load_profile
+
+            from .appearance import write
+
+            if args.frames < 1:
+                raise UsageError("--frames must be at least 1")
+            print(json.dumps(write(args.demos, args.out, load_profile(args.client), args.frames), indent=1))
+            return 0
         if args.command == "speed":
             from .client import speed
 
@@ -104,11 +125,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             run(cfg, args.server, grounding=not args.no_grounding)
         else:
-            bench(cfg, {"bare": (args.bare_server, False), "reguide": (args.server, True)})
+            routes = {"bare": (args.bare_server, False), "reguide": (args.server, True),
+                      "reguide:zero": (args.zero_server, False)}
+            bench(cfg, {m: route for m, route in routes.items() if route[0] is not None})
         return 0
     except UsageError as exc:
         parser.error(f"{args.command}: {exc}")
-    except (SimError, ProxyError, OSError) as exc:
+    except (SimError, ProxyError, StatsError, GroundingError, OSError) as exc:
         print(f"reguide-libero: {exc}", file=sys.stderr)
         return 1
 

@@ -256,3 +256,35 @@ def test_the_libero_openpi_preset_projects_each_body_onto_its_pixel_of_the_image
         assert np.abs(pos - tcp).max() < 1e-3 and opening == pytest.approx(fingers[0] - fingers[1], abs=1e-3)
     finally:
         world.close()
+
+
+def test_frames_for_the_segmenter_are_labelled_where_the_replay_shows_each_entity(tmp_path):
+    """`reguide-libero frames` (what ``reguide-proxy fit-detector`` fits the libero-openpi
+    segmenter on): a recorded demonstration replayed, its agent view as openpi's example sends it
+    with the preset's flip undone, each entity's box centre labelled with its type through the
+    camera that rendered it, which in a table scene is the preset's own calibration."""
+    from perception.segmenter import Segmenter
+    from proxy.derive.fitting import read_frames
+    from proxy.derive.profile import load_profile
+    from sim_clients.libero.appearance import write
+    from sim_clients.libero.record import record
+    from stats.readers import read
+
+    path = tmp_path / "o4_demo.hdf5"
+    assert record(C.CELLS["O4"], 1, path)
+    profile = load_profile("libero-openpi")
+    summary = write([path], tmp_path / "frames.npz", profile, per_demo=2)
+    frames, labels = read_frames(tmp_path / "frames.npz")
+    assert summary["frames"] == len(frames) == 2 and frames[0].truth is not None and frames[1].truth is None
+    preset = profile.camera("base")
+    first = frames[0]
+    assert np.allclose(first.camera.world_from_camera, preset.world_from_camera, atol=1e-4)
+    assert first.camera.fx == pytest.approx(preset.fx, rel=1e-6) and first.support == pytest.approx(0.9, abs=0.02)
+    names = Segmenter.label_names(labels)
+    (demo,) = read(path)
+    hits = 0
+    for type_, centre in first.truth:
+        (u, v), = first.camera.project(np.asarray([centre]))[0]
+        hits += names[first.labels[int(v), int(u)]] == type_
+    assert hits >= len(first.truth) - 1 and {x.name for x in labels} >= {"wine_bottle", "wine_rack"}
+    assert first.rgb.shape == (224, 224, 3) and len(demo.entities) == len(first.truth)
