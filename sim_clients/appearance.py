@@ -23,6 +23,7 @@ from .env import InitialState, Pose, TabletopEnv
 from .progress import bar
 from .tasks import get_task
 
+
 def _pose(env: TabletopEnv, demo: Demo, t: int) -> None:
     """The simulator at frame `t` of `demo` as recorded: every entity turned as recorded and moved
     so that the centre of its box is the recorded one (`entity_pos` is the box's centre, which

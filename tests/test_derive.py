@@ -513,7 +513,8 @@ def test_frames_files_join_their_labels_and_fit_through_the_proxy_command(sim_re
         write_frames(paths[-1], fs, labels)
         written.append((fs, labels))
     back, _ = read_frames(paths[0])
-    assert np.array_equal(back[0].labels, written[0][0][0].labels) and back[0].truth is not None and back[1].truth is None
+    assert np.array_equal(back[0].labels, written[0][0][0].labels)
+    assert back[0].truth is not None and back[1].truth is None
     joined, labels = read_all(paths)
     names = Segmenter.label_names(labels)
     assert {x.name for x in labels} == {x.name for _, ls in written for x in ls}

@@ -96,7 +96,8 @@ def fit(frames: Sequence[Frame], labels: list[Label], out: str | Path, epochs: i
     median = {k: tuple(float(v) for v in np.median(rows, axis=0)) for k, rows in residuals.items()}
     model = model.with_residuals(median)
     model.save(out)
-    return {"labels": sorted(model.labels), "frames": len(frames), "first_frames": sum(f.truth is not None for f in frames),
+    return {"labels": sorted(model.labels), "frames": len(frames),
+            "first_frames": sum(f.truth is not None for f in frames),
             "residual_m": {k: [round(v, 4) for v in r] for k, r in sorted(median.items())}}
 
 
