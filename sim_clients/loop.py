@@ -62,6 +62,8 @@ class EpisodeRecord(_Episode, total=False):
     triggers: list
     first_hand_back: str | None
     replaced_replans: int
+    derived: str | None     # a derived side channel's referents as first registered (`Derivation.describe`)
+    derived_cause: str | None   # the commonest reason a reply of a derived episode was not guided
     # what a world adds
     closes: list            # our world: where the hand closed (`episode.close_site`)
     video: str              # the rollout video's path
@@ -69,6 +71,7 @@ class EpisodeRecord(_Episode, total=False):
     registrations: list
     estimate_errors_m: list
     updates: list
+    referents: list         # LIBERO: per clause [[object, x, y], [destination, x, y]] at the first observation
 
 
 REQUIRED = EpisodeRecord.__required_keys__
@@ -193,6 +196,9 @@ def summarise(replies: list[dict | None]) -> dict:
         "triggers": [i.get("trigger") or trigger(i["cause"]) if i.get("mode") == "transport" else "" for i in infos],
         "first_hand_back": next((i["first_hand_back"] for i in infos if "first_hand_back" in i), None),
         "replaced_replans": sum("replaced" in i for i in infos),
+        "derived": next((i["derived"] for i in infos if i.get("derived")), None),
+        "derived_cause": next(iter(Counter(i.get("cause") for i in infos if "derived_episode" in i
+                                           and not i.get("derived")).most_common(1)), (None,))[0],
     }
 
 

@@ -178,3 +178,32 @@ def test_compare_reads_a_run_kept_compressed(tmp_path):
     packed.write_bytes(gzip.compress((tmp_path / "b" / "results.json").read_bytes()))
     (tmp_path / "b" / "results.json").unlink()
     assert compare(tmp_path / "a", tmp_path / "b")["methods"]["reguide"]["wins"] == 1
+
+
+def test_the_libero_derived_check_report_pairs_each_episode_and_can_fail_its_targets(tmp_path):
+    """`sim_clients.libero.derived_report`: the oracle and the derived episode of each stored state
+    paired; a habitual episode the oracle moved and the derivation did not is a miss, an instructed
+    one the derivation moved alone a false transport; the registration error is the derived first
+    registration against the client's boxes."""
+    import json
+
+    from sim_clients.libero.derived_report import report
+
+    def rec(method, cell, trial, transports, derived=None):
+        return {"method": method, "cell": cell, "trial": trial, "transports": transports, "success": True,
+                "derived": derived, "derived_cause": None if derived else "the prompt does not parse",
+                "referents": [[["bowl_1", 0.10, 0.00], ["plate_1", 0.0, 0.20]]]}
+
+    for folder, rows in {"habitual": [rec("reguide", "A1", 0, 1), rec("reguide:zero", "A1", 0, 0),
+                                      rec("reguide", "A1", 1, 1),
+                                      rec("reguide:zero", "A1", 1, 2, "bowl_1@0.130,0.040->plate_1@0.000,0.200")],
+                         "instructed": [rec("reguide", "B1", 0, 0), rec("reguide:zero", "B1", 0, 1,
+                                                                        "bowl_1@0.100,0.000->plate_1@0.000,0.200")]
+                         }.items():
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    text = report(tmp_path)
+    assert "**not met** (2 pairs; missed: A1/0)" in text
+    assert "**not met** (1 pairs; false transports: B1/0)" in text
+    assert "the prompt does not parse" in text
+    assert "median / p90: 0.0 / 3.5 cm (4 referents)" in text   # errors 0, 0, 5 and 0 cm

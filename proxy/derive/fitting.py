@@ -8,12 +8,8 @@ its pixels labelled by the recorded boxes projected through the camera that rend
 the first frame of a demonstration the recorded entities, from which each label's median
 residual is measured (the registration of its instances against the recording).
 
-A frames file (``.npz``, written by `write_frames`): ``rgb`` (N, H, W, 3) uint8; ``labels``
-(N, H, W) int16, indices into ``names`` (``background``, ``unknown``, then the labels; -100 the
-hand's pixels); ``cameras`` (N, 22): fx, fy, cx, cy, width, height, then the 4x4 world-from-camera
-pose row by row (OpenCV's axes); ``support`` (N,) the support plane's height [m]; ``meta``, a JSON
-string: ``{"format": "reguide-frames", "version": 1, "labels": [{"name", "kind", "half", "round"}],
-"truth": [null or [[type, [x, y, z]], ...] per frame]}``.
+A frames file (``.npz``, written by `write_frames`, read by `read_frames`) is documented array by
+array in docs/client-profiles.md.
 """
 
 from __future__ import annotations

@@ -54,8 +54,11 @@ from ..errors import ConfigError
 
 FORMAT, VERSION = "reguide-client", 1
 CONVENTIONS = ("axis_angle", "quat_wxyz", "quat_xyzw", "euler_xyz")
-PRESETS = ("libero-openpi", "reguide-sim")
+PRESETS = ("libero-openpi", "libero-openpi-object", "reguide-sim")
 """The profiles shipped with the proxy (``proxy/derive/presets/NAME.json``)."""
+SEGMENTERS = {"libero-openpi": "libero-openpi", "libero-openpi-object": "libero-openpi", "reguide-sim": "reguide-sim"}
+"""Each preset's fitted segmenter (``proxy/derive/presets/NAME-segmenter/``): LIBERO's table and floor scenes
+share one, fitted on frames of both."""
 
 
 FLIPS = {"none": (False, False), "rows": (True, False), "columns": (False, True), "both": (True, True)}
@@ -276,13 +279,13 @@ def segmenter_folder(detector: str | None, client: str) -> str:
     if detector is not None:
         return detector.split(":", 1)[1]
     if client in PRESETS:
-        folder = resources.files("proxy.derive").joinpath("presets", f"{client}-segmenter")
+        folder = resources.files("proxy.derive").joinpath("presets", f"{SEGMENTERS[client]}-segmenter")
         if folder.joinpath("segmenter.json").is_file():
             return str(folder)
         raise ConfigError(f"--client {client}: this preset ships no fitted segmenter; fit one "
-                          "(reguide-sim fit-detector) and give --detector fitted:DIR")
+                          "(docs/client-profiles.md) and give --detector fitted:DIR")
     raise ConfigError(f"--client {client}: a profile file needs --detector fitted:DIR (a segmenter fitted on the "
-                      "demonstrations the statistics are mined from: reguide-sim fit-detector)")
+                      "demonstrations the statistics are mined from: docs/client-profiles.md)")
 
 
 def load_profile(spec: str | Path) -> Profile:

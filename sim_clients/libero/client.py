@@ -97,9 +97,16 @@ class CellEpisode(loop.World):
         self.episode = f"{cell.name}-{trial}-{method}"
         self.axis, self.grounding = cell.axis, "oracle" if grounding else "none"
         self.rest = {o: world.box(o)[0][2] for o in (c["object"] for c in world.clauses())}
+        self.referents: list = []
 
     def idle(self) -> None:
         self.world.step(IDLE)
+
+    def ready(self) -> None:
+        """The instructed referents where the first observation finds them (for the report: the
+        registration error of a side channel derived at the proxy)."""
+        self.referents = [[[n, *(round(float(v), 4) for v in self.world.box(n)[0][:2])]
+                           for n in (c["object"], c["destination"])] for c in self.world.clauses()]
 
     def observation(self, step: int) -> dict:
         return observation(self.world, self.cell, self.episode, step, self.send_side, self.cfg.diagnostic)
@@ -109,6 +116,9 @@ class CellEpisode(loop.World):
 
     def success(self) -> bool:
         return self.world.success()
+
+    def extras(self) -> dict:
+        return {"referents": self.referents}
 
     def lifted(self) -> bool:
         return any(self.world.box(o)[0][2] > z + loop.LIFTED for o, z in self.rest.items())

@@ -221,15 +221,17 @@ def test_the_scripted_policy_plans_the_expert_chunk_and_makes_placements_in_orde
         policy.infer({"prompt": "x"})
 
 
-def test_the_libero_openpi_preset_projects_each_body_onto_its_pixel_of_the_image_openpi_sends():
-    """The ``libero-openpi`` client profile (proxy/derive/presets): a body's box centre,
-    projected through the preset's camera, lands on a pixel of that body in the image as openpi's
-    LIBERO example sends it (robosuite's render turned a half turn, resized with padding to 224),
-    once the preset has undone its flip; the state decodes to the TCP LIBERO reports."""
+@pytest.mark.parametrize("preset, cell_name", [("libero-openpi", "A1"), ("libero-openpi-object", "O6")])
+def test_the_libero_openpi_presets_project_each_body_onto_its_pixel_of_the_image_openpi_sends(preset, cell_name):
+    """The ``libero-openpi`` client profiles (proxy/derive/presets; a table scene and a floor scene
+    of LIBERO-Object): a body's box centre, projected through the preset's camera, lands on a
+    pixel of that body in the image as openpi's LIBERO example sends it (robosuite's render turned
+    a half turn, resized with padding to 224), once the preset has undone its flip; the support
+    plane is the host surface's top; the state decodes to the TCP LIBERO reports."""
     from proxy.derive.profile import load_profile
 
-    profile = load_profile("libero-openpi")
-    cell = C.CELLS["A1"]
+    profile = load_profile(preset)
+    cell = C.CELLS[cell_name]
     world = LiberoWorld(C.bddl_path(cell))
     try:
         world.reset(C.initial_states(cell)[0][0], int(C.initial_states(cell)[1][0]))
@@ -251,6 +253,7 @@ def test_the_libero_openpi_preset_projects_each_body_onto_its_pixel_of_the_image
             body = int(model.geom_bodyid[geom]) if 0 <= geom < model.ngeom else -1
             hits += body in world._bodies[e.name]
         assert hits >= len([e for e in world.entities() if e.kind != "region"]) - 1   # one may hide behind another
+        assert profile.support_height == pytest.approx(world.surface_top(), abs=0.01)
         pos, rot, opening = profile.tool_pose(world.proprio())
         tcp, quat, fingers = world.tcp()
         assert np.abs(pos - tcp).max() < 1e-3 and opening == pytest.approx(fingers[0] - fingers[1], abs=1e-3)
