@@ -33,7 +33,7 @@ COLOURS = {
 """Colour words and the sRGB colour [0, 1] each names: how an unseen object is matched."""
 SIZES = ("small", "little", "big", "large", "tall", "short", "long", "wide")
 ARTICLES = ("the", "a", "an", "this", "that")
-VERBS = ("pick up", "put", "place", "push", "move", "set", "stack", "drop")
+VERBS = ("pick up", "pick", "put", "place", "push", "move", "set", "stack", "drop")
 RELATIONS = (("on top of", "on"), ("onto", "on"), ("on", "on"), ("into", "in"), ("inside", "in"), ("in", "in"))
 """Relation words, longest first, and the relation each is."""
 PUSH_RELATIONS = ("into", "onto", "towards", "toward", "to", "in", "on")

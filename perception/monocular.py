@@ -189,8 +189,9 @@ def _choose(phrase: Phrase, candidates: list[Found], found: list[Found], instruc
 def resolve(clauses: tuple[ParsedClause, ...], registration: Registration, instruction: str
             ) -> list[tuple[Found, Found]]:
     """For each clause, the (object, destination) instances it names; `ReferentError` names
-    the phrase nothing matches. Destinations first (a fixture of the phrase's class; where the
-    segmenter labelled none, an instance its solid explains once fitted again as that class),
+    the phrase nothing matches. Destinations first (a fixture of the phrase's class, else an
+    object of it: a movable destination; where the segmenter labelled none, an instance its
+    solid explains once fitted again as that class),
     then objects: an instance of the phrase's type; where there is none, one fitted again as
     that type (`Registration.refit`); and for a phrase of no known type (or a familiar noun no
     instance of its type answers), what no type explains: the unexplained instances, and the
@@ -202,6 +203,8 @@ def resolve(clauses: tuple[ParsedClause, ...], registration: Registration, instr
     for c in clauses:
         found = registration.found
         candidates = [f for f in found if f.kind == "fixture" and f.label == c.destination.target]
+        if not candidates:   # a movable destination (LIBERO's plates, bowls and baskets are objects)
+            candidates = [f for f in found if f.label == c.destination.target and f.name not in taken]
         if not candidates or c.destination.spatial:
             # a destination the segmenter did not label (a fixture on a host it never saw it on); where a
             # spatial phrase says there are several, also one it took for a type the instruction does not name

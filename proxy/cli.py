@@ -131,9 +131,9 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.epochs < 1:
                 raise ConfigError("--epochs must be at least 1")
-            frames, labels = read_all(args.frames)
-            print(json.dumps(fit(frames, labels, args.out, args.epochs, log=lambda line: print(line, flush=True)),
-                             indent=1))
+            frames, labels, spread = read_all(args.frames)
+            summary = fit(frames, labels, args.out, args.epochs, log=lambda line: print(line, flush=True))
+            print(json.dumps(summary | {"solids_differ_m": spread}, indent=1))
         elif args.command == "bench":
             from .bench import BenchConfig, run
 

@@ -182,6 +182,19 @@ def test_two_clause_and_pick_up_instructions(vocab):
     assert [(c.object.target, c.destination.target, c.relation) for c in one] == [("jar", "basket", "in")]
 
 
+def test_instructions_that_pick_without_up_are_mined_and_parsed():
+    """LIBERO's BDDL language says "pick the alphabet soup and place it in the basket" (its
+    datasets' instructions), where its example prompts say "pick up": both are read, and a
+    destination named only by the training instructions (a movable basket, no fixture) is known."""
+    from perception.language import mined
+
+    vocab = mined([("pick the alphabet soup and place it in the basket", [("alphabet_soup", "basket")])],
+                  {"alphabet_soup": ["alphabet_soup_1"], "milk": ["milk_1"]}, {}, {}, {})
+    for prompt in ("pick up the milk and place it in the basket", "pick the alphabet soup and place it in the basket"):
+        (c,) = parse(prompt, vocab)
+        assert (c.destination.target, c.relation) == ("basket", "in") and c.object.target in ("milk", "alphabet_soup")
+
+
 @pytest.mark.parametrize("prompt,why", [("", "empty"), ("dance a little", "does not start with a verb"),
                                         ("put the bowl", "no relation word"),
                                         ("put the bowl on the moon", "none the demonstrations know")])
@@ -346,6 +359,34 @@ def test_a_spatial_phrase_takes_a_destination_the_segmenter_took_for_another_typ
     assert (obj.name, dest.name, dest.label) == ("block_1", "cereal_box_1", "zone")
     (_, dest), = mono.resolve((clause(""),), Registration(), "push the block into the zone")
     assert dest.name == "zone_1"
+
+
+def test_a_movable_destination_is_an_object_of_the_destination_class():
+    """LIBERO's plates, bowls and baskets are movable objects: "put the cream cheese in the bowl"
+    takes the instance labelled as the bowl's type though it is no fixture, and where the
+    instruction moves a bowl onto the plate, the bowl stays the object."""
+    import perception.monocular as mono
+    from perception.language import ParsedClause, Phrase
+
+    def found(name, label, x):
+        return mono.Found(name, label, "object", np.array([x, 0.0, 0.0]), 0.0, Solid((0.05, 0.05, 0.02)), 0.9, True,
+                          np.ones(3), 100)
+
+    class Registration(mono.Registration):
+        def __init__(self):
+            self.found = [found("bowl-1", "bowl", -0.1), found("cheese-1", "cream_cheese", 0.1),
+                          found("plate-1", "plate", 0.2)]
+
+        def refit(self, f, label):
+            return None
+
+    def clause(obj, dest):
+        return ParsedClause(Phrase(f"the {obj}", obj, obj), Phrase(f"the {dest}", dest, dest), "in")
+
+    (obj, dest), = mono.resolve((clause("cream_cheese", "bowl"),), Registration(), "put the cream cheese in the bowl")
+    assert (obj.name, dest.name) == ("cheese-1", "bowl-1")
+    (obj, dest), = mono.resolve((clause("bowl", "plate"),), Registration(), "put the bowl on the plate")
+    assert (obj.name, dest.name) == ("bowl-1", "plate-1")
 
 
 def test_a_pushed_object_moves_with_the_hand_in_contact_and_not_otherwise():
@@ -515,7 +556,7 @@ def test_frames_files_join_their_labels_and_fit_through_the_proxy_command(sim_re
     back, _ = read_frames(paths[0])
     assert np.array_equal(back[0].labels, written[0][0][0].labels)
     assert back[0].truth is not None and back[1].truth is None
-    joined, labels = read_all(paths)
+    joined, labels, _ = read_all(paths)
     names = Segmenter.label_names(labels)
     assert {x.name for x in labels} == {x.name for _, ls in written for x in ls}
     k = 0

@@ -151,17 +151,22 @@ def read_frames(path: str | Path) -> tuple[list[Frame], list[Label]]:
 
 
 
-def read_all(paths: Sequence[str | Path]) -> tuple[list[Frame], list[Label]]:
-    """The frames of several frames files, their labels joined (a type in two files must have
-    one solid) and each file's label indices mapped onto the joined labels."""
+def read_all(paths: Sequence[str | Path]) -> tuple[list[Frame], list[Label], dict[str, float]]:
+    """The frames of several frames files, their labels joined and each file's label indices
+    mapped onto the joined labels. A type keeps the first file's solid; where another file
+    declares it otherwise by more than `EPSILON` (a fixture measured with a drawer open, a scene
+    of its own), the largest difference [m] per label is returned beside them (its pixels keep
+    the labels their own file painted)."""
     pending = []
     joined: dict[str, Label] = {}
+    spread: dict[str, float] = {}
     for path in paths:
         part, labels = read_frames(path)
         for x in labels:
-            if joined.setdefault(x.name, x).solid != x.solid:
-                raise GroundingError(f"{path}: the label {x.name!r} has the solid {x.solid}, another file "
-                                     f"{joined[x.name].solid}")
+            first = joined.setdefault(x.name, x).solid
+            gap = float(np.abs(np.subtract(first.half, x.solid.half)).max())
+            if gap > EPSILON:
+                spread[x.name] = max(spread.get(x.name, 0.0), round(gap, 4))
         pending.extend((f, labels) for f in part)
     names = Segmenter.label_names(list(joined.values()))
     out = []
@@ -169,4 +174,4 @@ def read_all(paths: Sequence[str | Path]) -> tuple[list[Frame], list[Label]]:
         lookup = np.array([names.index(n) for n in Segmenter.label_names(labels)])
         lab = np.where(f.labels >= 0, lookup[np.clip(f.labels, 0, None)], f.labels)
         out.append(Frame(f.rgb, lab, f.camera, f.support, f.truth))
-    return out, list(joined.values())
+    return out, list(joined.values()), spread
