@@ -36,6 +36,9 @@ ARTICLES = ("the", "a", "an", "this", "that")
 VERBS = ("pick up", "pick", "put", "place", "push", "move", "set", "stack", "drop")
 RELATIONS = (("on top of", "on"), ("onto", "on"), ("on", "on"), ("into", "in"), ("inside", "in"), ("in", "in"))
 """Relation words, longest first, and the relation each is."""
+LOCATIVE = re.compile(r"\s+(?:on top of|on|in|inside|between|under|at)\s+(?:the\s+)?[a-z].*$")
+"""Where an object stands, said after its noun: "the black bowl on the ramekin", "... between the
+plate and the ramekin", "... in the top drawer of the wooden cabinet" (LIBERO-Spatial)."""
 PUSH_RELATIONS = ("into", "onto", "towards", "toward", "to", "in", "on")
 SPATIAL = re.compile(
     r"\s+(?:(?:from|at|in)\s+(?:the\s+)?(?:table\s+)?(?:center|centre|middle)"
@@ -122,10 +125,12 @@ def _resolve(text: str, table: Mapping[str, str]) -> tuple[str, str | None]:
     return best, table[best]
 
 
-def phrase(text: str, table: Mapping[str, str], regions: Mapping[str, tuple[str, str]] | None = None) -> Phrase:
-    """A noun phrase read against `table` (object or destination phrases)."""
+def phrase(text: str, table: Mapping[str, str], regions: Mapping[str, tuple[str, str]] | None = None,
+           locative: bool = False) -> Phrase:
+    """A noun phrase read against `table` (object or destination phrases); `locative`: an
+    object's phrase, which may say where it stands ("the black bowl on the ramekin")."""
     spatial = ""
-    m = SPATIAL.search(" " + text)
+    m = SPATIAL.search(" " + text) or (LOCATIVE.search(" " + text) if locative else None)
     if m:
         spatial = m.group(0).strip()
         text = (" " + text)[:m.start()].strip()
@@ -194,7 +199,7 @@ def parse(prompt: str, vocabulary: Vocabulary) -> tuple[ParsedClause, ...]:
         obj_text, relation, dest_text = _split(clause, push)
         if not obj_text or not dest_text:
             raise ParseError(f"{clause!r}: an object and a destination are needed")
-        obj = phrase(obj_text, vocabulary.objects)
+        obj = phrase(obj_text, vocabulary.objects, locative=True)
         dest = phrase(dest_text, vocabulary.destinations, vocabulary.regions)
         if dest.target is None:
             raise ParseError(f"{clause!r}: the destination {dest.noun!r} is none the demonstrations know")

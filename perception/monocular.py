@@ -179,7 +179,7 @@ def _choose(phrase: Phrase, candidates: list[Found], found: list[Found], instruc
     if not candidates:
         return None
     if len(candidates) > 1:
-        landmarks = {f.label.split("_")[0]: f.pos for f in found if f not in candidates}
+        landmarks = {w: f.pos for f in found if f not in candidates for w in f.label.split("_")}
         name = pick(instruction, phrase.noun.split()[-1], {f.name: f.pos for f in candidates}, landmarks)
         if name is not None:
             return next(f for f in candidates if f.name == name)

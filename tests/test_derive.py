@@ -195,6 +195,30 @@ def test_instructions_that_pick_without_up_are_mined_and_parsed():
         assert (c.destination.target, c.relation) == ("basket", "in") and c.object.target in ("milk", "alphabet_soup")
 
 
+def test_libero_spatial_instructions_say_where_the_object_stands_and_pick_it():
+    """LIBERO-Spatial (openpi's example's default suite): "the black bowl on the ramekin and place
+    it on the plate" is the bowl, placed on the plate, and the phrase picks the bowl nearest the
+    ramekin; "between the plate and the ramekin" the one nearest their midpoint; "next to the
+    cookie box" finds the landmark labelled ``cookies``. Without such a phrase nothing is picked."""
+    from perception.language import mined
+    from perception.phrases import pick
+
+    vocab = mined([("pick the akita black bowl from table center and place it on the plate",
+                    [("akita_black_bowl", "plate")])],
+                  {"akita_black_bowl": ["akita_black_bowl_1"], "glazed_rim_porcelain_ramekin": ["ramekin_1"],
+                   "cookies": ["cookies_1"]}, {}, {}, {})
+    bowls = {"a": np.array([0.0, 0.2, 0.9]), "b": np.array([0.2, -0.1, 0.9])}
+    marks = {"ramekin": np.array([0.22, -0.12]), "plate": np.array([0.0, 0.0]), "cookies": np.array([-0.05, 0.25])}
+    for where, want in (("on the ramekin", "b"), ("between the plate and the ramekin", "b"),
+                        ("next to the cookie box", "a"), ("on the cookie box", "a")):
+        text = f"pick up the black bowl {where} and place it on the plate"
+        (c,) = parse(text, vocab)
+        assert (c.object.target, c.object.spatial, c.destination.target, c.relation) == (
+            "akita_black_bowl", where, "plate", "on")
+        assert pick(text, "bowl", bowls, marks) == want, where
+    assert pick("put the black bowl on the plate", "bowl", bowls, marks) is None
+
+
 @pytest.mark.parametrize("prompt,why", [("", "empty"), ("dance a little", "does not start with a verb"),
                                         ("put the bowl", "no relation word"),
                                         ("put the bowl on the moon", "none the demonstrations know")])
