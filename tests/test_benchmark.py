@@ -207,3 +207,33 @@ def test_the_libero_derived_check_report_pairs_each_episode_and_can_fail_its_tar
     assert "**not met** (1 pairs; false transports: B1/0)" in text
     assert "the prompt does not parse" in text
     assert "median / p90: 0.0 / 3.5 cm (4 referents)" in text   # errors 0, 0, 5 and 0 cm
+
+
+def test_the_openpi_example_report_cuts_the_trace_into_episodes_and_scores_them():
+    """`sim_clients.libero.openpi_example.report`: the proxy's trace of the example's one
+    connection cut at its derived episodes, paired in order with the example's; a boundary
+    counts where it has the example's reason (connection, prompt, a jump for a task's next
+    trial), referents where their labels are the goal's, and the registration error is measured."""
+    from sim_clients.libero.openpi_example import report
+
+    def line(e, derived=None, boundary=None, cause="policy", type_="akita_black_bowl"):
+        r = {"derived_episode": e, "cause": cause, "type": type_}
+        if derived:
+            r["derived"] = derived
+        if boundary:
+            r["boundary"] = boundary
+        return r
+
+    trace = [line("s1-e1", "unknown-4@0.100,0.000->plate-1@0.000,0.200", "connection"),
+             line("s1-e1", "unknown-4@0.100,0.000->plate-1@0.000,0.200"),
+             line("s1-e2", None, "jump 0.300 m", cause="no registered instance matches the object 'the black bowl'"),
+             line("s1-e3", "cookies-1@0.000,0.000->plate-1@0.000,0.230", "prompt", type_="cookies")]
+    goal = {"object_type": "akita_black_bowl", "destination_class": "plate", "object_xy": [0.1, 0.03],
+            "destination_xy": [0.0, 0.2]}
+    truth = [{"task": 0, "trial": 0, "clauses": [goal]}, {"task": 0, "trial": 1, "clauses": [goal]},
+             {"task": 1, "trial": 0, "clauses": [goal]}]
+    text = report(trace, truth)
+    assert "Episode boundaries as the example's: 3 of 3" in text
+    assert "Referents of the goal's object type and destination class: 1 of 3" in text
+    assert "no registered instance matches the object" in text
+    assert "median / p90: 3.0 / 8.2 cm (4 referents)" in text   # errors 3, 0, 10.4 and 3 cm
