@@ -174,6 +174,18 @@ def test_every_cell_instruction_parses_to_the_clauses_the_cell_declares(vocab, s
     assert parse(get_cell("C2").instruction, vocab)[0].object.colours == ("yellow",)
 
 
+def test_a_fixture_no_training_clause_placed_onto_takes_its_one_region(vocab, sim_stats):
+    """No training task of this world puts anything in the drawer, whose one region is its top
+    drawer: "in the drawer" means that region (LIBERO's stove and its cook region likewise); a
+    class a training clause placed onto keeps the region it was placed onto."""
+    assert "drawer" not in {c.cls for s in sim_stats.scenes.values() for t in s.tasks for c in t.clauses}
+    assert list(sim_stats.fixtures["drawer"].regions) == ["top_drawer"]
+    (c,) = parse("put the bowl in the drawer", vocab)
+    assert (c.destination.target, c.destination.region) == ("drawer", "top_drawer")
+    (c,) = parse("put the bowl on the stove", vocab)
+    assert c.destination.region == "burner"
+
+
 def test_two_clause_and_pick_up_instructions(vocab):
     two = parse("put the white mug on the plate and put the alphabet soup in the basket", vocab)
     assert [(c.object.target, c.destination.target, c.relation) for c in two] == [

@@ -1,7 +1,8 @@
 """The instruction parser's vocabulary, mined from the statistics (`perception.language.mined`):
 the training instructions with the types and classes of their clauses, the names each object
 type and fixture type had in the demonstrations, each fixture's regions and the region each
-class was placed onto; and a user's alias file on top (``--aliases FILE``:
+class was placed onto (a fixture no training clause placed onto that has one region: that
+region, LIBERO's stove and its cook region); and a user's alias file on top (``--aliases FILE``:
 ``{"objects": {"cup": "mug"}, "destinations": {"bin": "basket"}}``)."""
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ def vocabulary(stats: Stats) -> Vocabulary:
     tasks = [t for s in stats.scenes.values() for t in s.tasks]
     instructions = [(t.instruction, [(c.object_type, c.cls) for c in t.clauses]) for t in tasks]
     default = {c.cls: c.region for t in tasks for c in t.clauses if c.region}
+    for cls, f in stats.fixtures.items():   # a fixture no training clause placed onto, with one region: that one
+        if cls not in default and len(f.regions) == 1:
+            default[cls] = next(iter(f.regions))
     return mined(instructions, {k: t.names for k, t in stats.types.items()},
                  {k: f.names for k, f in stats.fixtures.items()},
                  {k: tuple(f.regions) for k, f in stats.fixtures.items()}, default)
