@@ -30,6 +30,11 @@ STEPS = (0.012, 0.004, 0.0015)
 YAW_STEPS = (math.radians(15), math.radians(5), math.radians(1.5))
 MIN_PIXELS = 12
 """A segment of fewer pixels is too small to place."""
+HIDDEN_FOOT = 0.5
+"""A segment whose lowest pixels have hidden ones below them in more than this share of its
+columns has its foot hidden: `fit` starts from its top as well, and keeps that fit where its
+overlap is more than `TOP_MARGIN` better."""
+TOP_MARGIN = 0.05
 GRID_PIXELS = 2500
 """A search window of more pixels than this is scored on every other row and column."""
 
@@ -181,6 +186,36 @@ def first_guess(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane) ->
     return contact[:2] + away * depth
 
 
+def top_guess(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane) -> np.ndarray | None:
+    """The footprint centre (x, y) from the segment's highest pixels, for a segment whose lowest
+    ones are hidden: where they meet the plane of the solid's top (its far top edge), pulled
+    toward the camera by half the declared depth."""
+    v, u = np.nonzero(mask)
+    if len(v) < MIN_PIXELS:
+        return None
+    high = v <= np.quantile(v, 0.1)
+    edge = plane_points(camera, np.c_[u[high] + 0.5, v[high] + 0.5], plane, 2 * solid.half[2])
+    edge = edge[np.isfinite(edge).all(axis=1)]
+    if not len(edge):
+        return None
+    far = np.median(edge, axis=0)
+    toward = camera.position[:2] - far[:2]
+    toward /= np.linalg.norm(toward) or 1.0
+    depth = max(solid.half[0], solid.half[1]) if solid.round_ else min(solid.half[0], solid.half[1])
+    return far[:2] + toward * depth
+
+
+def bottom_hidden(mask: np.ndarray, hidden: np.ndarray) -> float:
+    """The share of the segment's columns whose lowest pixel has a hidden pixel just below it
+    (a nearer instance stands in front of its foot)."""
+    cols = np.nonzero(mask.any(axis=0))[0]
+    if not len(cols):
+        return 0.0
+    low = mask.shape[0] - 1 - np.argmax(mask[::-1, cols], axis=0)   # the lowest mask row of each column
+    below = np.minimum(low + 1, mask.shape[0] - 1)
+    return float(np.mean(hidden[below, cols] & (low + 1 < mask.shape[0])))
+
+
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     union = np.count_nonzero(a | b)
     return np.count_nonzero(a & b) / union if union else 0.0
@@ -190,9 +225,17 @@ def fit(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane, yaw0: floa
         start: np.ndarray | None = None, hidden: np.ndarray | None = None) -> Placed | None:
     """The pose of `solid` on `plane` whose silhouette best overlaps `mask` (H, W bool): a
     coarse-to-fine search over x, y (and the yaw, for a footprint that is not round) from
-    `start` (x, y) or `first_guess`. `hidden` (H, W bool): pixels where something else (the
-    hand, a nearer instance) may hide the solid, which count neither way. None for a segment
-    too small to place."""
+    `start` (x, y) or `first_guess` (and `top_guess` where its foot is hidden, `HIDDEN_FOOT`,
+    where that fits clearly better). `hidden` (H, W bool): pixels where something else (the hand, a
+    nearer instance) may hide the solid, which count neither way. None for a segment too small
+    to place."""
+    if start is None and hidden is not None and bottom_hidden(mask, hidden) > HIDDEN_FOOT:
+        # its foot is behind a nearer instance: the lowest pixels are no contact; start from its top too
+        low, high = (fit(camera, mask, solid, plane, yaw0, g, hidden) if g is not None else None
+                     for g in (first_guess(camera, mask, solid, plane), top_guess(camera, mask, solid, plane)))
+        if high is not None and (low is None or high.iou > low.iou + TOP_MARGIN):
+            return high
+        return low
     xy = first_guess(camera, mask, solid, plane) if start is None else np.asarray(start, float)[:2]
     if xy is None:
         return None
