@@ -189,14 +189,14 @@ def _choose(phrase: Phrase, candidates: list[Found], found: list[Found], instruc
 def resolve(clauses: tuple[ParsedClause, ...], registration: Registration, instruction: str
             ) -> list[tuple[Found, Found]]:
     """For each clause, the (object, destination) instances it names; `ReferentError` names
-    the phrase nothing matches. Destinations first (a fixture of the phrase's class, else an
-    object of it: a movable destination; where the segmenter labelled none, an instance its
-    solid explains once fitted again as that class),
-    then objects: an instance of the phrase's type; where there is none, one fitted again as
-    that type (`Registration.refit`); and for a phrase of no known type (or a familiar noun no
-    instance of its type answers), what no type explains: the unexplained instances, and the
-    instances of types the instruction does not name, that match its colour words, fitted again
-    as an object of their own measured size (`Registration.measured`)."""
+    the phrase nothing matches. Destinations first: a fixture of the phrase's class, else an
+    object of it (a movable destination); where the segmenter labelled none, an instance its
+    solid explains once fitted again as that class. Then objects: an instance of the phrase's
+    type; where there is none, or where a spatial phrase picks among them, also one fitted
+    again as that type (`Registration.refit`); and for a phrase of no known type (or a familiar
+    noun no instance of its type answers), what no type explains: the unexplained instances,
+    and the instances of types the instruction does not name, that match its colour words,
+    fitted again as an object of their own measured size (`Registration.measured`)."""
     taken: set[str] = set()
     named = {c.object.target for c in clauses} | {c.destination.target for c in clauses}
     dests = []
@@ -228,9 +228,11 @@ def resolve(clauses: tuple[ParsedClause, ...], registration: Registration, instr
         found = registration.found
         free = [f for f in found if f.name not in taken]
         candidates = [f for f in free if f.kind == "object" and f.explained and f.label == c.object.target]
-        if not candidates and c.object.target is not None:   # a familiar object the segmenter did not label
-            candidates = [g for g in (registration.refit(f, c.object.target) for f in free if not f.explained)
-                          if g is not None]
+        if (not candidates or c.object.spatial) and c.object.target is not None:
+            # a familiar object the segmenter did not label; where a spatial phrase picks one of several, also
+            # one it did not label beside those it did
+            candidates += [g for g in (registration.refit(f, c.object.target) for f in free if not f.explained)
+                           if g is not None]
         if not candidates:   # an unseen object, or a familiar name over a new geometry: what no type explains
             others = [f for f in free if not f.explained or f.label not in named or f.kind == "fixture"]
             coloured = [f for f in others if c.object.colours and _colour_distance(c.object, f.colour) < COLOUR_MATCH]

@@ -425,6 +425,36 @@ def test_a_movable_destination_is_an_object_of_the_destination_class():
     assert (obj.name, dest.name) == ("bowl-1", "plate-1")
 
 
+def test_a_spatial_phrase_also_weighs_an_object_the_segmenter_did_not_label():
+    """"the black bowl from table center" where the segmenter labelled the far bowl and not the
+    one at the centre: the unlabelled one, fitted again as a bowl, is a candidate too, and the
+    phrase picks it; without a spatial phrase the labelled bowl stands."""
+    import perception.monocular as mono
+    from perception.language import ParsedClause, Phrase
+
+    def found(name, label, x, explained=True):
+        return mono.Found(name, label, "object", np.array([x, 0.0, 0.0]), 0.0, Solid((0.05, 0.05, 0.02)), 0.9,
+                          explained, np.ones(3), 100)
+
+    class Registration(mono.Registration):
+        def __init__(self):
+            self.found = [found("bowl-1", "bowl", 0.3), found("unknown-1", "unknown", 0.01, explained=False),
+                          found("plate-1", "plate", -0.2)]
+
+        def refit(self, f, label):
+            return mono.replace(f, label=label, explained=True, iou=0.8) if f.name == "unknown-1" else None
+
+    def clause(spatial):
+        return ParsedClause(Phrase("the black bowl", "bowl", "bowl", spatial=spatial), Phrase("the plate", "plate",
+                                                                                             "plate"), "on")
+
+    text = "pick up the black bowl from table center and place it on the plate"
+    (obj, _), = mono.resolve((clause("from table center"),), Registration(), text)
+    assert obj.name == "unknown-1" and obj.label == "bowl"
+    (obj, _), = mono.resolve((clause(""),), Registration(), "put the black bowl on the plate")
+    assert obj.name == "bowl-1"
+
+
 def test_a_pushed_object_moves_with_the_hand_in_contact_and_not_otherwise():
     """The pusher hides the pushed object from a base view in front of it: while the TCP touches
     its box and advances toward it, the estimate moves by the advance along the line to its
