@@ -27,16 +27,18 @@ class ReferencePolicy:
     chunk, dim: the chunk's shape (H, D). dtype: its dtype string. delay_ms: time spent per
     inference, to imitate a model; with delay_key, only by observations that carry that key.
     raise_on: a key whose presence makes `infer` raise (for tests of error forwarding).
+    scale: every action multiplied by it (a policy that moves as slowly as demonstrations do).
     """
 
     def __init__(self, chunk: int = 10, dim: int = 7, dtype: str = "<f8", delay_ms: float = 0.0,
-                 raise_on: str | None = None, delay_key: str | None = None):
+                 raise_on: str | None = None, delay_key: str | None = None, scale: float = 1.0):
         if chunk < 1 or dim < 1:
             raise ValueError(f"chunk and dim must be positive, got chunk={chunk} dim={dim}")
         self.chunk, self.dim, self.dtype = chunk, dim, np.dtype(dtype)
         self.delay_ms = delay_ms
         self.raise_on = raise_on
         self.delay_key = delay_key
+        self.scale = scale
         self._rows = np.arange(1, chunk + 1, dtype=np.float64)[:, None]
         self._cols = np.arange(dim, dtype=np.float64)[None, :]
 
@@ -47,7 +49,7 @@ class ReferencePolicy:
             raise ValueError(f"policy server received side-channel keys {leaked}: they must be stripped")
         if self.raise_on is not None and self.raise_on in obs:
             raise RuntimeError(f"reference policy asked to fail: observation has {self.raise_on!r}")
-        actions = np.tanh(0.1 * self._rows * self._signature(obs) + 0.01 * self._cols).astype(self.dtype)
+        actions = (self.scale * np.tanh(0.1 * self._rows * self._signature(obs) + 0.01 * self._cols)).astype(self.dtype)
         if self.delay_ms and (self.delay_key is None or self.delay_key in obs):
             time.sleep(self.delay_ms / 1e3)
         return {"actions": actions, "policy_timing": {"infer_ms": (time.monotonic() - start) * 1e3}}
@@ -89,11 +91,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--delay-key", default=None, help="only observations with this key take --delay-ms")
     parser.add_argument("--raise-on", default=None, help="fail any observation that has this key")
     parser.add_argument("--metadata", default="{}", help="metadata dict sent first, as JSON")
+    parser.add_argument("--scale", type=float, default=1.0, help="every action multiplied by this")
     args = parser.parse_args(argv)
     from openpi_server import WebsocketPolicyServer  # the real, unmodified openpi server
 
     logging.basicConfig(level=logging.WARNING)
-    policy = ReferencePolicy(args.chunk, args.dim, args.dtype, args.delay_ms, args.raise_on, args.delay_key)
+    policy = ReferencePolicy(args.chunk, args.dim, args.dtype, args.delay_ms, args.raise_on, args.delay_key, args.scale)
     WebsocketPolicyServer(policy, host=args.host, port=args.port, metadata=json.loads(args.metadata)).serve_forever()
 
 
