@@ -217,8 +217,9 @@ def mined(instructions: Iterable[tuple[str, list[tuple[str, str]]]], objects: Ma
     demonstrations gave an object type (`objects`: type -> names) or a fixture class
     (`fixtures`) is a phrase of it, as is a class's own name; the object and destination
     phrases of each training instruction (`instructions`: the instruction and the (object
-    type, destination class) of each of its clauses) are phrases of its type and class; every region's words
-    (``top drawer``) name it."""
+    type, destination class) of each of its clauses) are phrases of its type and class; every
+    region's words (``top drawer``) name it, and a ``..._region``'s with ``drawer`` for
+    ``region`` (LIBERO's cabinet: ``top_region`` is its top drawer)."""
     objs: dict[str, str] = {}
     dests: dict[str, str] = {cls.replace("_", " "): cls for cls in fixtures}
 
@@ -246,4 +247,9 @@ def mined(instructions: Iterable[tuple[str, list[tuple[str, str]]]], objects: Ma
     runs(objects, objs)
     runs(fixtures, dests)
     region_table = {" ".join(words_of(r)): (cls, r) for cls, rs in sorted(regions.items()) for r in rs}
+    for cls, rs in sorted(regions.items()):   # LIBERO names a cabinet's drawers top_region, middle_region, ...
+        for r in rs:
+            w = words_of(r)
+            if len(w) > 1 and w[-1] == "region":
+                region_table.setdefault(" ".join(w[:-1] + ["drawer"]), (cls, r))
     return Vocabulary(objs, dests, region_table, dict(default_region))

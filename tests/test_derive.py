@@ -211,7 +211,8 @@ def test_libero_spatial_instructions_say_where_the_object_stands_and_pick_it():
     """LIBERO-Spatial (openpi's example's default suite): "the black bowl on the ramekin and place
     it on the plate" is the bowl, placed on the plate, and the phrase picks the bowl nearest the
     ramekin; "between the plate and the ramekin" the one nearest their midpoint; "next to the
-    cookie box" finds the landmark labelled ``cookies``. Without such a phrase nothing is picked."""
+    cookie box" finds the landmark labelled ``cookies``. Without such a phrase nothing is picked.
+    LIBERO names the cabinet's drawers ``top_region`` ...: "the top drawer" is that region."""
     from perception.language import mined
     from perception.phrases import pick
 
@@ -229,6 +230,10 @@ def test_libero_spatial_instructions_say_where_the_object_stands_and_pick_it():
             "akita_black_bowl", where, "plate", "on")
         assert pick(text, "bowl", bowls, marks) == want, where
     assert pick("put the black bowl on the plate", "bowl", bowls, marks) is None
+    cabinet = mined([], {"akita_black_bowl": ["akita_black_bowl_1"]}, {"wooden_cabinet": ["wooden_cabinet_1"]},
+                    {"wooden_cabinet": ["top_region", "middle_region", "top_side"]}, {})
+    (c,) = parse("put the black bowl in the top drawer of the wooden cabinet", cabinet)   # LIBERO's region names
+    assert (c.destination.target, c.destination.region) == ("wooden_cabinet", "top_region")
 
 
 @pytest.mark.parametrize("prompt,why", [("", "empty"), ("dance a little", "does not start with a verb"),
