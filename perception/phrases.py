@@ -12,6 +12,9 @@ import re
 
 import numpy as np
 
+NEAR = r"\b(?:next to|beside|near|by) the (\w+(?: \w+)?)"
+ON = r"\b(?:on top of|on|in|inside)(?: the \w+ drawer of)? the ([a-z ]+?) and (?:place|put)\b"
+BETWEEN = r"\bbetween the ([a-z ]+?) and the ([a-z ]+?) and (?:place|put)\b"
 SIDES = {"right": (0, 1.0), "left": (0, -1.0), "front": (1, -1.0), "back": (1, 1.0), "behind": (1, 1.0)}
 
 
@@ -26,20 +29,18 @@ def pick(instruction: str, noun: str, candidates: dict[str, np.ndarray],
     tail = text[at:] if at >= 0 else text
     if re.search(r"\b(table )?cent(er|re)\b", tail):
         return min(candidates, key=lambda n: float(np.linalg.norm(candidates[n][:2])))
-    near = re.search(r"\b(?:next to|beside|near|by) the (\w+(?: \w+)?)", tail)
-    mark = near and _landmark(near.group(1), landmarks)
-    if mark is not None:
-        return _nearest(candidates, mark)
-    # where it stands, before the clause goes on ("the black bowl on the ramekin and place it ...")
-    between = re.search(r"\bbetween the ([a-z ]+?) and the ([a-z ]+?) and (?:place|put)\b", tail)
+    # next to a landmark; on or in one, said before the clause goes on ("the black bowl on the ramekin and place
+    # it ..."); between two
+    for pattern in (NEAR, ON):
+        m = re.search(pattern, tail)
+        mark = m and _landmark(m.group(1), landmarks)
+        if mark is not None:
+            return _nearest(candidates, mark)
+    between = re.search(BETWEEN, tail)
     if between:
         a, b = (_landmark(between.group(k), landmarks) for k in (1, 2))
         if a is not None and b is not None:
             return _nearest(candidates, (a + b) / 2)
-    on = re.search(r"\b(?:on top of|on|in|inside)(?: the \w+ drawer of)? the ([a-z ]+?) and (?:place|put)\b", tail)
-    mark = on and _landmark(on.group(1), landmarks)
-    if mark is not None:
-        return _nearest(candidates, mark)
     side = re.search(r"\b(?:on|at|to) the (right|left|front|back)\b|\b(behind)\b", tail)
     if side:
         axis, sign = SIDES[side.group(1) or side.group(2)]
