@@ -188,6 +188,7 @@ def summarise(replies: list[dict | None]) -> dict:
     transport by cause, guidance time per replan, the mode of each replan, the first hand-back's
     stage and the replans the replacement study replaced."""
     infos = [i for i in replies if i]
+    unguided = Counter(i.get("cause") for i in infos if "derived_episode" in i and not i.get("derived"))
     return {
         "transports": sum("started" in i.get("event", "") for i in infos),
         "causes": dict(Counter(i["cause"] for i in infos if i.get("mode") == "transport")),
@@ -197,8 +198,7 @@ def summarise(replies: list[dict | None]) -> dict:
         "first_hand_back": next((i["first_hand_back"] for i in infos if "first_hand_back" in i), None),
         "replaced_replans": sum("replaced" in i for i in infos),
         "derived": next((i["derived"] for i in infos if i.get("derived")), None),
-        "derived_cause": next(iter(Counter(i.get("cause") for i in infos if "derived_episode" in i
-                                           and not i.get("derived")).most_common(1)), (None,))[0],
+        "derived_cause": unguided.most_common(1)[0][0] if unguided else None,
     }
 
 
