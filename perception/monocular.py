@@ -31,8 +31,11 @@ from .language import COLOURS, ParsedClause, Phrase
 from .phrases import pick
 from .segment import Plane
 from .segmenter import UNKNOWN, Segment, Segmenter
-from .silhouette import Placed, Solid, fit, measure
+from .silhouette import Placed, Solid, first_guess, fit, measure, silhouette
 
+SPLIT_AREA, SPLIT_REST = 1.6, 0.4
+"""A segment of an object label more than `SPLIT_AREA` times one instance's silhouette is two
+instances where what one leaves is at least `SPLIT_REST` of one (`_split`)."""
 FIT_IOU = 0.55
 """A label's solid explains a segment when their silhouettes overlap by at least this."""
 MIN_UNKNOWN = 40
@@ -84,6 +87,7 @@ def register_image(rgb: np.ndarray, camera: Camera, plane: Plane, model: Segment
         union |= seg.mask
     out = Registration(camera, plane, model)
     count: dict[str, int] = {}
+    segments = [part for seg in segments for part in _split(seg, camera, plane, model, union & ~seg.mask)]
     for seg in segments:
         hidden = union & ~seg.mask   # the hand and the other instances may hide part of it
         placed = _place(seg, camera, plane, model, hidden)
@@ -133,6 +137,34 @@ class Registration:
 
 def replace_label(seg: Segment, label: str) -> Segment:
     return replace(seg, label=label)
+
+
+def _split(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden: np.ndarray) -> list[Segment]:
+    """`seg`, or the two instances of its label it paints where two touch (LIBERO-Spatial's two
+    black bowls side by side make one component): a segment of an object label more than
+    `SPLIT_AREA` times the silhouette of one instance at its foot is fitted as one, and what that
+    leaves, at least `SPLIT_REST` of an instance, is a second."""
+    label = model.labels.get(seg.label)
+    if label is None or label.kind != "object":
+        return [seg]
+    start = first_guess(camera, seg.mask, label.solid, plane)
+    if start is None:
+        return [seg]
+    vv, uu = np.mgrid[0:seg.mask.shape[0], 0:seg.mask.shape[1]]
+    grid = (uu.ravel() + 0.5, vv.ravel() + 0.5)
+    z = plane.a * start[0] + plane.b * start[1] + plane.c + label.solid.half[2]
+    one = int(silhouette(camera, np.r_[start, z], 0.0, label.solid, grid).sum())
+    if one == 0 or seg.pixels <= SPLIT_AREA * one:
+        return [seg]
+    placed = fit(camera, seg.mask, label.solid, plane, hidden=hidden)
+    if placed is None:
+        return [seg]
+    drawn = silhouette(camera, placed.pos, placed.yaw, label.solid, grid).reshape(seg.mask.shape)
+    first = seg.mask & drawn
+    rest = ndimage.binary_opening(seg.mask & ~ndimage.binary_dilation(drawn), iterations=1)
+    if rest.sum() < SPLIT_REST * one or first.sum() < MIN_UNKNOWN:
+        return [seg]
+    return [replace(seg, mask=first, pixels=int(first.sum())), replace(seg, mask=rest, pixels=int(rest.sum()))]
 
 
 def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden: np.ndarray):

@@ -365,6 +365,34 @@ def test_an_unknown_segment_shaped_like_the_guessed_type_is_placed_with_its_soli
     assert label == UNKNOWN and solid_measured != solid   # no guess: its own measured size
 
 
+def test_two_touching_instances_of_a_label_are_split_and_one_is_not():
+    """LIBERO-Spatial's two black bowls side by side are one component of the bowl label: a
+    segment more than 1.6 instances large is fitted as one bowl and what it leaves as another,
+    each placed where it stands; a single bowl's segment stays whole."""
+    import perception.monocular as mono
+    from perception.segmenter import Label, Segment
+
+    cam = load_profile("reguide-sim").camera("base")
+    solid = Solid((0.05, 0.05, 0.03), True)
+    vv, uu = np.mgrid[0:224, 0:224]
+    grid = (uu.ravel() + 0.5, vv.ravel() + 0.5)
+    a, b = np.array([0.0, 0.0, 0.03]), np.array([0.095, 0.0, 0.03])
+    masks = [silhouette(cam, c, 0.0, solid, grid).reshape(224, 224) for c in (a, b)]
+
+    class Model:
+        labels = {"bowl": Label("bowl", "object", solid)}
+
+    plane, none = Plane(0.0, 0.0, 0.0), np.zeros((224, 224), bool)
+    both = masks[0] | masks[1]
+    parts = mono._split(Segment("bowl", both, int(both.sum()), np.full(3, 0.5), 0.9, "bowl"), cam, plane, Model(),
+                        none)
+    assert len(parts) == 2
+    placed = sorted(fit(cam, p.mask, solid, plane, hidden=both & ~p.mask).pos[0] for p in parts)
+    assert abs(placed[0] - a[0]) < 0.01 and abs(placed[1] - b[0]) < 0.01
+    one = Segment("bowl", masks[0], int(masks[0].sum()), np.full(3, 0.5), 0.9, "bowl")
+    assert mono._split(one, cam, plane, Model(), none) == [one]
+
+
 def test_a_spatial_phrase_takes_a_destination_the_segmenter_took_for_another_type(monkeypatch):
     """"the zone on the right" with one zone labelled and the other taken for a cereal box that
     the instruction does not name: the zone class explains the second as well, so both are
