@@ -79,7 +79,7 @@ def test_every_kept_result_says_where_it_came_from():
     import gzip
     import json
 
-    from sim_clients.benchmark.run import _sha256
+    from sim_clients.provenance import sha256
 
     results = sorted((ROOT / "docs" / "results").rglob("results.json*"))
     assert results
@@ -90,7 +90,7 @@ def test_every_kept_result_says_where_it_came_from():
         assert prov.get("commit") or (prov.get("backfilled") and prov.get("added_in")), path
         shipped = data["config"].get("checkpoint")
         if prov.get("checkpoint_sha256") and shipped and shipped.startswith("docs/"):
-            assert prov["checkpoint_sha256"] == _sha256(ROOT / shipped), path
+            assert prov["checkpoint_sha256"] == sha256(ROOT / shipped), path
 
 
 def test_the_results_tree_stays_small():

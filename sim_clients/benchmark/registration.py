@@ -151,7 +151,7 @@ def measure(stats_path: Path, segmenter: Path | None, cells: str, trials: int, o
                 progress.update()
     out.mkdir(parents=True, exist_ok=True)
     summary = _summary(rows)
-    from .run import provenance
+    from ..provenance import provenance
 
     folder = Path(segmenter or segmenter_folder(None, "reguide-sim"))
     result = {"config": {"stats": str(stats_path), "segmenter": str(segmenter or "the reguide-sim preset's"),

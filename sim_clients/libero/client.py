@@ -183,8 +183,11 @@ def run(cfg: BenchConfig, server: str, grounding: bool = True) -> list[loop.Epis
 def bench(cfg: BenchConfig, routes: dict[str, tuple[str, bool]]) -> dict:
     """Each method's route (``{method: (server URL, send the side channel)}``) on the same
     stored states, resumed from ``cfg.out/episodes.jsonl``; the report in `cfg.out`."""
+    from ..provenance import provenance
+
     _check_trials(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
+    origin = provenance()   # the commit the run began on (the proxies' inputs are theirs to name)
     methods = list(routes)
     log = cfg.out / "episodes.jsonl"
     wanted = {(m, c.name, t) for c in cfg.cells for t in range(cfg.trials) for m in methods}
@@ -203,7 +206,7 @@ def bench(cfg: BenchConfig, routes: dict[str, tuple[str, bool]]) -> dict:
     results = {"config": {"cells": [c.name for c in cfg.cells], "trials": cfg.trials, "replan_steps": cfg.replan_steps,
                           "max_steps": cfg.max_steps, "servers": {m: url for m, (url, _) in routes.items()},
                           "diagnostic": cfg.diagnostic, "world": "LIBERO"},
-               "wall_s": round(time.time() - start, 1), "resumed": len(done),
+               "provenance": origin, "wall_s": round(time.time() - start, 1), "resumed": len(done),
                "methods": report.collect(records, methods, [(c.name, c.axis) for c in cfg.cells])}
     (cfg.out / "results.json").write_text(json.dumps(results))
     report.write(results, cfg.out)
