@@ -179,10 +179,10 @@ def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
     fits: list[tuple[Solid, Placed]] = []   # its own measured size; the solid of the label the network guessed
     measured = measure(camera, seg.mask, plane)
     if measured is not None and OBJECT_HEIGHT[0] <= measured.height <= OBJECT_HEIGHT[1]:
-        fits.append((measured, fit(camera, seg.mask, measured, plane, hidden=hidden)))
+        fits.append((measured, fit(camera, seg.mask, measured, plane, hidden=hidden, from_top=False)))
     guess = model.labels.get(seg.guess)
     if guess is not None and guess.kind == "object":   # an object that looks like no type, shaped like one
-        placed = fit(camera, seg.mask, guess.solid, plane, hidden=hidden)
+        placed = fit(camera, seg.mask, guess.solid, plane, hidden=hidden, from_top=False)
         fits.append((guess.solid, placed if placed is not None and placed.iou >= FIT_IOU else None))
     fits = [(sol, placed) for sol, placed in fits if placed is not None]
     if not fits:

@@ -222,14 +222,15 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def fit(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane, yaw0: float = 0.0,
-        start: np.ndarray | None = None, hidden: np.ndarray | None = None) -> Placed | None:
+        start: np.ndarray | None = None, hidden: np.ndarray | None = None, from_top: bool = True) -> Placed | None:
     """The pose of `solid` on `plane` whose silhouette best overlaps `mask` (H, W bool): a
     coarse-to-fine search over x, y (and the yaw, for a footprint that is not round) from
     `start` (x, y) or `first_guess` (and `top_guess` where its foot is hidden, `HIDDEN_FOOT`,
     where that fits clearly better). `hidden` (H, W bool): pixels where something else (the hand, a
-    nearer instance) may hide the solid, which count neither way. None for a segment too small
-    to place."""
-    if start is None and hidden is not None and bottom_hidden(mask, hidden) > HIDDEN_FOOT:
+    nearer instance) may hide the solid, which count neither way; `from_top` False: never from
+    the top (an object of no known type: its height, measured or another type's, is a guess). None for a
+    segment too small to place."""
+    if from_top and start is None and hidden is not None and bottom_hidden(mask, hidden) > HIDDEN_FOOT:
         # its foot is behind a nearer instance: the lowest pixels are no contact; start from its top too
         low, high = (fit(camera, mask, solid, plane, yaw0, g, hidden) if g is not None else None
                      for g in (first_guess(camera, mask, solid, plane), top_guess(camera, mask, solid, plane)))
