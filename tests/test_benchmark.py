@@ -233,7 +233,9 @@ def test_the_openpi_example_report_cuts_the_trace_into_episodes_and_scores_them(
     truth = [{"task": 0, "trial": 0, "clauses": [goal]}, {"task": 0, "trial": 1, "clauses": [goal]},
              {"task": 1, "trial": 0, "clauses": [goal]}]
     text = report(trace, truth)
-    assert "Episode boundaries as the example's: 3 of 3" in text
+    assert "Episode boundaries as the example's: 3 of 3" in text and "missed: none" in text
+    missed = report(trace[:2] + trace[3:], truth)   # the reset went unseen: task 0's trial 1 has no episode
+    assert "2 of 3" in missed and "missed: 0/1" in missed and "10.4 / 3.0" in missed
     assert "Referents of the goal's object type and destination class: 1 of 3" in text
     assert "no registered instance matches the object" in text
     assert "median / p90: 3.0 / 8.2 cm (4 referents)" in text   # errors 3, 0, 10.4 and 3 cm

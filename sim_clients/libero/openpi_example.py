@@ -84,27 +84,51 @@ def _type(name: str) -> str:
     return name.rsplit("-", 1)[0].split("/")[0]   # LABEL-K (and a region's LABEL-K/REGION): the label
 
 
+def pair(eps: list[dict], expected: list[dict]) -> tuple[list[tuple[dict, dict | None]], int]:
+    """Each of the example's episodes with the derived episode that began at its start (None
+    where the proxy saw no boundary there), and how many derived episodes began inside one of
+    the example's: a derived episode begun by the connection or a prompt is the next task's
+    first trial, one begun by a jump the same task's next trial."""
+    out: list[tuple[dict, dict | None]] = []
+    extra, i = 0, -1
+    for got in eps:
+        why = (got["boundary"] or "").split(" ")[0]   # "jump 0.312 m"
+        if why == "jump":
+            j = i + 1 if i + 1 < len(expected) and expected[i + 1]["trial"] > 0 else None
+        else:
+            j = next((k for k in range(i + 1, len(expected)) if expected[k]["trial"] == 0), None)
+        if j is None:
+            extra += 1
+            continue
+        out += [(expected[k], None) for k in range(i + 1, j)] + [(expected[j], got)]
+        i = j
+    return out + [(expected[k], None) for k in range(i + 1, len(expected))], extra
+
+
 def report(trace: list[dict], expected: list[dict]) -> str:
     eps = episodes(trace)
+    pairs, extra = pair(eps, expected)
     lines = ["# openpi's LIBERO example through a proxy with `--client libero-openpi`", "",
              f"{len(expected)} episodes of the example, {len(eps)} episodes the proxy derived from its one "
-             "connection. Per episode: why the proxy began it; the clause's referents as first registered "
+             "connection, paired by why each began (a prompt: the next task; a jump: the same task's next "
+             "trial). Per episode: why the proxy began it; the clause's referents as first registered "
              "(their labels) against the goal's object type and destination class; the horizontal error of "
              "that registration [cm].", "",
              "| task | trial | began because | object (goal's type) | destination (goal's class) | error object / "
              "destination, cm | not guided because |", "|---|---|---|---|---|---|---|"]
-    errors, right, boundaries = [], 0, 0
-    for want, got in zip(expected, eps):
+    errors, right, missed = [], 0, []
+    for want, got in pairs:
+        if got is None:
+            missed.append(f"{want['task']}/{want['trial']}")
+            lines.append(f"| {want['task']} | {want['trial']} | no boundary: the previous episode goes on | - | - "
+                         "| - | |")
+            continue
         c = want["clauses"][0]
         m = DESCRIBED.match((got["derived"] or "").split("; ")[0])
         cause = max(got["causes"], key=got["causes"].get) if got["causes"] and not m else ""
-        first = want["trial"] == 0 and want["task"] == 0
-        began = (got["boundary"] or "").split(" ")[0]   # "jump 0.312 m"
-        boundaries += began == ("connection" if first else "prompt" if want["trial"] == 0 else "jump")
         if m:
             obj_type = got["type"] or _type(m[1])   # an unlabelled instance fitted again as the type keeps its name
-            ok = obj_type == c["object_type"] and _type(m[4]) == c["destination_class"]
-            right += ok
+            right += obj_type == c["object_type"] and _type(m[4]) == c["destination_class"]
             e = (float(np.hypot(float(m[2]) - c["object_xy"][0], float(m[3]) - c["object_xy"][1])),
                  float(np.hypot(float(m[5]) - c["destination_xy"][0], float(m[6]) - c["destination_xy"][1])))
             errors += e
@@ -114,11 +138,11 @@ def report(trace: list[dict], expected: list[dict]) -> str:
             cells = ("-", "-", "-")
         lines.append(f"| {want['task']} | {want['trial']} | {got['boundary']} | {cells[0]} | {cells[1]} | {cells[2]} | "
                      f"{cause} |")
-    n = min(len(expected), len(eps))
+    n = len(expected) - len(missed)
     med = f"{100 * np.median(errors):.1f} / {100 * np.quantile(errors, 0.9):.1f}" if errors else "-"
-    summary = [f"- Episode boundaries as the example's: {boundaries} of {n} (the first by the connection, a new "
-               "task by its prompt, a task's next trial by the jump of the state); episodes derived: "
-               f"{len(eps)} for {len(expected)}.",
+    summary = [f"- Episode boundaries as the example's: {n} of {len(expected)} (the first by the connection, a new "
+               "task by its prompt, a task's next trial by the jump of the state); missed: "
+               f"{', '.join(missed) or 'none'}; begun inside one of the example's: {extra}.",
                f"- Referents of the goal's object type and destination class: {right} of {n}.",
                f"- Registration of those referents, median / p90: {med} cm ({len(errors)} referents)."]
     return "\n".join(lines[:4] + ["## Summary", "", *summary, ""] + lines[4:]) + "\n"
