@@ -98,7 +98,7 @@ def fit(frames: Sequence[Frame], labels: list[Label], out: str | Path, epochs: i
 
 
 def write_frames(path: str | Path, frames: Sequence[Frame], labels: Sequence[Label]) -> None:
-    """The frames file (the module's docstring), for `read_frames` in another environment."""
+    """The frames file (docs/client-profiles.md), for `read_frames` in another environment."""
     if not frames:
         raise GroundingError("no frames to write")
     cameras = np.array([[f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy, f.camera.width, f.camera.height,
