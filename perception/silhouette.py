@@ -182,8 +182,7 @@ def first_guess(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane) ->
     contact = np.median(ground, axis=0)
     away = contact[:2] - camera.position[:2]
     away /= np.linalg.norm(away) or 1.0
-    depth = max(solid.half[0], solid.half[1]) if solid.round_ else min(solid.half[0], solid.half[1])
-    return contact[:2] + away * depth
+    return contact[:2] + away * _depth(solid)
 
 
 def top_guess(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane) -> np.ndarray | None:
@@ -201,8 +200,13 @@ def top_guess(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane) -> n
     far = np.median(edge, axis=0)
     toward = camera.position[:2] - far[:2]
     toward /= np.linalg.norm(toward) or 1.0
-    depth = max(solid.half[0], solid.half[1]) if solid.round_ else min(solid.half[0], solid.half[1])
-    return far[:2] + toward * depth
+    return far[:2] + toward * _depth(solid)
+
+
+def _depth(solid: Solid) -> float:
+    """Half the footprint's depth as the camera sees it: a round one's radius, else its narrower
+    side (a box is seen from its wider face)."""
+    return max(solid.half[0], solid.half[1]) if solid.round_ else min(solid.half[0], solid.half[1])
 
 
 def bottom_hidden(mask: np.ndarray, hidden: np.ndarray) -> float:

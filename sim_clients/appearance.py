@@ -53,11 +53,8 @@ def frames(demos: list[Demo], profile, labels, per_demo: int = 3) -> Iterator[Fr
         env = envs.get(demo.task) or envs.setdefault(demo.task, TabletopEnv(task.layout))
         for k, t in enumerate(np.linspace(0, len(demo.time) - 1, per_demo).astype(int)):
             _pose(env, demo, int(t))
-            tool = np.eye(4)
-            tool[:3, :3] = Rotation.from_quat(np.r_[demo.ee_quat[t][1:], demo.ee_quat[t][0]]).as_matrix()
-            tool[:3, 3] = demo.ee_pos[t]
-            yield frame(demo, int(t), env.render("agentview"), camera, profile.support_height, tool,
-                        profile.hand_box, labels, first=k == 0)
+            yield frame(demo, int(t), env.render("agentview"), camera, profile.support_height, demo.ee_pos[t],
+                        demo.ee_quat[t], profile.hand_box, labels, first=k == 0)
 
 
 def fit_detector(demos_path: str | Path, out: str | Path, profile, per_task: int = 50, per_demo: int = 4,

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.camera import Camera
+from perception.camera import Camera, quat_matrix
 from perception.errors import GroundingError
 from perception.monocular import register_image
 from perception.segment import Plane
@@ -60,12 +60,14 @@ def declared(demos) -> list[Label]:
     return list(out.values())
 
 
-def frame(demo, t: int, rgb: np.ndarray, camera: Camera, support: float, tool: np.ndarray, hand_box,
+def frame(demo, t: int, rgb: np.ndarray, camera: Camera, support: float, tool_pos, tool_quat, hand_box,
           labels: Sequence[Label], first: bool) -> Frame:
-    """Frame `t` of `demo` rendered as `rgb` by `camera`, the hand at the 4x4 `tool` pose (its
-    box `hand_box` counts neither way), labelled by the recorded boxes."""
+    """Frame `t` of `demo` rendered as `rgb` by `camera`, the hand at the tool pose (position,
+    quaternion w, x, y, z; its box `hand_box` counts neither way), labelled by the recorded boxes."""
     names = Segmenter.label_names(labels)
     solids = {x.name: x.solid for x in labels}
+    tool = np.eye(4)
+    tool[:3, :3], tool[:3, 3] = quat_matrix(tool_quat), tool_pos
     hand = tool_box_mask(camera, tool, hand_box, rgb.shape[:2])
     boxes = [Box(e.type, demo.entity_pos[t, i], demo.entity_quat[t, i]) for i, e in enumerate(demo.entities)]
     truth = tuple((e.type, np.asarray(demo.entity_pos[t, i], float)) for i, e in enumerate(demo.entities))

@@ -54,11 +54,11 @@ from ..errors import ConfigError
 
 FORMAT, VERSION = "reguide-client", 1
 CONVENTIONS = ("axis_angle", "quat_wxyz", "quat_xyzw", "euler_xyz")
-PRESETS = ("libero-openpi", "libero-openpi-object", "reguide-sim")
-"""The profiles shipped with the proxy (``proxy/derive/presets/NAME.json``)."""
 SEGMENTERS = {"libero-openpi": "libero-openpi", "libero-openpi-object": "libero-openpi", "reguide-sim": "reguide-sim"}
-"""Each preset's fitted segmenter (``proxy/derive/presets/NAME-segmenter/``): LIBERO's table and floor scenes
-share one, fitted on frames of both."""
+"""The profiles shipped with the proxy (``proxy/derive/presets/NAME.json``) and each one's fitted
+segmenter (``presets/NAME-segmenter/``): LIBERO's table and floor scenes share one, fitted on
+frames of both."""
+PRESETS = tuple(SEGMENTERS)
 
 
 FLIPS = {"none": (False, False), "rows": (True, False), "columns": (False, True), "both": (True, True)}

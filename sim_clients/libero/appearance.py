@@ -14,7 +14,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from proxy.derive.fitting import declared, frame, write_frames
 
@@ -53,11 +52,8 @@ def write(paths: list[Path], out: Path, profile, per_demo: int) -> dict:
                         rgb = profile.image("base", sent)
                         camera = _camera(world, rgb.shape[0])
                         pos, quat, _ = world.tcp()
-                        tool = np.eye(4)
-                        tool[:3, :3] = Rotation.from_quat(np.r_[quat[1:], quat[0]]).as_matrix()
-                        tool[:3, 3] = pos
-                        frames.append(frame(demo, int(t), rgb, camera, support, tool, profile.hand_box, labels,
-                                            first=k == 0))
+                        frames.append(frame(demo, int(t), rgb, camera, support, pos, quat, profile.hand_box,
+                                            labels, first=k == 0))
                         progress.update()
             finally:
                 world.close()

@@ -28,6 +28,7 @@ from .. import loop
 from ..benchmark import report
 from ..errors import SimInputError
 from ..progress import bar
+from ..provenance import provenance
 from . import scripted
 from .cells import LiberoCell, bddl_path, habitual_goal, initial_states
 from .world import IDLE, LiberoWorld, Render
@@ -183,8 +184,6 @@ def run(cfg: BenchConfig, server: str, grounding: bool = True) -> list[loop.Epis
 def bench(cfg: BenchConfig, routes: dict[str, tuple[str, bool]]) -> dict:
     """Each method's route (``{method: (server URL, send the side channel)}``) on the same
     stored states, resumed from ``cfg.out/episodes.jsonl``; the report in `cfg.out`."""
-    from ..provenance import provenance
-
     _check_trials(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     origin = provenance()   # the commit the run began on (the proxies' inputs are theirs to name)

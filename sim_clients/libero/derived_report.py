@@ -30,21 +30,36 @@ def _episodes(folder: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
-def _errors(record: dict) -> list[float] | None:
-    """[m] Per clause the horizontal error of the derived object and destination."""
-    if not record.get("derived") or not record.get("referents"):
-        return None
+DESCRIBED = re.compile(r"(.+?)@(-?[\d.]+),(-?[\d.]+)->(.+?)@(-?[\d.]+),(-?[\d.]+)$")
+"""One clause of a derived side channel's description (`proxy.derive.stage.Derivation.describe`):
+``OBJECT@x,y->DESTINATION@x,y``."""
+
+
+def described(text: str | None) -> list[tuple[str, np.ndarray, str, np.ndarray]] | None:
+    """Per clause of a `Derivation.describe` string (object, its x y, destination, its x y), or
+    None for an empty or malformed one."""
     out = []
-    for part, (obj, dest) in zip(record["derived"].split("; "), record["referents"]):
-        m = re.match(r"(.+)@(-?[\d.]+),(-?[\d.]+)->(.+)@(-?[\d.]+),(-?[\d.]+)$", part)
+    for part in (text or "").split("; "):
+        m = DESCRIBED.match(part)
         if not m:
             return None
-        out += [float(np.hypot(float(m[2]) - obj[1], float(m[3]) - obj[2])),
-                float(np.hypot(float(m[5]) - dest[1], float(m[6]) - dest[2]))]
+        out.append((m[1], np.array([float(m[2]), float(m[3])]), m[4], np.array([float(m[5]), float(m[6])])))
     return out
 
 
-def _cm(values: list[float]) -> str:
+def _errors(record: dict) -> list[float] | None:
+    """[m] Per clause the horizontal error of the derived object and destination."""
+    clauses = described(record.get("derived")) if record.get("referents") else None
+    if clauses is None:
+        return None
+    out = []
+    for (_, o, _, d), (obj, dest) in zip(clauses, record["referents"]):
+        out += [float(np.linalg.norm(o - obj[1:])), float(np.linalg.norm(d - dest[1:]))]
+    return out
+
+
+def cm(values: list[float]) -> str:
+    """``median / p90`` of errors [m] in cm, or ``-`` for none."""
     if not values:
         return "-"
     return f"{100 * np.median(values):.1f} / {100 * np.quantile(values, 0.9):.1f}"
@@ -79,7 +94,7 @@ def report(out: Path) -> str:
             lines.append(f"| {cell} | {', '.join(str(r['transports']) if r else '-' for r in o)} | "
                          f"{', '.join(str(r['transports']) if r else '-' for r in d)} | "
                          f"{sum(bool(r and r['success']) for r in o)} | {sum(bool(r and r['success']) for r in d)} | "
-                         f"{_cm(errors)} | {'; '.join(causes) or ''} |")
+                         f"{cm(errors)} | {'; '.join(causes) or ''} |")
             for t, a, b in zip(trials, o, d):
                 if a is None or b is None:
                     continue
@@ -97,7 +112,7 @@ def report(out: Path) -> str:
             verdicts.append(f"- Instructed: no transport where the oracle gave none: "
                             f"**{'met' if not false else 'not met'}** ({pairs} pairs; false transports: "
                             f"{', '.join(false) or 'none'}).")
-    verdicts.append(f"- Registration of the instructed referents, median / p90: {_cm(all_errors)} cm "
+    verdicts.append(f"- Registration of the instructed referents, median / p90: {cm(all_errors)} cm "
                     f"({len(all_errors)} referents).")
     return "\n".join(head + ["## Targets", "", *verdicts, ""] + lines) + "\n"
 

@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from .derived_report import cm, described
 
 IDLE_STEPS = 10
 """openpi's example waits this many steps with its dummy action before its first request."""
@@ -58,9 +59,6 @@ def truth(suite: str, trials: int) -> list[dict]:
         finally:
             world.close()
     return out
-
-
-DESCRIBED = re.compile(r"(.+?)@(-?[\d.]+),(-?[\d.]+)->(.+?)@(-?[\d.]+),(-?[\d.]+)$")
 
 
 def episodes(trace: list[dict]) -> list[dict]:
@@ -124,27 +122,26 @@ def report(trace: list[dict], expected: list[dict]) -> str:
                          "| - | |")
             continue
         c = want["clauses"][0]
-        m = DESCRIBED.match((got["derived"] or "").split("; ")[0])
-        cause = max(got["causes"], key=got["causes"].get) if got["causes"] and not m else ""
-        if m:
-            obj_type = got["type"] or _type(m[1])   # an unlabelled instance fitted again as the type keeps its name
-            right += obj_type == c["object_type"] and _type(m[4]) == c["destination_class"]
-            e = (float(np.hypot(float(m[2]) - c["object_xy"][0], float(m[3]) - c["object_xy"][1])),
-                 float(np.hypot(float(m[5]) - c["destination_xy"][0], float(m[6]) - c["destination_xy"][1])))
+        first = (described(got["derived"]) or [None])[0]
+        cause = max(got["causes"], key=got["causes"].get) if got["causes"] and not first else ""
+        if first:
+            obj, obj_xy, dest, dest_xy = first
+            obj_type = got["type"] or _type(obj)   # an unlabelled instance fitted again as the type keeps its name
+            right += obj_type == c["object_type"] and _type(dest) == c["destination_class"]
+            e = (float(np.linalg.norm(obj_xy - c["object_xy"])), float(np.linalg.norm(dest_xy - c["destination_xy"])))
             errors += e
-            cells = (f"{obj_type} ({c['object_type']})", f"{_type(m[4])} ({c['destination_class']})",
+            cells = (f"{obj_type} ({c['object_type']})", f"{_type(dest)} ({c['destination_class']})",
                      f"{100 * e[0]:.1f} / {100 * e[1]:.1f}")
         else:
             cells = ("-", "-", "-")
         lines.append(f"| {want['task']} | {want['trial']} | {got['boundary']} | {cells[0]} | {cells[1]} | {cells[2]} | "
                      f"{cause} |")
     n = len(expected) - len(missed)
-    med = f"{100 * np.median(errors):.1f} / {100 * np.quantile(errors, 0.9):.1f}" if errors else "-"
     summary = [f"- Episode boundaries as the example's: {n} of {len(expected)} (the first by the connection, a new "
                "task by its prompt, a task's next trial by the jump of the state); missed: "
                f"{', '.join(missed) or 'none'}; begun inside one of the example's: {extra}.",
                f"- Referents of the goal's object type and destination class: {right} of {n}.",
-               f"- Registration of those referents, median / p90: {med} cm ({len(errors)} referents)."]
+               f"- Registration of those referents, median / p90: {cm(errors)} cm ({len(errors)} referents)."]
     return "\n".join(lines[:4] + ["## Summary", "", *summary, ""] + lines[4:]) + "\n"
 
 
