@@ -30,7 +30,7 @@ from .errors import GroundingError
 from .language import COLOURS, ParsedClause, Phrase
 from .phrases import pick
 from .segment import Plane
-from .segmenter import UNKNOWN, Segment, Segmenter
+from .segmenter import UNKNOWN, Segment, Segmenter, colour_mask
 from .silhouette import Placed, Solid, first_guess, fit, measure, silhouette
 
 SPLIT_AREA, SPLIT_REST = 1.6, 0.4
@@ -85,12 +85,12 @@ def register_image(rgb: np.ndarray, camera: Camera, plane: Plane, model: Segment
     union = np.zeros(rgb.shape[:2], bool) if exclude is None else exclude.copy()
     for seg in segments:
         union |= seg.mask
-    out = Registration(camera, plane, model)
+    out = Registration(camera, plane, model, rgb)
     count: dict[str, int] = {}
     segments = [part for seg in segments for part in _split(seg, camera, plane, model, union & ~seg.mask)]
     for seg in segments:
         hidden = union & ~seg.mask   # the hand and the other instances may hide part of it
-        placed = _place(seg, camera, plane, model, hidden)
+        placed = _place(seg, camera, plane, model, hidden, rgb)
         if placed is None:
             continue
         k = count[placed[0]] = count.get(placed[0], 0) + 1
@@ -104,8 +104,8 @@ class Registration:
     """What `register_image` found, with each instance's segment kept (in the process that
     registered it) so that an instance can be fitted again as another label (`refit`)."""
 
-    def __init__(self, camera: Camera, plane: Plane, model: Segmenter) -> None:
-        self.camera, self.plane, self.model = camera, plane, model
+    def __init__(self, camera: Camera, plane: Plane, model: Segmenter, rgb: np.ndarray) -> None:
+        self.camera, self.plane, self.model, self.rgb = camera, plane, model, rgb
         self.found: list[Found] = []
         self.segments: dict[str, tuple[Segment, np.ndarray]] = {}
 
@@ -118,7 +118,7 @@ class Registration:
         if not f.explained and f.label == UNKNOWN:
             return f
         seg, hidden = self.segments[f.name]
-        placed = _place(replace_label(seg, UNKNOWN), self.camera, self.plane, self.model, hidden)
+        placed = _place(replace_label(seg, UNKNOWN), self.camera, self.plane, self.model, hidden, self.rgb)
         return None if placed is None else Found(f.name, *placed)
 
     def refit(self, f: Found, label: str) -> Found | None:
@@ -167,7 +167,7 @@ def _split(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
     return [replace(seg, mask=first, pixels=int(first.sum())), replace(seg, mask=rest, pixels=int(rest.sum()))]
 
 
-def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden: np.ndarray):
+def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden: np.ndarray, rgb: np.ndarray):
     label = model.labels.get(seg.label)
     if label is not None:
         placed = fit(camera, seg.mask, label.solid, plane, hidden=hidden)
@@ -176,13 +176,15 @@ def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
             return label.name, label.kind, pos, placed.yaw, label.solid, placed.iou, True, seg.colour, seg.pixels
     if seg.pixels < MIN_UNKNOWN:
         return None
+    mask = colour_mask(rgb, seg)   # no declared solid to fit the network's painting to: the image's own edges
+    hidden = hidden & ~mask
     fits: list[tuple[Solid, Placed]] = []   # its own measured size; the solid of the label the network guessed
-    measured = measure(camera, seg.mask, plane)
+    measured = measure(camera, mask, plane, rgb)
     if measured is not None and OBJECT_HEIGHT[0] <= measured.height <= OBJECT_HEIGHT[1]:
-        fits.append((measured, fit(camera, seg.mask, measured, plane, hidden=hidden, from_top=False)))
+        fits.append((measured, fit(camera, mask, measured, plane, hidden=hidden, from_top=False)))
     guess = model.labels.get(seg.guess)
     if guess is not None and guess.kind == "object":   # an object that looks like no type, shaped like one
-        placed = fit(camera, seg.mask, guess.solid, plane, hidden=hidden, from_top=False)
+        placed = fit(camera, mask, guess.solid, plane, hidden=hidden, from_top=False)
         fits.append((guess.solid, placed if placed is not None and placed.iou >= FIT_IOU else None))
     fits = [(sol, placed) for sol, placed in fits if placed is not None]
     if not fits:

@@ -49,8 +49,15 @@ PASTE, DISTRACT = 0.5, 0.5
 """Per training image, the chance of a pasted instance and of a painted unknown solid."""
 UNSURE = 0.6
 """A segment whose mean probability of its label is under this is of no known label."""
-SAME_COLOUR = 0.12
-"""Two touching components whose median colours (RGB in [0, 1]) are this near are one object."""
+SAME_COLOUR, SHADE = 0.12, 0.7
+"""Two touching components whose median colours (RGB in [0, 1]) are this near are one object,
+also where one is the other under another shading: scaled by a factor of at least `SHADE` (an
+unseen box's lit top face and its darker front face)."""
+COLOUR_GROW, COLOUR_PART, COLOUR_KEEP, MIN_SATURATION = 3, 0.2, 0.5, 0.25
+"""`colour_mask`: [px] how far past the network's segment its colour is looked for; a part of the
+colour's pixels is kept where it holds at least this share of the segment's pixels that the
+largest part holds; the colour's mask is kept where it overlaps the segment by at least this;
+a colour less saturated than this keeps the network's mask."""
 MIN_SEGMENT = 12
 """[px] A segment smaller than this (at the image's size) is dropped."""
 SIZE = 112
@@ -351,8 +358,7 @@ class Segmenter:
 
 def _merged(parts: list[tuple[int, np.ndarray]], sure: list[bool], rgb: np.ndarray) -> list[tuple[int, np.ndarray]]:
     """Each component the network is not sure of (``unknown``, or its label under `UNSURE`)
-    joined to the largest larger component it touches that shares its colour (median RGB within
-    `SAME_COLOUR`); each group labelled as its largest part. Where the network's labels split
+    joined to the largest larger component it touches that shares its colour (`_alike`); each group labelled as its largest part. Where the network's labels split
     one object (an unseen box painted half as a known type, half as ``unknown``; a zone's
     corner), the registration sees it whole. Two components it is sure of are never joined: each
     unsure one joins one other, so a group holds at most one sure component."""
@@ -362,7 +368,7 @@ def _merged(parts: list[tuple[int, np.ndarray]], sure: list[bool], rgb: np.ndarr
     boxes = np.array([_box(m) for _, m in parts]).reshape(n, 4)   # first row, past the last; the same for columns
     larger = (size[None, :] > size[:, None]) | ((size[None, :] == size[:, None])
                                                  & (np.arange(n)[None, :] < np.arange(n)[:, None]))
-    alike = np.linalg.norm(colour[:, None] - colour[None, :], axis=2) <= SAME_COLOUR
+    alike = _alike(colour)
     into = list(range(n))
     for i in np.flatnonzero(~np.asarray(sure, bool)):
         r0, r1, c0, c1 = boxes[i]
@@ -386,6 +392,47 @@ def _merged(parts: list[tuple[int, np.ndarray]], sure: list[bool], rgb: np.ndarr
         r = root(i)
         groups[r] = groups[r] | parts[i][1] if r in groups else parts[i][1]
     return [(parts[r][0], mask) for r, mask in groups.items()]
+
+
+def _alike(colour: np.ndarray) -> np.ndarray:
+    """(N, N) bool: which of N median colours (N, 3) are one surface's (`SAME_COLOUR`, `SHADE`)."""
+    return same_surface(colour[:, None], colour[None, :])
+
+
+def same_surface(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether colours `a` and `b` (RGB in [0, 1], broadcast over their leading axes) are one
+    surface's: within `SAME_COLOUR`, or within it once `b` is scaled to `a`'s brightness by a
+    factor between `SHADE` and 1 / `SHADE` (the same paint under another shading)."""
+    bright_a, bright_b = np.linalg.norm(a, axis=-1), np.linalg.norm(b, axis=-1)
+    ratio = bright_a / np.maximum(bright_b, 1e-6)
+    shaded = np.linalg.norm(a - b * ratio[..., None], axis=-1) <= SAME_COLOUR
+    within = (ratio >= SHADE) & (ratio <= 1 / SHADE)
+    return (shaded & within) | (np.linalg.norm(a - b, axis=-1) <= SAME_COLOUR)
+
+
+def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
+    """The pixels of an object of no known type, from its colour: those within `COLOUR_GROW` px
+    of the segment that are its surface's (`same_surface` with its median colour), in the
+    connected parts the segment holds. The network paints a grid of 4 px, rounded at the
+    corners; an unseen object has no declared solid to fit that painting to, so its measured
+    size (`silhouette.measure`) needs the image's own edges. A segment of too pale a colour
+    (saturation under `MIN_SATURATION`: white, grey, black, the colours of a table too) or whose
+    colour pixels overlap it by less than `COLOUR_KEEP` keeps the network's mask."""
+    c = np.asarray(seg.colour, float)
+    if (c.max() - c.min()) / max(float(c.max()), 1e-6) < MIN_SATURATION:
+        return seg.mask
+    window = ndimage.binary_dilation(seg.mask, iterations=COLOUR_GROW)
+    alike = np.zeros_like(seg.mask)
+    alike[window] = same_surface(rgb[window].astype(float) / 255.0, c)
+    alike = ndimage.binary_fill_holes(ndimage.binary_opening(alike))
+    labelled, count = ndimage.label(alike, structure=np.ones((3, 3)))
+    if count == 0:
+        return seg.mask
+    held = ndimage.sum(seg.mask, labelled, index=np.arange(count + 1))
+    held[0] = 0
+    out = (held > COLOUR_PART * held.max())[labelled]
+    overlap = np.count_nonzero(out & seg.mask) / np.count_nonzero(out | seg.mask)
+    return out if overlap >= COLOUR_KEEP else seg.mask
 
 
 def _box(mask: np.ndarray) -> tuple[int, int, int, int]:

@@ -7,7 +7,9 @@ rays cut the plane) pushed back by half its declared depth; then the pose (x, y 
 footprint that is not round, the yaw) is refined by maximising the overlap of the projected
 silhouette with the segment (`fit`). The height and footprint of an instance no known type
 explains are measured from the segment itself (`measure`): its width from the plane points of
-its lowest pixels, its height from where its top pixels' rays pass over the footprint.
+its lowest pixels, its height and depth from the edge between its lit top face and the face
+below it where the image shows one, else its height from where its top pixels' rays pass over
+the footprint.
 
 Units: metres, radians; the camera is `camera.Camera` (OpenCV axes); the plane is
 `segment.Plane`.
@@ -276,14 +278,16 @@ def fit(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane, yaw0: floa
                             + solid.half[2]]), float(yaw), float(score))
 
 
-def measure(camera: Camera, mask: np.ndarray, plane: Plane) -> Solid | None:
+def measure(camera: Camera, mask: np.ndarray, plane: Plane, rgb: np.ndarray | None = None) -> Solid | None:
     """The size of a segment no declared size explains: its width across the view from the
-    plane points of its lowest pixels, its depth taken equal to it, its height from where its
-    highest pixels' rays pass over the footprint's far side."""
+    plane points of its lowest pixels; with the image `rgb`, where its columns show the edge
+    between a lit top face and the face below it (`_face_edges`), its height where the rays of
+    those edges pass over the column's foot and its depth from where its highest pixels' rays cut
+    the plane of that height; else its depth taken equal to its width and its height from where
+    its highest pixels' rays pass over the footprint's far side."""
     ground = _contact(camera, mask, plane, 0.85)
     if ground is None or len(ground) < 2:
         return None
-    v, u = np.nonzero(mask)
     side = camera.rotation[:, 0][:2]
     side /= np.linalg.norm(side) or 1.0
     across = ground[:, :2] @ side
@@ -291,14 +295,80 @@ def measure(camera: Camera, mask: np.ndarray, plane: Plane) -> Solid | None:
     centre = np.median(ground, axis=0)
     away = centre[:2] - camera.position[:2]
     away /= np.linalg.norm(away) or 1.0
+    faces = _faces(camera, mask, plane, rgb, away) if rgb is not None else None
+    if faces is not None:
+        height, depth = faces
+        wide, narrow = max(width, depth), min(width, depth)
+        return Solid((wide / 2, narrow / 2, height / 2))
+    v, u = np.nonzero(mask)
     far = centre[:2] + away * width
     top = np.c_[u[v <= np.quantile(v, 0.05)] + 0.5, v[v <= np.quantile(v, 0.05)] + 0.5]
-    local = np.c_[(top[:, 0] - camera.cx) / camera.fx, (top[:, 1] - camera.cy) / camera.fy, np.ones(len(top))]
+    # the height of each top ray where it passes over the far edge (its horizontal distance)
+    height = float(np.clip(np.median(_height_over(camera, top, far[None, :], plane)), 0.005, 1.0))
+    return Solid((width / 2, width / 2, height / 2))
+
+
+FACE_CONTRAST, FACE_EXPLAINED, FACE_COLUMNS = 0.015, 0.7, 0.4
+"""`_face_edges`: a column shows a face edge where splitting its brightness into an upper and a
+lower run leaves the runs' means at least `FACE_CONTRAST` apart (brightness in [0, 1]) and
+explains at least `FACE_EXPLAINED` of its variance; the measure uses the edges where at least
+`FACE_COLUMNS` of the segment's columns show one."""
+
+
+def _face_edges(mask: np.ndarray, rgb: np.ndarray) -> list[tuple[int, int, int, int | None]]:
+    """Per column of the mask: the column, its lowest and highest rows, and the first row of the
+    lower face where the column's brightness steps between two faces (a box's lit top over its
+    front face), else None."""
+    lum = rgb.astype(float).mean(axis=2) / 255.0
+    out = []
+    for c in np.flatnonzero(mask.any(axis=0)):
+        rows = np.flatnonzero(mask[:, c])
+        hi, lo = int(rows.min()), int(rows.max())
+        profile = lum[hi:lo + 1, c]
+        edge = None
+        if len(profile) >= 4:
+            total = float(((profile - profile.mean()) ** 2).sum())
+            best = None
+            for k in range(2, len(profile) - 1):   # the upper run profile[:k], the lower profile[k:]
+                a, b = profile[:k], profile[k:]
+                cost = float(((a - a.mean()) ** 2).sum() + ((b - b.mean()) ** 2).sum())
+                if best is None or cost < best[0]:
+                    best = (cost, k, abs(a.mean() - b.mean()))
+            if best[2] >= FACE_CONTRAST and best[0] <= (1 - FACE_EXPLAINED) * total:
+                edge = hi + best[1]
+        out.append((int(c), lo, hi, edge))
+    return out
+
+
+def _faces(camera: Camera, mask: np.ndarray, plane: Plane, rgb: np.ndarray, away: np.ndarray
+           ) -> tuple[float, float] | None:
+    """(height, depth) [m] of a box-like segment from the edge between its faces, or None where
+    too few columns show one (`FACE_COLUMNS`)."""
+    columns = _face_edges(mask, rgb)
+    edged = [(c, lo, hi, e) for c, lo, hi, e in columns if e is not None]
+    if len(edged) < max(2, FACE_COLUMNS * len(columns)):
+        return None
+    c, lo, hi, e = (np.array(x, float) for x in zip(*edged))
+    foot = plane_points(camera, np.c_[c + 0.5, lo + 1.0], plane)   # the lower border of the lowest pixel
+    ok = np.isfinite(foot).all(axis=1)
+    if ok.sum() < 2:
+        return None
+    c, hi, e, foot = c[ok], hi[ok], e[ok], foot[ok]
+    height = float(np.median(_height_over(camera, np.c_[c + 0.5, e], foot[:, :2], plane)))
+    if height <= 0:
+        return None
+    far = plane_points(camera, np.c_[c + 0.5, hi], plane, height)   # the upper border of the highest pixel
+    depth = float(np.median((far[:, :2] - foot[:, :2]) @ away))
+    return (height, depth) if depth > 0 else None
+
+
+def _height_over(camera: Camera, uv: np.ndarray, points: np.ndarray, plane: Plane) -> np.ndarray:
+    """[m] The height over the plane at which the ray of each pixel `uv` (N, 2) passes over the
+    horizontal point `points` (N, 2 or 1, 2): at that point's horizontal distance from the camera."""
+    local = np.c_[(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(uv))]
     d = local @ camera.rotation.T
     o = camera.position
-    # the height of each top ray where it passes over the far edge (its horizontal distance)
-    reach = np.linalg.norm(far - o[:2])
+    reach = np.linalg.norm(points - o[:2], axis=1)
     flat = np.linalg.norm(d[:, :2], axis=1)
-    heights = o[2] + d[:, 2] * reach / np.maximum(flat, 1e-9) - (plane.a * far[0] + plane.b * far[1] + plane.c)
-    height = float(np.clip(np.median(heights), 0.005, 1.0))
-    return Solid((width / 2, width / 2, height / 2))
+    xy = np.broadcast_to(points, (len(uv), 2))
+    return o[2] + d[:, 2] * reach / np.maximum(flat, 1e-9) - (plane.a * xy[:, 0] + plane.b * xy[:, 1] + plane.c)

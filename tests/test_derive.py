@@ -339,6 +339,65 @@ def test_a_fragment_the_segmenter_is_unsure_of_joins_the_touching_component_of_i
     assert masks[100][0] == 4 and masks[200][0] == 1     # sure `beside` and blue `blue` stay apart
 
 
+def _painted_box(cam, centre, yaw, solid, top=(250, 220, 30), front=(215, 190, 25)):
+    """An image of a box standing at `centre`: its top face lit (`top`), the faces below it
+    darker (`front`), on a black table; and its silhouette."""
+    vv, uu = np.mgrid[0:224, 0:224]
+    grid = (uu.ravel() + 0.5, vv.ravel() + 0.5)
+    whole = silhouette(cam, centre, yaw, solid, grid).reshape(224, 224)
+    lid = Solid((solid.half[0], solid.half[1], 1e-5))
+    lit = silhouette(cam, centre + [0, 0, solid.half[2]], yaw, lid, grid).reshape(224, 224)
+    rgb = np.zeros((224, 224, 3), np.uint8)
+    rgb[whole] = front
+    rgb[lit] = top
+    return rgb, whole
+
+
+def test_a_lit_top_face_and_its_shaded_front_face_are_one_surface():
+    """The segmenter may paint an unseen box's lit top and its darker front face as two unsure
+    components: their colours are one paint under two shadings, so they join; a colour that is
+    no shading of it (another hue, or the same hue far darker) stays apart."""
+    from perception.segmenter import same_surface
+
+    top, front = np.array([1.0, 0.9, 0.11]), np.array([0.85, 0.76, 0.09])
+    assert np.linalg.norm(top - front) > 0.12   # too far apart for the plain colour test
+    assert same_surface(top, front) and same_surface(front, top)
+    assert not same_surface(top, np.array([0.95, 0.55, 0.1]))   # orange
+    assert not same_surface(top, top * 0.4)                      # a shadow far darker than a face
+
+
+def test_an_unseen_box_is_measured_from_its_faces_and_its_colour():
+    """An object of no known type: the network's rough painting is tightened to the pixels of its
+    colour (`colour_mask`), and its height and depth are read off the edge between its lit top
+    and its front face (`measure` with the image), so a flat book is neither measured square nor
+    placed deeper than it stands; without the image, the old measure (a square footprint)."""
+    from scipy import ndimage
+
+    from perception.segmenter import UNKNOWN, Segment, colour_mask
+    from perception.silhouette import measure
+
+    cam = load_profile("reguide-sim").camera("base")
+    plane = Plane(0.0, 0.0, 0.0)
+    for half, yaw in (((0.05, 0.03, 0.0125), 0.1), ((0.045, 0.02, 0.06), -0.15)):   # a book, a tall box
+        solid = Solid(half)
+        centre = np.array([-0.05, -0.15, half[2]])
+        rgb, whole = _painted_box(cam, centre, yaw, solid)
+        rough = ndimage.binary_dilation(whole, iterations=2) & ~ndimage.binary_erosion(whole, iterations=6)
+        rough |= ndimage.binary_erosion(whole, iterations=2)   # the network's painting: too wide, eroded corners
+        seg = Segment(UNKNOWN, rough, int(rough.sum()), np.median(rgb[whole], axis=0) / 255.0, 0.4)
+        mask = colour_mask(rgb, seg)
+        assert np.count_nonzero(mask ^ whole) < 0.05 * whole.sum()
+        measured = measure(cam, mask, plane, rgb)
+        assert abs(measured.height - 2 * half[2]) < 0.006
+        assert abs(2 * measured.half[1] - 2 * half[1]) < 0.012 and abs(2 * measured.half[0] - 2 * half[0]) < 0.015
+        placed = fit(cam, mask, measured, plane, from_top=False)
+        assert np.linalg.norm(placed.pos[:2] - centre[:2]) < 0.006
+        blind = measure(cam, mask, plane)
+        assert blind.half[0] == blind.half[1]   # no image: its depth taken equal to its width
+    grey = Segment(UNKNOWN, rough, int(rough.sum()), np.full(3, 0.8), 0.4)
+    assert colour_mask(rgb, grey) is rough   # too pale to tell from a table by colour: the network's mask
+
+
 def test_an_unknown_segment_shaped_like_the_guessed_type_is_placed_with_its_solid():
     """The network guessed a type it was not sure of (an unseen object that looks like none):
     the instance stays of no known type (a candidate for an unseen object), but its geometry is
@@ -356,12 +415,13 @@ def test_an_unknown_segment_shaped_like_the_guessed_type_is_placed_with_its_soli
         labels = {"can": Label("can", "object", solid)}
 
     seg = Segment(UNKNOWN, mask, int(mask.sum()), np.full(3, 0.5), 0.4, "can")
+    rgb = np.where(mask[..., None], 128, 0).astype(np.uint8)   # a grey can: no colour of its own to refine by
     label, kind, pos, _, placed_solid, iou, explained, *_ = mono._place(seg, cam, Plane(0.0, 0.0, 0.0), Model(),
-                                                                        np.zeros_like(mask))
+                                                                        np.zeros_like(mask), rgb)
     assert (label, kind, explained, placed_solid) == (UNKNOWN, "object", False, solid)
     assert np.linalg.norm(pos[:2] - centre[:2]) < 0.005 and iou > 0.9
     label, *_, solid_measured, _, _, _, _ = mono._place(replace(seg, guess=UNKNOWN), cam, Plane(0.0, 0.0, 0.0),
-                                                         Model(), np.zeros_like(mask))
+                                                         Model(), np.zeros_like(mask), rgb)
     assert label == UNKNOWN and solid_measured != solid   # no guess: its own measured size
 
 
