@@ -358,7 +358,8 @@ class Segmenter:
 
 def _merged(parts: list[tuple[int, np.ndarray]], sure: list[bool], rgb: np.ndarray) -> list[tuple[int, np.ndarray]]:
     """Each component the network is not sure of (``unknown``, or its label under `UNSURE`)
-    joined to the largest larger component it touches that shares its colour (`_alike`); each group labelled as its largest part. Where the network's labels split
+    joined to the largest larger component it touches that shares its colour (`_alike`); each
+    group labelled as its largest part. Where the network's labels split
     one object (an unseen box painted half as a known type, half as ``unknown``; a zone's
     corner), the registration sees it whole. Two components it is sure of are never joined: each
     unsure one joins one other, so a group holds at most one sure component."""
@@ -401,13 +402,22 @@ def _alike(colour: np.ndarray) -> np.ndarray:
 
 def same_surface(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Whether colours `a` and `b` (RGB in [0, 1], broadcast over their leading axes) are one
-    surface's: within `SAME_COLOUR`, or within it once `b` is scaled to `a`'s brightness by a
-    factor between `SHADE` and 1 / `SHADE` (the same paint under another shading)."""
+    surface's: within `SAME_COLOUR`, or, both of a colour (saturation at least
+    `MIN_SATURATION`), within it once `b` is scaled to `a`'s brightness by a factor between
+    `SHADE` and 1 / `SHADE` (the same paint under another shading). Greys, whites and beiges are
+    never taken for shadings of each other: LIBERO's basket would take in the pale floor beside it."""
     bright_a, bright_b = np.linalg.norm(a, axis=-1), np.linalg.norm(b, axis=-1)
     ratio = bright_a / np.maximum(bright_b, 1e-6)
     shaded = np.linalg.norm(a - b * ratio[..., None], axis=-1) <= SAME_COLOUR
-    within = (ratio >= SHADE) & (ratio <= 1 / SHADE)
+    within = (ratio >= SHADE) & (ratio <= 1 / SHADE) & (saturation(a) >= MIN_SATURATION) & (
+        saturation(b) >= MIN_SATURATION)
     return (shaded & within) | (np.linalg.norm(a - b, axis=-1) <= SAME_COLOUR)
+
+
+def saturation(colour: np.ndarray) -> np.ndarray:
+    """(max - min) / max of RGB colours (..., 3)."""
+    top = colour.max(axis=-1)
+    return (top - colour.min(axis=-1)) / np.maximum(top, 1e-6)
 
 
 def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
@@ -419,7 +429,7 @@ def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
     (saturation under `MIN_SATURATION`: white, grey, black, the colours of a table too) or whose
     colour pixels overlap it by less than `COLOUR_KEEP` keeps the network's mask."""
     c = np.asarray(seg.colour, float)
-    if (c.max() - c.min()) / max(float(c.max()), 1e-6) < MIN_SATURATION:
+    if saturation(c) < MIN_SATURATION:
         return seg.mask
     window = ndimage.binary_dilation(seg.mask, iterations=COLOUR_GROW)
     alike = np.zeros_like(seg.mask)

@@ -356,7 +356,8 @@ def _painted_box(cam, centre, yaw, solid, top=(250, 220, 30), front=(215, 190, 2
 def test_a_lit_top_face_and_its_shaded_front_face_are_one_surface():
     """The segmenter may paint an unseen box's lit top and its darker front face as two unsure
     components: their colours are one paint under two shadings, so they join; a colour that is
-    no shading of it (another hue, or the same hue far darker) stays apart."""
+    no shading of it (another hue, or the same hue far darker) stays apart, and so do two greys:
+    a white object and the pale floor beside it are no shadings of one paint."""
     from perception.segmenter import same_surface
 
     top, front = np.array([1.0, 0.9, 0.11]), np.array([0.85, 0.76, 0.09])
@@ -364,6 +365,8 @@ def test_a_lit_top_face_and_its_shaded_front_face_are_one_surface():
     assert same_surface(top, front) and same_surface(front, top)
     assert not same_surface(top, np.array([0.95, 0.55, 0.1]))   # orange
     assert not same_surface(top, top * 0.4)                      # a shadow far darker than a face
+    pale = np.array([0.8, 0.8, 0.78])
+    assert same_surface(pale, pale - 0.05) and not same_surface(pale, pale * 0.8)
 
 
 def test_an_unseen_box_is_measured_from_its_faces_and_its_colour():
