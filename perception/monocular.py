@@ -170,9 +170,13 @@ def _split(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
 def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden: np.ndarray, rgb: np.ndarray):
     label = model.labels.get(seg.label)
     if label is not None:
-        placed = fit(camera, seg.mask, label.solid, plane, hidden=hidden)
+        # an object of a colour: its solid fitted to the image's own edges (the network's painting, and so the
+        # residual its painting leaves, not used); a pale one, or a fixture: to the painting, with the residual
+        mask = colour_mask(rgb, seg) if label.kind == "object" else seg.mask
+        own = mask is not seg.mask
+        placed = fit(camera, mask, label.solid, plane, hidden=hidden & ~mask if own else hidden)
         if placed is not None and placed.iou >= FIT_IOU:
-            pos = placed.pos + np.r_[label.residual, 0.0]
+            pos = placed.pos + (0.0 if own else np.r_[label.residual, 0.0])
             return label.name, label.kind, pos, placed.yaw, label.solid, placed.iou, True, seg.colour, seg.pixels
     if seg.pixels < MIN_UNKNOWN:
         return None

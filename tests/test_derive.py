@@ -401,6 +401,37 @@ def test_an_unseen_box_is_measured_from_its_faces_and_its_colour():
     assert colour_mask(rgb, grey) is rough   # too pale to tell from a table by colour: the network's mask
 
 
+def test_an_object_of_a_colour_is_fitted_to_its_colour_and_a_pale_one_to_the_painting():
+    """A labelled object of a colour is placed by its solid fitted to its own colour's pixels,
+    where the network's rough painting (and the residual that painting leaves) is not used; a
+    pale one is fitted to the painting and corrected by its label's residual."""
+    from scipy import ndimage
+
+    import perception.monocular as mono
+    from perception.segmenter import Label, Segment
+
+    cam = load_profile("reguide-sim").camera("base")
+    solid = Solid((0.03, 0.03, 0.095), True)
+    centre = np.array([0.1, -0.1, 0.095])
+    red, whole = _painted_box(cam, centre, 0.0, solid, top=(110, 15, 30), front=(90, 12, 25))
+    rough = ndimage.binary_dilation(whole, iterations=3) & ~ndimage.binary_erosion(whole, iterations=8)
+    rough[:int(np.flatnonzero(whole.any(axis=1)).min()) + 4] = False   # the painting: too wide, its top cut
+
+    class Model:
+        labels = {"bottle": Label("bottle", "object", solid, (0.02, -0.02))}
+
+    for colour, image, residual_used in ((np.array([0.4, 0.05, 0.1]), red, False),
+                                         (np.full(3, 0.5), np.where(whole[..., None], 128, 0).astype(np.uint8), True)):
+        seg = Segment("bottle", rough, int(rough.sum()), colour, 0.9, "bottle")
+        label, _, pos, *_ = mono._place(seg, cam, Plane(0.0, 0.0, 0.0), Model(), np.zeros_like(whole), image)
+        assert label == "bottle"
+        if residual_used:
+            plain = fit(cam, rough, solid, Plane(0.0, 0.0, 0.0))
+            assert np.allclose(pos[:2], plain.pos[:2] + [0.02, -0.02])
+        else:
+            assert np.linalg.norm(pos[:2] - centre[:2]) < 0.004
+
+
 def test_an_unknown_segment_shaped_like_the_guessed_type_is_placed_with_its_solid():
     """The network guessed a type it was not sure of (an unseen object that looks like none):
     the instance stays of no known type (a candidate for an unseen object), but its geometry is
