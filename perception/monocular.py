@@ -2,12 +2,14 @@
 referents among what it found.
 
 `register_image`: the fitted segmenter's segments (`segmenter`), each placed on the support
-plane by the silhouette of its label's declared solid (`silhouette.fit`), corrected by the
-residual the demonstrations show for that label. A segment its label's solid does not explain
-(the silhouette overlaps it by less than `FIT_IOU`), or of a colour no label explains, is an
-object of no known type: the candidates for an unseen object. It is placed at a size of its own,
-measured from the image (`silhouette.measure`), or with the solid of the type the network
-guessed for it where that explains its segment better.
+plane by the silhouette of its label's declared solid (`silhouette.fit`): an object of a colour
+fitted to its own colour's pixels (`segmenter.colour_mask`), a pale one or a fixture to the
+network's painting and corrected by the residual the demonstrations show for that label. A
+segment its label's solid does not explain (the silhouette overlaps it by less than `FIT_IOU`),
+or of a colour no label explains, is an object of no known type: the candidates for an unseen
+object. It is placed at a size of its own, measured from its colour's pixels and its faces
+(`silhouette.measure`), or with the solid of the type the network guessed for it where that
+explains its segment better.
 
 `resolve`: the parsed clauses (`language`) to the registered instances: an object phrase of a
 known type takes an instance of that type that its solid explains, else the unexplained
