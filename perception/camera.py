@@ -152,6 +152,9 @@ class Camera(Intrinsics):
         """Pixel coordinates (N, 2) (u, v, continuous) and z-depths (N,) of world points (N, 3)."""
         local = (np.asarray(points, dtype=float) - self.position) @ self.rotation
         z = local[:, 2]
+        uv = np.empty((len(local), 2))
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = np.c_[self.fx * local[:, 0] / z + self.cx, self.fy * local[:, 1] / z + self.cy]
+            np.divide(local[:, :2], z[:, None], out=uv)
+        uv *= (self.fx, self.fy)
+        uv += (self.cx, self.cy)
         return uv, z

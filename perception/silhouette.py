@@ -17,6 +17,7 @@ Units: metres, radians; the camera is `camera.Camera` (OpenCV axes); the plane i
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -85,15 +86,20 @@ def _outline(pos: np.ndarray, yaw: float, solid: Solid) -> np.ndarray:
     centred at `pos`, turned by `yaw` about the vertical."""
     hx, hy, hz = solid.half
     if solid.round_:
-        a = np.linspace(0, 2 * math.pi, ROUND_SIDES, endpoint=False)
-        ring = np.c_[max(hx, hy) * np.cos(a), max(hx, hy) * np.sin(a)]
+        ring = max(hx, hy) * _CIRCLE
     else:
         c, s = math.cos(yaw), math.sin(yaw)
-        corners = np.array([[hx, hy], [hx, -hy], [-hx, -hy], [-hx, hy]])
-        ring = corners @ np.array([[c, s], [-s, c]])
-    xy = pos[:2] + ring
-    base = np.full(len(xy), pos[2] - hz)
-    return np.r_[np.c_[xy, base], np.c_[xy, base + 2 * hz]]
+        ring = _CORNERS * (hx, hy) @ np.array([[c, s], [-s, c]])
+    k = len(ring)
+    out = np.empty((2 * k, 3))
+    out[:k, :2] = out[k:, :2] = pos[:2] + ring
+    out[:k, 2], out[k:, 2] = pos[2] - hz, pos[2] + hz
+    return out
+
+
+_ANGLES = np.linspace(0, 2 * math.pi, ROUND_SIDES, endpoint=False)
+_CIRCLE = np.c_[np.cos(_ANGLES), np.sin(_ANGLES)]
+_CORNERS = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
 
 
 def _hull(points: np.ndarray) -> np.ndarray:
@@ -120,12 +126,45 @@ def silhouette(camera: Camera, pos: np.ndarray, yaw: float, solid: Solid,
     """Which pixels of `grid` (their centres' u and v, flat) the projection of the solid whose
     box is centred at `pos` [m] and turned by `yaw` [rad] covers."""
     uv, z = camera.project(_outline(pos, yaw, solid))
-    if np.any(z <= 0):
-        return np.zeros(len(grid[0]), bool)
-    hull = _hull(uv)
+    hull = _hull(uv) if np.all(z > 0) else np.zeros((0, 2))
     if len(hull) < 3:
         return np.zeros(len(grid[0]), bool)
-    u, v = grid
+    return _inside(hull, *grid)
+
+
+def silhouette_rows(camera: Camera, pos: np.ndarray, yaw: float, solid: Solid, cols: np.ndarray,
+                    rows: np.ndarray) -> np.ndarray:
+    """`silhouette` on the regular grid of pixel centres `cols` (C,) by `rows` (R,): (R, C)
+    bool. The solid's projection is convex and its boundary is made of projected edges of the
+    solid, so each row's span runs from the leftmost to the rightmost point where the row's line
+    cuts a projected edge: one test per row and edge, and no hull to build."""
+    uv, z = camera.project(_outline(pos, yaw, solid))
+    if np.any(z <= 0):
+        return np.zeros((len(rows), len(cols)), bool)
+    a, b = _edges(len(uv) // 2)
+    x0, y0, x1, y1 = uv[a, 0], uv[a, 1], uv[b, 0], uv[b, 1]
+    dy = y1 - y0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (rows[:, None] - y0) / dy   # where each row's line cuts each edge, along the edge
+    cuts = (t >= 0) & (t <= 1)
+    u = x0 + t * (x1 - x0)
+    left = np.where(cuts, u, np.inf).min(axis=1)
+    right = np.where(cuts, u, -np.inf).max(axis=1)
+    return (cols >= left[:, None]) & (cols <= right[:, None])
+
+
+@functools.cache
+def _edges(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The edges of a prism over a `k`-gon whose `_outline` lists the base ring, then the top
+    ring: as (first vertex, second vertex) index arrays."""
+    ring = np.arange(k)
+    a = np.r_[ring, k + ring, ring]
+    b = np.r_[(ring + 1) % k, k + (ring + 1) % k, k + ring]
+    return a, b
+
+
+def _inside(hull: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Which points (u, v) the convex polygon `hull` holds (its edges included)."""
     inside = np.ones(len(u), bool)
     for (x0, y0), (x1, y1) in zip(hull, np.roll(hull, -1, axis=0)):
         inside &= (x1 - x0) * (v - y0) - (y1 - y0) * (u - x0) >= 0
@@ -136,16 +175,12 @@ def hull_mask(camera: Camera, points: np.ndarray, shape: tuple[int, int]) -> np.
     """The pixels (H, W bool) inside the convex hull of the projections of world `points`
     (N, 3) (none if a point is behind the camera)."""
     h, w = shape
-    vv, uu = np.mgrid[0:h, 0:w]
     uv, z = camera.project(np.asarray(points, float))
-    out = np.zeros(h * w, bool)
     hull = _hull(uv) if np.all(z > 0) else np.zeros((0, 2))
-    if len(hull) >= 3:
-        u, v = uu.ravel() + 0.5, vv.ravel() + 0.5
-        out[:] = True
-        for (x0, y0), (x1, y1) in zip(hull, np.roll(hull, -1, axis=0)):
-            out &= (x1 - x0) * (v - y0) - (y1 - y0) * (u - x0) >= 0
-    return out.reshape(h, w)
+    if len(hull) < 3:
+        return np.zeros(shape, bool)
+    vv, uu = np.mgrid[0:h, 0:w]
+    return _inside(hull, uu.ravel() + 0.5, vv.ravel() + 0.5).reshape(h, w)
 
 
 def tool_box_mask(camera: Camera, world_from_tool: np.ndarray, box: tuple[np.ndarray, np.ndarray],
@@ -248,14 +283,14 @@ def fit(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane, yaw0: floa
         return None
     rows, cols = _window(mask, 6)
     stride = 2 if (rows.stop - rows.start) * (cols.stop - cols.start) > GRID_PIXELS else 1
-    vv, uu = np.mgrid[rows, cols][:, ::stride, ::stride]
-    grid = (uu.ravel() + 0.5, vv.ravel() + 0.5)
-    target = mask[rows, cols][::stride, ::stride].ravel()
-    seen = ~hidden[rows, cols][::stride, ::stride].ravel() | target if hidden is not None else None
+    us = np.arange(cols.start, cols.stop, stride) + 0.5
+    vs = np.arange(rows.start, rows.stop, stride) + 0.5
+    target = mask[rows, cols][::stride, ::stride]
+    seen = ~hidden[rows, cols][::stride, ::stride] | target if hidden is not None else None
     z = float(plane.a * xy[0] + plane.b * xy[1] + plane.c + solid.half[2])   # standing on the plane
 
     def score(x: float, y: float, yaw: float) -> float:
-        drawn = silhouette(camera, np.array([x, y, z]), yaw, solid, grid)
+        drawn = silhouette_rows(camera, np.array([x, y, z]), yaw, solid, us, vs)
         return iou(drawn if seen is None else drawn & seen, target)
 
     best = (score(xy[0], xy[1], yaw0), xy, yaw0)
@@ -326,16 +361,16 @@ def _face_edges(mask: np.ndarray, rgb: np.ndarray) -> list[tuple[int, int, int, 
         hi, lo = int(rows.min()), int(rows.max())
         profile = lum[hi:lo + 1, c]
         edge = None
-        if len(profile) >= 4:
-            total = float(((profile - profile.mean()) ** 2).sum())
-            best = None
-            for k in range(2, len(profile) - 1):   # the upper run profile[:k], the lower profile[k:]
-                a, b = profile[:k], profile[k:]
-                cost = float(((a - a.mean()) ** 2).sum() + ((b - b.mean()) ** 2).sum())
-                if best is None or cost < best[0]:
-                    best = (cost, k, abs(a.mean() - b.mean()))
-            if best[2] >= FACE_CONTRAST and best[0] <= (1 - FACE_EXPLAINED) * total:
-                edge = hi + best[1]
+        n = len(profile)
+        if n >= 4:   # the upper run profile[:k] and the lower profile[k:], for k = 2 .. n - 2
+            k = np.arange(2, n - 1)
+            s, q = np.cumsum(profile), np.cumsum(profile ** 2)
+            upper, lower = s[k - 1], s[-1] - s[k - 1]
+            cost = q[-1] - upper ** 2 / k - lower ** 2 / (n - k)   # the two runs' summed squared deviations
+            best = int(np.argmin(cost))
+            contrast = abs(upper[best] / k[best] - lower[best] / (n - k[best]))
+            if contrast >= FACE_CONTRAST and cost[best] <= (1 - FACE_EXPLAINED) * (q[-1] - s[-1] ** 2 / n):
+                edge = hi + int(k[best])
         out.append((int(c), lo, hi, edge))
     return out
 

@@ -6,6 +6,7 @@ the monocular registration's geometry."""
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 
 import mujoco
@@ -337,6 +338,24 @@ def test_a_fragment_the_segmenter_is_unsure_of_joins_the_touching_component_of_i
     k, whole = masks[250]
     assert k == 3 and np.array_equal(whole, box | top)   # the fragment joined the larger part, labelled as it
     assert masks[100][0] == 4 and masks[200][0] == 1     # sure `beside` and blue `blue` stay apart
+
+
+def test_the_row_span_silhouette_is_the_hull_silhouette():
+    """`fit` draws a solid row by row from where each row cuts the solid's projected edges; on
+    a regular grid that is exactly the convex hull of its projected corners, for boxes at any
+    yaw and for upright cylinders."""
+    from perception.silhouette import silhouette_rows
+
+    cam = load_profile("reguide-sim").camera("base")
+    cols, rows = np.arange(60, 170) + 0.5, np.arange(90, 200) + 0.5
+    vv, uu = np.meshgrid(rows, cols, indexing="ij")
+    rng = np.random.default_rng(3)
+    for solid in (Solid((0.05, 0.03, 0.02)), Solid((0.03, 0.03, 0.1), True), Solid((0.045, 0.02, 0.06))):
+        for _ in range(40):
+            centre = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.2, 0.1), solid.half[2]])
+            yaw = rng.uniform(-math.pi, math.pi)
+            hull = silhouette(cam, centre, yaw, solid, (uu.ravel(), vv.ravel())).reshape(vv.shape)
+            assert hull.any() and np.array_equal(silhouette_rows(cam, centre, yaw, solid, cols, rows), hull)
 
 
 def _painted_box(cam, centre, yaw, solid, top=(250, 220, 30), front=(215, 190, 25)):
