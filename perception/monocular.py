@@ -187,16 +187,30 @@ def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
     fits: list[tuple[Solid, Placed]] = []   # its own measured size; the solid of the label the network guessed
     measured = measure(camera, mask, plane, rgb)
     if measured is not None and OBJECT_HEIGHT[0] <= measured.height <= OBJECT_HEIGHT[1]:
-        fits.append((measured, fit(camera, mask, measured, plane, hidden=hidden, from_top=False)))
+        fits.append((measured, _fit_either_way(camera, mask, measured, plane, hidden)))
     guess = model.labels.get(seg.guess)
     if guess is not None and guess.kind == "object":   # an object that looks like no type, shaped like one
-        placed = fit(camera, mask, guess.solid, plane, hidden=hidden, from_top=False)
+        placed = _fit_either_way(camera, mask, guess.solid, plane, hidden)
         fits.append((guess.solid, placed if placed is not None and placed.iou >= FIT_IOU else None))
     fits = [(sol, placed) for sol, placed in fits if placed is not None]
     if not fits:
         return None
     solid, placed = max(fits, key=lambda sp: sp[1].iou)
     return UNKNOWN, "object", placed.pos, placed.yaw, solid, placed.iou, False, seg.colour, seg.pixels
+
+
+def _fit_either_way(camera: Camera, mask: np.ndarray, solid: Solid, plane: Plane, hidden: np.ndarray
+                    ) -> Placed | None:
+    """`fit` of a solid whose turn nothing declares (an object of no known type), never from its
+    top: searched from its wider side across the camera's view and along it, the better kept
+    (the search turns a start by at most about 40 degrees; a camera need not look along a world
+    axis)."""
+    across = camera.rotation[:2, 0]   # the image's u axis, in the world
+    yaw = math.atan2(across[1], across[0])
+    starts = (yaw,) if solid.round_ else (yaw, yaw + math.pi / 2)
+    placed = [p for p in (fit(camera, mask, solid, plane, yaw0=y, hidden=hidden, from_top=False) for y in starts)
+              if p is not None]
+    return max(placed, key=lambda p: p.iou) if placed else None
 
 
 def _colour_distance(phrase: Phrase, colour: np.ndarray) -> float:

@@ -421,11 +421,11 @@ def saturation(colour: np.ndarray) -> np.ndarray:
 
 
 def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
-    """The pixels of an object of no known type, from its colour: those within `COLOUR_GROW` px
-    of the segment that are its surface's (`same_surface` with its median colour), in the
-    connected parts the segment holds. The network paints a grid of 4 px, rounded at the
-    corners; an unseen object has no declared solid to fit that painting to, so its measured
-    size (`silhouette.measure`) needs the image's own edges. A segment of too pale a colour
+    """An object's pixels from its colour: those within `COLOUR_GROW` px of the segment that
+    are its surface's (`same_surface` with its median colour), in the connected parts the
+    segment holds. The network paints a grid of 4 px, rounded at the corners, and a solid fitted
+    to that painting is off by a residual that depends on where the object stands; an unseen
+    object's measured size (`silhouette.measure`) needs the image's own edges too. A segment of too pale a colour
     (saturation under `MIN_SATURATION`: white, grey, black, the colours of a table too) or whose
     colour pixels overlap it by less than `COLOUR_KEEP` keeps the network's mask."""
     c = np.asarray(seg.colour, float)

@@ -361,12 +361,12 @@ def test_the_row_span_silhouette_is_the_hull_silhouette():
 def _painted_box(cam, centre, yaw, solid, top=(250, 220, 30), front=(215, 190, 25)):
     """An image of a box standing at `centre`: its top face lit (`top`), the faces below it
     darker (`front`), on a black table; and its silhouette."""
-    vv, uu = np.mgrid[0:224, 0:224]
+    vv, uu = np.mgrid[0:cam.height, 0:cam.width]
     grid = (uu.ravel() + 0.5, vv.ravel() + 0.5)
-    whole = silhouette(cam, centre, yaw, solid, grid).reshape(224, 224)
+    whole = silhouette(cam, centre, yaw, solid, grid).reshape(vv.shape)
     lid = Solid((solid.half[0], solid.half[1], 1e-5))
-    lit = silhouette(cam, centre + [0, 0, solid.half[2]], yaw, lid, grid).reshape(224, 224)
-    rgb = np.zeros((224, 224, 3), np.uint8)
+    lit = silhouette(cam, centre + [0, 0, solid.half[2]], yaw, lid, grid).reshape(vv.shape)
+    rgb = np.zeros((*vv.shape, 3), np.uint8)
     rgb[whole] = front
     rgb[lit] = top
     return rgb, whole
@@ -392,30 +392,37 @@ def test_an_unseen_box_is_measured_from_its_faces_and_its_colour():
     """An object of no known type: the network's rough painting is tightened to the pixels of its
     colour (`colour_mask`), and its height and depth are read off the edge between its lit top
     and its front face (`measure` with the image), so a flat book is neither measured square nor
-    placed deeper than it stands; without the image, the old measure (a square footprint)."""
+    placed deeper than it stands, also under a camera that looks along no world axis (LIBERO's
+    looks along -x); without the image, the old measure (a square footprint)."""
     from scipy import ndimage
 
+    import perception.monocular as mono
     from perception.segmenter import UNKNOWN, Segment, colour_mask
     from perception.silhouette import measure
 
-    cam = load_profile("reguide-sim").camera("base")
-    plane = Plane(0.0, 0.0, 0.0)
-    for half, yaw in (((0.05, 0.03, 0.0125), 0.1), ((0.045, 0.02, 0.06), -0.15)):   # a book, a tall box
-        solid = Solid(half)
-        centre = np.array([-0.05, -0.15, half[2]])
-        rgb, whole = _painted_box(cam, centre, yaw, solid)
-        rough = ndimage.binary_dilation(whole, iterations=2) & ~ndimage.binary_erosion(whole, iterations=6)
-        rough |= ndimage.binary_erosion(whole, iterations=2)   # the network's painting: too wide, eroded corners
-        seg = Segment(UNKNOWN, rough, int(rough.sum()), np.median(rgb[whole], axis=0) / 255.0, 0.4)
-        mask = colour_mask(rgb, seg)
-        assert np.count_nonzero(mask ^ whole) < 0.05 * whole.sum()
-        measured = measure(cam, mask, plane, rgb)
-        assert abs(measured.height - 2 * half[2]) < 0.006
-        assert abs(2 * measured.half[1] - 2 * half[1]) < 0.012 and abs(2 * measured.half[0] - 2 * half[0]) < 0.015
-        placed = fit(cam, mask, measured, plane, from_top=False)
-        assert np.linalg.norm(placed.pos[:2] - centre[:2]) < 0.006
-        blind = measure(cam, mask, plane)
-        assert blind.half[0] == blind.half[1]   # no image: its depth taken equal to its width
+    class Model:
+        labels: dict = {}
+
+    for preset, at, turn in (("reguide-sim", (-0.05, -0.15), 0.0), ("libero-openpi", (-0.05, 0.05), math.pi / 2)):
+        profile = load_profile(preset)
+        cam, plane = profile.camera("base"), Plane(0.0, 0.0, profile.support_height)
+        for half, yaw in (((0.05, 0.03, 0.0125), 0.1), ((0.045, 0.02, 0.06), -0.15)):   # a book, a tall box
+            solid = Solid(half)
+            centre = np.array([*at, plane.c + half[2]])
+            rgb, whole = _painted_box(cam, centre, turn + yaw, solid)
+            rough = ndimage.binary_dilation(whole, iterations=2) & ~ndimage.binary_erosion(whole, iterations=6)
+            rough |= ndimage.binary_erosion(whole, iterations=2)   # the network's painting: too wide, eroded corners
+            seg = Segment(UNKNOWN, rough, int(rough.sum()), np.median(rgb[whole], axis=0) / 255.0, 0.4)
+            mask = colour_mask(rgb, seg)
+            assert np.count_nonzero(mask ^ whole) < 0.05 * whole.sum()
+            measured = measure(cam, mask, plane, rgb)
+            assert abs(measured.height - 2 * half[2]) < 0.006
+            assert abs(measured.half[1] - half[1]) < 0.006 and abs(measured.half[0] - half[0]) < 0.0075
+            label, _, pos, placed_yaw, *_ = mono._place(seg, cam, plane, Model(), np.zeros_like(whole), rgb)
+            assert label == UNKNOWN and np.linalg.norm(pos[:2] - centre[:2]) < 0.006
+            assert abs(mono.footprint_yaw(placed_yaw - turn - yaw)) < 0.2   # the grasp turns to within 0.35
+            blind = measure(cam, mask, plane)
+            assert blind.half[0] == blind.half[1]   # no image: its depth taken equal to its width
     grey = Segment(UNKNOWN, rough, int(rough.sum()), np.full(3, 0.8), 0.4)
     assert colour_mask(rgb, grey) is rough   # too pale to tell from a table by colour: the network's mask
 
