@@ -139,6 +139,15 @@ class Hold:
     grasp_xy: np.ndarray | None = None   # where the TCP was, seen from above, at the grasp
 
 
+def lifted(hold: Hold, tcp: np.ndarray, height: float) -> bool:
+    """Whether the hand holding an object `height` [m] tall has risen (or moved aside) past what
+    the registration's height gate could take for it resting on the table (`LIFT_CHECK`): the
+    moment to check that the object left its place with the hand."""
+    lift = max(LIFT_CHECK, HEIGHT_GATE[1] * height) + LIFT_CHECK / 2
+    aside = 0.0 if hold.grasp_xy is None else float(np.linalg.norm(tcp[:2] - hold.grasp_xy))
+    return tcp[2] >= hold.grasp_z + lift or aside >= lift
+
+
 def turned_half(half: np.ndarray, yaw: float) -> np.ndarray:
     """The world half-extents of a box of half-extents `half` (its own frame) turned by `yaw`."""
     c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
@@ -290,10 +299,7 @@ class Tracker:
         """Once, when the hand has lifted `LIFT_CHECK` over its grasp height: whether a fresh
         base view still registers the object where it was grasped (the fingers closed beside
         it, or it slipped out). Then it keeps that registered pose."""
-        share = HEIGHT_GATE[1]   # lifted beyond what the height gate could take for resting on the table
-        lift = max(LIFT_CHECK, share * self.declared[hold.name].height) + LIFT_CHECK / 2
-        aside = 0.0 if hold.grasp_xy is None else float(np.linalg.norm(tcp[:2] - hold.grasp_xy))
-        if hold.rest is None or (tcp[2] < hold.grasp_z + lift and aside < lift):
+        if hold.rest is None or not lifted(hold, tcp, self.declared[hold.name].height):
             return False
         rest, hold.rest = hold.rest, None   # checked once
         try:

@@ -811,3 +811,39 @@ def test_the_latency_bench_sends_a_cell_observation_through_a_deriving_proxy_bes
     (tmp_path / "bad.msgpack").write_text("no")
     with pytest.raises(ConfigError, match="bad.msgpack"):
         run(BenchConfig(requests=12, observation=tmp_path / "bad.msgpack"))
+
+
+def test_a_grasp_that_missed_is_let_go_once_the_hand_has_lifted():
+    """The derivation takes an object for held once the fingers close at it; once the hand has
+    lifted past the lift check, one fresh registration asked for then still finding it where it
+    rested says the grasp missed (the fingers closed over it): the hand holds nothing and the
+    object stays where it was seen. An object that left with the hand is seen elsewhere, and stays
+    held."""
+    import perception.monocular as mono
+    from proxy.derive.stage import MISSED, Scene
+
+    def found(x: float) -> mono.Found:
+        return mono.Found("can-1", "can", "object", np.array([x, 0.0, 0.05]), 0.0, Solid((0.033, 0.033, 0.05), True),
+                          0.9, True, np.full(3, 0.5), 400)
+
+    for seen_at, missed in ((0.005, True), (0.09, False)):
+        scene = Scene([found(0.0)], (), [])
+        tool = np.eye(4)
+        for z, opening in ((0.07, 0.08), (0.06, 0.08), (0.06, 0.03)):   # down to it, open, then closed
+            tool[:3, 3] = (0.0, 0.0, z)
+            scene.carry(tool, opening)
+            assert not scene.wants_view(tool[:3, 3])
+        assert scene.hold is not None and scene.hold.name == "can-1"
+        tool[:3, 3] = (0.0, 0.0, 0.09)   # lifted a little: not yet
+        scene.carry(tool, 0.03)
+        assert not scene.wants_view(tool[:3, 3])
+        tool[:3, 3] = (0.0, 0.0, 0.15)   # lifted past the check: one view, asked for once
+        scene.carry(tool, 0.03)
+        assert scene.wants_view(tool[:3, 3]) and not scene.wants_view(tool[:3, 3])
+        scene.update([found(seen_at)], tool[:3, 3])
+        assert (scene.hold is None) == missed
+        if missed:
+            assert abs(scene.found["can-1"].pos[0] - seen_at) < 1e-9 and seen_at <= MISSED
+        else:   # still held: it moves with the hand
+            scene.carry(tool, 0.03)
+            assert scene.found["can-1"].pos[2] > 0.1

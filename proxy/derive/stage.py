@@ -14,8 +14,9 @@ the scene is registered:
    clauses' phrases resolved to what it found (`perception.monocular.resolve`; where nothing
    matches, the observations pass through saying why, and the registration is tried again
    every `RETRY_EVERY` observations); afterwards the held object moves with the tool
-   (`perception.track.Reach`, `lets_go`), and after the hand lets go, or while it is
-   near an object it does not hold, the base image is registered again in the background, its
+   (`perception.track.Reach`, `lets_go`; once the hand has lifted it, a fresh registration that
+   still finds it where it rested, within `MISSED`, says the grasp missed), and after the hand
+   lets go, or while it is near an object it does not hold, the base image is registered again in the background, its
    result taken at a later observation (each instance moves to the nearest instance of its
    label found within the gate `perception.refine.GATES`, unless the hand is over it);
 5. the `SideChannel`: every instance an entity (its box from its solid and yaw, its shape
@@ -38,7 +39,7 @@ from perception.monocular import Found
 from perception.refine import GATES
 from perception.segment import Plane
 from perception.segmenter import UNKNOWN
-from perception.track import NEAR, OVER, Hold, Reach, lets_go, pushed_along, turned_half
+from perception.track import NEAR, OVER, Hold, Reach, lets_go, lifted, pushed_along, turned_half
 from stats.model import Clause
 from stats.schema import Shape, Stats
 
@@ -51,6 +52,12 @@ from .steps import Blocked, Ready, Waiting
 REREGISTER_EVERY = 3
 """While the hand is near an object it does not hold, the base image is registered again at
 most every this many observations (in the background)."""
+MISSED = 0.03
+"""[m] Once the hand holding an object has lifted it (`perception.track.lifted`), a fresh
+registration that still finds an instance of its label this near where it rested says the grasp
+missed: the fingers closed beside it or over it. A held object seen from the base camera is
+registered standing on the table, so it comes out farther from its rest than this by about its
+lift, and partly cut out with the hand."""
 RETRY_EVERY = 10
 """An episode whose registration found no referent tries again after this many observations
 (the hand may have hidden it); in between its observations pass through, saying why."""
@@ -69,6 +76,7 @@ class Scene:
         self.since_view = 0
         self.look = False   # the hand has just let go: register again at once
         self.tcp: np.ndarray | None = None   # at the observation before
+        self.checking: np.ndarray | None = None   # where the held object rested, while a view checks the grasp
 
     def carry(self, tool: np.ndarray, opening: float) -> None:
         """The held object moves with the hand; a grasp begins and ends as `perception.track`'s;
@@ -96,13 +104,23 @@ class Scene:
                 continue
             half = np.asarray(f.solid.half)
             if self.reach.grasps(f.name, tcp, opening, f.pos, turned_half(half, f.yaw), 2 * min(half[0], half[1])):
-                self.hold = Hold(f.name, rot.T @ (f.pos - tcp), f.yaw - hand_yaw, opening, None, float(tcp[2]))
+                self.hold = Hold(f.name, rot.T @ (f.pos - tcp), f.yaw - hand_yaw, opening, f.pos.copy(),
+                                 float(tcp[2]), tcp[:2].copy())
                 return
 
     def wants_view(self, tcp: np.ndarray) -> bool:
-        """A fresh registration is due: the hand has just let go, or it is near an object it
-        does not hold and the last one is `REREGISTER_EVERY` observations old."""
-        return self.look or (self.hold is None and self.since_view >= REREGISTER_EVERY and self.near(tcp))
+        """A fresh registration is due: the hand has just let go, or it has lifted what it holds
+        (once: did the grasp miss?), or it is near an object it does not hold and the last one is
+        `REREGISTER_EVERY` observations old."""
+        return (self.look or self._lift_check(tcp)
+                or (self.hold is None and self.since_view >= REREGISTER_EVERY and self.near(tcp)))
+
+    def _lift_check(self, tcp: np.ndarray) -> bool:
+        h = self.hold
+        if h is None or h.rest is None or not lifted(h, tcp, 2 * self.found[h.name].solid.half[2]):
+            return False
+        self.checking, h.rest = h.rest, None   # checked once, by the view now asked for
+        return True
 
     def near(self, tcp: np.ndarray) -> bool:
         """The hand is near an object it does not hold (it may be moving it)."""
@@ -119,6 +137,14 @@ class Scene:
         nearest of its label within its gate (an object, where none has its label, to the nearest
         instance of none)."""
         held = self.hold.name if self.hold is not None else None
+        rest, self.checking = self.checking, None
+        if held is not None and rest is not None:   # the view of the lift check
+            f = self.found[held]
+            same = [g for g in found if g.label == f.label or (g.label == UNKNOWN and f.kind == "object")]
+            near = [g for g in same if float(np.linalg.norm(g.pos[:2] - rest[:2])) <= MISSED]
+            if near:   # still where it rested: the grasp missed, and the hand holds nothing
+                g = min(near, key=lambda g: float(np.linalg.norm(g.pos[:2] - rest[:2])))
+                self.found[held], self.hold, held = replace(f, pos=g.pos, yaw=g.yaw), None, None
         for name, f in list(self.found.items()):
             half = np.asarray(f.solid.half)
             over = name not in self.pushed and bool(np.all(np.abs(tcp[:2] - f.pos[:2]) <= half[:2] + OVER))
