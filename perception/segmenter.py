@@ -51,8 +51,8 @@ UNSURE = 0.6
 """A segment whose mean probability of its label is under this is of no known label."""
 SAME_COLOUR, SHADE = 0.12, 0.7
 """Two touching components whose median colours (RGB in [0, 1]) are this near are one object,
-also where one is the other under another shading: scaled by a factor of at least `SHADE` (an
-unseen box's lit top face and its darker front face)."""
+also where, both of a colour (`MIN_SATURATION`), one is the other under another shading: scaled
+by a factor of at least `SHADE` (an unseen box's lit top face and its darker front face)."""
 COLOUR_GROW, COLOUR_PART, COLOUR_KEEP, MIN_SATURATION = 3, 0.2, 0.5, 0.25
 """`colour_mask`: [px] how far past the network's segment its colour is looked for; a part of the
 colour's pixels is kept where it holds at least this share of the segment's pixels that the
@@ -425,9 +425,10 @@ def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
     are its surface's (`same_surface` with its median colour), in the connected parts the
     segment holds. The network paints a grid of 4 px, rounded at the corners, and a solid fitted
     to that painting is off by a residual that depends on where the object stands; an unseen
-    object's measured size (`silhouette.measure`) needs the image's own edges too. A segment of too pale a colour
-    (saturation under `MIN_SATURATION`: white, grey, black, the colours of a table too) or whose
-    colour pixels overlap it by less than `COLOUR_KEEP` keeps the network's mask."""
+    object's measured size (`silhouette.measure`) needs the image's own edges too. A segment of
+    too pale a colour (saturation under `MIN_SATURATION`: white, grey, black, the colours of a
+    table too) or whose colour pixels overlap it by less than `COLOUR_KEEP` keeps the network's
+    mask."""
     c = np.asarray(seg.colour, float)
     if saturation(c) < MIN_SATURATION:
         return seg.mask
