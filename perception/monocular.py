@@ -33,7 +33,7 @@ from .language import COLOURS, ParsedClause, Phrase
 from .phrases import pick
 from .segment import Plane
 from .segmenter import UNKNOWN, Segment, Segmenter, colour_mask
-from .silhouette import Placed, Solid, first_guess, fit, measure, silhouette
+from .silhouette import Placed, Solid, first_guess, fit, measure, silhouette_rows
 
 SPLIT_AREA, SPLIT_REST = 1.6, 0.4
 """A segment of an object label more than `SPLIT_AREA` times one instance's silhouette is two
@@ -152,16 +152,15 @@ def _split(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
     start = first_guess(camera, seg.mask, label.solid, plane)
     if start is None:
         return [seg]
-    vv, uu = np.mgrid[0:seg.mask.shape[0], 0:seg.mask.shape[1]]
-    grid = (uu.ravel() + 0.5, vv.ravel() + 0.5)
+    cols, rows = np.arange(seg.mask.shape[1]) + 0.5, np.arange(seg.mask.shape[0]) + 0.5
     z = plane.a * start[0] + plane.b * start[1] + plane.c + label.solid.half[2]
-    one = int(silhouette(camera, np.r_[start, z], 0.0, label.solid, grid).sum())
+    one = int(silhouette_rows(camera, np.r_[start, z], 0.0, label.solid, cols, rows).sum())
     if one == 0 or seg.pixels <= SPLIT_AREA * one:
         return [seg]
     placed = fit(camera, seg.mask, label.solid, plane, hidden=hidden)
     if placed is None:
         return [seg]
-    drawn = silhouette(camera, placed.pos, placed.yaw, label.solid, grid).reshape(seg.mask.shape)
+    drawn = silhouette_rows(camera, placed.pos, placed.yaw, label.solid, cols, rows)
     first = seg.mask & drawn
     rest = ndimage.binary_opening(seg.mask & ~ndimage.binary_dilation(drawn), iterations=1)
     if rest.sum() < SPLIT_REST * one or first.sum() < MIN_UNKNOWN:
@@ -171,18 +170,19 @@ def _split(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
 
 def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden: np.ndarray, rgb: np.ndarray):
     label = model.labels.get(seg.label)
+    coloured = colour_mask(rgb, seg)   # the image's own edges, where the segment has a colour (else its painting)
     if label is not None:
         # an object of a colour: its solid fitted to the image's own edges (the network's painting, and so the
         # residual its painting leaves, not used); a pale one, or a fixture: to the painting, with the residual
-        mask = colour_mask(rgb, seg) if label.kind == "object" else seg.mask
+        mask = coloured if label.kind == "object" else seg.mask
         own = mask is not seg.mask
-        placed = fit(camera, mask, label.solid, plane, hidden=hidden & ~mask if own else hidden)
+        placed = fit(camera, mask, label.solid, plane, hidden=hidden & ~mask)
         if placed is not None and placed.iou >= FIT_IOU:
             pos = placed.pos + (0.0 if own else np.r_[label.residual, 0.0])
             return label.name, label.kind, pos, placed.yaw, label.solid, placed.iou, True, seg.colour, seg.pixels
     if seg.pixels < MIN_UNKNOWN:
         return None
-    mask = colour_mask(rgb, seg)   # no declared solid to fit the network's painting to: the image's own edges
+    mask = coloured   # no declared solid to fit the network's painting to
     hidden = hidden & ~mask
     fits: list[tuple[Solid, Placed]] = []   # its own measured size; the solid of the label the network guessed
     measured = measure(camera, mask, plane, rgb)

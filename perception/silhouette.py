@@ -69,8 +69,7 @@ class Placed:
 def plane_points(camera: Camera, uv: np.ndarray, plane: Plane, height: float = 0.0) -> np.ndarray:
     """World points (N, 3) where the rays of pixel centres `uv` (N, 2) cut the plane raised by
     `height` [m]; NaN for a ray that does not come down to it."""
-    local = np.c_[(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(uv))]
-    d = local @ camera.rotation.T
+    d = _rays(camera, uv)
     o = camera.position
     # n . (o + t d) = c + height, with n = (-a, -b, 1)
     n = np.array([-plane.a, -plane.b, 1.0])
@@ -79,6 +78,12 @@ def plane_points(camera: Camera, uv: np.ndarray, plane: Plane, height: float = 0
         t = (plane.c + height - o @ n) / denom
     t = np.where(t > 0, t, np.nan)
     return o + t[:, None] * d
+
+
+def _rays(camera: Camera, uv: np.ndarray) -> np.ndarray:
+    """World directions (N, 3) of the rays through pixel coordinates `uv` (N, 2)."""
+    local = np.c_[(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(uv))]
+    return local @ camera.rotation.T
 
 
 def _outline(pos: np.ndarray, yaw: float, solid: Solid) -> np.ndarray:
@@ -400,8 +405,7 @@ def _faces(camera: Camera, mask: np.ndarray, plane: Plane, rgb: np.ndarray, away
 def _height_over(camera: Camera, uv: np.ndarray, points: np.ndarray, plane: Plane) -> np.ndarray:
     """[m] The height over the plane at which the ray of each pixel `uv` (N, 2) passes over the
     horizontal point `points` (N, 2 or 1, 2): at that point's horizontal distance from the camera."""
-    local = np.c_[(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy, np.ones(len(uv))]
-    d = local @ camera.rotation.T
+    d = _rays(camera, uv)
     o = camera.position
     reach = np.linalg.norm(points - o[:2], axis=1)
     flat = np.linalg.norm(d[:, :2], axis=1)
