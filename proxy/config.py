@@ -69,6 +69,9 @@ class ProxyConfig:
     ablation: str | None = option(None, metavar="IDS",
                                   help="comma list of the paper's ablations, e.g. A3 or A1,A6 "
                                        "(proxy/guidance/ablations.py)")
+    beyond: str | None = option(None, metavar="IDS",
+                                help="comma list of the mechanisms beyond the paper to switch on, e.g. X1 "
+                                     "(proxy/guidance/beyond.py; docs/mechanisms.md)")
     acceptance: str = option("range_and_scatter", metavar="NAME", choices=("range_and_scatter", "scatter"),
                              help="acceptance region Omega_d of a placement: the paper's, or the V1 variant")
     replace: str = option("none", metavar="MODE", choices=("none", "default", "hold"),
@@ -144,6 +147,12 @@ class ProxyConfig:
             Ablations.parse(self.ablation)
         except ValueError as exc:
             raise ConfigError(f"--ablation: {exc}") from None
+        from .guidance.beyond import Beyond
+
+        try:
+            Beyond.parse(self.beyond)
+        except ValueError as exc:
+            raise ConfigError(f"--beyond: {exc}") from None
         if self.max_sessions is not None and self.max_sessions < 1:
             raise ConfigError(f"--max-sessions {self.max_sessions} must be at least 1")
         if (self.tls_cert is None) != (self.tls_key is None):

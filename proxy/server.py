@@ -36,6 +36,7 @@ from .derive.steps import Blocked, Waiting
 from .errors import ConfigError, UpstreamFailed, UpstreamUnavailable, WireError
 from .guidance import GuidanceConfig, GuidanceEngine, make
 from .guidance.ablations import Ablations
+from .guidance.beyond import Beyond, BeyondError
 from .logs import log_event
 from .metrics import ProxyMetrics
 from .recording import Recordings
@@ -116,6 +117,12 @@ class ProxyServer:
                                     list(config.robot_joints) if config.robot_joints else None)
             except ValueError as exc:
                 raise ConfigError(f"--profile {config.profile}: {exc}") from None
+        self.beyond = Beyond.parse(config.beyond)
+        if self.stats is not None:
+            try:
+                self.beyond.check(self.stats)   # X1 refuses a file without the close-height bands
+            except BeyondError as exc:
+                raise ConfigError(f"--beyond: {exc}") from None
         self.client_profile = self.vocabulary = self.workers = None
         if config.client is not None:
             from .derive.profile import load_profile, segmenter_folder
@@ -216,7 +223,7 @@ class ProxyServer:
         return GuidanceEngine(self.stats, GuidanceConfig(profile=self.profile, replan=self.config.replan_steps,
                                                          ablations=Ablations.parse(self.config.ablation),
                                                          acceptance=self.config.acceptance,
-                                                         replace=self.config.replace))
+                                                         replace=self.config.replace, beyond=self.beyond))
 
     def _open(self, client: _Client) -> None:
         session_id, peer = next(self._ids), _peer(client.transport)

@@ -67,6 +67,7 @@ class _Grasp:
     gripper_change: float
     release_tilt: float | None
     yaw_free: bool
+    close_height: float | None  # TCP over the object top at the close command (X1) [m]
 
 
 def destination_area(demo: Demo, clause, t: np.ndarray | int):
@@ -171,6 +172,7 @@ def mine(demos: list[Demo], config: MiningConfig | None = None) -> dict:
             **{f"envelope_{k}": _r(_q(np.concatenate(v), cfg.envelope)) for k, v in commands.items()},
             "longest_no_progress": int(max(no_progress)) if no_progress else None,
             "longest_no_progress_after_clause": int(max(no_progress_after)) if no_progress_after else None,
+            "close_band": _band([g.close_height for g in grasps], cfg),
         },
         "types": _types(grasps, pushes, types_seen, cfg),
         "slices": _slices(grasps, types_seen, cfg),
@@ -239,6 +241,10 @@ def _grasp(demo: Demo, clause, ev: Events, rot: Rotation, cfg: MiningConfig) -> 
     aligned = np.flatnonzero(yaw_err < 0.05)
     align = float(demo.ee_pos[ev.start + aligned[0], 2] - top[2]) if len(aligned) else None
     g0 = demo.gripper[max(ev.onset - 3, 0)]
+    close = _close_frame(demo.actions[:, 6], ev.start, ev.onset)
+    close_height = None
+    if close is not None:
+        close_height = float(demo.ee_pos[close, 2] - demo.entity_pos[close, i, 2] - meta.half_extents[2])
     tilt = None
     if ev.termination is not None:
         up = rotations(demo.entity_quat[ev.termination, i]).apply([0.0, 0.0, 1.0])
@@ -258,7 +264,27 @@ def _grasp(demo: Demo, clause, ev: Events, rot: Rotation, cfg: MiningConfig) -> 
         float(abs(demo.gripper[ev.onset] - g0)),
         tilt,
         bool(yaw_free),
+        close_height,
     )
+
+
+def _close_frame(grip: np.ndarray, start: int, onset: int) -> int | None:
+    """X1: the frame of the demonstrator's close command for a grasp lifted at `onset`: the
+    first frame after the last one, since the approach began at `start`, whose command lies
+    nearer the open end of the demonstration's command range than the command at `onset`
+    (convention-free: the command's sign and scale are the world's own). None where the
+    command did not change during the approach."""
+    span = float(grip.max() - grip.min())
+    if span <= 0.0:
+        return None
+    away = np.flatnonzero(np.abs(grip[start:onset + 1] - grip[onset]) > span / 2)
+    return start + int(away[-1]) + 1 if len(away) else None
+
+
+def _band(values, cfg: MiningConfig) -> list[float] | None:
+    """[Q.05, Q.5, Q.95] of `values` (the lower, target and upper levels), None without any."""
+    qs = [_q(values, level) for level in (cfg.lower, cfg.target, cfg.upper)]
+    return None if qs[0] is None else _r(qs)
 
 
 def _carry(demo: Demo, clause, ev: Events) -> dict:
@@ -423,6 +449,7 @@ def _types(grasps: list[_Grasp], pushes: list[dict], seen: dict, cfg: MiningConf
             "alignment_altitude": _r(_q([g.align_altitude for g in rows], cfg.target)),
             "gripper_band": _r(_q([g.gripper_at_onset for g in rows], cfg.upper)),
             "gripper_change_band": _r(_q([g.gripper_change for g in rows], cfg.upper)),
+            "close_band": _band([g.close_height for g in rows], cfg),
             "pushed": sum(p["type"] == t for p in pushes),
             "names": sorted(meta["names"]),
         }

@@ -27,15 +27,20 @@ from .errors import StatsError, StatsInputError, StatsValueError
 from .model import Clause
 
 SCHEMA = "reguide-stats"
-VERSION = 3
-"""Version 3: the push statistics (`PushStats`, U1, U2). Version 2: typed records, the constant
-`fixed_height`, and the S7 window N measured with the run time's progress rule
-(`constants.Progress`)."""
+VERSION = 4
+"""Version 4: the close-height band of each type and pooled (`TypeStats.close_band`,
+`Globals.close_band`, X1); a version 3 file still loads, without it. Version 3: the push
+statistics (`PushStats`, U1, U2). Version 2: typed records, the constant `fixed_height`, and the
+S7 window N measured with the run time's progress rule (`constants.Progress`)."""
 POOLED_CLASS = "*"
 """The destination class pooled over every class approached from above: the reference for a
 destination class no demonstration placed onto."""
 
 Vec3 = tuple[float, float, float]
+Band = tuple[float, float, float]
+"""[Q.05, Q.5, Q.95] of a measure: the lower, target and upper levels of the file's config."""
+READABLE = (3, VERSION)
+"""The versions this ReGuide loads: a version 3 file lacks only the close-height bands."""
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,7 @@ class Globals:
     N_after_clause: int            # S7 [steps]: the same for an instance issued after a completed clause
     longest_no_progress: int | None = None
     longest_no_progress_after_clause: int | None = None
+    close_band: Band | None = None   # X1 [m]: `TypeStats.close_band` pooled over every type (an unseen one's)
 
     def __post_init__(self) -> None:
         _check(0 < self.kappa_p <= 1.5 and 0 < self.kappa_R <= 1.5, "kappa_p and kappa_R must lie in (0, 1.5]")
@@ -88,6 +94,7 @@ class TypeStats:
     gripper_change_band: float | None = None  # [m] Q.95 of its change over the three frames before
     pushed: int = 0                           # pushes of this type that were mined (its push identity, U2)
     names: tuple[str, ...] = ()               # the names its entities had in the demonstrations (the vocabulary)
+    close_band: Band | None = None            # X1 [m]: the TCP over its top at the demonstrator's close command
 
 
 @dataclass(frozen=True)
@@ -240,7 +247,7 @@ class Stats:
             raise StatsInputError(path, "not a statistics file (expected a JSON object)")
         if data.get("schema") != SCHEMA:
             raise StatsInputError(path, f"not a statistics file (schema is {data.get('schema')!r}, not {SCHEMA!r})")
-        if data.get("version") != VERSION:
+        if data.get("version") not in READABLE:
             raise StatsInputError(
                 path,
                 f"statistics file version {data.get('version')!r}; this ReGuide reads version {VERSION}: "

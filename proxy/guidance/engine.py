@@ -67,8 +67,10 @@ from ..side_channel import Entity, GroundingError, SideChannel
 from . import carry, push
 from . import target as tgt
 from .ablations import Ablations
+from .beyond import Beyond
 from .decision import Decision, Mode, Transport
 from .gains import Gains
+from .gate import Gate
 from .margins import CONTACT, LEFT
 from .monitors import Budget, Contact, Habits, PlacementWatch, Referents, Watch
 from .phases import Arming, Contract, Descent, Interaction, Machine, Moving, Phase, Placing, Pushing, State
@@ -87,6 +89,7 @@ class GuidanceConfig:
     ablations: Ablations = Ablations()
     acceptance: str = "range_and_scatter"  # V1: Omega_d as range and scatter (paper) or scatter only
     replace: str = "none"  # the hand-back replacement study: none, default or hold (`replacement`)
+    beyond: Beyond = Beyond()  # the mechanisms beyond the paper switched on (`beyond`: X1)
 
     def __post_init__(self) -> None:
         if self.acceptance not in ("range_and_scatter", "scatter"):
@@ -127,6 +130,7 @@ class GuidanceEngine:
         self._carry = self.do.carry(self.gains, self.do.binding, g.N)
         self._watch = PlacementWatch(self.gains, self.config.replan)
         self._replacement = Replacement(self.config.replace)
+        self._gate = Gate(self.gains.n, self.gains.s, self.config.replan) if self.config.beyond.gate else None   # X1
         self._referents.clear()
         self._stage = 0                            # the active clause (P4)
         self._done: set[int] = set()               # the clauses done
@@ -259,6 +263,8 @@ class GuidanceEngine:
                 self._begin_push(g, clause, rest, "landed at the pre-contact configuration", ending="landed")
             else:
                 self._end("landed", Descent(t.target))
+                if self._gate is not None:
+                    self._gate.arm(obj.name)
             self._hand_back(g, None if t.target.grasp is None else float(t.target.grasp[2]), after_grasp=False)
             return self._decision(True, Mode.POLICY, "hand-back: entered the pre-contact set")
         k = self.gains
@@ -330,6 +336,8 @@ class GuidanceEngine:
         """P3: the object became held; the carry stage begins with its own budget (G10)."""
         self._budget.move((self._stage, False), (self._stage, True))
         self._carry.restart()
+        if self._gate is not None:
+            self._gate.disarm()
         if self.transport is not None:
             self._end("dissolved: object grasped (premise changed)", Phase.CARRY)
         self._machine.go(Phase.CARRY, "the object is held")
@@ -486,6 +494,13 @@ class GuidanceEngine:
         act = self._replaced(g, delta)
         if self.phase is Phase.DESCENT and not self._at_object:  # G9: the descent after a hand-back
             act = self.do.assist.corridor(act, g.ee_pos, self.corridor, k.kappa_p, self.layout)
+        if self._gate is not None:  # X1: a close over the object above the demonstrated band waits
+            seen = self.stats.type(ident.type) if ident.seen else None
+            band = (seen.close_band if seen else None) or self.stats.globals.close_band
+            act, note = self._gate.apply(act, g.ee_pos, obj, reference, q_hat, band, self.layout, k.kappa_p)
+            if note is not None:
+                self._note(note)
+                extra["gate"] = self._gate.holding
         return self._policy(policy, g, why, self._clamped(act), extra)
 
     def _push_check(self, g: SideChannel, clause, obj: Entity, policy: _PolicyChunk) -> Decision:
@@ -612,6 +627,8 @@ class GuidanceEngine:
         self._rest.clear()
         self._approach.restart()
         self._carry.new_clause()
+        if self._gate is not None:
+            self._gate.disarm()
         self._machine.go(to, f"clause {index}")
 
     def _stuck(self, t: Transport) -> bool:

@@ -39,3 +39,7 @@ ANY_POSTURE = 3.141592653589793
 SAME_BOX = 0.001
 """[m] An entity without a shape descriptor keeps its cached identity (G2) while its box stays
 within this: grounding noise must not re-identify it every observation."""
+
+GATE_MOVED = 0.01
+"""[m] The grasp-height gate (X1) stands down once the object has moved this far from where it
+stood at the gate's first hold: a finger that brushes it moves it a few mm, a push or a tip more."""

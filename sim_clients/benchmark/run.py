@@ -3,8 +3,10 @@ own processes, episodes in worker processes, results as JSON.
 
 A method is ``bare`` (the client straight to the backbone, no side channel) or ``reguide``
 (through the proxy with guidance), ``reguide:ABL`` for an ablation (``A1``..``A6``, or a
-comma-free ``+`` list such as ``A1+A6``), ``reguide:replace=default`` / ``reguide:replace=hold``
-for the hand-back replacement study (`proxy.guidance.replacement`), or ``reguide:perception``
+comma-free ``+`` list such as ``A1+A6``), ``reguide:X1`` for the paper's method with a mechanism
+beyond it switched on (`proxy.guidance.beyond`; ``X1+A6`` mixes them),
+``reguide:replace=default`` / ``reguide:replace=hold`` for the hand-back replacement study
+(`proxy.guidance.replacement`), or ``reguide:perception``
 (``reguide:perception=SPEC`` for a detector other than ``geometric``: ``oracle-seg``,
 ``grounding-dino:DIR``, ``owlv2:DIR``): the full method with the side channel from the
 perception grounding (`perception.PerceivedScene`) instead of the simulator, its proxy's
@@ -76,12 +78,13 @@ def proxy_flags(method: str) -> list[str]:
     """The proxy options of a guided method (see the module docstring); a bad one is refused
     before anything starts."""
     from proxy.guidance.ablations import Ablations
+    from proxy.guidance.beyond import Beyond
     from proxy.guidance.replacement import MODES
 
     name, _, variant = method.partition(":")
     if name != "reguide" or (":" in method and not variant):
-        raise SimInputError(f"method {method!r}: choose bare, reguide, reguide:A1..A6, reguide:replace=default|hold, "
-                         "reguide:perception[=SPEC] or reguide:zero")
+        raise SimInputError(f"method {method!r}: choose bare, reguide, reguide:A1..A6, reguide:X1, "
+                            "reguide:replace=default|hold, reguide:perception[=SPEC] or reguide:zero")
     if variant == "" or perception(method):   # perception: the full method, grounded by perception (the client's)
         return []
     if variant == ZERO:   # the proxy derives the side channel of a client that sends none
@@ -91,9 +94,15 @@ def proxy_flags(method: str) -> list[str]:
         if mode not in MODES[1:]:
             raise SimInputError(f"method {method!r}: replace= takes {' or '.join(MODES[1:])}")
         return ["--replace", mode]
-    ablation = variant.replace("+", ",")
-    Ablations.parse(ablation)
-    return ["--ablation", ablation]
+    parts = variant.split("+")
+    beyond = [p for p in parts if p.upper().startswith("X")]
+    ablation = [p for p in parts if p not in beyond]
+    try:
+        Beyond.parse(",".join(beyond))
+        Ablations.parse(",".join(ablation))
+    except ValueError as exc:
+        raise SimInputError(f"method {method!r}: {exc}") from None
+    return (["--ablation", ",".join(ablation)] if ablation else []) + (["--beyond", ",".join(beyond)] if beyond else [])
 
 
 ZERO = "zero"

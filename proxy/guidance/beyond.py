@@ -1,0 +1,53 @@
+"""Mechanisms beyond the paper, as configuration: each has an id (``X``), is off unless named
+(`--beyond X1` at the proxy, the method ``reguide:X1`` in the benchmark), and is measured paired
+against the paper-exact method (docs/mechanisms.md, "Beyond the paper").
+
+X1 grasp-height gate (`gate.Gate`): after an approach hand-back, a close command of the policy
+   over the instructed object but above the demonstrated close-height band is held open while
+   the hand descends into the band along the policy's own lateral motion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from stats.schema import Stats
+
+NAMES = {"X1": "grasp-height-gate"}
+
+
+class BeyondError(ValueError):
+    """A beyond-paper switch that is unknown, or that the statistics file cannot serve."""
+
+
+@dataclass(frozen=True)
+class Beyond:
+    ids: frozenset[str] = frozenset()
+
+    @staticmethod
+    def parse(spec: str | None) -> Beyond:
+        """From a comma list of ids (X1) or names (see `NAMES`); empty: the paper-exact method."""
+        if not spec:
+            return Beyond()
+        by_name = {v: k for k, v in NAMES.items()}
+        ids = set()
+        for part in (p.strip() for p in spec.split(",") if p.strip()):
+            key = part.upper() if part.upper() in NAMES else by_name.get(part)
+            if key is None:
+                raise BeyondError(f"unknown mechanism {part!r}; choose from "
+                                  + ", ".join(f"{k} ({v})" for k, v in NAMES.items()))
+            ids.add(key)
+        return Beyond(frozenset(ids))
+
+    @property
+    def gate(self) -> bool:
+        return "X1" in self.ids
+
+    def check(self, stats: Stats) -> None:
+        """Refuse a statistics file that lacks what a chosen mechanism reads: X1 reads the
+        close-height bands, which files mined before statistics version 4 do not hold."""
+        if self.gate and stats.globals.close_band is None:
+            raise BeyondError(
+                f"X1 (grasp-height gate) reads the close-height bands, which {stats.path or 'this statistics file'} "
+                "does not hold (mined before statistics version 4, or from demonstrations without a gripper "
+                "command); mine it again: reguide-stats mine DEMOS -o FILE")
