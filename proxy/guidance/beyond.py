@@ -5,6 +5,11 @@ against the paper-exact method (docs/mechanisms.md, "Beyond the paper").
 X1 grasp-height gate (`gate.Gate`): after an approach hand-back, a close command of the policy
    over the instructed object but above the demonstrated close-height band is held open while
    the hand descends into the band along the policy's own lateral motion.
+X2 hand-back retry (`target.retry_target`): the approach transport that follows a hand-back of
+   the same stage (a no-progress certificate, S7) goes to the other demonstrated altitude over
+   the same grasp point, not to the configuration that made no progress.
+X3 predicted dwell (`monitors.CarryMonitor`): S5's dwelling over a rival destination also asks
+   the chunk's predicted position of the held object to stay within the rival's radius.
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ from dataclasses import dataclass
 
 from stats.schema import Stats
 
-NAMES = {"X1": "grasp-height-gate"}
+NAMES = {"X1": "grasp-height-gate", "X2": "hand-back-retry", "X3": "predicted-dwell"}
 
 
 class BeyondError(ValueError):
@@ -42,6 +47,14 @@ class Beyond:
     @property
     def gate(self) -> bool:
         return "X1" in self.ids
+
+    @property
+    def retry(self) -> bool:
+        return "X2" in self.ids
+
+    @property
+    def dwell(self) -> bool:
+        return "X3" in self.ids
 
     def check(self, stats: Stats) -> None:
         """Refuse a statistics file that lacks what a chosen mechanism reads: X1 reads the

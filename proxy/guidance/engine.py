@@ -127,10 +127,11 @@ class GuidanceEngine:
         self._contact = Contact(c.onset_height)
         self._budget = Budget(c.transports_per_stage)
         self._approach = self.do.approach(self.gains, self.do.binding, (g.N, g.N_after_clause))
-        self._carry = self.do.carry(self.gains, self.do.binding, g.N)
+        self._carry = self.do.carry(self.gains, self.do.binding, g.N, self.config.beyond.dwell)   # X3
         self._watch = PlacementWatch(self.gains, self.config.replan)
         self._replacement = Replacement(self.config.replace)
         self._gate = Gate(self.gains.n, self.gains.s, self.config.replan) if self.config.beyond.gate else None   # X1
+        self._landed: tgt.Target | None = None     # X2: where this stage's last approach hand-back was
         self._referents.clear()
         self._stage = 0                            # the active clause (P4)
         self._done: set[int] = set()               # the clauses done
@@ -263,6 +264,7 @@ class GuidanceEngine:
                 self._begin_push(g, clause, rest, "landed at the pre-contact configuration", ending="landed")
             else:
                 self._end("landed", Descent(t.target))
+                self._landed = t.target
                 if self._gate is not None:
                     self._gate.arm(obj.name)
             self._hand_back(g, None if t.target.grasp is None else float(t.target.grasp[2]), after_grasp=False)
@@ -336,6 +338,7 @@ class GuidanceEngine:
         """P3: the object became held; the carry stage begins with its own budget (G10)."""
         self._budget.move((self._stage, False), (self._stage, True))
         self._carry.restart()
+        self._landed = None   # the hand-back made progress: a later approach is no retry (X2)
         if self._gate is not None:
             self._gate.disarm()
         if self.transport is not None:
@@ -597,6 +600,12 @@ class GuidanceEngine:
         target, to_push = self.do.targets.approach(obj, reference, g.ee_rot, pushing)
         if target is None:
             return None
+        if self.config.beyond.retry and self._landed is not None and not to_push:
+            retry = tgt.retry_target(target, self._landed, self.gains.eps)   # X2: another demonstrated member
+            if retry is not target:
+                self._note(f"hand-back retry: to the {'hover' if retry.pos[2] > target.pos[2] else 'entry'} "
+                           "altitude (X2)")
+            target = retry
         self._budget.spend()
         self._approach.restart()
         t = Transport(target, cause, back=self._machine.state, push=to_push)
@@ -627,6 +636,7 @@ class GuidanceEngine:
         self._rest.clear()
         self._approach.restart()
         self._carry.new_clause()
+        self._landed = None
         if self._gate is not None:
             self._gate.disarm()
         self._machine.go(to, f"clause {index}")

@@ -13,15 +13,17 @@ over the object's top at the demonstrator's close command (`stats.mine._close_fr
 unseen object (S8) the pooled `Globals.close_band`. The gate holds a chunk only
 
 * after an approach hand-back at the clause's object, before it is held (`arm`, `disarm`);
-* when the chunk commands the gripper closed;
+* when the chunk commands the gripper closed in the rows the client executes before the next
+  replan (a close planned at the end of a descending chunk is the policy's plan, not a close);
 * while the TCP is over the object: horizontally within r_e (Eq. 5) of the demonstrated grasp
   point of this replan's pre-contact target (G3);
 * while the TCP is above the band's upper end (Q.95).
 
 It dissolves for the rest of the stage when the object moves (by `margins.GATE_MOVED` from where
 it stood at the first hold), when the policy turns away (the chunk's predicted endpoint, S2,
-leaves r_e of the grasp point) or after n replans of holding (the paper's n). A gated chunk never
-takes the TCP below the band's lower end (Q.05) nor below the object's bottom (the table).
+leaves the object's footprint grown by r_e) or after n replans of holding (the paper's n). A
+gated chunk never takes the TCP below the band's lower end (Q.05) nor below the object's bottom
+(the table).
 """
 
 from __future__ import annotations

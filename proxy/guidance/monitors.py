@@ -297,10 +297,14 @@ class CarryMonitor:
     chunks or by dwelling over it, without committing to the instructed one, with a stable grasp
     (S5 gate) and the held object inside the demonstrated height envelope; and the carry's own
     failure to progress toward its destination for N steps (G11, a completion certificate).
-    Under A3 (`strategies.Proximity`) the first of these alone."""
+    Under A3 (`strategies.Proximity`) the first of these alone. With `predicted_dwell` (X3,
+    beyond the paper) dwelling also asks the chunk's predicted position of the held object (S2)
+    to stay within the rival's radius: a carry that passes over a rival on its way is no
+    commitment to it."""
 
-    def __init__(self, gains: Gains, binding: Commitment, window: int) -> None:
+    def __init__(self, gains: Gains, binding: Commitment, window: int, predicted_dwell: bool = False) -> None:
         self.gains, self.binding, self.window = gains, binding, window
+        self.predicted_dwell = predicted_dwell
         self.verdicts = 0
         self.chunks = 0   # the carry stage's chunks so far
         self.prev_gripper: float | None = None   # the finger opening at the previous chunk
@@ -328,7 +332,8 @@ class CarryMonitor:
             dest, radius, obj.pos[:2])
         rival, dwelling = None, False
         for e, r in rivals:
-            if carry.dwelling_at(e, r, obj.pos[:2]):
+            stays = not self.predicted_dwell or carry.dwelling_at(e, r, q_hat[:2])   # X3
+            if carry.dwelling_at(e, r, obj.pos[:2]) and stays:
                 rival, dwelling = e.name, True
                 break
             if carry.heading_to(e, r, obj.pos[:2], q_hat[:2]):

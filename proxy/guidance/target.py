@@ -13,7 +13,7 @@ that no transport turns the hand half round for nothing.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -69,6 +69,20 @@ def approach_target(entity: Entity, type_stats: TypeStats, slice_: SliceStats, e
     return Target(np.array([xy[0], xy[1], z]), rot, yaw_free, step, slice_.lateral_tolerance or step,
                   slice_.posture_tolerance or ANY_POSTURE, slice_.yaw_tolerance,
                   align if align is not None else entry, top, np.array([xy[0], xy[1], top + shift[2]]))
+
+
+def retry_target(reference: Target, landed: Target, eps: float) -> Target:
+    """X2, beyond the paper: the pre-contact configuration a stage's next approach transport
+    goes to after a hand-back at `landed` made no progress. The demonstrations give two
+    altitudes over the same grasp point and posture (G3): the entry altitude z_bar of p* and
+    the alignment altitude (the hover). The rule: the one `landed` was not at, the hover if it
+    landed within epsilon of the entry altitude, else the entry altitude (`reference` itself).
+    Where the two coincide within epsilon there is no other member, and `reference` is kept."""
+    entry = float(reference.pos[2] - reference.top)
+    if abs(reference.hover - entry) <= eps or abs(float(landed.pos[2] - landed.top) - entry) > eps:
+        return reference
+    pos = np.array([reference.pos[0], reference.pos[1], reference.top + reference.hover])
+    return replace(reference, pos=pos)
 
 
 def fixed_target(entity: Entity, ee_rot: np.ndarray, height: float, step: float) -> Target:
