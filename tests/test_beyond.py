@@ -119,8 +119,23 @@ def test_X1_a_gated_chunk_never_goes_below_the_band_nor_the_table(stats, z):
     gate = Gate(n=3, step=engine.s, replan=5)
     gate.arm("slab")
     ee = np.array([0.0, 0.0, 0.05])
-    rows, note = gate.apply(_closing(z=z), ee, thin, target, ee, (-0.02, -0.015, -0.01), PROFILE, engine.kappa_p)
+    rows, note = gate.apply(_closing(z=z), ee, thin, target, ee, (-0.02, -0.015, -0.01), True, PROFILE,
+                            engine.kappa_p)
     assert note is not None and _heights(engine, ee, rows, rows=10).min() >= 0.0 - 1e-9
+
+
+def test_X1_after_a_hand_back_the_descent_keeps_over_the_band_until_the_grasp(stats):
+    """The policy's own descent, gripper open, goes on down past the band: it stops at the band's
+    lower end (the demonstrator never closed lower), its lateral motion untouched."""
+    engine, side, ee = _landed(stats)
+    lo, _, _ = _band(stats)
+    deep = _toward(engine, ee, ee + [0.003, 0.0, -0.2])
+    d = engine.on_chunk(deep)
+    assert f"descent kept over {lo - 0.04:+.3f} m of the top" in d.info["event"] and d.info["gate"] == 0
+    z = _heights(engine, ee, d.chunk, rows=10)
+    assert z.min() == pytest.approx(lo, abs=1e-6) and _heights(engine, ee, deep, rows=10).min() < lo - 0.05
+    np.testing.assert_allclose(d.chunk[:, :2], deep[:, :2])
+    np.testing.assert_allclose(d.chunk[:, 6], deep[:, 6])
 
 
 def test_X1_the_gate_holds_for_at_most_n_replans(stats):
@@ -139,7 +154,7 @@ def test_X1_is_silent_on_an_episode_the_policy_grasps_by_itself(stats):
     paper, gated = GuidanceEngine(stats, GuidanceConfig(profile=PROFILE)), GuidanceEngine(stats, X1)
     side = _side(ee=(0.112, 0.0, 0.2)) | {"reguide/ee_quat": DEMO_POSTURE}
     ee = np.array(side["reguide/ee_pos"])
-    for goal in ((0.112, 0.0, 0.09), (0.112, 0.0, 0.07)):
+    for goal in ((0.112, 0.0, 0.09), (0.112, 0.0, 0.07), (0.112, 0.0, 0.0)):   # in the air, then under the band
         chunks = []
         for engine in (paper, gated):
             engine.observe(side | {"reguide/ee_pos": ee})
@@ -178,6 +193,9 @@ def test_beyond_switches_are_named_or_refused():
         ProxyConfig(upstreams=("ws://127.0.0.1:9",), beyond="X9")
     assert proxy_flags("reguide:X1") == ["--beyond", "X1"]
     assert proxy_flags("reguide:X1+A6") == ["--ablation", "A6", "--beyond", "X1"]
+    assert proxy_flags("reguide:replace=hold+X1+X2") == ["--replace", "hold", "--beyond", "X1,X2"]
+    with pytest.raises(ValueError, match="replace= takes"):
+        proxy_flags("reguide:replace=hold+replace=default")
 
 
 def _stalled_after_hand_back(stats, config):

@@ -17,7 +17,7 @@ from proxy.guidance.phases import TRANSITIONS, DriverOrderError, Machine, Phase,
 from stats.constants import MiningConfig
 from stats.errors import StatsInputError
 from stats.mine import mine
-from stats.schema import VERSION, Stats, load
+from stats.schema import READABLE, VERSION, Stats, load
 from stats.synthetic import SyntheticTruth, make_demos
 from tests.test_guidance import _carry_side, _head_for_dish_2, _lifted_engine, _side, _toward
 
@@ -131,9 +131,9 @@ def test_a_bad_statistics_file_fails_at_load_naming_the_file_and_the_field(raw, 
 
 
 def test_an_old_statistics_file_says_how_to_make_a_new_one(raw, tmp_path):
-    old = json.loads(json.dumps(raw)) | {"version": VERSION - 1}
+    old = json.loads(json.dumps(raw)) | {"version": min(READABLE) - 1}   # a version 3 file still loads
     (tmp_path / "old.json").write_text(json.dumps(old))
-    with pytest.raises(StatsInputError, match=rf"version {VERSION - 1}; this ReGuide reads version {VERSION}: "
+    with pytest.raises(StatsInputError, match=rf"version {min(READABLE) - 1}; this ReGuide reads version {VERSION}: "
                                               "mine it again with `reguide-stats mine"):
         load(tmp_path / "old.json")
 
@@ -230,11 +230,13 @@ def test_ablations_pick_their_strategies_once(stats, spec, names):
 
 
 def test_no_decision_code_asks_which_ablation_runs():
-    """Only `ablations.py` knows the ids; the engine reads `config.ablations` once, to build."""
+    """Only `ablations.py` knows the ids (and `beyond.py` those of the mechanisms beyond the
+    paper, which the engine asks by name: `config.beyond.gate`); the engine reads
+    `config.ablations` once, to build."""
     for path in CORE.glob("*.py"):
-        if path.name == "ablations.py":
+        if path.name in ("ablations.py", "beyond.py"):
             continue
         text = path.read_text()
-        assert ".ids" not in text and not any(f'"A{i}" in' in text for i in range(1, 7)), path.name
+        assert ".ids" not in text and not any(f'"{k}{i}" in' in text for k in "AX" for i in range(1, 7)), path.name
         assert not re.search(r"\bab\.|\.ab\b", text), path.name
         assert text.count("config.ablations") == (path.name == "engine.py"), path.name

@@ -101,7 +101,9 @@ def test_csv_table_round_trips_to_the_same_statistics(tmp_path, synthetic):
     back = read_table(tmp_path / "robot.csv")
     assert [d.id for d in back] == [d.id for d in demos[:12]]
     a, b = mine(demos[:12], CONFIG), mine(back, CONFIG)
+    band_a, band_b = a["global"].pop("close_band"), b["global"].pop("close_band")
     assert a["global"] == pytest.approx(b["global"]) and a["slices"] == b["slices"]
+    assert band_a == pytest.approx(band_b)   # X1's close band survives the table too
 
 
 @pytest.fixture(scope="module")

@@ -500,7 +500,8 @@ class GuidanceEngine:
         if self._gate is not None:  # X1: a close over the object above the demonstrated band waits
             seen = self.stats.type(ident.type) if ident.seen else None
             band = (seen.close_band if seen else None) or self.stats.globals.close_band
-            act, note = self._gate.apply(act, g.ee_pos, obj, reference, q_hat, band, self.layout, k.kappa_p)
+            act, note = self._gate.apply(act, g.ee_pos, obj, reference, q_hat, band, ident.seen, self.layout,
+                                         k.kappa_p)
             if note is not None:
                 self._note(note)
                 extra["gate"] = self._gate.holding

@@ -19,7 +19,13 @@ unseen object (S8) the pooled `Globals.close_band`. The gate holds a chunk only
   point of this replan's pre-contact target (G3);
 * while the TCP is above the band's upper end (Q.95).
 
-It dissolves for the rest of the stage when the object moves (by `margins.GATE_MOVED` from where
+From the same hand-back until the grasp, with the TCP over the object (its footprint grown by
+r_e), the policy's rows never take the TCP below the band's lower end either (the demonstrator
+never closed lower, and a hand that goes on down closes at the table or beside a rim), nor below
+the object's bottom. For an unseen object only the bottom floors the descent: no demonstrated
+grasp says how deep a grasp of it may go, and the pooled band's lower end is another type's.
+
+The gate dissolves for the rest of the stage when the object moves (by `margins.GATE_MOVED` from where
 it stood at the first hold), when the policy turns away (the chunk's predicted endpoint, S2,
 leaves the object's footprint grown by r_e) or after n replans of holding (the paper's n). A
 gated chunk never takes the TCP below the band's lower end (Q.05) nor below the object's bottom
@@ -68,10 +74,12 @@ class Gate:
         return self._armed.held if self._armed is not None else 0
 
     def apply(self, rows: np.ndarray, ee: np.ndarray, obj: Entity, reference: tgt.Target | None,
-              endpoint: np.ndarray, band: tuple[float, float, float] | None, layout: DeltaEef,
+              endpoint: np.ndarray, band: tuple[float, float, float] | None, seen: bool, layout: DeltaEef,
               kappa_p: float) -> tuple[np.ndarray, str | None]:
         """The policy's `rows` (the core's layout, after the corridor), held open and lowered
-        where the gate holds; with the sentence for the trace (None: the rows as given)."""
+        where the gate holds, kept over the floor; with the sentence for the trace (None: the
+        rows as given). `seen`: the object is of a training type, whose own band floors the
+        descent (an unseen one's floor is its bottom)."""
         a = self._armed
         if a is None or a.name != obj.name or a.dissolved or band is None or reference is None:
             return rows, None
@@ -79,10 +87,17 @@ class Gate:
         closing = np.abs(grip - layout.grip_close) < np.abs(grip - layout.grip_open)
         top = float(obj.pos[2] + obj.half[2])
         upper = top + band[2]
-        point = reference.pos if reference.grasp is None else reference.grasp
-        over = math.dist(ee[:2], point[:2]) <= reference.lateral
-        if not closing.any() or ee[2] <= upper or not over:
+        if box_offset(ee[:2], obj.pos[:2], obj.half[:2] + reference.lateral).any():   # not over it: not the gate's
             return rows, None
+        bottom = float(obj.pos[2] - obj.half[2])
+        floor = max(top + band[0], bottom) if seen else bottom
+        point = reference.pos if reference.grasp is None else reference.grasp
+        at_grasp = math.dist(ee[:2], point[:2]) <= reference.lateral
+        if not (closing.any() and ee[2] > upper and at_grasp):   # no close to hold: the descent keeps its floor
+            out = _lowered(rows, ee, math.inf, None, floor, self.step, layout, kappa_p)
+            if np.array_equal(out, rows):
+                return rows, None
+            return out, f"grasp-height gate: the descent kept over {floor - top:+.3f} m of the top (X1)"
         if a.rest is None:
             a.rest = obj.pos.copy()
         if float(np.linalg.norm(obj.pos - a.rest)) > GATE_MOVED:
@@ -94,18 +109,18 @@ class Gate:
         if a.dissolved:
             return rows, f"grasp-height gate stands down: {a.dissolved} (X1)"
         a.held += 1
-        floor = max(top + band[0], float(obj.pos[2] - obj.half[2]))
         goal = max(top + band[1], floor)
         return _lowered(rows, ee, upper, goal, floor, self.step, layout, kappa_p), (
             f"grasp-height gate: the close held open {ee[2] - upper:.3f} m over the close band; "
             f"descending to {goal - top:+.3f} m of the top (X1)")
 
 
-def _lowered(rows: np.ndarray, ee: np.ndarray, upper: float, goal: float, floor: float, step: float,
+def _lowered(rows: np.ndarray, ee: np.ndarray, upper: float, goal: float | None, floor: float, step: float,
              layout: DeltaEef, kappa_p: float) -> np.ndarray:
     """The rows with the gripper held open while the predicted TCP is above `upper`, their
-    vertical motion replaced by a descent of at most `step` a row to `goal`, and never below
-    `floor`; the lateral motion is the policy's."""
+    vertical motion replaced by a descent of at most `step` a row to `goal` (None: the policy's
+    own), and never below `floor` (a TCP under it rises to it by at most `step` a row); the
+    lateral motion is the policy's."""
     out = rows.copy()
     gain = kappa_p * layout.pos_scale
     z_col = layout.pos.start + 2
@@ -113,7 +128,9 @@ def _lowered(rows: np.ndarray, ee: np.ndarray, upper: float, goal: float, floor:
     for k in range(len(out)):
         if z > upper:
             out[k, layout.grip] = layout.grip_open
-        dz = -min(step, z - goal) if z > goal else max(gain * float(out[k, z_col]), floor - z)
-        out[k, z_col] = np.clip(dz / gain, -layout.limit, layout.limit)
+        own = gain * float(out[k, z_col])
+        dz = -min(step, z - goal) if goal is not None and z > goal else max(own, min(floor - z, step))
+        if dz != own:
+            out[k, z_col] = np.clip(dz / gain, -layout.limit, layout.limit)
         z += gain * float(out[k, z_col])
     return out

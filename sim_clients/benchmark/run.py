@@ -4,9 +4,9 @@ own processes, episodes in worker processes, results as JSON.
 A method is ``bare`` (the client straight to the backbone, no side channel) or ``reguide``
 (through the proxy with guidance), ``reguide:ABL`` for an ablation (``A1``..``A6``, or a
 comma-free ``+`` list such as ``A1+A6``), ``reguide:X1`` for the paper's method with a mechanism
-beyond it switched on (`proxy.guidance.beyond`; ``X1+A6`` mixes them),
+beyond it switched on (`proxy.guidance.beyond`),
 ``reguide:replace=default`` / ``reguide:replace=hold`` for the hand-back replacement study
-(`proxy.guidance.replacement`), or ``reguide:perception``
+(`proxy.guidance.replacement`; ``+`` joins these three kinds, e.g. ``replace=default+X1+X2``), or ``reguide:perception``
 (``reguide:perception=SPEC`` for a detector other than ``geometric``: ``oracle-seg``,
 ``grounding-dino:DIR``, ``owlv2:DIR``): the full method with the side channel from the
 perception grounding (`perception.PerceivedScene`) instead of the simulator, its proxy's
@@ -89,20 +89,19 @@ def proxy_flags(method: str) -> list[str]:
         return []
     if variant == ZERO:   # the proxy derives the side channel of a client that sends none
         return ["--client", "reguide-sim"]
-    if variant.startswith("replace="):
-        mode = variant.split("=", 1)[1]
-        if mode not in MODES[1:]:
-            raise SimInputError(f"method {method!r}: replace= takes {' or '.join(MODES[1:])}")
-        return ["--replace", mode]
-    parts = variant.split("+")
+    parts = variant.split("+")   # replace=MODE, ablation ids and beyond-paper ids, in any order
+    replace = [p.split("=", 1)[1] for p in parts if p.startswith("replace=")]
     beyond = [p for p in parts if p.upper().startswith("X")]
-    ablation = [p for p in parts if p not in beyond]
+    ablation = [p for p in parts if p not in beyond and not p.startswith("replace=")]
+    if len(replace) > 1 or any(m not in MODES[1:] for m in replace):
+        raise SimInputError(f"method {method!r}: replace= takes {' or '.join(MODES[1:])}, once")
     try:
         Beyond.parse(",".join(beyond))
         Ablations.parse(",".join(ablation))
     except ValueError as exc:
         raise SimInputError(f"method {method!r}: {exc}") from None
-    return (["--ablation", ",".join(ablation)] if ablation else []) + (["--beyond", ",".join(beyond)] if beyond else [])
+    return ((["--replace", replace[0]] if replace else []) + (["--ablation", ",".join(ablation)] if ablation else [])
+            + (["--beyond", ",".join(beyond)] if beyond else []))
 
 
 ZERO = "zero"
