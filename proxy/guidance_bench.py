@@ -10,7 +10,10 @@ identities, the first transport) is also reported on its own.
 model: the xArm6's comes with the robot client): the policy's chunks are joint targets, the
 side channel carries the joint state, and every transport row is solved by inverse kinematics.
 
-    python -m proxy.guidance_bench [--profile delta-eef|joint] [--replans N]
+    python -m proxy.guidance_bench [--profile delta-eef|joint] [--replans N] [--beyond X1,X2,X3]
+
+With ``--beyond`` the same sessions also run with the mechanisms beyond the paper switched on,
+alternating with the paper's method episode by episode, and the difference of the p99 is printed.
 
 It lives beside the core, not in it: it brings MuJoCo (the joint profile's arm), argparse and
 the synthetic demonstrations, none of which the core imports.
@@ -31,6 +34,7 @@ from stats.model import Clause
 from stats.schema import Shape, Stats
 from stats.synthetic import SyntheticTruth, make_demos
 
+from .guidance.beyond import Beyond
 from .guidance.engine import GuidanceConfig, GuidanceEngine
 from .guidance.kinematics import Chain
 from .guidance.profiles import DELTA_EEF, Joint, ProfileError
@@ -92,62 +96,89 @@ class _Arm:
         return replace(side, ee_pos=pos, ee_quat=np.r_[w[3], w[:3]], joints=self.q)
 
 
-def run(replans: int = 4160, entities: int = 10, profile: str = "delta-eef") -> dict:
+def run(replans: int = 4160, entities: int = 10, profile: str = "delta-eef", beyond: str | None = None) -> dict:
+    """The timings of the paper's method; with `beyond` (ids of `guidance.beyond`), also those
+    of the method with them switched on, episode by episode in turn on the same scenes, so that
+    both see the same machine's noise (``beyond``: that method's figures)."""
     truth = SyntheticTruth()
     stats = Stats.from_json(mine(make_demos(30), MiningConfig(pos_scale=truth.pos_scale, rot_scale=truth.rot_scale)))
     joint = Joint(Chain(mujoco.MjModel.from_xml_string(arm_xml()), "tcp")) if profile == "joint" else None
+    configs = {"paper": GuidanceConfig(profile=joint or DELTA_EEF)}
+    if beyond:
+        configs["beyond"] = GuidanceConfig(profile=joint or DELTA_EEF, beyond=Beyond.parse(beyond))
     rng = np.random.default_rng(0)
-    times, first, passthrough = [], [], 0
+    timed = {name: ([], [], [0]) for name in configs}   # per replan, first replans, pass-through count
     for episode in range(max(replans // EPISODE, 1)):
         side = _scene(rng, entities, f"bench-{episode}")
-        engine = GuidanceEngine(stats, GuidanceConfig(profile=joint or DELTA_EEF))
-        arm = _Arm(joint, side) if joint else None
-        ee = side.ee_pos.copy()
-        habitual = side.entities["box_1"].pos
-        for k in range(EPISODE):
-            if arm:
-                side = arm.show(side)
-                ee = side.ee_pos
-            else:
-                side = replace(side, ee_pos=ee)
-            chunk = np.zeros((10, 7))
-            chunk[:, :3] = np.clip((habitual + [0, 0, 0.05] - ee) / 10 / (engine.kappa_p * 0.05), -1, 1)
-            if arm:  # the same motion as joint targets (out of reach: the arm holds)
-                chunk[:, :3] *= engine.kappa_p * 0.05
-                try:
-                    chunk = joint.from_delta(chunk, side)
-                except ProfileError:
-                    chunk = np.tile(np.r_[arm.q, 0.0], (10, 1))
-            keys = side.to_wire()   # what the proxy hands the engine: the observation's keys, parsed inside
-            start = time.perf_counter()
-            d = engine.observe(keys)
-            if d.query:
-                d = engine.on_chunk(chunk)
-            times.append((time.perf_counter() - start) * 1e3)
-            passthrough += d.info["mode"] == "passthrough"
-            if k == 0:
-                first.append(times[-1])
-            if arm:
-                arm.q = d.chunk[4, :6]
-            else:
-                ee = ee + engine.kappa_p * 0.05 * d.chunk[:5, :3].sum(axis=0)
+        for name, config in configs.items():
+            _episode(GuidanceEngine(stats, config), side, joint, *timed[name])
+    out = {name: _figures(*t) | {"profile": profile, "entities": entities} for name, t in timed.items()}
+    return out["paper"] | ({"beyond": out["beyond"]} if beyond else {})
+
+
+def _episode(engine: GuidanceEngine, side: SideChannel, joint: Joint | None, times: list, first: list,
+             passthrough: list) -> None:
+    """One session whose policy heads for the habitual box_1, timed replan by replan."""
+    arm = _Arm(joint, side) if joint else None
+    ee = side.ee_pos.copy()
+    habitual = side.entities["box_1"].pos
+    for k in range(EPISODE):
+        if arm:
+            side = arm.show(side)
+            ee = side.ee_pos
+        else:
+            side = replace(side, ee_pos=ee)
+        chunk = np.zeros((10, 7))
+        chunk[:, :3] = np.clip((habitual + [0, 0, 0.05] - ee) / 10 / (engine.kappa_p * 0.05), -1, 1)
+        if arm:  # the same motion as joint targets (out of reach: the arm holds)
+            chunk[:, :3] *= engine.kappa_p * 0.05
+            try:
+                chunk = joint.from_delta(chunk, side)
+            except ProfileError:
+                chunk = np.tile(np.r_[arm.q, 0.0], (10, 1))
+        keys = side.to_wire()   # what the proxy hands the engine: the observation's keys, parsed inside
+        start = time.perf_counter()
+        d = engine.observe(keys)
+        if d.query:
+            d = engine.on_chunk(chunk)
+        times.append((time.perf_counter() - start) * 1e3)
+        passthrough[0] += d.info["mode"] == "passthrough"
+        if k == 0:
+            first.append(times[-1])
+        if arm:
+            arm.q = d.chunk[4, :6]
+        else:
+            ee = ee + engine.kappa_p * 0.05 * d.chunk[:5, :3].sum(axis=0)
+
+
+def _figures(times: list, first: list, passthrough: list) -> dict:
     t = np.asarray(times)
-    return {"profile": profile, "replans": len(t), "entities": entities, "p50_ms": float(np.percentile(t, 50)),
-            "p99_ms": float(np.percentile(t, 99)), "max_ms": float(t.max()),
-            "first_p50_ms": float(np.percentile(first, 50)), "first_p99_ms": float(np.percentile(first, 99)),
-            "passthrough": passthrough}
+    return {"replans": len(t), "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
+            "max_ms": float(t.max()), "first_p50_ms": float(np.percentile(first, 50)),
+            "first_p99_ms": float(np.percentile(first, 99)), "passthrough": passthrough[0]}
+
+
+def _line(name: str, r: dict) -> str:
+    return (f"guidance per replan, {name}, profile {r['profile']}, {r['entities']} entities, {r['replans']} replans in "
+            f"episodes of {EPISODE}: p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms; "
+            f"first replan of an episode: p50 {r['first_p50_ms']:.3f} ms, p99 {r['first_p99_ms']:.3f} ms; "
+            f"{r['passthrough']} pass-through decisions")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--profile", choices=("delta-eef", "joint"), default="delta-eef")
     p.add_argument("--replans", type=int, default=4160)
+    p.add_argument("--beyond", metavar="IDS", help="also time the method with these mechanisms beyond the paper "
+                                                   "(e.g. X1,X2,X3), alternating with the paper's episode by episode")
     a = p.parse_args()
-    r = run(a.replans, profile=a.profile)
-    print(f"guidance per replan, profile {r['profile']}, {r['entities']} entities, {r['replans']} replans in "
-          f"episodes of {EPISODE}: p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms; "
-          f"first replan of an episode: p50 {r['first_p50_ms']:.3f} ms, p99 {r['first_p99_ms']:.3f} ms; "
-          f"{r['passthrough']} pass-through decisions")
+    r = run(a.replans, profile=a.profile, beyond=a.beyond)
+    print(_line("the paper's method", r))
+    if a.beyond:
+        b = r["beyond"]
+        print(_line(f"with {a.beyond}", b))
+        print(f"p99 with {a.beyond} minus the paper's: {b['p99_ms'] - r['p99_ms']:+.3f} ms "
+              f"(p50 {b['p50_ms'] - r['p50_ms']:+.3f} ms)")
 
 
 if __name__ == "__main__":

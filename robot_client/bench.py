@@ -107,6 +107,27 @@ def episode(url: str, cell: T.RobotCell, layout: int, cfg: RobotBenchConfig, gui
     return record | summarise(loop.replies)
 
 
+def _proxy_flags(methods: tuple[str, ...]) -> dict[str, list[str]]:
+    """The proxy options of each guided method: ``reguide``, or ``reguide:`` with ablation and
+    beyond-paper ids (``reguide:X1+X2``, as in the simulated bench); the grounding is the
+    protocol's own (`--grounding`), so the simulated bench's perception and zero methods are
+    refused here, as is anything else."""
+    from sim_clients.benchmark.run import ZERO, perception, proxy_flags
+
+    out = {}
+    for m in methods:
+        if m == "bare":
+            continue
+        try:
+            if m.partition(":")[2] == ZERO or perception(m):
+                raise ValueError("its grounding is --grounding's here")
+            out[m] = proxy_flags(m)
+        except ValueError as exc:
+            raise RobotInputError(f"--methods: {m}: {exc} (bare, reguide, reguide:A1..A6 or X1..X3 joined by +)") \
+                from None
+    return out
+
+
 def run(cfg: RobotBenchConfig) -> dict:
     """Every (method, cell, layout) once; writes the run's files into `cfg.out`."""
     from proxy.procs import ManagedProcess, free_port, start_proxy
@@ -116,9 +137,7 @@ def run(cfg: RobotBenchConfig) -> dict:
     from .twin import arm_spec
 
     cells = select(cfg.cells)
-    unknown = [m for m in cfg.methods if m not in ("bare", "reguide")]
-    if unknown:
-        raise RobotInputError(f"--methods: unknown {', '.join(unknown)} (bare, reguide)")
+    flags = _proxy_flags(cfg.methods)
     if not 1 <= cfg.layouts <= T.LAYOUTS:
         raise RobotInputError(f"--layouts must be 1..{T.LAYOUTS}")
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -135,11 +154,11 @@ def run(cfg: RobotBenchConfig) -> dict:
     with ExitStack() as stack:
         backbone = stack.enter_context(ManagedProcess("twin-backbone", argv, "127.0.0.1", port)).wait_healthy(120)
         urls = {"bare": backbone.url}
-        if "reguide" in cfg.methods:
+        for method, extra in flags.items():
             proxy = stack.enter_context(start_proxy([backbone.url], extra=[
                 "--profile", "joint", "--robot-model", str(model), "--stats", str(cfg.stats),
-                "--replan-steps", str(cfg.replan_steps)]))
-            urls["reguide"] = proxy.url
+                "--replan-steps", str(cfg.replan_steps), *extra]))
+            urls[method] = proxy.url
         log = (cfg.out / "episodes.jsonl").open("w")
         jobs = [(m, c, k) for c in cells for k in range(cfg.layouts) for m in cfg.methods]
         with log, bar(len(jobs), "twin episodes") as shown:

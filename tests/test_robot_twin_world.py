@@ -159,6 +159,16 @@ def test_a_bad_scene_or_calibration_file_is_refused_naming_what_is_wrong(tmp_pat
         Calibration.load(calibration)
 
 
+def test_the_robot_protocol_bench_takes_the_simulated_benchs_guided_methods():
+    from robot_client.bench import _proxy_flags
+
+    assert _proxy_flags(("bare", "reguide", "reguide:X1+X2+X3")) == {"reguide": [],
+                                                                    "reguide:X1+X2+X3": ["--beyond", "X1,X2,X3"]}
+    for bad in ("reguide:zero", "reguide:perception", "reguide:X9", "guided"):
+        with pytest.raises(ValueError, match="--methods"):
+            _proxy_flags((bad,))
+
+
 def test_the_robot_protocol_bench_writes_the_shared_report(twin_stats, tmp_path):
     """The protocol's runner end to end on one cell with the scripted reach behind the real
     servers, in lockstep with the twin: the same results and report as the simulated bench."""

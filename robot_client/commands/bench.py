@@ -12,7 +12,9 @@ def add(sub) -> None:
     n.add_argument("--stats", type=Path, required=True, help="statistics mined from the twin's demonstrations")
     n.add_argument("--cells", default="all", help="all, train, recombined, unseen, or a comma list (T1,R3,...)")
     n.add_argument("--layouts", type=int, default=10)
-    n.add_argument("--methods", default="bare,reguide")
+    n.add_argument("--methods", default="bare,reguide",
+                   help="comma list: bare, reguide, or reguide: with ablation and beyond-paper ids joined by + "
+                        "(reguide:X1+X2+X3)")
     n.add_argument("--ticks", type=int, default=300)
     n.add_argument("--grounding", default="oracle", help="ReGuide's side channel: oracle or perception[:SPEC]")
     n.add_argument("--out", type=Path, required=True)

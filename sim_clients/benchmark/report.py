@@ -163,6 +163,7 @@ def write(results: dict, out: Path) -> Path:
     lines += _hand_back_table(methods, compositional)
     lines += _close_table(methods, compositional)
     lines += _grounding_table(methods, names, out, compositional)
+    lines += _paired_table(methods, names, orig, compositional)
     lines += [
         "\n## Runtime (median / p90)\n",
         "| method | policy query [ms] | guidance per replan [ms] | simulator step [ms] |",
@@ -344,6 +345,37 @@ def _grounding_table(methods: dict, names: list[str], out: Path,
         fig.savefig(out / "grounding.png", dpi=110)
         plt.close(fig)
         lines.append("\n![updates of the perception estimates](grounding.png)\n")
+    return lines
+
+
+def _paired_table(methods: dict, names: list[str], orig: str, comp: tuple[str, ...] = COMPOSITIONAL) -> list[str]:
+    """Every other guided method of the run (an ablation, a mechanism beyond the paper, a
+    replacement) paired against ``reguide``, the paper's method, episode by episode (same cell,
+    same trial): the difference on Comp. Avg. with its 95% paired bootstrap interval (pairs
+    resampled within each axis), the episodes won and lost on the compositional cells with
+    McNemar's exact p, and the same count on Orig."""
+    others = [m for m in methods if m.startswith("reguide:") and not _perception(m)]
+    if "reguide" not in methods or not others:
+        return []
+    axes = [a for a in comp if _episodes(methods["reguide"], a)]
+
+    def pairs(m: str, axis: str) -> list[tuple[bool, bool]]:
+        return [(a["success"], b["success"]) for c in names if c in methods[m] and methods[m][c]["axis"] == axis
+                for a, b in zip(methods["reguide"][c]["episodes"], methods[m][c]["episodes"])]
+
+    lines = ["\n## Paired against the paper's method (`reguide`)\n",
+             "Episodes pair by cell and trial (the same initial state).\n",
+             "| method | Comp. Avg. difference [points] | 95% paired bootstrap | compositional won / lost | McNemar p "
+             f"| {orig} won / lost |", "|---|---|---|---|---|---|"]
+    for m in others:
+        by_axis = {a: pairs(m, a) for a in axes}
+        d, lo, hi = paired_bootstrap(by_axis)
+        flat = [x for p in by_axis.values() for x in p]
+        won, lost = sum(b and not a for a, b in flat), sum(a and not b for a, b in flat)
+        o = pairs(m, orig)
+        o_won, o_lost = sum(b and not a for a, b in o), sum(a and not b for a, b in o)
+        lines.append(f"| {m} | {100 * d:+.1f} | [{100 * lo:+.1f}, {100 * hi:+.1f}] | {won} / {lost} | "
+                     f"{mcnemar(won, lost):.2g} | {o_won} / {o_lost} |")
     return lines
 
 
