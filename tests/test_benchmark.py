@@ -166,6 +166,21 @@ def test_the_report_says_where_the_failed_grasps_closed():
     assert report._close_table(push) == []   # push episodes record no closes
 
 
+def test_the_report_pairs_every_other_guided_method_against_the_papers():
+    """Two cells, the paper's method against a beyond-paper one, trial by trial: the compositional
+    pairs the other wins and loses, McNemar's exact p over them, and Orig counted apart."""
+    def cell(axis, outcomes):
+        return {"axis": axis, "episodes": [{"success": s} for s in outcomes]}
+
+    methods = {"reguide": {"A1": cell("Target Region", [0, 0, 0, 1, 1]), "O1": cell("Orig", [1, 1])},
+               "reguide:X1": {"A1": cell("Target Region", [1, 1, 1, 1, 0]), "O1": cell("Orig", [1, 0])},
+               "reguide:perception": {"A1": cell("Target Region", [1] * 5), "O1": cell("Orig", [1, 1])}}
+    text = "\n".join(report._paired_table(methods, ["A1", "O1"], "Orig", ("Target Region",)))
+    assert "| reguide:X1 | +40.0 |" in text and "| 3 / 1 | 0.62 | 0 / 1 |" in text
+    assert "reguide:perception" not in text   # grounding methods have their own table
+    assert report._paired_table({"reguide:X1": methods["reguide:X1"]}, ["A1"], "Orig") == []
+
+
 def test_compare_reads_a_run_kept_compressed(tmp_path):
     """docs/results keeps a large run's results.json gzipped: compare reads it the same."""
     import gzip
