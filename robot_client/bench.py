@@ -112,14 +112,14 @@ def _proxy_flags(methods: tuple[str, ...]) -> dict[str, list[str]]:
     beyond-paper ids (``reguide:X1+X2``, as in the simulated bench); the grounding is the
     protocol's own (`--grounding`), so the simulated bench's perception and zero methods are
     refused here, as is anything else."""
-    from sim_clients.benchmark.run import ZERO, perception, proxy_flags
+    from sim_clients.benchmark.run import perception, proxy_flags, zero
 
     out = {}
     for m in methods:
         if m == "bare":
             continue
         try:
-            if m.partition(":")[2] == ZERO or perception(m):
+            if zero(m) or perception(m):
                 raise ValueError("its grounding is --grounding's here")
             out[m] = proxy_flags(m)
         except ValueError as exc:

@@ -194,6 +194,8 @@ def test_beyond_switches_are_named_or_refused():
     assert proxy_flags("reguide:X1") == ["--beyond", "X1"]
     assert proxy_flags("reguide:X1+A6") == ["--ablation", "A6", "--beyond", "X1"]
     assert proxy_flags("reguide:replace=hold+X1+X2") == ["--replace", "hold", "--beyond", "X1,X2"]
+    assert proxy_flags("reguide:zero+X1") == ["--client", "reguide-sim", "--beyond", "X1"]
+    assert proxy_flags("reguide:zero") == ["--client", "reguide-sim"]
     with pytest.raises(ValueError, match="replace= takes"):
         proxy_flags("reguide:replace=hold+replace=default")
 

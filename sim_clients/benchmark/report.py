@@ -284,8 +284,16 @@ def _close_table(methods: dict, comp: tuple[str, ...] = COMPOSITIONAL) -> list[s
 
 def _perception(m: str) -> bool:
     """A method grounded otherwise than by the simulator: the client's perception, or the
-    proxy's own derivation for a client that sends no side channel (``reguide:zero``)."""
-    return m in ("reguide:perception", "reguide:zero") or m.startswith("reguide:perception=")
+    proxy's own derivation for a client that sends no side channel (``reguide:zero``, also with
+    other ids: ``reguide:zero+X1``)."""
+    return m == "reguide:perception" or m.startswith("reguide:perception=") or "zero" in m.partition(":")[2].split("+")
+
+
+def _oracle_of(m: str) -> str:
+    """The method a grounding method pairs with: the same ids with the simulator's side channel
+    (``reguide:zero+X1`` -> ``reguide:X1``; ``reguide:zero`` -> ``reguide``)."""
+    ids = [p for p in m.partition(":")[2].split("+") if p != "zero" and not p.startswith("perception")]
+    return "reguide:" + "+".join(ids) if ids else "reguide"
 
 
 def _grounding_table(methods: dict, names: list[str], out: Path,
@@ -296,20 +304,24 @@ def _grounding_table(methods: dict, names: list[str], out: Path,
     axis), and perception's own figures: registration failures, the horizontal error of its
     estimates of the instructed referents over the episodes (measured against the simulator
     for the report), and the updates of the refinement; with a figure of those updates."""
-    perceived = [m for m in methods if _perception(m)]
-    if "reguide" not in methods or not perceived:
+    perceived = [m for m in methods if _perception(m) and _oracle_of(m) in methods]
+    if not perceived:
         return []
-    axes = [a for a in comp if _episodes(methods["reguide"], a)]
+    oracles = list(dict.fromkeys(_oracle_of(m) for m in perceived))   # each grounding method's oracle pair
+    axes = [a for a in comp if _episodes(methods[oracles[0]], a)]
     lines = [
         "\n## Grounding: oracle against perception (ReGuide, compositional cells)\n",
         "Success per axis (%, 95% Wilson half-width), registration failures included.\n",
         "| grounding | " + " | ".join(axes) + " | Comp. Avg. |",
         "|---" * (len(axes) + 2) + "|",
     ]
-    for m in ("reguide", *perceived):
+    for m in (*oracles, *perceived):
         rates = [wilson(sum(e["success"] for e in _episodes(methods[m], a)), len(_episodes(methods[m], a)))[0]
                  for a in axes]
-        label = "oracle" if m == "reguide" else m.replace("reguide:", "")
+        if m in oracles:
+            label = "oracle" if m == "reguide" else f"oracle ({m.partition(':')[2]})"
+        else:
+            label = m.replace("reguide:", "")
         lines.append(f"| {label} | " + " | ".join(_rate(_episodes(methods[m], a)) for a in axes)
                      + f" | {100 * np.mean(rates):.1f} |")
     lines += ["", "| perception method | difference to oracle on Comp. Avg. [points] | 95% paired bootstrap | "
@@ -318,7 +330,7 @@ def _grounding_table(methods: dict, names: list[str], out: Path,
     shifts = {}
     for m in perceived:
         pairs = {a: [(o["success"], p["success"]) for c in names if methods[m][c]["axis"] == a
-                     for o, p in zip(methods["reguide"][c]["episodes"], methods[m][c]["episodes"])] for a in axes}
+                     for o, p in zip(methods[_oracle_of(m)][c]["episodes"], methods[m][c]["episodes"])] for a in axes}
         d, lo, hi = paired_bootstrap(pairs)
         flat = [x for p in pairs.values() for x in p]
         eps = [e for a in axes for e in _episodes(methods[m], a)]

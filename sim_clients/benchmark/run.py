@@ -87,9 +87,11 @@ def proxy_flags(method: str) -> list[str]:
                             "reguide:replace=default|hold, reguide:perception[=SPEC] or reguide:zero")
     if variant == "" or perception(method):   # perception: the full method, grounded by perception (the client's)
         return []
-    if variant == ZERO:   # the proxy derives the side channel of a client that sends none
-        return ["--client", "reguide-sim"]
-    parts = variant.split("+")   # replace=MODE, ablation ids and beyond-paper ids, in any order
+    parts = variant.split("+")   # zero, replace=MODE, ablation ids and beyond-paper ids, in any order
+    client = ["--client", "reguide-sim"] if ZERO in parts else []   # the proxy derives the side channel
+    parts = [p for p in parts if p != ZERO]
+    if not parts:
+        return client
     replace = [p.split("=", 1)[1] for p in parts if p.startswith("replace=")]
     beyond = [p for p in parts if p.upper().startswith("X")]
     ablation = [p for p in parts if p not in beyond and not p.startswith("replace=")]
@@ -100,12 +102,19 @@ def proxy_flags(method: str) -> list[str]:
         Ablations.parse(",".join(ablation))
     except ValueError as exc:
         raise SimInputError(f"method {method!r}: {exc}") from None
-    return ((["--replace", replace[0]] if replace else []) + (["--ablation", ",".join(ablation)] if ablation else [])
+    return (client + (["--replace", replace[0]] if replace else [])
+            + (["--ablation", ",".join(ablation)] if ablation else [])
             + (["--beyond", ",".join(beyond)] if beyond else []))
 
 
 ZERO = "zero"
-"""The method variant of a client that sends no side channel (``reguide:zero``)."""
+"""The method variant of a client that sends no side channel (``reguide:zero``; with other ids,
+``reguide:zero+X1``)."""
+
+
+def zero(method: str) -> bool:
+    """The method's client sends no side channel: the proxy derives it (``zero`` among its ids)."""
+    return ZERO in method.partition(":")[2].split("+")
 
 
 def perception(method: str) -> str | None:
@@ -206,17 +215,17 @@ def run(cfg: BenchConfig) -> dict:
                 continue
             extra = ["--stats", str(cfg.stats), "--replan-steps", str(cfg.replan_steps)] + flags[method]
             grounding = perception(method)
-            zero = method.partition(":")[2] == ZERO
-            if (grounding or zero) and cfg.tolerance_floor is not None:
+            derived = zero(method)
+            if (grounding or derived) and cfg.tolerance_floor is not None:
                 extra += ["--tolerance-floor", str(cfg.tolerance_floor)]
-            if zero:
+            if derived:
                 extra += ["--grounding-workers", str(max(cfg.workers, 1))]
                 extra += ["--detector", f"fitted:{cfg.detector}"] if cfg.detector is not None else []
             if cfg.traces:
                 extra += ["--trace-dir", str(cfg.out / "traces" / method.replace(":", "-"))]
             proxy = stack.enter_context(start_proxy([backbone.url] * max(cfg.workers, 1), host=cfg.serve_host,
                                                     extra=extra))
-            urls[method] = (proxy.url, False if zero else grounding or True)
+            urls[method] = (proxy.url, False if derived else grounding or True)
         cells_file = str(cfg.cells_file) if cfg.cells_file else None
         diagnostic = cfg.backbone == "habitual"  # it reads the simulator's state (diagnostic/state)
         jobs = [(m, urls[m][0], urls[m][1], c.name, t, cfg.replan_steps, cfg.max_steps, cells_file, diagnostic,
