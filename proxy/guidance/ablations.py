@@ -33,6 +33,19 @@ NAMES = {
 }
 
 
+def parse_ids(spec: str | None, names: dict[str, str], kind: str, error: type[ValueError] = ValueError) -> frozenset:
+    """The ids of a comma list of ids or names (`names`: id -> name), case-free; an unknown one
+    raises `error`, naming it and every choice (`kind`: what an id is, for the message)."""
+    by_name = {v: k for k, v in names.items()}
+    ids = set()
+    for part in (p.strip() for p in (spec or "").split(",") if p.strip()):
+        key = part.upper() if part.upper() in names else by_name.get(part)
+        if key is None:
+            raise error(f"unknown {kind} {part!r}; choose from " + ", ".join(f"{k} ({v})" for k, v in names.items()))
+        ids.add(key)
+    return frozenset(ids)
+
+
 @dataclass(frozen=True)
 class Strategies:
     """What the engine is built with; `Strategies()` is the full method."""
@@ -53,18 +66,7 @@ class Ablations:
     @staticmethod
     def parse(spec: str | None) -> Ablations:
         """From a comma list of ids (A1..A6) or names (see `NAMES`); empty: the full method."""
-        if not spec:
-            return Ablations()
-        by_name = {v: k for k, v in NAMES.items()}
-        ids = set()
-        for part in (p.strip() for p in spec.split(",") if p.strip()):
-            key = part.upper() if part.upper() in NAMES else by_name.get(part)
-            if key is None:
-                raise ValueError(
-                    f"unknown ablation {part!r}; choose from " + ", ".join(f"{k} ({v})" for k, v in NAMES.items())
-                )
-            ids.add(key)
-        return Ablations(frozenset(ids))
+        return Ablations(parse_ids(spec, NAMES, "ablation"))
 
     def strategies(self, stats: Stats, gains: Gains) -> Strategies:
         """The strategies of these ablations (see the module's docstring for what each id does)."""

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 from stats.schema import Stats
 
+from .ablations import parse_ids
+
 NAMES = {"X1": "grasp-height-gate", "X2": "hand-back-retry", "X3": "predicted-dwell"}
 
 
@@ -31,18 +33,8 @@ class Beyond:
 
     @staticmethod
     def parse(spec: str | None) -> Beyond:
-        """From a comma list of ids (X1) or names (see `NAMES`); empty: the paper-exact method."""
-        if not spec:
-            return Beyond()
-        by_name = {v: k for k, v in NAMES.items()}
-        ids = set()
-        for part in (p.strip() for p in spec.split(",") if p.strip()):
-            key = part.upper() if part.upper() in NAMES else by_name.get(part)
-            if key is None:
-                raise BeyondError(f"unknown mechanism {part!r}; choose from "
-                                  + ", ".join(f"{k} ({v})" for k, v in NAMES.items()))
-            ids.add(key)
-        return Beyond(frozenset(ids))
+        """From a comma list of ids (X1..X3) or names (see `NAMES`); empty: the paper-exact method."""
+        return Beyond(parse_ids(spec, NAMES, "mechanism", BeyondError))
 
     @property
     def gate(self) -> bool:
