@@ -45,6 +45,12 @@ line's demonstrated band for n replans starts a transport along the line (`PUSH_
 the policy's rows keep the band and the push height, and the clause is done when the object has
 come as far as the demonstrations stopped it.
 
+Beyond the paper, each off unless `GuidanceConfig.beyond` names it (`beyond`): after an
+approach hand-back the grasp-height gate holds a close above the demonstrated close band and
+floors the descent (X1, `gate`); the transport after a hand-back that made no progress goes to
+the other demonstrated altitude (X2, `target.retry_target`); S5's dwelling asks the chunk's
+predicted position to stay over the rival (X3, `monitors.CarryMonitor`).
+
 The backbone's own actions are read and written through its action profile (P1, `profiles`):
 the core plans in one delta layout, and a profile that cannot express a plan (no joint state,
 no inverse kinematics within the limits) makes the decision a pass-through that says why.
@@ -89,7 +95,7 @@ class GuidanceConfig:
     ablations: Ablations = Ablations()
     acceptance: str = "range_and_scatter"  # V1: Omega_d as range and scatter (paper) or scatter only
     replace: str = "none"  # the hand-back replacement study: none, default or hold (`replacement`)
-    beyond: Beyond = Beyond()  # the mechanisms beyond the paper switched on (`beyond`: X1)
+    beyond: Beyond = Beyond()  # the mechanisms beyond the paper switched on (`beyond`: X1-X3)
 
     def __post_init__(self) -> None:
         if self.acceptance not in ("range_and_scatter", "scatter"):
