@@ -28,8 +28,8 @@ grasp says how deep a grasp of it may go, and the pooled band's lower end is ano
 The gate dissolves for the rest of the stage when the object moves (by `margins.GATE_MOVED` from where
 it stood at the first hold), when the policy turns away (the chunk's predicted endpoint, S2,
 leaves the object's footprint grown by r_e) or after n replans of holding (the paper's n). A
-gated chunk never takes the TCP below the band's lower end (Q.05) nor below the object's bottom
-(the table).
+gated chunk never takes the TCP below the object's bottom (the table), nor, for a seen type,
+below the band's lower end (Q.05).
 """
 
 from __future__ import annotations
