@@ -286,13 +286,17 @@ def _perception(m: str) -> bool:
     """A method grounded otherwise than by the simulator: the client's perception, or the
     proxy's own derivation for a client that sends no side channel (``reguide:zero``, also with
     other ids: ``reguide:zero+X1``)."""
-    return m == "reguide:perception" or m.startswith("reguide:perception=") or "zero" in m.partition(":")[2].split("+")
+    from .run import zero  # run imports this module
+
+    return m == "reguide:perception" or m.startswith("reguide:perception=") or zero(m)
 
 
 def _oracle_of(m: str) -> str:
     """The method a grounding method pairs with: the same ids with the simulator's side channel
     (``reguide:zero+X1`` -> ``reguide:X1``; ``reguide:zero`` -> ``reguide``)."""
-    ids = [p for p in m.partition(":")[2].split("+") if p != "zero" and not p.startswith("perception")]
+    from .run import ZERO
+
+    ids = [p for p in m.partition(":")[2].split("+") if p != ZERO and not p.startswith("perception")]
     return "reguide:" + "+".join(ids) if ids else "reguide"
 
 
