@@ -270,3 +270,29 @@ def test_X3_dwelling_needs_the_predicted_position_to_stay_yet_a_habitual_carry_s
         assert causes["transit"] is None
     else:
         assert "dwells at dish_2 (S5)" in causes["transit"]
+
+
+@pytest.mark.parametrize("beyond", ["", "X3", "X4"])
+def test_X4_a_carry_on_its_way_to_the_instructed_destination_does_not_dwell_yet_a_habitual_carry_fires(stats, beyond):
+    """LIBERO's B4 transit case with a short chunk: over dish_2 (a rival), a chunk that moves
+    the box 4 cm toward dish_1 (instructed) keeps its predicted position over dish_2, so the
+    paper and X3 read a dwelling (S5 at once); under X4 it is on its way, no verdict. A chunk
+    that stays over dish_2 (a habitual carry) fires for all three."""
+    config = GuidanceConfig(profile=PROFILE, beyond=Beyond.parse(beyond))
+    over = np.array([-0.2, 0.25, 0.15])   # the box (3 cm under the hand) over dish_2
+    onward = over + [0.04, 0.0, 0.0]      # still over dish_2's footprint (x -0.28..-0.12), nearer dish_1
+    causes = {}
+    for name, goal in (("onward", onward), ("habitual", (-0.2, 0.25, 0.12))):
+        engine, causes[name] = _lifted(stats, config), None
+        assert engine.gains.s_carry < 0.04
+        for _ in range(3):
+            assert engine.observe(_carry_side(over)).query
+            d = engine.on_chunk(_toward(engine, over, goal))
+            if d.info["mode"] == "transport":
+                causes[name] = d.info["cause"]
+                break
+    assert "dwells at dish_2 (S5)" in causes["habitual"]
+    if beyond == "X4":
+        assert causes["onward"] is None
+    else:
+        assert "dwells at dish_2 (S5)" in causes["onward"]

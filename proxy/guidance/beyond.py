@@ -11,6 +11,9 @@ X2 hand-back retry (`target.retry_target`): the approach transport that follows 
    the same grasp point, not to the configuration that made no progress.
 X3 predicted dwell (`monitors.CarryMonitor`): S5's dwelling over a rival destination also asks
    the chunk's predicted position of the held object to stay within the rival's radius.
+X4 passing carry (`monitors.CarryMonitor`): S5's dwelling over a rival destination does not count
+   while the chunk brings the held object at least one carry step nearer the instructed
+   destination.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from stats.schema import Stats
 
 from .ablations import parse_ids
 
-NAMES = {"X1": "grasp-height-gate", "X2": "hand-back-retry", "X3": "predicted-dwell"}
+NAMES = {"X1": "grasp-height-gate", "X2": "hand-back-retry", "X3": "predicted-dwell", "X4": "passing-carry"}
 
 
 class BeyondError(ValueError):
@@ -34,7 +37,7 @@ class Beyond:
 
     @staticmethod
     def parse(spec: str | None) -> Beyond:
-        """From a comma list of ids (X1..X3) or names (see `NAMES`); empty: the paper-exact method."""
+        """From a comma list of ids (X1..X4) or names (see `NAMES`); empty: the paper-exact method."""
         return Beyond(parse_ids(spec, NAMES, "mechanism", BeyondError))
 
     @property
@@ -48,6 +51,10 @@ class Beyond:
     @property
     def dwell(self) -> bool:
         return "X3" in self.ids
+
+    @property
+    def passing(self) -> bool:
+        return "X4" in self.ids
 
     def check(self, stats: Stats) -> None:
         """Refuse a statistics file that lacks what a chosen mechanism reads: X1 reads the

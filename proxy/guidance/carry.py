@@ -74,6 +74,12 @@ def dwelling_at(dest: Entity, radius: float, now_xy: np.ndarray) -> bool:
     return _gap(dest, now_xy) <= radius
 
 
+def nearing(dest: Entity, now_xy: np.ndarray, hat_xy: np.ndarray, step: float) -> bool:
+    """X4: the predicted horizontal position of the held object is at least `step` [m] nearer
+    the destination's footprint than it is now."""
+    return _gap(dest, now_xy) - _gap(dest, hat_xy) >= step
+
+
 def _gap(dest: Entity, xy: np.ndarray) -> float:
     """Horizontal distance [m] from `xy` to the destination's footprint (0 over it, Eq. 3)."""
     d = box_offset(xy, dest.pos[:2], dest.half[:2])

@@ -49,7 +49,8 @@ Beyond the paper, each off unless `GuidanceConfig.beyond` names it (`beyond`): a
 approach hand-back the grasp-height gate holds a close above the demonstrated close band and
 floors the descent (X1, `gate`); the transport after a hand-back that made no progress goes to
 the other demonstrated altitude (X2, `target.retry_target`); S5's dwelling asks the chunk's
-predicted position to stay over the rival (X3, `monitors.CarryMonitor`).
+predicted position to stay over the rival (X3, `monitors.CarryMonitor`), and does not count
+while the chunk carries the object onward to the instructed destination (X4, the same).
 
 The backbone's own actions are read and written through its action profile (P1, `profiles`):
 the core plans in one delta layout, and a profile that cannot express a plan (no joint state,
@@ -133,7 +134,8 @@ class GuidanceEngine:
         self._contact = Contact(c.onset_height)
         self._budget = Budget(c.transports_per_stage)
         self._approach = self.do.approach(self.gains, self.do.binding, (g.N, g.N_after_clause))
-        self._carry = self.do.carry(self.gains, self.do.binding, g.N, self.config.beyond.dwell)   # X3
+        self._carry = self.do.carry(self.gains, self.do.binding, g.N, self.config.beyond.dwell,   # X3
+                                    self.config.beyond.passing)                                # X4
         self._watch = PlacementWatch(self.gains, self.config.replan)
         self._replacement = Replacement(self.config.replace)
         self._gate = Gate(self.gains.n, self.gains.s, self.config.replan) if self.config.beyond.gate else None   # X1

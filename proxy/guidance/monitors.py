@@ -300,11 +300,14 @@ class CarryMonitor:
     Under A3 (`strategies.Proximity`) the first of these alone. With `predicted_dwell` (X3,
     beyond the paper) dwelling also asks the chunk's predicted position of the held object (S2)
     to stay within the rival's radius: a carry that passes over a rival on its way is no
-    commitment to it."""
+    commitment to it. With `passing` (X4, beyond the paper) dwelling over a rival does not count
+    while the chunk brings the held object at least one carry step (s_carry) nearer the
+    instructed destination's footprint: it is on its way there."""
 
-    def __init__(self, gains: Gains, binding: Commitment, window: int, predicted_dwell: bool = False) -> None:
+    def __init__(self, gains: Gains, binding: Commitment, window: int, predicted_dwell: bool = False,
+                 passing: bool = False) -> None:
         self.gains, self.binding, self.window = gains, binding, window
-        self.predicted_dwell = predicted_dwell
+        self.predicted_dwell, self.passing = predicted_dwell, passing
         self.verdicts = 0
         self.chunks = 0   # the carry stage's chunks so far
         self.prev_gripper: float | None = None   # the finger opening at the previous chunk
@@ -331,8 +334,9 @@ class CarryMonitor:
         instructed = carry.heading_to(dest, radius, obj.pos[:2], q_hat[:2]) or carry.dwelling_at(
             dest, radius, obj.pos[:2])
         rival, dwelling = None, False
+        onward = self.passing and carry.nearing(dest, obj.pos[:2], q_hat[:2], self.gains.s_carry)   # X4
         for e, r in rivals:
-            stays = not self.predicted_dwell or carry.dwelling_at(e, r, q_hat[:2])   # X3
+            stays = (not self.predicted_dwell or carry.dwelling_at(e, r, q_hat[:2])) and not onward   # X3, X4
             if carry.dwelling_at(e, r, obj.pos[:2]) and stays:
                 rival, dwelling = e.name, True
                 break

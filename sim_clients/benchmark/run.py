@@ -83,7 +83,7 @@ def proxy_flags(method: str) -> list[str]:
 
     name, _, variant = method.partition(":")
     if name != "reguide" or (":" in method and not variant):
-        raise SimInputError(f"method {method!r}: choose bare, reguide, reguide:A1..A6, reguide:X1..X3, "
+        raise SimInputError(f"method {method!r}: choose bare, reguide, reguide:A1..A6, reguide:X1..X4, "
                             "reguide:replace=default|hold, reguide:perception[=SPEC] or reguide:zero")
     if variant == "" or perception(method):   # perception: the full method, grounded by perception (the client's)
         return []
