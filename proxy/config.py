@@ -69,9 +69,10 @@ class ProxyConfig:
     ablation: str | None = option(None, metavar="IDS",
                                   help="comma list of the paper's ablations, e.g. A3 or A1,A6 "
                                        "(proxy/guidance/ablations.py)")
-    beyond: str | None = option(None, metavar="IDS",
-                                help="comma list of the mechanisms beyond the paper to switch on, e.g. X1 "
-                                     "(proxy/guidance/beyond.py; docs/mechanisms.md)")
+    beyond: str | None = option(None, metavar="IDS", shown_default="X1 (the grasp-height gate, where the statistics "
+                                                                  "hold its bands)",
+                                help="comma list of the mechanisms beyond the paper to run, e.g. X1,X2, or none for "
+                                     "the paper-exact method (proxy/guidance/beyond.py; docs/mechanisms.md)")
     acceptance: str = option("range_and_scatter", metavar="NAME", choices=("range_and_scatter", "scatter"),
                              help="acceptance region Omega_d of a placement: the paper's, or the V1 variant")
     replace: str = option("none", metavar="MODE", choices=("none", "default", "hold"),

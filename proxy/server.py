@@ -117,12 +117,12 @@ class ProxyServer:
                                     list(config.robot_joints) if config.robot_joints else None)
             except ValueError as exc:
                 raise ConfigError(f"--profile {config.profile}: {exc}") from None
-        self.beyond = Beyond.parse(config.beyond)
-        if self.stats is not None:
-            try:
-                self.beyond.check(self.stats)   # X1 refuses a file without the close-height bands
-            except BeyondError as exc:
-                raise ConfigError(f"--beyond: {exc}") from None
+        try:   # named: X1 refuses a file without the close-height bands; by default it is left off
+            self.beyond, note = Beyond.resolve(config.beyond, self.stats)
+        except BeyondError as exc:
+            raise ConfigError(f"--beyond: {exc}") from None
+        if note is not None:
+            log_event("beyond_default", logging.WARNING, note=note)
         self.client_profile = self.vocabulary = self.workers = None
         if config.client is not None:
             from .derive.profile import load_profile, segmenter_folder

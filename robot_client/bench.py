@@ -123,7 +123,7 @@ def _proxy_flags(methods: tuple[str, ...]) -> dict[str, list[str]]:
                 raise ValueError("its grounding is --grounding's here")
             out[m] = proxy_flags(m)
         except ValueError as exc:
-            raise RobotInputError(f"--methods: {m}: {exc} (bare, reguide, reguide:A1..A6 or X1..X3 joined by +)") \
+            raise RobotInputError(f"--methods: {m}: {exc} (bare, reguide, reguide:A1..A6 or X1..X4 joined by +)") \
                 from None
     return out
 

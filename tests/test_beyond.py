@@ -13,7 +13,7 @@ from test_guidance import DEMO_POSTURE, PROFILE, TRUTH, _carry_side, _run_transp
 from proxy.config import ConfigError, ProxyConfig
 from proxy.guidance import GuidanceConfig, GuidanceEngine
 from proxy.guidance import target as tgt
-from proxy.guidance.beyond import Beyond, BeyondError
+from proxy.guidance.beyond import DEFAULT, Beyond, BeyondError
 from proxy.guidance.gate import Gate
 from proxy.server import ProxyServer
 from proxy.side_channel import Entity
@@ -116,7 +116,7 @@ def test_X1_a_gated_chunk_never_goes_below_the_band_nor_the_table(stats, z):
     thin = Entity("slab", "object", np.array([0.0, 0.0, 0.003]), np.array([1.0, 0, 0, 0]),
                   np.array([0.04, 0.02, 0.003]), "free")
     target = tgt.Target(np.array([0.0, 0.0, 0.05]), np.eye(3), False, 0.05, 0.01, 0.3, None, 0.1, 0.006)
-    gate = Gate(n=3, step=engine.s, replan=5)
+    gate = Gate(n=3, step=engine.s, replan=5, eps=engine.gains.eps)
     gate.arm("slab")
     ee = np.array([0.0, 0.0, 0.05])
     rows, note = gate.apply(_closing(z=z), ee, thin, target, ee, (-0.02, -0.015, -0.01), True, PROFILE,
@@ -124,18 +124,37 @@ def test_X1_a_gated_chunk_never_goes_below_the_band_nor_the_table(stats, z):
     assert note is not None and _heights(engine, ee, rows, rows=10).min() >= 0.0 - 1e-9
 
 
-def test_X1_after_a_hand_back_the_descent_keeps_over_the_band_until_the_grasp(stats):
-    """The policy's own descent, gripper open, goes on down past the band: it stops at the band's
-    lower end (the demonstrator never closed lower), its lateral motion untouched."""
+def test_X1_after_a_hand_back_the_descent_keeps_over_the_table_and_its_depth_is_the_policys(stats):
+    """The policy's own descent, gripper open, goes on down past the band: it goes as deep as
+    the policy takes it (the twin's T1 grasps deeper than its narrow band), but stops at the
+    object's bottom, the table, its lateral motion untouched."""
     engine, side, ee = _landed(stats)
     lo, _, _ = _band(stats)
-    deep = _toward(engine, ee, ee + [0.003, 0.0, -0.2])
+    under = _toward(engine, ee, ee + [0.003, 0.0, lo - 0.01 - ee[2]])   # 1 cm under the band's lower end
+    d = engine.on_chunk(under)
+    assert "gate" not in d.info and _heights(engine, ee, d.chunk, rows=10).min() < lo
+    engine, side, ee = _landed(stats)
+    deep = _toward(engine, ee, ee + [0.003, 0.0, -0.2])   # through the table
     d = engine.on_chunk(deep)
-    assert f"descent kept over {lo - 0.04:+.3f} m of the top" in d.info["event"] and d.info["gate"] == 0
-    z = _heights(engine, ee, d.chunk, rows=10)
-    assert z.min() == pytest.approx(lo, abs=1e-6) and _heights(engine, ee, deep, rows=10).min() < lo - 0.05
+    assert "descent kept over -0.040 m of the top" in d.info["event"] and d.info["gate"] == 0
+    assert _heights(engine, ee, d.chunk, rows=10).min() == pytest.approx(0.0, abs=1e-6)   # box_1's bottom
     np.testing.assert_allclose(d.chunk[:, :2], deep[:, :2])
     np.testing.assert_allclose(d.chunk[:, 6], deep[:, 6])
+
+
+def test_X1_a_close_within_the_position_resolution_of_the_band_goes_through(stats):
+    """A close less than epsilon over the band's upper end is a close in the band (the twin's
+    T1, 0.1 mm over a band 2 mm wide): the gate lets it through."""
+    engine, side, ee = _landed(stats)
+    _, _, hi = _band(stats)
+    eps = engine.gains.eps
+    for over, held in ((eps / 2, False), (2 * eps, True)):
+        engine, side, _ = _landed(stats)
+        at = np.array([ee[0], ee[1], hi + over])
+        engine.observe(side | {"reguide/ee_pos": at})
+        d = engine.on_chunk(_closing())
+        assert (d.info.get("gate") == 1) is held
+        assert bool(d.chunk[0, 6] == PROFILE.grip_open) is held and np.all(d.chunk[1:, 6] == PROFILE.grip_close)
 
 
 def test_X1_the_gate_holds_for_at_most_n_replans(stats):
@@ -181,7 +200,14 @@ def test_X1_refuses_a_statistics_file_without_the_bands_naming_the_command(stats
         Beyond.parse("X1").check(loaded)
     with pytest.raises(ConfigError, match="--beyond: X1 .*reguide-stats mine"):
         ProxyServer(ProxyConfig(upstreams=("ws://127.0.0.1:9",), stats=str(path), beyond="X1"))
-    ProxyServer(ProxyConfig(upstreams=("ws://127.0.0.1:9",), stats=str(path)))   # without X1 it starts
+    # by default X1 is on where the file holds the bands, and left off, with the reason logged, where not
+    assert ProxyServer(ProxyConfig(upstreams=("ws://127.0.0.1:9",), stats=str(path))).beyond == Beyond()
+    new = tmp_path / "v4.json"
+    new.write_text(json.dumps(stats.raw))
+    assert ProxyServer(ProxyConfig(upstreams=("ws://127.0.0.1:9",), stats=str(new))).beyond.gate
+    beyond, note = Beyond.resolve(None, loaded)
+    assert beyond.ids == DEFAULT - {"X1"} and "X1, on by default, is off" in note and "reguide-stats mine" in note
+    assert Beyond.resolve("none", stats) == (Beyond(), None)   # the paper-exact method
 
 
 def test_beyond_switches_are_named_or_refused():
@@ -195,7 +221,10 @@ def test_beyond_switches_are_named_or_refused():
     assert proxy_flags("reguide:X1+A6") == ["--ablation", "A6", "--beyond", "X1"]
     assert proxy_flags("reguide:replace=hold+X1+X2") == ["--replace", "hold", "--beyond", "X1,X2"]
     assert proxy_flags("reguide:zero+X1") == ["--client", "reguide-sim", "--beyond", "X1"]
-    assert proxy_flags("reguide:zero") == ["--client", "reguide-sim"]
+    # the bench's reguide is the paper-exact method, whatever the proxy's default
+    assert proxy_flags("reguide:zero") == ["--client", "reguide-sim", "--beyond", "none"]
+    assert proxy_flags("reguide") == proxy_flags("reguide:perception") == ["--beyond", "none"]
+    assert proxy_flags("reguide:A6") == ["--ablation", "A6", "--beyond", "none"]
     with pytest.raises(ValueError, match="replace= takes"):
         proxy_flags("reguide:replace=hold+replace=default")
 

@@ -102,9 +102,9 @@ def test_a_new_episode_starts_without_replacement(stats):
 
 
 def test_bench_methods_name_the_study_and_bad_ones_are_refused():
-    assert proxy_flags("reguide") == []
-    assert proxy_flags("reguide:replace=default") == ["--replace", "default"]
-    assert proxy_flags("reguide:A1+A6") == ["--ablation", "A1,A6"]
+    assert proxy_flags("reguide") == ["--beyond", "none"]
+    assert proxy_flags("reguide:replace=default") == ["--replace", "default", "--beyond", "none"]
+    assert proxy_flags("reguide:A1+A6") == ["--ablation", "A1,A6", "--beyond", "none"]
     for bad in ("reguide:replace=never", "guided", "reguide:", "reguide:A9"):
         with pytest.raises(ValueError):
             proxy_flags(bad)

@@ -1,6 +1,7 @@
-"""Mechanisms beyond the paper, as configuration: each has an id (``X``), is off unless named
-(`--beyond X1` at the proxy, the method ``reguide:X1`` in the benchmark), and is measured paired
-against the paper-exact method (docs/mechanisms.md, "Beyond the paper").
+"""Mechanisms beyond the paper, as configuration: each has an id (``X``) and is measured paired
+against the paper-exact method (docs/mechanisms.md, "Beyond the paper"). A proxy runs the
+`DEFAULT` ones unless `--beyond` names its own set (``--beyond none``: the paper-exact method);
+the benchmark's ``reguide`` is always the paper-exact method, ``reguide:X1`` names its own.
 
 X1 grasp-height gate (`gate.Gate`): after an approach hand-back, a close command of the policy
    over the instructed object but above the demonstrated close-height band is held open while
@@ -25,6 +26,10 @@ from stats.schema import Stats
 from .ablations import parse_ids
 
 NAMES = {"X1": "grasp-height-gate", "X2": "hand-back-retry", "X3": "predicted-dwell", "X4": "passing-carry"}
+DEFAULT = frozenset({"X1"})
+"""What a proxy runs when `--beyond` is not given: the mechanisms that won paired on the learned
+backbones and lost on none of the others (the rule and the figures: docs/results/beyond-paper)."""
+NONE = "none"   # --beyond none: the paper-exact method
 
 
 class BeyondError(ValueError):
@@ -37,8 +42,30 @@ class Beyond:
 
     @staticmethod
     def parse(spec: str | None) -> Beyond:
-        """From a comma list of ids (X1..X4) or names (see `NAMES`); empty: the paper-exact method."""
+        """From a comma list of ids (X1..X4) or names (see `NAMES`); empty or ``none``: the
+        paper-exact method."""
+        if spec is not None and spec.strip().lower() == NONE:
+            return Beyond()
         return Beyond(parse_ids(spec, NAMES, "mechanism", BeyondError))
+
+    @staticmethod
+    def resolve(spec: str | None, stats: Stats | None) -> tuple[Beyond, str | None]:
+        """The switches a proxy runs with, and a note for its log: the named ones (`spec`; a
+        statistics file that cannot serve them is refused, `check`), or with `spec` None the
+        `DEFAULT` ones less those the file cannot serve, which the note names."""
+        if spec is not None:
+            chosen = Beyond.parse(spec)
+            if stats is not None:
+                chosen.check(stats)
+            return chosen, None
+        chosen = Beyond(DEFAULT)
+        if stats is None:
+            return chosen, None
+        try:
+            chosen.check(stats)
+            return chosen, None
+        except BeyondError as exc:
+            return Beyond(DEFAULT - {"X1"}), f"X1, on by default, is off: {exc}"
 
     @property
     def gate(self) -> bool:

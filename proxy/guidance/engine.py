@@ -45,12 +45,13 @@ line's demonstrated band for n replans starts a transport along the line (`PUSH_
 the policy's rows keep the band and the push height, and the clause is done when the object has
 come as far as the demonstrations stopped it.
 
-Beyond the paper, each off unless `GuidanceConfig.beyond` names it (`beyond`): after an
-approach hand-back the grasp-height gate holds a close above the demonstrated close band and
-floors the descent (X1, `gate`); the transport after a hand-back that made no progress goes to
-the other demonstrated altitude (X2, `target.retry_target`); S5's dwelling asks the chunk's
-predicted position to stay over the rival (X3, `monitors.CarryMonitor`), and does not count
-while the chunk carries the object onward to the instructed destination (X4, the same).
+Beyond the paper, each off unless `GuidanceConfig.beyond` names it (`beyond`; a proxy names
+`beyond.DEFAULT` unless told otherwise): after an approach hand-back the grasp-height gate
+holds a close above the demonstrated close band and floors the descent (X1, `gate`); the
+transport after a hand-back that made no progress goes to the other demonstrated altitude (X2,
+`target.retry_target`); S5's dwelling asks the chunk's predicted position to stay over the
+rival (X3, `monitors.CarryMonitor`), and does not count while the chunk carries the object
+onward to the instructed destination (X4, the same).
 
 The backbone's own actions are read and written through its action profile (P1, `profiles`):
 the core plans in one delta layout, and a profile that cannot express a plan (no joint state,
@@ -96,7 +97,7 @@ class GuidanceConfig:
     ablations: Ablations = Ablations()
     acceptance: str = "range_and_scatter"  # V1: Omega_d as range and scatter (paper) or scatter only
     replace: str = "none"  # the hand-back replacement study: none, default or hold (`replacement`)
-    beyond: Beyond = Beyond()  # the mechanisms beyond the paper switched on (`beyond`: X1-X3)
+    beyond: Beyond = Beyond()  # the mechanisms beyond the paper switched on (`beyond`: X1-X4); none: the paper's
 
     def __post_init__(self) -> None:
         if self.acceptance not in ("range_and_scatter", "scatter"):
@@ -138,7 +139,8 @@ class GuidanceEngine:
                                     self.config.beyond.passing)                                # X4
         self._watch = PlacementWatch(self.gains, self.config.replan)
         self._replacement = Replacement(self.config.replace)
-        self._gate = Gate(self.gains.n, self.gains.s, self.config.replan) if self.config.beyond.gate else None   # X1
+        k = self.gains
+        self._gate = Gate(k.n, k.s, self.config.replan, k.eps) if self.config.beyond.gate else None   # X1
         self._landed: tgt.Target | None = None     # X2: where this stage's last approach hand-back was
         self._referents.clear()
         self._stage = 0                            # the active clause (P4)

@@ -17,19 +17,21 @@ unseen object (S8) the pooled `Globals.close_band`. The gate holds a chunk only
   replan (a close planned at the end of a descending chunk is the policy's plan, not a close);
 * while the TCP is over the object: horizontally within r_e (Eq. 5) of the demonstrated grasp
   point of this replan's pre-contact target (G3);
-* while the TCP is above the band's upper end (Q.95).
+* while the TCP is above the band's upper end (Q.95) by more than the position resolution
+  epsilon (Eq. 3's: a close within it of the band is in the band).
 
 From the same hand-back until the grasp, with the TCP over the object (its footprint grown by
-r_e), the policy's rows never take the TCP below the band's lower end either (the demonstrator
-never closed lower, and a hand that goes on down closes at the table or beside a rim), nor below
-the object's bottom. For an unseen object only the bottom floors the descent: no demonstrated
-grasp says how deep a grasp of it may go, and the pooled band's lower end is another type's.
+r_e), the policy's rows never take the TCP below the object's bottom (the table). How deep
+under the band's lower end the policy grasps is its own: a first version also floored its
+free descent at the band's lower end, and lost episodes whose policy grasped deeper than a
+narrow band (docs/results/beyond-paper/README.md, "X1 revised").
 
 The gate dissolves for the rest of the stage when the object moves (by `margins.GATE_MOVED` from where
 it stood at the first hold), when the policy turns away (the chunk's predicted endpoint, S2,
 leaves the object's footprint grown by r_e) or after n replans of holding (the paper's n). A
-gated chunk never takes the TCP below the object's bottom (the table), nor, for a seen type,
-below the band's lower end (Q.05).
+held chunk descends to the band's median and never takes the TCP below the band's lower end
+(Q.05; for an unseen object, whose band is another type's, its bottom only) nor below the
+object's bottom.
 """
 
 from __future__ import annotations
@@ -58,8 +60,8 @@ class _Armed:
 class Gate:
     """X1 for one session: armed by an approach hand-back, disarmed by a grasp or a new stage."""
 
-    def __init__(self, n: int, step: float, replan: int) -> None:
-        self.n, self.step, self.replan = n, step, replan
+    def __init__(self, n: int, step: float, replan: int, eps: float) -> None:
+        self.n, self.step, self.replan, self.eps = n, step, replan, eps   # eps: the position resolution [m]
         self._armed: _Armed | None = None
 
     def arm(self, name: str) -> None:
@@ -78,8 +80,8 @@ class Gate:
               kappa_p: float) -> tuple[np.ndarray, str | None]:
         """The policy's `rows` (the core's layout, after the corridor), held open and lowered
         where the gate holds, kept over the floor; with the sentence for the trace (None: the
-        rows as given). `seen`: the object is of a training type, whose own band floors the
-        descent (an unseen one's floor is its bottom)."""
+        rows as given). `seen`: the object is of a training type, whose own band floors the rows
+        the gate holds (an unseen one's floor is its bottom)."""
         a = self._armed
         if a is None or a.name != obj.name or a.dissolved or band is None or reference is None:
             return rows, None
@@ -89,11 +91,10 @@ class Gate:
         upper = top + band[2]
         if box_offset(ee[:2], obj.pos[:2], obj.half[:2] + reference.lateral).any():   # not over it: not the gate's
             return rows, None
-        bottom = float(obj.pos[2] - obj.half[2])
-        floor = max(top + band[0], bottom) if seen else bottom
+        floor = float(obj.pos[2] - obj.half[2])   # the object's bottom: the table
         point = reference.pos if reference.grasp is None else reference.grasp
         at_grasp = math.dist(ee[:2], point[:2]) <= reference.lateral
-        if not (closing.any() and ee[2] > upper and at_grasp):   # no close to hold: the descent keeps its floor
+        if not (closing.any() and ee[2] > upper + self.eps and at_grasp):   # no close to hold: keep the floor
             out = _lowered(rows, ee, math.inf, None, floor, self.step, layout, kappa_p)
             if np.array_equal(out, rows):
                 return rows, None
@@ -110,6 +111,8 @@ class Gate:
             return rows, f"grasp-height gate stands down: {a.dissolved} (X1)"
         a.held += 1
         goal = max(top + band[1], floor)
+        if seen:   # the rows the gate holds stay over the band (an unseen object's band is another type's)
+            floor = max(top + band[0], floor)
         return _lowered(rows, ee, upper, goal, floor, self.step, layout, kappa_p), (
             f"grasp-height gate: the close held open {ee[2] - upper:.3f} m over the close band; "
             f"descending to {goal - top:+.3f} m of the top (X1)")

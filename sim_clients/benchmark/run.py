@@ -2,7 +2,8 @@
 own processes, episodes in worker processes, results as JSON.
 
 A method is ``bare`` (the client straight to the backbone, no side channel) or ``reguide``
-(through the proxy with guidance), ``reguide:ABL`` for an ablation (``A1``..``A6``, or a
+(through the proxy with the paper-exact method, ``--beyond none``, whatever the proxy's own
+default), ``reguide:ABL`` for an ablation (``A1``..``A6``, or a
 comma-free ``+`` list such as ``A1+A6``), ``reguide:X1`` for the paper's method with a mechanism
 beyond it switched on (`proxy.guidance.beyond`),
 ``reguide:replace=default`` / ``reguide:replace=hold`` for the hand-back replacement study
@@ -85,13 +86,14 @@ def proxy_flags(method: str) -> list[str]:
     if name != "reguide" or (":" in method and not variant):
         raise SimInputError(f"method {method!r}: choose bare, reguide, reguide:A1..A6, reguide:X1..X4, "
                             "reguide:replace=default|hold, reguide:perception[=SPEC] or reguide:zero")
+    paper = ["--beyond", "none"]   # a proxy's own default would be no paper-exact method
     if variant == "" or perception(method):   # perception: the full method, grounded by perception (the client's)
-        return []
+        return paper
     parts = variant.split("+")   # zero, replace=MODE, ablation ids and beyond-paper ids, in any order
     client = ["--client", "reguide-sim"] if ZERO in parts else []   # the proxy derives the side channel
     parts = [p for p in parts if p != ZERO]
     if not parts:
-        return client
+        return client + paper
     replace = [p.split("=", 1)[1] for p in parts if p.startswith("replace=")]
     beyond = [p for p in parts if p.upper().startswith("X")]
     ablation = [p for p in parts if p not in beyond and not p.startswith("replace=")]
@@ -104,7 +106,7 @@ def proxy_flags(method: str) -> list[str]:
         raise SimInputError(f"method {method!r}: {exc}") from None
     return (client + (["--replace", replace[0]] if replace else [])
             + (["--ablation", ",".join(ablation)] if ablation else [])
-            + (["--beyond", ",".join(beyond)] if beyond else []))
+            + (["--beyond", ",".join(beyond)] if beyond else paper))
 
 
 ZERO = "zero"

@@ -13,7 +13,7 @@ done
 [ -s $O/stats.json ] || .venv-libero/bin/reguide-stats mine $O/demos/*.hdf5 -o $O/stats.json >> $O/record.log 2>&1
 .venv/bin/python -m sim_clients.libero.scripted --port 18300 --chunk 5 > $O/scripted.log 2>&1 &
 SP=$!
-.venv/bin/python -m proxy.cli serve --port 18301 --upstream ws://127.0.0.1:18300 --stats $O/stats.json --replan-steps 5 > $O/proxy.log 2>&1 &
+.venv/bin/python -m proxy.cli serve --port 18301 --upstream ws://127.0.0.1:18300 --stats $O/stats.json --replan-steps 5 --beyond none > $O/proxy.log 2>&1 &
 PX=$!
 trap 'kill $SP $PX' EXIT
 sleep 10

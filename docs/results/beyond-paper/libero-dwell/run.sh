@@ -10,10 +10,10 @@ S=docs/results/libero-scripted-check/stats.json
 mkdir -p $O
 .venv/bin/python -m sim_clients.libero.scripted --port 18400 --chunk 5 > $O/scripted.log 2>&1 &
 PIDS=$!
-for m in paper:18401: x3:18402:X3 x4:18403:X4; do
+for m in paper:18401:none x3:18402:X3 x4:18403:X4; do
   IFS=: read -r n p x <<< "$m"
   .venv/bin/python -m proxy.cli serve --port $p --upstream ws://127.0.0.1:18400 --stats $S --replan-steps 5 \
-    ${x:+--beyond $x} > $O/proxy-$n.log 2>&1 &
+    --beyond $x > $O/proxy-$n.log 2>&1 &
   PIDS="$PIDS $!"
 done
 trap 'kill $PIDS' EXIT

@@ -19,7 +19,7 @@ mkdir -p $O
 .venv/bin/python -m proxy.reference_upstream --port 18010 --chunk 10 --dim 7 --scale $SCALE > $O/upstream.log 2>&1 &
 UP=$!
 .venv/bin/python -m proxy.cli serve --port 18011 --upstream ws://127.0.0.1:18010 --stats $STATS \
-  --client libero-openpi --trace-dir $O/trace > $O/proxy.log 2>&1 &
+  --client libero-openpi --beyond none --trace-dir $O/trace > $O/proxy.log 2>&1 &
 PX=$!
 trap 'kill $UP $PX' EXIT
 sleep 10

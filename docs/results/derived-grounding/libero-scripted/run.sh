@@ -22,7 +22,7 @@ trap 'kill ${PIDS[@]}' EXIT
 serve() {  # port, then the proxy's own options
   local port=$1; shift
   .venv/bin/python -m proxy.cli serve --port $port --upstream ws://127.0.0.1:18300 --stats $O/stats.json \
-    --replan-steps 5 "$@" > $O/proxy-$port.log 2>&1 &
+    --replan-steps 5 --beyond none "$@" > $O/proxy-$port.log 2>&1 &
   PIDS+=($!)
 }
 serve 18301 --trace-dir $O/traces/oracle
