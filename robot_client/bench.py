@@ -133,6 +133,7 @@ def run(cfg: RobotBenchConfig) -> dict:
     from proxy.procs import ManagedProcess, free_port, start_proxy
     from sim_clients.benchmark import report
     from sim_clients.progress import bar
+    from sim_clients.provenance import provenance
 
     from .twin import arm_spec
 
@@ -141,6 +142,7 @@ def run(cfg: RobotBenchConfig) -> dict:
     if not 1 <= cfg.layouts <= T.LAYOUTS:
         raise RobotInputError(f"--layouts must be 1..{T.LAYOUTS}")
     cfg.out.mkdir(parents=True, exist_ok=True)
+    origin = provenance(stats=cfg.stats, checkpoint=cfg.checkpoint)   # as the run began
     model = cfg.out / "xarm6.xml"
     model.write_text(arm_spec(fingers=False).to_xml())
     port = free_port()
@@ -169,7 +171,7 @@ def run(cfg: RobotBenchConfig) -> dict:
                 records.append(r)
                 shown.update()
     results = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in cfg.__dict__.items()},
-               "wall_s": round(time.time() - started, 1), "axes": list(AXES.values()),
+               "wall_s": round(time.time() - started, 1), "axes": list(AXES.values()), "provenance": origin,
                "methods": report.collect(records, list(cfg.methods), [(c.name, AXES[c.axis]) for c in cells])}
     (cfg.out / "results.json").write_text(json.dumps(results))
     report.write(results, cfg.out)

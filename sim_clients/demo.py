@@ -3,8 +3,9 @@
 By default it runs the shipped learned network, v10 (``docs/results/visuomotor-v10/checkpoint``),
 with the statistics it was benchmarked with (``docs/results/visuomotor-v10/stats.json``, mined
 from ``reguide-sim record --tasks train --demos 50``): a small paired benchmark, bare against
-ReGuide, over a few cells of every axis, the backbone served by openpi's server and the proxy in
-front of it; then it prints the table. Nothing is recorded or trained.
+ReGuide (the paper's method, and the proxy's default, `METHODS`), over a few cells of every
+axis, the backbone served by openpi's server and the proxy in front of it; then it prints the
+table. Nothing is recorded or trained.
 
 ``python -m sim_clients.demo --backbone vinn`` is the older demo: it records a few training
 demonstrations, mines their statistics and builds the VINN stand-in from them (cached in
@@ -19,11 +20,15 @@ import sys
 import time
 from pathlib import Path
 
+from proxy.guidance.beyond import DEFAULT
+
 OUT = Path("out/demo")
 SHIPPED = Path(__file__).resolve().parent.parent / "docs" / "results" / "visuomotor-v10"
 CELLS = {"visuomotor": "O4,O7,A1,A3,B3,B4,C1,C4,D1,D3", "vinn": "O2,O7,A1,A3,B2,B3,C1,C2,D1,D3"}
 """Two cells of every axis; for v10, cells where guidance wins and cells where it does not."""
 TRIALS = {"visuomotor": 4, "vinn": 3}
+METHODS = ("bare", "reguide", "reguide:" + "+".join(sorted(DEFAULT)))
+"""The bare backbone, the paper's method and the proxy's default (`proxy.guidance.beyond.DEFAULT`)."""
 DEMOS_PER_TASK = 10
 DATA_VERSION = "5"
 """Bumped whenever the demonstrator, the scenes or the statistics file change, so that a stale
@@ -87,10 +92,11 @@ def main(argv: list[str] | None = None) -> int:
         _say("[1/3] VINN from fresh demonstrations (cached in out/demo/)")
         checkpoint, stats = _vinn_inputs()
     _say(f"[2/3] paired benchmark: cells {cells}, {trials} trials each, bare {args.backbone} against {args.backbone} "
-         "through ReGuide (backbone served by openpi's server, the proxy in front of it)")
+         f"through ReGuide, the paper's method ({METHODS[1]}) and the proxy's default ({METHODS[2]}); the backbone "
+         "served by openpi's server, the proxy in front of it")
     out = OUT / f"bench-{args.backbone}"
     results = run(BenchConfig(checkpoint=checkpoint, stats=stats, backbone=args.backbone, cells=cells, trials=trials,
-                              workers=2, out=out))
+                              methods=METHODS, workers=2, out=out))
     path = report.write(results, out)
     _say(f"[3/3] report: {path} (figures beside it); done in {time.time() - start:.0f} s\n")
     text = path.read_text()

@@ -162,7 +162,7 @@ def test_a_bad_scene_or_calibration_file_is_refused_naming_what_is_wrong(tmp_pat
 def test_the_robot_protocol_bench_takes_the_simulated_benchs_guided_methods():
     from robot_client.bench import _proxy_flags
 
-    assert _proxy_flags(("bare", "reguide", "reguide:X1+X2+X3")) == {"reguide": [],
+    assert _proxy_flags(("bare", "reguide", "reguide:X1+X2+X3")) == {"reguide": ["--beyond", "none"],   # the paper's
                                                                     "reguide:X1+X2+X3": ["--beyond", "X1,X2,X3"]}
     for bad in ("reguide:zero", "reguide:perception", "reguide:X9", "guided"):
         with pytest.raises(ValueError, match="--methods"):

@@ -6,7 +6,7 @@ the benchmark's ``reguide`` is always the paper-exact method, ``reguide:X1`` nam
 X1 grasp-height gate (`gate.Gate`): after an approach hand-back, a close command of the policy
    over the instructed object but above the demonstrated close-height band is held open while
    the hand descends into the band along the policy's own lateral motion, and until the grasp
-   the descent keeps over the band's lower end.
+   the descent keeps over the table.
 X2 hand-back retry (`target.retry_target`): the approach transport that follows a hand-back of
    the same stage (a no-progress certificate, S7) goes to the other demonstrated altitude over
    the same grasp point, not to the configuration that made no progress.
