@@ -278,22 +278,31 @@ def _lifted(stats, config):
     return engine
 
 
+OVER_DISH_2 = np.array([-0.2, 0.25, 0.15])   # the hand, the box 3 cm under it, over dish_2 (a rival)
+
+
+def _carry_causes(stats, beyond, goals):
+    """For each named goal, the cause of the first transport of a carry over dish_2 whose
+    chunks head there (3 replans), or None."""
+    config = GuidanceConfig(profile=PROFILE, beyond=Beyond.parse(beyond))
+    causes = {}
+    for name, goal in goals.items():
+        engine, causes[name] = _lifted(stats, config), None
+        for _ in range(3):
+            assert engine.observe(_carry_side(OVER_DISH_2)).query
+            d = engine.on_chunk(_toward(engine, OVER_DISH_2, goal))
+            if d.info["mode"] == "transport":
+                causes[name] = d.info["cause"]
+                break
+    return causes
+
+
 @pytest.mark.parametrize("beyond", ["", "X3"])
 def test_X3_dwelling_needs_the_predicted_position_to_stay_yet_a_habitual_carry_still_fires(stats, beyond):
     """Over dish_2 (a rival destination), a chunk that carries the box on beyond it (the LIBERO
     transit case: a bottle passing over the bowl) is a dwelling for the paper (S5 at once) and
     none under X3; a chunk that stays over dish_2 (a habitual carry) is one for both."""
-    config = GuidanceConfig(profile=PROFILE, beyond=Beyond.parse(beyond))
-    over = np.array([-0.2, 0.25, 0.15])   # the box (3 cm under the hand) over dish_2
-    causes = {}
-    for name, goal in (("transit", (-0.55, -0.05, 0.15)), ("habitual", (-0.2, 0.25, 0.12))):
-        engine, causes[name] = _lifted(stats, config), None
-        for _ in range(3):
-            assert engine.observe(_carry_side(over)).query
-            d = engine.on_chunk(_toward(engine, over, goal))
-            if d.info["mode"] == "transport":
-                causes[name] = d.info["cause"]
-                break
+    causes = _carry_causes(stats, beyond, {"transit": (-0.55, -0.05, 0.15), "habitual": (-0.2, 0.25, 0.12)})
     assert "dwells at dish_2 (S5)" in causes["habitual"]
     if beyond:
         assert causes["transit"] is None
@@ -307,19 +316,9 @@ def test_X4_a_carry_on_its_way_to_the_instructed_destination_does_not_dwell_yet_
     the box 4 cm toward dish_1 (instructed) keeps its predicted position over dish_2, so the
     paper and X3 read a dwelling (S5 at once); under X4 it is on its way, no verdict. A chunk
     that stays over dish_2 (a habitual carry) fires for all three."""
-    config = GuidanceConfig(profile=PROFILE, beyond=Beyond.parse(beyond))
-    over = np.array([-0.2, 0.25, 0.15])   # the box (3 cm under the hand) over dish_2
-    onward = over + [0.04, 0.0, 0.0]      # still over dish_2's footprint (x -0.28..-0.12), nearer dish_1
-    causes = {}
-    for name, goal in (("onward", onward), ("habitual", (-0.2, 0.25, 0.12))):
-        engine, causes[name] = _lifted(stats, config), None
-        assert engine.gains.s_carry < 0.04
-        for _ in range(3):
-            assert engine.observe(_carry_side(over)).query
-            d = engine.on_chunk(_toward(engine, over, goal))
-            if d.info["mode"] == "transport":
-                causes[name] = d.info["cause"]
-                break
+    onward = OVER_DISH_2 + [0.04, 0.0, 0.0]   # still over dish_2's footprint (x -0.28..-0.12), nearer dish_1
+    assert _lifted(stats, GuidanceConfig(profile=PROFILE)).gains.s_carry < 0.04   # more than a carry step
+    causes = _carry_causes(stats, beyond, {"onward": onward, "habitual": (-0.2, 0.25, 0.12)})
     assert "dwells at dish_2 (S5)" in causes["habitual"]
     if beyond == "X4":
         assert causes["onward"] is None
