@@ -92,8 +92,6 @@ def proxy_flags(method: str) -> list[str]:
     parts = variant.split("+")   # zero, replace=MODE, ablation ids and beyond-paper ids, in any order
     client = ["--client", "reguide-sim"] if ZERO in parts else []   # the proxy derives the side channel
     parts = [p for p in parts if p != ZERO]
-    if not parts:
-        return client + paper
     replace = [p.split("=", 1)[1] for p in parts if p.startswith("replace=")]
     beyond = [p for p in parts if p.upper().startswith("X")]
     ablation = [p for p in parts if p not in beyond and not p.startswith("replace=")]
