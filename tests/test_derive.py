@@ -627,6 +627,14 @@ def test_a_pushed_object_moves_with_the_hand_in_contact_and_not_otherwise():
     assert pushed_along(pos, half, high, high + [0.0, 0.03, 0.0]) is None        # above its top
 
 
+def _tool(tcp, yaw: float = 0.0) -> np.ndarray:
+    """A tool pose at `tcp`, turned by `yaw` about the vertical."""
+    tool = np.eye(4)
+    c, s = np.cos(yaw), np.sin(yaw)
+    tool[:2, :2], tool[:3, 3] = [[c, -s], [s, c]], tcp
+    return tool
+
+
 def test_a_fresh_view_moves_an_object_fitted_again_as_its_type_to_an_unlabelled_instance():
     """The resolution fitted an unlabelled segment again as the instruction's type (the pushed
     block); a later view finds it unlabelled again: the estimate moves to it (within the gate),
@@ -644,10 +652,10 @@ def test_a_fresh_view_moves_an_object_fitted_again_as_its_type_to_an_unlabelled_
     scene = Scene([found("unknown_1", "block", 0.0, 0.1), found("jar_1", "jar", 0.2, 0.1)], (push,),
                   [("unknown_1", "zone_1/zone")])
     tcp = np.array([0.0, 0.07, 0.015])   # pushing it: beside its front face
-    scene.update([found("unknown_1", UNKNOWN, 0.0, 0.13), found("jar_1", "jar", 0.2, 0.1)], tcp)
+    scene.update([found("unknown_1", UNKNOWN, 0.0, 0.13), found("jar_1", "jar", 0.2, 0.1)], _tool(tcp))
     assert np.allclose(scene.found["unknown_1"].pos[:2], [0.0, 0.13])
     over_jar = np.array([0.2, 0.1, 0.06])
-    scene.update([found("jar_1", "jar", 0.23, 0.1)], over_jar)
+    scene.update([found("jar_1", "jar", 0.23, 0.1)], _tool(over_jar))
     assert np.allclose(scene.found["jar_1"].pos[:2], [0.2, 0.1])
 
 
@@ -832,7 +840,8 @@ def test_a_grasp_that_missed_is_let_go_once_the_hand_has_lifted():
         for z, opening in ((0.07, 0.08), (0.06, 0.08), (0.06, 0.03)):   # down to it, open, then closed
             tool[:3, 3] = (0.0, 0.0, z)
             scene.carry(tool, opening)
-            assert not scene.wants_view(tool[:3, 3])
+            # closed on it but not lifted: the views that re-anchor its offset (a test of their own)
+            assert scene.wants_view(tool[:3, 3]) == (scene.hold is not None)
         assert scene.hold is not None and scene.hold.name == "can-1"
         tool[:3, 3] = (0.0, 0.0, 0.09)   # lifted a little: not yet
         scene.carry(tool, 0.03)
@@ -840,10 +849,41 @@ def test_a_grasp_that_missed_is_let_go_once_the_hand_has_lifted():
         tool[:3, 3] = (0.0, 0.0, 0.15)   # lifted past the check: one view, asked for once
         scene.carry(tool, 0.03)
         assert scene.wants_view(tool[:3, 3]) and not scene.wants_view(tool[:3, 3])
-        scene.update([found(seen_at)], tool[:3, 3])
+        scene.update([found(seen_at)], tool.copy())
         assert (scene.hold is None) == missed
         if missed:
             assert abs(scene.found["can-1"].pos[0] - seen_at) < 1e-9 and seen_at <= MISSED
         else:   # still held: it moves with the hand
             scene.carry(tool, 0.03)
             assert scene.found["can-1"].pos[2] > 0.1
+
+
+def test_a_held_object_that_still_rests_takes_its_offset_in_the_hand_from_a_fresh_view():
+    """A rim grasp drags the bowl while the fingers close: the derivation took it for held at its
+    old rest, so a view while the hand has not lifted it yet (within RESTING of the grasp height)
+    re-anchors the offset, and the lifted bowl is carried where it truly hangs. A view of the hand
+    lifted past RESTING, or one that finds no bowl within the gate, leaves the offset as it was."""
+    import perception.monocular as mono
+    from perception.refine import GATES
+    from proxy.derive.stage import RESTING, Scene
+
+    def bowl(x: float) -> mono.Found:
+        return mono.Found("bowl-1", "bowl", "object", np.array([x, 0.0, 0.024]), 0.0, Solid((0.059, 0.059, 0.024)),
+                          0.9, True, np.full(3, 0.1), 900)
+
+    scene = Scene([bowl(0.0)], (), [])
+    rim = np.array([0.087, 0.0, 0.005])   # at the far rim
+    for opening in (0.08, 0.08, 0.03):
+        scene.carry(_tool(rim, 0.3), opening)
+    assert scene.hold is not None and scene.resting(rim) and scene.wants_view(rim)
+    scene.update([bowl(0.025)], _tool(rim, 0.3))   # the view: dragged 2.5 cm toward the hand
+    assert np.allclose(scene.found["bowl-1"].pos[:2], [0.025, 0.0]) and np.allclose(scene.hold.rest[:2], [0.025, 0.0])
+    up = rim + [0.0, 0.0, 0.15]
+    scene.carry(_tool(up, 0.3), 0.03)
+    assert np.allclose(scene.found["bowl-1"].pos, [0.025, 0.0, 0.174])
+    lifted = rim + [0.0, 0.0, RESTING + 0.005]
+    assert not scene.resting(up) and not scene.resting(lifted)
+    offset = scene.hold.offset.copy()
+    scene.update([bowl(0.05)], _tool(lifted, 0.3))             # the hand had lifted it: not re-anchored
+    scene.update([bowl(0.025 + GATES["object"] + 0.01)], _tool(rim, 0.3))   # resting, but none in the gate
+    assert np.allclose(scene.hold.offset, offset)

@@ -16,9 +16,11 @@ the scene is registered:
    every `RETRY_EVERY` observations); afterwards the held object moves with the tool
    (`perception.track.Reach`, `lets_go`; once the hand has lifted it, a fresh registration that
    still finds it where it rested, within `MISSED`, says the grasp missed), and after the hand
-   lets go, or while it is near an object it does not hold, the base image is registered again in the background, its
-   result taken at a later observation (each instance moves to the nearest instance of its
-   label found within the gate `perception.refine.GATES`, unless the hand is over it);
+   lets go, or while it is near an object it does not hold, or has closed on one and not lifted
+   it (`RESTING`), the base image is registered again in the background, its result taken at a
+   later observation (each instance moves to the nearest instance of its label found within the
+   gate `perception.refine.GATES`, unless the hand was over it; a held object that still rests
+   takes its offset in the hand anew);
 5. the `SideChannel`: every instance an entity (its box from its solid and yaw, its shape
    descriptor; a fixture's destination areas from the statistics' fixture geometry), the
    clauses naming them, ``step`` counted in control steps.
@@ -58,6 +60,13 @@ registration that still finds an instance of its label this near where it rested
 missed: the fingers closed beside it or over it. A held object seen from the base camera is
 registered standing on the table, so it comes out farther from its rest than this by about its
 lift, and partly cut out with the hand."""
+RESTING = 0.02
+"""[m] A hand that has closed on an object and whose TCP is within this of its height at the
+grasp has not lifted it: the object still stands on the table, where a base view registers it
+truly. Such a view gives the held object its offset in the hand anew: a rim grasp of a bowl
+drags it 2-3 cm while the fingers close, and an offset taken from where it rested before would
+carry that error to the destination (v10 on A3: the bowl held 3.5 cm off its estimate, hung on
+the drawer's wall)."""
 RETRY_EVERY = 10
 """An episode whose registration found no referent tries again after this many observations
 (the hand may have hidden it); in between its observations pass through, saying why."""
@@ -110,10 +119,22 @@ class Scene:
 
     def wants_view(self, tcp: np.ndarray) -> bool:
         """A fresh registration is due: the hand has just let go, or it has lifted what it holds
-        (once: did the grasp miss?), or it is near an object it does not hold and the last one is
-        `REREGISTER_EVERY` observations old."""
-        return (self.look or self._lift_check(tcp)
+        (once: did the grasp miss?), or it has closed on one it has not lifted yet (`resting`: at
+        every observation, the drag goes on), or it is near an object it does not hold and the
+        last one is `REREGISTER_EVERY` observations old."""
+        return (self.look or self._lift_check(tcp) or self.resting(tcp)
                 or (self.hold is None and self.since_view >= REREGISTER_EVERY and self.near(tcp)))
+
+    def resting(self, tcp: np.ndarray) -> bool:
+        """The held object still stands where a base view sees it: the lift check has not run and
+        the TCP is within `RESTING` of its grasp height."""
+        h = self.hold
+        return h is not None and h.rest is not None and tcp[2] <= h.grasp_z + RESTING
+
+    @staticmethod
+    def _over(f: Found, tcp: np.ndarray) -> bool:
+        """The TCP is over `f`'s footprint grown by `perception.track.OVER`: the hand hides it."""
+        return bool(np.all(np.abs(tcp[:2] - f.pos[:2]) <= np.asarray(f.solid.half[:2]) + OVER))
 
     def _lift_check(self, tcp: np.ndarray) -> bool:
         h = self.hold
@@ -132,11 +153,20 @@ class Scene:
                 return True
         return False
 
-    def update(self, found: list[Found], tcp: np.ndarray) -> None:
-        """A fresh registration: each instance (not held, not under the hand unless pushed) moves to the
-        nearest of its label within its gate (an object, where none has its label, to the nearest
-        instance of none)."""
+    def update(self, found: list[Found], tool: np.ndarray) -> None:
+        """A fresh registration, of a view taken with the tool at `tool` (4 x 4): each instance
+        (not held, not under the hand unless pushed) moves to the nearest of its label within its
+        gate (an object, where none has its label, to the nearest instance of none); a held object
+        that was still `resting` takes the instance so found and its offset in the hand from it."""
+        tcp, rot = tool[:3, 3], tool[:3, :3]
         held = self.hold.name if self.hold is not None else None
+        if held is not None and self.checking is None and self.resting(tcp):
+            f, h = self.found[held], self.hold
+            g = self._match(f, found)
+            if g is not None:
+                h.offset, h.rest = rot.T @ (g.pos - tcp), g.pos.copy()
+                h.dyaw = g.yaw - math.atan2(rot[1, 0], rot[0, 0])
+                self.found[held] = replace(f, pos=g.pos, yaw=g.yaw)
         rest, self.checking = self.checking, None
         if held is not None and rest is not None:   # the view of the lift check
             f = self.found[held]
@@ -146,18 +176,24 @@ class Scene:
                 g = min(near, key=lambda g: float(np.linalg.norm(g.pos[:2] - rest[:2])))
                 self.found[held], self.hold, held = replace(f, pos=g.pos, yaw=g.yaw), None, None
         for name, f in list(self.found.items()):
-            half = np.asarray(f.solid.half)
-            over = name not in self.pushed and bool(np.all(np.abs(tcp[:2] - f.pos[:2]) <= half[:2] + OVER))
-            if name == held or over:   # a pushed object stays in view beside the hand, the fit counting it hidden
+            # a pushed object stays in view beside the hand, the fit counting it hidden
+            if name == held or (name not in self.pushed and self._over(f, tcp)):
                 continue
-            # an object the resolution fitted again as its type may come out of a fresh registration unlabelled
-            same = ([g for g in found if g.label == f.label]
-                    or [g for g in found if g.label == UNKNOWN and f.kind == "object"])
-            if not same:
-                continue
-            g = min(same, key=lambda g: float(np.linalg.norm(g.pos[:2] - f.pos[:2])))
-            if float(np.linalg.norm(g.pos[:2] - f.pos[:2])) <= GATES[f.kind]:
+            g = self._match(f, found)
+            if g is not None:
                 self.found[name] = replace(f, pos=g.pos, yaw=g.yaw)
+
+    @staticmethod
+    def _match(f: Found, found: list[Found]) -> Found | None:
+        """The instance of a fresh registration `f` moves to: the nearest of its label within its
+        gate (`GATES`); an object the resolution fitted again as its type may come out of a fresh
+        registration unlabelled, so for an object where none has its label, the nearest of none."""
+        same = ([g for g in found if g.label == f.label]
+                or [g for g in found if g.label == UNKNOWN and f.kind == "object"])
+        if not same:
+            return None
+        g = min(same, key=lambda g: float(np.linalg.norm(g.pos[:2] - f.pos[:2])))
+        return g if float(np.linalg.norm(g.pos[:2] - f.pos[:2])) <= GATES[f.kind] else None
 
 
 class Derivation:
@@ -177,6 +213,7 @@ class Derivation:
         self.requests = 0          # observations of this episode
         self._parsed: dict[str, tuple[ParsedClause, ...] | GroundingError] = {}
         self._view: asyncio.Future | None = None   # a registration in the background
+        self._view_tool = np.eye(4)                 # the tool pose when its image was taken
         self._failed: str | None = None             # why this episode's registration gave no scene
         self._failed_at = 0                         # at which observation of the episode
         self._last: SideChannel | None = None       # the side channel derived last
@@ -258,13 +295,14 @@ class Derivation:
         if self._view is not None and self._view.done():
             view, self._view = self._view, None
             if not view.cancelled() and view.exception() is None:
-                scene.update(view.result(), pos)
+                scene.update(view.result(), self._view_tool)
         scene.carry(tool, opening)
         scene.since_view += 1
         image = obs.get(self.profile.cameras["base"].key)
         if self._view is None and isinstance(image, np.ndarray) and image.ndim == 3 and scene.wants_view(pos):
             image = self.profile.image("base", image)
             self._view = self.workers.register(image, self.camera, self.plane, (tool, self.profile.hand_box))
+            self._view_tool = tool
             scene.since_view, scene.look = 0, False
         return Ready(self._side(pos, rot, opening))
 
