@@ -2,9 +2,10 @@
 referents among what it found.
 
 `register_image`: the fitted segmenter's segments (`segmenter`), each placed on the support
-plane by the silhouette of its label's declared solid (`silhouette.fit`): an object of a colour
-fitted to its own colour's pixels (`segmenter.colour_mask`), a pale one or a fixture to the
-network's painting and corrected by the residual the demonstrations show for that label. A
+plane by the silhouette of its label's declared solid (`silhouette.fit`): an object fitted to
+its own pixels (`segmenter.colour_mask`: its colour's, or a pale one's told from what surrounds
+it), a fixture, or a pale object that does not stand out from the table, to the network's
+painting and corrected by the residual the demonstrations show for that label. A
 segment its label's solid does not explain (the silhouette overlaps it by less than `FIT_IOU`),
 or of a colour no label explains, is an object of no known type: the candidates for an unseen
 object. It is placed at a size of its own, measured from its colour's pixels and its faces
@@ -172,8 +173,9 @@ def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
     label = model.labels.get(seg.label)
     coloured = colour_mask(rgb, seg)   # the image's own edges, where the segment has a colour (else its painting)
     if label is not None:
-        # an object of a colour: its solid fitted to the image's own edges (the network's painting, and so the
-        # residual its painting leaves, not used); a pale one, or a fixture: to the painting, with the residual
+        # an object: its solid fitted to the image's own edges (the network's painting, and so the residual its
+        # painting leaves, not used); a fixture, or a pale object that does not stand out: to the painting, with
+        # the residual
         mask = coloured if label.kind == "object" else seg.mask
         own = mask is not seg.mask
         placed = fit(camera, mask, label.solid, plane, hidden=hidden & ~mask)

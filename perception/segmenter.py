@@ -57,7 +57,13 @@ COLOUR_GROW, COLOUR_PART, COLOUR_KEEP, MIN_SATURATION = 3, 0.2, 0.5, 0.25
 """`colour_mask`: [px] how far past the network's segment its colour is looked for; a part of the
 colour's pixels is kept where it holds at least this share of the segment's pixels that the
 largest part holds; the colour's mask is kept where it overlaps the segment by at least this;
-a colour less saturated than this keeps the network's mask."""
+a colour less saturated than this is told from what surrounds it by its chromaticity instead
+(`PALE_RING`, `PALE_CONTRAST`)."""
+PALE_RING, PALE_CONTRAST = 6, 0.3
+"""`colour_mask` of a pale object (white, grey, black): [px] the width of the ring around its
+segment (past `COLOUR_GROW`) whose median colour is what surrounds it; the least distance (RGB
+in [0, 1]) between its colour and that one for its pixels to be told apart from it, else it keeps
+the network's mask (a white mug on a pale table)."""
 MIN_SEGMENT = 12
 """[px] A segment smaller than this (at the image's size) is dropped."""
 SIZE = 112
@@ -420,21 +426,42 @@ def saturation(colour: np.ndarray) -> np.ndarray:
     return (top - colour.min(axis=-1)) / np.maximum(top, 1e-6)
 
 
+def chromaticity(colour: np.ndarray) -> np.ndarray:
+    """RGB colours (..., 3) divided by their sum: what is left of a colour under another shading."""
+    return colour / np.maximum(colour.sum(axis=-1, keepdims=True), 1e-3)
+
+
 def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
     """An object's pixels from its colour: those within `COLOUR_GROW` px of the segment that
-    are its surface's (`same_surface` with its median colour), in the connected parts the
-    segment holds. The network paints a grid of 4 px, rounded at the corners, and a solid fitted
-    to that painting is off by a residual that depends on where the object stands; an unseen
-    object's measured size (`silhouette.measure`) needs the image's own edges too. A segment of
-    too pale a colour (saturation under `MIN_SATURATION`: white, grey, black, the colours of a
-    table too) or whose colour pixels overlap it by less than `COLOUR_KEEP` keeps the network's
-    mask."""
+    are its surface's, in the connected parts the segment holds. The network paints a grid of
+    4 px, rounded at the corners, and a solid fitted to that painting is off by a residual that
+    depends on where the object stands and on the scene around it (the white carton 1 cm off on
+    another host's table); an unseen object's measured size (`silhouette.measure`) needs the
+    image's own edges too.
+
+    A surface of a colour (saturation at least `MIN_SATURATION`) is `same_surface` as the
+    segment's median colour. A pale one (white, grey, black) is not told from a table by
+    saturation, and its shaded faces are darker, not another hue: its pixels are those whose
+    chromaticity is nearer its own than that of what surrounds it (the `PALE_RING` around the
+    segment), where its colour stands out from that by `PALE_CONTRAST`. A pale segment that does
+    not stand out, or whose pixels so found overlap it by less than `COLOUR_KEEP`, keeps the
+    network's mask."""
     c = np.asarray(seg.colour, float)
-    if saturation(c) < MIN_SATURATION:
-        return seg.mask
     window = ndimage.binary_dilation(seg.mask, iterations=COLOUR_GROW)
+    pixels = rgb[window].astype(float) / 255.0
     alike = np.zeros_like(seg.mask)
-    alike[window] = same_surface(rgb[window].astype(float) / 255.0, c)
+    if saturation(c) >= MIN_SATURATION:
+        alike[window] = same_surface(pixels, c)
+    else:
+        ring = ndimage.binary_dilation(window, iterations=PALE_RING) & ~window
+        if not ring.any():
+            return seg.mask
+        around = np.median(rgb[ring], axis=0) / 255.0
+        if np.linalg.norm(c - around) < PALE_CONTRAST:
+            return seg.mask
+        hue = chromaticity(pixels)
+        alike[window] = (np.linalg.norm(hue - chromaticity(c), axis=-1)
+                         < np.linalg.norm(hue - chromaticity(around), axis=-1))
     alike = ndimage.binary_fill_holes(ndimage.binary_opening(alike))
     labelled, count = ndimage.label(alike, structure=np.ones((3, 3)))
     if count == 0:

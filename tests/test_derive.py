@@ -358,15 +358,16 @@ def test_the_row_span_silhouette_is_the_hull_silhouette():
             assert hull.any() and np.array_equal(silhouette_rows(cam, centre, yaw, solid, cols, rows), hull)
 
 
-def _painted_box(cam, centre, yaw, solid, top=(250, 220, 30), front=(215, 190, 25)):
+def _painted_box(cam, centre, yaw, solid, top=(250, 220, 30), front=(215, 190, 25), table=(0, 0, 0)):
     """An image of a box standing at `centre`: its top face lit (`top`), the faces below it
-    darker (`front`), on a black table; and its silhouette."""
+    darker (`front`), on a table (black unless `table` says); and its silhouette."""
     vv, uu = np.mgrid[0:cam.height, 0:cam.width]
     grid = (uu.ravel() + 0.5, vv.ravel() + 0.5)
     whole = silhouette(cam, centre, yaw, solid, grid).reshape(vv.shape)
     lid = Solid((solid.half[0], solid.half[1], 1e-5))
     lit = silhouette(cam, centre + [0, 0, solid.half[2]], yaw, lid, grid).reshape(vv.shape)
     rgb = np.zeros((*vv.shape, 3), np.uint8)
+    rgb[:] = table
     rgb[whole] = front
     rgb[lit] = top
     return rgb, whole
@@ -424,13 +425,15 @@ def test_an_unseen_box_is_measured_from_its_faces_and_its_colour():
             blind = measure(cam, mask, plane)
             assert blind.half[0] == blind.half[1]   # no image: its depth taken equal to its width
     grey = Segment(UNKNOWN, rough, int(rough.sum()), np.full(3, 0.8), 0.4)
-    assert colour_mask(rgb, grey) is rough   # too pale to tell from a table by colour: the network's mask
+    assert colour_mask(np.full_like(rgb, 190), grey) is rough   # pale on a pale table: the network's mask
 
 
-def test_an_object_of_a_colour_is_fitted_to_its_colour_and_a_pale_one_to_the_painting():
+def test_an_object_is_fitted_to_its_own_pixels_and_a_pale_one_on_a_pale_table_to_the_painting():
     """A labelled object of a colour is placed by its solid fitted to its own colour's pixels,
-    where the network's rough painting (and the residual that painting leaves) is not used; a
-    pale one is fitted to the painting and corrected by its label's residual."""
+    where the network's rough painting (and the residual that painting leaves) is not used; so is
+    a white one on a brown table, its shaded face included (a darker white, told from the table by
+    its chromaticity); a pale one on a pale table is fitted to the painting and corrected by its
+    label's residual."""
     from scipy import ndimage
 
     import perception.monocular as mono
@@ -446,8 +449,11 @@ def test_an_object_of_a_colour_is_fitted_to_its_colour_and_a_pale_one_to_the_pai
     class Model:
         labels = {"bottle": Label("bottle", "object", solid, (0.02, -0.02))}
 
+    white, _ = _painted_box(cam, centre, 0.0, solid, top=(235, 235, 228), front=(135, 135, 130), table=(150, 100, 60))
+    pale, _ = _painted_box(cam, centre, 0.0, solid, top=(205, 205, 205), front=(195, 195, 195), table=(190, 190, 185))
     for colour, image, residual_used in ((np.array([0.4, 0.05, 0.1]), red, False),
-                                         (np.full(3, 0.5), np.where(whole[..., None], 128, 0).astype(np.uint8), True)):
+                                         (np.array([0.6, 0.6, 0.58]), white, False),
+                                         (np.full(3, 0.78), pale, True)):
         seg = Segment("bottle", rough, int(rough.sum()), colour, 0.9, "bottle")
         label, _, pos, *_ = mono._place(seg, cam, Plane(0.0, 0.0, 0.0), Model(), np.zeros_like(whole), image)
         assert label == "bottle"
