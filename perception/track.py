@@ -137,6 +137,8 @@ class Hold:
     rest: np.ndarray | None
     grasp_z: float
     grasp_xy: np.ndarray | None = None   # where the TCP was, seen from above, at the grasp
+    beside: tuple[str, ...] = ()         # other objects whose grasp box held the TCP then (the hand may hold one)
+    tool: np.ndarray | None = None       # the tool pose (4 x 4) when the offset was taken
 
 
 def lifted(hold: Hold, tcp: np.ndarray, height: float) -> bool:

@@ -893,3 +893,39 @@ def test_a_held_object_that_still_rests_takes_its_offset_in_the_hand_from_a_fres
     scene.update([bowl(0.05)], _tool(lifted, 0.3))             # the hand had lifted it: not re-anchored
     scene.update([bowl(0.025 + GATES["object"] + 0.01)], _tool(rim, 0.3))   # resting, but none in the gate
     assert np.allclose(scene.hold.offset, offset)
+
+
+def test_a_close_within_reach_of_two_objects_holds_the_instructed_one_until_the_lift_check_says_otherwise():
+    """The fingers close at a bowl's rim beside a box, the TCP within both grasp boxes: the
+    derivation takes the instructed bowl for held (taking the box would read as a wrong binding
+    while the policy carries the bowl). Once the hand has lifted, the lift check's view decides: a
+    bowl seen where it rested while the box is not says the hand holds the box, at its offset in
+    the hand from the grasp; both still where they rested says it holds nothing."""
+    from perception.language import ParsedClause, Phrase
+    from perception.monocular import Found
+    from proxy.derive.stage import Scene
+
+    def found(name, label, x, half):
+        return Found(name, label, "object", np.array([x, 0.0, half[2]]), 0.0, Solid(half), 0.9, True, np.ones(3), 400)
+
+    bowl, box = (0.059, 0.059, 0.024), (0.035, 0.02, 0.025)
+    put = ParsedClause(Phrase("the bowl", "bowl", "bowl"), Phrase("the drawer", "drawer", "drawer"), "in")
+    rim = np.array([0.084, 0.0, 0.005])   # 2.5 cm past the bowl's footprint, 2.4 cm short of the box's
+    for box_left in (False, True):
+        scene = Scene([found("box-1", "cheese_box", 0.143, box), found("bowl-1", "bowl", 0.0, bowl)], (put,),
+                      [("bowl-1", "drawer-1")])
+        for opening in (0.06, 0.06, 0.04):   # the box's grasp box first, the bowl's too, then the close
+            scene.carry(_tool(rim), opening)
+        assert scene.hold is not None and scene.hold.name == "bowl-1" and scene.hold.beside == ("box-1",)
+        up = rim + [0.0, 0.0, 0.12]
+        scene.carry(_tool(up), 0.04)
+        assert scene.wants_view(up)
+        seen = [found("bowl-1", "bowl", 0.0, bowl)] + ([] if box_left else [found("box-1", "cheese_box", 0.143, box)])
+        scene.update(seen, _tool(up))
+        if box_left:   # the box left with the hand: held at its offset from the grasp
+            assert scene.hold is not None and scene.hold.name == "box-1"
+            scene.carry(_tool(up), 0.04)
+            assert np.allclose(scene.found["box-1"].pos, [0.143, 0.0, 0.145])
+        else:
+            assert scene.hold is None
+        assert np.allclose(scene.found["bowl-1"].pos[:2], [0.0, 0.0])

@@ -41,7 +41,7 @@ from perception.monocular import Found
 from perception.refine import GATES
 from perception.segment import Plane
 from perception.segmenter import UNKNOWN
-from perception.track import NEAR, OVER, Hold, Reach, lets_go, lifted, pushed_along, turned_half
+from perception.track import NEAR, OVER, Hold, Reach, in_grasp_box, lets_go, lifted, pushed_along, turned_half
 from stats.model import Clause
 from stats.schema import Shape, Stats
 
@@ -80,6 +80,7 @@ class Scene:
         self.found = {f.name: f for f in found}
         self.clauses, self.referents = clauses, referents
         self.pushed = {o for (o, _), c in zip(referents, clauses) if c.relation == "push_toward"}
+        self.instructed = {o for o, _ in referents} - self.pushed
         self.hold: Hold | None = None
         self.reach = Reach()
         self.since_view = 0
@@ -108,13 +109,17 @@ class Scene:
             f = self.found[h.name]
             self.found[h.name] = replace(f, pos=tcp + rot @ h.offset, yaw=hand_yaw + h.dyaw)
             return
-        for f in self.found.values():
-            if f.kind != "object" or f.name in self.pushed:
-                continue
+        graspable = [f for f in self.found.values() if f.kind == "object" and f.name not in self.pushed]
+        for f in graspable:
             half = np.asarray(f.solid.half)
             if self.reach.grasps(f.name, tcp, opening, f.pos, turned_half(half, f.yaw), 2 * min(half[0], half[1])):
+                within = [g for g in graspable
+                          if g is f or in_grasp_box(tcp, g.pos, turned_half(np.asarray(g.solid.half), g.yaw))]
+                # the fingers closed where they could hold either: an instructed object first (the lift check decides)
+                f = next((g for g in within if g.name in self.instructed), f)
                 self.hold = Hold(f.name, rot.T @ (f.pos - tcp), f.yaw - hand_yaw, opening, f.pos.copy(),
-                                 float(tcp[2]), tcp[:2].copy())
+                                 float(tcp[2]), tcp[:2].copy(), tuple(g.name for g in within if g is not f),
+                                 tool.copy())
                 return
 
     def wants_view(self, tcp: np.ndarray) -> bool:
@@ -164,17 +169,17 @@ class Scene:
             f, h = self.found[held], self.hold
             g = self._match(f, found)
             if g is not None:
-                h.offset, h.rest = rot.T @ (g.pos - tcp), g.pos.copy()
+                h.offset, h.rest, h.tool = rot.T @ (g.pos - tcp), g.pos.copy(), tool.copy()
                 h.dyaw = g.yaw - math.atan2(rot[1, 0], rot[0, 0])
                 self.found[held] = replace(f, pos=g.pos, yaw=g.yaw)
         rest, self.checking = self.checking, None
         if held is not None and rest is not None:   # the view of the lift check
             f = self.found[held]
-            same = [g for g in found if g.label == f.label or (g.label == UNKNOWN and f.kind == "object")]
-            near = [g for g in same if float(np.linalg.norm(g.pos[:2] - rest[:2])) <= MISSED]
-            if near:   # still where it rested: the grasp missed, and the hand holds nothing
-                g = min(near, key=lambda g: float(np.linalg.norm(g.pos[:2] - rest[:2])))
-                self.found[held], self.hold, held = replace(f, pos=g.pos, yaw=g.yaw), None, None
+            g = self._still(f, rest, found)
+            if g is not None:   # still where it rested: the grasp missed it
+                self.found[held] = replace(f, pos=g.pos, yaw=g.yaw)
+                self.hold = self._beside(self.hold, found)
+                held = self.hold.name if self.hold is not None else None
         for name, f in list(self.found.items()):
             # a pushed object stays in view beside the hand, the fit counting it hidden
             if name == held or (name not in self.pushed and self._over(f, tcp)):
@@ -182,6 +187,28 @@ class Scene:
             g = self._match(f, found)
             if g is not None:
                 self.found[name] = replace(f, pos=g.pos, yaw=g.yaw)
+
+    @staticmethod
+    def _still(f: Found, rest: np.ndarray, found: list[Found]) -> Found | None:
+        """The instance of a fresh registration that shows `f` still within `MISSED` of `rest`."""
+        same = [g for g in found if g.label == f.label or (g.label == UNKNOWN and f.kind == "object")]
+        near = [g for g in same if float(np.linalg.norm(g.pos[:2] - rest[:2])) <= MISSED]
+        return min(near, key=lambda g: float(np.linalg.norm(g.pos[:2] - rest[:2]))) if near else None
+
+    def _beside(self, missed: Hold, found: list[Found]) -> Hold | None:
+        """After a grasp that missed the object it was taken for: the hand holds another whose
+        grasp box held the TCP at the grasp (`Hold.beside`) and that the lift check's view no
+        longer sees where it rested (a rim grasp of a bowl beside a box: the fingers closed
+        between the two, on the bowl's wall), at its offset from the tool when the hold was
+        taken; else nothing."""
+        tool = missed.tool
+        for name in missed.beside:
+            g = self.found[name]
+            if self._still(g, g.pos, found) is None:
+                rot, tcp = tool[:3, :3], tool[:3, 3]
+                return Hold(name, rot.T @ (g.pos - tcp), g.yaw - math.atan2(rot[1, 0], rot[0, 0]), missed.narrowest,
+                            None, missed.grasp_z, missed.grasp_xy, (), tool)
+        return None
 
     @staticmethod
     def _match(f: Found, found: list[Found]) -> Found | None:
