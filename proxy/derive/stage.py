@@ -14,8 +14,10 @@ the scene is registered:
    clauses' phrases resolved to what it found (`perception.monocular.resolve`; where nothing
    matches, the observations pass through saying why, and the registration is tried again
    every `RETRY_EVERY` observations); afterwards the held object moves with the tool
-   (`perception.track.Reach`, `lets_go`; once the hand has lifted it, a fresh registration that
-   still finds it where it rested, within `MISSED`, says the grasp missed), and after the hand
+   (`perception.track.Reach`, `lets_go`; a close within reach of several objects takes an
+   instructed one; once the hand has lifted it, a fresh registration that still finds it where
+   it rested, within `MISSED`, says the grasp missed, and the hand holds another object within
+   reach at the grasp that left its place, else nothing: `Scene._beside`), and after the hand
    lets go, or while it is near an object it does not hold, or has closed on one and not lifted
    it (`RESTING`), the base image is registered again in the background, its result taken at a
    later observation (each instance moves to the nearest instance of its label found within the
@@ -60,13 +62,14 @@ registration that still finds an instance of its label this near where it rested
 missed: the fingers closed beside it or over it. A held object seen from the base camera is
 registered standing on the table, so it comes out farther from its rest than this by about its
 lift, and partly cut out with the hand."""
-RESTING = 0.02
+RESTING = 0.01
 """[m] A hand that has closed on an object and whose TCP is within this of its height at the
 grasp has not lifted it: the object still stands on the table, where a base view registers it
 truly. Such a view gives the held object its offset in the hand anew: a rim grasp of a bowl
 drags it 2-3 cm while the fingers close, and an offset taken from where it rested before would
 carry that error to the destination (v10 on A3: the bowl held 3.5 cm off its estimate, hung on
-the drawer's wall)."""
+the drawer's wall). Any higher, and the fingers may have lifted it with the hand: the base view
+then places it on the table, about 1.2 times its lift farther along the camera's ray."""
 RETRY_EVERY = 10
 """An episode whose registration found no referent tries again after this many observations
 (the hand may have hidden it); in between its observations pass through, saying why."""
