@@ -43,18 +43,19 @@ REPLANS = 20
 
 
 class _Done:
-    """A worker stub for timing the event loop's share: its futures are already resolved."""
+    """A worker stub for timing the event loop's share: its futures are already resolved, made
+    on one event loop (as the proxy's `Workers` wraps each on the running one: no loop is made
+    per registration)."""
 
     def __init__(self, result) -> None:
-        self.result = result
-
-    def _future(self, value):
         import asyncio
 
-        loop = asyncio.new_event_loop()
-        future = loop.create_future()
+        self.result = result
+        self.loop = asyncio.new_event_loop()
+
+    def _future(self, value):
+        future = self.loop.create_future()
         future.set_result(value)
-        loop.close()
         return future
 
     def ground(self, *args):
@@ -70,7 +71,8 @@ def _loop_ms(stats, vocab, profile, env: TabletopEnv, cell: Cell, result, target
 
     from ..episode import observation
 
-    d = Derivation(profile, stats, vocab, _Done(result), 0, 5)
+    workers = _Done(result)
+    d = Derivation(profile, stats, vocab, workers, 0, 5)
     step = d.observe(observation(env, cell, "x", 0, False))
     if isinstance(step, Waiting):
         step.then(step.future.result())
@@ -83,6 +85,7 @@ def _loop_ms(stats, vocab, profile, env: TabletopEnv, cell: Cell, result, target
         start = time.perf_counter()
         d.observe(obs)
         out.append((time.perf_counter() - start) * 1e3)
+    workers.loop.close()
     return out
 
 
