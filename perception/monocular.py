@@ -171,7 +171,7 @@ def _split(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden:
 
 def _place(seg: Segment, camera: Camera, plane: Plane, model: Segmenter, hidden: np.ndarray, rgb: np.ndarray):
     label = model.labels.get(seg.label)
-    coloured = colour_mask(rgb, seg)   # the image's own edges, where the segment has a colour (else its painting)
+    coloured = colour_mask(rgb, seg)   # the image's own edges where they tell it apart (else its painting)
     if label is not None:
         # an object: its solid fitted to the image's own edges (the network's painting, and so the residual its
         # painting leaves, not used); a fixture, or a pale object that does not stand out: to the painting, with
