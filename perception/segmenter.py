@@ -448,10 +448,9 @@ def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
     network's mask."""
     c = np.asarray(seg.colour, float)
     window = ndimage.binary_dilation(seg.mask, iterations=COLOUR_GROW)
-    pixels = rgb[window].astype(float) / 255.0
     alike = np.zeros_like(seg.mask)
     if saturation(c) >= MIN_SATURATION:
-        alike[window] = same_surface(pixels, c)
+        alike[window] = same_surface(rgb[window].astype(float) / 255.0, c)
     else:
         ring = ndimage.binary_dilation(window, iterations=PALE_RING) & ~window
         if not ring.any():
@@ -459,7 +458,7 @@ def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
         around = np.median(rgb[ring], axis=0) / 255.0
         if np.linalg.norm(c - around) < PALE_CONTRAST:
             return seg.mask
-        hue = chromaticity(pixels)
+        hue = chromaticity(rgb[window].astype(float) / 255.0)
         alike[window] = (np.linalg.norm(hue - chromaticity(c), axis=-1)
                          < np.linalg.norm(hue - chromaticity(around), axis=-1))
     alike = ndimage.binary_fill_holes(ndimage.binary_opening(alike))

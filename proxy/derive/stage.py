@@ -75,6 +75,12 @@ RETRY_EVERY = 10
 (the hand may have hidden it); in between its observations pass through, saying why."""
 
 
+def _in_hand(f: Found, tool: np.ndarray) -> tuple[np.ndarray, float]:
+    """`f`'s offset in the frame of the hand at `tool` (4 x 4) and its yaw less the hand's."""
+    rot = tool[:3, :3]
+    return rot.T @ (f.pos - tool[:3, 3]), f.yaw - math.atan2(rot[1, 0], rot[0, 0])
+
+
 class Scene:
     """The instances of one episode and the clauses' referents among them."""
 
@@ -120,9 +126,8 @@ class Scene:
                           if g is f or in_grasp_box(tcp, g.pos, turned_half(np.asarray(g.solid.half), g.yaw))]
                 # the fingers closed where they could hold either: an instructed object first (the lift check decides)
                 f = next((g for g in within if g.name in self.instructed), f)
-                self.hold = Hold(f.name, rot.T @ (f.pos - tcp), f.yaw - hand_yaw, opening, f.pos.copy(),
-                                 float(tcp[2]), tcp[:2].copy(), tuple(g.name for g in within if g is not f),
-                                 tool.copy())
+                self.hold = Hold(f.name, *_in_hand(f, tool), opening, f.pos.copy(), float(tcp[2]), tcp[:2].copy(),
+                                 tuple(g.name for g in within if g is not f), tool.copy())
                 return
 
     def wants_view(self, tcp: np.ndarray) -> bool:
@@ -166,14 +171,13 @@ class Scene:
         (not held, not under the hand unless pushed) moves to the nearest of its label within its
         gate (an object, where none has its label, to the nearest instance of none); a held object
         that was still `resting` takes the instance so found and its offset in the hand from it."""
-        tcp, rot = tool[:3, 3], tool[:3, :3]
+        tcp = tool[:3, 3]
         held = self.hold.name if self.hold is not None else None
-        if held is not None and self.checking is None and self.resting(tcp):
+        if held is not None and self.resting(tcp):   # not the lift check's view: that one has cleared the rest
             f, h = self.found[held], self.hold
             g = self._match(f, found)
             if g is not None:
-                h.offset, h.rest, h.tool = rot.T @ (g.pos - tcp), g.pos.copy(), tool.copy()
-                h.dyaw = g.yaw - math.atan2(rot[1, 0], rot[0, 0])
+                (h.offset, h.dyaw), h.rest, h.tool = _in_hand(g, tool), g.pos.copy(), tool.copy()
                 self.found[held] = replace(f, pos=g.pos, yaw=g.yaw)
         rest, self.checking = self.checking, None
         if held is not None and rest is not None:   # the view of the lift check
@@ -204,13 +208,11 @@ class Scene:
         longer sees where it rested (a rim grasp of a bowl beside a box: the fingers closed
         between the two, on the bowl's wall), at its offset from the tool when the hold was
         taken; else nothing."""
-        tool = missed.tool
         for name in missed.beside:
             g = self.found[name]
             if self._still(g, g.pos, found) is None:
-                rot, tcp = tool[:3, :3], tool[:3, 3]
-                return Hold(name, rot.T @ (g.pos - tcp), g.yaw - math.atan2(rot[1, 0], rot[0, 0]), missed.narrowest,
-                            None, missed.grasp_z, missed.grasp_xy, (), tool)
+                return Hold(name, *_in_hand(g, missed.tool), missed.narrowest, None, missed.grasp_z, missed.grasp_xy,
+                            (), missed.tool)
         return None
 
     @staticmethod
