@@ -27,6 +27,7 @@ The same tracker serves the simulated episode client and the robot client; what 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -67,8 +68,8 @@ the table with it (a grasp that missed leaves it there)."""
 def in_grasp_box(tcp: np.ndarray, centre: np.ndarray, half: np.ndarray) -> bool:
     """The TCP is in the object's box (`centre`, world half-extents `half` [m]) grown by
     `GRASP_REACH` sideways and `GRASP_MARGIN` up and down."""
-    grown = np.asarray(half) + [GRASP_REACH, GRASP_REACH, GRASP_MARGIN]
-    return bool(np.all(np.abs(np.asarray(tcp) - centre) <= grown))
+    (x, y, z), (cx, cy, cz), (hx, hy, hz) = (np.asarray(v, dtype=float).tolist() for v in (tcp, centre, half))
+    return abs(x - cx) <= hx + GRASP_REACH and abs(y - cy) <= hy + GRASP_REACH and abs(z - cz) <= hz + GRASP_MARGIN
 
 
 def closed_on(opening: float, widest: float, short_side: float) -> bool:
@@ -146,14 +147,15 @@ def lifted(hold: Hold, tcp: np.ndarray, height: float) -> bool:
     the registration's height gate could take for it resting on the table (`LIFT_CHECK`): the
     moment to check that the object left its place with the hand."""
     lift = max(LIFT_CHECK, HEIGHT_GATE[1] * height) + LIFT_CHECK / 2
-    aside = 0.0 if hold.grasp_xy is None else float(np.linalg.norm(tcp[:2] - hold.grasp_xy))
+    aside = 0.0 if hold.grasp_xy is None else math.hypot(*(tcp[:2] - hold.grasp_xy).tolist())
     return tcp[2] >= hold.grasp_z + lift or aside >= lift
 
 
 def turned_half(half: np.ndarray, yaw: float) -> np.ndarray:
     """The world half-extents of a box of half-extents `half` (its own frame) turned by `yaw`."""
-    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
-    return np.array([[c, s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.asarray(half)
+    c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
+    hx, hy, hz = np.asarray(half, dtype=float).tolist()
+    return np.array([c * hx + s * hy, s * hx + c * hy, hz])
 
 
 PUSH_CONTACT = 0.025

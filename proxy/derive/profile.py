@@ -130,27 +130,33 @@ class Profile:
         return sent[::-1 if rows else 1, ::-1 if cols else 1]
 
     def tool_pose(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """(TCP position [m], tool rotation 3x3, finger opening [m]) of a pose-layout state."""
+        """(TCP position [m], tool rotation 3x3, finger opening [m]) of a pose-layout state (on
+        every replan: a few Python floats rather than numpy calls)."""
         s = self.state
         v = np.asarray(state, dtype=float).ravel()
         need = max((*s.position, *s.rotation, *s.gripper)) + 1
-        if v.shape[0] < need or not np.all(np.isfinite(v[:need])):
+        if v.shape[0] < need or not np.isfinite(v[:need]).all():
             raise ValueError(f"{s.key} holds {v.shape[0]} finite values; the profile {self.name!r} reads {need}")
-        pos = v[list(s.position)]
-        rot = s.left @ rotation(v[list(s.rotation)], s.convention) @ s.right
-        opening = s.offset + float(np.dot(v[list(s.gripper)], s.weights))
+        values = v[:need].tolist()
+        pos = np.array([values[i] for i in s.position])
+        rot = s.left @ rotation(np.array([values[i] for i in s.rotation]), s.convention) @ s.right
+        opening = s.offset + sum(values[i] * w for i, w in zip(s.gripper, s.weights))
         return pos, rot, opening
 
 
 def rotation(values: np.ndarray, convention: str) -> np.ndarray:
     """A 3x3 rotation from state values in `convention`."""
     if convention == "axis_angle":
-        theta = float(np.linalg.norm(values))
+        x, y, z = (float(a) for a in values)
+        theta = math.sqrt(x * x + y * y + z * z)
         if theta < 1e-12:
             return np.eye(3)
-        k = values / theta
-        kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-        return np.eye(3) + math.sin(theta) * kx + (1 - math.cos(theta)) * (kx @ kx)
+        x, y, z = x / theta, y / theta, z / theta
+        c, s = math.cos(theta), math.sin(theta)
+        t = 1 - c   # Rodrigues: I + sin(theta) K + (1 - cos(theta)) K^2, K the cross-product matrix of the axis
+        return np.array([[c + t * x * x, t * x * y - s * z, t * x * z + s * y],
+                         [t * x * y + s * z, c + t * y * y, t * y * z - s * x],
+                         [t * x * z - s * y, t * y * z + s * x, c + t * z * z]])
     if convention == "quat_wxyz":
         return quat_matrix(values)
     if convention == "quat_xyzw":

@@ -75,6 +75,11 @@ RETRY_EVERY = 10
 (the hand may have hidden it); in between its observations pass through, saying why."""
 
 
+def _apart(a: np.ndarray, b: np.ndarray) -> float:
+    """[m] The horizontal distance of two points (plain floats: on every replan)."""
+    return math.hypot(float(a[0]) - float(b[0]), float(a[1]) - float(b[1]))
+
+
 def _in_hand(f: Found, tool: np.ndarray) -> tuple[np.ndarray, float]:
     """`f`'s offset in the frame of the hand at `tool` (4 x 4) and its yaw less the hand's."""
     rot = tool[:3, :3]
@@ -147,7 +152,8 @@ class Scene:
     @staticmethod
     def _over(f: Found, tcp: np.ndarray) -> bool:
         """The TCP is over `f`'s footprint grown by `perception.track.OVER`: the hand hides it."""
-        return bool(np.all(np.abs(tcp[:2] - f.pos[:2]) <= np.asarray(f.solid.half[:2]) + OVER))
+        (x, y), (cx, cy) = tcp[:2].tolist(), f.pos[:2].tolist()
+        return abs(x - cx) <= f.solid.half[0] + OVER and abs(y - cy) <= f.solid.half[1] + OVER
 
     def _lift_check(self, tcp: np.ndarray) -> bool:
         h = self.hold
@@ -161,8 +167,8 @@ class Scene:
         for f in self.found.values():
             if f.kind != "object" or (self.hold is not None and f.name == self.hold.name):
                 continue
-            half = np.asarray(f.solid.half)
-            if (np.hypot(*(tcp[:2] - f.pos[:2])) <= max(half[:2]) + NEAR and tcp[2] <= f.pos[2] + half[2] + NEAR):
+            half = f.solid.half
+            if _apart(tcp, f.pos) <= max(half[:2]) + NEAR and tcp[2] <= f.pos[2] + half[2] + NEAR:
                 return True
         return False
 
@@ -199,8 +205,8 @@ class Scene:
     def _still(f: Found, rest: np.ndarray, found: list[Found]) -> Found | None:
         """The instance of a fresh registration that shows `f` still within `MISSED` of `rest`."""
         same = [g for g in found if g.label == f.label or (g.label == UNKNOWN and f.kind == "object")]
-        near = [g for g in same if float(np.linalg.norm(g.pos[:2] - rest[:2])) <= MISSED]
-        return min(near, key=lambda g: float(np.linalg.norm(g.pos[:2] - rest[:2]))) if near else None
+        near = [g for g in same if _apart(g.pos, rest) <= MISSED]
+        return min(near, key=lambda g: _apart(g.pos, rest)) if near else None
 
     def _beside(self, missed: Hold, found: list[Found]) -> Hold | None:
         """After a grasp that missed the object it was taken for: the hand holds another whose
@@ -224,8 +230,8 @@ class Scene:
                 or [g for g in found if g.label == UNKNOWN and f.kind == "object"])
         if not same:
             return None
-        g = min(same, key=lambda g: float(np.linalg.norm(g.pos[:2] - f.pos[:2])))
-        return g if float(np.linalg.norm(g.pos[:2] - f.pos[:2])) <= GATES[f.kind] else None
+        g = min(same, key=lambda g: _apart(g.pos, f.pos))
+        return g if _apart(g.pos, f.pos) <= GATES[f.kind] else None
 
 
 class Derivation:
@@ -353,16 +359,16 @@ class Derivation:
 
     def _entities_of(self, f: Found) -> list[Entity]:
         """An instance's entities: itself and, for a fixture, its destination areas."""
-        c, s = math.cos(f.yaw), math.sin(f.yaw)
-        turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         quat = np.array([math.cos(f.yaw / 2), 0.0, 0.0, math.sin(f.yaw / 2)])
         out = []
         if f.kind == "fixture":
+            c, s = math.cos(f.yaw), math.sin(f.yaw)
+            turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
             geometry = self.stats.fixtures.get(f.label)
             for region, g in (geometry.regions.items() if geometry is not None else ()):
                 out.append(Entity(f"{f.name}/{region}", "region", f.pos + turn @ np.asarray(g.centre), quat,
                                   np.abs(turn) @ np.asarray(g.half_extents), "none", None, f.label))
-        out.append(Entity(f.name, f.kind, f.pos, quat, np.abs(turn) @ np.asarray(f.solid.half),
+        out.append(Entity(f.name, f.kind, f.pos, quat, turned_half(f.solid.half, f.yaw),
                           "free" if f.kind == "object" else "none", self._shape(f),
                           f.label if f.kind == "fixture" else None))
         return out
