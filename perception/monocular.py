@@ -34,13 +34,18 @@ from .language import COLOURS, ParsedClause, Phrase
 from .phrases import pick
 from .segment import Plane
 from .segmenter import UNKNOWN, Segment, Segmenter, colour_mask
-from .silhouette import Placed, Solid, first_guess, fit, measure, silhouette_rows
+from .silhouette import Placed, Solid, covered, first_guess, fit, measure, silhouette_rows
 
 SPLIT_AREA, SPLIT_REST = 1.6, 0.4
 """A segment of an object label more than `SPLIT_AREA` times one instance's silhouette is two
 instances where what one leaves is at least `SPLIT_REST` of one (`_split`)."""
 FIT_IOU = 0.55
 """A label's solid explains a segment when their silhouettes overlap by at least this."""
+MIN_COVER = 0.25
+"""An object's segment fitted again as a type (`Registration.refit`) stands for an instance of it
+only where it covers at least this share of the type's silhouette (`silhouette.covered`): a
+speck, or one printed panel of a carton, fits a solid that is mostly hidden (LIBERO's D cells: the
+soup can's fit to a 46 px speck scored 1.0, to the can's own 422 px segment 0.87)."""
 MIN_UNKNOWN = 40
 """[px] An unexplained segment smaller than this is not an object candidate (an edge, a shadow)."""
 OBJECT_HEIGHT = (0.004, 0.35)
@@ -126,13 +131,15 @@ class Registration:
 
     def refit(self, f: Found, label: str) -> Found | None:
         """`f`'s segment fitted with `label`'s solid: the instance as that label, if its solid
-        explains the segment."""
+        explains the segment (and, for an object, the segment covers `MIN_COVER` of its solid)."""
         x = self.model.labels.get(label)
         seg, hidden = self.segments[f.name]
         if x is None:
             return None
         placed = fit(self.camera, seg.mask, x.solid, self.plane, hidden=hidden)
         if placed is None or placed.iou < FIT_IOU:
+            return None
+        if x.kind == "object" and covered(self.camera, placed.pos, placed.yaw, x.solid, seg.mask) < MIN_COVER:
             return None
         return Found(f.name, label, x.kind, placed.pos + np.r_[x.residual, 0.0], placed.yaw, x.solid, placed.iou,
                      True, f.colour, f.pixels)

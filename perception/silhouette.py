@@ -158,6 +158,25 @@ def silhouette_rows(camera: Camera, pos: np.ndarray, yaw: float, solid: Solid, c
     return (cols >= left[:, None]) & (cols <= right[:, None])
 
 
+def covered(camera: Camera, pos: np.ndarray, yaw: float, solid: Solid, mask: np.ndarray) -> float:
+    """The share of the silhouette of the solid centred at `pos`, turned by `yaw`, that the
+    segment `mask` (H, W bool) covers. `fit` scores a pose within the segment's window and where
+    nothing may hide the solid, so a small segment can be explained by a solid that sticks out of
+    the window or is mostly hidden (a label's solid refitted to a speck, or to one printed panel of
+    a carton); the segment that covers more of the solid is the likelier instance of it."""
+    uv, z = camera.project(_outline(pos, yaw, solid))
+    if np.any(z <= 0):
+        return 0.0
+    (u0, v0), (u1, v1) = np.floor(uv.min(axis=0)).astype(int), np.ceil(uv.max(axis=0)).astype(int)
+    drawn = silhouette_rows(camera, pos, yaw, solid, np.arange(u0, u1) + 0.5, np.arange(v0, v1) + 0.5)
+    total = int(drawn.sum())
+    h, w = mask.shape
+    r0, r1, c0, c1 = max(v0, 0), min(v1, h), max(u0, 0), min(u1, w)
+    if total == 0 or r0 >= r1 or c0 >= c1:
+        return 0.0
+    return float((drawn[r0 - v0:r1 - v0, c0 - u0:c1 - u0] & mask[r0:r1, c0:c1]).sum()) / total
+
+
 @functools.cache
 def _edges(k: int) -> tuple[np.ndarray, np.ndarray]:
     """The edges of a prism over a `k`-gon whose `_outline` lists the base ring, then the top
