@@ -556,6 +556,41 @@ def test_a_spatial_phrase_takes_a_destination_the_segmenter_took_for_another_typ
     assert dest.name == "zone_1"
 
 
+def test_a_speck_fitted_as_a_type_whose_solid_it_mostly_hides_is_no_instance_of_it(sim_profile):
+    """`Registration.refit` on the preset's camera: a can's own segment, fitted again as the can,
+    stands for it where it lies; a 6 x 6 px speck of it, with the rest of the can's silhouette
+    under another segment (as the hand, a nearer object or a carton's other printed panels lie
+    in LIBERO's D cells), fits the can as well by the silhouette's overlap but covers under
+    `MIN_COVER` of it, and stands for nothing (that speck won over the can's own segment)."""
+    import perception.monocular as mono
+    from perception.segmenter import Label, Segment
+    from perception.silhouette import covered, silhouette_rows
+
+    cam, plane = sim_profile.camera("base"), Plane(0.0, 0.0, sim_profile.support_height)
+    can = Solid((0.033, 0.033, 0.05), True)
+    pos = np.array([0.05, 0.0, plane.c + can.half[2]])
+    rows, cols = np.arange(cam.height) + 0.5, np.arange(cam.width) + 0.5
+    whole = silhouette_rows(cam, pos, 0.0, can, cols, rows)
+    assert covered(cam, pos, 0.0, can, whole) == pytest.approx(1.0)
+    v, u = (int(np.median(a)) for a in np.nonzero(whole))
+    speck = np.zeros_like(whole)
+    speck[v - 3:v + 3, u - 3:u + 3] = True
+    assert covered(cam, pos, 0.0, can, speck) < mono.MIN_COVER
+
+    class Model:
+        labels = {"can": Label("can", "object", can)}
+
+    reg = mono.Registration(cam, plane, Model(), np.zeros((cam.height, cam.width, 3), np.uint8))
+    for name, mask in (("whole", whole), ("speck", speck)):
+        reg.segments[name] = (Segment(mono.UNKNOWN, mask, int(mask.sum()), np.full(3, 0.5), 0.9), whole & ~mask)
+        reg.found.append(mono.Found(name, mono.UNKNOWN, "object", pos, 0.0, can, 0.9, False, np.full(3, 0.5),
+                                    int(mask.sum())))
+    own = reg.refit(reg.found[0], "can")
+    assert own is not None and np.linalg.norm(own.pos[:2] - pos[:2]) < 0.01
+    assert fit(cam, speck, can, plane, hidden=whole & ~speck).iou > 0.9   # the overlap alone would take it
+    assert reg.refit(reg.found[1], "can") is None
+
+
 def test_a_movable_destination_is_an_object_of_the_destination_class():
     """LIBERO's plates, bowls and baskets are movable objects: "put the cream cheese in the bowl"
     takes the instance labelled as the bowl's type though it is no fixture, and where the
