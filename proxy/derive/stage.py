@@ -367,7 +367,7 @@ class Derivation:
             geometry = self.stats.fixtures.get(f.label)
             for region, g in (geometry.regions.items() if geometry is not None else ()):
                 out.append(Entity(f"{f.name}/{region}", "region", f.pos + turn @ np.asarray(g.centre), quat,
-                                  np.abs(turn) @ np.asarray(g.half_extents), "none", None, f.label))
+                                  turned_half(g.half_extents, f.yaw), "none", None, f.label))
         out.append(Entity(f.name, f.kind, f.pos, quat, turned_half(f.solid.half, f.yaw),
                           "free" if f.kind == "object" else "none", self._shape(f),
                           f.label if f.kind == "fixture" else None))

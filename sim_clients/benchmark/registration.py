@@ -16,6 +16,7 @@ time of a registration on one core, the per-replan time).
 
 from __future__ import annotations
 
+import asyncio
 import json
 import time
 from pathlib import Path
@@ -48,8 +49,6 @@ class _Done:
     per registration)."""
 
     def __init__(self, result) -> None:
-        import asyncio
-
         self.result = result
         self.loop = asyncio.new_event_loop()
 
