@@ -17,7 +17,9 @@ known type takes an instance of that type that its solid explains, else the unex
 instance that best matches its colour words (and size words), else any unexplained one; a
 destination phrase takes an instance of its class (with a spatial phrase, also one taken for a
 type the instruction does not name that its class explains as well); among several, the
-spatial phrase decides (`phrases.pick`), else the one the silhouette explains best.
+spatial phrase decides (`phrases.pick`), else the one the silhouette explains best. Last, the
+instances whose segments lie inside an instructed object's silhouette are parts of it the
+segmenter painted apart, and leave the registration (`Registration.parts`).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from .language import COLOURS, ParsedClause, Phrase
 from .phrases import pick
 from .segment import Plane
 from .segmenter import UNKNOWN, Segment, Segmenter, colour_mask
-from .silhouette import Placed, Solid, covered, first_guess, fit, measure, silhouette_rows
+from .silhouette import Placed, Solid, covered, first_guess, fit, measure, silhouette_rows, within
 
 SPLIT_AREA, SPLIT_REST = 1.6, 0.4
 """A segment of an object label more than `SPLIT_AREA` times one instance's silhouette is two
@@ -46,6 +48,11 @@ MIN_COVER = 0.25
 only where it covers at least this share of the type's silhouette (`silhouette.covered`): a
 speck, or one printed panel of a carton, fits a solid that is mostly hidden (LIBERO's D cells: the
 soup can's fit to a 46 px speck scored 1.0, to the can's own 422 px segment 0.87)."""
+PART_OF = 0.5
+"""An object instance with at least this share of its segment's pixels inside the silhouette of
+an instructed object, as fitted, is a part of it (`Registration.parts`): LIBERO's milk carton
+paints its printed panels as segments of their own, registered 2-3 cm from it, and S4 read the
+chunk that approached the carton as committing to one of them."""
 MIN_UNKNOWN = 40
 """[px] An unexplained segment smaller than this is not an object candidate (an edge, a shadow)."""
 OBJECT_HEIGHT = (0.004, 0.35)
@@ -128,6 +135,13 @@ class Registration:
         seg, hidden = self.segments[f.name]
         placed = _place(replace_label(seg, UNKNOWN), self.camera, self.plane, self.model, hidden, self.rgb)
         return None if placed is None else Found(f.name, *placed)
+
+    def parts(self, f: Found, among: list[Found]) -> list[Found]:
+        """The object instances of `among` (other than `f`) whose segments lie, by at least
+        `PART_OF` of their pixels, inside `f`'s silhouette: parts of `f` the segmenter painted
+        apart."""
+        return [g for g in among if g.name != f.name and g.kind == "object"
+                and within(self.camera, f.pos, f.yaw, f.solid, self.segments[g.name][0].mask) >= PART_OF]
 
     def refit(self, f: Found, label: str) -> Found | None:
         """`f`'s segment fitted with `label`'s solid: the instance as that label, if its solid
@@ -259,7 +273,8 @@ def resolve(clauses: tuple[ParsedClause, ...], registration: Registration, instr
     again as that type (`Registration.refit`); and for a phrase of no known type (or a familiar
     noun no instance of its type answers), what no type explains: the unexplained instances,
     and the instances of types the instruction does not name, that match its colour words,
-    fitted again as an object of their own measured size (`Registration.measured`)."""
+    fitted again as an object of their own measured size (`Registration.measured`). The other
+    objects that are parts of an instructed one (`Registration.parts`) leave `registration`."""
     taken: set[str] = set()
     named = {c.object.target for c in clauses} | {c.destination.target for c in clauses}
     dests = []
@@ -307,6 +322,9 @@ def resolve(clauses: tuple[ParsedClause, ...], registration: Registration, instr
         registration.take(obj)
         taken.add(obj.name)
         out.append((obj, dest))
+    free = [f for f in registration.found if f.name not in taken]
+    parts = {g.name for obj, _ in out for g in registration.parts(obj, free)}
+    registration.found = [f for f in registration.found if f.name not in parts]
     return out
 
 

@@ -164,17 +164,30 @@ def covered(camera: Camera, pos: np.ndarray, yaw: float, solid: Solid, mask: np.
     nothing may hide the solid, so a small segment can be explained by a solid that sticks out of
     the window or is mostly hidden (a label's solid refitted to a speck, or to one printed panel of
     a carton); the segment that covers more of the solid is the likelier instance of it."""
+    shared, drawn = _shared(camera, pos, yaw, solid, mask)
+    return shared / drawn if drawn else 0.0
+
+
+def within(camera: Camera, pos: np.ndarray, yaw: float, solid: Solid, mask: np.ndarray) -> float:
+    """The share of the segment `mask`'s pixels that lie inside the silhouette of the solid
+    centred at `pos`, turned by `yaw` (`covered` the other way round)."""
+    pixels = int(mask.sum())
+    return _shared(camera, pos, yaw, solid, mask)[0] / pixels if pixels else 0.0
+
+
+def _shared(camera: Camera, pos: np.ndarray, yaw: float, solid: Solid, mask: np.ndarray) -> tuple[int, int]:
+    """The pixels the solid's silhouette and `mask` share, and the silhouette's own (in the
+    image or out of it)."""
     uv, z = camera.project(_outline(pos, yaw, solid))
     if np.any(z <= 0):
-        return 0.0
+        return 0, 0
     (u0, v0), (u1, v1) = np.floor(uv.min(axis=0)).astype(int), np.ceil(uv.max(axis=0)).astype(int)
     drawn = silhouette_rows(camera, pos, yaw, solid, np.arange(u0, u1) + 0.5, np.arange(v0, v1) + 0.5)
-    total = int(drawn.sum())
     h, w = mask.shape
     r0, r1, c0, c1 = max(v0, 0), min(v1, h), max(u0, 0), min(u1, w)
-    if total == 0 or r0 >= r1 or c0 >= c1:
-        return 0.0
-    return float((drawn[r0 - v0:r1 - v0, c0 - u0:c1 - u0] & mask[r0:r1, c0:c1]).sum()) / total
+    if r0 >= r1 or c0 >= c1:
+        return 0, int(drawn.sum())
+    return int((drawn[r0 - v0:r1 - v0, c0 - u0:c1 - u0] & mask[r0:r1, c0:c1]).sum()), int(drawn.sum())
 
 
 @functools.cache

@@ -591,6 +591,44 @@ def test_a_speck_fitted_as_a_type_whose_solid_it_mostly_hides_is_no_instance_of_
     assert reg.refit(reg.found[1], "can") is None
 
 
+def test_segments_painted_inside_the_instructed_objects_silhouette_are_parts_of_it(sim_profile):
+    """`resolve` on the preset's camera: a carton, one of its printed panels painted as a segment
+    of another type (LIBERO's D4: the milk carton's panel labelled a wine bottle, on which S4 read
+    the approach as committing to the wrong object), a box beside it and a basket. The carton is
+    the instructed object; the panel, lying inside the carton's silhouette, is a part of it and
+    leaves the scene; the box beside it, and the destination, stay."""
+    import perception.monocular as mono
+    from perception.language import ParsedClause, Phrase
+    from perception.segmenter import Segment
+    from perception.silhouette import silhouette_rows, within
+
+    cam, plane = sim_profile.camera("base"), Plane(0.0, 0.0, sim_profile.support_height)
+    rows, cols = np.arange(cam.height) + 0.5, np.arange(cam.width) + 0.5
+    carton, box = Solid((0.03, 0.03, 0.07), False), Solid((0.03, 0.02, 0.03), False)
+    where = {"milk-1": (carton, [0.05, 0.0]), "wine_bottle-1": (box, [0.05, 0.01]),
+             "cracker-1": (box, [0.05, 0.12]), "basket-1": (Solid((0.08, 0.06, 0.04), False), [0.2, -0.1])}
+    reg = mono.Registration(cam, plane, None, np.zeros((cam.height, cam.width, 3), np.uint8))
+    drawn = {}
+    for name, (solid, xy) in where.items():
+        pos = np.array([*xy, plane.c + solid.half[2]])
+        drawn[name] = silhouette_rows(cam, pos, 0.0, solid, cols, rows)
+        reg.found.append(mono.Found(name, name.split("-")[0], "object", pos, 0.0, solid, 0.9, True, np.full(3, 0.5),
+                                    int(drawn[name].sum())))
+    panel = drawn["milk-1"].copy()
+    panel[:int(np.median(np.nonzero(panel)[0]))] = False   # the carton's lower half, painted apart
+    masks = {"milk-1": drawn["milk-1"] & ~panel, "wine_bottle-1": panel,
+             "cracker-1": drawn["cracker-1"] & ~drawn["milk-1"], "basket-1": drawn["basket-1"]}
+    for name, mask in masks.items():
+        reg.segments[name] = (Segment(name.split("-")[0], mask, int(mask.sum()), np.full(3, 0.5), 0.9), ~mask)
+    milk = reg.found[0]
+    assert within(cam, milk.pos, 0.0, carton, panel) == pytest.approx(1.0)
+    assert within(cam, milk.pos, 0.0, carton, masks["cracker-1"]) < mono.PART_OF
+    clause = ParsedClause(Phrase("the milk", "milk", "milk"), Phrase("the basket", "basket", "basket"), "in")
+    (obj, dest), = mono.resolve((clause,), reg, "put the milk in the basket")
+    assert (obj.name, dest.name) == ("milk-1", "basket-1")
+    assert [f.name for f in reg.found] == ["milk-1", "cracker-1", "basket-1"]
+
+
 def test_a_movable_destination_is_an_object_of_the_destination_class():
     """LIBERO's plates, bowls and baskets are movable objects: "put the cream cheese in the bowl"
     takes the instance labelled as the bowl's type though it is no fixture, and where the

@@ -128,6 +128,7 @@ def measure(stats_path: Path, segmenter: Path | None, cells: str, trials: int, o
                     registration = register_image(rgb, camera, plane, model, tool_box_mask(camera, tool,
                                                                                            profile.hand_box,
                                                                                            rgb.shape[:2]))
+                    before = [f.name for f in registration.found]
                     pairs = resolve(clauses, registration, cell.instruction)
                 except GroundingError as exc:
                     row |= {"failure": str(exc), "seconds": round(time.perf_counter() - start, 4)}
@@ -143,9 +144,10 @@ def measure(stats_path: Path, segmenter: Path | None, cells: str, trials: int, o
                             centre = dest.pos[:2] + turn @ np.asarray(geometry.regions[c.destination.region].centre)[:2]
                         errors += [float(np.linalg.norm(obj.pos[:2] - true_obj[:2])),
                                    float(np.linalg.norm(np.asarray(centre)[:2] - true_dest[:2]))]
+                    kept = {f.name for f in registration.found}
                     row |= {"object_error_m": round(errors[0], 4), "destination_error_m": round(errors[1], 4),
                             "errors_m": [round(e, 4) for e in errors], "object": pairs[0][0].name,
-                            "destination": pairs[0][1].name}
+                            "destination": pairs[0][1].name, "parts": [n for n in before if n not in kept]}
                     result = (registration.found, [(o.name, d.name) for o, d in pairs])
                     row["loop_ms"] = [round(t, 4) for t in _loop_ms(stats, vocab, profile, env, cell, result,
                                                                      pairs[0][0].pos)]
@@ -214,6 +216,11 @@ def _report(result: dict) -> str:
     for r in result["episodes"]:
         if "failure" in r:
             failures.setdefault(r["failure"], []).append(f"{r['cell']}-{r['trial']}")
+    parts = [f"{r['cell']}-{r['trial']} ({', '.join(r['parts'])})" for r in result["episodes"] if r.get("parts")]
+    lines += ["", "## Instances taken for parts of an instructed object", "",
+              "Instances whose segments lie mostly inside an instructed object's silhouette "
+              "(`perception.monocular.PART_OF`), left out of the scene: "
+              + ("; ".join(parts) if parts else "none") + "."]
     if failures:
         lines += ["", "## Not registered", "", "| why | episodes |", "|---|---|"]
         lines += [f"| {why} | {', '.join(eps)} |" for why, eps in failures.items()]
