@@ -48,11 +48,14 @@ MIN_COVER = 0.25
 only where it covers at least this share of the type's silhouette (`silhouette.covered`): a
 speck, or one printed panel of a carton, fits a solid that is mostly hidden (LIBERO's D cells: the
 soup can's fit to a 46 px speck scored 1.0, to the can's own 422 px segment 0.87)."""
-PART_OF = 0.5
+PART_OF = 0.3
 """An object instance with at least this share of its segment's pixels inside the silhouette of
 an instructed object, as fitted, is a part of it (`Registration.parts`): LIBERO's milk carton
 paints its printed panels as segments of their own, registered 2-3 cm from it, and S4 read the
-chunk that approached the carton as committing to one of them."""
+chunk that approached the carton as committing to one of them. Over the first states of this
+repository's 27 cells x 20 and of LIBERO's scripted check, the fragments of the instructed object
+lie 0.21-1.0 inside it (a carton panel 0.45-0.56, as the fit moves by 4 mm), any other object at
+most 0.10."""
 MIN_UNKNOWN = 40
 """[px] An unexplained segment smaller than this is not an object candidate (an edge, a shadow)."""
 OBJECT_HEIGHT = (0.004, 0.35)
