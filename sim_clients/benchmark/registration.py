@@ -25,7 +25,7 @@ import numpy as np
 
 from perception.errors import GroundingError
 from perception.language import parse
-from perception.monocular import register_image, resolve
+from perception.monocular import PART_OF, register_image, resolve
 from perception.segment import Plane
 from perception.segmenter import Segmenter
 from perception.silhouette import tool_box_mask
@@ -218,8 +218,8 @@ def _report(result: dict) -> str:
             failures.setdefault(r["failure"], []).append(f"{r['cell']}-{r['trial']}")
     parts = [f"{r['cell']}-{r['trial']} ({', '.join(r['parts'])})" for r in result["episodes"] if r.get("parts")]
     lines += ["", "## Instances taken for parts of an instructed object", "",
-              "Instances whose segments lie mostly inside an instructed object's silhouette "
-              "(`perception.monocular.PART_OF`), left out of the scene: "
+              f"Instances with at least {PART_OF} of their segment's pixels inside an instructed object's "
+              "silhouette (`perception.monocular.PART_OF`), left out of the scene: "
               + ("; ".join(parts) if parts else "none") + "."]
     if failures:
         lines += ["", "## Not registered", "", "| why | episodes |", "|---|---|"]
