@@ -629,6 +629,23 @@ def test_segments_painted_inside_the_instructed_objects_silhouette_are_parts_of_
     assert [f.name for f in reg.found] == ["milk-1", "cracker-1", "basket-1"]
 
 
+def test_the_registration_command_measures_a_cell_and_names_the_parts_it_left_out(sim_recording, tmp_path):
+    """`reguide-sim registration` on C4's trial 1: the white bowl, on the pale table, is painted
+    as several segments; the instructed one is registered within 3 cm of the simulator's bowl,
+    and the others, inside its silhouette, are named as its parts in the results and the report."""
+    import json
+
+    from sim_clients.benchmark.registration import measure
+
+    result = measure(sim_recording / "stats.json", None, "C4", 2, tmp_path)
+    row = next(r for r in result["episodes"] if r["trial"] == 1)
+    assert "failure" not in row and row["object_error_m"] < 0.03
+    assert row["parts"] and row["object"] not in row["parts"]
+    saved = json.loads((tmp_path / "registration.json").read_text())
+    assert saved["episodes"][1]["parts"] == row["parts"]
+    assert f"C4-1 ({', '.join(row['parts'])})" in (tmp_path / "report.md").read_text()
+
+
 def test_a_movable_destination_is_an_object_of_the_destination_class():
     """LIBERO's plates, bowls and baskets are movable objects: "put the cream cheese in the bowl"
     takes the instance labelled as the bowl's type though it is no fixture, and where the
