@@ -985,6 +985,37 @@ def test_a_held_object_that_still_rests_takes_its_offset_in_the_hand_from_a_fres
     assert np.allclose(scene.hold.offset, offset)
 
 
+def test_an_object_fitted_again_as_its_type_keeps_its_own_height_where_an_unlabelled_instance_moves_it():
+    """LIBERO's D4: the milk carton (13 cm tall) was fitted again as the milk at the first
+    registration; a later view finds it unlabelled, with a solid measured from its segment 5 mm
+    tall. The carton moves to where that instance stands, its foot on the table and its centre at
+    its own height: at rest, while the hand rests on it (its offset in the hand taken anew), and
+    carried. Its centre taken at the measured solid's height sank its box into the table, so the
+    hand holding it was never at it for the guidance."""
+    from perception.monocular import Found
+    from perception.segmenter import UNKNOWN
+    from proxy.derive.stage import Scene
+
+    table, carton, speck = 0.9, Solid((0.026, 0.027, 0.066)), Solid((0.02, 0.02, 0.0025))
+
+    def milk(x: float, label: str = "milk", solid: Solid = carton) -> Found:
+        return Found("unknown-5", label, "object", np.array([x, 0.25, table + solid.half[2]]), 0.0, solid, 0.9,
+                     label != UNKNOWN, np.ones(3), 300)
+
+    scene = Scene([milk(0.0)], (), [])
+    away = np.array([0.0, 0.05, table + 0.3])
+    scene.update([milk(0.01, UNKNOWN, speck)], _tool(away))   # at rest, the hand away
+    assert np.allclose(scene.found["unknown-5"].pos, [0.01, 0.25, table + carton.half[2]])
+    grasp = np.array([0.01, 0.25, table + 0.07])
+    for opening in (0.08, 0.08, 0.05):
+        scene.carry(_tool(grasp), opening)
+    assert scene.hold is not None and scene.resting(grasp)
+    scene.update([milk(0.015, UNKNOWN, speck)], _tool(grasp))   # the fingers closing drag it 5 mm
+    assert np.allclose(scene.hold.offset, [0.005, 0.0, carton.half[2] - 0.07])
+    scene.carry(_tool(grasp + [0.1, -0.1, 0.1]), 0.05)
+    assert np.allclose(scene.found["unknown-5"].pos, [0.115, 0.15, table + carton.half[2] + 0.1])
+
+
 def test_a_close_within_reach_of_two_objects_holds_the_instructed_one_until_the_lift_check_says_otherwise():
     """The fingers close at a bowl's rim beside a box, the TCP within both grasp boxes: the
     derivation takes the instructed bowl for held (taking the box would read as a wrong binding

@@ -80,6 +80,18 @@ def _apart(a: np.ndarray, b: np.ndarray) -> float:
     return math.hypot(float(a[0]) - float(b[0]), float(a[1]) - float(b[1]))
 
 
+def _standing_as(f: Found, g: Found) -> Found:
+    """`f` where a fresh registration's instance `g` stands: `g`'s place and yaw, its foot on
+    the plane where `g`'s is, at `f`'s own height. An object fitted again as its type at the
+    first registration comes out of later ones unlabelled, with a solid measured from its
+    segment (a milk carton's, 5 mm tall where the carton is 13 cm); its centre taken at that
+    solid's height sank the carton's box into the table, and the hand holding it was never at
+    it (LIBERO's D4)."""
+    pos = g.pos.copy()
+    pos[2] += f.solid.half[2] - g.solid.half[2]
+    return replace(f, pos=pos, yaw=g.yaw)
+
+
 def _in_hand(f: Found, tool: np.ndarray) -> tuple[np.ndarray, float]:
     """`f`'s offset in the frame of the hand at `tool` (4 x 4) and its yaw less the hand's."""
     rot = tool[:3, :3]
@@ -183,14 +195,14 @@ class Scene:
             f, h = self.found[held], self.hold
             g = self._match(f, found)
             if g is not None:
-                (h.offset, h.dyaw), h.rest, h.tool = _in_hand(g, tool), g.pos.copy(), tool.copy()
-                self.found[held] = replace(f, pos=g.pos, yaw=g.yaw)
+                f = self.found[held] = _standing_as(f, g)
+                (h.offset, h.dyaw), h.rest, h.tool = _in_hand(f, tool), f.pos.copy(), tool.copy()
         rest, self.checking = self.checking, None
         if held is not None and rest is not None:   # the view of the lift check
             f = self.found[held]
             g = self._still(f, rest, found)
             if g is not None:   # still where it rested: the grasp missed it
-                self.found[held] = replace(f, pos=g.pos, yaw=g.yaw)
+                self.found[held] = _standing_as(f, g)
                 self.hold = self._beside(self.hold, found)
                 held = self.hold.name if self.hold is not None else None
         for name, f in list(self.found.items()):
@@ -199,7 +211,7 @@ class Scene:
                 continue
             g = self._match(f, found)
             if g is not None:
-                self.found[name] = replace(f, pos=g.pos, yaw=g.yaw)
+                self.found[name] = _standing_as(f, g)
 
     @staticmethod
     def _still(f: Found, rest: np.ndarray, found: list[Found]) -> Found | None:
