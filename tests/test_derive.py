@@ -542,6 +542,9 @@ def test_a_spatial_phrase_takes_a_destination_the_segmenter_took_for_another_typ
         def refit(self, f, label):
             return mono.replace(f, label=label, kind="fixture", iou=0.85) if f is right else None
 
+        def parts(self, f, among):   # no segments here: nothing is part of another
+            return []
+
     def clause(spatial):
         return ParsedClause(Phrase("the block", "block", "block"),
                             Phrase("the zone" + spatial, "zone", "zone", spatial=spatial.strip()), "push_toward")
@@ -665,6 +668,9 @@ def test_a_movable_destination_is_an_object_of_the_destination_class():
         def refit(self, f, label):
             return None
 
+        def parts(self, f, among):   # no segments here: nothing is part of another
+            return []
+
     def clause(obj, dest):
         return ParsedClause(Phrase(f"the {obj}", obj, obj), Phrase(f"the {dest}", dest, dest), "in")
 
@@ -692,6 +698,9 @@ def test_a_spatial_phrase_also_weighs_an_object_the_segmenter_did_not_label():
 
         def refit(self, f, label):
             return mono.replace(f, label=label, explained=True, iou=0.8) if f.name == "unknown-1" else None
+
+        def parts(self, f, among):   # no segments here: nothing is part of another
+            return []
 
     def clause(spatial):
         return ParsedClause(Phrase("the black bowl", "bowl", "bowl", spatial=spatial), Phrase("the plate", "plate",
