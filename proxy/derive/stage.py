@@ -21,8 +21,8 @@ the scene is registered:
    lets go, or while it is near an object it does not hold, or has closed on one and not lifted
    it (`RESTING`), the base image is registered again in the background, its result taken at a
    later observation (each instance moves to the nearest instance of its label found within the
-   gate `perception.refine.GATES`, unless the hand was over it; a held object that still rests
-   takes its offset in the hand anew);
+   gate `perception.refine.GATES`, unless the hand was over it, standing where that one stands at
+   its own height; a held object that still rests takes its offset in the hand anew);
 5. the `SideChannel`: every instance an entity (its box from its solid and yaw, its shape
    descriptor; a fixture's destination areas from the statistics' fixture geometry), the
    clauses naming them, ``step`` counted in control steps.
