@@ -15,6 +15,7 @@ import pytest
 
 from perception.camera import Camera
 from perception.language import ParseError, parse
+from perception.monocular import Registration as _Registration
 from perception.segment import Plane
 from perception.silhouette import Solid, fit, hull_mask, silhouette
 from proxy.derive.episodes import JUMP_FLOOR, Episodes
@@ -519,6 +520,14 @@ def test_two_touching_instances_of_a_label_are_split_and_one_is_not():
     assert mono._split(one, cam, plane, Model(), none) == [one]
 
 
+class _Unsegmented(_Registration):
+    """A resolution test's registration: its instances are given, and it keeps no segments, so
+    nothing in it is a part of another (`Registration.parts`)."""
+
+    def parts(self, f, among):
+        return []
+
+
 def test_a_spatial_phrase_takes_a_destination_the_segmenter_took_for_another_type(monkeypatch):
     """"the zone on the right" with one zone labelled and the other taken for a cereal box that
     the instruction does not name: the zone class explains the second as well, so both are
@@ -535,15 +544,12 @@ def test_a_spatial_phrase_takes_a_destination_the_segmenter_took_for_another_typ
                                                                       0.6)
     block = found("block_1", "block", "object", 0.0, 0.9)
 
-    class Registration(mono.Registration):
+    class Registration(_Unsegmented):
         def __init__(self):
             self.found = [left, right, block]
 
         def refit(self, f, label):
             return mono.replace(f, label=label, kind="fixture", iou=0.85) if f is right else None
-
-        def parts(self, f, among):   # no segments here: nothing is part of another
-            return []
 
     def clause(spatial):
         return ParsedClause(Phrase("the block", "block", "block"),
@@ -660,16 +666,13 @@ def test_a_movable_destination_is_an_object_of_the_destination_class():
         return mono.Found(name, label, "object", np.array([x, 0.0, 0.0]), 0.0, Solid((0.05, 0.05, 0.02)), 0.9, True,
                           np.ones(3), 100)
 
-    class Registration(mono.Registration):
+    class Registration(_Unsegmented):
         def __init__(self):
             self.found = [found("bowl-1", "bowl", -0.1), found("cheese-1", "cream_cheese", 0.1),
                           found("plate-1", "plate", 0.2)]
 
         def refit(self, f, label):
             return None
-
-        def parts(self, f, among):   # no segments here: nothing is part of another
-            return []
 
     def clause(obj, dest):
         return ParsedClause(Phrase(f"the {obj}", obj, obj), Phrase(f"the {dest}", dest, dest), "in")
@@ -691,16 +694,13 @@ def test_a_spatial_phrase_also_weighs_an_object_the_segmenter_did_not_label():
         return mono.Found(name, label, "object", np.array([x, 0.0, 0.0]), 0.0, Solid((0.05, 0.05, 0.02)), 0.9,
                           explained, np.ones(3), 100)
 
-    class Registration(mono.Registration):
+    class Registration(_Unsegmented):
         def __init__(self):
             self.found = [found("bowl-1", "bowl", 0.3), found("unknown-1", "unknown", 0.01, explained=False),
                           found("plate-1", "plate", -0.2)]
 
         def refit(self, f, label):
             return mono.replace(f, label=label, explained=True, iou=0.8) if f.name == "unknown-1" else None
-
-        def parts(self, f, among):   # no segments here: nothing is part of another
-            return []
 
     def clause(spatial):
         return ParsedClause(Phrase("the black bowl", "bowl", "bowl", spatial=spatial), Phrase("the plate", "plate",
