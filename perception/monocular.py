@@ -93,8 +93,10 @@ class Found:
 
 
 def register_image(rgb: np.ndarray, camera: Camera, plane: Plane, model: Segmenter,
-                   exclude: np.ndarray | None = None) -> Registration:
-    """Every instance the image shows on the plane (see the module's docstring)."""
+                   exclude: np.ndarray | None = None, around: Around | None = None) -> Registration:
+    """Every instance the image shows on the plane (see the module's docstring); with `around`,
+    only those whose segments come within its radius of one of its points (`touches`), the
+    others still hiding what they stand in front of."""
     segments = model.segments(rgb, exclude)
     if exclude is not None:   # what no label explains next to the hand is the rest of the hand
         near = ndimage.binary_dilation(exclude, iterations=HAND_MARGIN)
@@ -103,6 +105,8 @@ def register_image(rgb: np.ndarray, camera: Camera, plane: Plane, model: Segment
     union = np.zeros(rgb.shape[:2], bool) if exclude is None else exclude.copy()
     for seg in segments:
         union |= seg.mask
+    if around is not None:
+        segments = [seg for seg in segments if touches(seg.mask, camera, around)]
     out = Registration(camera, plane, model, rgb)
     count: dict[str, int] = {}
     segments = [part for seg in segments for part in _split(seg, camera, plane, model, union & ~seg.mask)]
@@ -116,6 +120,28 @@ def register_image(rgb: np.ndarray, camera: Camera, plane: Plane, model: Segment
         out.found.append(f)
         out.segments[f.name] = (seg, hidden)
     return out
+
+
+Around = tuple[np.ndarray, float]
+"""World points (N, 3) and a radius [m]: where a registration looks (`touches`)."""
+
+
+def touches(mask: np.ndarray, camera: Camera, around: Around) -> bool:
+    """Whether the bounding box of `mask`'s pixels comes within the radius of `around` of one of
+    its points, as the image shows them (the radius scaled to pixels at each point's depth)."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if not len(rows):
+        return False
+    points, radius = around
+    uv, z = camera.project(np.asarray(points, dtype=float).reshape(-1, 3))
+    for (u, v), depth in zip(uv.tolist(), z.tolist()):
+        if depth <= 0.0:
+            continue
+        du = max(cols[0] - u, 0.0, u - cols[-1] - 1)
+        dv = max(rows[0] - v, 0.0, v - rows[-1] - 1)
+        if math.hypot(du, dv) <= radius * camera.fx / depth:
+            return True
+    return False
 
 
 class Registration:

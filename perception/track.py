@@ -28,7 +28,7 @@ The same tracker serves the simulated episode client and the robot client; what 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -138,8 +138,9 @@ class Hold:
     rest: np.ndarray | None
     grasp_z: float
     grasp_xy: np.ndarray | None = None   # where the TCP was, seen from above, at the grasp
-    beside: tuple[str, ...] = ()         # other objects whose grasp box held the TCP then (the hand may hold one)
+    beside: tuple[str, ...] = ()         # other objects the hand may hold instead (whose grasp box held the TCP then)
     tool: np.ndarray | None = None       # the tool pose (4 x 4) when the offset was taken
+    seen: dict[str, np.ndarray] = field(default_factory=dict)   # of each of `beside`, the tool of the view placing it
 
 
 def lifted(hold: Hold, tcp: np.ndarray, height: float) -> bool:

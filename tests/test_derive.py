@@ -984,8 +984,8 @@ def test_a_held_object_that_still_rests_takes_its_offset_in_the_hand_from_a_fres
     scene.update([bowl(0.025)], _tool(rim, 0.3))   # the view: dragged 2.5 cm toward the hand
     assert np.allclose(scene.found["bowl-1"].pos[:2], [0.025, 0.0]) and np.allclose(scene.hold.rest[:2], [0.025, 0.0])
     up = rim + [0.0, 0.0, 0.15]
-    scene.carry(_tool(up, 0.3), 0.03)
-    assert np.allclose(scene.found["bowl-1"].pos, [0.025, 0.0, 0.174])
+    scene.carry(_tool(up, 0.3), 0.03)   # its wall in the fingers: the view's bowl drawn the last 3 mm in
+    assert np.allclose(scene.found["bowl-1"].pos, [0.087 - 0.059, 0.0, 0.174])
     lifted = rim + [0.0, 0.0, RESTING + 0.005]
     assert not scene.resting(up) and not scene.resting(lifted)
     offset = scene.hold.offset.copy()
@@ -1052,10 +1052,89 @@ def test_a_close_within_reach_of_two_objects_holds_the_instructed_one_until_the_
         assert scene.wants_view(up)
         seen = [found("bowl-1", "bowl", 0.0, bowl)] + ([] if box_left else [found("box-1", "cheese_box", 0.143, box)])
         scene.update(seen, _tool(up))
-        if box_left:   # the box left with the hand: held at its offset from the grasp
+        if box_left:   # the box left with the hand: held at its offset from the grasp, its side in the fingers
             assert scene.hold is not None and scene.hold.name == "box-1"
             scene.carry(_tool(up), 0.04)
-            assert np.allclose(scene.found["box-1"].pos, [0.143, 0.0, 0.145])
+            assert np.allclose(scene.found["box-1"].pos, [0.084 + 0.035, 0.0, 0.145])
         else:
             assert scene.hold is None
         assert np.allclose(scene.found["bowl-1"].pos[:2], [0.0, 0.0])
+
+
+def test_an_instructed_object_near_a_close_in_another_objects_grasp_box_is_held_drawn_into_the_fingers():
+    """v10 on A3 closes on the bowl's rim while dragging it 3 cm toward the hand, and the views
+    lag: at the close the bowl's estimate is 2.4 cm behind it, the TCP outside its grasp box but
+    inside the cheese box's beside it. The derivation holds the instructed bowl, near the hand
+    (the lift check decides), drawn in until the TCP is on its side: where the closed fingers
+    hold it. A box whose footprint holds the TCP keeps its offset; a box is drawn in across its
+    turned sides."""
+    from perception.language import ParsedClause, Phrase
+    from perception.monocular import Found
+    from proxy.derive.stage import Scene, _drawn_in
+
+    def found(name, label, x, half, round_=False, yaw=0.0):
+        return Found(name, label, "object", np.array([x, 0.0, half[2]]), yaw, Solid(half, round_), 0.9, True,
+                     np.ones(3), 400)
+
+    bowl, box = (0.058, 0.059, 0.0245), (0.03, 0.022, 0.016)
+    put = ParsedClause(Phrase("the bowl", "bowl", "bowl"), Phrase("the drawer", "drawer", "drawer"), "in")
+    tcp = np.array([0.048, 0.0, 0.001])   # 9.6 cm from the lagging estimate: out of its grasp box (8.9 cm)
+    scene = Scene([found("bowl-1", "bowl", -0.048, bowl, True), found("box-1", "cheese_box", 0.104, box)], (put,),
+                  [("bowl-1", "drawer-1")])
+    for opening in (0.07, 0.07, 0.05):
+        scene.carry(_tool(tcp), opening)
+    assert scene.hold is not None and scene.hold.name == "bowl-1" and scene.hold.beside == ("box-1",)
+    scene.carry(_tool(tcp + [0.0, 0.0, 0.1]), 0.05)
+    assert np.allclose(scene.found["bowl-1"].pos, [0.048 - 0.059, 0.0, 0.1245])   # its rim at the TCP
+    # the same close with no instructed object near: the box's, not drawn (the TCP is over its footprint)
+    scene = Scene([found("bowl-1", "bowl", -0.2, bowl, True), found("box-1", "cheese_box", 0.06, box)], (put,),
+                  [("bowl-1", "drawer-1")])
+    for opening in (0.07, 0.07, 0.05):
+        scene.carry(_tool(tcp), opening)
+    assert scene.hold is not None and scene.hold.name == "box-1" and scene.hold.beside == ()
+    assert np.allclose(scene.hold.offset, [0.012, 0.0, 0.015])
+    turned = found("box-1", "cheese_box", 0.0, box, yaw=math.pi / 2)   # its 2.2 cm half-width along x
+    assert np.allclose(_drawn_in(turned, np.array([0.05, 0.01, 0.0])), [0.028, 0.0, 0.016])
+
+
+def test_a_view_near_the_hand_registers_only_the_segments_there_and_places_them_as_the_whole_one():
+    """The views the derivation takes while the hand is near an object register only the
+    segments within NEAR of the TCP's foot (for the lift check also of where the held object
+    rested): the same instances at the same poses, in a third of the time, so that they come
+    back while the hand is about where they were taken. After the hand lets go, the whole image."""
+    from perception.monocular import register_image, touches
+    from perception.segment import Plane
+    from perception.segmenter import Segmenter
+    from perception.track import NEAR
+    from proxy.derive.profile import load_profile, segmenter_folder
+    from proxy.derive.stage import Scene
+    from sim_clients.cells import get_cell, initial_state
+    from sim_clients.env import TabletopEnv
+
+    profile = load_profile("reguide-sim")
+    camera, plane = profile.camera("base"), Plane(0.0, 0.0, profile.support_height)
+    model = Segmenter.load(segmenter_folder(None, "reguide-sim"))
+    cell = get_cell("A3")
+    env = TabletopEnv(cell.task.layout)
+    env.reset(initial_state(cell, 0))
+    rgb = env.render("agentview")
+    whole = register_image(rgb, camera, plane, model)
+    bowl = next(f for f in whole.found if f.label == "bowl")
+    foot = np.r_[bowl.pos[:2] + [0.1, 0.0], profile.support_height]   # the TCP beside the bowl's rim
+    local = register_image(rgb, camera, plane, model, around=(foot[None], NEAR))
+    assert {f.label for f in local.found} < {f.label for f in whole.found} and "bowl" in {f.label for f in local.found}
+    for f in local.found:
+        g = next(g for g in whole.found if g.label == f.label and np.allclose(g.pos, f.pos))
+        assert f.solid == g.solid and f.iou == g.iou
+    far = [f for f in whole.found if f.label not in {g.label for g in local.found}]
+    assert far and not any(touches(whole.segments[f.name][0].mask, camera, (foot[None], NEAR)) for f in far)
+
+    scene = Scene(list(whole.found), (), [])
+    tcp = np.r_[foot[:2], 0.2]
+    points, radius = scene.around(tcp, plane)
+    assert radius == NEAR and np.allclose(points, [foot])
+    scene.checking = bowl.pos.copy()   # the lift check: also where the held object rested
+    points, _ = scene.around(tcp, plane)
+    assert np.allclose(points, [foot, np.r_[bowl.pos[:2], profile.support_height]])
+    scene.look = True   # the hand let go
+    assert scene.around(tcp, plane) is None

@@ -19,7 +19,7 @@ import numpy as np
 from perception.camera import Camera
 from perception.errors import GroundingError
 from perception.language import ParsedClause
-from perception.monocular import Found, register_image, resolve
+from perception.monocular import Around, Found, register_image, resolve
 from perception.segment import Plane
 from perception.segmenter import Segmenter
 from perception.silhouette import tool_box_mask
@@ -39,8 +39,8 @@ def _init(folder: str) -> None:
     _SEGMENTER = Segmenter.load(folder)
 
 
-def _register(rgb: np.ndarray, camera: Camera, plane: Plane, hand: Hand) -> list[Found]:
-    return register_image(rgb, camera, plane, _SEGMENTER, _hand_mask(camera, hand, rgb.shape[:2])).found
+def _register(rgb: np.ndarray, camera: Camera, plane: Plane, hand: Hand, around: Around | None) -> list[Found]:
+    return register_image(rgb, camera, plane, _SEGMENTER, _hand_mask(camera, hand, rgb.shape[:2]), around).found
 
 
 def _hand_mask(camera: Camera, hand: Hand, shape: tuple[int, int]) -> np.ndarray | None:
@@ -78,10 +78,12 @@ class Workers:
         """Start the workers and load the segmenter in them (a few seconds, once)."""
         self.pool.submit(_ready).result()
 
-    def register(self, rgb: np.ndarray, camera: Camera, plane: Plane, hand: Hand) -> asyncio.Future:
+    def register(self, rgb: np.ndarray, camera: Camera, plane: Plane, hand: Hand, around: Around | None = None
+                 ) -> asyncio.Future:
         """The registration of `rgb` (a future of `Found`s, on the running event loop); `hand`:
-        the tool pose (4x4) and the hand's box in the tool frame, whose pixels are cut out."""
-        future: Future = self.pool.submit(_register, rgb, camera, plane, hand)
+        the tool pose (4x4) and the hand's box in the tool frame, whose pixels are cut out;
+        `around`: only the instances there (`perception.monocular.touches`)."""
+        future: Future = self.pool.submit(_register, rgb, camera, plane, hand, around)
         return asyncio.wrap_future(future)
 
     def ground(self, rgb: np.ndarray, camera: Camera, plane: Plane, hand: Hand, clauses: tuple[ParsedClause, ...],

@@ -14,15 +14,18 @@ the scene is registered:
    clauses' phrases resolved to what it found (`perception.monocular.resolve`; where nothing
    matches, the observations pass through saying why, and the registration is tried again
    every `RETRY_EVERY` observations); afterwards the held object moves with the tool
-   (`perception.track.Reach`, `lets_go`; a close within reach of several objects takes an
-   instructed one; once the hand has lifted it, a fresh registration that still finds it where
-   it rested, within `MISSED`, says the grasp missed, and the hand holds another object within
-   reach at the grasp that left its place, else nothing: `Scene._beside`), and after the hand
-   lets go, or while it is near an object it does not hold, or has closed on one and not lifted
-   it (`RESTING`), the base image is registered again in the background, its result taken at a
-   later observation (each instance moves to the nearest instance of its label found within the
-   gate `perception.refine.GATES`, unless the hand was over it, standing where that one stands at
-   its own height; a held object that still rests takes its offset in the hand anew);
+   (`perception.track.Reach`, `lets_go`; a close within reach of several objects, or beside an
+   instructed one near the hand, takes an instructed one; what the closed fingers hold is drawn
+   in until the TCP is on its side, `_drawn_in`; once the hand has lifted it, a fresh
+   registration that still finds it where it rested, within `MISSED`, says the grasp missed,
+   and the hand holds another object within reach at the grasp that left its place, else
+   nothing: `Scene._beside`), and after the hand lets go, or while it is near an object it does
+   not hold, or has closed on one and not lifted it (`RESTING`), the base image is registered
+   again in the background, one view at a time, each but the one after letting go only near the
+   hand (`Scene.around`), its result taken at a later observation (each instance moves to the
+   nearest instance of its label found within the gate `perception.refine.GATES`, unless the
+   hand was over it, standing where that one stands at its own height; a held object that
+   still rests takes its offset in the hand anew);
 5. the `SideChannel`: every instance an entity (its box from its solid and yaw, its shape
    descriptor; a fixture's destination areas from the statistics' fixture geometry), the
    clauses naming them, ``step`` counted in control steps.
@@ -39,7 +42,7 @@ import numpy as np
 from perception.camera import matrix_quat
 from perception.errors import GroundingError
 from perception.language import ParsedClause, Vocabulary, parse
-from perception.monocular import Found
+from perception.monocular import Around, Found
 from perception.refine import GATES
 from perception.segment import Plane
 from perception.segmenter import UNKNOWN
@@ -53,9 +56,6 @@ from .grounding import Workers
 from .profile import Profile
 from .steps import Blocked, Ready, Waiting
 
-REREGISTER_EVERY = 3
-"""While the hand is near an object it does not hold, the base image is registered again at
-most every this many observations (in the background)."""
 MISSED = 0.03
 """[m] Once the hand holding an object has lifted it (`perception.track.lifted`), a fresh
 registration that still finds an instance of its label this near where it rested says the grasp
@@ -93,9 +93,31 @@ def _standing_as(f: Found, g: Found) -> Found:
 
 
 def _in_hand(f: Found, tool: np.ndarray) -> tuple[np.ndarray, float]:
-    """`f`'s offset in the frame of the hand at `tool` (4 x 4) and its yaw less the hand's."""
+    """`f`'s offset in the frame of the hand at `tool` (4 x 4) that holds it, and its yaw less
+    the hand's. What closed fingers hold lies between them: where the TCP is beside `f`'s
+    footprint (a rim grasp of a bowl; an estimate that lags an object the closing fingers drag),
+    `f` is drawn toward it until the TCP is on its side (`_drawn_in`)."""
     rot = tool[:3, :3]
-    return rot.T @ (f.pos - tool[:3, 3]), f.yaw - math.atan2(rot[1, 0], rot[0, 0])
+    return rot.T @ (_drawn_in(f, tool[:3, 3]) - tool[:3, 3]), f.yaw - math.atan2(rot[1, 0], rot[0, 0])
+
+
+def _drawn_in(f: Found, tcp: np.ndarray) -> np.ndarray:
+    """`f`'s centre moved horizontally by as much as the TCP lies outside its footprint (a disc
+    of its larger half-width for a round solid, else its box turned by its yaw), toward it. v10
+    closes on A3's bowl 5.5 cm from its centre, its rim between the fingers, and drags it 3 cm
+    as they close; the bowl's centre so drawn in from the last view before they closed, which
+    lagged by 1-3 cm, lies within 3 mm of the simulator's."""
+    hx, hy = float(f.solid.half[0]), float(f.solid.half[1])
+    d = np.asarray(tcp[:2], dtype=float) - f.pos[:2]
+    if f.solid.round_:
+        r, length = max(hx, hy), float(np.hypot(*d))
+        shift = d * (1.0 - r / length) if length > r else np.zeros(2)
+    else:
+        c, s = math.cos(f.yaw), math.sin(f.yaw)
+        u, v = c * d[0] + s * d[1], -s * d[0] + c * d[1]   # the TCP in the box's frame
+        du, dv = u - min(max(u, -hx), hx), v - min(max(v, -hy), hy)
+        shift = np.array([c * du - s * dv, s * du + c * dv])
+    return np.r_[f.pos[:2] + shift, f.pos[2]]
 
 
 class Scene:
@@ -109,7 +131,6 @@ class Scene:
         self.instructed = {o for o, _ in referents} - self.pushed
         self.hold: Hold | None = None
         self.reach = Reach()
-        self.since_view = 0
         self.look = False   # the hand has just let go: register again at once
         self.tcp: np.ndarray | None = None   # at the observation before
         self.checking: np.ndarray | None = None   # where the held object rested, while a view checks the grasp
@@ -141,6 +162,9 @@ class Scene:
             if self.reach.grasps(f.name, tcp, opening, f.pos, turned_half(half, f.yaw), 2 * min(half[0], half[1])):
                 within = [g for g in graspable
                           if g is f or in_grasp_box(tcp, g.pos, turned_half(np.asarray(g.solid.half), g.yaw))]
+                # an instructed object near the hand may be in the fingers though its estimate lags (the closing
+                # fingers drag it)
+                within += [g for g in graspable if g.name in self.instructed and g not in within and self._near(g, tcp)]
                 # the fingers closed where they could hold either: an instructed object first (the lift check decides)
                 f = next((g for g in within if g.name in self.instructed), f)
                 self.hold = Hold(f.name, *_in_hand(f, tool), opening, f.pos.copy(), float(tcp[2]), tcp[:2].copy(),
@@ -148,12 +172,23 @@ class Scene:
                 return
 
     def wants_view(self, tcp: np.ndarray) -> bool:
-        """A fresh registration is due: the hand has just let go, or it has lifted what it holds
-        (once: did the grasp miss?), or it has closed on one it has not lifted yet (`resting`: at
-        every observation, the drag goes on), or it is near an object it does not hold and the
-        last one is `REREGISTER_EVERY` observations old."""
-        return (self.look or self._lift_check(tcp) or self.resting(tcp)
-                or (self.hold is None and self.since_view >= REREGISTER_EVERY and self.near(tcp)))
+        """A fresh registration is due (asked once the one before is back): the hand has just let
+        go, or it has lifted what it holds (once: did the grasp miss?), or it has closed on one it
+        has not lifted yet (`resting`: the drag goes on), or it is near an object it does not hold."""
+        return self.look or self._lift_check(tcp) or self.resting(tcp) or (self.hold is None and self.near(tcp))
+
+    def around(self, tcp: np.ndarray, plane: Plane) -> Around | None:
+        """Where the view now due looks: after the hand let go, the whole image; else at the
+        objects near the hand, and for the lift check also where the held object rested: the
+        segments within `perception.track.NEAR` of the TCP's foot on the plane, or of the rest
+        (`perception.monocular.touches`). Those take a third of the whole image's time, and come
+        back while the hand is still about where they were taken: v10 on A3 closes on the bowl's
+        rim while dragging it 3 cm, and a whole view taken as the fingers began to close came
+        back 6 observations later, the bowl's estimate 2.4 cm behind it."""
+        if self.look:
+            return None
+        points = [tcp] if self.checking is None else [tcp, self.checking]
+        return np.array([[p[0], p[1], plane.a * p[0] + plane.b * p[1] + plane.c] for p in points]), NEAR
 
     def resting(self, tcp: np.ndarray) -> bool:
         """The held object still stands where a base view sees it: the lift check has not run and
@@ -176,13 +211,14 @@ class Scene:
 
     def near(self, tcp: np.ndarray) -> bool:
         """The hand is near an object it does not hold (it may be moving it)."""
-        for f in self.found.values():
-            if f.kind != "object" or (self.hold is not None and f.name == self.hold.name):
-                continue
-            half = f.solid.half
-            if _apart(tcp, f.pos) <= max(half[:2]) + NEAR and tcp[2] <= f.pos[2] + half[2] + NEAR:
-                return True
-        return False
+        return any(f.kind == "object" and (self.hold is None or f.name != self.hold.name) and self._near(f, tcp)
+                   for f in self.found.values())
+
+    @staticmethod
+    def _near(f: Found, tcp: np.ndarray) -> bool:
+        """The TCP is within `perception.track.NEAR` of `f`'s side and no higher than that over its top."""
+        half = f.solid.half
+        return _apart(tcp, f.pos) <= max(half[:2]) + NEAR and tcp[2] <= f.pos[2] + half[2] + NEAR
 
     def update(self, found: list[Found], tool: np.ndarray) -> None:
         """A fresh registration, of a view taken with the tool at `tool` (4 x 4): each instance
@@ -197,6 +233,10 @@ class Scene:
             if g is not None:
                 f = self.found[held] = _standing_as(f, g)
                 (h.offset, h.dyaw), h.rest, h.tool = _in_hand(f, tool), f.pos.copy(), tool.copy()
+            for name in h.beside:   # the hand may hold one of these instead: where each is as the fingers close
+                g = self._match(self.found[name], found)
+                if g is not None:
+                    self.found[name], h.seen[name] = _standing_as(self.found[name], g), tool.copy()
         rest, self.checking = self.checking, None
         if held is not None and rest is not None:   # the view of the lift check
             f = self.found[held]
@@ -222,15 +262,16 @@ class Scene:
 
     def _beside(self, missed: Hold, found: list[Found]) -> Hold | None:
         """After a grasp that missed the object it was taken for: the hand holds another whose
-        grasp box held the TCP at the grasp (`Hold.beside`) and that the lift check's view no
-        longer sees where it rested (a rim grasp of a bowl beside a box: the fingers closed
-        between the two, on the bowl's wall), at its offset from the tool when the hold was
-        taken; else nothing."""
+        grasp box held the TCP at the grasp, or an instructed one near it then (`Hold.beside`),
+        and that the lift check's view no longer sees where it rested (a rim grasp of a bowl
+        beside a box: the fingers closed between the two, on the bowl's wall), at its offset from
+        the tool of the last resting view that placed it (`Hold.seen`), else of the grasp; else
+        nothing."""
         for name in missed.beside:
             g = self.found[name]
             if self._still(g, g.pos, found) is None:
-                return Hold(name, *_in_hand(g, missed.tool), missed.narrowest, None, missed.grasp_z, missed.grasp_xy,
-                            (), missed.tool)
+                tool = missed.seen.get(name, missed.tool)
+                return Hold(name, *_in_hand(g, tool), missed.narrowest, None, missed.grasp_z, missed.grasp_xy, (), tool)
         return None
 
     @staticmethod
@@ -347,13 +388,13 @@ class Derivation:
             if not view.cancelled() and view.exception() is None:
                 scene.update(view.result(), self._view_tool)
         scene.carry(tool, opening)
-        scene.since_view += 1
         image = obs.get(self.profile.cameras["base"].key)
         if self._view is None and isinstance(image, np.ndarray) and image.ndim == 3 and scene.wants_view(pos):
             image = self.profile.image("base", image)
-            self._view = self.workers.register(image, self.camera, self.plane, (tool, self.profile.hand_box))
+            self._view = self.workers.register(image, self.camera, self.plane, (tool, self.profile.hand_box),
+                                               scene.around(pos, self.plane))
             self._view_tool = tool
-            scene.since_view, scene.look = 0, False
+            scene.look = False
         return Ready(self._side(pos, rot, opening))
 
     def _side(self, pos, rot, opening) -> SideChannel:
