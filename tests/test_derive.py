@@ -945,8 +945,9 @@ def test_a_grasp_that_missed_is_let_go_once_the_hand_has_lifted():
         for z, opening in ((0.07, 0.08), (0.06, 0.08), (0.06, 0.03)):   # down to it, open, then closed
             tool[:3, 3] = (0.0, 0.0, z)
             scene.carry(tool, opening)
-            # closed on it but not lifted: the views that re-anchor its offset (a test of their own)
-            assert scene.wants_view(tool[:3, 3]) == (scene.hold is not None)
+            # near it, then closed on it but not lifted: views, one at a time (re-anchoring the offset: a test of
+            # their own)
+            assert scene.wants_view(tool[:3, 3])
         assert scene.hold is not None and scene.hold.name == "can-1"
         tool[:3, 3] = (0.0, 0.0, 0.09)   # lifted a little: not yet
         scene.carry(tool, 0.03)
