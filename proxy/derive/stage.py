@@ -105,8 +105,8 @@ def _drawn_in(f: Found, tcp: np.ndarray) -> np.ndarray:
     """`f`'s centre moved horizontally by as much as the TCP lies outside its footprint (a disc
     of its larger half-width for a round solid, else its box turned by its yaw), toward it. v10
     closes on A3's bowl 5.5 cm from its centre, its rim between the fingers, and drags it 3 cm
-    as they close; the bowl's centre so drawn in from the last view before they closed, which
-    lagged by 1-3 cm, lies within 3 mm of the simulator's."""
+    as they close; carried from the views before they closed, which lagged by 1-3 cm, the bowl
+    so drawn in was 4-6 mm from the simulator's in three traced episodes."""
     hx, hy = float(f.solid.half[0]), float(f.solid.half[1])
     d = np.asarray(tcp[:2], dtype=float) - f.pos[:2]
     if f.solid.round_:
