@@ -1087,6 +1087,24 @@ def test_an_instructed_object_near_a_close_in_another_objects_grasp_box_is_held_
     assert scene.hold is not None and scene.hold.name == "bowl-1" and scene.hold.beside == ("box-1",)
     scene.carry(_tool(tcp + [0.0, 0.0, 0.1]), 0.05)
     assert np.allclose(scene.found["bowl-1"].pos, [0.048 - 0.059, 0.0, 0.1245])   # its rim at the TCP
+    # had the lift check found the bowl where it rested and the box gone, the hand would hold the box, at its offset
+    # from the last view that placed it while the fingers closed, drawn in
+    scene = Scene([found("bowl-1", "bowl", -0.048, bowl, True), found("box-1", "cheese_box", 0.104, box)], (put,),
+                  [("bowl-1", "drawer-1")])
+    for opening in (0.07, 0.07, 0.05):
+        scene.carry(_tool(tcp), opening)
+    closing = tcp + [0.005, 0.0, 0.0]
+    assert scene.resting(closing)
+    dragged = found("box-1", "cheese_box", 0.075, box)   # the closing fingers drag it in, the TCP over it
+    scene.update([found("bowl-1", "bowl", -0.048, bowl, True), dragged], _tool(closing))
+    assert np.allclose(scene.found["box-1"].pos[:2], [0.075, 0.0])   # under the hand, yet placed: it may be held
+    up = tcp + [0.0, 0.0, 0.12]
+    scene.carry(_tool(up), 0.05)
+    assert scene.wants_view(up)
+    scene.update([found("bowl-1", "bowl", -0.048, bowl, True)], _tool(up))
+    assert scene.hold is not None and scene.hold.name == "box-1"
+    scene.carry(_tool(up), 0.05)
+    assert np.allclose(scene.found["box-1"].pos[:2], [up[0] + 0.075 - closing[0], 0.0])   # not from the grasp's tool
     # the same close with no instructed object near: the box's, not drawn (the TCP is over its footprint)
     scene = Scene([found("bowl-1", "bowl", -0.2, bowl, True), found("box-1", "cheese_box", 0.06, box)], (put,),
                   [("bowl-1", "drawer-1")])

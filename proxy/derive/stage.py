@@ -233,10 +233,9 @@ class Scene:
             if g is not None:
                 f = self.found[held] = _standing_as(f, g)
                 (h.offset, h.dyaw), h.rest, h.tool = _in_hand(f, tool), f.pos.copy(), tool.copy()
-            for name in h.beside:   # the hand may hold one of these instead: where each is as the fingers close
-                g = self._match(self.found[name], found)
-                if g is not None:
-                    self.found[name], h.seen[name] = _standing_as(self.found[name], g), tool.copy()
+            beside = h.beside   # the hand may hold one of these instead: each placed as the fingers close
+        else:
+            beside = ()
         rest, self.checking = self.checking, None
         if held is not None and rest is not None:   # the view of the lift check
             f = self.found[held]
@@ -247,11 +246,13 @@ class Scene:
                 held = self.hold.name if self.hold is not None else None
         for name, f in list(self.found.items()):
             # a pushed object stays in view beside the hand, the fit counting it hidden
-            if name == held or (name not in self.pushed and self._over(f, tcp)):
+            if name == held or (name not in self.pushed and name not in beside and self._over(f, tcp)):
                 continue
             g = self._match(f, found)
             if g is not None:
                 self.found[name] = _standing_as(f, g)
+                if name in beside:
+                    self.hold.seen[name] = tool.copy()
 
     @staticmethod
     def _still(f: Found, rest: np.ndarray, found: list[Found]) -> Found | None:
