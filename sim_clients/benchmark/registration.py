@@ -23,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
+from perception.camera import Camera
 from perception.errors import GroundingError
 from perception.language import parse
-from perception.monocular import PART_OF, register_image, resolve
+from perception.monocular import PART_OF, Around, Registration, register_image, resolve, touches
 from perception.segment import Plane
 from perception.segmenter import Segmenter
 from perception.silhouette import tool_box_mask
@@ -44,13 +45,16 @@ REPLANS = 20
 
 
 class _Done:
-    """A worker stub for timing the event loop's share: its futures are already resolved, made
-    on one event loop (as the proxy's `Workers` wraps each on the running one: no loop is made
-    per registration)."""
+    """A worker stub for timing the event loop's share: its futures are made on one event loop
+    (as the proxy's `Workers` wraps each on the running one: no loop is made per registration),
+    the first registration's already resolved; a view is done by `work`, between replans, and
+    gives back the first registration's instances, of a view near the hand those whose segments
+    are there (`perception.monocular.touches`), as a worker would."""
 
-    def __init__(self, result) -> None:
-        self.result = result
+    def __init__(self, result, registration=None) -> None:
+        self.result, self.registration = result, registration
         self.loop = asyncio.new_event_loop()
+        self.views: list[tuple[asyncio.Future, Camera, Around | None]] = []
 
     def _future(self, value):
         future = self.loop.create_future()
@@ -60,17 +64,28 @@ class _Done:
     def ground(self, *args):
         return self._future(self.result)
 
-    def register(self, *args):
-        return self._future(self.result[0])
+    def register(self, rgb, camera, plane, hand, around=None):
+        future = self.loop.create_future()
+        self.views.append((future, camera, around))
+        return future
+
+    def work(self) -> None:
+        """Every view asked for, done (off the timed replans, as a worker process does it)."""
+        for future, camera, around in self.views:
+            segments = self.registration.segments
+            future.set_result([f for f in self.result[0]
+                               if around is None or touches(segments[f.name][0].mask, camera, around)])
+        self.views = []
 
 
-def _loop_ms(stats, vocab, profile, env: TabletopEnv, cell: Cell, result, target: np.ndarray) -> list[float]:
+def _loop_ms(stats, vocab, profile, env: TabletopEnv, cell: Cell, result, target: np.ndarray,
+             registration: Registration) -> list[float]:
     """[ms] `Derivation.observe` per replan after the registration (`REPLANS` of them)."""
     from proxy.derive.stage import Derivation, Waiting
 
     from ..episode import observation
 
-    workers = _Done(result)
+    workers = _Done(result, registration)
     d = Derivation(profile, stats, vocab, workers, 0, 5)
     step = d.observe(observation(env, cell, "x", 0, False))
     if isinstance(step, Waiting):
@@ -80,6 +95,7 @@ def _loop_ms(stats, vocab, profile, env: TabletopEnv, cell: Cell, result, target
         for _ in range(5):   # toward the object, closing at the end
             delta = np.clip((target + [0, 0, 0.05] - env.hand.pos(env.data)) / 0.05, -1, 1)
             env.step(np.r_[delta, 0.0, 0.0, 0.0, 1.0 if k > REPLANS // 2 else -1.0])
+        workers.work()
         obs = observation(env, cell, "x", 0, False)
         start = time.perf_counter()
         d.observe(obs)
@@ -150,7 +166,7 @@ def measure(stats_path: Path, segmenter: Path | None, cells: str, trials: int, o
                             "destination": pairs[0][1].name, "parts": [n for n in before if n not in kept]}
                     result = (registration.found, [(o.name, d.name) for o, d in pairs])
                     row["loop_ms"] = [round(t, 4) for t in _loop_ms(stats, vocab, profile, env, cell, result,
-                                                                     pairs[0][0].pos)]
+                                                                     pairs[0][0].pos, registration)]
                 rows.append(row)
                 progress.update()
     out.mkdir(parents=True, exist_ok=True)
