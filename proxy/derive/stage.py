@@ -164,7 +164,9 @@ class Scene:
                           if g is f or in_grasp_box(tcp, g.pos, turned_half(np.asarray(g.solid.half), g.yaw))]
                 # an instructed object near the hand may be in the fingers though its estimate lags (the closing
                 # fingers drag it)
-                within += [g for g in graspable if g.name in self.instructed and g not in within and self._near(g, tcp)]
+                taken = {g.name for g in within}
+                within += [g for g in graspable
+                           if g.name in self.instructed and g.name not in taken and self._near(g, tcp)]
                 # the fingers closed where they could hold either: an instructed object first (the lift check decides)
                 f = next((g for g in within if g.name in self.instructed), f)
                 self.hold = Hold(f.name, *_in_hand(f, tool), opening, f.pos.copy(), float(tcp[2]), tcp[:2].copy(),
