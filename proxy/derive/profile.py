@@ -54,10 +54,11 @@ from ..errors import ConfigError
 
 FORMAT, VERSION = "reguide-client", 1
 CONVENTIONS = ("axis_angle", "quat_wxyz", "quat_xyzw", "euler_xyz")
-SEGMENTERS = {"libero-openpi": "libero-openpi", "libero-openpi-object": "libero-openpi", "reguide-sim": "reguide-sim"}
+SEGMENTERS = {"libero-openpi": "libero-openpi", "libero-openpi-object": "libero-openpi",
+              "libero-openpi-living": "libero-openpi", "reguide-sim": "reguide-sim"}
 """The profiles shipped with the proxy (``proxy/derive/presets/NAME.json``) and each one's fitted
-segmenter (``presets/NAME-segmenter/``): LIBERO's table and floor scenes share one, fitted on
-frames of both."""
+segmenter (``presets/NAME-segmenter/``): LIBERO's kitchen-table, living-room and floor scenes share
+one, fitted on frames of all three, each labelled through its own scene's camera."""
 PRESETS = tuple(SEGMENTERS)
 
 
