@@ -225,10 +225,11 @@ def test_the_scripted_policy_plans_the_expert_chunk_and_makes_placements_in_orde
                                                ("libero-openpi-living", "B2")])
 def test_the_libero_openpi_presets_project_each_body_onto_its_pixel_of_the_image_openpi_sends(preset, cell_name):
     """The ``libero-openpi`` client profiles (proxy/derive/presets; a kitchen-table scene, a floor
-    scene of LIBERO-Object, a living-room scene of LIBERO-10): a body's box centre, projected through the preset's camera, lands on a
-    pixel of that body in the image as openpi's LIBERO example sends it (robosuite's render turned
-    a half turn, resized with padding to 224), once the preset has undone its flip; the support
-    plane is the host surface's top; the state decodes to the TCP LIBERO reports."""
+    scene of LIBERO-Object, a living-room scene of LIBERO-10): a body's box centre, projected
+    through the preset's camera, lands on a pixel of that body in the image as openpi's LIBERO
+    example sends it (robosuite's render turned a half turn, resized with padding to 224), once
+    the preset has undone its flip; the support plane is the host surface's top; the state
+    decodes to the TCP LIBERO reports."""
     from proxy.derive.profile import load_profile
 
     profile = load_profile(preset)
