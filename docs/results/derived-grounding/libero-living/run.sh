@@ -8,15 +8,7 @@ cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"   # the repository
 O=${1:-out/libero/living-check}
 mkdir -p $O
 cp docs/results/derived-grounding/libero-scripted/stats.json $O/stats.json
-.venv/bin/python -m sim_clients.libero.scripted --port 18300 --chunk 5 > $O/scripted.log 2>&1 &
-PIDS=($!)
-trap 'kill ${PIDS[@]}' EXIT
-serve() {  # port, then the proxy's own options
-  local port=$1; shift
-  .venv/bin/python -m proxy.cli serve --port $port --upstream ws://127.0.0.1:18300 --stats $O/stats.json \
-    --replan-steps 5 --beyond none "$@" > $O/proxy-$port.log 2>&1 &
-  PIDS+=($!)
-}
+source docs/results/derived-grounding/libero-scripted/servers.sh
 serve 18301 --trace-dir $O/traces/oracle
 serve 18302 --client libero-openpi-living --trace-dir $O/traces/derived
 sleep 15
