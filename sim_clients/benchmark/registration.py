@@ -51,7 +51,7 @@ class _Done:
     gives back the first registration's instances, of a view near the hand those whose segments
     are there (`perception.monocular.touches`), as a worker would."""
 
-    def __init__(self, result, registration=None) -> None:
+    def __init__(self, result, registration: Registration) -> None:
         self.result, self.registration = result, registration
         self.loop = asyncio.new_event_loop()
         self.views: list[tuple[asyncio.Future, Camera, Around | None]] = []
@@ -71,8 +71,8 @@ class _Done:
 
     def work(self) -> None:
         """Every view asked for, done (off the timed replans, as a worker process does it)."""
+        segments = self.registration.segments
         for future, camera, around in self.views:
-            segments = self.registration.segments
             future.set_result([f for f in self.result[0]
                                if around is None or touches(segments[f.name][0].mask, camera, around)])
         self.views = []
