@@ -1157,3 +1157,51 @@ def test_a_view_near_the_hand_registers_only_the_segments_there_and_places_them_
     assert np.allclose(points, [foot, np.r_[bowl.pos[:2], profile.support_height]])
     scene.look = True   # the hand let go
     assert scene.around(tcp, plane) is None
+
+
+def test_a_fixture_known_only_as_a_spot_on_the_table_leaves_the_derived_scene_unless_a_clause_names_it():
+    """LIBERO's living room trains "put the chocolate pudding to the right of the plate", whose
+    destination is an area of the table itself (`living_room_table/plate_right_region`: the
+    statistics hold no shape for it). The segmenter paints that spot where the demonstrations
+    had it, 10 cm beside the plate, in every first state; kept, it is the pudding's habitual
+    destination (S1), and the carry to the plate passing it read as dwelling there (S5: a
+    transport in the instructed B2, where the oracle side channel sends no such area). The
+    derived side channel leaves it out, and keeps an instance so labelled that a clause names."""
+    from concurrent.futures import Future
+
+    from perception.monocular import Found
+    from proxy.derive.stage import Derivation, Waiting
+    from stats.schema import load
+
+    stats = load("docs/results/derived-grounding/libero-scripted/stats.json")
+    assert stats.fixtures["living_room_table"].shape is None and stats.fixtures["flat_stove"].shape is not None
+    profile = load_profile("libero-openpi-living")
+    key = profile.cameras["base"].key
+
+    def found(name, label, kind, x):
+        return Found(name, label, kind, np.array([x, 0.1, 0.45]), 0.0, Solid((0.05, 0.05, 0.007)), 0.9, True,
+                     np.ones(3), 900)
+
+    class Workers:   # the worker pool's answer, at once
+        def __init__(self, pairs):
+            self.pairs = pairs
+
+        def ground(self, *args):
+            future = Future()
+            future.set_result(([found("plate-1", "plate", "object", 0.13), found("chocolate_pudding-1",
+                                "chocolate_pudding", "object", -0.05), found("living_room_table-1",
+                                "living_room_table", "fixture", 0.15)], self.pairs))
+            return future
+
+    def entities(pairs, prompt):
+        d = Derivation(profile, stats, vocabulary(stats), Workers(pairs), 0, 5)
+        step = d.observe({profile.prompt: prompt, profile.state.key: np.r_[-0.06, 0.0, 0.68, np.pi, 0.0, 0.0,
+                                                                             0.04, -0.04],
+                          key: np.zeros((224, 224, 3), np.uint8)})
+        assert isinstance(step, Waiting)
+        return set(step.then(step.future.result()).side.entities)
+
+    assert entities([("chocolate_pudding-1", "plate-1")], "put the chocolate pudding on the plate") == {
+        "plate-1", "chocolate_pudding-1"}
+    named = entities([("chocolate_pudding-1", "living_room_table-1")], "put the chocolate pudding on the plate")
+    assert "living_room_table-1" in named

@@ -13,7 +13,9 @@ the scene is registered:
    process (`grounding.Workers`, the observation waits for it, other sessions do not), and the
    clauses' phrases resolved to what it found (`perception.monocular.resolve`; where nothing
    matches, the observations pass through saying why, and the registration is tried again
-   every `RETRY_EVERY` observations); afterwards the held object moves with the tool
+   every `RETRY_EVERY` observations; an instance of a fixture the statistics know only as a
+   destination area, with no body, is left out unless a clause names it: `_bodiless`);
+   afterwards the held object moves with the tool
    (`perception.track.Reach`, `lets_go`; a close within reach of several objects, or beside an
    instructed one near the hand, takes an instructed one; what the closed fingers hold is drawn
    in until the TCP is on its side, `_drawn_in`; once the hand has lifted it, a fresh
@@ -375,6 +377,8 @@ class Derivation:
             self._failed, self._failed_at = f"no derived guidance: {result}", self.requests
             return Blocked(self._failed)
         found, pairs = result
+        named = {n for pair in pairs for n in pair}
+        found = [f for f in found if f.name in named or not self._bodiless(f)]
         kinds = {f.name: f for f in found}
         referents = []
         for c, (obj, dest) in zip(clauses, pairs):
@@ -383,6 +387,17 @@ class Derivation:
             referents.append((obj, f"{dest}/{region}" if geometry is not None and region in geometry.regions else dest))
         self.scene = Scene(found, clauses, referents)
         return Ready(self._side(pos, rot, opening))
+
+    def _bodiless(self, f: Found) -> bool:
+        """Whether `f` is of a fixture the demonstrations showed only as a destination area of
+        the surface they stand on (its statistics hold no shape descriptor: LIBERO's
+        ``living_room_table/plate_right_region``, a spot on the table). Nothing in an image shows
+        such a spot; where the segmenter paints one, it paints the demonstrations' layout, and a
+        habitual destination so found (S1) would read a carry past that spot as dwelling at it
+        (S5), where the oracle side channel, which sends a surface's areas only where the goal
+        names them, has none."""
+        geometry = self.stats.fixtures.get(f.label) if f.kind == "fixture" else None
+        return geometry is not None and geometry.shape is None
 
     def _tracked(self, obs: dict, pos, rot, opening, tool) -> Ready | Blocked:
         scene = self.scene
