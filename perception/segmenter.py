@@ -440,7 +440,10 @@ def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
     image's own edges too.
 
     A surface of a colour (saturation at least `MIN_SATURATION`) is `same_surface` as the
-    segment's median colour. A pale one (white, grey, black) is not told from a table by
+    segment's median colour, where what surrounds it (the median of the `PALE_RING` around the
+    segment) is not: LIBERO's chocolate pudding on the living room's brown table is of the
+    table's colour, and its colour's pixels bled 3 px all round, the fit to them 2.1 cm off where
+    the fit to the network's painting is 0.8 cm. A pale one (white, grey, black) is not told from a table by
     saturation, and its shaded faces are darker, not another hue: its pixels are those whose
     chromaticity is nearer its own than that of what surrounds it (the `PALE_RING` around the
     segment), where its colour stands out from that by `PALE_CONTRAST`. A pale segment that does
@@ -448,14 +451,16 @@ def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
     network's mask."""
     c = np.asarray(seg.colour, float)
     window = ndimage.binary_dilation(seg.mask, iterations=COLOUR_GROW)
+    ring = ndimage.binary_dilation(window, iterations=PALE_RING) & ~window
+    if not ring.any():
+        return seg.mask
+    around = np.median(rgb[ring], axis=0) / 255.0
     alike = np.zeros_like(seg.mask)
     if saturation(c) >= MIN_SATURATION:
+        if same_surface(around[None], c)[0]:
+            return seg.mask
         alike[window] = same_surface(rgb[window].astype(float) / 255.0, c)
     else:
-        ring = ndimage.binary_dilation(window, iterations=PALE_RING) & ~window
-        if not ring.any():
-            return seg.mask
-        around = np.median(rgb[ring], axis=0) / 255.0
         if np.linalg.norm(c - around) < PALE_CONTRAST:
             return seg.mask
         hue = chromaticity(rgb[window].astype(float) / 255.0)

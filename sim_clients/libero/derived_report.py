@@ -1,11 +1,13 @@
 """The report of the LIBERO scripted check with the side channel derived at the proxy
 (``docs/results/derived-grounding/libero-scripted/run.sh``): each episode sending the oracle side
 channel (method ``reguide``) beside the same episode sending only openpi's keys to a proxy with
-``--client libero-openpi`` (``reguide:zero``), in the instructed and the habitual halves.
+``--client libero-openpi`` (``reguide:zero``; LIBERO-10's living-room scenes through
+``libero-openpi-living``, LIBERO-Object's floor scenes through ``libero-openpi-object``), in the
+instructed and the habitual halves.
 
     python -m sim_clients.libero.derived_report OUT > OUT/report.md
 
-It reads ``OUT/{instructed,instructed-floor,habitual,habitual-floor}/episodes.jsonl`` and checks
+It reads ``OUT/{instructed,habitual}{,-living,-floor}/episodes.jsonl`` (those there) and checks
 the issue's targets: a transport on every habitual episode where the oracle gave one, none on an
 instructed episode where the oracle gave none; and the registration error of the instructed
 referents (the derived side channel's first registration, from the replies, against the boxes the
@@ -21,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-HALVES = (("instructed", ("instructed", "instructed-floor")), ("habitual", ("habitual", "habitual-floor")))
+HALVES = tuple((half, (half, f"{half}-living", f"{half}-floor")) for half in ("instructed", "habitual"))
 ORACLE, DERIVED = "reguide", "reguide:zero"
 
 
@@ -68,7 +70,8 @@ def cm(values: list[float]) -> str:
 def report(out: Path) -> str:
     head = ["# The LIBERO scripted check with the side channel derived at the proxy", "",
              f"`{out}`: the oracle side channel (`reguide`) beside openpi's keys alone through a proxy with "
-             "`--client libero-openpi` (`libero-openpi-object` for LIBERO-Object's floor scenes, C1 and C3), "
+             "`--client libero-openpi` (`libero-openpi-living` for LIBERO-10's living-room scenes, B1, B2, D2 and O5, where "
+             "the run has an `-living` half; `libero-openpi-object` for LIBERO-Object's floor scenes, C1 and C3), "
              "`reguide:zero`, on the same stored states. Transports by trial; successes of 2; the registration "
              "error (median / p90 over the episodes' instructed objects and destinations, cm) of the derived "
              "side channel's first registration; where a derived episode was never guided, why.", ""]
