@@ -70,8 +70,9 @@ def cm(values: list[float]) -> str:
 def report(out: Path) -> str:
     head = ["# The LIBERO scripted check with the side channel derived at the proxy", "",
              f"`{out}`: the oracle side channel (`reguide`) beside openpi's keys alone through a proxy with "
-             "`--client libero-openpi` (`libero-openpi-living` for LIBERO-10's living-room scenes, B1, B2, D2 and O5, where "
-             "the run has an `-living` half; `libero-openpi-object` for LIBERO-Object's floor scenes, C1 and C3), "
+             "`--client libero-openpi` (`libero-openpi-living` for LIBERO-10's living-room scenes, B1, B2, D2 "
+             "and O5, where the run has a `-living` half; `libero-openpi-object` for LIBERO-Object's floor scenes, "
+             "C1 and C3), "
              "`reguide:zero`, on the same stored states. Transports by trial; successes of 2; the registration "
              "error (median / p90 over the episodes' instructed objects and destinations, cm) of the derived "
              "side channel's first registration; where a derived episode was never guided, why.", ""]
