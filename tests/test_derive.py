@@ -429,6 +429,31 @@ def test_an_unseen_box_is_measured_from_its_faces_and_its_colour():
     assert colour_mask(np.full_like(rgb, 190), grey) is rough   # pale on a pale table: the network's mask
 
 
+def test_a_coloured_object_on_a_table_of_its_colour_keeps_the_networks_painting():
+    """LIBERO's chocolate pudding on the living room's brown table: its colour's pixels are the
+    table's too, so they bleed past the box all round (the fit to them 2.1 cm off, to the
+    network's painting 0.8 cm); where what surrounds the segment is of its colour, the painting
+    stands. The same box on a table of another colour is tightened to its own pixels."""
+    from scipy import ndimage
+
+    from perception.segmenter import UNKNOWN, Segment, colour_mask
+
+    profile = load_profile("libero-openpi-living")
+    cam, plane = profile.camera("base"), Plane(0.0, 0.0, profile.support_height)
+    solid = Solid((0.04, 0.023, 0.0137))
+    centre = np.array([-0.07, 0.08, plane.c + solid.half[2]])
+    brown, darker = (95, 60, 35), (80, 50, 30)
+    for table, tightened in ((brown, False), ((150, 150, 150), True), ((30, 60, 140), True)):
+        rgb, whole = _painted_box(cam, centre, 0.1, solid, top=brown, front=darker, table=table)
+        rough = ndimage.binary_dilation(whole, iterations=2)   # the network's painting, a little too wide
+        seg = Segment("chocolate_pudding", rough, int(rough.sum()), np.median(rgb[whole], axis=0) / 255.0, 0.9)
+        mask = colour_mask(rgb, seg)
+        if tightened:
+            assert np.count_nonzero(mask ^ whole) < 0.1 * whole.sum()
+        else:
+            assert mask is rough
+
+
 def test_an_object_is_fitted_to_its_own_pixels_and_a_pale_one_on_a_pale_table_to_the_painting():
     """A labelled object of a colour is placed by its solid fitted to its own colour's pixels,
     where the network's rough painting (and the residual that painting leaves) is not used; so is
