@@ -60,10 +60,11 @@ largest part holds; the colour's mask is kept where it overlaps the segment by a
 a colour less saturated than this is told from what surrounds it by its chromaticity instead
 (`PALE_RING`, `PALE_CONTRAST`)."""
 PALE_RING, PALE_CONTRAST = 6, 0.3
-"""`colour_mask` of a pale object (white, grey, black): [px] the width of the ring around its
-segment (past `COLOUR_GROW`) whose median colour is what surrounds it; the least distance (RGB
-in [0, 1]) between its colour and that one for its pixels to be told apart from it, else it keeps
-the network's mask (a white mug on a pale table)."""
+"""`colour_mask`: [px] the width of the ring around a segment (past `COLOUR_GROW`) whose median
+colour is what surrounds it (a coloured object of that colour keeps the network's mask); for a
+pale object (white, grey, black), the least distance (RGB in [0, 1]) between its colour and that
+one for its pixels to be told apart from it, else it keeps the network's mask (a white mug on a
+pale table)."""
 MIN_SEGMENT = 12
 """[px] A segment smaller than this (at the image's size) is dropped."""
 SIZE = 112
@@ -443,12 +444,11 @@ def colour_mask(rgb: np.ndarray, seg: Segment) -> np.ndarray:
     segment's median colour, where what surrounds it (the median of the `PALE_RING` around the
     segment) is not: LIBERO's chocolate pudding on the living room's brown table is of the
     table's colour, and its colour's pixels bled 3 px all round, the fit to them 2.1 cm off where
-    the fit to the network's painting is 0.8 cm. A pale one (white, grey, black) is not told from a table by
-    saturation, and its shaded faces are darker, not another hue: its pixels are those whose
-    chromaticity is nearer its own than that of what surrounds it (the `PALE_RING` around the
-    segment), where its colour stands out from that by `PALE_CONTRAST`. A pale segment that does
-    not stand out, or whose pixels so found overlap it by less than `COLOUR_KEEP`, keeps the
-    network's mask."""
+    the fit to the network's painting is 0.8 cm. A pale one (white, grey, black) is not told
+    from a table by saturation, and its shaded faces are darker, not another hue: its pixels are
+    those whose chromaticity is nearer its own than that of what surrounds it, where its colour
+    stands out from that by `PALE_CONTRAST`. A segment whose colour does not stand out so, or
+    whose pixels so found overlap it by less than `COLOUR_KEEP`, keeps the network's mask."""
     c = np.asarray(seg.colour, float)
     window = ndimage.binary_dilation(seg.mask, iterations=COLOUR_GROW)
     ring = ndimage.binary_dilation(window, iterations=PALE_RING) & ~window
