@@ -47,6 +47,7 @@ class Entity(NamedTuple):
     joint: str = "none"      # free, slide, hinge or none
     shape: Shape | None = None   # the geometric identity descriptor (G2), where the producer has one
     cls: str | None = None   # the destination class of a fixture or region
+    half_turn: bool = False  # its yaw is known only up to a half turn (a footprint seen, not a front: G1)
 
     @property
     def movable(self) -> bool:
@@ -66,6 +67,8 @@ class Entity(NamedTuple):
                             "top_fill": float(self.shape.top_fill)}
         if self.cls is not None:
             out["class"] = self.cls
+        if self.half_turn:
+            out["half_turn"] = True
         return out
 
 
@@ -213,7 +216,15 @@ def _entities(raw) -> dict[str, Entity]:
         bad = raw[int(np.argmax(off))]["name"]
         raise GroundingError(f"entity {bad!r} quat is not a unit quaternion")
     return {e["name"]: Entity(e["name"], str(e.get("kind", "object")), pos[i], quat[i], half[i],
-                              str(e.get("joint", "none")), _shape(e), e.get("class")) for i, e in enumerate(raw)}
+                              str(e.get("joint", "none")), _shape(e), e.get("class"), _half_turn(e))
+            for i, e in enumerate(raw)}
+
+
+def _half_turn(e: dict) -> bool:
+    value = e.get("half_turn", False)
+    if not isinstance(value, bool):
+        raise GroundingError(f"entity {e['name']!r}: half_turn must be true or false")
+    return value
 
 
 def _clauses(task, entities: Mapping[str, Entity]) -> tuple[Clause, ...]:

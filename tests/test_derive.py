@@ -436,7 +436,7 @@ def test_a_coloured_object_on_a_table_of_its_colour_keeps_the_networks_painting(
     stands. The same box on a table of another colour is tightened to its own pixels."""
     from scipy import ndimage
 
-    from perception.segmenter import UNKNOWN, Segment, colour_mask
+    from perception.segmenter import Segment, colour_mask
 
     profile = load_profile("libero-openpi-living")
     cam, plane = profile.camera("base"), Plane(0.0, 0.0, profile.support_height)
@@ -1224,9 +1224,10 @@ def test_a_fixture_known_only_as_a_spot_on_the_table_leaves_the_derived_scene_un
                                                                              0.04, -0.04],
                           key: np.zeros((224, 224, 3), np.uint8)})
         assert isinstance(step, Waiting)
-        return set(step.then(step.future.result()).side.entities)
+        return step.then(step.future.result()).side.entities
 
-    assert entities([("chocolate_pudding-1", "plate-1")], "put the chocolate pudding on the plate") == {
-        "plate-1", "chocolate_pudding-1"}
+    kept = entities([("chocolate_pudding-1", "plate-1")], "put the chocolate pudding on the plate")
+    assert set(kept) == {"plate-1", "chocolate_pudding-1"}
+    assert kept["chocolate_pudding-1"].half_turn   # a silhouette shows no box's front (G1, `Entity.half_turn`)
     named = entities([("chocolate_pudding-1", "living_room_table-1")], "put the chocolate pudding on the plate")
-    assert "living_room_table-1" in named
+    assert "living_room_table-1" in named and not named["living_room_table-1"].half_turn

@@ -615,6 +615,38 @@ def test_G1_the_target_squares_the_hand_to_a_face_of_a_square_box(hand_yaw):
     assert tgt.yaw_residual(round_, hand) == 0.0 and R.angle(round_.rot.T @ hand) == pytest.approx(0.0, abs=1e-7)
 
 
+@pytest.mark.parametrize("stands", [0.05, np.pi + 0.05])
+def test_G1_a_box_whose_yaw_is_known_up_to_a_half_turn_takes_the_frame_that_puts_the_posture_nearer_the_hand(stands):
+    """LIBERO's chocolate pudding (8 x 4.6 cm) stands at 180 degrees; the derived side channel
+    registers its footprint at 5, as a silhouette shows it, and says so (`half_turn`). The
+    demonstrated grasp leans: through the frame turned half round, R* leans the other way, 13
+    degrees from a hand that approaches as demonstrated (the scripted hand in B2 was 13 degrees
+    from the true R* and 19.5 from the turned one, and its chunk took it past the slice's 21.5
+    degrees: S6, a transport the oracle side channel never gave). With `half_turn` the frame is
+    the one that puts R* nearer the hand, whichever way the box was registered; without it, the
+    side channel's yaw decides."""
+    from proxy.guidance import rot as R
+    from proxy.side_channel import Entity
+
+    lean = (0.04099, -0.105901, 0.992767, -0.038973)   # (w, x, y, z): the pudding's mined grasp rotation
+    box = TypeStats(8, (0.0401, 0.02316, 0.01371), False, None, 0.1, Shape(0.0274, (0.0802, 0.0463), 1.0))
+    slice_ = SliceStats("task", "chocolate_pudding", 8, (0.0017, 0.0006, -0.0055), lean, 0.376, False, 0.003)
+    hand = R.rz(np.pi + 0.05) @ R.from_quat(lean)   # approaching as demonstrated, the box at 180 degrees
+
+    def target(yaw, half_turn):
+        pudding = Entity("pudding", "object", np.array([-0.07, 0.08, 0.45]),
+                         np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]), np.array([0.04, 0.023, 0.0137]), "free",
+                         half_turn=half_turn)
+        return tgt.approach_target(pudding, box, slice_, np.array([-0.07, 0.08, 0.6]), hand, 0.01, 0.004)
+
+    assert tgt.posture_error(target(stands, True), hand) == pytest.approx(0.0, abs=1e-6)
+    told = tgt.posture_error(target(stands, False), hand)
+    if stands < np.pi:   # registered the other way round, and taken at its word
+        assert np.degrees(told) == pytest.approx(13.0, abs=0.5)
+    else:
+        assert told == pytest.approx(0.0, abs=1e-6)
+
+
 def test_G6_a_carry_transport_leaves_the_fixture_it_starts_in_the_shortest_way(stats):
     """Found by the habitual diagnostic (A3): a bowl held in the open front of a wine rack and
     sent to a drawer beside it was carried sideways through the rack's wall and knocked out of

@@ -33,7 +33,7 @@ def entities(draw) -> list[Entity]:
         kind = draw(st.sampled_from(("object", "fixture", "region")))
         out.append(Entity(name, kind, draw(vec3), draw(unit_quat), np.abs(draw(vec3)) + 0.001,
                           draw(st.sampled_from(("free", "slide", "hinge", "none"))), draw(shapes),
-                          draw(st.none() | st.sampled_from(("plate", "basket")))))
+                          draw(st.none() | st.sampled_from(("plate", "basket"))), draw(st.booleans())))
     return out
 
 
@@ -58,7 +58,8 @@ def assert_same(a: SideChannel, b: SideChannel) -> None:
         np.testing.assert_array_equal(a.joints, b.joints)
     for name, e in a.entities.items():
         f = b.entities[name]
-        assert (e.name, e.kind, e.joint, e.shape, e.cls) == (f.name, f.kind, f.joint, f.shape, f.cls)
+        assert (e.name, e.kind, e.joint, e.shape, e.cls, e.half_turn) == (f.name, f.kind, f.joint, f.shape, f.cls,
+                                                                          f.half_turn)
         for x, y in ((e.pos, f.pos), (e.quat, f.quat), (e.half, f.half)):
             np.testing.assert_array_equal(x, y)
 
@@ -90,7 +91,10 @@ def test_the_parser_names_what_is_wrong_with_the_one_grounding_error():
                         ({PREFIX + "task": {"clauses": [{"object": "ghost", "destination": "cube"}]}},
                          "'ghost' is not an entity"),
                         ({PREFIX + "entities": [{"name": "cube", "pos": [0, 0], "half_extents": [1, 1, 1]}]},
-                         "entity 'cube': reguide/entities.. must be 3|pos must be 3")):
+                         "entity 'cube': reguide/entities.. must be 3|pos must be 3"),
+                        ({PREFIX + "entities": [{"name": "cube", "pos": [0, 0, 0], "half_extents": [1, 1, 1],
+                                                 "half_turn": "yes"}]},
+                         "entity 'cube': half_turn must be true or false")):
         with pytest.raises(GroundingError, match=why):
             SideChannel.from_wire(good | broken)
 

@@ -441,7 +441,7 @@ class Derivation:
                                   turned_half(g.half_extents, f.yaw), "none", None, f.label))
         out.append(Entity(f.name, f.kind, f.pos, quat, turned_half(f.solid.half, f.yaw),
                           "free" if f.kind == "object" else "none", self._shape(f),
-                          f.label if f.kind == "fixture" else None))
+                          f.label if f.kind == "fixture" else None, f.kind == "object"))
         return out
 
     def _shape(self, f: Found) -> Shape:

@@ -7,7 +7,12 @@ While the yaw residual exceeds its tolerance the target hovers at the demonstrat
 altitude instead (App. A.6). A yaw-free slice (a symmetric object held near its axis) keeps
 the hand's own yaw and constrains only the approach axis. R* is the one of its two half turns
 about the tool axis nearer to the hand's posture (G4 measures the posture modulo that turn), so
-that no transport turns the hand half round for nothing.
+that no transport turns the hand half round for nothing. G1's first axis lies along the wider
+extent, a line: for an entity whose producer knows its yaw only up to a half turn
+(`Entity.half_turn`: a silhouette shows a box's footprint, not its front), the frame is the one of
+the two that puts R* nearer the hand's posture (the hand approaching as demonstrated tells the
+way the axis points: LIBERO's pudding stands at 180 degrees and is registered at 5, and through
+that frame R*, whose demonstrated grasp leans, was 13 degrees farther from the scripted hand).
 """
 
 from __future__ import annotations
@@ -50,6 +55,11 @@ def approach_target(entity: Entity, type_stats: TypeStats, slice_: SliceStats, e
     # the hand's heading picks the frame of a round footprint and the face of a square box (G1)
     toward = ee_rot[:, 0] if yaw_free or square(half_local, eps) else ee_pos - entity.pos
     frame = R.canonical_frame(entity.rot, half_local, eps, toward, type_stats.symmetric or yaw_free)
+    grasp = R.from_quat(slice_.grasp_rotation)
+    if entity.half_turn and not (yaw_free or type_stats.symmetric or square(half_local, eps)):
+        turned = frame @ R.rz(math.pi)   # the wide axis pointing the other way (G1)
+        if _off(_jaws(turned @ grasp, ee_rot), ee_rot) < _off(_jaws(frame @ grasp, ee_rot), ee_rot):
+            frame = turned
     top = float(entity.pos[2] + entity.half[2])
     offset = np.asarray(slice_.grasp_offset, dtype=float)
     shift = frame @ offset
@@ -62,13 +72,23 @@ def approach_target(entity: Entity, type_stats: TypeStats, slice_: SliceStats, e
             xy = entity.pos[:2] + shift[:2]
     entry = type_stats.entry_altitude or 0.0
     z = top + entry
-    rot = frame @ R.from_quat(slice_.grasp_rotation)
-    if R.angle((rot @ R.HALF_TURN_Z).T @ ee_rot) < R.angle(rot.T @ ee_rot):
-        rot = rot @ R.HALF_TURN_Z  # the jaws are symmetric under a half turn: the nearer of the two (G4)
+    rot = _jaws(frame @ grasp, ee_rot)
     align = type_stats.alignment_altitude
     return Target(np.array([xy[0], xy[1], z]), rot, yaw_free, step, slice_.lateral_tolerance or step,
                   slice_.posture_tolerance or ANY_POSTURE, slice_.yaw_tolerance,
                   align if align is not None else entry, top, np.array([xy[0], xy[1], top + shift[2]]))
+
+
+def _jaws(rot: np.ndarray, ee_rot: np.ndarray) -> np.ndarray:
+    """`rot` or `rot` turned half round its tool axis, whichever is nearer `ee_rot`: the jaws are
+    symmetric under that turn (G4)."""
+    turned = rot @ R.HALF_TURN_Z
+    return turned if _off(turned, ee_rot) < _off(rot, ee_rot) else rot
+
+
+def _off(rot: np.ndarray, ee_rot: np.ndarray) -> float:
+    """The geodesic angle from `rot` to `ee_rot` [rad]."""
+    return R.angle(rot.T @ ee_rot)
 
 
 def retry_target(reference: Target, landed: Target, eps: float) -> Target:
