@@ -17,7 +17,16 @@ done
 [ -s $O/stats.json ] || .venv-libero/bin/reguide-stats mine $O/demos/*.hdf5 -o $O/stats.json >> $O/record.log 2>&1
 DETECTOR=()
 if [ -n "$SEG" ]; then DETECTOR=(--detector fitted:$SEG); fi
-source docs/results/derived-grounding/libero-scripted/servers.sh
+# the scripted policy served by openpi's server, and `serve PORT OPTIONS...`: a ReGuide proxy in front of it
+.venv/bin/python -m sim_clients.libero.scripted --port 18300 --chunk 5 > $O/scripted.log 2>&1 &
+PIDS=($!)
+trap 'kill ${PIDS[@]}' EXIT
+serve() {  # port, then the proxy's own options
+  local port=$1; shift
+  .venv/bin/python -m proxy.cli serve --port $port --upstream ws://127.0.0.1:18300 --stats $O/stats.json \
+    --replan-steps 5 --beyond none "$@" > $O/proxy-$port.log 2>&1 &
+  PIDS+=($!)
+}
 serve 18301 --trace-dir $O/traces/oracle
 serve 18302 --client libero-openpi "${DETECTOR[@]}" --trace-dir $O/traces/derived
 serve 18303 --client libero-openpi-object "${DETECTOR[@]}" --trace-dir $O/traces/derived-floor
