@@ -53,10 +53,11 @@ def approach_target(entity: Entity, type_stats: TypeStats, slice_: SliceStats, e
     half_local = np.asarray(type_stats.half_extents_local)
     yaw_free = slice_.yaw_free
     # the hand's heading picks the frame of a round footprint and the face of a square box (G1)
-    toward = ee_rot[:, 0] if yaw_free or square(half_local, eps) else ee_pos - entity.pos
+    squared = square(half_local, eps)
+    toward = ee_rot[:, 0] if yaw_free or squared else ee_pos - entity.pos
     frame = R.canonical_frame(entity.rot, half_local, eps, toward, type_stats.symmetric or yaw_free)
     grasp = R.from_quat(slice_.grasp_rotation)
-    if entity.half_turn and not (yaw_free or type_stats.symmetric or square(half_local, eps)):
+    if entity.half_turn and not (yaw_free or type_stats.symmetric or squared):
         turned = frame @ R.rz(math.pi)   # the wide axis pointing the other way (G1)
         if _off(_jaws(turned @ grasp, ee_rot), ee_rot) < _off(_jaws(frame @ grasp, ee_rot), ee_rot):
             frame = turned
